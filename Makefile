@@ -1,0 +1,35 @@
+# The README's two commands: `make demo` (the main job on the embedded default data) and
+# `make test` (the test suite). Both bootstrap .venv on first use and are idempotent.
+PYTHON ?= python3
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+
+.PHONY: demo test test-all venv bench clean
+
+venv: $(STAMP)
+
+# Reinstall only when the package metadata changes. torch==2.13.0 is the CPU build on disk.
+$(STAMP): pyproject.toml
+	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -e '.[train,dev]'
+	@touch $(STAMP)
+
+demo: $(STAMP)
+	$(VENV)/bin/giga-tof demo
+
+# Default suite (slow tests deselected). pytest exit 5 (no tests collected) is a failure.
+test: $(STAMP)
+	@$(PY) -m pytest -m "not slow" -q; rc=$$?; \
+	if [ $$rc -eq 5 ]; then echo "pytest collected no tests: failing"; exit 1; fi; exit $$rc
+
+test-all: $(STAMP)
+	@$(PY) -m pytest -q; rc=$$?; \
+	if [ $$rc -eq 5 ]; then echo "pytest collected no tests: failing"; exit 1; fi; exit $$rc
+
+bench: $(STAMP)
+	$(PY) bench/engine_vs_torch.py
+
+clean:
+	rm -rf $(VENV) build *.egg-info

@@ -1,0 +1,3 @@
+from giga_tof_cl.cli import main
+
+main()

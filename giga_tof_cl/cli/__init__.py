@@ -1,0 +1,79 @@
+"""`giga-tof` command line. Commands live one family per module in this package and are
+imported only when invoked, so `giga-tof --help` and a warm start stay fast.
+
+Exit codes: 0 ok, 1 failure (one-line error; traceback with --verbose), 2 usage error.
+"""
+from __future__ import annotations
+
+import importlib
+import logging
+import sys
+
+import click
+
+from giga_tof_cl.errors import GigaTofError
+
+# command name -> "module:attribute" (a click.Command)
+COMMANDS = {
+    "devices": "giga_tof_cl.cli.devices:devices",
+}
+
+
+class LazyGroup(click.Group):
+    def list_commands(self, ctx):
+        return sorted(COMMANDS)
+
+    def get_command(self, ctx, name):
+        target = COMMANDS.get(name)
+        if target is None:
+            return None
+        module, attr = target.split(":")
+        return getattr(importlib.import_module(module), attr)
+
+
+@click.group(cls=LazyGroup, context_settings={"help_option_names": ["-h", "--help"]})
+@click.option("-v", "--verbose", is_flag=True, help="More output; tracebacks on errors.")
+@click.option("-q", "--quiet", is_flag=True, help="Only errors.")
+@click.version_option(package_name="giga-tof-cl")
+@click.pass_context
+def cli(ctx, verbose, quiet):
+    """GIGA-ToF depth denoising on OpenCL.
+
+    Example: giga-tof demo
+    """
+    ctx.ensure_object(dict)
+    ctx.obj["verbose"] = verbose
+    ctx.obj["quiet"] = quiet
+    logging.basicConfig(level=logging.DEBUG if verbose else logging.ERROR if quiet else logging.INFO,
+                        format="%(message)s")
+
+
+def main(argv=None):
+    verbose = any(a in ("-v", "--verbose") for a in (argv if argv is not None else sys.argv[1:]))
+    try:
+        rv = cli.main(args=argv, prog_name="giga-tof", standalone_mode=False)
+    except click.exceptions.Abort:
+        click.echo("error: interrupted", err=True)
+        sys.exit(130)
+    except click.ClickException as e:  # usage errors
+        e.show()
+        sys.exit(e.exit_code)
+    except GigaTofError as e:
+        if verbose:
+            raise
+        click.echo(f"error: {e}", err=True)
+        sys.exit(1)
+    except KeyboardInterrupt:
+        click.echo("error: interrupted", err=True)
+        sys.exit(130)
+    except Exception as e:  # an unexpected failure still gets one line unless --verbose
+        if verbose:
+            raise
+        click.echo(f"error: {type(e).__name__}: {e} (run with --verbose for the traceback)", err=True)
+        sys.exit(1)
+    sys.exit(rv if isinstance(rv, int) else 0)
+
+
+def is_quiet() -> bool:
+    ctx = click.get_current_context(silent=True)
+    return bool(ctx and ctx.find_root().obj and ctx.find_root().obj.get("quiet"))
