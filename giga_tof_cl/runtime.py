@@ -212,15 +212,9 @@ class Runtime:
                 log.debug("binary cache entry %s unusable (%s); rebuilding", path.name, e)
         try:
             prog = cl.Program(self.ctx, source).build(options=options, cache_dir=False)
-        except cl.Error as e:
-            try:
-                build_log = cl.Program(self.ctx, source).get_build_info(
-                    self.device, cl.program_build_info.LOG)
-            except cl.Error:
-                build_log = ""
-            detail = (str(e) + "\n" + (build_log or "")).strip()
+        except cl.Error as e:  # pyopencl's message carries the compiler's build log
             raise DeviceError(f"kernel build failed for {filename} on {self.device.name.strip()} "
-                              f"(options {' '.join(options)}):\n{detail}") from None
+                              f"(options {' '.join(options)}):\n{str(e).strip()}") from None
         self.cache_misses += 1
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
