@@ -180,6 +180,8 @@ class Runtime:
         self.allocated_bytes = 0
         self.cache_hits = 0
         self.cache_misses = 0
+        # When a list, every launch through Kernel appends (name, event, work) here.
+        self.trace: list | None = None
 
     # -- programs --------------------------------------------------------------------
     def _cache_key(self, source: str, options: list[str]) -> str:
@@ -225,17 +227,17 @@ class Runtime:
             log.debug("could not write binary cache %s: %s", path, e)
         return prog
 
-    def kernel(self, filename: str, name: str, defines: dict | None = None):
+    def kernel(self, filename: str, name: str, defines: dict | None = None) -> "Kernel":
         key = (filename, name, tuple(sorted((defines or {}).items())))
         k = self._kernels.get(key)
         if k is None:
-            k = getattr(self.program(filename, defines), name)
+            k = Kernel(self, getattr(self.program(filename, defines), name), name)
             self._kernels[key] = k
         return k
 
     def new_kernel(self, filename: str, name: str, defines: dict | None = None):
         """A Kernel object of one's own (for callers that set arguments once and reuse)."""
-        return self.cl.Kernel(self.program(filename, defines), name)
+        return Kernel(self, self.cl.Kernel(self.program(filename, defines), name), name)
 
     # -- buffers ---------------------------------------------------------------------
     def alloc(self, nbytes: int, zero: bool = False):
@@ -287,6 +289,34 @@ class Runtime:
             if d == self.device:
                 return _describe(pi, di, plat, d)
         return _describe(-1, -1, p, self.device)
+
+
+class Kernel:
+    """A cl.Kernel that records its launches' events while `Runtime.trace` is a list.
+    Called like a pyopencl kernel: `k(queue, global_size, local_size, *args)`; other
+    attributes (set_args, set_scalar_arg_dtypes, ...) pass through."""
+
+    def __init__(self, rt: Runtime, kernel, name: str):
+        self._rt = rt
+        self.kernel = kernel
+        self.name = name
+
+    def __call__(self, queue, global_size, local_size, *args, wait_for=None, work=None):
+        event = self.kernel(queue, global_size, local_size, *args, wait_for=wait_for)
+        if self._rt.trace is not None:
+            self._rt.trace.append((self.name, event, work))
+        return event
+
+    def enqueue(self, queue, global_size, local_size, wait_for=None, work=None):
+        """Launch with arguments already set (set_args once, enqueue every frame)."""
+        event = self._rt.cl.enqueue_nd_range_kernel(queue, self.kernel, global_size, local_size,
+                                                    wait_for=wait_for)
+        if self._rt.trace is not None:
+            self._rt.trace.append((self.name, event, work))
+        return event
+
+    def __getattr__(self, attr):
+        return getattr(self.kernel, attr)
 
 
 _RUNTIMES: dict = {}
