@@ -1,0 +1,450 @@
+"""PyTorch reference networks, exactly as ../shared/docs/MODEL.md defines them.
+
+`GLRUN` (§3), `GigaToF` (§4, the authors' release, default) and `GigaToFPaper` (§5, the
+paper's equations). All take network-space I/Q (B, 2, H, W) (MODEL.md §1), pad H and W
+to multiples of 8 by edge replication (giga_tof_cl.padding) and crop the output back.
+`state_dict()` keys are the canonical tensor names of giga_tof_cl.modelfile, so
+`to_tensors(model)` can be saved as a model file and `giga_tof_train.load_model` reads one.
+Everything is differentiable; the same modules are used for training.
+
+The pieces the engine mirrors are module-level functions (one place each):
+`backbone` pieces, `attention_logits`, `fuse_release` / `fuse_paper`, `glr_release`,
+`glr_paper`, `apply_stencil`; the mapped graph is in `giga_tof_train.graph`.
+
+Ablations (paper Table 2; reference side only, the engine ignores them). A model takes
+`ablation` as None, a name, "a+b" or a list; GIGA forms only:
+
+- "no-glr": no unrolled GLR and no reference frame: out_c = x_c + G[:, 10c+9] (the bias
+  channel; in the paper form this is the raw pre-sigmoid Lambda0 channel). Table 2 row 1.
+- "no-fusion": single frame with GLR: the fused graph is the current-frame graph alone
+  (release: K = softmax(G taps); paper: Wt = W^t). Table 2 row 2.
+- "feature-fusion": fuse features instead of graphs (Table 2 rows 3-4). Our choice of
+  what that means: the decoder input at H/8 becomes
+      e3'(m) = e3_t(m) + sum_j a(m, j) e3_{t-1}(m + off_j)   (zero outside the image),
+  the attention-weighted aggregation of the reference frame's e3 features over the 7x7
+  window (a = the attention softmax, no self-loop); the decoder runs on e3' with frame
+  t's skips, and the graph is built from it alone, as in "no-fusion" (no mapped graph,
+  no conf, no reference graph R).
+- "no-attention": a(m, j) = 1 at the window centre and 0 elsewhere (MODEL.md §5); since
+  the confidence comes from the attention logits, it becomes the learned constant
+  conf = sigmoid(attn.conf.bias) (La applied to zero logits). Combines with
+  "feature-fusion" (then e3' = e3_t + e3_{t-1}).
+Ablated models keep the full tensor set of their architecture (unused tensors stay in
+the file), so one model file format covers all variants.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from giga_tof_cl.modelfile import (DEFAULT_CONSTANTS, default_metadata, expected_shapes,
+                                   normalize_ablation)
+from giga_tof_cl.padding import padded_size
+from giga_tof_train.graph import TAP_OFFSETS, sparse_mapped_graph
+
+LRELU_SLOPE = 0.01
+FEATURES_H8 = 64           # e3 channels; the attention scales logits by 1/sqrt(64) = 1/8
+
+
+# ----------------------------------------------------------------------------- helpers
+def lrelu(x):
+    return F.leaky_relu(x, LRELU_SLOPE)
+
+
+def up2(x):
+    """Bilinear x2 with align_corners=True (torch.nn.UpsamplingBilinear2d)."""
+    return F.interpolate(x, scale_factor=2, mode="bilinear", align_corners=True)
+
+
+def up8(x):
+    """up2 three times (differs from a single x8 step)."""
+    return up2(up2(up2(x)))
+
+
+def pad_input(x):
+    """MODEL.md §1: edge-replicate bottom/right to multiples of 8. Returns (x, (H, W))."""
+    h, w = x.shape[-2:]
+    ph, pw = padded_size(h) - h, padded_size(w) - w
+    if ph or pw:
+        x = F.pad(x, (0, pw, 0, ph), mode="replicate")
+    return x, (h, w)
+
+
+def apply_stencil(x, kernel):
+    """out(p) = sum_d kernel[d](p) x(p + off_d), zero outside. x (B,C,H,W), kernel (B,C,9,H,W)."""
+    h, w = x.shape[-2:]
+    xp = F.pad(x, (1, 1, 1, 1))
+    out = 0
+    for d, (dy, dx) in enumerate(TAP_OFFSETS):
+        out = out + kernel[:, :, d] * xp[:, :, 1 + dy:1 + dy + h, 1 + dx:1 + dx + w]
+    return out
+
+
+def taps_of(g, component):
+    """The 9 tap logits of component c (channels 10c..10c+8) of a 20-channel guide."""
+    return g[:, 10 * component:10 * component + 9]
+
+
+def split_guide(G):
+    """G (B, 20, H, W) -> (tap logits (B, 2, 9, H, W), bias channel (B, 2, H, W))."""
+    b, _, h, w = G.shape
+    g = G.reshape(b, 2, 10, h, w)
+    return g[:, :, :9], g[:, :, 9]
+
+
+def stack_components(t):
+    """(B, 18, h, w) with 9 channels per component -> (B, 2, 9, h, w)."""
+    b, _, h, w = t.shape
+    return t.reshape(b, 2, 9, h, w)
+
+
+class ConvPair(nn.Sequential):
+    """conv -> lrelu -> conv [-> lrelu]; keys '<name>.0.*', '<name>.1.*'."""
+
+    def __init__(self, cin, cmid, cout, final_activation=True):
+        super().__init__(nn.Conv2d(cin, cmid, 3, padding=1), nn.Conv2d(cmid, cout, 3, padding=1))
+        self.final_activation = final_activation
+
+    def forward(self, x):
+        x = self[1](lrelu(self[0](x)))
+        return lrelu(x) if self.final_activation else x
+
+
+# ----------------------------------------------------------------------------- backbone
+class Backbone(nn.Module):
+    """MODEL.md §2: encoder e0..e3, decoder d0, guide g and (optionally) the mu head.
+
+    The models subclass it, so the layers sit at the top of the state dict (e0.0.weight).
+    """
+
+    def __init__(self, with_mu: bool):
+        super().__init__()
+        self.e0 = ConvPair(2, 16, 16)
+        self.e1 = ConvPair(16, 32, 32)
+        self.e2 = ConvPair(32, 64, 64)
+        self.e3 = ConvPair(64, 64, 64)
+        self.d0 = ConvPair(128, 64, 64)
+        self.guide = ConvPair(96, 20, 20, final_activation=False)
+        if with_mu:
+            self.mu = ConvPair(96, 2, 2, final_activation=False)
+
+    def encode(self, x):
+        e0 = self.e0(x)
+        e1 = self.e1(F.avg_pool2d(e0, 2))
+        e2 = self.e2(F.avg_pool2d(e1, 2))
+        e3 = self.e3(F.avg_pool2d(e2, 2))
+        return e1, e2, e3
+
+    def decode(self, e1, e2, e3):
+        """-> (G (B,20,H,W) full resolution, mu (B,2,H,W) or None)."""
+        d0 = self.d0(torch.cat([up2(e3), e2], dim=1))
+        s1 = torch.cat([up2(d0), e1], dim=1)
+        G = up2(self.guide(s1))
+        mu = torch.sigmoid(up2(self.mu(s1))) if hasattr(self, "mu") else None
+        return G, mu
+
+
+# ----------------------------------------------------------------------------- GLR
+def glr_release(x0, kernel, mu, bias, iterations=5, anchor=0.1):
+    """MODEL.md §3: repeat (x = (mu x + anchor x0)/(mu + anchor); x = kernel * x); + bias.
+
+    x0, mu, bias (B, 2, H, W); kernel (B, 2, 9, H, W).
+    """
+    x = x0
+    for _ in range(iterations):
+        x = (mu * x + anchor * x0) / (mu + anchor)
+        x = apply_stencil(x, kernel)
+    return x + bias
+
+
+def glr_paper(y, weights, lambda0, lam, inner_iterations=3, lambda_max=10.0):
+    """MODEL.md §5, eq. (14)-(15): R = 1 + len(lam) stages of P inner iterations.
+
+    y (B, 2, H, W) input; weights (B, 2, 9, H, W) fused graph Wt_c; lambda0 (B, 2, H, W);
+    lam (R-1, 2) learned, Lambda of stage r >= 2 from softplus(lam[r-2, c]).
+    Per stage the components alternate, I then Q, as the paper's alternating optimisation
+    (eq. (11)-(12), Algorithm 1): Q's Lambda is computed with I already updated in this
+    stage, i.e. L_Q uses (x^r_I, x^{r-1}_Q) and L_I uses (x^{r-1}_I, x^{r-1}_Q):
+        L = min(lambda_max, 2 softplus(lam_c) (xI^2 + xQ^2) / (o^2 + 1e-3)),
+    o the other component. (MODEL.md's "values from stage r-1" for everything would make
+    the alternation a no-op; this is our reading, documented in docs/ too.)
+    The inner fixed point anchors at the stage input x^{r-1}_c:
+        z = (x^{r-1}_c + L sum_d Wt_c[d] z(p + off_d)) / (1 + L Dt_c),  Dt_c = sum_d Wt_c[d].
+    Output x^R, no bias.
+    """
+    degree = weights.sum(dim=2)                     # (B, 2, H, W)
+    x = [y[:, 0:1], y[:, 1:2]]
+    stages = 1 + lam.shape[0]
+    for r in range(1, stages + 1):
+        for c in (0, 1):
+            anchor = x[c]
+            if r == 1:
+                lam_r = lambda0[:, c:c + 1]
+            else:
+                other = x[1 - c]
+                strength = 2 * F.softplus(lam[r - 2, c])
+                lam_r = torch.clamp(strength * (x[0] ** 2 + x[1] ** 2) / (other ** 2 + 1e-3),
+                                    max=lambda_max)
+            w_c, d_c = weights[:, c:c + 1], degree[:, c:c + 1]
+            z = anchor
+            for _ in range(inner_iterations):
+                z = (anchor + lam_r * apply_stencil(z, w_c)) / (1 + lam_r * d_c)
+            x[c] = z
+    return torch.cat(x, dim=1)
+
+
+# ----------------------------------------------------------------------------- GIGA pieces
+def fuse_release(tap_logits, conf, mapped):
+    """MODEL.md §4.4 at full resolution: K = softmax(taps) + conf * mapped, K / max(sum K, 1e-10).
+
+    tap_logits, mapped (B, 2, 9, H, W); conf (B, 1, H, W) (or None: no fusion).
+    """
+    k = tap_logits.softmax(dim=2)
+    if conf is not None:
+        k = k + conf[:, :, None] * mapped
+    return k / k.sum(dim=2, keepdim=True).clamp_min(1e-10)
+
+
+def fuse_paper(tap_logits, conf, mapped):
+    """MODEL.md §5 eq. (6): Wt = conf * mapped + softmax(taps); no normalisation."""
+    w = tap_logits.softmax(dim=2)
+    if conf is not None:
+        w = w + conf[:, :, None] * mapped
+    return w
+
+
+def unfold_window(feat, window):
+    """(B, C, h, w) -> (B, C, J, h*w): feat(m + off_j), zero outside the image."""
+    b, c, h, w = feat.shape
+    return F.unfold(feat, window, padding=window // 2).reshape(b, c, window * window, h * w)
+
+
+def attention_logits(q, k, window):
+    """l(m, j) = <q(m), k(m + off_j)> / sqrt(C), k = 0 outside. q, k (B, C, h, w) -> (B, J, h, w)."""
+    b, c, h, w = q.shape
+    kw = unfold_window(k, window)
+    logits = torch.einsum("bcn,bcjn->bjn", q.reshape(b, c, h * w), kw) / math.sqrt(c)
+    return logits.reshape(b, -1, h, w)
+
+
+def linear_per_pixel(layer: nn.Linear, feat):
+    """Apply an nn.Linear to the channel vector of every pixel of (B, C, h, w)."""
+    return torch.einsum("oc,bchw->bohw", layer.weight, feat) + layer.bias.view(1, -1, 1, 1)
+
+
+class Attention(nn.Module):
+    """MODEL.md §4.2: q = Lq e3(t), k = Lk e3(t-1); 7x7 windowed logits; conf = sigmoid(La l)."""
+
+    def __init__(self, window: int):
+        super().__init__()
+        self.window = window
+        self.q = nn.Linear(FEATURES_H8, FEATURES_H8)
+        self.k = nn.Linear(FEATURES_H8, FEATURES_H8)
+        self.conf = nn.Linear(window * window, 1)
+
+    def forward(self, e3_t, e3_ref):
+        """-> (logits (B, J, h, w), conf (B, 1, h, w) after the sigmoid)."""
+        logits = attention_logits(linear_per_pixel(self.q, e3_t),
+                                  linear_per_pixel(self.k, e3_ref), self.window)
+        conf = torch.sigmoid(linear_per_pixel(self.conf, logits))
+        return logits, conf
+
+
+def centre_attention(like, window):
+    """'no-attention': a(m, j) = 1 at the window centre, 0 elsewhere, shaped like (B, J, h, w)."""
+    a = torch.zeros_like(like)
+    a[:, (window * window) // 2] = 1
+    return a
+
+
+# ----------------------------------------------------------------------------- models
+class GLRUN(Backbone):
+    """MODEL.md §3: single-frame unrolled GLR. forward(x) -> (B, 2, H, W)."""
+
+    architecture = "glrun"
+
+    def __init__(self, constants: dict | None = None):
+        super().__init__(with_mu=True)
+        self.constants = {**DEFAULT_CONSTANTS, **(constants or {})}
+        self.ablation = None
+
+    def forward(self, x):
+        return self.forward_aux(x)["out"]
+
+    def forward_aux(self, x):
+        """-> dict(out, mu, kernel, bias); aux maps at the padded size."""
+        x, (h, w) = pad_input(x)
+        G, mu = self.decode(*self.encode(x))
+        taps, bias = split_guide(G)
+        kernel = taps.softmax(dim=2)
+        out = glr_release(x, kernel, mu, bias, self.constants["glr_iterations"],
+                          self.constants["mu_anchor"])
+        return {"out": out[..., :h, :w], "mu": mu, "kernel": kernel, "bias": bias}
+
+
+class _GigaBase(Backbone):
+    """Shared parts of the two GIGA forms: both-frame encoder, reference graph, attention."""
+
+    def __init__(self, with_mu, constants=None, ablation=None):
+        super().__init__(with_mu)
+        self.constants = {**DEFAULT_CONSTANTS, **(constants or {})}
+        self.ablation = normalize_ablation(ablation)
+        abl = set(self.ablation or ())
+        if "no-glr" in abl and len(abl) > 1:
+            raise ValueError("ablation 'no-glr' does not combine with others")
+        if "no-fusion" in abl and abl & {"feature-fusion", "no-attention"}:
+            raise ValueError("ablation 'no-fusion' does not combine with fusion ablations")
+        self.window = self.constants["window"]
+        self.ref_graph = ConvPair(FEATURES_H8, 18, 18, final_activation=False)
+        self.attn = Attention(self.window)
+
+    def has(self, name):
+        return self.ablation is not None and name in self.ablation
+
+    def _common(self, x_t, x_ref):
+        """Encoder on both frames (one batched call, as the module's streaming cost),
+        decoder on t, then the graph-fusion inputs. Returns a dict of intermediate maps."""
+        if x_ref is None:          # first frame after a reset: its own reference (MODEL.md §6)
+            x_ref = x_t
+        x_t, (h, w) = pad_input(x_t)
+        x_ref, _ = pad_input(x_ref)
+        single = self.has("no-glr") or self.has("no-fusion")
+        if single:
+            e1, e2, e3 = self.encode(x_t)
+            e3_ref = None
+        else:
+            b = x_t.shape[0]
+            e1, e2, e3_both = self.encode(torch.cat([x_t, x_ref], dim=0))
+            e1, e2, e3, e3_ref = e1[:b], e2[:b], e3_both[:b], e3_both[b:]
+        aux = {"size": (h, w), "x": x_t}
+        mapped = conf = None
+        if e3_ref is not None:
+            logits, conf = self.attn(e3, e3_ref)
+            if self.has("no-attention"):
+                a = centre_attention(logits, self.window)
+                conf = torch.sigmoid(self.attn.conf.bias).view(1, 1, 1, 1).expand_as(conf)
+            else:
+                a = logits.softmax(dim=1)
+            aux.update(logits=logits, attention=a)
+            if self.has("feature-fusion"):
+                e3 = e3 + torch.einsum("bjn,bcjn->bcn", a.flatten(2),
+                                       unfold_window(e3_ref, self.window)).reshape(e3.shape)
+                conf = None
+            else:
+                w_ref = stack_components(self.ref_graph(e3_ref)).softmax(dim=2)
+                mapped = sparse_mapped_graph(a, w_ref, self.graph_form)
+                aux.update(ref_graph=w_ref, mapped_h8=mapped, conf_h8=conf)
+                mapped = up8(mapped.flatten(1, 2)).unflatten(1, (2, 9))
+                conf = up8(conf)
+        G, mu = self.decode(e1, e2, e3)
+        taps, bias = split_guide(G)
+        aux.update(G=G, mu=mu, taps=taps, bias=bias, mapped=mapped, conf=conf)
+        return aux
+
+    def forward(self, x_t, x_ref=None):
+        """x_t, x_ref (B, 2, H, W) network space (x_ref None: first frame) -> (B, 2, H, W)."""
+        return self.forward_aux(x_t, x_ref)["out"]
+
+
+class GigaToF(_GigaBase):
+    """MODEL.md §4: GIGA-ToF as the authors' release computes it (the default)."""
+
+    architecture = "giga-tof"
+    graph_form = "release"
+
+    def __init__(self, constants=None, ablation=None):
+        super().__init__(True, constants, ablation)
+
+    def forward_aux(self, x_t, x_ref=None):
+        """-> dict(out, mu, conf, attention, logits, mapped, kernel, ...); maps at padded size."""
+        aux = self._common(x_t, x_ref)
+        h, w = aux.pop("size")
+        x = aux.pop("x")
+        if self.has("no-glr"):
+            out = x + aux["bias"]
+        else:
+            kernel = fuse_release(aux["taps"], aux["conf"], aux["mapped"])
+            out = glr_release(x, kernel, aux["mu"], aux["bias"],
+                              self.constants["glr_iterations"], self.constants["mu_anchor"])
+            aux["kernel"] = kernel
+        aux["out"] = out[..., :h, :w]
+        return aux
+
+
+class GigaToFPaper(_GigaBase):
+    """MODEL.md §5: GIGA-ToF as the paper's equations (5), (6), (14), (15) write it."""
+
+    architecture = "giga-tof-paper"
+    graph_form = "paper"
+
+    def __init__(self, constants=None, ablation=None):
+        super().__init__(False, constants, ablation)
+        self.glr = nn.Module()
+        self.glr.lam = nn.Parameter(torch.zeros(self.constants["stages"] - 1, 2))
+
+    def forward_aux(self, x_t, x_ref=None):
+        """-> dict(out, lambda0, conf, attention, logits, mapped, weights, ...)."""
+        aux = self._common(x_t, x_ref)
+        h, w = aux.pop("size")
+        x = aux.pop("x")
+        if self.has("no-glr"):
+            out = x + aux["bias"]
+        else:
+            lambda0 = self.constants["lambda_max"] * torch.sigmoid(aux["bias"])
+            weights = fuse_paper(aux["taps"], aux["conf"], aux["mapped"])
+            out = glr_paper(x, weights, lambda0, self.glr.lam,
+                            self.constants["inner_iterations"], self.constants["lambda_max"])
+            aux.update(lambda0=lambda0, weights=weights)
+        aux["out"] = out[..., :h, :w]
+        return aux
+
+
+MODEL_CLASSES = {"glrun": GLRUN, "giga-tof": GigaToF, "giga-tof-paper": GigaToFPaper}
+
+
+def build_model(architecture: str, metadata: dict | None = None, ablation=None) -> nn.Module:
+    """A freshly initialised (training-ready) model; constants and ablation from metadata,
+    `ablation` (if given) overriding metadata['ablation']."""
+    if architecture not in MODEL_CLASSES:
+        raise ValueError(f"unknown architecture {architecture!r} (known: {', '.join(MODEL_CLASSES)})")
+    constants = (metadata or {}).get("constants")
+    if ablation is None:
+        ablation = (metadata or {}).get("ablation")
+    if architecture == "glrun":
+        if normalize_ablation(ablation):
+            raise ValueError("ablations apply to the GIGA forms only")
+        model = GLRUN(constants)
+    else:
+        model = MODEL_CLASSES[architecture](constants, ablation)
+    expected = expected_shapes(architecture, metadata)
+    got = {k: tuple(v.shape) for k, v in model.state_dict().items()}
+    assert got == expected, "model layout drifted from giga_tof_cl.modelfile.expected_shapes"
+    return model
+
+
+def model_metadata(model: nn.Module, provenance: dict | None = None, input_space=None) -> dict:
+    """Metadata for saving `model` (release input space unless given)."""
+    return default_metadata(model.architecture, input_space=input_space,
+                            constants=model.constants, ablation=model.ablation,
+                            provenance=provenance)
+
+
+def to_tensors(module: nn.Module) -> dict[str, np.ndarray]:
+    """state_dict as float32 numpy arrays (canonical names), ready for modelfile.save_model."""
+    return {name: t.detach().to("cpu", torch.float32).contiguous().numpy().copy()
+            for name, t in module.state_dict().items()}
+
+
+def from_tensors(module: nn.Module, tensors: dict) -> nn.Module:
+    """Load canonical numpy tensors into `module` (strict: every name and shape)."""
+    state = {name: torch.from_numpy(np.ascontiguousarray(arr)) for name, arr in tensors.items()}
+    module.load_state_dict(state, strict=True)
+    return module
+
+
+def parameter_count(module: nn.Module) -> int:
+    return sum(p.numel() for p in module.parameters())
