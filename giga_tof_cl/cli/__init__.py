@@ -16,6 +16,7 @@ from giga_tof_cl.errors import GigaTofError
 # command name -> "module:attribute" (a click.Command)
 COMMANDS = {
     "devices": "giga_tof_cl.cli.devices:devices",
+    "profile": "giga_tof_cl.cli.profile:profile",
 }
 
 
