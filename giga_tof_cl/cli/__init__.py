@@ -15,6 +15,7 @@ from giga_tof_cl.errors import GigaTofError
 
 # command name -> "module:attribute" (a click.Command)
 COMMANDS = {
+    "import": "giga_tof_cl.cli.importer:import_checkpoint",
     "devices": "giga_tof_cl.cli.devices:devices",
     "profile": "giga_tof_cl.cli.profile:profile",
 }
