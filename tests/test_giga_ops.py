@@ -1,0 +1,268 @@
+"""GIGA-ToF kernels at H/8 (giga_tof_cl.giga_ops) against numpy references written from
+MODEL.md §4.1-§4.3 and §5. The mapped-graph oracle is the dense N x N construction,
+deliberately naive (independent of the kernel's sparse derivation)."""
+import numpy as np
+import pytest
+
+from giga_tof_cl import giga_ops
+from giga_tof_cl.errors import InputError
+
+RTOL = 1e-5  # float32, relative to max |reference|
+
+
+def assert_close(got, ref, rtol=RTOL):
+    assert got.shape == ref.shape
+    assert np.all(np.isfinite(got))
+    scale = max(float(np.abs(ref).max()), 1e-30)
+    err = float(np.abs(got.astype(np.float64) - ref).max())
+    assert err <= rtol * scale, f"max abs error {err:.3g} > {rtol} * {scale:.3g}"
+
+
+def stencil(radius):
+    """Row-major offsets: index 7(dy+3)+(dx+3) for radius 3, 3(dy+1)+(dx+1) for radius 1."""
+    return [(dy, dx) for dy in range(-radius, radius + 1) for dx in range(-radius, radius + 1)]
+
+
+def softmax(x, axis=0):
+    e = np.exp(x - x.max(axis=axis, keepdims=True))
+    return e / e.sum(axis=axis, keepdims=True)
+
+
+def sigmoid(x):
+    return 1.0 / (1.0 + np.exp(-x))
+
+
+# -- numpy references ---------------------------------------------------------------------
+
+def ref_attention(q, k, la_w, la_b, self_loop):
+    q, k = q.astype(np.float64), k.astype(np.float64)
+    c, h, w = q.shape
+    kpad = np.zeros((c, h + 6, w + 6))  # k outside the image is the zero vector
+    kpad[:, 3:-3, 3:-3] = k
+    logits = np.stack([(q * kpad[:, 3 + dy:3 + dy + h, 3 + dx:3 + dx + w]).sum(0) / 8.0
+                       for dy, dx in stencil(3)])
+    conf = sigmoid(np.tensordot(la_w.reshape(49), logits, axes=1) + la_b[0])[None]
+    a = softmax(logits)
+    if self_loop:
+        a[24] += 1.0
+    return a, conf
+
+
+def dense_mapped_graph(a, wc, form):
+    """MODEL.md §4.3 literally: `a` is the softmax (no self-loop); the release form adds
+    it, the paper form puts +1 on W_c's centre tap instead."""
+    _, h, w = a.shape
+    n_nodes = h * w
+
+    def node(y, x):
+        return min(max(y, 0), h - 1) * w + min(max(x, 0), w - 1)
+
+    a = a.astype(np.float64).copy()
+    wc = wc.astype(np.float64).copy()
+    if form == "giga-tof":
+        a[24] += 1.0
+    else:
+        wc[4] += 1.0
+        wc[13] += 1.0
+    P = np.zeros((n_nodes, n_nodes))
+    for y in range(h):
+        for x in range(w):
+            for j, (dy, dx) in enumerate(stencil(3)):
+                P[y * w + x, node(y + dy, x + dx)] = a[j, y, x]
+    mapped = np.zeros((18, h, w))
+    for c in range(2):
+        Q = np.zeros((n_nodes, n_nodes))
+        for y in range(h):
+            for x in range(w):
+                for d, (dy, dx) in enumerate(stencil(1)):
+                    Q[y * w + x, node(y + dy, x + dx)] = wc[9 * c + d, y, x]
+        M = P @ Q @ P.T
+        for y in range(h):
+            for x in range(w):
+                for d, (dy, dx) in enumerate(stencil(1)):
+                    n = node(y + dy, x + dx)
+                    if Q[y * w + x, n] != 0.0:
+                        mapped[9 * c + d, y, x] = M[y * w + x, n]
+    return mapped
+
+
+def random_attention(rng, h, w, spread=2.0):
+    return softmax(spread * rng.standard_normal((49, h, w))).astype(np.float32)
+
+
+def random_graph(rng, h, w, spread=1.0):
+    r = spread * rng.standard_normal((18, h, w))
+    return np.concatenate([softmax(r[:9]), softmax(r[9:])]).astype(np.float32)
+
+
+def with_self_loop(a, form):
+    a = a.copy()
+    if form == "giga-tof":
+        a[24] += 1.0
+    return a
+
+
+SIZES = [(1, 1), (1, 2), (2, 1), (2, 2), (3, 3), (1, 5), (5, 1), (2, 5), (5, 3), (3, 2),
+         (5, 5), (8, 11), (13, 9)]
+
+
+# -- projection ---------------------------------------------------------------------------
+
+@pytest.mark.parametrize("h, w", [(1, 1), (3, 5), (30, 40)])
+def test_project_is_per_pixel_linear_map(rt, h, w):
+    rng = np.random.default_rng(h * 100 + w)
+    e3 = rng.standard_normal((64, h, w)).astype(np.float32)
+    weight = rng.standard_normal((64, 64)).astype(np.float32) / 8
+    bias = rng.standard_normal(64).astype(np.float32)
+    ref = np.einsum("oi,ihw->ohw", weight.astype(np.float64), e3) + bias[:, None, None]
+    assert_close(giga_ops.project_np(rt, e3, weight, bias), ref)
+
+
+def test_project_reads_only_the_blocked_interior(rt):
+    h, w = 4, 6
+    rng = np.random.default_rng(1)
+    e3 = rng.standard_normal((64, h, w)).astype(np.float32)
+    weight = rng.standard_normal((64, 64)).astype(np.float32)
+    bias = np.zeros(64, np.float32)
+    blk = giga_ops.to_blk(e3).reshape(4, h + 2, w + 2, 16)
+    blk[:, 0], blk[:, -1], blk[:, :, 0], blk[:, :, -1] = np.nan, np.nan, np.nan, np.nan
+    bufs = [rt.upload(blk), rt.upload(weight), rt.upload(bias), rt.alloc(64 * h * w * 4)]
+    giga_ops.project(rt, *bufs, h, w)
+    got = rt.download(bufs[3], (64, h, w))
+    for b in bufs:
+        rt.free(b)
+    assert_close(got, np.einsum("oi,ihw->ohw", weight.astype(np.float64), e3))
+
+
+# -- attention ----------------------------------------------------------------------------
+
+@pytest.mark.parametrize("self_loop", [True, False])
+@pytest.mark.parametrize("h, w", [(1, 1), (2, 3), (5, 5), (9, 7), (30, 40)])
+def test_attention_matches_reference(rt, h, w, self_loop):
+    rng = np.random.default_rng(h * 10 + w)
+    q = (2 * rng.standard_normal((64, h, w))).astype(np.float32)
+    k = (2 * rng.standard_normal((64, h, w))).astype(np.float32)
+    la_w = rng.standard_normal((1, 49)).astype(np.float32) / 7
+    la_b = rng.standard_normal(1).astype(np.float32)
+    a, conf = giga_ops.attention_np(rt, q, k, la_w, la_b, self_loop)
+    ref_a, ref_conf = ref_attention(q, k, la_w, la_b, self_loop)
+    assert_close(a, ref_a)
+    assert_close(conf, ref_conf)
+    # outside-image positions keep logit 0, so they carry weight (the release's rule)
+    assert np.all(a[0, 0, 0] > 0)
+    np.testing.assert_allclose(a.sum(0), 2.0 if self_loop else 1.0, rtol=1e-5)
+
+
+def test_attention_confidence_sees_pre_softmax_logits(rt):
+    # La picks one logit: conf = sigmoid(l(m, 24) + ba) with l(m, 24) = |q(m)|^2 / 8 for q = k
+    h, w = 3, 4
+    rng = np.random.default_rng(7)
+    q = rng.standard_normal((64, h, w)).astype(np.float32) / 4
+    la_w = np.zeros((1, 49), np.float32)
+    la_w[0, 24] = 1.0
+    _, conf = giga_ops.attention_np(rt, q, q, la_w, [0.25], True)
+    expected = sigmoid((q.astype(np.float64) ** 2).sum(0) / 8 + 0.25)
+    assert_close(conf[0], expected)
+
+
+# -- reference-graph softmax --------------------------------------------------------------
+
+@pytest.mark.parametrize("h, w", [(1, 1), (3, 5), (30, 40)])
+def test_reference_graph_softmax_per_component(rt, h, w):
+    rng = np.random.default_rng(h + w)
+    r = (3 * rng.standard_normal((18, h, w))).astype(np.float32)
+    ref = np.concatenate([softmax(r[:9].astype(np.float64)), softmax(r[9:].astype(np.float64))])
+    assert_close(giga_ops.reference_graph_softmax_np(rt, r), ref)
+
+
+def test_reference_graph_softmax_underflows_to_exact_zero(rt):
+    r = np.zeros((18, 2, 3), np.float32)
+    r[0] = 200.0  # every other I tap underflows: exp(-200) = 0 in float32
+    wc = giga_ops.reference_graph_softmax_np(rt, r)
+    assert np.all(wc[0] == 1.0) and np.all(wc[1:9] == 0.0)
+    np.testing.assert_allclose(wc[9:], 1 / 9, rtol=1e-6)
+
+
+# -- mapped graph -------------------------------------------------------------------------
+
+@pytest.mark.parametrize("form", giga_ops.FORMS)
+@pytest.mark.parametrize("h, w", SIZES)
+def test_mapped_graph_matches_dense_construction(rt, h, w, form):
+    rng = np.random.default_rng(1000 * h + w)
+    a, wc = random_attention(rng, h, w), random_graph(rng, h, w)
+    got = giga_ops.mapped_graph_np(rt, with_self_loop(a, form), wc, form)
+    assert_close(got, dense_mapped_graph(a, wc, form))
+
+
+@pytest.mark.parametrize("form", giga_ops.FORMS)
+def test_mapped_graph_matches_dense_at_engine_size(rt, form):
+    h, w = 30, 40  # 240x320 input
+    rng = np.random.default_rng(3040)
+    a, wc = random_attention(rng, h, w, spread=4.0), random_graph(rng, h, w, spread=3.0)
+    got = giga_ops.mapped_graph_np(rt, with_self_loop(a, form), wc, form)
+    assert_close(got, dense_mapped_graph(a, wc, form))
+
+
+@pytest.mark.parametrize("form", giga_ops.FORMS)
+@pytest.mark.parametrize("h, w", [(1, 1), (2, 3), (5, 5), (7, 9)])
+def test_mapped_graph_is_zero_where_graph_weight_underflowed(rt, h, w, form):
+    rng = np.random.default_rng(77 + h * w)
+    a, wc = random_attention(rng, h, w), random_graph(rng, h, w)
+    wc[rng.random(wc.shape) < 0.3] = 0.0  # softmax weights that underflowed to exactly 0
+    a[rng.random(a.shape) < 0.2] = 0.0
+    got = giga_ops.mapped_graph_np(rt, with_self_loop(a, form), wc, form)
+    ref = dense_mapped_graph(a, wc, form)
+    assert_close(got, ref)
+    assert np.all(got[ref == 0.0] == 0.0)
+    assert np.any(ref == 0.0)
+
+
+def test_mapped_graph_forms_differ_in_the_interior(rt):
+    # P Q P^T with a' = a + I vs A (W + I) A^T: different graphs away from the border
+    rng = np.random.default_rng(5)
+    a, wc = random_attention(rng, 9, 9), random_graph(rng, 9, 9)
+    release = giga_ops.mapped_graph_np(rt, with_self_loop(a, "giga-tof"), wc, "giga-tof")
+    paper = giga_ops.mapped_graph_np(rt, a, wc, "giga-tof-paper")
+    assert np.abs(release[:, 4, 4] - paper[:, 4, 4]).max() > 1e-3
+
+
+def test_kernels_chain_from_features_to_mapped_graph(rt):
+    """attention -> mapped graph through device buffers, as the engine chains them."""
+    h, w = 6, 7
+    rng = np.random.default_rng(11)
+    q = rng.standard_normal((64, h, w)).astype(np.float32)
+    k = rng.standard_normal((64, h, w)).astype(np.float32)
+    la_w, la_b = np.zeros((1, 49), np.float32), np.zeros(1, np.float32)
+    wc = random_graph(rng, h, w)
+    bufs = dict(q=rt.upload(q), k=rt.upload(k), la_w=rt.upload(la_w), la_b=rt.upload(la_b),
+                wc=rt.upload(wc), a=rt.alloc(49 * h * w * 4), conf=rt.alloc(h * w * 4),
+                mapped=rt.alloc(18 * h * w * 4))
+    giga_ops.attention(rt, bufs["q"], bufs["k"], bufs["la_w"], bufs["la_b"], bufs["a"],
+                       bufs["conf"], h, w, self_loop=True)
+    giga_ops.mapped_graph(rt, bufs["a"], bufs["wc"], bufs["mapped"], h, w, "giga-tof")
+    got = rt.download(bufs["mapped"], (18, h, w))
+    for b in bufs.values():
+        rt.free(b)
+    a, _ = ref_attention(q, k, la_w, la_b, self_loop=False)
+    assert_close(got, dense_mapped_graph(a, wc, "giga-tof"))
+
+
+# -- bad input ----------------------------------------------------------------------------
+
+def test_bad_inputs_raise_input_error(rt):
+    a = np.zeros((49, 3, 3), np.float32)
+    with pytest.raises(InputError, match="form"):
+        giga_ops.mapped_graph_np(rt, a, np.zeros((18, 3, 3), np.float32), "dense")
+    with pytest.raises(InputError, match=r"W must have shape \(18, h, w\)"):
+        giga_ops.mapped_graph_np(rt, a, np.zeros((9, 3, 3), np.float32), "giga-tof")
+    with pytest.raises(InputError, match="differ in size"):
+        giga_ops.mapped_graph_np(rt, a, np.zeros((18, 3, 4), np.float32), "giga-tof")
+    with pytest.raises(InputError, match="projection weight"):
+        giga_ops.project_np(rt, np.zeros((64, 2, 2)), np.zeros((64, 32)), np.zeros(64))
+    bufs = [rt.upload(a), rt.upload(np.zeros((18, 3, 3), np.float32)), rt.alloc(16)]
+    try:
+        with pytest.raises(InputError, match="mapped graph output buffer"):
+            giga_ops.mapped_graph(rt, *bufs, 3, 3, "giga-tof")
+    finally:
+        for b in bufs:
+            rt.free(b)
