@@ -266,3 +266,24 @@ def test_bad_inputs_raise_input_error(rt):
     finally:
         for b in bufs:
             rt.free(b)
+
+
+# -- against the torch reference (giga_tof_train.graph) -----------------------------------
+
+TORCH_FORM = {"giga-tof": "release", "giga-tof-paper": "paper"}
+
+
+@pytest.mark.parametrize("form", giga_ops.FORMS)
+@pytest.mark.parametrize("h, w", [(1, 1), (2, 5), (3, 3), (5, 2), (8, 11)])
+def test_mapped_graph_matches_torch_reference(rt, h, w, form):
+    torch = pytest.importorskip("torch")
+    graph = pytest.importorskip("giga_tof_train.graph")
+    rng = np.random.default_rng(500 + 10 * h + w)
+    a, wc = random_attention(rng, h, w), random_graph(rng, h, w)
+    wc[rng.random(wc.shape) < 0.1] = 0.0
+    got = giga_ops.mapped_graph_np(rt, with_self_loop(a, form), wc, form)
+    ta = torch.from_numpy(a.astype(np.float64))[None]
+    tw = torch.from_numpy(wc.astype(np.float64)).reshape(1, 2, 9, h, w)
+    for oracle in (graph.dense_mapped_graph, graph.sparse_mapped_graph):
+        ref = oracle(ta, tw, TORCH_FORM[form]).reshape(18, h, w).numpy()
+        assert_close(got, ref)
