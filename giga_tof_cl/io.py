@@ -1,0 +1,384 @@
+"""File formats: OpenEXR, .npy/.npz, FLAT raw; sequences; atomic writes.
+
+Layouts and channel names are listed in docs/FORMATS.md. Every reader turns a missing,
+truncated, corrupt or wrong-typed file into one InputError naming the file and the problem;
+readers pass NaN/Inf through (value checks belong to the engine). Every writer writes a
+temporary file in the destination folder and renames it into place (`atomic_write`).
+"""
+from __future__ import annotations
+
+import contextlib
+import os
+import re
+import secrets
+import zipfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from giga_tof_cl.errors import InputError
+from giga_tof_cl.tof import PRESETS
+
+FRAME_EXTENSIONS = (".exr", ".npz", ".npy")
+FLAT_EXTENSIONS = ("", ".raw", ".bin")  # FLAT files are named by timestamp, no suffix
+FREQUENCIES_ATTR = "frequencies_hz"
+# Header attributes OpenEXR writes itself; everything else is a custom attribute.
+_EXR_STANDARD_ATTRS = {"channels", "compression", "dataWindow", "displayWindow", "lineOrder",
+                       "pixelAspectRatio", "screenWindowCenter", "screenWindowWidth", "type"}
+_IQ_NAME = re.compile(r"^f(\d+)\.([IQ])$")
+
+
+@dataclass
+class Frame:
+    """One ToF frame. iq: float32 (F, 2, H, W) sensor-space I/Q (I at [:, 0]);
+    frequencies_hz: F modulation frequencies; channels: other named (H, W) float arrays
+    ('depth', 'valid', 'gt.depth', 'den.f0.I', ...)."""
+    iq: np.ndarray
+    frequencies_hz: tuple
+    channels: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        iq = np.asarray(self.iq)
+        if iq.ndim == 3 and iq.shape[0] == 2:
+            iq = iq[None]
+        if iq.ndim != 4 or iq.shape[1] != 2:
+            raise InputError(f"frame I/Q has shape {iq.shape}; expected (F, 2, H, W)")
+        if iq.dtype.kind not in "fiu":
+            raise InputError(f"frame I/Q must be numeric, got dtype {iq.dtype}")
+        self.iq = np.ascontiguousarray(iq, dtype=np.float32)
+        self.frequencies_hz = tuple(float(f) for f in self.frequencies_hz)
+        if len(self.frequencies_hz) != iq.shape[0]:
+            raise InputError(f"frame has {iq.shape[0]} frequencies of I/Q but "
+                             f"{len(self.frequencies_hz)} frequencies_hz")
+        hw = iq.shape[2:]
+        checked = {}
+        for name, a in self.channels.items():
+            a = np.asarray(a)
+            if a.shape != hw:
+                raise InputError(f"frame channel '{name}' has shape {a.shape}; expected {hw}")
+            if a.dtype.kind not in "fiub":
+                raise InputError(f"frame channel '{name}' must be numeric, got dtype {a.dtype}")
+            checked[name] = a
+        self.channels = checked
+
+    @property
+    def height(self) -> int:
+        return self.iq.shape[2]
+
+    @property
+    def width(self) -> int:
+        return self.iq.shape[3]
+
+
+# --- atomic writes -------------------------------------------------------------------------
+
+@contextlib.contextmanager
+def atomic_write(path):
+    """Yield a temporary path in the destination folder; on success rename it to `path`,
+    on any exception delete it. The temporary name keeps the suffix (some writers look at it)."""
+    path = Path(path)
+    if not path.parent.is_dir():
+        raise InputError(f"cannot write {path}: folder {path.parent} does not exist")
+    tmp = path.with_name(f".{path.stem}.tmp-{os.getpid()}-{secrets.token_hex(4)}{path.suffix}")
+    try:
+        yield tmp
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        raise
+
+
+def _check_readable(path) -> Path:
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{path}: no such file")
+    return path
+
+
+# --- OpenEXR ---------------------------------------------------------------------------------
+
+def write_exr(path, channels: dict, half=(), attrs: dict | None = None) -> None:
+    """Write named (H, W) channels as one scanline EXR, ZIP-compressed: float32, or half for
+    the names in `half`. attrs: custom header attributes (str, int or float values)."""
+    import OpenEXR
+
+    if not channels:
+        raise InputError(f"{path}: no channels to write")
+    unknown_half = set(half) - set(channels)
+    if unknown_half:
+        raise InputError(f"{path}: half channels {sorted(unknown_half)} are not being written")
+    pixels = {}
+    shape = None
+    for name, a in channels.items():
+        a = np.asarray(a)
+        if a.ndim != 2:
+            raise InputError(f"{path}: channel '{name}' has shape {a.shape}; expected (H, W)")
+        if a.dtype.kind not in "fiub":
+            raise InputError(f"{path}: channel '{name}' must be numeric, got dtype {a.dtype}")
+        if shape is None:
+            shape = a.shape
+        elif a.shape != shape:
+            raise InputError(f"{path}: channel '{name}' has shape {a.shape}, others {shape}")
+        pixels[name] = np.ascontiguousarray(a, dtype=np.float16 if name in half else np.float32)
+    header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
+    for key, value in (attrs or {}).items():
+        if key in _EXR_STANDARD_ATTRS:
+            raise InputError(f"{path}: '{key}' is a reserved EXR header attribute")
+        if not isinstance(value, (str, int, float)):
+            raise InputError(f"{path}: header attribute '{key}' must be str, int or float, "
+                             f"got {type(value).__name__}")
+        header[key] = value
+    with atomic_write(path) as tmp:
+        OpenEXR.File(header, pixels).write(str(tmp))
+
+
+def read_exr(path):
+    """-> (channels: name -> float32 (H, W), attrs: custom header attributes)."""
+    import OpenEXR
+
+    path = _check_readable(path)
+    try:
+        exr = OpenEXR.File(str(path), separate_channels=True)
+        header = exr.header()
+        raw = {name: ch.pixels for name, ch in exr.channels().items()}
+    except Exception as e:  # the binding raises RuntimeError with a C++ message
+        raise InputError(f"{path}: not a readable OpenEXR file ({e})") from None
+    channels = {}
+    for name, a in raw.items():
+        a = np.asarray(a)
+        if a.ndim != 2:
+            raise InputError(f"{path}: channel '{name}' has shape {a.shape}; expected (H, W)")
+        channels[name] = np.ascontiguousarray(a, dtype=np.float32)
+    attrs = {k: v for k, v in header.items() if k not in _EXR_STANDARD_ATTRS}
+    return channels, attrs
+
+
+def _format_frequencies(freqs) -> str:
+    return ",".join(repr(float(f)) for f in freqs)  # repr round-trips float64 exactly
+
+
+def _parse_frequencies(text, path) -> tuple:
+    try:
+        freqs = tuple(float(s) for s in str(text).split(","))
+    except ValueError:
+        raise InputError(f"{path}: header attribute {FREQUENCIES_ATTR}='{text}' is not a "
+                         f"comma-separated list of numbers") from None
+    if not all(np.isfinite(f) and f > 0 for f in freqs):
+        raise InputError(f"{path}: {FREQUENCIES_ATTR}={text} must be positive frequencies")
+    return freqs
+
+
+def _default_frequencies(num_freqs, path, given) -> tuple:
+    """Frequencies for a file that does not store them: the caller's, else dvtof's."""
+    if given is not None:
+        given = tuple(float(f) for f in given)
+        if len(given) != num_freqs:
+            raise InputError(f"{path}: {num_freqs} frequencies of I/Q but {len(given)} "
+                             f"frequencies_hz given")
+        return given
+    dvtof = PRESETS["dvtof"].frequencies_hz
+    if num_freqs != len(dvtof):
+        raise InputError(f"{path}: stores {num_freqs} frequencies of I/Q and no "
+                         f"{FREQUENCIES_ATTR}; pass the frequencies explicitly")
+    return dvtof
+
+
+def _frame_from_channels(channels, freqs, path, given_freqs) -> Frame:
+    found = {}
+    for name in channels:
+        m = _IQ_NAME.match(name)
+        if m:
+            found.setdefault(int(m.group(1)), set()).add(m.group(2))
+    if not found:
+        raise InputError(f"{path}: no I/Q channels (expected f0.I, f0.Q, ...); "
+                         f"found {sorted(channels)}")
+    count = max(found) + 1
+    for k in range(count):
+        if found.get(k) != {"I", "Q"}:
+            raise InputError(f"{path}: missing channel f{k}.I or f{k}.Q of {count} frequencies")
+    iq = np.stack([np.stack([channels[f"f{k}.I"], channels[f"f{k}.Q"]]) for k in range(count)])
+    others = {n: a for n, a in channels.items() if not _IQ_NAME.match(n)}
+    if freqs is None:
+        freqs = _default_frequencies(count, path, given_freqs)
+    elif len(freqs) != count:
+        raise InputError(f"{path}: {count} frequencies of I/Q but {FREQUENCIES_ATTR} lists "
+                         f"{len(freqs)}")
+    return Frame(iq, freqs, others)
+
+
+# --- FLAT raw --------------------------------------------------------------------------------
+
+FLAT_CHANNELS = 9
+
+
+def read_flat(path, dtype="float32", width=512, height=424, frequencies_hz=None) -> Frame:
+    """A FLAT raw frame: a headerless little-endian array of shape (height, width, 9) in C
+    order (channel fastest), float32 (what the public GLRUN loader reads) or int32 (the
+    original FLAT release). Group g = channels 3g..3g+2 is frequency g (dvtof order
+    40, 30.3, 58.8 MHz); (I, Q) = (ch[3g+1], ch[3g]) and ch[3g+2] is the amplitude, kept as
+    channel 'f{g}.amplitude'. The file size must be exactly height * width * 9 * 4 bytes."""
+    if dtype not in ("float32", "int32"):
+        raise InputError(f"FLAT dtype must be 'float32' or 'int32', got '{dtype}'")
+    path = _check_readable(path)
+    expected = height * width * FLAT_CHANNELS * 4
+    found = path.stat().st_size
+    if found != expected:
+        raise InputError(f"{path}: FLAT raw frame of {height}x{width}x{FLAT_CHANNELS} {dtype} "
+                         f"needs {expected} bytes, found {found}")
+    raw = np.fromfile(path, dtype=np.dtype(dtype).newbyteorder("<"))
+    raw = raw.reshape(height, width, FLAT_CHANNELS).astype(np.float32)
+    groups = FLAT_CHANNELS // 3
+    iq = np.stack([np.stack([raw[:, :, 3 * g + 1], raw[:, :, 3 * g]]) for g in range(groups)])
+    amplitude = {f"f{g}.amplitude": np.ascontiguousarray(raw[:, :, 3 * g + 2])
+                 for g in range(groups)}
+    return Frame(iq, _default_frequencies(groups, path, frequencies_hz), amplitude)
+
+
+def write_flat(path, frame: Frame, dtype="float32") -> None:
+    """The inverse of read_flat for 3-frequency frames (amplitude channels if present, else
+    |I + jQ|); int32 rounds to the nearest count. For test files and tools."""
+    if frame.iq.shape[0] != 3:
+        raise InputError(f"FLAT raw holds 3 frequencies, frame has {frame.iq.shape[0]}")
+    if dtype not in ("float32", "int32"):
+        raise InputError(f"FLAT dtype must be 'float32' or 'int32', got '{dtype}'")
+    raw = np.empty((frame.height, frame.width, FLAT_CHANNELS), np.float64)
+    for g in range(3):
+        i, q = frame.iq[g, 0], frame.iq[g, 1]
+        raw[:, :, 3 * g] = q
+        raw[:, :, 3 * g + 1] = i
+        raw[:, :, 3 * g + 2] = frame.channels.get(f"f{g}.amplitude", np.hypot(i, q))
+    out = np.rint(raw).astype("<i4") if dtype == "int32" else raw.astype("<f4")
+    with atomic_write(path) as tmp:
+        out.tofile(tmp)
+
+
+# --- numpy -----------------------------------------------------------------------------------
+
+def read_npy(path) -> np.ndarray:
+    path = _check_readable(path)
+    try:
+        return np.load(path, allow_pickle=False)
+    except Exception as e:  # ValueError/EOFError/OSError/UnpicklingError depending on damage
+        raise InputError(f"{path}: not a readable .npy file ({e})") from None
+
+
+def write_npy(path, array) -> None:
+    with atomic_write(path) as tmp, open(tmp, "wb") as fh:
+        np.save(fh, np.asarray(array), allow_pickle=False)
+
+
+def read_npz(path) -> dict:
+    path = _check_readable(path)
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            return {k: z[k] for k in z.files}
+    except Exception as e:  # BadZipFile, ValueError, EOFError, zlib.error, ...
+        raise InputError(f"{path}: not a readable .npz file ({e})") from None
+
+
+def write_npz(path, arrays: dict) -> None:
+    with atomic_write(path) as tmp, open(tmp, "wb") as fh:
+        np.savez_compressed(fh, **arrays)
+
+
+# --- frames and sequences --------------------------------------------------------------------
+
+def read_frame(path, frequencies_hz=None, flat_dtype="float32") -> Frame:
+    """Read one frame (.exr, .npz, .npy, or FLAT raw for no suffix / .raw / .bin).
+
+    Files that carry no frequencies (.npy, FLAT, an .npz or EXR without them) take
+    `frequencies_hz`, else the dvtof preset's when they hold 3 frequencies."""
+    path = Path(path)
+    suffix = path.suffix.lower()
+    if suffix == ".exr":
+        channels, attrs = read_exr(path)
+        freqs = attrs.get(FREQUENCIES_ATTR)
+        freqs = _parse_frequencies(freqs, path) if freqs is not None else None
+        return _frame_from_channels(channels, freqs, path, frequencies_hz)
+    if suffix == ".npz":
+        arrays = read_npz(path)
+        if "iq" not in arrays:
+            raise InputError(f"{path}: no 'iq' array (keys: {sorted(arrays)})")
+        iq = arrays.pop("iq")
+        freqs = arrays.pop(FREQUENCIES_ATTR, None)
+        iq = _frame_iq(iq, path)
+        if freqs is None:
+            freqs = _default_frequencies(iq.shape[0], path, frequencies_hz)
+        else:
+            freqs = np.asarray(freqs).reshape(-1)
+            if freqs.dtype.kind not in "fiu":
+                raise InputError(f"{path}: '{FREQUENCIES_ATTR}' must be numeric")
+        return _checked_frame(iq, freqs, arrays, path)
+    if suffix == ".npy":
+        iq = _frame_iq(read_npy(path), path)
+        return _checked_frame(iq, _default_frequencies(iq.shape[0], path, frequencies_hz), {},
+                              path)
+    if suffix in FLAT_EXTENSIONS:
+        return read_flat(path, dtype=flat_dtype, frequencies_hz=frequencies_hz)
+    raise InputError(f"{path}: unsupported frame format '{suffix}' "
+                     f"(supported: {', '.join(FRAME_EXTENSIONS)}, FLAT raw)")
+
+
+def _frame_iq(iq, path) -> np.ndarray:
+    iq = np.asarray(iq)
+    if iq.ndim == 3 and iq.shape[0] == 2:
+        iq = iq[None]
+    if iq.ndim != 4 or iq.shape[1] != 2:
+        raise InputError(f"{path}: I/Q array has shape {iq.shape}; expected (F, 2, H, W)")
+    if iq.dtype.kind not in "fiu":
+        raise InputError(f"{path}: I/Q array must be numeric, got dtype {iq.dtype}")
+    return iq
+
+
+def _checked_frame(iq, freqs, channels, path) -> Frame:
+    try:
+        return Frame(iq, tuple(freqs), channels)
+    except InputError as e:
+        raise InputError(f"{path}: {e}") from None
+
+
+def write_frame(path, frame: Frame, half=()) -> None:
+    """Write a frame as .exr (channels f{k}.I/Q + frame.channels; frequencies in the header
+    attribute 'frequencies_hz') or .npz (keys 'iq', 'frequencies_hz', channel names)."""
+    path = Path(path)
+    suffix = path.suffix.lower()
+    if suffix == ".exr":
+        channels = {}
+        for k in range(frame.iq.shape[0]):
+            channels[f"f{k}.I"] = frame.iq[k, 0]
+            channels[f"f{k}.Q"] = frame.iq[k, 1]
+        for name, a in frame.channels.items():
+            if _IQ_NAME.match(name):
+                raise InputError(f"frame channel '{name}' clashes with the I/Q channel names")
+            channels[name] = a
+        write_exr(path, channels, half=half,
+                  attrs={FREQUENCIES_ATTR: _format_frequencies(frame.frequencies_hz)})
+    elif suffix == ".npz":
+        reserved = {"iq", FREQUENCIES_ATTR} & set(frame.channels)
+        if reserved:
+            raise InputError(f"frame channel names {sorted(reserved)} are reserved in .npz")
+        write_npz(path, {"iq": frame.iq,
+                         FREQUENCIES_ATTR: np.asarray(frame.frequencies_hz, np.float64),
+                         **frame.channels})
+    else:
+        raise InputError(f"{path}: frames are written as .exr or .npz, not '{suffix}'")
+
+
+def _natural_key(path: Path):
+    return [int(tok) if tok.isdigit() else tok.lower() for tok in re.split(r"(\d+)", path.name)]
+
+
+def list_sequence(directory, extensions=FRAME_EXTENSIONS) -> list:
+    """Frame files in `directory` in natural order (frame2 before frame10); hidden files
+    (e.g. our own temporary files) are skipped."""
+    directory = Path(directory)
+    if not directory.is_dir():
+        raise InputError(f"{directory}: not a folder")
+    exts = {e.lower() for e in extensions}
+    files = [p for p in directory.iterdir()
+             if p.is_file() and not p.name.startswith(".") and p.suffix.lower() in exts]
+    if not files:
+        raise InputError(f"{directory}: no frames ({', '.join(sorted(exts))})")
+    return sorted(files, key=_natural_key)
