@@ -234,9 +234,9 @@ def test_kernels_chain_from_features_to_mapped_graph(rt):
     k = rng.standard_normal((64, h, w)).astype(np.float32)
     la_w, la_b = np.zeros((1, 49), np.float32), np.zeros(1, np.float32)
     wc = random_graph(rng, h, w)
-    bufs = dict(q=rt.upload(q), k=rt.upload(k), la_w=rt.upload(la_w), la_b=rt.upload(la_b),
-                wc=rt.upload(wc), a=rt.alloc(49 * h * w * 4), conf=rt.alloc(h * w * 4),
-                mapped=rt.alloc(18 * h * w * 4))
+    bufs = {"q": rt.upload(q), "k": rt.upload(k), "la_w": rt.upload(la_w),
+            "la_b": rt.upload(la_b), "wc": rt.upload(wc), "a": rt.alloc(49 * h * w * 4),
+            "conf": rt.alloc(h * w * 4), "mapped": rt.alloc(18 * h * w * 4)}
     giga_ops.attention(rt, bufs["q"], bufs["k"], bufs["la_w"], bufs["la_b"], bufs["a"],
                        bufs["conf"], h, w, self_loop=True)
     giga_ops.mapped_graph(rt, bufs["a"], bufs["wc"], bufs["mapped"], h, w, "giga-tof")
