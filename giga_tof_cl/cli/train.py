@@ -1,0 +1,68 @@
+"""`giga-tof train`: train glrun / giga-tof / giga-tof-paper on generated data (torch side).
+
+torch is imported only when the command runs, so the engine's CLI stays torch-free.
+Data-parallel: `torchrun --nproc_per_node N -m giga_tof_cl train ...` (gloo on CPU, nccl on GPU).
+"""
+from __future__ import annotations
+
+import shlex
+import sys
+
+import click
+
+from giga_tof_cl.errors import GigaTofError
+
+
+@click.command("train")
+@click.argument("data", type=click.Path(file_okay=False))
+@click.option("--arch", required=True, type=click.Choice(["glrun", "giga-tof", "giga-tof-paper"]),
+              help="Architecture to train (MODEL.md).")
+@click.option("--ablation", default=None,
+              help="Table 2 switch of the GIGA forms: no-glr, no-fusion, feature-fusion, "
+                   "no-attention (combine with '+').")
+@click.option("--loss", default="l1", show_default=True, type=click.Choice(["l1", "release"]),
+              help="l1 = paper eq. (17); release = the authors' composite loss (MODEL.md §4).")
+@click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False),
+              help="Run folder: log.jsonl, best/last .safetensors, state.pt.")
+@click.option("--epochs", default=60, show_default=True, type=int)
+@click.option("--steps-per-epoch", default=None, type=int,
+              help="Global batches per epoch [default: one pass over the training samples].")
+@click.option("--resume", is_flag=True, help="Continue the run in --out exactly where it stopped.")
+@click.option("--crop", default=64, show_default=True, type=int, help="Random crop side (multiple of 8).")
+@click.option("--batch", default=8, show_default=True, type=int,
+              help="Global batch: (reference, current) pairs at one frequency each.")
+@click.option("--time-step", default=1, show_default=True, type=int,
+              help="Frames between reference and current frame (paper: 1).")
+@click.option("--seed", default=0, show_default=True, type=int)
+@click.option("--lr", default=1e-3, show_default=True, type=float, help="Initial Adam learning rate.")
+@click.option("--val-frames", default=4, show_default=True, type=int,
+              help="Frames held out for validation at the end of each sequence.")
+@click.option("--threads", default=None, type=int, help="torch CPU threads per process.")
+@click.option("--checkpoint-every", default=120.0, show_default=True, type=float,
+              help="Seconds between mid-epoch checkpoints (also at every epoch end).")
+@click.option("--no-progress", is_flag=True, help="No progress bar.")
+def train(data, arch, ablation, loss, out_dir, epochs, steps_per_epoch, resume, crop, batch,
+          time_step, seed, lr, val_frames, threads, checkpoint_every, no_progress):
+    """Train a model on DATA (a split folder of `giga-tof synth-dataset`, or its root).
+
+    Example: giga-tof train data/dvtof --arch giga-tof --out runs/giga-tof-dvtof --epochs 20
+    """
+    try:
+        import torch  # noqa: F401
+    except ImportError:
+        raise GigaTofError("training needs PyTorch: pip install 'giga-tof-cl[train]'") from None
+    from giga_tof_train.trainer import TrainConfig
+    from giga_tof_train.trainer import train as run_training
+
+    cfg = TrainConfig(arch=arch, loss=loss, ablation=ablation, epochs=epochs,
+                      steps_per_epoch=steps_per_epoch, crop=crop, batch=batch,
+                      time_step=time_step, seed=seed, lr=lr, val_frames=val_frames,
+                      checkpoint_every_s=checkpoint_every, threads=threads)
+    command = "giga-tof " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+    records = run_training(data, out_dir, cfg, resume=resume, command=command,
+                           progress=not no_progress)
+    vals = [r for r in records if r["type"] == "val"]
+    if vals:
+        best = min(vals, key=lambda r: r["val_l1"])
+        click.echo(f"done: {len(vals)} epochs, best val L1 {best['val_l1']:.5f} "
+                   f"(epoch {best['epoch'] + 1}) -> {out_dir}/best.safetensors")

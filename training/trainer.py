@@ -1,0 +1,543 @@
+"""Training of glrun, giga-tof and giga-tof-paper on (reference, current) frame pairs.
+
+The recipe is the paper's (§6.1): Adam, initial learning rate 1e-3, decayed x0.7 at 25, 50
+and 75 % of the epochs (its 15/30/45 of 60), trained from scratch; loss `l1` (eq. (17)) or
+`release` (MODEL.md §4, giga_tof_train.losses).
+
+Samples. One sample is a (reference, current) frame pair of one sequence at one modulation
+frequency (the frequencies are separate network calls with shared weights, MODEL.md §1),
+the reference being `time_step` frames earlier (paper: 1; its supplementary Table 3 tries
+larger steps), cut to a random `crop` x `crop` window (a multiple of 8). Inputs and targets
+are network-space I/Q: `giga_tof_cl.tof.to_network` with the releases' input space
+(scale 1/500, sqrt companding), which the shipped model files record.
+
+Determinism. Every random choice of step s of epoch e (which samples, which crops) is drawn
+from a generator seeded with (seed, e[, s]); nothing else is random after the seeded model
+initialisation. A checkpoint therefore only needs (epoch, step), the weights and the Adam
+state, and `--resume` continues the run exactly as if it had not stopped.
+
+Data parallel. Under `torchrun` (WORLD_SIZE > 1) each process takes an equal slice of every
+global batch and DDP averages the gradients (gloo on CPU, nccl on GPU). Losses are means per
+sample, so the result equals one process with the same global batch, up to float rounding.
+
+Outputs in the run folder: `log.jsonl` (one JSON object a line: start / train / val /
+resume records), `last.safetensors` and `best.safetensors` (our model files; best = lowest
+validation L1), `state.pt` (weights + Adam state + position, for --resume; plain tensors and
+primitives, read with torch.load(weights_only=True)).
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from torch import nn
+
+from giga_tof_cl.errors import InputError
+from giga_tof_cl.modelfile import ARCHITECTURES, RELEASE_INPUT, normalize_ablation, save_model
+from giga_tof_train.losses import LOSSES, compute_loss, l1_loss
+from giga_tof_train.models import build_model, model_metadata
+
+STATE_FORMAT = 1
+# Config fields that must match for --resume (the rest, e.g. threads, may change).
+RESUME_KEYS = ("arch", "loss", "ablation", "epochs", "steps_per_epoch", "crop", "batch",
+               "time_step", "seed", "lr", "lr_decay", "weight_decay", "val_frames",
+               "val_crop", "val_samples")
+MAX_DEPTH_M = 10.0         # gt depth range of a valid training pixel (MODEL.md §4)
+
+
+@dataclass
+class TrainConfig:
+    arch: str
+    loss: str = "l1"
+    ablation: str | None = None
+    epochs: int = 60
+    steps_per_epoch: int | None = None   # None: one pass over the training samples
+    crop: int = 64
+    batch: int = 8                       # global batch (all processes together)
+    time_step: int = 1
+    seed: int = 0
+    lr: float = 1e-3
+    lr_decay: float = 0.7
+    weight_decay: float = 0.0
+    val_frames: int = 4                  # frames held out at the end of each sequence
+    val_crop: int = 128
+    val_samples: int = 24
+    log_every: int = 10                  # steps per train record (checkpoints fall on these)
+    checkpoint_every_s: float = 120.0
+    threads: int | None = None
+
+    def check(self):
+        if self.arch not in ARCHITECTURES:
+            raise InputError(f"unknown architecture {self.arch!r} (known: {', '.join(ARCHITECTURES)})")
+        if self.loss not in LOSSES:
+            raise InputError(f"unknown loss {self.loss!r} (known: {', '.join(LOSSES)})")
+        self.ablation = "+".join(normalize_ablation(self.ablation) or []) or None
+        if self.ablation and self.arch == "glrun":
+            raise InputError("ablations apply to giga-tof and giga-tof-paper only")
+        for name in ("epochs", "crop", "batch", "time_step", "val_crop", "val_samples",
+                     "log_every"):
+            if getattr(self, name) < 1:
+                raise InputError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
+        if self.steps_per_epoch is not None and self.steps_per_epoch < 1:
+            raise InputError(f"--steps-per-epoch must be >= 1, got {self.steps_per_epoch}")
+        if self.crop % 8 or self.val_crop % 8:
+            raise InputError(f"crop sizes must be multiples of 8 (the network's H/8 grid), "
+                             f"got --crop {self.crop}, val crop {self.val_crop}")
+        if self.val_frames < 0:
+            raise InputError(f"val_frames must be >= 0, got {self.val_frames}")
+
+    def milestones(self) -> list[int]:
+        """Epochs at which the learning rate is multiplied by lr_decay (paper: 15/30/45 of 60)."""
+        return [round(self.epochs * f) for f in (0.25, 0.5, 0.75)]
+
+    def lr_at(self, epoch: int) -> float:
+        return self.lr * self.lr_decay ** sum(epoch >= m for m in self.milestones())
+
+
+# ----------------------------------------------------------------------------- data
+@dataclass
+class Sequence:
+    """One camera path in network space. noisy, gt (T, F, 2, H, W) float32; mask (T, H, W)."""
+    name: str
+    noisy: np.ndarray
+    gt: np.ndarray
+    mask: np.ndarray
+
+
+def sequence_from_sensor(name, noisy_iq, gt_iq, gt_depth, gt_valid, input_space=RELEASE_INPUT):
+    """Sensor-space arrays (T, F, 2, H, W), (T, H, W) -> a network-space Sequence.
+
+    Valid training pixels: gt valid and 0 < gt depth < 10 m (the release's rule)."""
+    from giga_tof_cl.tof import to_network
+
+    scale, companding = input_space["scale"], input_space["companding"]
+    mask = (np.asarray(gt_valid) > 0.5) & (gt_depth > 0) & (gt_depth < MAX_DEPTH_M)
+    return Sequence(name,
+                    np.ascontiguousarray(to_network(noisy_iq, scale, companding), np.float32),
+                    np.ascontiguousarray(to_network(gt_iq, scale, companding), np.float32),
+                    mask.astype(np.float32))
+
+
+def sequence_dirs(data_dir) -> list[Path]:
+    """The sequence folders of a split (a folder of sequences, or one sequence).
+
+    DATA may also be a dataset root holding train/ (then train/ is used)."""
+    root = Path(data_dir)
+    if not root.is_dir():
+        raise InputError(f"training data {str(root)!r} is not a folder")
+    if (root / "train").is_dir() and not (root / "manifest.json").is_file():
+        root = root / "train"
+    if (root / "manifest.json").is_file():
+        return [root]
+    dirs = sorted(p for p in root.iterdir() if (p / "manifest.json").is_file())
+    if not dirs:
+        raise InputError(f"{root}: no sequences (folders with manifest.json) found")
+    return dirs
+
+
+def load_sequence(seq_dir, input_space=RELEASE_INPUT) -> Sequence:
+    """Read one generated sequence (giga-tof synth) into network space."""
+    from giga_tof_cl.io import list_sequence, read_frame
+
+    noisy, gt, depth, valid = [], [], [], []
+    for path in list_sequence(seq_dir):
+        frame = read_frame(path)
+        n_freq = frame.iq.shape[0]
+        ch = frame.channels
+        try:
+            gt_iq = np.stack([np.stack([ch[f"gt.f{k}.I"], ch[f"gt.f{k}.Q"]]) for k in range(n_freq)])
+            depth.append(ch["gt.depth"])
+            valid.append(ch.get("gt.valid", ch["gt.depth"] > 0))
+        except KeyError as e:
+            raise InputError(f"{path}: frame has no ground-truth channel {e.args[0]!r}; "
+                             f"training needs synthetic data with ground truth") from None
+        noisy.append(frame.iq)
+        gt.append(gt_iq)
+    if not noisy:
+        raise InputError(f"{seq_dir}: sequence has no frames")
+    return sequence_from_sensor(Path(seq_dir).name, np.stack(noisy), np.stack(gt),
+                                np.stack(depth), np.stack(valid), input_space)
+
+
+def data_spec(data_dir, sequences) -> dict:
+    """What the model was trained on, for the model file's provenance."""
+    spec = {"path": str(data_dir), "sequences": len(sequences),
+            "frames": int(sum(s.noisy.shape[0] for s in sequences)),
+            "frequencies": int(sequences[0].noisy.shape[1]),
+            "size": [int(sequences[0].noisy.shape[-1]), int(sequences[0].noisy.shape[-2])]}
+    try:
+        manifest = json.loads((sequence_dirs(data_dir)[0] / "manifest.json").read_text())
+        for key in ("preset", "frequencies_hz", "generator_version", "noise", "edge_noise"):
+            if key in manifest:
+                spec[key] = manifest[key]
+        spec["seeds"] = [json.loads((d / "manifest.json").read_text()).get("seed")
+                         for d in sequence_dirs(data_dir)]
+    except (InputError, OSError, ValueError):
+        pass
+    return spec
+
+
+class PairSampler:
+    """Training and validation samples (sequence, frame t, frequency) and their batches.
+
+    The last `val_frames` frames of every sequence are held out: no training sample uses
+    them as current or reference frame. Training current frames t start at `time_step`
+    (the reference t - time_step must exist)."""
+
+    def __init__(self, sequences, cfg: TrainConfig):
+        self.sequences = sequences
+        self.cfg = cfg
+        h, w = sequences[0].noisy.shape[-2:]
+        for s in sequences:
+            if s.noisy.shape[1:] != sequences[0].noisy.shape[1:]:
+                raise InputError(f"sequence {s.name} has frames of shape {s.noisy.shape[1:]}, "
+                                 f"expected {sequences[0].noisy.shape[1:]} like the others")
+        if cfg.crop > min(h, w):
+            raise InputError(f"--crop {cfg.crop} is larger than the frames ({w}x{h})")
+        self.val_crop = min(cfg.val_crop, (min(h, w) // 8) * 8)
+        n_freq = sequences[0].noisy.shape[1]
+        train, val = [], []
+        for si, s in enumerate(sequences):
+            n_train = s.noisy.shape[0] - cfg.val_frames
+            for t in range(cfg.time_step, s.noisy.shape[0]):
+                # A held-out current frame may take a training frame as its reference input.
+                (train if t < n_train else val).extend((si, t, f) for f in range(n_freq))
+        if not train:
+            raise InputError(f"no training pairs: sequences too short for time step "
+                             f"{cfg.time_step} and {cfg.val_frames} held-out frames")
+        self.train = np.array(train, dtype=np.int64)
+        if val:
+            pick = np.linspace(0, len(val) - 1, min(cfg.val_samples, len(val))).round().astype(int)
+            self.val = np.array(val, dtype=np.int64)[np.unique(pick)]
+        else:
+            self.val = np.zeros((0, 3), dtype=np.int64)
+        self.steps_per_epoch = cfg.steps_per_epoch or max(1, len(self.train) // cfg.batch)
+        self._order_epoch, self._order = None, None
+
+    def _epoch_order(self, epoch):
+        """Sample indices of one epoch: concatenated permutations seeded by (seed, epoch)."""
+        if self._order_epoch != epoch:
+            rng = np.random.default_rng([self.cfg.seed, epoch])
+            need = self.steps_per_epoch * self.cfg.batch
+            reps = math.ceil(need / len(self.train))
+            self._order = np.concatenate([rng.permutation(len(self.train)) for _ in range(reps)])
+            self._order_epoch = epoch
+        return self._order
+
+    def train_batch(self, epoch, step, rank=0, world=1):
+        """This process's slice of global batch `step` of `epoch`: (x_t, x_ref, gt, mask)."""
+        gb = self.cfg.batch
+        idx = self._epoch_order(epoch)[step * gb:(step + 1) * gb]
+        rng = np.random.default_rng([self.cfg.seed, epoch, step])
+        h, w = self.sequences[0].noisy.shape[-2:]
+        c = self.cfg.crop
+        ys = rng.integers(0, h - c + 1, size=gb)
+        xs = rng.integers(0, w - c + 1, size=gb)
+        part = slice(rank * gb // world, (rank + 1) * gb // world)
+        return self._gather(self.train[idx[part]], ys[part], xs[part], c)
+
+    def val_batches(self, batch, rank=0, world=1):
+        """This process's share of the fixed validation samples (centre crops), in batches."""
+        h, w = self.sequences[0].noisy.shape[-2:]
+        c = self.val_crop
+        mine = self.val[rank::world]
+        for i in range(0, len(mine), batch):
+            chunk = mine[i:i + batch]
+            n = len(chunk)
+            yield self._gather(chunk, np.full(n, (h - c) // 2), np.full(n, (w - c) // 2), c)
+
+    def _gather(self, samples, ys, xs, c):
+        cur, ref, gt, mask = [], [], [], []
+        dt = self.cfg.time_step
+        for (si, t, f), y, x in zip(samples, ys, xs):
+            s = self.sequences[si]
+            win = (slice(y, y + c), slice(x, x + c))
+            cur.append(s.noisy[t, f][(slice(None),) + win])
+            ref.append(s.noisy[t - dt, f][(slice(None),) + win])
+            gt.append(s.gt[t, f][(slice(None),) + win])
+            mask.append(s.mask[t][win][None])
+        as_tensor = lambda arrs: torch.from_numpy(np.ascontiguousarray(np.stack(arrs)))  # noqa: E731
+        return as_tensor(cur), as_tensor(ref), as_tensor(gt), as_tensor(mask)
+
+
+# ----------------------------------------------------------------------------- model + loss
+class LossModel(nn.Module):
+    """The network and its loss in one module, so DDP wraps the whole training forward
+    (forward_aux gives the loss its auxiliary maps). Returns per-sample losses (B,)."""
+
+    def __init__(self, model, loss):
+        super().__init__()
+        self.model = model
+        self.loss = loss
+
+    def forward(self, x_t, x_ref, gt, mask):
+        return self.losses(x_t, x_ref, gt, mask)[0]
+
+    def losses(self, x_t, x_ref, gt, mask):
+        """-> (training loss per sample, L1 of eq. (17) per sample)."""
+        if self.model.architecture == "glrun":
+            aux = self.model.forward_aux(x_t)
+        else:
+            aux = self.model.forward_aux(x_t, x_ref)
+        return compute_loss(self.loss, aux["out"], gt, mask, aux), l1_loss(aux["out"], gt, mask)
+
+
+# ----------------------------------------------------------------------------- files
+def _atomic_torch_save(obj, path: Path):
+    tmp = path.with_name(f".{path.name}.tmp")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def _atomic_write_text(path: Path, text: str):
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def read_log(path) -> list[dict]:
+    path = Path(path)
+    if not path.is_file():
+        return []
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+def _before(record, epoch, step) -> bool:
+    """Whether a log record was written before the checkpoint at (epoch, step)."""
+    if record["type"] == "train":
+        return (record["epoch"], record["step"]) <= (epoch, step)
+    if record["type"] == "val":            # written when its epoch ended
+        return record["epoch"] < epoch
+    return True
+
+
+# ----------------------------------------------------------------------------- trainer
+class Trainer:
+    def __init__(self, cfg: TrainConfig, sequences, out_dir, *, data_info=None, command=None,
+                 resume=False):
+        cfg.check()
+        self.cfg = cfg
+        self.out = Path(out_dir)
+        self.data_info = data_info or {}
+        self.command = command or " ".join(sys.argv)
+        self.rank, self.world, self.device = _distributed_setup()
+        if cfg.batch % self.world:
+            raise InputError(f"--batch {cfg.batch} is not divisible by the {self.world} processes")
+        if cfg.threads:
+            torch.set_num_threads(cfg.threads)
+        self.sampler = PairSampler(sequences, cfg)
+        self.state_path = self.out / "state.pt"
+        self.log_path = self.out / "log.jsonl"
+        if self.state_path.exists() and not resume:
+            raise InputError(f"{self.out} already holds a run (state.pt); pass --resume to "
+                             f"continue it or choose another --out")
+        if resume and not self.state_path.exists():
+            raise InputError(f"--resume: {self.state_path} does not exist")
+
+        torch.manual_seed(cfg.seed)
+        self.model = build_model(cfg.arch, ablation=cfg.ablation).to(self.device)
+        self.loss_model = LossModel(self.model, cfg.loss)
+        if self.world > 1:
+            self.step_model = nn.parallel.DistributedDataParallel(
+                self.loss_model, device_ids=[self.device.index] if self.device.type == "cuda" else None,
+                find_unused_parameters=bool(cfg.ablation))
+        else:
+            self.step_model = self.loss_model
+        self.optimizer = torch.optim.Adam(self.model.parameters(), lr=cfg.lr,
+                                          weight_decay=cfg.weight_decay)
+        self.epoch, self.step, self.best_val, self.elapsed = 0, 0, math.inf, 0.0
+        self.best_epoch = None
+        if resume:
+            self._load_state()
+        elif self.rank == 0:
+            self.out.mkdir(parents=True, exist_ok=True)
+            self.log_path.unlink(missing_ok=True)
+            self._log({"type": "start", "config": dataclasses.asdict(cfg), "data": self.data_info,
+                       "command": self.command, "world_size": self.world,
+                       "train_samples": len(self.sampler.train), "val_samples": len(self.sampler.val),
+                       "steps_per_epoch": self.sampler.steps_per_epoch})
+
+    # --- state
+    def _state(self) -> dict:
+        return {"format": STATE_FORMAT, "config": dataclasses.asdict(self.cfg),
+                "epoch": self.epoch, "step": self.step, "best_val": self.best_val,
+                "best_epoch": self.best_epoch, "elapsed_s": self.elapsed,
+                "model": {k: v.detach().cpu() for k, v in self.model.state_dict().items()},
+                "optimizer": self.optimizer.state_dict(), "torch_rng": torch.get_rng_state()}
+
+    def _load_state(self):
+        state = torch.load(self.state_path, map_location="cpu", weights_only=True)
+        if state.get("format") != STATE_FORMAT:
+            raise InputError(f"{self.state_path}: unsupported state format {state.get('format')!r}")
+        saved = state["config"]
+        now = dataclasses.asdict(self.cfg)
+        for key in RESUME_KEYS:
+            if saved.get(key) != now[key]:
+                raise InputError(f"--resume: {key} was {saved.get(key)!r} in the run, "
+                                 f"now {now[key]!r}; resume with the run's settings")
+        self.model.load_state_dict(state["model"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        torch.set_rng_state(state["torch_rng"])
+        self.epoch, self.step = state["epoch"], state["step"]
+        self.best_val, self.best_epoch = state["best_val"], state["best_epoch"]
+        self.elapsed = state["elapsed_s"]
+        if self.rank == 0:
+            # Drop log records written after the checkpoint: the resumed run rewrites them.
+            keep = [r for r in read_log(self.log_path) if _before(r, self.epoch, self.step)]
+            _atomic_write_text(self.log_path, "".join(json.dumps(r) + "\n" for r in keep))
+            self._log({"type": "resume", "epoch": self.epoch, "step": self.step,
+                       "command": self.command, "world_size": self.world})
+
+    def _save_state(self):
+        if self.rank == 0:
+            _atomic_torch_save(self._state(), self.state_path)
+            self._save_model(self.out / "last.safetensors")
+
+    def _save_model(self, path, val=None):
+        provenance = {"source": "trained", "command": self.command, "data": self.data_info,
+                      "config": dataclasses.asdict(self.cfg), "epoch": self.epoch,
+                      "step": self.step}
+        if val is not None:
+            provenance["validation"] = val
+        model = self.model
+        from giga_tof_train.models import to_tensors
+        save_model(path, to_tensors(model), model_metadata(model, provenance))
+
+    def _log(self, record):
+        if self.rank == 0:
+            with open(self.log_path, "a") as f:
+                f.write(json.dumps(record) + "\n")
+
+    # --- loop
+    def _global_mean(self, value: torch.Tensor) -> float:
+        if self.world > 1:
+            value = value.detach().clone()
+            dist.all_reduce(value)
+            value /= self.world
+        return float(value.detach())
+
+    def validate(self) -> dict:
+        """L1 (eq. 17) and the training loss on the fixed held-out samples."""
+        sums = torch.zeros(3, dtype=torch.float64)
+        self.model.eval()
+        with torch.no_grad():
+            for x_t, x_ref, gt, mask in self.sampler.val_batches(self.cfg.batch, self.rank, self.world):
+                x_t, x_ref, gt, mask = (v.to(self.device) for v in (x_t, x_ref, gt, mask))
+                loss, l1 = self.loss_model.losses(x_t, x_ref, gt, mask)
+                sums += torch.stack([l1.sum().double().cpu(), loss.sum().double().cpu(),
+                                     torch.tensor(float(len(x_t)), dtype=torch.float64)])
+        self.model.train()
+        if self.world > 1:
+            dist.all_reduce(sums)
+        n = max(float(sums[2]), 1.0)
+        return {"val_l1": float(sums[0]) / n, "val_loss": float(sums[1]) / n, "val_samples": int(sums[2])}
+
+    def fit(self, stop_after_steps: int | None = None, progress: bool = True) -> list[dict]:
+        """Train until cfg.epochs (or `stop_after_steps` more steps: a simulated kill).
+        Returns the log records."""
+        cfg, spe = self.cfg, self.sampler.steps_per_epoch
+        total = cfg.epochs * spe
+        done = self.epoch * spe + self.step
+        bar = None
+        if progress and self.rank == 0:
+            from tqdm import tqdm
+            bar = tqdm(total=total, initial=done, unit="step", dynamic_ncols=True,
+                       mininterval=1.0 if sys.stderr.isatty() else 30.0,
+                       desc=f"{cfg.arch}{'/' + cfg.ablation if cfg.ablation else ''}")
+        steps_run, window = 0, []
+        t_last_ckpt = time.monotonic()
+        self.model.train()
+        while self.epoch < cfg.epochs:
+            lr = cfg.lr_at(self.epoch)
+            for group in self.optimizer.param_groups:
+                group["lr"] = lr
+            while self.step < spe:
+                t0 = time.monotonic()
+                x_t, x_ref, gt, mask = (v.to(self.device) for v in
+                                        self.sampler.train_batch(self.epoch, self.step,
+                                                                 self.rank, self.world))
+                self.optimizer.zero_grad(set_to_none=True)
+                loss = self.step_model(x_t, x_ref, gt, mask).mean()
+                loss.backward()
+                self.optimizer.step()
+                window.append(self._global_mean(loss))
+                self.step += 1
+                steps_run += 1
+                self.elapsed += time.monotonic() - t0
+                if bar is not None:
+                    bar.update(1)
+                    bar.set_postfix(epoch=self.epoch, loss=f"{window[-1]:.4f}", lr=f"{lr:.2e}")
+                if self.step % cfg.log_every == 0 or self.step == spe:
+                    self._log({"type": "train", "epoch": self.epoch, "step": self.step,
+                               "global_step": self.epoch * spe + self.step,
+                               "loss": float(np.mean(window)), "lr": lr,
+                               "elapsed_s": round(self.elapsed, 2)})
+                    window = []
+                    if self.step < spe and time.monotonic() - t_last_ckpt > cfg.checkpoint_every_s:
+                        self._save_state()
+                        t_last_ckpt = time.monotonic()
+                if stop_after_steps is not None and steps_run >= stop_after_steps:
+                    if window:   # keep checkpoints on record boundaries
+                        raise ValueError("stop_after_steps must end on a log_every boundary")
+                    self._save_state()
+                    if bar is not None:
+                        bar.close()
+                    return read_log(self.log_path) if self.rank == 0 else []
+            val = self.validate()
+            self.epoch, self.step = self.epoch + 1, 0
+            improved = val["val_l1"] < self.best_val
+            if improved:
+                self.best_val, self.best_epoch = val["val_l1"], self.epoch
+                if self.rank == 0:
+                    self._save_model(self.out / "best.safetensors", val)
+            self._log({"type": "val", "epoch": self.epoch - 1, **val, "best": improved,
+                       "elapsed_s": round(self.elapsed, 2)})
+            if bar is not None:
+                bar.write(f"epoch {self.epoch}/{cfg.epochs}: val L1 {val['val_l1']:.5f}"
+                          f"{' (best)' if improved else ''}")
+            self._save_state()
+            t_last_ckpt = time.monotonic()
+        if bar is not None:
+            bar.close()
+        return read_log(self.log_path) if self.rank == 0 else []
+
+
+def _distributed_setup():
+    """(rank, world, device). Initialises the process group under torchrun (WORLD_SIZE > 1)."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    use_cuda = torch.cuda.is_available()
+    if world > 1 and not dist.is_initialized():
+        dist.init_process_group("nccl" if use_cuda else "gloo")
+    rank = dist.get_rank() if world > 1 else 0
+    if use_cuda:
+        local = int(os.environ.get("LOCAL_RANK", "0"))
+        torch.cuda.set_device(local)
+        device = torch.device("cuda", local)
+    else:
+        device = torch.device("cpu")
+    return rank, world, device
+
+
+def train(data_dir, out_dir, cfg: TrainConfig, *, resume=False, command=None, progress=True):
+    """Load DATA (a split folder of generated sequences), train, return the log records."""
+    cfg.check()
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    dirs = sequence_dirs(data_dir)
+    sequences = [load_sequence(d) for d in dirs]
+    trainer = Trainer(cfg, sequences, out_dir, data_info=data_spec(data_dir, sequences),
+                      command=command, resume=resume)
+    try:
+        return trainer.fit(progress=progress)
+    finally:
+        if dist.is_initialized():
+            dist.destroy_process_group()
