@@ -26,10 +26,16 @@ its cl.Event (profiling is enabled on the runtime's queue); nothing waits.
         mapped  PL [18][h][w]: mapped_c(m, d) at channel 9c + d
         form    'giga-tof' (P Q_c P^T) or 'giga-tof-paper' (A (W_c + I) A^T, eq. (5))
 
+Each op also has a `<op>_launch(...)` form with the same arguments returning a
+`giga_tof_cl.ops.Launch` (own kernel, arguments set once, (flops, bytes) for the profiler):
+build once per size, `.enqueue(rt.queue)` every frame.
+
 The `*_np` forms take and return planar numpy arrays ((C, h, w) float32), upload, run
 and download: for tests and `giga-tof validate`, not for the frame loop.
 """
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -48,8 +54,8 @@ LOCAL_SIZE = (8, 4)
 FLOAT = 4
 
 
-def _global_size(h: int, w: int, local=LOCAL_SIZE) -> tuple[int, int]:
-    return (-(-w // local[0]) * local[0], -(-h // local[1]) * local[1])
+def _global_size(h: int, w: int) -> tuple[int, int]:
+    return (-(-w // LOCAL_SIZE[0]) * LOCAL_SIZE[0], -(-h // LOCAL_SIZE[1]) * LOCAL_SIZE[1])
 
 
 def blk_floats(channels: int, h: int, w: int) -> int:
@@ -72,20 +78,42 @@ def _hw(h: int, w: int):
 
 
 # -- buffer forms (the engine's frame loop) ----------------------------------------------
+# Each op is described once by a _Call (kernel, defines, arguments, work); `op(...)`
+# enqueues it now on the shared kernel, `op_launch(...)` returns a giga_tof_cl.ops.Launch
+# (a kernel of its own, arguments set once) for a network that enqueues every frame.
 
-def project(rt, e3_blk, weight, bias, out, h: int, w: int):
-    """y = W x + b per pixel, 64 -> 64. Geometry: global (w, h) rounded up to LOCAL_SIZE."""
+@dataclass
+class _Call:
+    name: str
+    defines: dict
+    args: tuple
+    h: int
+    w: int
+    work: tuple  # (flops, bytes) for the profiler
+
+    def enqueue(self, rt):
+        k = rt.kernel(KERNEL_FILE, self.name, self.defines)
+        return k(rt.queue, _global_size(self.h, self.w), LOCAL_SIZE, *self.args, work=self.work)
+
+    def launch(self, rt):
+        from giga_tof_cl.ops import Launch
+
+        k = rt.new_kernel(KERNEL_FILE, self.name, self.defines)
+        k.set_args(*self.args)
+        return Launch(k, _global_size(self.h, self.w), LOCAL_SIZE, self.work)
+
+
+def _project_call(e3_blk, weight, bias, out, h, w) -> _Call:
     _check_size(h, w)
     _check_buffer(e3_blk, blk_floats(FEATURES, h, w), "e3")
     _check_buffer(weight, FEATURES * FEATURES, "projection weight")
     _check_buffer(bias, FEATURES, "projection bias")
     _check_buffer(out, FEATURES * h * w, "projection output")
-    k = rt.kernel(KERNEL_FILE, "giga_project")
-    return k(rt.queue, _global_size(h, w), LOCAL_SIZE, e3_blk, weight, bias, out, *_hw(h, w))
+    return _Call("giga_project", {}, (e3_blk, weight, bias, out, *_hw(h, w)), h, w,
+                 (2 * FEATURES * FEATURES * h * w, FLOAT * (2 * FEATURES * h * w + FEATURES**2)))
 
 
-def attention(rt, q, k, conf_weight, conf_bias, attn, conf, h: int, w: int, self_loop: bool):
-    """7x7 windowed attention and its confidence. Geometry: global (w, h) rounded up."""
+def _attention_call(q, k, conf_weight, conf_bias, attn, conf, h, w, self_loop) -> _Call:
     _check_size(h, w)
     for buf, name in ((q, "q"), (k, "k")):
         _check_buffer(buf, FEATURES * h * w, name)
@@ -93,30 +121,68 @@ def attention(rt, q, k, conf_weight, conf_bias, attn, conf, h: int, w: int, self
     _check_buffer(conf_bias, 1, "confidence bias")
     _check_buffer(attn, WINDOW * h * w, "attention output")
     _check_buffer(conf, h * w, "confidence output")
-    kern = rt.kernel(KERNEL_FILE, "giga_attention", {"SELF_LOOP": int(bool(self_loop))})
-    return kern(rt.queue, _global_size(h, w), LOCAL_SIZE,
-                q, k, conf_weight, conf_bias, attn, conf, *_hw(h, w))
+    return _Call("giga_attention", {"SELF_LOOP": int(bool(self_loop))},
+                 (q, k, conf_weight, conf_bias, attn, conf, *_hw(h, w)), h, w,
+                 (2 * WINDOW * (FEATURES + 3) * h * w, FLOAT * (2 * FEATURES + WINDOW + 1) * h * w))
 
 
-def reference_graph_softmax(rt, r_blk, wc, h: int, w: int):
-    """W_c = softmax over taps of R[:, 9c:9c+9]. Geometry: global (w, h) rounded up."""
+def _reference_graph_softmax_call(r_blk, wc, h, w) -> _Call:
     _check_size(h, w)
     _check_buffer(r_blk, blk_floats(GRAPH_CHANNELS, h, w), "R")
     _check_buffer(wc, GRAPH_CHANNELS * h * w, "reference graph output")
-    k = rt.kernel(KERNEL_FILE, "giga_reference_graph_softmax")
-    return k(rt.queue, _global_size(h, w), LOCAL_SIZE, r_blk, wc, *_hw(h, w))
+    return _Call("giga_reference_graph_softmax", {}, (r_blk, wc, *_hw(h, w)), h, w,
+                 (4 * GRAPH_CHANNELS * h * w, FLOAT * 2 * GRAPH_CHANNELS * h * w))
 
 
-def mapped_graph(rt, attn, wc, mapped, h: int, w: int, form: str):
-    """Sparse P Q_c P^T (MODEL.md §4.3 / §5). Geometry: global (w, h) rounded up."""
+def _mapped_graph_call(attn, wc, mapped, h, w, form) -> _Call:
     if form not in FORMS:
         raise InputError(f"mapped-graph form must be one of {', '.join(FORMS)}, got {form!r}")
     _check_size(h, w)
     _check_buffer(attn, WINDOW * h * w, "attention")
     _check_buffer(wc, GRAPH_CHANNELS * h * w, "reference graph")
     _check_buffer(mapped, GRAPH_CHANNELS * h * w, "mapped graph output")
-    k = rt.kernel(KERNEL_FILE, "giga_mapped_graph", {"W_PLUS_I": int(form == "giga-tof-paper")})
-    return k(rt.queue, _global_size(h, w), LOCAL_SIZE, attn, wc, mapped, *_hw(h, w))
+    # per pixel and component: <= 49 x 9 products for (P Q_c)[m, .], 9 x 49 for M_c
+    return _Call("giga_mapped_graph", {"W_PLUS_I": int(form == "giga-tof-paper")},
+                 (attn, wc, mapped, *_hw(h, w)), h, w,
+                 (2 * 2 * 2 * WINDOW * TAPS * h * w,
+                  FLOAT * (WINDOW + 2 * GRAPH_CHANNELS) * h * w))
+
+
+def project(rt, e3_blk, weight, bias, out, h: int, w: int):
+    """y = W x + b per pixel, 64 -> 64. Geometry: global (w, h) rounded up to LOCAL_SIZE."""
+    return _project_call(e3_blk, weight, bias, out, h, w).enqueue(rt)
+
+
+def project_launch(rt, e3_blk, weight, bias, out, h: int, w: int):
+    return _project_call(e3_blk, weight, bias, out, h, w).launch(rt)
+
+
+def attention(rt, q, k, conf_weight, conf_bias, attn, conf, h: int, w: int, self_loop: bool):
+    """7x7 windowed attention and its confidence. Geometry: global (w, h) rounded up."""
+    return _attention_call(q, k, conf_weight, conf_bias, attn, conf, h, w, self_loop).enqueue(rt)
+
+
+def attention_launch(rt, q, k, conf_weight, conf_bias, attn, conf, h: int, w: int,
+                     self_loop: bool):
+    return _attention_call(q, k, conf_weight, conf_bias, attn, conf, h, w, self_loop).launch(rt)
+
+
+def reference_graph_softmax(rt, r_blk, wc, h: int, w: int):
+    """W_c = softmax over taps of R[:, 9c:9c+9]. Geometry: global (w, h) rounded up."""
+    return _reference_graph_softmax_call(r_blk, wc, h, w).enqueue(rt)
+
+
+def reference_graph_softmax_launch(rt, r_blk, wc, h: int, w: int):
+    return _reference_graph_softmax_call(r_blk, wc, h, w).launch(rt)
+
+
+def mapped_graph(rt, attn, wc, mapped, h: int, w: int, form: str):
+    """Sparse P Q_c P^T (MODEL.md §4.3 / §5). Geometry: global (w, h) rounded up."""
+    return _mapped_graph_call(attn, wc, mapped, h, w, form).enqueue(rt)
+
+
+def mapped_graph_launch(rt, attn, wc, mapped, h: int, w: int, form: str):
+    return _mapped_graph_call(attn, wc, mapped, h, w, form).launch(rt)
 
 
 # -- numpy forms (tests, validate) -------------------------------------------------------

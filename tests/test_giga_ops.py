@@ -241,6 +241,16 @@ def test_kernels_chain_from_features_to_mapped_graph(rt):
                        bufs["conf"], h, w, self_loop=True)
     giga_ops.mapped_graph(rt, bufs["a"], bufs["wc"], bufs["mapped"], h, w, "giga-tof")
     got = rt.download(bufs["mapped"], (18, h, w))
+    # the prebuilt form (arguments set once, enqueued per frame) gives the same values
+    launches = [giga_ops.attention_launch(rt, bufs["q"], bufs["k"], bufs["la_w"], bufs["la_b"],
+                                          bufs["a"], bufs["conf"], h, w, self_loop=True),
+                giga_ops.mapped_graph_launch(rt, bufs["a"], bufs["wc"], bufs["mapped"], h, w,
+                                             "giga-tof")]
+    cl_fill = rt.cl.enqueue_fill_buffer
+    cl_fill(rt.queue, bufs["mapped"], np.float32(0), 0, 18 * h * w * 4)
+    for launch in launches:
+        launch.enqueue(rt.queue)
+    np.testing.assert_array_equal(rt.download(bufs["mapped"], (18, h, w)), got)
     for b in bufs.values():
         rt.free(b)
     a, _ = ref_attention(q, k, la_w, la_b, self_loop=False)
