@@ -1,0 +1,290 @@
+"""The three architectures (MODEL.md §2-§5) as kernel sequences over preallocated buffers.
+
+A `Network` is built once per (runtime, model, input size): it uploads the weights,
+allocates every buffer and creates every kernel object with its arguments set. A frame
+is then: upload the input, enqueue the chain, download the output once (no host round
+trip inside a frame, no per-frame allocation).
+
+GIGA forms keep per-stream reference state (MODEL.md §6): what the reference frame
+contributes — k = Lk e3(t-1) and W_c = softmax(R(e3(t-1))) — depends on frame t-1 alone,
+and the step that ran frame t-1 computed exactly these from its own e3. So each frame
+computes k and W_c of its *own* e3, the attention and mapped graph read the stream's
+previous ones, and the frame ends by copying its own into the stream's slot. e3(t-1)
+itself is not kept: k and W_c are all that is read from it. The first frame of a stream
+reads its own k and W_c (its own reference). The cached result is bitwise the
+recomputed one: the same kernels run on the same inputs (`run_pair` recomputes, tests
+compare).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from giga_tof_cl import giga_ops, ops
+from giga_tof_cl.errors import ModelFileError
+from giga_tof_cl.modelfile import DEFAULT_CONSTANTS, check_tensors
+from giga_tof_cl.padding import padded_size
+
+GIGA_ARCHITECTURES = ("giga-tof", "giga-tof-paper")
+F32 = 4
+
+
+class Call:
+    """A launch through a wrapper that enqueues when called (giga_ops' buffer forms)."""
+
+    def __init__(self, fn, *args):
+        self.fn, self.args = fn, args
+
+    def enqueue(self, queue, wait_for=None):
+        return self.fn(*self.args)
+
+
+class Network:
+    """One architecture at one input size. `run(iq, stream)` denoises one frequency."""
+
+    def __init__(self, rt, architecture: str, tensors: dict, metadata: dict, h: int, w: int):
+        check_tensors(architecture, tensors, metadata)
+        if metadata.get("ablation"):
+            raise ModelFileError(f"the engine does not run ablated models "
+                                 f"(ablation {metadata['ablation']}); use --backend torch")
+        self.rt, self.architecture = rt, architecture
+        self.constants = {**DEFAULT_CONSTANTS, **(metadata.get("constants") or {})}
+        if architecture != "glrun" and self.constants["window"] ** 2 != giga_ops.WINDOW:
+            raise ModelFileError(f"the engine's attention window has {giga_ops.WINDOW} "
+                                 f"positions, the model's window is {self.constants['window']}")
+        self.h, self.w = h, w
+        self.H, self.W = H, W = padded_size(h), padded_size(w)
+        self.giga = architecture in GIGA_ARCHITECTURES
+        self._buffers_before = rt.live_buffers
+        self._owned: list = []
+        t = tensors
+        sizes = [(H >> s, W >> s) for s in range(4)]       # full, H/2, H/4, H/8
+
+        # -- weights (uploaded once, in the conv kernel's layout) ---------------------
+        convs = ["e0.0", "e0.1", "e1.0", "e1.1", "e2.0", "e2.1", "e3.0", "e3.1",
+                 "d0.0", "d0.1", "guide.0", "guide.1"]
+        level = {"e0": 0, "e1": 1, "e2": 2, "e3": 3, "d0": 2, "guide": 1, "mu": 1,
+                 "ref_graph": 3}
+        if architecture != "giga-tof-paper":
+            convs += ["mu.0", "mu.1"]
+        if self.giga:
+            convs += ["ref_graph.0", "ref_graph.1"]
+        self.weights = {}
+        for name in convs:
+            width = sizes[level[name.split(".")[0]]][1]
+            self.weights[name] = self._track(ops.ConvWeights(
+                rt, t[f"{name}.weight"], t[f"{name}.bias"], width), "weight", "bias")
+
+        # -- activations ---------------------------------------------------------------
+        blk, pl = self._blk, self._pl
+        self.input = pl(2, h, w)                      # network-space (2, h, w) upload
+        self.output = pl(2, h, w)                     # cropped result, downloaded
+        x0 = pl(2, H, W)                              # padded input: the GLR's anchor
+        xb = blk(2, H, W)
+        (h1, w1), (h2, w2), (h3, w3) = sizes[1], sizes[2], sizes[3]
+        e0a, e0 = blk(16, H, W), blk(16, H, W)
+        p0, e1a, e1 = blk(16, h1, w1), blk(32, h1, w1), blk(32, h1, w1)
+        p1, e2a, e2 = blk(32, h2, w2), blk(64, h2, w2), blk(64, h2, w2)
+        p2, e3a, e3 = blk(64, h3, w3), blk(64, h3, w3), blk(64, h3, w3)
+        u3, d0a, d0 = blk(64, h2, w2), blk(64, h2, w2), blk(64, h2, w2)
+        u0 = blk(64, h1, w1)
+        ga, g = blk(20, h1, w1), blk(20, h1, w1)
+        g_pl, G = pl(20, h1, w1), pl(20, H, W)
+        glr_out = pl(2, H, W)
+
+        conv = self._conv
+        encoder = [
+            ops.pad_edge_pl_to_blk(rt, self.input, xb, 2, h, w, H, W),
+            ops.pad_edge_pl(rt, self.input, x0, 2, h, w, H, W),
+            conv("e0.0", xb, None, e0a, 2, 0, 0, True), conv("e0.1", e0a, None, e0, 16, 0, 0, True),
+            ops.avgpool2_blk(rt, e0, p0, 16, H, W),
+            conv("e1.0", p0, None, e1a, 16, 0, 1, True), conv("e1.1", e1a, None, e1, 32, 0, 1, True),
+            ops.avgpool2_blk(rt, e1, p1, 32, h1, w1),
+            conv("e2.0", p1, None, e2a, 32, 0, 2, True), conv("e2.1", e2a, None, e2, 64, 0, 2, True),
+            ops.avgpool2_blk(rt, e2, p2, 64, h2, w2),
+            conv("e3.0", p2, None, e3a, 64, 0, 3, True), conv("e3.1", e3a, None, e3, 64, 0, 3, True),
+        ]
+        decoder = [
+            ops.upsample_blk(rt, e3, u3, 64, h3, w3, h2, w2),
+            conv("d0.0", u3, e2, d0a, 64, 64, 2, True), conv("d0.1", d0a, None, d0, 64, 0, 2, True),
+            ops.upsample_blk(rt, d0, u0, 64, h2, w2, h1, w1),
+            conv("guide.0", u0, e1, ga, 64, 32, 1, True), conv("guide.1", ga, None, g, 20, 0, 1, False),
+            ops.blk_to_pl(rt, g, g_pl, 20, h1, w1),
+            ops.upsample_pl(rt, g_pl, G, 20, h1, w1, H, W),
+        ]
+        mu = None
+        if architecture != "giga-tof-paper":
+            mha, mh = blk(2, h1, w1), blk(2, h1, w1)
+            mh_pl, mh_up, mu = pl(2, h1, w1), pl(2, H, W), pl(2, H, W)
+            decoder += [
+                conv("mu.0", u0, e1, mha, 64, 32, 1, True), conv("mu.1", mha, None, mh, 2, 0, 1, False),
+                ops.blk_to_pl(rt, mh, mh_pl, 2, h1, w1),
+                ops.upsample_pl(rt, mh_pl, mh_up, 2, h1, w1, H, W),
+                ops.sigmoid_pl(rt, mh_up, mu, 2 * H * W),
+            ]
+
+        self.encoder = encoder
+        self.reference = []          # this frame's own k and W_c (next frame's reference)
+        self.fusion_inputs = []      # attention + mapped graph at H/8, up8 to full size
+        if self.giga:
+            self._build_giga(t, e3, h3, w3)
+            stencil_in = (self.conf_up, self.mapped_up)
+        self.decoder = decoder
+
+        # -- graph fusion and GLR at full resolution -----------------------------------
+        c = self.constants
+        if architecture == "giga-tof-paper":
+            weights, degree, lambda0 = pl(18, H, W), pl(2, H, W), pl(2, H, W)
+            glr = [ops.fuse_paper(rt, G, *stencil_in, weights, degree, lambda0, H, W,
+                                  c["lambda_max"])]
+            scratch = [pl(2, H, W) for _ in range(3)]
+            glr += ops.paper_glr(rt, x0, weights, degree, lambda0, t["glr.lam"], glr_out, H, W,
+                                 c["inner_iterations"], c["lambda_max"], scratch)
+        else:
+            stencil = pl(18, H, W)
+            if architecture == "giga-tof":
+                glr = [ops.fuse_release(rt, G, *stencil_in, stencil, H, W)]
+            else:
+                glr = [ops.stencil_softmax(rt, G, stencil, 10, H, W)]
+            ping = [pl(2, H, W), pl(2, H, W)]
+            src = x0
+            n = c["glr_iterations"]
+            for i in range(n):
+                last = i == n - 1
+                dst = glr_out if last else ping[i % 2]
+                glr.append(ops.glr_iteration(rt, src, x0, mu, stencil, G, dst, H, W,
+                                             c["mu_anchor"], last))
+                src = dst
+        glr.append(ops.crop_pl(rt, glr_out, self.output, 2, H, W, h, w))
+        self.glr = glr
+        self._streams: dict = {}
+
+    # -- construction helpers ------------------------------------------------------------
+    def _track(self, obj, *attrs):
+        for a in attrs:
+            self._owned.append(getattr(obj, a))
+        return obj
+
+    def _blk(self, channels, h, w):
+        buf = ops.alloc_blk(self.rt, channels, h, w)
+        self._owned.append(buf)
+        return buf
+
+    def _pl(self, channels, h, w):
+        buf = ops.alloc_pl(self.rt, channels, h, w)
+        self._owned.append(buf)
+        return buf
+
+    def _upload(self, array):
+        buf = self.rt.upload(np.ascontiguousarray(array, np.float32))
+        self._owned.append(buf)
+        return buf
+
+    def _conv(self, name, a, b, out, cin_a, cin_b, level, lrelu):
+        h, w = self.H >> level, self.W >> level
+        return ops.conv3x3(self.rt, a, b, self.weights[name], out, cin_a, cin_b, h, w, lrelu,
+                           label=f"conv3x3 {name}")
+
+    def _build_giga(self, t, e3, h3, w3):
+        rt, up = self.rt, self._upload
+        self.h8, self.w8 = h3, w3
+        q, self.k_cur = self._pl(64, h3, w3), self._pl(64, h3, w3)
+        ra, r = self._blk(18, h3, w3), self._blk(18, h3, w3)
+        self.wc_cur = self._pl(18, h3, w3)
+        lq_w, lq_b = up(t["attn.q.weight"]), up(t["attn.q.bias"])
+        lk_w, lk_b = up(t["attn.k.weight"]), up(t["attn.k.bias"])
+        self.conf_w, self.conf_b = up(t["attn.conf.weight"]), up(t["attn.conf.bias"])
+        self.reference = [
+            Call(giga_ops.project, rt, e3, lk_w, lk_b, self.k_cur, h3, w3),
+            self._conv("ref_graph.0", e3, None, ra, 64, 0, 3, True),
+            self._conv("ref_graph.1", ra, None, r, 18, 0, 3, False),
+            Call(giga_ops.reference_graph_softmax, rt, r, self.wc_cur, h3, w3),
+        ]
+        self.project_q = Call(giga_ops.project, rt, e3, lq_w, lq_b, q, h3, w3)
+        self.q = q
+        self.attn = self._pl(giga_ops.WINDOW, h3, w3)
+        self.conf = self._pl(1, h3, w3)
+        self.mapped = self._pl(18, h3, w3)
+        H, W = self.H, self.W
+        self.conf_up, self.mapped_up = self._pl(1, H, W), self._pl(18, H, W)
+        tmp2, tmp4 = self._pl(18, 2 * h3, 2 * w3), self._pl(18, 4 * h3, 4 * w3)
+        self.upsample_graph = (ops.up8_pl(rt, self.conf, tmp2, tmp4, self.conf_up, 1, h3, w3)
+                               + ops.up8_pl(rt, self.mapped, tmp2, tmp4, self.mapped_up, 18, h3, w3))
+
+    def _fusion(self, k_ref, wc_ref) -> list:
+        """Attention and mapped graph against a given reference (k, W_c), then up8."""
+        rt, h3, w3 = self.rt, self.h8, self.w8
+        release = self.architecture == "giga-tof"
+        return [
+            self.project_q,
+            Call(giga_ops.attention, rt, self.q, k_ref, self.conf_w, self.conf_b, self.attn,
+                 self.conf, h3, w3, release),
+            Call(giga_ops.mapped_graph, rt, self.attn, wc_ref, self.mapped, h3, w3,
+                 self.architecture),
+            *self.upsample_graph,
+        ]
+
+    def _stream(self, key):
+        """Per-stream reference slot (k, W_c) and its two chains: first frame (its own
+        reference) and later frames (the slot), each ending by saving this frame's own."""
+        s = self._streams.get(key)
+        if s is None:
+            k_ref, wc_ref = self._pl(64, self.h8, self.w8), self._pl(18, self.h8, self.w8)
+            save = [ops.Copy(self.rt, self.k_cur, k_ref, 64 * self.h8 * self.w8 * F32),
+                    ops.Copy(self.rt, self.wc_cur, wc_ref, 18 * self.h8 * self.w8 * F32)]
+            head = self.encoder + self.reference
+            tail = self.decoder + self.glr + save
+            s = self._streams[key] = {
+                "primed": False,
+                "first": head + self._fusion(self.k_cur, self.wc_cur) + tail,
+                "next": head + self._fusion(k_ref, wc_ref) + tail,
+                "ref": head + save,     # run_pair: the reference frame's contribution only
+            }
+        return s
+
+    # -- frames --------------------------------------------------------------------------
+    def _enqueue(self, launches, iq):
+        q = self.rt.queue
+        self.rt.cl.enqueue_copy(q, self.input, np.ascontiguousarray(iq, np.float32))
+        for launch in launches:
+            launch.enqueue(q)
+
+    def _download(self):
+        return self.rt.download(self.output, (2, self.h, self.w))
+
+    def run(self, iq: np.ndarray, stream=0) -> np.ndarray:
+        """Denoise one network-space (2, h, w) frame; GIGA forms continue stream `stream`."""
+        if not self.giga:
+            self._enqueue(self.encoder + self.decoder + self.glr, iq)
+            return self._download()
+        s = self._stream(stream)
+        self._enqueue(s["next"] if s["primed"] else s["first"], iq)
+        s["primed"] = True
+        return self._download()
+
+    def run_pair(self, iq: np.ndarray, iq_ref: np.ndarray | None) -> np.ndarray:
+        """Recompute: frame iq against reference iq_ref (None: its own), no stream state
+        kept. The reference's k and W_c are computed here from iq_ref itself."""
+        if not self.giga or iq_ref is None:
+            if self.giga:
+                self._enqueue(self._stream("pair")["first"], iq)
+                return self._download()
+            return self.run(iq)
+        s = self._stream("pair")
+        self._enqueue(s["ref"], iq_ref)
+        self._enqueue(s["next"], iq)
+        return self._download()
+
+    def reset(self):
+        for s in self._streams.values():
+            s["primed"] = False
+
+    @property
+    def allocated(self) -> list:
+        return list(self._owned)
+
+    def release(self):
+        self.rt.queue.finish()
+        for buf in self._owned:
+            self.rt.free(buf)
+        self._owned.clear()
+        self._streams.clear()

@@ -1,0 +1,335 @@
+"""Kernel wrappers for conv.cl, resample.cl and glr.cl, launch geometry next to each.
+
+Every wrapper takes device buffers (already allocated, see `alloc_blk` / `alloc_pl`) and
+returns a `Launch`: a kernel object of its own with its arguments set once, its global
+and local size, and its analytic (FLOP, byte) counts for the profiler. A network builds
+its launches once per size and enqueues them every frame; a test builds one and
+enqueues it once.
+
+Layouts (the lead's decision, docs in kernels/common.h):
+  BLK  [ceil(C/16)][H+2][W+2][16], zero border and zero padding channels, written at
+       allocation; kernels write only the interior. Conv activations.
+  PL   [C][H][W]. Everything else.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+# The conv's last x tile may read up to XT - 1 pixels past the last row of a BLK tensor
+# (kernels/conv.cl); every BLK buffer carries this many pixels of zero slack at its end.
+BLK_SLACK_PIXELS = 32
+F32 = 4
+
+
+@dataclass
+class Launch:
+    kernel: object              # giga_tof_cl.runtime.Kernel with its arguments set
+    global_size: tuple
+    local_size: tuple | None
+    work: tuple | None = None   # (flops, bytes) for the profiler
+
+    def enqueue(self, queue, wait_for=None):
+        return self.kernel.enqueue(queue, self.global_size, self.local_size,
+                                   wait_for=wait_for, work=self.work)
+
+
+def _launch(rt, filename, name, args, global_size, local_size, defines=None, work=None,
+            label=None):
+    k = rt.new_kernel(filename, name, defines)
+    if label:
+        k.name = label
+    k.set_args(*args)
+    return Launch(k, tuple(int(g) for g in global_size),
+                  None if local_size is None else tuple(int(v) for v in local_size), work)
+
+
+def divisor_at_most(n: int, cap: int) -> int:
+    """Largest divisor of n that is <= cap (local sizes must divide global sizes)."""
+    for d in range(min(n, cap), 0, -1):
+        if n % d == 0:
+            return d
+    return 1
+
+
+def local_2d(width: int, height: int) -> tuple[int, int, int]:
+    """Local size for the per-pixel kernels: up to 16 x-neighbours, one row, one channel."""
+    return (divisor_at_most(width, 16), 1, 1)
+
+
+def i32(v):
+    return np.int32(v)
+
+
+def f32(v):
+    return np.float32(v)
+
+
+# ----------------------------------------------------------------------------- buffers
+def blocks(channels: int) -> int:
+    return -(-channels // 16)
+
+
+def blk_nbytes(channels: int, h: int, w: int) -> int:
+    return (blocks(channels) * (h + 2) * (w + 2) + BLK_SLACK_PIXELS) * 16 * F32
+
+
+def alloc_blk(rt, channels: int, h: int, w: int):
+    """A zeroed BLK tensor (border, padding channels and slack stay zero forever)."""
+    return rt.alloc(blk_nbytes(channels, h, w), zero=True)
+
+
+def alloc_pl(rt, channels: int, h: int, w: int, zero: bool = False):
+    return rt.alloc(channels * h * w * F32, zero=zero)
+
+
+def to_blk(a: np.ndarray) -> np.ndarray:
+    """Host-side (C, H, W) -> the flat BLK array (tests, uploads)."""
+    c, h, w = a.shape
+    out = np.zeros((blocks(c) * 16, h + 2, w + 2), np.float32)
+    out[:c, 1:h + 1, 1:w + 1] = a
+    flat = out.reshape(blocks(c), 16, h + 2, w + 2).transpose(0, 2, 3, 1).reshape(-1)
+    return np.concatenate([flat, np.zeros(BLK_SLACK_PIXELS * 16, np.float32)])
+
+
+def from_blk(flat: np.ndarray, channels: int, h: int, w: int) -> np.ndarray:
+    """Host-side flat BLK array -> (C, H, W) interior."""
+    nb = blocks(channels)
+    a = flat[:nb * (h + 2) * (w + 2) * 16].reshape(nb, h + 2, w + 2, 16).transpose(0, 3, 1, 2)
+    return np.ascontiguousarray(a.reshape(nb * 16, h + 2, w + 2)[:channels, 1:h + 1, 1:w + 1])
+
+
+# ----------------------------------------------------------------------------- conv.cl
+def conv_tile(cout: int, width: int) -> tuple[int, int]:
+    """(NB, XT) register tile (docs/POCL.md): 2 x 16 output channels x 8-10 pixels when
+    there are >= 2 output blocks, else 1 x 16 x up to 20 pixels. XT prefers a divisor of
+    the width (no partial tile); NB must divide the output block count."""
+    nblk = blocks(cout)
+    nb = 2 if nblk % 2 == 0 else 1
+    target = 10 if nb == 2 else 20
+    low = 8 if nb == 2 else 16
+    for xt in range(target, low - 1, -1):
+        if width % xt == 0:
+            return nb, xt
+    if width <= target:
+        return nb, width
+    return nb, target
+
+
+def conv_weights(weight: np.ndarray, bias: np.ndarray, nb: int):
+    """[Cout, Cin, 3, 3], [Cout] -> kernel layout [Cout/(16 NB)][Cin][3][3][16 NB] and the
+    bias padded to a multiple of 16 NB (zeros keep padding channels at 0)."""
+    cout, cin = weight.shape[:2]
+    group = 16 * nb
+    padded = -(-cout // group) * group
+    w = np.zeros((padded, cin, 3, 3), np.float32)
+    w[:cout] = weight
+    b = np.zeros(padded, np.float32)
+    b[:cout] = bias
+    w = w.reshape(padded // group, group, cin, 3, 3).transpose(0, 2, 3, 4, 1)
+    return np.ascontiguousarray(w).reshape(-1), b
+
+
+class ConvWeights:
+    """A conv layer's weights on the device, in the layout its tile wants."""
+
+    def __init__(self, rt, weight: np.ndarray, bias: np.ndarray, width: int):
+        self.cout, self.cin = weight.shape[:2]
+        self.nb, self.xt = conv_tile(self.cout, width)
+        w, b = conv_weights(weight, bias, self.nb)
+        self.weight = rt.upload(w)
+        self.bias = rt.upload(b)
+
+
+def conv3x3(rt, a, b, weights: ConvWeights, out, cin_a: int, cin_b: int, h: int, w: int,
+            lrelu: bool, label: str | None = None) -> Launch:
+    """out = [lrelu](conv3x3(cat(a, b)) + bias), all BLK at h x w. b may be None (cin_b 0).
+
+    Geometry: (ceil(w / XT), h, blocks / NB) work-items, each XT pixels x 16 NB channels;
+    local size up to 4 tiles along x (measured: the explicit choice matters on PoCL)."""
+    if cin_a + cin_b != weights.cin:
+        raise ValueError(f"conv input channels {cin_a}+{cin_b} != weight's {weights.cin}")
+    nb, xt = weights.nb, weights.xt
+    tiles = -(-w // xt)
+    groups = blocks(weights.cout) // nb
+    defines = {"CIN_A": cin_a, "CIN_B": cin_b, "NB": nb, "XT": xt, "LRELU": int(lrelu)}
+    flops = 2 * 9 * (cin_a + cin_b) * weights.cout * h * w
+    nbytes = F32 * h * w * (cin_a + cin_b + weights.cout)
+    return _launch(rt, "conv.cl", "conv3x3",
+                   (a, b if b is not None else a, weights.weight, weights.bias, out, i32(h), i32(w)),
+                   (tiles, h, groups), (divisor_at_most(tiles, 4), 1, 1), defines,
+                   (flops, nbytes), label)
+
+
+# ----------------------------------------------------------------------------- resample.cl
+def avgpool2_blk(rt, src, dst, channels: int, h: int, w: int) -> Launch:
+    """2x2 average pooling, BLK (C, h, w) -> BLK (C, h/2, w/2): one work-item per output
+    pixel and 16-channel block."""
+    oh, ow = h // 2, w // 2
+    return _launch(rt, "resample.cl", "avgpool2_blk", (src, dst, i32(h), i32(w)),
+                   (ow, oh, blocks(channels)), local_2d(ow, oh),
+                   work=(4 * channels * oh * ow, F32 * 5 * channels * oh * ow))
+
+
+def upsample_blk(rt, src, dst, channels: int, h: int, w: int, oh: int, ow: int) -> Launch:
+    """Bilinear, align_corners=True, BLK (C, h, w) -> BLK (C, oh, ow); per output pixel
+    and block."""
+    return _launch(rt, "resample.cl", "upsample_blk",
+                   (src, dst, i32(h), i32(w), i32(oh), i32(ow)),
+                   (ow, oh, blocks(channels)), local_2d(ow, oh),
+                   work=(8 * channels * oh * ow, F32 * 5 * channels * oh * ow))
+
+
+def upsample_pl(rt, src, dst, channels: int, h: int, w: int, oh: int, ow: int) -> Launch:
+    """Bilinear, align_corners=True, PL (C, h, w) -> PL (C, oh, ow); up2 and up4 are
+    oh = 2h / 4h. Per output pixel and channel."""
+    return _launch(rt, "resample.cl", "upsample_pl",
+                   (src, dst, i32(h), i32(w), i32(oh), i32(ow)),
+                   (ow, oh, channels), local_2d(ow, oh),
+                   work=(8 * channels * oh * ow, F32 * 5 * channels * oh * ow))
+
+
+def up8_pl(rt, src, tmp2, tmp4, dst, channels: int, h: int, w: int) -> list[Launch]:
+    """up8 = up2 three times (MODEL.md §2), through PL temporaries at 2x and 4x."""
+    return [upsample_pl(rt, src, tmp2, channels, h, w, 2 * h, 2 * w),
+            upsample_pl(rt, tmp2, tmp4, channels, 2 * h, 2 * w, 4 * h, 4 * w),
+            upsample_pl(rt, tmp4, dst, channels, 4 * h, 4 * w, 8 * h, 8 * w)]
+
+
+def _layout(rt, name, src, dst, channels, h, w) -> Launch:
+    return _launch(rt, "resample.cl", name, (src, dst, i32(h), i32(w)),
+                   (w, h, channels), local_2d(w, h),
+                   work=(0, F32 * 2 * channels * h * w))
+
+
+def blk_to_pl(rt, src, dst, channels: int, h: int, w: int) -> Launch:
+    return _layout(rt, "blk_to_pl", src, dst, channels, h, w)
+
+
+def pl_to_blk(rt, src, dst, channels: int, h: int, w: int) -> Launch:
+    return _layout(rt, "pl_to_blk", src, dst, channels, h, w)
+
+
+def pad_edge_pl_to_blk(rt, src, dst, channels, h, w, oh, ow) -> Launch:
+    """MODEL.md §1 padding of the network input: PL (C, h, w) -> BLK (C, oh, ow) (oh, ow
+    from giga_tof_cl.padding.padded_size), bottom/right edge replication."""
+    return _launch(rt, "resample.cl", "pad_edge_pl_to_blk",
+                   (src, dst, i32(h), i32(w), i32(oh), i32(ow)),
+                   (ow, oh, channels), local_2d(ow, oh), work=(0, F32 * 2 * channels * oh * ow))
+
+
+def pad_edge_pl(rt, src, dst, channels, h, w, oh, ow) -> Launch:
+    """The same padding, PL -> PL (the GLR's x0 is the padded input)."""
+    return _launch(rt, "resample.cl", "pad_edge_pl",
+                   (src, dst, i32(h), i32(w), i32(oh), i32(ow)),
+                   (ow, oh, channels), local_2d(ow, oh), work=(0, F32 * 2 * channels * oh * ow))
+
+
+def crop_pl(rt, src, dst, channels, h, w, oh, ow) -> Launch:
+    """The crop back: PL (C, h, w) -> PL (C, oh, ow), top-left."""
+    return _launch(rt, "resample.cl", "crop_pl",
+                   (src, dst, i32(h), i32(w), i32(oh), i32(ow)),
+                   (ow, oh, channels), local_2d(ow, oh), work=(0, F32 * 2 * channels * oh * ow))
+
+
+# ----------------------------------------------------------------------------- glr.cl
+def stencil_softmax(rt, logits, kernel, group: int, h: int, w: int) -> Launch:
+    """Softmax over the 9 taps of each of 2 components; component c's logits at channels
+    c * group .. c * group + 8 of a PL tensor. Out: PL [2][9][h][w]. Per pixel and component."""
+    return _launch(rt, "glr.cl", "stencil_softmax", (logits, kernel, i32(group), i32(h), i32(w)),
+                   (w, h, 2), local_2d(w, h), work=(2 * 9 * 4 * h * w, F32 * 2 * 18 * h * w))
+
+
+def sigmoid_pl(rt, src, dst, n: int) -> Launch:
+    """Elementwise logistic over n floats."""
+    return _launch(rt, "glr.cl", "sigmoid_pl", (src, dst), (n,), (divisor_at_most(n, 64),),
+                   work=(4 * n, F32 * 2 * n))
+
+
+def glr_iteration(rt, x, x0, mu, kernel, bias, out, h, w, anchor: float, add_bias: bool,
+                  bias_group: int = 10, bias_offset: int = 9) -> Launch:
+    """One GLR iteration of MODEL.md §3 for both components; `bias` is the guide G whose
+    channel bias_group c + bias_offset is added when add_bias (the last iteration).
+    Per pixel and component."""
+    return _launch(rt, "glr.cl", "glr_iteration",
+                   (x, x0, mu, kernel, bias, out, f32(anchor), i32(add_bias),
+                    i32(bias_group), i32(bias_offset), i32(h), i32(w)),
+                   (w, h, 2), local_2d(w, h),
+                   work=(2 * 9 * 6 * h * w, F32 * 2 * (9 + 5) * h * w))
+
+
+def fuse_release(rt, G, conf, mapped, kernel, h, w) -> Launch:
+    """giga-tof fusion (MODEL.md §4.4) at full resolution: kernel [2][9] from the guide's
+    tap logits, up8(conf) [1] and up8(mapped) [2][9]."""
+    return _launch(rt, "glr.cl", "fuse_release", (G, conf, mapped, kernel, i32(h), i32(w)),
+                   (w, h, 2), local_2d(w, h), work=(2 * 9 * 8 * h * w, F32 * 2 * 28 * h * w))
+
+
+def fuse_paper(rt, G, conf, mapped, weights, degree, lambda0, h, w, lambda_max) -> Launch:
+    """giga-tof-paper eq. (6) fused graph Wt [2][9], degree Dt [2] and Lambda0 [2]."""
+    return _launch(rt, "glr.cl", "fuse_paper",
+                   (G, conf, mapped, weights, degree, lambda0, f32(lambda_max), i32(h), i32(w)),
+                   (w, h, 2), local_2d(w, h), work=(2 * 9 * 7 * h * w, F32 * 2 * 40 * h * w))
+
+
+def softplus(v: float) -> float:
+    """torch.nn.functional.softplus (beta 1, threshold 20) in float64."""
+    return float(v) if v > 20 else float(np.log1p(np.exp(float(v))))
+
+
+def paper_lambda(rt, x, lam_out, component: int, lam_c: float, lambda_max: float, h, w) -> Launch:
+    """Lambda of a later stage for one component (MODEL.md §5) from the GLR state x [2],
+    strength 2 softplus(lam_c) precomputed here (a weight, constant per engine)."""
+    strength = np.float32(2.0) * np.float32(softplus(lam_c))
+    return _launch(rt, "glr.cl", "paper_lambda",
+                   (x, lam_out, i32(component), f32(strength), f32(lambda_max), i32(h), i32(w)),
+                   (w, h), local_2d(w, h)[:2], work=(7 * h * w, F32 * 3 * h * w))
+
+
+def paper_glr_iteration(rt, x, z, weights, degree, lam, out, component: int, h, w) -> Launch:
+    """One inner iteration of eq. (14) for one component (out may be x, never z)."""
+    return _launch(rt, "glr.cl", "paper_glr_iteration",
+                   (x, z, weights, degree, lam, out, i32(component), i32(h), i32(w)),
+                   (w, h), local_2d(w, h)[:2], work=(9 * 2 * 5 * h * w, F32 * 23 * h * w))
+
+
+class Copy:
+    """A device-side buffer copy in a frame's chain (stream state hand-over)."""
+
+    def __init__(self, rt, src, dst, nbytes: int, src_offset: int = 0, dst_offset: int = 0):
+        self.rt, self.src, self.dst = rt, src, dst
+        self.nbytes, self.src_offset, self.dst_offset = int(nbytes), int(src_offset), int(dst_offset)
+
+    def enqueue(self, queue, wait_for=None):
+        return self.rt.cl.enqueue_copy(queue, self.dst, self.src, byte_count=self.nbytes,
+                                       src_offset=self.src_offset, dst_offset=self.dst_offset,
+                                       wait_for=wait_for)
+
+
+def paper_glr(rt, y, weights, degree, lambda0, lam, out, h, w, inner_iterations: int,
+              lambda_max: float, scratch) -> list:
+    """giga-tof-paper unrolled GLR, eq. (14)-(15) (MODEL.md §5, schedule as
+    giga_tof_train.models.glr_paper): R = 1 + len(lam) stages, components I then Q, P inner
+    iterations each. `out` [2][h][w] holds the GLR state x (x^0 = y, updated per component);
+    scratch = three [2][h][w] buffers (two inner-iteration planes, the later stages' Lambda)."""
+    z = scratch[:2]
+    lam_buf = scratch[2]
+    plane = h * w * F32
+    seq: list = [Copy(rt, y, out, 2 * plane)]
+    lam = np.asarray(lam, np.float32).reshape(-1, 2)
+    for r in range(1, lam.shape[0] + 2):
+        for c in (0, 1):
+            if r == 1:
+                lam_c = lambda0
+            else:
+                seq.append(paper_lambda(rt, out, lam_buf, c, float(lam[r - 2, c]), lambda_max, h, w))
+                lam_c = lam_buf
+            for i in range(inner_iterations):
+                src = out if i == 0 else z[(i - 1) % 2]
+                last = i == inner_iterations - 1
+                dst = out if last and inner_iterations > 1 else z[i % 2]
+                seq.append(paper_glr_iteration(rt, out, src, weights, degree, lam_c, dst, c, h, w))
+            if inner_iterations == 1:
+                seq.append(Copy(rt, z[0], out, plane, c * plane, c * plane))
+    return seq

@@ -1,0 +1,104 @@
+/* Resampling and layout changes (MODEL.md §1-§2): 2x2 average pooling, bilinear
+ * upsampling with align_corners=True (up2, and up4 as one x4 step; up8 = up2 three
+ * times is composed by the wrappers), BLK <-> PL conversion, edge-replication padding
+ * to the network size and the crop back.
+ *
+ * One work-item per output pixel (and channel block / channel); x is dimension 0.
+ * Sizes are kernel arguments; global sizes are exact (the wrappers choose local sizes
+ * that divide them). BLK tensors are handled a 16-channel block at a time as float16.
+ */
+
+/* ---------------------------------------------------------------------------------
+ * pool: 2x2 average, stride 2, BLK (C, H, W) -> BLK (C, H/2, W/2). Work-item (x, y, block).
+ * Summed in torch's order (row by row) then scaled by 1/4 (exact). */
+__kernel void avgpool2_blk(__global const float16 *restrict in, __global float16 *restrict out,
+                           const int H, const int W)
+{
+    const int x = get_global_id(0), y = get_global_id(1), cb = get_global_id(2);
+    const int h = H / 2, w = W / 2;
+    __global const float16 *src = in + (cb * (H + 2) + 2 * y + 1) * (W + 2) + 2 * x + 1;
+    const float16 s = ((src[0] + src[1]) + src[W + 2]) + src[W + 3];
+    out[(cb * (h + 2) + y + 1) * (w + 2) + x + 1] = s * 0.25f;
+}
+
+/* Source coordinate of output index o for align_corners=True, as torch computes it:
+ * scale = (in - 1) / (out - 1) in float (0 when out == 1), src = scale * o. */
+inline float ac_scale(int n_in, int n_out)
+{
+    return n_out > 1 ? (float)(n_in - 1) / (float)(n_out - 1) : 0.0f;
+}
+
+/* ---------------------------------------------------------------------------------
+ * bilinear, align_corners=True, BLK (C, h, w) -> BLK (C, H, W). Work-item (X, Y, block). */
+__kernel void upsample_blk(__global const float16 *restrict in, __global float16 *restrict out,
+                           const int h, const int w, const int H, const int W)
+{
+    const int X = get_global_id(0), Y = get_global_id(1), cb = get_global_id(2);
+    const float sy = ac_scale(h, H) * (float)Y, sx = ac_scale(w, W) * (float)X;
+    const int y0 = (int)sy, x0 = (int)sx;
+    const int y1 = y0 + (y0 < h - 1 ? 1 : 0), x1 = x0 + (x0 < w - 1 ? 1 : 0);
+    const float ly = sy - (float)y0, lx = sx - (float)x0;
+    __global const float16 *src = in + cb * (h + 2) * (w + 2);
+    const int r0 = (y0 + 1) * (w + 2) + 1, r1 = (y1 + 1) * (w + 2) + 1;
+    const float16 top = (1.0f - lx) * src[r0 + x0] + lx * src[r0 + x1];
+    const float16 bot = (1.0f - lx) * src[r1 + x0] + lx * src[r1 + x1];
+    out[(cb * (H + 2) + Y + 1) * (W + 2) + X + 1] = (1.0f - ly) * top + ly * bot;
+}
+
+/* bilinear, align_corners=True, PL (C, h, w) -> PL (C, H, W). Work-item (X, Y, c). */
+__kernel void upsample_pl(__global const float *restrict in, __global float *restrict out,
+                          const int h, const int w, const int H, const int W)
+{
+    const int X = get_global_id(0), Y = get_global_id(1), c = get_global_id(2);
+    const float sy = ac_scale(h, H) * (float)Y, sx = ac_scale(w, W) * (float)X;
+    const int y0 = (int)sy, x0 = (int)sx;
+    const int y1 = y0 + (y0 < h - 1 ? 1 : 0), x1 = x0 + (x0 < w - 1 ? 1 : 0);
+    const float ly = sy - (float)y0, lx = sx - (float)x0;
+    const float top = (1.0f - lx) * in[PL(c, y0, x0, h, w)] + lx * in[PL(c, y0, x1, h, w)];
+    const float bot = (1.0f - lx) * in[PL(c, y1, x0, h, w)] + lx * in[PL(c, y1, x1, h, w)];
+    out[PL(c, Y, X, H, W)] = (1.0f - ly) * top + ly * bot;
+}
+
+/* ---------------------------------------------------------------------------------
+ * Layout changes. Work-item (x, y, c); C is the real channel count (padding channels of
+ * a BLK tensor stay the zeros written at allocation). */
+__kernel void blk_to_pl(__global const float *restrict in, __global float *restrict out,
+                        const int H, const int W)
+{
+    const int x = get_global_id(0), y = get_global_id(1), c = get_global_id(2);
+    out[PL(c, y, x, H, W)] = in[BLK(c, y, x, H, W)];
+}
+
+__kernel void pl_to_blk(__global const float *restrict in, __global float *restrict out,
+                        const int H, const int W)
+{
+    const int x = get_global_id(0), y = get_global_id(1), c = get_global_id(2);
+    out[BLK(c, y, x, H, W)] = in[PL(c, y, x, H, W)];
+}
+
+/* MODEL.md §1 padding: PL (C, h, w) -> BLK (C, H, W), H >= h and W >= w the network size
+ * (giga_tof_cl.padding), extended at the bottom and right by edge replication. */
+__kernel void pad_edge_pl_to_blk(__global const float *restrict in, __global float *restrict out,
+                                 const int h, const int w, const int H, const int W)
+{
+    const int x = get_global_id(0), y = get_global_id(1), c = get_global_id(2);
+    const int sy = y < h ? y : h - 1, sx = x < w ? x : w - 1;
+    out[BLK(c, y, x, H, W)] = in[PL(c, sy, sx, h, w)];
+}
+
+/* The same padding for planar tensors: PL (C, h, w) -> PL (C, H, W). */
+__kernel void pad_edge_pl(__global const float *restrict in, __global float *restrict out,
+                          const int h, const int w, const int H, const int W)
+{
+    const int x = get_global_id(0), y = get_global_id(1), c = get_global_id(2);
+    const int sy = y < h ? y : h - 1, sx = x < w ? x : w - 1;
+    out[PL(c, y, x, H, W)] = in[PL(c, sy, sx, h, w)];
+}
+
+/* The crop back: PL (C, H, W) -> PL (C, h, w), the top-left h x w. Work-item (x, y, c). */
+__kernel void crop_pl(__global const float *restrict in, __global float *restrict out,
+                      const int H, const int W, const int h, const int w)
+{
+    const int x = get_global_id(0), y = get_global_id(1), c = get_global_id(2);
+    out[PL(c, y, x, h, w)] = in[PL(c, y, x, H, W)];
+}

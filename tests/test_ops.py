@@ -1,0 +1,247 @@
+"""Each kernel of conv.cl, resample.cl and glr.cl against its torch counterpart on seeded
+inputs: one helper, one line per case (tinygrad's test_ops pattern). Tolerance: float32,
+1e-5 of max|ref| per op."""
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+from giga_tof_cl import ops
+from giga_tof_train import models as ref
+
+RTOL = 1e-5
+
+
+def check(ours, theirs, rtol=RTOL):
+    theirs = np.asarray(theirs)
+    assert ours.shape == theirs.shape
+    scale = max(float(np.abs(theirs).max()), 1e-30)
+    err = float(np.abs(ours - theirs).max())
+    assert err <= rtol * scale, f"max abs err {err:.3g} > {rtol:g} * max|ref| {scale:.3g}"
+
+
+def rand(shape, seed, scale=1.0):
+    return (np.random.default_rng(seed).standard_normal(shape) * scale).astype(np.float32)
+
+
+def t(a):
+    return torch.from_numpy(np.ascontiguousarray(a))[None]
+
+
+# ----------------------------------------------------------------------------- runners
+def run_conv(rt, a, b, weight, bias, lrelu):
+    cin_a, h, w = a.shape
+    cin_b = 0 if b is None else b.shape[0]
+    cout = weight.shape[0]
+    cw = ops.ConvWeights(rt, weight, bias, w)
+    out = ops.alloc_blk(rt, cout, h, w)
+    ops.conv3x3(rt, rt.upload(ops.to_blk(a)), None if b is None else rt.upload(ops.to_blk(b)),
+                cw, out, cin_a, cin_b, h, w, lrelu).enqueue(rt.queue)
+    flat = rt.download(out, (ops.blk_nbytes(cout, h, w) // 4,))
+    # the zero border, padding channels and slack must survive (the next layer reads them)
+    interior = ops.from_blk(flat, cout, h, w)
+    assert np.array_equal(flat, ops.to_blk(interior)), "conv wrote outside the interior"
+    return interior
+
+
+def conv_case(rt, cin_a, cin_b, cout, h, w, lrelu=True, seed=0):
+    a = rand((cin_a, h, w), seed)
+    b = rand((cin_b, h, w), seed + 1) if cin_b else None
+    weight = rand((cout, cin_a + cin_b, 3, 3), seed + 2, 0.2)
+    bias = rand((cout,), seed + 3)
+    x = t(a) if b is None else torch.cat([t(a), t(b)], dim=1)
+    want = F.conv2d(x, torch.from_numpy(weight), torch.from_numpy(bias), padding=1)
+    if lrelu:
+        want = ref.lrelu(want)
+    check(run_conv(rt, a, b, weight, bias, lrelu), want[0].numpy())
+
+
+def run_blk(rt, launch_fn, a, out_c, oh, ow):
+    c, h, w = a.shape
+    out = ops.alloc_blk(rt, out_c, oh, ow)
+    launch_fn(rt.upload(ops.to_blk(a)), out).enqueue(rt.queue)
+    return ops.from_blk(rt.download(out, (ops.blk_nbytes(out_c, oh, ow) // 4,)), out_c, oh, ow)
+
+
+def run_pl(rt, launches_fn, inputs, out_shape):
+    bufs = [rt.upload(np.ascontiguousarray(a, np.float32)) for a in inputs]
+    out = rt.alloc(int(np.prod(out_shape)) * 4)
+    launches = launches_fn(*bufs, out)
+    for launch in (launches if isinstance(launches, list) else [launches]):
+        launch.enqueue(rt.queue)
+    return rt.download(out, out_shape)
+
+
+# ----------------------------------------------------------------------------- conv
+def test_conv_2_to_16(rt): conv_case(rt, 2, 0, 16, 24, 40)
+def test_conv_16_to_32_odd_width(rt): conv_case(rt, 16, 0, 32, 12, 21)
+def test_conv_cat_128_to_64(rt): conv_case(rt, 64, 64, 64, 6, 10)
+def test_conv_cat_96_to_20_no_act(rt): conv_case(rt, 64, 32, 20, 12, 20, lrelu=False)
+def test_conv_96_to_2(rt): conv_case(rt, 64, 32, 2, 5, 7, lrelu=False)
+def test_conv_64_to_18_tiny(rt): conv_case(rt, 64, 0, 18, 1, 1, lrelu=False)
+def test_conv_20_to_20_prime_width(rt): conv_case(rt, 20, 0, 20, 3, 53, lrelu=False)
+def test_conv_partial_tile(rt): conv_case(rt, 16, 0, 16, 4, 37)
+
+
+def test_conv_tile_divides_blocks():
+    for cout in (2, 16, 18, 20, 32, 64):
+        for width in (1, 5, 37, 40, 53, 320):
+            nb, xt = ops.conv_tile(cout, width)
+            assert ops.blocks(cout) % nb == 0 and 1 <= xt <= 20
+
+
+# ----------------------------------------------------------------------------- resample
+def pool_case(rt, c, h, w):
+    a = rand((c, h, w), 5)
+    got = run_blk(rt, lambda s, d: ops.avgpool2_blk(rt, s, d, c, h, w), a, c, h // 2, w // 2)
+    check(got, F.avg_pool2d(t(a), 2)[0].numpy())
+
+
+def test_pool_16(rt): pool_case(rt, 16, 24, 40)
+def test_pool_32_odd_half(rt): pool_case(rt, 32, 6, 10)
+def test_pool_smallest(rt): pool_case(rt, 64, 2, 2)
+
+
+def up_blk_case(rt, c, h, w):
+    a = rand((c, h, w), 6)
+    got = run_blk(rt, lambda s, d: ops.upsample_blk(rt, s, d, c, h, w, 2 * h, 2 * w),
+                  a, c, 2 * h, 2 * w)
+    check(got, ref.up2(t(a))[0].numpy())
+
+
+def test_up2_blk_64(rt): up_blk_case(rt, 64, 3, 5)
+def test_up2_blk_from_1x1(rt): up_blk_case(rt, 64, 1, 1)
+def test_up2_blk_wide(rt): up_blk_case(rt, 64, 12, 20)
+
+
+def up_pl_case(rt, c, h, w, factor):
+    a = rand((c, h, w), 7)
+    got = run_pl(rt, lambda s, d: ops.upsample_pl(rt, s, d, c, h, w, factor * h, factor * w),
+                 [a], (c, factor * h, factor * w))
+    want = F.interpolate(t(a), scale_factor=factor, mode="bilinear", align_corners=True)
+    check(got, want[0].numpy())
+
+
+def test_up2_pl(rt): up_pl_case(rt, 20, 12, 20, 2)
+def test_up2_pl_1x1(rt): up_pl_case(rt, 2, 1, 1, 2)
+def test_up4_pl(rt): up_pl_case(rt, 3, 5, 7, 4)
+
+
+def test_up8_is_up2_three_times(rt):
+    a = rand((18, 3, 5), 8)
+    got = run_pl(rt, lambda s, d: ops.up8_pl(rt, s, rt.alloc(18 * 6 * 10 * 4),
+                                             rt.alloc(18 * 12 * 20 * 4), d, 18, 3, 5),
+                 [a], (18, 24, 40))
+    check(got, ref.up8(t(a))[0].numpy())
+
+
+def test_blk_pl_roundtrip(rt):
+    a = rand((20, 5, 7), 9)
+    pl = rt.upload(a)
+    blk = ops.alloc_blk(rt, 20, 5, 7)
+    back = rt.alloc(a.nbytes)
+    ops.pl_to_blk(rt, pl, blk, 20, 5, 7).enqueue(rt.queue)
+    ops.blk_to_pl(rt, blk, back, 20, 5, 7).enqueue(rt.queue)
+    assert np.array_equal(ops.from_blk(rt.download(blk, (ops.blk_nbytes(20, 5, 7) // 4,)),
+                                       20, 5, 7), a)
+    assert np.array_equal(rt.download(back, a.shape), a)
+
+
+@pytest.mark.parametrize("h,w", [(17, 30), (8, 8), (1, 1), (24, 40)])
+def test_pad_edge_matches_reference(rt, h, w):
+    from giga_tof_cl.padding import padded_size
+    a = rand((2, h, w), 10)
+    H, W = padded_size(h), padded_size(w)
+    want = ref.pad_input(t(a))[0][0].numpy()
+    got_blk = run_blk(rt, lambda s, d: ops.pad_edge_pl_to_blk(rt, rt.upload(a), d, 2, h, w, H, W),
+                      a, 2, H, W)
+    assert np.array_equal(got_blk, want)
+    got_pl = run_pl(rt, lambda s, d: ops.pad_edge_pl(rt, s, d, 2, h, w, H, W), [a], (2, H, W))
+    assert np.array_equal(got_pl, want)
+    back = run_pl(rt, lambda s, d: ops.crop_pl(rt, s, d, 2, H, W, h, w), [want], (2, h, w))
+    assert np.array_equal(back, a)
+
+
+# ----------------------------------------------------------------------------- glr
+def test_stencil_softmax_guide(rt):
+    G = rand((20, 6, 10), 11, 3.0)
+    got = run_pl(rt, lambda s, d: ops.stencil_softmax(rt, s, d, 10, 6, 10), [G], (2, 9, 6, 10))
+    check(got, ref.split_guide(t(G))[0].softmax(dim=2)[0].numpy())
+
+
+def test_stencil_softmax_reference_graph(rt):
+    R = rand((18, 3, 5), 12, 3.0)
+    got = run_pl(rt, lambda s, d: ops.stencil_softmax(rt, s, d, 9, 3, 5), [R], (2, 9, 3, 5))
+    check(got, ref.stack_components(t(R)).softmax(dim=2)[0].numpy())
+
+
+def test_sigmoid(rt):
+    a = rand((2, 5, 7), 13, 4.0)
+    check(run_pl(rt, lambda s, d: ops.sigmoid_pl(rt, s, d, a.size), [a], a.shape),
+          torch.sigmoid(t(a))[0].numpy())
+
+
+@pytest.mark.parametrize("h,w", [(8, 8), (24, 40), (3, 5)])
+def test_glr_release_iterations(rt, h, w):
+    x0 = rand((2, h, w), 14)
+    mu = torch.sigmoid(t(rand((2, h, w), 15))).numpy()[0]
+    G = rand((20, h, w), 16, 2.0)
+    kernel = ref.split_guide(t(G))[0].softmax(dim=2)[0].numpy()
+    want = ref.glr_release(t(x0), t(kernel), t(mu), ref.split_guide(t(G))[1], 5, 0.1)[0].numpy()
+
+    def launches(x0b, mub, kb, gb, out):
+        a, b = rt.alloc(x0.nbytes), rt.alloc(x0.nbytes)
+        seq, src = [], x0b
+        for i in range(5):
+            dst = out if i == 4 else (a if i % 2 == 0 else b)
+            seq.append(ops.glr_iteration(rt, src, x0b, mub, kb, gb, dst, h, w, 0.1, i == 4))
+            src = dst
+        return seq
+    check(run_pl(rt, launches, [x0, mu, kernel, G], (2, h, w)), want, 1e-5)
+
+
+def test_fuse_release(rt):
+    h, w = 8, 16
+    G, conf = rand((20, h, w), 17, 2.0), torch.sigmoid(t(rand((1, h, w), 18))).numpy()[0]
+    mapped = np.abs(rand((2, 9, h, w), 19))
+    want = ref.fuse_release(ref.split_guide(t(G))[0], t(conf), t(mapped))[0].numpy()
+    got = run_pl(rt, lambda g, c, m, d: ops.fuse_release(rt, g, c, m, d, h, w),
+                 [G, conf, mapped], (2, 9, h, w))
+    check(got, want)
+
+
+def test_fuse_release_kernel_sums_to_one(rt):
+    h, w = 3, 5
+    G, conf = rand((20, h, w), 26, 2.0), np.ones((1, h, w), np.float32)
+    mapped = np.abs(rand((2, 9, h, w), 27))
+    got = run_pl(rt, lambda g, c, m, d: ops.fuse_release(rt, g, c, m, d, h, w),
+                 [G, conf, mapped], (2, 9, h, w))
+    np.testing.assert_allclose(got.sum(axis=1), 1.0, rtol=1e-6)
+
+
+def test_fuse_paper(rt):
+    h, w = 8, 16
+    G, conf = rand((20, h, w), 20, 2.0), torch.sigmoid(t(rand((1, h, w), 21))).numpy()[0]
+    mapped = np.abs(rand((2, 9, h, w), 22))
+    taps, bias = ref.split_guide(t(G))
+    weights = ref.fuse_paper(taps, t(conf), t(mapped))
+
+    def launches(g, c, m, out):
+        return ops.fuse_paper(rt, g, c, m, out, rt.alloc(2 * h * w * 4), rt.alloc(2 * h * w * 4),
+                              h, w, 10.0)
+    check(run_pl(rt, launches, [G, conf, mapped], (2, 9, h, w)), weights[0].numpy())
+
+
+@pytest.mark.parametrize("h,w", [(8, 8), (5, 7)])
+def test_glr_paper_two_stages(rt, h, w):
+    pass
+    y = rand((2, h, w), 23)
+    weights = np.abs(rand((2, 9, h, w), 24, 0.3))
+    lambda0 = 10 * torch.sigmoid(t(rand((2, h, w), 25))).numpy()[0]
+    lam = np.array([[0.3, -0.7]], np.float32)
+    want = ref.glr_paper(t(y), t(weights), t(lambda0), torch.from_numpy(lam), 3, 10.0)[0].numpy()
+    degree = weights.sum(axis=1)
+
+    def launches(yb, wb, db, l0b, out):
+        return ops.paper_glr(rt, yb, wb, db, l0b, lam, out, h, w, 3, 10.0, [rt.alloc(y.nbytes) for _ in range(3)])
+    check(run_pl(rt, launches, [y, weights, degree, lambda0], (2, h, w)), want, 1e-5)
