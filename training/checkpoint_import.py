@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import hashlib
 import pickle
+import re
 from pathlib import Path
 
 import numpy as np
@@ -61,15 +62,22 @@ def read_checkpoint(path) -> dict:
     try:
         return torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as e:
-        first = str(e).strip().splitlines()
-        detail = next((line for line in first if "Unsupported" in line or "global" in line),
-                      first[0] if first else "")
-        raise ModelFileError(
-            f"{path}: refusing a pickled object that is not a tensor (weights_only load): "
-            f"{detail.strip()}") from None
+        # weights_only refuses any pickled class that is not a tensor/container; torch names it
+        refused = re.search(r"Unsupported global: GLOBAL (\S+)", str(e))
+        if refused:
+            raise ModelFileError(f"{path}: refusing a pickled object that is not a tensor "
+                                 f"({refused.group(1)}); only tensors and plain containers are "
+                                 f"loaded (weights_only)") from None
+        raise ModelFileError(f"{path}: not a readable torch checkpoint ({_first_line(e)})") from None
     except Exception as e:
-        raise ModelFileError(f"{path}: not a readable torch checkpoint ({type(e).__name__}: "
-                             f"{str(e).strip().splitlines()[0] if str(e).strip() else ''})") from None
+        raise ModelFileError(f"{path}: not a readable torch checkpoint "
+                             f"({type(e).__name__}: {_first_line(e)})") from None
+
+
+def _first_line(error) -> str:
+    lines = [line.strip() for line in str(error).splitlines() if line.strip()]
+    detail = [line for line in lines if "Unsupported" in line]
+    return (detail or lines or [""])[0]
 
 
 def state_dict_of(checkpoint) -> dict:
