@@ -97,7 +97,7 @@ class TrainConfig:
 
     def milestones(self) -> list[int]:
         """Epochs at which the learning rate is multiplied by lr_decay (paper: 15/30/45 of 60)."""
-        return [round(self.epochs * f) for f in (0.25, 0.5, 0.75)]
+        return [max(1, math.floor(self.epochs * f + 0.5)) for f in (0.25, 0.5, 0.75)]
 
     def lr_at(self, epoch: int) -> float:
         return self.lr * self.lr_decay ** sum(epoch >= m for m in self.milestones())
@@ -145,27 +145,23 @@ def sequence_dirs(data_dir) -> list[Path]:
 
 
 def load_sequence(seq_dir, input_space=RELEASE_INPUT) -> Sequence:
-    """Read one generated sequence (giga-tof synth) into network space."""
-    from giga_tof_cl.io import list_sequence, read_frame
+    """Read one generated sequence (giga-tof synth; clean I/Q added by its loader)."""
+    from giga_tof_train.synth.dataset import load_sequence as load_frames
 
-    noisy, gt, depth, valid = [], [], [], []
-    for path in list_sequence(seq_dir):
-        frame = read_frame(path)
-        n_freq = frame.iq.shape[0]
-        ch = frame.channels
-        try:
-            gt_iq = np.stack([np.stack([ch[f"gt.f{k}.I"], ch[f"gt.f{k}.Q"]]) for k in range(n_freq)])
-            depth.append(ch["gt.depth"])
-            valid.append(ch.get("gt.valid", ch["gt.depth"] > 0))
-        except KeyError as e:
-            raise InputError(f"{path}: frame has no ground-truth channel {e.args[0]!r}; "
-                             f"training needs synthetic data with ground truth") from None
-        noisy.append(frame.iq)
-        gt.append(gt_iq)
-    if not noisy:
+    frames, _ = load_frames(seq_dir)
+    if not frames:
         raise InputError(f"{seq_dir}: sequence has no frames")
-    return sequence_from_sensor(Path(seq_dir).name, np.stack(noisy), np.stack(gt),
-                                np.stack(depth), np.stack(valid), input_space)
+    n_freq = frames[0].iq.shape[0]
+    try:
+        gt = np.stack([[np.stack([fr.channels[f"gt.f{k}.I"], fr.channels[f"gt.f{k}.Q"]])
+                        for k in range(n_freq)] for fr in frames])
+        depth = np.stack([fr.channels["gt.depth"] for fr in frames])
+        valid = np.stack([fr.channels["gt.valid"] for fr in frames])
+    except KeyError as e:
+        raise InputError(f"{seq_dir}: frames have no ground-truth channel {e.args[0]!r}; "
+                         f"training needs synthetic data with ground truth") from None
+    noisy = np.stack([fr.iq for fr in frames])
+    return sequence_from_sensor(Path(seq_dir).name, noisy, gt, depth, valid, input_space)
 
 
 def data_spec(data_dir, sequences) -> dict:

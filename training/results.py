@@ -1,0 +1,301 @@
+"""docs/RESULTS.md and the shipped models, from the training runs (one command each).
+
+    python -m giga_tof_train.results ship runs/giga-tof-dvtof giga-tof-dvtof --test data/test
+        copies a run's best checkpoint into giga_tof_cl/models/<name>.safetensors, adding the
+        test metrics (from `report`'s cached evaluations) to its provenance.
+
+    python -m giga_tof_train.results report --test data/test/test --edge data/test/test-edge \\
+        [--backend engine|torch] [--figures docs/figures] [EXTRA_MODEL ...]
+        evaluates every row with `giga-tof eval ... --json` (cached in runs/eval/ per model
+        file hash, backend and data set) and writes docs/RESULTS.md: Table 1 (both test sets),
+        Table 2 (ablations), release vs paper form, l1 vs release loss, the targets of issue 6
+        and a training summary from the runs' logs.
+
+Ablated models exist on the reference side only (the engine ignores ablations), so their
+rows are always evaluated with the torch backend; the table says which backend gave a row.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import subprocess
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import click
+
+from giga_tof_cl.errors import InputError
+from giga_tof_cl.modelfile import MODELS_DIR, load_model, save_model
+
+REPO = Path(__file__).resolve().parent.parent
+RUNS = REPO / "runs"
+EVAL_CACHE = RUNS / "eval"
+METRICS = ("MAE", "AbsRel", "delta1", "TEPE")
+# The shipped models and the run folders they come from (docs/TRAINING.md).
+SHIPPED = {"glrun-dvtof": "runs/glrun-dvtof", "giga-tof-dvtof": "runs/giga-tof-dvtof",
+           "giga-tof-paper-dvtof": "runs/giga-tof-paper-dvtof"}
+# Extra runs that the comparisons use (label -> run folder); missing runs are left out.
+ABLATION_RUNS = [
+    ("single frame (no fusion)", "runs/paper-no-fusion"),
+    ("graph fusion w/o attention", "runs/paper-no-attention"),
+    ("feature fusion", "runs/paper-feature-fusion"),
+]
+LOSS_RUNS = {"l1": "runs/giga-tof-l1", "release": "runs/giga-tof-release"}
+
+
+@dataclass
+class Row:
+    label: str
+    method: str                 # noisy | bilateral | glrun | giga-tof | giga-tof-paper
+    model: str | None = None    # model file path or shipped name
+    backend: str | None = None  # engine | torch (None for the baselines)
+
+
+def sha256(path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def model_row(label, model, backend) -> Row:
+    from giga_tof_cl.modelfile import resolve_model
+
+    _, meta = load_model(model)
+    if meta.get("ablation"):
+        backend = "torch"       # ablations are reference-side only
+    return Row(label, meta["architecture"], str(resolve_model(model)), backend)
+
+
+def evaluate(row: Row, data, refresh=False, figures=None) -> dict:
+    """One `giga-tof eval` of a row on a data set -> its JSON object (cached)."""
+    data = Path(data)
+    key = {"method": row.method, "data": str(data.resolve()), "backend": row.backend,
+           "model_sha256": sha256(row.model) if row.model else None}
+    slug = hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:16]
+    cache = EVAL_CACHE / f"{row.label.replace(' ', '_').replace('/', '_')}-{slug}.json"
+    if cache.is_file() and not refresh and figures is None:
+        return json.loads(cache.read_text())["result"]
+    cache.parent.mkdir(parents=True, exist_ok=True)
+    out_json = cache.with_suffix(".eval.json")
+    cmd = [sys.executable, "-m", "giga_tof_cl", "eval", str(data), "--method", row.method,
+           "--json", str(out_json)]
+    if row.model:
+        cmd += ["--model", row.model]
+    if row.backend == "torch":
+        cmd += ["--backend", "torch"]
+    if figures is not None:
+        cmd += ["--figures", str(figures)]
+    click.echo(f"eval {row.label} on {data.name} ({row.backend or 'numpy'}) ...", err=True)
+    proc = subprocess.run(cmd, capture_output=True, text=True)
+    if proc.returncode != 0:
+        raise InputError(f"giga-tof eval failed for {row.label} on {data}: "
+                         f"{(proc.stderr or proc.stdout).strip().splitlines()[-1:]}")
+    results = json.loads(out_json.read_text())
+    out_json.unlink()
+    result = results[0] if isinstance(results, list) else results
+    cache.write_text(json.dumps({"key": key, "command": " ".join(cmd[2:]), "result": result},
+                                indent=1))
+    return result
+
+
+# ----------------------------------------------------------------------------- runs
+def run_summary(run_dir) -> dict | None:
+    """Epochs, steps, time and best validation of a run folder (from its log.jsonl)."""
+    log = Path(run_dir) / "log.jsonl"
+    if not log.is_file():
+        return None
+    records = [json.loads(line) for line in log.read_text().splitlines() if line.strip()]
+    start = next((r for r in records if r["type"] == "start"), {})
+    vals = [r for r in records if r["type"] == "val"]
+    trains = [r for r in records if r["type"] == "train"]
+    cfg = start.get("config", {})
+    best = min(vals, key=lambda r: r["val_l1"]) if vals else None
+    return {"arch": cfg.get("arch"), "loss": cfg.get("loss"), "ablation": cfg.get("ablation"),
+            "epochs_done": len(vals), "epochs": cfg.get("epochs"),
+            "steps": trains[-1]["global_step"] if trains else 0,
+            "crop": cfg.get("crop"), "batch": cfg.get("batch"),
+            "hours": (trains[-1]["elapsed_s"] / 3600) if trains else 0.0,
+            "best_val_l1": best["val_l1"] if best else None,
+            "best_epoch": best["epoch"] + 1 if best else None,
+            "first_val_l1": vals[0]["val_l1"] if vals else None,
+            "command": start.get("command")}
+
+
+def ship(run_dir, name, metrics: dict | None = None) -> Path:
+    """Copy a run's best model into the package as <name>, metrics added to its provenance."""
+    src = Path(run_dir) / "best.safetensors"
+    if not src.is_file():
+        raise InputError(f"{src}: no best checkpoint (has the run finished an epoch?)")
+    tensors, meta = load_model(src)
+    prov = meta["provenance"]
+    prov["shipped_as"] = name
+    prov["run"] = str(Path(run_dir))
+    prov["training_summary"] = run_summary(run_dir)
+    if metrics:
+        prov["metrics"] = metrics
+    return save_model(MODELS_DIR / f"{name}.safetensors", tensors, meta)
+
+
+# ----------------------------------------------------------------------------- report
+def _fmt(result, key):
+    v = result.get(key) if result else None
+    if v is None:
+        return "-"
+    return f"{v:.4f}"
+
+
+def _runtime(result, backend):
+    if not result or result.get("ms_per_frame") is None:
+        return "-"
+    where = {"engine": "PoCL", "torch": "torch CPU", None: "numpy"}[backend]
+    return f"{result['ms_per_frame']:.0f} ms ({where})"
+
+
+def _table(rows, res_normal, res_edge) -> list[str]:
+    head = ("| method | runtime / frame | MAE (m) | AbsRel | δ1 | TEPE (m) "
+            "| MAE (m) | AbsRel | δ1 | TEPE (m) |")
+    lines = [head, "|" + "---|" * 10]
+    for row in rows:
+        a, b = res_normal.get(row.label), res_edge.get(row.label)
+        lines.append(f"| {row.label} | {_runtime(a, row.backend)} | "
+                     + " | ".join(_fmt(a, k) for k in METRICS) + " | "
+                     + " | ".join(_fmt(b, k) for k in METRICS) + " |")
+    return lines
+
+
+def _ratio(a, b):
+    return a / b if a is not None and b not in (None, 0) else float("nan")
+
+
+def write_report(path, rows, ablation_rows, loss_rows, res_n, res_e, test, edge, backend,
+                 figures, command) -> str:
+    L = ["# Results", "",
+         f"Generated by `{command}` (training/results.py; evaluations cached in runs/eval/ by "
+         "model-file hash). Do not edit by hand.", "",
+         f"Test sets: `{test}` (normal) and `{edge}` (edge noise): scenes never seen in "
+         "training (docs/TRAINING.md). Metrics as DATA.md (the GIGA-ToF release's "
+         "definitions), metres, averaged over frames. Runtime per frame: the eval command's "
+         f"timing on this shared 2-core CPU while other jobs ran (indicative only); models "
+         f"ran on the `{backend}` backend unless the runtime column says otherwise.", "",
+         "## Table 1: denoising accuracy (normal | edge noise)", ""]
+    L += _table(rows, res_n, res_e)
+    L += ["", "## Targets (issue 6), measured on the normal test set", ""]
+    glr = res_n.get("glrun-dvtof")
+    giga_labels = [r.label for r in rows if r.label in ("giga-tof-dvtof", "giga-tof-paper-dvtof")
+                   and res_n.get(r.label)]
+    bil = res_n.get("bilateral")
+    if glr and giga_labels:
+        best = min(giga_labels, key=lambda k: res_n[k]["MAE"])
+        rm = _ratio(res_n[best]["MAE"], glr["MAE"])
+        rt = _ratio(res_n[best]["TEPE"], glr["TEPE"])
+        L.append(f"- better GIGA model: **{best}**. MAE / glrun-dvtof MAE = {rm:.3f} "
+                 f"(target <= 0.6: {'met' if rm <= 0.6 else 'missed'}); TEPE / glrun-dvtof "
+                 f"TEPE = {rt:.3f} (target <= 0.9: {'met' if rt <= 0.9 else 'missed'}).")
+    if bil and res_n.get("giga-tof-dvtof"):
+        f = _ratio(bil["MAE"], res_n["giga-tof-dvtof"]["MAE"])
+        L.append(f"- bilateral MAE / giga-tof-dvtof MAE = {f:.2f} (target >= 3: "
+                 f"{'met' if f >= 3 else 'missed'}).")
+    if ablation_rows:
+        L += ["", "## Table 2: ablation (giga-tof-paper, l1 loss, torch backend)", ""]
+        L += _table(ablation_rows, res_n, res_e)
+    L += ["", "## Release form vs paper form", "",
+          "giga-tof (MODEL.md §4, the authors' code) against giga-tof-paper (§5, the paper's "
+          "equations); see the loss column: the comparison at equal loss is the l1 row of "
+          "giga-tof against giga-tof-paper-dvtof.", ""]
+    form_rows = [r for r in rows if r.label in ("giga-tof-dvtof", "giga-tof-paper-dvtof")]
+    L += _table(form_rows + [r for r in loss_rows if r.label not in {x.label for x in form_rows}],
+                res_n, res_e)
+    if loss_rows:
+        L += ["", "## l1 (eq. 17) vs release loss (giga-tof)", ""]
+        L += _table(loss_rows, res_n, res_e)
+    L += ["", "## Training runs", "",
+          "| model | arch | loss | ablation | epochs | steps | crop x batch | hours | best val L1 (epoch) |",
+          "|---|---|---|---|---|---|---|---|---|"]
+    run_dirs = {**{k: v for k, v in SHIPPED.items()}, **{lbl: d for lbl, d in ABLATION_RUNS},
+                **{f"giga-tof ({k} loss)": d for k, d in LOSS_RUNS.items()}}
+    for label, d in run_dirs.items():
+        s = run_summary(REPO / d)
+        if s is None:
+            continue
+        L.append(f"| {label} (`{d}`) | {s['arch']} | {s['loss']} | {s['ablation'] or '-'} | "
+                 f"{s['epochs_done']}/{s['epochs']} | {s['steps']} | {s['crop']} x {s['batch']} | "
+                 f"{s['hours']:.2f} | {s['best_val_l1']:.5f} ({s['best_epoch']}) |")
+    if figures:
+        L += ["", "## Figures", "",
+              f"Error maps and x-t slices (paper Fig. 6) per method: `{figures}/<method>/`."]
+        for row in rows:
+            d = Path(figures) / row.label
+            pngs = sorted(d.glob("*.png")) if d.is_dir() else []
+            for p in pngs[:3]:
+                rel = os.path.relpath(p, Path(path).parent)
+                L.append(f"- {row.label}: [{p.name}]({rel})")
+    text = "\n".join(L) + "\n"
+    Path(path).write_text(text)
+    return text
+
+
+@click.group()
+def cli():
+    """Shipped models and docs/RESULTS.md from the training runs."""
+
+
+@cli.command("ship")
+@click.argument("run_dir", type=click.Path(exists=True, file_okay=False))
+@click.argument("name")
+def ship_cmd(run_dir, name):
+    """Copy RUN_DIR/best.safetensors into the package as NAME, with its cached test metrics."""
+    metrics = {}
+    for f in sorted(EVAL_CACHE.glob("*.json")):
+        entry = json.loads(f.read_text())
+        if entry["key"].get("model_sha256") == sha256(Path(run_dir) / "best.safetensors"):
+            metrics[Path(entry["key"]["data"]).name] = {k: entry["result"].get(k) for k in
+                                                        ("frames", "MAE", "RMSE", "AbsRel",
+                                                         "delta1", "TEPE")}
+    click.echo(ship(run_dir, name, metrics or None))
+
+
+@cli.command("report")
+@click.option("--test", "test", required=True, type=click.Path(exists=True, file_okay=False))
+@click.option("--edge", "edge", required=True, type=click.Path(exists=True, file_okay=False))
+@click.option("--backend", default="engine", type=click.Choice(["engine", "torch"]),
+              show_default=True)
+@click.option("--out", "out", default=str(REPO / "docs" / "RESULTS.md"), show_default=True)
+@click.option("--figures", default=None, help="Write eval figures (normal test set) here.")
+@click.option("--refresh", is_flag=True, help="Re-run every evaluation (ignore runs/eval/).")
+@click.argument("extra_models", nargs=-1)
+def report_cmd(test, edge, backend, out, figures, refresh, extra_models):
+    """Evaluate every row and write docs/RESULTS.md. EXTRA_MODELS: more model files as rows."""
+    rows = [Row("noisy", "noisy"), Row("bilateral", "bilateral")]
+    for name in SHIPPED:
+        if (MODELS_DIR / f"{name}.safetensors").is_file():
+            rows.append(model_row(name, name, backend))
+    for m in extra_models:
+        rows.append(model_row(Path(m).stem, m, backend))
+    ablation_rows = []
+    for label, d in ABLATION_RUNS:
+        if (REPO / d / "best.safetensors").is_file():
+            ablation_rows.append(model_row(label, REPO / d / "best.safetensors", "torch"))
+    if (MODELS_DIR / "giga-tof-paper-dvtof.safetensors").is_file() and ablation_rows:
+        ablation_rows.append(model_row("full GIGA-ToF (paper form)", "giga-tof-paper-dvtof", "torch"))
+    loss_rows = []
+    for loss, d in LOSS_RUNS.items():
+        if (REPO / d / "best.safetensors").is_file():
+            loss_rows.append(model_row(f"giga-tof ({loss} loss)", REPO / d / "best.safetensors",
+                                       backend))
+    res_n, res_e = {}, {}
+    for row in rows + ablation_rows + loss_rows:
+        fig = (Path(figures) / row.label) if figures and row in rows else None
+        res_n[row.label] = evaluate(row, test, refresh, fig)
+        res_e[row.label] = evaluate(row, edge, refresh)
+    command = "python -m giga_tof_train.results report " + " ".join(sys.argv[2:])
+    text = write_report(out, rows, ablation_rows, loss_rows, res_n, res_e, test, edge, backend,
+                        figures, command)
+    click.echo(text)
+
+
+if __name__ == "__main__":
+    cli()
