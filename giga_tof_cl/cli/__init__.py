@@ -19,6 +19,8 @@ COMMANDS = {
     "devices": "giga_tof_cl.cli.devices:devices",
     "profile": "giga_tof_cl.cli.profile:profile",
     "train": "giga_tof_cl.cli.train:train",
+    "synth": "giga_tof_cl.cli.data:synth",
+    "synth-dataset": "giga_tof_cl.cli.data:synth_dataset",
 }
 
 

@@ -1,0 +1,439 @@
+"""Synthetic DVToF-like sequences and datasets: generation, writing and reading (torch-free).
+
+A sequence folder holds `frame_00000.exr`, ... and `manifest.json`. Each EXR (ZIP) stores
+
+    f{k}.I, f{k}.Q      half    noisy sensor I/Q per frequency (integer ADC counts summed by
+                                eq. (3): exact in half up to 2048, 11 significant bits above)
+    gt.depth            float32 radial distance in metres, 0 where not gt.valid, rounded to
+                                16 significant bits (relative error <= 1.5e-5: 0.15 mm at
+                                10 m) so that ZIP can compress it
+    gt.amplitude        half    clean signal amplitude A (0 where not gt.valid)
+    gt.valid            half    1 where the geometry lies within 0.3-10 m
+    gt.flow.u, gt.flow.v half    backward flow to the previous frame, pixels (0 in frame 0);
+                                error <= 0.004 px below 8 px, 0.008 px below 16 px
+    gt.occluded         half    1 where the flow has no counterpart in the previous frame
+                                (all of frame 0)
+
+The clean I/Q per frequency are not stored: they are exactly
+`depth_amplitude_to_iq(gt.depth, gt.amplitude, f)` (that is how the generator makes them),
+so `load_sequence` adds `gt.f{k}.I` / `gt.f{k}.Q` channels computed from the two above. That
+keeps a 320x240 frame under 1 MB (about 0.85 MB with the default noise) and the write fast.
+
+manifest.json: generator version, preset, frequencies, phase steps, size, intrinsics, noise
+and edge-noise parameters, seeds, scene, and per-frame file name and camera-to-world pose.
+
+A dataset folder (synth-dataset) holds `train/`, `test/` and `test-edge/` (the test
+sequences again with edge noise: same scenes, paths and read/shot noise) of sequence
+folders, and `dataset.json`. Train and test scenes come from disjoint scene seeds.
+"""
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import queue
+import secrets
+import shutil
+import threading
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+
+from giga_tof_cl import io, tof
+from giga_tof_cl.errors import InputError
+
+from . import camera
+from . import scene as scenes
+from .render import Renderer
+from .tofsim import EdgeNoise, NoiseModel, backward_flow, simulate
+
+GENERATOR_VERSION = "1"
+MANIFEST = "manifest.json"
+DATASET_MANIFEST = "dataset.json"
+MIN_SIZE, MAX_SIZE = 16, 4096
+MAX_FRAMES = 100_000
+HALF_CHANNELS = ("gt.amplitude", "gt.valid", "gt.occluded", "gt.flow.u", "gt.flow.v")
+DEPTH_SIGNIFICANT_BITS = 16
+SPLITS = ("train", "test", "test-edge")
+
+
+@dataclass(frozen=True)
+class SequenceSpec:
+    """Everything that determines a synthetic sequence; same spec -> identical frames."""
+
+    preset: str = "dvtof"
+    width: int | None = None  # None: the preset's size
+    height: int | None = None
+    frames: int = 250
+    seed: int = 0  # read/shot (and edge) noise; also the scene and path seeds unless given
+    scene: str = "room"
+    scene_seed: int | None = None
+    path_seed: int | None = None
+    edge_noise: bool = False
+    noise: NoiseModel = field(default_factory=NoiseModel)
+    edge: EdgeNoise = field(default_factory=EdgeNoise)
+
+    def resolved(self) -> SequenceSpec:
+        p = tof.get_preset(self.preset)
+        spec = replace(self, width=self.width or p.width, height=self.height or p.height,
+                       scene_seed=self.seed if self.scene_seed is None else self.scene_seed,
+                       path_seed=self.seed if self.path_seed is None else self.path_seed)
+        check_size(spec.width, spec.height)
+        check_frames(spec.frames)
+        if spec.scene not in scenes.SCENE_NAMES:
+            raise InputError(f"unknown scene {spec.scene!r}; choose one of {', '.join(scenes.SCENE_NAMES)}")
+        return spec
+
+
+def check_size(width, height):
+    for name, v in (("width", width), ("height", height)):
+        if not isinstance(v, (int, np.integer)) or not MIN_SIZE <= v <= MAX_SIZE:
+            raise InputError(f"image {name} must be an integer in [{MIN_SIZE}, {MAX_SIZE}], got {v}")
+
+
+def check_frames(n):
+    if not isinstance(n, (int, np.integer)) or not 1 <= n <= MAX_FRAMES:
+        raise InputError(f"frame count must be an integer in [1, {MAX_FRAMES}], got {n}")
+
+
+def parse_size(text: str):
+    try:
+        w, h = (int(x) for x in text.lower().split("x"))
+    except ValueError:
+        raise InputError(f"size must look like 320x240, got {text!r}") from None
+    check_size(w, h)
+    return w, h
+
+
+def round_significand(a, bits: int):
+    """float32 `a` rounded to `bits` significant bits (round half up on the magnitude): the
+    dropped low mantissa bits become zero bytes that ZIP removes."""
+    u = np.ascontiguousarray(a, dtype=np.float32).view(np.uint32)
+    drop = 24 - bits
+    u = (u + np.uint32(1 << (drop - 1))) & np.uint32((0xFFFFFFFF << drop) & 0xFFFFFFFF)
+    return u.view(np.float32)
+
+
+def _seed_rng(*keys):
+    return np.random.default_rng(np.random.SeedSequence([int(k) for k in keys]))
+
+
+def camera_path(spec: SequenceSpec, scene) -> np.ndarray:
+    if spec.scene == "room":
+        return camera.random_path(scene, spec.frames, spec.path_seed)
+    return camera.pan_path(spec.frames, spec.path_seed)
+
+
+def manifest_for(spec: SequenceSpec, intrinsics, poses, edge_noise: bool) -> dict:
+    p = tof.get_preset(spec.preset)
+    return {
+        "generator": "giga_tof_train.synth", "generator_version": GENERATOR_VERSION,
+        "preset": spec.preset, "frequencies_hz": list(p.frequencies_hz),
+        "phase_steps": p.phase_steps, "width": spec.width, "height": spec.height,
+        "intrinsics": intrinsics.as_dict(), "fps": camera.FPS,
+        "noise": spec.noise.as_dict(), "edge_noise": spec.edge.as_dict() if edge_noise else None,
+        "seed": spec.seed, "scene": spec.scene, "scene_seed": spec.scene_seed,
+        "path_seed": spec.path_seed, "pose_convention": "camera-to-world 4x4, OpenCV camera axes",
+        "frames": [{"file": frame_name(t), "pose": np.round(pose, 9).tolist()}
+                   for t, pose in enumerate(poses)],
+    }
+
+
+def frame_name(t: int) -> str:
+    return f"frame_{t:05d}.exr"
+
+
+def plan_sequence(spec: SequenceSpec):
+    """(scene, poses (T, 4, 4), intrinsics) of a resolved spec."""
+    scene = scenes.make_scene(spec.scene, spec.scene_seed)
+    return scene, camera_path(spec, scene), camera.intrinsics_for(spec.width, spec.height)
+
+
+def generate(spec: SequenceSpec, variants=None, renderer: Renderer | None = None, plan=None):
+    """Yield (t, {edge_noise: Frame}) for every frame of the sequence; `variants` lists the
+    edge-noise settings to simulate from the same render (default: the spec's). The read/shot
+    noise of frame t is the same in every variant. Frames as written to disk (without the
+    derived gt.f{k} channels; see `with_clean_iq`)."""
+    spec = spec.resolved()
+    variants = (spec.edge_noise,) if variants is None else tuple(variants)
+    preset = tof.get_preset(spec.preset)
+    freqs, thetas = preset.frequencies_hz, preset.thetas
+    scene, poses, intrinsics = plan or plan_sequence(spec)
+    own = renderer is None
+    renderer = renderer or Renderer(intrinsics)
+    if renderer.intrinsics != intrinsics:
+        raise ValueError("renderer intrinsics differ from the sequence's")
+    try:
+        renderer.set_scene(scene)
+        previous = None
+        for t, pose in enumerate(poses):
+            geom = renderer.render(pose)
+            if previous is None:
+                flow = np.zeros((2, spec.height, spec.width), np.float32)
+                occluded = np.ones((spec.height, spec.width), bool)
+            else:
+                flow, occluded, _ = backward_flow(geom, previous, intrinsics)
+            valid = geom.valid
+            gt = {
+                "gt.depth": round_significand(np.where(valid, geom.radial, 0), DEPTH_SIGNIFICANT_BITS),
+                "gt.valid": valid.astype(np.float32),
+                "gt.flow.u": flow[0], "gt.flow.v": flow[1],
+                "gt.occluded": occluded.astype(np.float32),
+            }
+            out = {}
+            for edge in variants:
+                rng = _seed_rng(spec.seed, t, 0x70F)
+                iq, amp = simulate(geom, freqs, thetas, spec.noise, rng,
+                                   spec.edge if edge else None, _seed_rng(spec.seed, t, 0xED6E))
+                out[edge] = io.Frame(iq, freqs, {
+                    **gt, "gt.amplitude": np.where(valid, amp, 0).astype(np.float32)})
+            yield t, out
+            previous = geom
+    finally:
+        if own:
+            renderer.close()
+
+
+def generate_frames(spec: SequenceSpec, renderer=None):
+    """On-the-fly generation for training: yields the same Frames `load_sequence` returns
+    for a written sequence of this spec (gt.f{k}.I/Q included)."""
+    spec = spec.resolved()
+    for _, frames in generate(spec, renderer=renderer):
+        yield with_clean_iq(frames[spec.edge_noise])
+
+
+def with_clean_iq(frame: io.Frame) -> io.Frame:
+    """Add gt.f{k}.I / gt.f{k}.Q (clean I/Q) computed from gt.depth and gt.amplitude."""
+    ch = dict(frame.channels)
+    for k, f in enumerate(frame.frequencies_hz):
+        ch[f"gt.f{k}.I"], ch[f"gt.f{k}.Q"] = tof.depth_amplitude_to_iq(ch["gt.depth"], ch["gt.amplitude"], f)
+    return io.Frame(frame.iq, frame.frequencies_hz, ch)
+
+
+def write_frame(path, frame: io.Frame):
+    half = tuple(f"f{k}.{c}" for k in range(frame.iq.shape[0]) for c in "IQ") + HALF_CHANNELS
+    io.write_frame(path, frame, half=half)
+
+
+class _BackgroundWriter:
+    """One writer thread behind a short queue (the OpenEXR binding releases the GIL while it
+    compresses); the first write error is raised in the caller's thread."""
+
+    def __init__(self, depth=4):
+        self.queue = queue.Queue(maxsize=depth)
+        self.error = None
+        self.thread = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self):
+        while True:
+            item = self.queue.get()
+            if item is None:
+                return
+            if self.error is None:
+                try:
+                    write_frame(*item)
+                except Exception as e:  # noqa: BLE001 -- reported by submit/close
+                    self.error = e
+
+    def submit(self, path, frame):
+        if self.error is not None:
+            raise self.error
+        self.queue.put((path, frame))
+
+    def __enter__(self):
+        self.thread.start()
+        return self
+
+    def __exit__(self, *exc):
+        self.queue.put(None)
+        self.thread.join()
+        if self.error is not None and exc[0] is None:
+            raise self.error
+
+
+# ---------------------------------------------------------------- folders
+
+def check_output_folder(out, overwrite: bool):
+    """Refuse an output that is a file, or a non-empty folder unless `overwrite`."""
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise InputError(f"{out} exists and is not a folder")
+    if out.is_dir() and any(out.iterdir()) and not overwrite:
+        raise InputError(f"{out} exists and is not empty (use --overwrite to replace it)")
+
+
+def _prepare_output(out: Path, overwrite: bool) -> Path:
+    """check_output_folder, then a fresh temporary sibling folder to write into (renamed onto
+    `out` by _commit_output, so nothing is ever half-written)."""
+    out = Path(out)
+    check_output_folder(out, overwrite)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(f".{out.name}.partial-{os.getpid()}-{secrets.token_hex(3)}")
+    tmp.mkdir()
+    return tmp
+
+
+def _commit_output(tmp: Path, out: Path):
+    out = Path(out)
+    if out.exists():
+        old = out.with_name(f".{out.name}.old-{os.getpid()}-{secrets.token_hex(3)}")
+        os.replace(out, old)
+        os.replace(tmp, out)
+        shutil.rmtree(old, ignore_errors=True)
+    else:
+        os.replace(tmp, out)
+
+
+@contextlib.contextmanager
+def _output_folder(out, overwrite):
+    tmp = _prepare_output(out, overwrite)
+    try:
+        yield tmp
+        _commit_output(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
+def _write_json(path: Path, obj):
+    with io.atomic_write(path) as tmp:
+        tmp.write_text(json.dumps(obj, indent=1))
+
+
+def _write_sequences(folders: dict, spec: SequenceSpec, renderer, progress=None):
+    """Write one rendered sequence into folders {edge_noise: Path} (variants of one render)."""
+    spec = spec.resolved()
+    for folder in folders.values():
+        folder.mkdir(parents=True, exist_ok=True)
+    plan = plan_sequence(spec)
+    with _BackgroundWriter() as writer:  # EXR compression overlaps the next frame's render
+        for t, frames in generate(spec, variants=tuple(folders), renderer=renderer, plan=plan):
+            for edge, frame in frames.items():
+                writer.submit(folders[edge] / frame_name(t), frame)
+            if progress is not None:
+                progress(len(frames))
+    for edge, folder in folders.items():
+        _write_json(folder / MANIFEST, manifest_for(spec, plan[2], plan[1], edge))
+
+
+def write_sequence(out, spec: SequenceSpec, overwrite=False, progress=None, renderer=None):
+    """Write one sequence folder (frames + manifest.json)."""
+    spec = spec.resolved()
+    own = renderer is None
+    renderer = renderer or Renderer(camera.intrinsics_for(spec.width, spec.height))
+    try:
+        with _output_folder(out, overwrite) as tmp:
+            _write_sequences({spec.edge_noise: tmp}, spec, renderer, progress)
+    finally:
+        if own:
+            renderer.close()
+    return Path(out)
+
+
+def dataset_plan(scenes_n: int, paths: int, frames: int, seed: int = 0, test_scenes=None,
+                 preset="dvtof", width=None, height=None, noise=None):
+    """The sequences of a train/test dataset: [(split, name, spec)], train scenes and test
+    scenes from disjoint scene seeds (test_scenes default: a quarter, at least one)."""
+    for name, v, lo in (("scene count", scenes_n, 2), ("path count", paths, 1)):
+        if not isinstance(v, (int, np.integer)) or not lo <= v <= 1000:
+            raise InputError(f"{name} must be an integer in [{lo}, 1000], got {v}")
+    check_frames(frames)
+    if test_scenes is None:
+        test_scenes = max(1, round(scenes_n / 4))
+    if not 1 <= test_scenes < scenes_n:
+        raise InputError(f"test scenes must be in [1, {scenes_n - 1}] for {scenes_n} scenes, got {test_scenes}")
+    state = np.random.SeedSequence([int(seed), 0xDA7A]).generate_state(scenes_n * (paths + 1) * 2)
+    scene_seeds = [int(s) for s in state[:scenes_n]]
+    if len(set(scene_seeds)) != scenes_n:
+        raise InputError(f"seed {seed} gives colliding scene seeds; choose another")
+    rest = state[scenes_n:]
+    plan = []
+    for i, ss in enumerate(scene_seeds):
+        split = "train" if i < scenes_n - test_scenes else "test"
+        for j in range(paths):
+            k = 2 * (i * paths + j)
+            spec = SequenceSpec(preset=preset, width=width, height=height, frames=frames,
+                                seed=int(rest[k]), scene="room", scene_seed=ss,
+                                path_seed=int(rest[k + 1]), noise=noise or NoiseModel())
+            plan.append((split, f"scene{i:02d}_path{j:02d}", spec))
+    return plan
+
+
+def write_dataset(out, scenes_n: int, paths: int, frames: int, seed: int = 0, test_scenes=None,
+                  preset="dvtof", width=None, height=None, overwrite=False, progress=None,
+                  noise=None):
+    """Write train/, test/ and test-edge/ sequence folders plus dataset.json."""
+    plan = dataset_plan(scenes_n, paths, frames, seed, test_scenes, preset, width, height, noise)
+    first = plan[0][2].resolved()
+    renderer = Renderer(camera.intrinsics_for(first.width, first.height))
+    try:
+        with _output_folder(out, overwrite) as tmp:
+            splits = {s: [] for s in SPLITS}
+            scene_seeds = {"train": set(), "test": set()}
+            for split, name, spec in plan:
+                folders = {False: tmp / split / name}
+                splits[split].append(f"{split}/{name}")
+                scene_seeds[split].add(spec.scene_seed)
+                if split == "test":
+                    folders[True] = tmp / "test-edge" / name
+                    splits["test-edge"].append(f"test-edge/{name}")
+                _write_sequences(folders, spec, renderer, progress)
+            _write_json(tmp / DATASET_MANIFEST, {
+                "generator_version": GENERATOR_VERSION, "seed": seed, "scenes": scenes_n,
+                "paths": paths, "frames": frames, "preset": preset,
+                "width": first.width, "height": first.height, "splits": splits,
+                "scene_seeds": {k: sorted(v) for k, v in scene_seeds.items()},
+            })
+    finally:
+        renderer.close()
+    return Path(out)
+
+
+def dataset_frame_count(scenes_n, paths, frames, test_scenes=None):
+    """Frames written by write_dataset (test frames twice: with and without edge noise)."""
+    test_scenes = max(1, round(scenes_n / 4)) if test_scenes is None else test_scenes
+    return (scenes_n + test_scenes) * paths * frames
+
+
+# ---------------------------------------------------------------- reading
+
+def read_manifest(directory) -> dict:
+    path = Path(directory) / MANIFEST
+    if not path.is_file():
+        raise InputError(f"{directory}: not a synthetic sequence (no {MANIFEST})")
+    try:
+        return json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise InputError(f"{path}: unreadable manifest ({e})") from None
+
+
+def load_sequence(directory, frames=None):
+    """(list of Frame, manifest) of a sequence folder, gt.f{k}.I/Q added; `frames`: optional
+    indices to load (default all)."""
+    directory = Path(directory)
+    manifest = read_manifest(directory)
+    entries = manifest["frames"]
+    indices = range(len(entries)) if frames is None else frames
+    out = []
+    for t in indices:
+        path = directory / entries[t]["file"]
+        frame = io.read_frame(path)
+        if "gt.depth" in frame.channels and "gt.amplitude" in frame.channels:
+            frame = with_clean_iq(frame)
+        out.append(frame)
+    return out, manifest
+
+
+def find_sequences(root) -> list:
+    """Sequence folders (containing manifest.json) at or below `root`, sorted."""
+    root = Path(root)
+    if not root.is_dir():
+        raise InputError(f"{root}: not a folder")
+    if (root / MANIFEST).is_file():
+        return [root]
+    found = sorted(p.parent for p in root.rglob(MANIFEST) if not any(
+        part.startswith(".") for part in p.relative_to(root).parts))
+    if not found:
+        raise InputError(f"{root}: no synthetic sequences (no {MANIFEST} below it)")
+    return found

@@ -1,0 +1,230 @@
+"""Time-of-Flight simulation of a rendered view, and the per-frame ground truth (DATA.md).
+
+Signal model, per pixel and modulation frequency f (same amplitude for every frequency):
+
+    A   = k * albedo * cos(incidence) / r^2       k: a white wall facing the camera at 1 m
+                                                     gives A = `white_wall_counts`
+    Z   = A exp(j phi), phi = 4 pi f r / c        clean phasor = ground-truth I/Q
+    c_n = (2/N) Re(Z exp(j theta_n)) + beta       N correlation samples, theta_n = 2 pi n / N
+    beta = 2A/N + ambient * albedo                the signal's own DC (modulation contrast 1,
+                                                     so c_n >= 0) plus reflected ambient light
+    c_n += sqrt(sigma_read^2 + kappa * max(c_n, 0)) * N(0, 1)     read + shot noise
+    c_n  = round(clip(c_n, 0, saturation))       saturation, then the ADC's integer counts
+
+and eq. (3) of giga_tof_cl.tof turns the samples back into I/Q; with this scaling the
+noise-free I/Q equal Z exactly (I = A cos phi, Q = A sin phi).
+
+Edge noise (the paper's "augmented" test set; optional). Applied to the phasors before the
+samples are formed, so read/shot noise comes on top:
+- discontinuities: pixels with a 3x3 neighbour whose radial distance differs by more than
+  max(5 cm, 3 % of r);
+- mixed pixels: every pixel within a band of 1 or 2 px around a discontinuity (the width is a
+  coarse random field, so it varies along an edge) measures alpha * Z_fg + (1 - alpha) * Z_bg,
+  alpha ~ U(0, 1) per pixel, Z_bg the phasor of the pixel in its 5x5 window whose distance
+  differs most from its own (the other side of the edge);
+- flying pixels: a fraction `flying_fraction` of the band pixels instead gets a clean phasor
+  at a distance uniformly between its own and the other side's, with its own amplitude --
+  a consistent wrong depth, unlike the frequency-dependent phase of a mixed pixel.
+The ground truth stays the unmixed scene.
+
+Ground-truth flow: backward flow flow_t such that frame t-1 sampled at
+(u + flow_t[0], v + flow_t[1]) lands on frame t's pixel (u, v): frame t's 3D points are moved
+into camera t-1 and projected. A pixel is `occluded` when that point is not what camera t-1
+saw: it projects outside the image or behind the camera, or any of the four pixels of its
+bilinear footprint in frame t-1 is not valid or has a radial distance that differs from the
+reprojected point's by more than 1 cm + 1 %.
+"""
+from __future__ import annotations
+
+import functools
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from giga_tof_cl import tof
+
+
+# Defaults: tuned so the noisy input's MAE on the default test split is in DATA.md's
+# 5-15 cm band (see the report in docs / bench/results).
+@dataclass(frozen=True)
+class NoiseModel:
+    white_wall_counts: float = 3000.0  # amplitude of a white wall facing the camera at 1 m
+    ambient: float = 150.0  # counts per sample of reflected ambient light for albedo 1
+    sigma_read: float = 8.0  # read noise std per sample, counts
+    kappa: float = 1.0  # shot noise variance per count of sample value
+    saturation: float = 12000.0  # per-sample clip, counts
+
+    def as_dict(self):
+        return asdict(self)
+
+
+@dataclass(frozen=True)
+class EdgeNoise:
+    jump_abs_m: float = 0.05
+    jump_rel: float = 0.03
+    flying_fraction: float = 0.05
+
+    def as_dict(self):
+        return asdict(self)
+
+
+def amplitude(geom, noise: NoiseModel):
+    """A = k albedo cos(incidence) / r^2 (0 where nothing was rendered)."""
+    r = geom.radial.astype(np.float64)
+    covered = r > 0
+    a = noise.white_wall_counts * geom.albedo * geom.cos_incidence / np.where(covered, r * r, 1.0)
+    return np.where(covered, a, 0.0).astype(np.float32)
+
+
+def clean_iq(radial, amp, freqs):
+    """(F, 2, H, W) float32 ground-truth I/Q per frequency."""
+    out = np.empty((len(freqs), 2) + radial.shape, np.float32)
+    for k, f in enumerate(freqs):
+        out[k, 0], out[k, 1] = tof.depth_amplitude_to_iq(radial, amp, f)
+    return out
+
+
+def correlation_samples(iq, amp, albedo, thetas, noise: NoiseModel, rng):
+    """Noisy, clipped, integer correlation samples (N, F, H, W) float32 for phasors iq
+    (F, 2, H, W) with signal amplitude `amp` (for the DC term) and `albedo` (ambient)."""
+    n = len(thetas)
+    shape = (n,) + iq[:, 0].shape
+    c = np.empty(shape, np.float32)
+    dc = ((2.0 / n) * amp + noise.ambient * albedo).astype(np.float32)  # (H, W)
+    for k, theta in enumerate(thetas):  # c_k = (2/N) Re(Z exp(j theta_k)) + beta
+        np.multiply(iq[:, 0], np.float32(2.0 / n * np.cos(theta)), out=c[k])
+        c[k] -= iq[:, 1] * np.float32(2.0 / n * np.sin(theta))
+        c[k] += dc
+    std = np.maximum(c, 0)
+    std *= np.float32(noise.kappa)
+    std += np.float32(noise.sigma_read ** 2)
+    np.sqrt(std, out=std)
+    std *= rng.standard_normal(shape, dtype=np.float32)
+    c += std
+    np.clip(c, 0.0, noise.saturation, out=c)
+    return np.rint(c, out=c)
+
+
+def simulate(geom, freqs, thetas, noise: NoiseModel, rng, edge: EdgeNoise | None = None,
+             edge_rng=None):
+    """Noisy sensor I/Q (F, 2, H, W) float32 and the clean amplitude (H, W) of one view."""
+    amp = amplitude(geom, noise)
+    z = clean_iq(geom.radial, amp, freqs)
+    if edge is not None:
+        z, _ = apply_edge_noise(z, geom.radial, amp, geom.valid, freqs, edge, edge_rng)
+    samples = correlation_samples(z, amp, geom.albedo, thetas, noise, rng)
+    return samples_to_iq(samples, thetas), amp
+
+
+def samples_to_iq(samples, thetas):
+    """(N, F, H, W) samples -> (F, 2, H, W) I/Q by eq. (3)."""
+    i, q = tof.correlation_to_iq(samples, thetas)
+    return np.stack([i, q], axis=1)
+
+
+def iq_noise_std(iq, amp, albedo, thetas, noise: NoiseModel):
+    """The model's standard deviation of I and Q (each (F, H, W)) before clipping:
+    var(I) = sum_n cos^2(theta_n) var(c_n), var(Q) = sum_n sin^2(theta_n) var(c_n)."""
+    n = len(thetas)
+    cos_t = np.cos(thetas)[:, None, None, None]
+    sin_t = np.sin(thetas)[:, None, None, None]
+    c = (2.0 / n) * (iq[None, :, 0] * cos_t - iq[None, :, 1] * sin_t) + (2.0 / n) * amp + noise.ambient * albedo
+    var = noise.sigma_read ** 2 + noise.kappa * np.maximum(c, 0)
+    return np.sqrt((cos_t ** 2 * var).sum(0)), np.sqrt((sin_t ** 2 * var).sum(0))
+
+
+# ---------------------------------------------------------------- edge noise
+
+def _shift(a, dy, dx):
+    """a shifted so that out[y, x] = a[y + dy, x + dx], edges replicated."""
+    h, w = a.shape[-2:]
+    ys = np.clip(np.arange(h) + dy, 0, h - 1)
+    xs = np.clip(np.arange(w) + dx, 0, w - 1)
+    return a[..., ys[:, None], xs[None, :]]
+
+
+def discontinuities(radial, valid, edge: EdgeNoise):
+    thr = np.maximum(edge.jump_abs_m, edge.jump_rel * radial)
+    jump = np.zeros(radial.shape, bool)
+    for dy in (-1, 0, 1):
+        for dx in (-1, 0, 1):
+            if dy or dx:
+                jump |= np.abs(_shift(radial, dy, dx) - radial) > thr
+    return jump & (radial > 0)
+
+
+def apply_edge_noise(iq, radial, amp, valid, freqs, edge: EdgeNoise, rng):
+    """Mixed and flying pixels around depth discontinuities (module docstring); returns the
+    modified phasors (F, 2, H, W) and the band mask."""
+    h, w = radial.shape
+    jump = discontinuities(radial, valid, edge)
+    band1 = np.zeros_like(jump)
+    band2 = np.zeros_like(jump)
+    for dy in range(-2, 3):
+        for dx in range(-2, 3):
+            s = _shift(jump, dy, dx)
+            band2 |= s
+            if abs(dy) <= 1 and abs(dx) <= 1:
+                band1 |= s
+    # band width 2 where a coarse random field says so, else 1
+    coarse = rng.random((h // 16 + 1, w // 16 + 1)) < 0.5
+    wide = np.repeat(np.repeat(coarse, 16, 0), 16, 1)[:h, :w]
+    band = (band1 | (band2 & wide)) & (radial > 0)
+    # the other side of the edge: the 5x5 neighbour whose distance differs most
+    best = np.zeros((h, w))
+    other_iq = iq.copy()
+    other_r = radial.copy()
+    for dy in range(-2, 3):
+        for dx in range(-2, 3):
+            r_n = _shift(radial, dy, dx)
+            diff = np.abs(r_n - radial)
+            take = (diff > best) & (r_n > 0)
+            best = np.where(take, diff, best)
+            other_r = np.where(take, r_n, other_r)
+            other_iq = np.where(take, _shift(iq, dy, dx), other_iq)
+    band &= best > np.maximum(edge.jump_abs_m, edge.jump_rel * radial)
+    alpha = rng.random((h, w)).astype(np.float32)
+    mixed = alpha * iq + (1 - alpha) * other_iq
+    flying = band & (rng.random((h, w)) < edge.flying_fraction)
+    r_fly = radial + rng.random((h, w)) * (other_r - radial)
+    fly_iq = clean_iq(r_fly.astype(np.float32), amp, freqs)
+    out = np.where(band, mixed, iq)
+    out = np.where(flying, fly_iq, out)
+    return out.astype(np.float32), band
+
+
+# ---------------------------------------------------------------- ground-truth flow
+
+def backward_flow(geom_t, geom_prev, intrinsics, rel_tol=0.01, abs_tol=0.01):
+    """(flow (2, H, W) float32, occluded (H, W) bool, reprojected radial (H, W) float32) of
+    frame t relative to frame t-1 (module docstring)."""
+    k = intrinsics
+    h, w = geom_t.radial.shape
+    rel = np.linalg.inv(geom_prev.pose) @ geom_t.pose  # camera t -> camera t-1
+    p = geom_t.points.reshape(-1, 3) @ rel[:3, :3].T.astype(np.float32) + rel[:3, 3].astype(np.float32)
+    x, y, z = (p[:, i].reshape(h, w) for i in range(3))
+    in_front = z > 1e-6
+    inv_z = 1.0 / np.where(in_front, z, 1.0)
+    u1 = k.fx * x * inv_z + k.cx
+    v1 = k.fy * y * inv_z + k.cy
+    u, v = _pixel_grid(h, w)
+    covered = geom_t.radial > 0
+    flow = np.stack([np.where(covered, u1 - u, 0), np.where(covered, v1 - v, 0)]).astype(np.float32)
+    reproj = np.sqrt(x * x + y * y + z * z)
+    inside = in_front & (u1 >= 0) & (u1 <= w - 1) & (v1 >= 0) & (v1 <= h - 1)
+    x0 = np.clip(np.where(inside, u1, 0).astype(np.int32), 0, w - 1)  # floor: u1 >= 0 here
+    y0 = np.clip(np.where(inside, v1, 0).astype(np.int32), 0, h - 1)
+    x1, y1 = np.minimum(x0 + 1, w - 1), np.minimum(y0 + 1, h - 1)
+    tol = abs_tol + rel_tol * reproj
+    prev_r = np.where(geom_prev.valid, geom_prev.radial, -np.inf)  # invalid never agrees
+    agree = inside & geom_t.valid
+    for yy, xx in ((y0, x0), (y0, x1), (y1, x0), (y1, x1)):
+        agree &= np.abs(prev_r[yy, xx] - reproj) <= tol
+    return flow, ~agree, reproj.astype(np.float32)
+
+
+@functools.lru_cache(maxsize=8)
+def _pixel_grid(h, w):
+    u, v = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
+    u.flags.writeable = v.flags.writeable = False
+    return u, v
