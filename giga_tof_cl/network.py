@@ -28,16 +28,6 @@ GIGA_ARCHITECTURES = ("giga-tof", "giga-tof-paper")
 F32 = 4
 
 
-class Call:
-    """A launch through a wrapper that enqueues when called (giga_ops' buffer forms)."""
-
-    def __init__(self, fn, *args):
-        self.fn, self.args = fn, args
-
-    def enqueue(self, queue, wait_for=None):
-        return self.fn(*self.args)
-
-
 class Network:
     """One architecture at one input size. `run(iq, stream)` denoises one frequency."""
 
@@ -54,9 +44,17 @@ class Network:
         self.h, self.w = h, w
         self.H, self.W = H, W = padded_size(h), padded_size(w)
         self.giga = architecture in GIGA_ARCHITECTURES
-        self._buffers_before = rt.live_buffers
         self._owned: list = []
-        t = tensors
+        self._streams: dict = {}
+        try:
+            self._build(tensors)
+        except BaseException:      # e.g. DeviceError for too little memory: free what we got
+            self.release()
+            raise
+
+    def _build(self, t):
+        rt, architecture = self.rt, self.architecture
+        h, w, H, W = self.h, self.w, self.H, self.W
         sizes = [(H >> s, W >> s) for s in range(4)]       # full, H/2, H/4, H/8
 
         # -- weights (uploaded once, in the conv kernel's layout) ---------------------
@@ -156,7 +154,7 @@ class Network:
                 src = dst
         glr.append(ops.crop_pl(rt, glr_out, self.output, 2, H, W, h, w))
         self.glr = glr
-        self._streams: dict = {}
+        self._single = encoder + decoder + glr
 
     # -- construction helpers ------------------------------------------------------------
     def _track(self, obj, *attrs):
@@ -194,12 +192,12 @@ class Network:
         lk_w, lk_b = up(t["attn.k.weight"]), up(t["attn.k.bias"])
         self.conf_w, self.conf_b = up(t["attn.conf.weight"]), up(t["attn.conf.bias"])
         self.reference = [
-            Call(giga_ops.project, rt, e3, lk_w, lk_b, self.k_cur, h3, w3),
+            giga_ops.project_launch(rt, e3, lk_w, lk_b, self.k_cur, h3, w3),
             self._conv("ref_graph.0", e3, None, ra, 64, 0, 3, True),
             self._conv("ref_graph.1", ra, None, r, 18, 0, 3, False),
-            Call(giga_ops.reference_graph_softmax, rt, r, self.wc_cur, h3, w3),
+            giga_ops.reference_graph_softmax_launch(rt, r, self.wc_cur, h3, w3),
         ]
-        self.project_q = Call(giga_ops.project, rt, e3, lq_w, lq_b, q, h3, w3)
+        self.project_q = giga_ops.project_launch(rt, e3, lq_w, lq_b, q, h3, w3)
         self.q = q
         self.attn = self._pl(giga_ops.WINDOW, h3, w3)
         self.conf = self._pl(1, h3, w3)
@@ -216,9 +214,9 @@ class Network:
         release = self.architecture == "giga-tof"
         return [
             self.project_q,
-            Call(giga_ops.attention, rt, self.q, k_ref, self.conf_w, self.conf_b, self.attn,
+            giga_ops.attention_launch(rt, self.q, k_ref, self.conf_w, self.conf_b, self.attn,
                  self.conf, h3, w3, release),
-            Call(giga_ops.mapped_graph, rt, self.attn, wc_ref, self.mapped, h3, w3,
+            giga_ops.mapped_graph_launch(rt, self.attn, wc_ref, self.mapped, h3, w3,
                  self.architecture),
             *self.upsample_graph,
         ]
@@ -254,7 +252,7 @@ class Network:
     def run(self, iq: np.ndarray, stream=0) -> np.ndarray:
         """Denoise one network-space (2, h, w) frame; GIGA forms continue stream `stream`."""
         if not self.giga:
-            self._enqueue(self.encoder + self.decoder + self.glr, iq)
+            self._enqueue(self._single, iq)
             return self._download()
         s = self._stream(stream)
         self._enqueue(s["next"] if s["primed"] else s["first"], iq)

@@ -1,0 +1,163 @@
+"""The streaming inference engine: `Engine(model, device=None)`.
+
+    engine = Engine("giga-tof-dvtof")          # a shipped name or a model file path
+    out = engine.denoise_iq(iq)                 # network space, (2, H, W) or (F, 2, H, W)
+    result = engine.denoise(frame)              # sensor-space giga_tof_cl.io.Frame
+    engine.reset(); engine.close()
+
+Streams (MODEL.md §6). For the GIGA forms each frequency index is its own stream: the
+first call after construction or `reset()` uses the frame as its own reference, later
+calls the previous call's *input* frame of that frequency. The reference's contribution
+(k = Lk e3 and the reference graph W_c) is handed over from the previous call, never
+recomputed; the result is identical to recomputing it (tests/test_engine.py).
+A frame of another size (or another number of frequencies) in the middle of a GIGA
+stream is an InputError: call `reset()` first, then any size is accepted. glrun has no
+stream state and takes any size at any time (buffers are rebuilt on a size change).
+
+Bad input: `denoise_iq` raises InputError for a wrong rank, shape or dtype and for
+non-finite values. `denoise` (sensor space) instead replaces non-finite input pixels by
+0 before the network and marks them invalid (depth 0, confidence 0) in the output; NaN
+never spreads.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from giga_tof_cl import tof
+from giga_tof_cl.errors import InputError
+from giga_tof_cl.modelfile import load_model, resolve_model
+from giga_tof_cl.network import GIGA_ARCHITECTURES, Network
+from giga_tof_cl.runtime import Runtime, get_runtime
+
+
+def check_network_iq(iq) -> np.ndarray:
+    """(2, H, W) or (F, 2, H, W) finite float -> float32 (F, 2, H, W); InputError otherwise."""
+    a = np.asarray(iq)
+    if a.dtype.kind != "f":
+        raise InputError(f"network-space I/Q must be a float array, got dtype {a.dtype}")
+    if a.ndim not in (3, 4) or a.shape[-3] != 2:
+        raise InputError(f"network-space I/Q has shape {a.shape}; expected (2, H, W) "
+                         f"or (F, 2, H, W)")
+    if a.shape[-1] < 1 or a.shape[-2] < 1 or (a.ndim == 4 and a.shape[0] < 1):
+        raise InputError(f"network-space I/Q has an empty dimension: shape {a.shape}")
+    a = np.ascontiguousarray(a, dtype=np.float32)
+    if not np.all(np.isfinite(a)):
+        bad = int(np.count_nonzero(~np.isfinite(a)))
+        raise InputError(f"network-space I/Q has {bad} non-finite values (NaN/Inf); "
+                         f"replace them or use Engine.denoise, which masks them")
+    return a if a.ndim == 4 else a[None]
+
+
+class Engine:
+    """OpenCL inference for one model (glrun, giga-tof or giga-tof-paper)."""
+
+    def __init__(self, model, device=None):
+        self.model_path = resolve_model(model)
+        self.tensors, self.metadata = load_model(self.model_path)
+        self.architecture = self.metadata["architecture"]
+        self.input_space = dict(self.metadata["input"])
+        self.rt = device if isinstance(device, Runtime) else get_runtime(device)
+        self._net: Network | None = None
+        self._stream_frames = 0          # GIGA frames since reset (per stream, all streams)
+        self._stream_shape = None        # (F, H, W) of the running stream
+
+    @property
+    def streaming(self) -> bool:
+        return self.architecture in GIGA_ARCHITECTURES
+
+    # -- network space -----------------------------------------------------------------
+    def _network(self, h: int, w: int) -> Network:
+        net = self._net
+        if net is not None and (net.h, net.w) == (h, w):
+            return net
+        if net is not None:
+            net.release()
+            self._net = None
+        self._net = Network(self.rt, self.architecture, self.tensors, self.metadata, h, w)
+        return self._net
+
+    def denoise_iq(self, iq) -> np.ndarray:
+        """Network-space (2, H, W) or (F, 2, H, W) float32 -> the same shape."""
+        single = np.ndim(iq) == 3
+        x = check_network_iq(iq)
+        f, _, h, w = x.shape
+        if self.streaming and self._stream_shape not in (None, (f, h, w)):
+            raise InputError(f"frame of shape {(f, 2, h, w)} in the middle of a stream of "
+                             f"{self._stream_shape[0]} x (2, {self._stream_shape[1]}, "
+                             f"{self._stream_shape[2]}) frames: call Engine.reset() to start "
+                             f"a new stream")
+        net = self._network(h, w)
+        out = np.empty_like(x)
+        for k in range(f):
+            out[k] = net.run(x[k], stream=k)
+        if self.streaming:
+            self._stream_shape = (f, h, w)
+            self._stream_frames += 1
+        return out[0] if single else out
+
+    def denoise_pair(self, iq, iq_ref=None) -> np.ndarray:
+        """Recompute one GIGA step explicitly: frame iq against reference iq_ref (None: its
+        own) with no stream state used or changed. Same shapes as denoise_iq."""
+        single = np.ndim(iq) == 3
+        x = check_network_iq(iq)
+        ref = None if iq_ref is None else check_network_iq(iq_ref)
+        if ref is not None and ref.shape != x.shape:
+            raise InputError(f"reference shape {ref.shape} differs from the frame's {x.shape}")
+        net = self._network(*x.shape[2:])
+        out = np.empty_like(x)
+        for k in range(x.shape[0]):
+            out[k] = net.run_pair(x[k], None if ref is None else ref[k])
+        return out[0] if single else out
+
+    def reset(self) -> None:
+        """Start new streams: the next frame is its own reference; any size is accepted."""
+        if self._net is not None:
+            self._net.reset()
+        self._stream_shape = None
+        self._stream_frames = 0
+
+    # -- sensor space ------------------------------------------------------------------
+    def denoise(self, frame) -> dict:
+        """Sensor-space Frame (F frequencies) -> dict(depth, amplitude, valid, confidence,
+        iq): radial depth (m) by phase unwrapping of the denoised I/Q, the mean amplitude
+        over frequencies, validity, the unwrapping confidence, and the denoised sensor-space
+        I/Q (F, 2, H, W). Non-finite input pixels are zeroed before the network and come
+        out invalid with depth 0 and confidence 0."""
+        iq = np.asarray(frame.iq, dtype=np.float32)
+        freqs = tuple(frame.frequencies_hz)
+        if iq.ndim != 4 or iq.shape[1] != 2 or iq.shape[0] != len(freqs):
+            raise InputError(f"frame I/Q has shape {iq.shape}; expected ({len(freqs)}, 2, H, W)")
+        bad = ~np.all(np.isfinite(iq), axis=(0, 1))
+        if bad.any():
+            iq = np.where(bad[None, None], np.float32(0), iq)
+        scale, companding = self.input_space["scale"], self.input_space["companding"]
+        x = tof.to_network(iq, scale, companding)
+        den = tof.from_network(self.denoise_iq(x), scale, companding)
+        den[:, :, bad] = 0.0
+        phases, amplitudes = [], []
+        for k, f in enumerate(freqs):
+            phase, _, amplitude = tof.iq_to_phase_depth_amplitude(den[k, 0], den[k, 1], f)
+            phases.append(phase)
+            amplitudes.append(amplitude)
+        phases, amplitudes = np.stack(phases), np.stack(amplitudes)
+        depth, confidence, valid = tof.unwrap(phases, amplitudes, freqs)
+        valid = valid & ~bad
+        depth = np.where(valid, depth, np.float32(0))
+        confidence = np.where(valid, confidence, np.float32(0))
+        return {"depth": depth.astype(np.float32),
+                "amplitude": amplitudes.mean(axis=0).astype(np.float32),
+                "valid": valid, "confidence": confidence.astype(np.float32), "iq": den}
+
+    # -- lifetime ----------------------------------------------------------------------
+    def close(self) -> None:
+        """Release every device buffer of this engine (programs stay cached)."""
+        if self._net is not None:
+            self._net.release()
+            self._net = None
+        self.reset()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
