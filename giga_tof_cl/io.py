@@ -11,7 +11,6 @@ import contextlib
 import os
 import re
 import secrets
-import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -143,7 +142,7 @@ def read_exr(path):
         exr = OpenEXR.File(str(path), separate_channels=True)
         header = exr.header()
         raw = {name: ch.pixels for name, ch in exr.channels().items()}
-    except Exception as e:  # the binding raises RuntimeError with a C++ message
+    except Exception as e:  # noqa: BLE001 -- the binding raises RuntimeError, others vary
         raise InputError(f"{path}: not a readable OpenEXR file ({e})") from None
     channels = {}
     for name, a in raw.items():
@@ -260,7 +259,7 @@ def read_npy(path) -> np.ndarray:
     path = _check_readable(path)
     try:
         return np.load(path, allow_pickle=False)
-    except Exception as e:  # ValueError/EOFError/OSError/UnpicklingError depending on damage
+    except Exception as e:  # noqa: BLE001 -- ValueError/EOFError/OSError/... by damage
         raise InputError(f"{path}: not a readable .npy file ({e})") from None
 
 
@@ -274,7 +273,7 @@ def read_npz(path) -> dict:
     try:
         with np.load(path, allow_pickle=False) as z:
             return {k: z[k] for k in z.files}
-    except Exception as e:  # BadZipFile, ValueError, EOFError, zlib.error, ...
+    except Exception as e:  # noqa: BLE001 -- BadZipFile, ValueError, EOFError, zlib.error
         raise InputError(f"{path}: not a readable .npz file ({e})") from None
 
 

@@ -14,10 +14,44 @@
 
 #define TWO_PI_F 6.283185307179586f
 
-/* Phase of (i, q) in cycles, [0, 1). */
-inline float phase_cycles(float i, float q)
+/* On PoCL (CPU) floor, fmin, fmax, fabs, isfinite are out-of-line library calls
+ * (POCL_VECTORIZER_REMARKS=1 shows them); these plain-arithmetic forms compile inline.
+ * sqrt (and native_sqrt) remain calls: the cost left in the unwrapping kernels. */
+#define INLINE inline __attribute__((always_inline))
+INLINE float floor_f(float x) { const float t = (float)(int)x; return t > x ? t - 1.0f : t; }
+INLINE float abs_f(float x) { return x < 0.0f ? -x : x; }
+INLINE float min_f(float a, float b) { return a < b ? a : b; }
+INLINE float max_f(float a, float b) { return a > b ? a : b; }
+INLINE int finite_f(float x) { return (x - x) == 0.0f; }  /* NaN and +-Inf give NaN */
+
+/* atan2(y, x) in radians, (-pi, pi]. The builtin is an out-of-line library call on PoCL
+ * (about 15x the cost of the rest of these kernels); this is a polynomial on [0, 1] with
+ * octant folding: Abramowitz & Stegun 4.4.49, |error| <= 2e-8 rad before float32 rounding. */
+INLINE float atan2_poly(float y, float x)
 {
-    float t = atan2(q, i) * (1.0f / TWO_PI_F);
+    const float ax = abs_f(x), ay = abs_f(y);
+    const float hi = max_f(ax, ay), lo = min_f(ax, ay);
+    const float a = hi > 0.0f ? lo / hi : 0.0f;
+    const float s = a * a;
+    float r = 0.0028662257f;
+    r = r * s - 0.0161657367f;
+    r = r * s + 0.0429096138f;
+    r = r * s - 0.0752896400f;
+    r = r * s + 0.1065626393f;
+    r = r * s - 0.1420889944f;
+    r = r * s + 0.1999355085f;
+    r = r * s - 0.3333314528f;
+    r = (r * s + 1.0f) * a;
+    r = ay > ax ? 1.57079632679489662f - r : r;
+    r = x < 0.0f ? 3.14159265358979324f - r : r;
+    return y < 0.0f ? -r : r;
+}
+
+/* Phase of (i, q) in cycles, [0, 1). (Amplitudes use sqrt(i*i + q*q), not hypot(): hypot is
+ * also an out-of-line call, and sensor counts are far from float32 overflow.) */
+INLINE float phase_cycles(float i, float q)
+{
+    float t = atan2_poly(q, i) * (1.0f / TWO_PI_F);
     t = t < 0.0f ? t + 1.0f : t;
     return t >= 1.0f ? 0.0f : t;  /* -tiny + 1 rounds to 1 */
 }
@@ -59,12 +93,12 @@ __kernel void iq_to_phase_depth_amplitude(__global const float *iq, __global flo
     if (p >= P) return;
     float i = iq[(size_t)(2 * f) * P + p];
     float q = iq[(size_t)(2 * f + 1) * P + p];
-    if (!(isfinite(i) && isfinite(q))) { i = 0.0f; q = 0.0f; }
+    if (!(finite_f(i) && finite_f(q))) { i = 0.0f; q = 0.0f; }
     const float t = phase_cycles(i, q);
     const size_t o = (size_t)f * P + p;
     phase[o] = t * TWO_PI_F;
     depth[o] = t * unit_range[f];
-    amplitude[o] = hypot(i, q);
+    amplitude[o] = sqrt(i * i + q * q);
 }
 
 /* Synthesis: depth (P) and amplitude (F, P) -> I/Q (F, 2, P); phase from the fractional
@@ -76,7 +110,7 @@ __kernel void depth_amplitude_to_iq(__global const float *depth, __global const 
     const int f = get_global_id(1);
     if (p >= P) return;
     const float cycles = depth[p] * inv_range[f];
-    const float phi = (cycles - floor(cycles)) * TWO_PI_F;
+    const float phi = (cycles - floor_f(cycles)) * TWO_PI_F;
     const float a = amplitude[(size_t)f * P + p];
     iq[(size_t)(2 * f) * P + p] = a * cos(phi);
     iq[(size_t)(2 * f + 1) * P + p] = a * sin(phi);
@@ -89,24 +123,28 @@ __kernel void depth_amplitude_to_iq(__global const float *depth, __global const 
 __constant float ls_weight[NUM_FREQS] = {LS_WEIGHTS};
 
 /* t: phase in cycles per frequency; amp: amplitude per frequency; finite: all inputs finite */
-inline void unwrap_pixel(const float *t, const float *amp, const int finite,
+INLINE void unwrap_pixel(const float *t, const float *amp, const int finite,
                          const float min_amplitude, const float min_amplitude_sum,
                          const float min_confidence, __global float *depth_out,
                          __global float *confidence_out, __global float *valid_out)
 {
     float best = INFINITY, second = INFINITY, depth = 0.0f;
+    /* fully unrolled (trip counts are -D constants) so t, u and amp stay in registers */
+#pragma unroll
     for (int n = 0; n < NUM_CANDIDATES; ++n) {
         /* hypothesis from the finest frequency's n-th wrap; the others take the nearest wrap */
         const float hypothesis = (t[FINEST] + (float)n) * unit_range[FINEST];
         float u[NUM_FREQS];
         float d = 0.0f;
+#pragma unroll
         for (int k = 0; k < NUM_FREQS; ++k) {
             const float wraps = k == FINEST ? (float)n
-                                            : floor(hypothesis * inv_range[k] - t[k] + 0.5f);
+                                            : floor_f(hypothesis * inv_range[k] - t[k] + 0.5f);
             u[k] = t[k] + wraps;
             d += ls_weight[k] * u[k];
         }
         float res = 0.0f;
+#pragma unroll
         for (int k = 0; k < NUM_FREQS; ++k) {
             const float e = u[k] - d * inv_range[k];
             res += e * e;
@@ -116,7 +154,7 @@ inline void unwrap_pixel(const float *t, const float *amp, const int finite,
     }
     float confidence = 1.0f;
     if (NUM_CANDIDATES > 1)
-        confidence = second > 0.0f ? 1.0f - sqrt(fmin(best / second, 1.0f)) : 0.0f;
+        confidence = second > 0.0f ? 1.0f - sqrt(min_f(best / second, 1.0f)) : 0.0f;
 
     int valid = finite && confidence >= min_confidence;
     float amp_sum = 0.0f;
@@ -125,7 +163,7 @@ inline void unwrap_pixel(const float *t, const float *amp, const int finite,
         amp_sum += amp[k];
     }
     valid = valid && amp_sum >= min_amplitude_sum;
-    depth = fmin(fmax(depth, 0.0f), MAX_RANGE);
+    depth = min_f(max_f(depth, 0.0f), MAX_RANGE);
     *depth_out = valid ? depth : 0.0f;
     *confidence_out = valid ? confidence : 0.0f;
     *valid_out = valid ? 1.0f : 0.0f;
@@ -145,10 +183,10 @@ __kernel void phase_unwrap(__global const float *phases, __global const float *a
     for (int k = 0; k < NUM_FREQS; ++k) {
         const float phi = phases[(size_t)k * P + p];
         const float a = amplitudes[(size_t)k * P + p];
-        const int ok = isfinite(phi) && isfinite(a);
+        const int ok = finite_f(phi) && finite_f(a);
         finite = finite && ok;
         const float c = ok ? phi * (1.0f / TWO_PI_F) : 0.0f;
-        const float frac = c - floor(c);
+        const float frac = c - floor_f(c);
         t[k] = frac >= 1.0f ? 0.0f : frac;
         amp[k] = ok ? a : 0.0f;
     }
@@ -169,10 +207,10 @@ __kernel void phase_unwrap_iq(__global const float *iq, __global float *depth,
     for (int k = 0; k < NUM_FREQS; ++k) {
         const float i = iq[(size_t)(2 * k) * P + p];
         const float q = iq[(size_t)(2 * k + 1) * P + p];
-        const int ok = isfinite(i) && isfinite(q);
+        const int ok = finite_f(i) && finite_f(q);
         finite = finite && ok;
         t[k] = ok ? phase_cycles(i, q) : 0.0f;
-        amp[k] = ok ? hypot(i, q) : 0.0f;
+        amp[k] = ok ? sqrt(i * i + q * q) : 0.0f;
     }
     unwrap_pixel(t, amp, finite, min_amplitude, min_amplitude_sum, min_confidence,
                  depth + p, confidence + p, valid + p);
@@ -193,7 +231,7 @@ __kernel void to_network(__global const float *iq, __global float *out, const fl
     const size_t oi = (size_t)(2 * f) * P + p, oq = oi + P;
     float i = iq[oi], q = iq[oq];
 #if COMPANDING == 1
-    const float g = 16.0f / (sqrt(fabs(i) + fabs(q) + 36.0f) + 6.0f);
+    const float g = 16.0f / (sqrt(abs_f(i) + abs_f(q) + 36.0f) + 6.0f);
     i *= g;
     q *= g;
 #endif
@@ -211,7 +249,7 @@ __kernel void from_network(__global const float *iq, __global float *out, const 
     const float inv_scale = 1.0f / scale;
     float i = iq[oi] * inv_scale, q = iq[oq] * inv_scale;
 #if COMPANDING == 1
-    const float g = (fabs(i) + fabs(q)) * (1.0f / 256.0f) + 0.75f;
+    const float g = (abs_f(i) + abs_f(q)) * (1.0f / 256.0f) + 0.75f;
     i *= g;
     q *= g;
 #endif

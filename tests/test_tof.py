@@ -153,7 +153,7 @@ def test_unwrap_property_clean_depth_anywhere_in_range(data, which):
                                         max_size=16)))[None, :]
     amplitude = data.draw(st.floats(1.0, 1e4))
     phases, amps = synth_phases(depth, freqs, amplitude)
-    d, conf, valid = tof.unwrap(phases, amps, freqs, max_range=max_range)
+    d, _, valid = tof.unwrap(phases, amps, freqs, max_range=max_range)
     assert valid.all()
     np.testing.assert_allclose(d, depth, atol=2e-5 * max(1.0, max_range / 10))
 
@@ -174,7 +174,7 @@ def test_unwrap_on_noisy_data_is_no_worse_than_brute_force_and_reports_confidenc
     depth = rng.uniform(0.3, 9.7, (20, 50))
     phases, amps = synth_phases(depth, DVTOF)
     noisy = np.mod(phases + rng.normal(0, 0.08, phases.shape), 2 * np.pi)
-    d, conf, valid = tof.unwrap(noisy, amps, DVTOF)
+    d, conf, _ = tof.unwrap(noisy, amps, DVTOF)
     brute = tof.unwrap_brute_force(noisy, DVTOF)
     wrong = np.abs(d - depth) > 0.5
     assert wrong.mean() <= (np.abs(brute - depth) > 0.5).mean()
@@ -303,9 +303,9 @@ def test_kernel_unwrap_iq_matches_phase_path(rt):
     rng = np.random.default_rng(15)
     depth = rng.uniform(0, 10, (16, 24))
     iq = synth_iq(depth, DVTOF) + rng.normal(0, 5, (3, 2, 16, 24)).astype(np.float32)
-    d, conf, valid = tof_ops.unwrap_iq(rt, iq, DVTOF)
+    d, _, valid = tof_ops.unwrap_iq(rt, iq, DVTOF)
     phase, _, amp = tof_ops.iq_to_phase_depth_amplitude(rt, iq, DVTOF)
-    d2, conf2, valid2 = tof_ops.unwrap(rt, phase, amp, DVTOF)
+    d2, _, valid2 = tof_ops.unwrap(rt, phase, amp, DVTOF)
     np.testing.assert_array_equal(valid, valid2)
     np.testing.assert_allclose(d, d2, atol=1e-4)
     np.testing.assert_allclose(np.abs(d - depth).max(), 0, atol=0.05)

@@ -1,0 +1,293 @@
+"""File formats: EXR, npy/npz, FLAT raw, sequences, atomic writes, and their bad inputs."""
+import numpy as np
+import pytest
+
+from giga_tof_cl import io
+from giga_tof_cl.errors import InputError
+from giga_tof_cl.tof import PRESETS
+
+DVTOF = PRESETS["dvtof"].frequencies_hz
+
+
+def make_frame(h=12, w=20, freqs=DVTOF, seed=0):
+    rng = np.random.default_rng(seed)
+    iq = rng.normal(0, 1500, (len(freqs), 2, h, w)).astype(np.float32)
+    iq[0, 0, 0, 0] = np.nan  # readers pass NaN through
+    channels = {"depth": rng.uniform(0, 10, (h, w)).astype(np.float32),
+                "valid": (rng.random((h, w)) > 0.5).astype(np.float32),
+                "gt.flow.u": rng.normal(size=(h, w)).astype(np.float32)}
+    return io.Frame(iq, freqs, channels)
+
+
+def assert_frames_equal(a, b):
+    np.testing.assert_array_equal(a.iq, b.iq)  # NaN == NaN here
+    assert a.frequencies_hz == b.frequencies_hz
+    assert sorted(a.channels) == sorted(b.channels)
+    for name in a.channels:
+        np.testing.assert_array_equal(a.channels[name], b.channels[name])
+
+
+def leftovers(folder):
+    return sorted(p.name for p in folder.iterdir() if p.name.startswith("."))
+
+
+# --- EXR -------------------------------------------------------------------------------------
+
+def test_exr_frame_round_trip_is_bit_exact(tmp_path):
+    frame = make_frame()
+    frame.iq[1, 1, 3, 4] = -0.0
+    frame.iq[2, 0, 5, 6] = 1e-40  # a float32 denormal survives too
+    path = tmp_path / "frame.exr"
+    io.write_frame(path, frame)
+    back = io.read_frame(path)
+    assert back.iq.dtype == np.float32
+    assert back.iq.view(np.uint32).tobytes() == frame.iq.view(np.uint32).tobytes()
+    assert_frames_equal(back, frame)
+    assert back.frequencies_hz == DVTOF  # float64 frequencies round-trip exactly
+
+
+def test_exr_channel_names_and_attrs(tmp_path):
+    path = tmp_path / "frame.exr"
+    io.write_frame(path, make_frame())
+    channels, attrs = io.read_exr(path)
+    assert {"f0.I", "f0.Q", "f1.I", "f1.Q", "f2.I", "f2.Q", "depth", "valid",
+            "gt.flow.u"} == set(channels)
+    assert [float(s) for s in attrs["frequencies_hz"].split(",")] == list(DVTOF)
+
+
+def test_exr_half_channels_within_half_precision(tmp_path):
+    rng = np.random.default_rng(1)
+    full = rng.uniform(-100, 100, (9, 11)).astype(np.float32)
+    halfc = rng.uniform(0, 10, (9, 11)).astype(np.float32)
+    path = tmp_path / "h.exr"
+    io.write_exr(path, {"a": full, "b": halfc}, half=("b",), attrs={"note": "x", "n": 3})
+    channels, attrs = io.read_exr(path)
+    np.testing.assert_array_equal(channels["a"], full)
+    assert channels["b"].dtype == np.float32
+    np.testing.assert_allclose(channels["b"], halfc, rtol=2 ** -11)
+    assert not np.array_equal(channels["b"], halfc)  # it really was stored as half
+    assert attrs["note"] == "x" and attrs["n"] == 3
+
+
+def test_exr_writer_rejects_bad_channels(tmp_path):
+    path = tmp_path / "bad.exr"
+    with pytest.raises(InputError, match="shape"):
+        io.write_exr(path, {"a": np.zeros((2, 3)), "b": np.zeros((3, 2))})
+    with pytest.raises(InputError, match=r"\(H, W\)"):
+        io.write_exr(path, {"a": np.zeros((2, 3, 4))})
+    with pytest.raises(InputError, match="numeric"):
+        io.write_exr(path, {"a": np.array([["x"]])})
+    with pytest.raises(InputError, match="reserved"):
+        io.write_exr(path, {"a": np.zeros((2, 2))}, attrs={"compression": 1})
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("damage", ["truncate-header", "truncate-half", "garbage", "flip-data"])
+def test_damaged_exr_gives_one_input_error(tmp_path, damage):
+    path = tmp_path / "frame.exr"
+    io.write_frame(path, make_frame(h=40, w=48))
+    data = bytearray(path.read_bytes())
+    if damage == "truncate-header":
+        data = data[:100]
+    elif damage == "truncate-half":
+        data = data[:len(data) // 2]
+    elif damage == "garbage":
+        data = bytearray(b"not an exr file at all" * 10)
+    else:
+        data[len(data) // 2:len(data) // 2 + 64] = b"\xff" * 64
+    path.write_bytes(bytes(data))
+    with pytest.raises(InputError, match="frame.exr"):
+        io.read_frame(path)
+
+
+def test_exr_without_iq_channels_is_rejected(tmp_path):
+    path = tmp_path / "d.exr"
+    io.write_exr(path, {"depth": np.zeros((4, 4))})
+    with pytest.raises(InputError, match="no I/Q channels"):
+        io.read_frame(path)
+    io.write_exr(path, {"f0.I": np.zeros((4, 4)), "f0.Q": np.zeros((4, 4)),
+                        "f1.I": np.zeros((4, 4))})
+    with pytest.raises(InputError, match="f1.Q"):
+        io.read_frame(path)
+
+
+def test_exr_frequency_count_mismatch_is_rejected(tmp_path):
+    path = tmp_path / "f.exr"
+    io.write_exr(path, {"f0.I": np.zeros((4, 4)), "f0.Q": np.zeros((4, 4))},
+                 attrs={"frequencies_hz": "40e6,30e6"})
+    with pytest.raises(InputError, match="frequencies"):
+        io.read_frame(path)
+    io.write_exr(path, {"f0.I": np.zeros((4, 4)), "f0.Q": np.zeros((4, 4))},
+                 attrs={"frequencies_hz": "forty"})
+    with pytest.raises(InputError, match="comma-separated"):
+        io.read_frame(path)
+
+
+# --- npz / npy -------------------------------------------------------------------------------
+
+def test_npz_frame_round_trip(tmp_path):
+    frame = make_frame(freqs=(80e6, 16e6, 120e6))
+    path = tmp_path / "frame.npz"
+    io.write_frame(path, frame)
+    with np.load(path) as z:
+        assert {"iq", "frequencies_hz", "depth", "valid", "gt.flow.u"} == set(z.files)
+        assert z["iq"].shape == (3, 2, 12, 20)
+    assert_frames_equal(io.read_frame(path), frame)
+
+
+def test_npy_frame_takes_given_or_dvtof_frequencies(tmp_path):
+    frame = make_frame()
+    path = tmp_path / "iq.npy"
+    io.write_npy(path, frame.iq)
+    back = io.read_frame(path)
+    np.testing.assert_array_equal(back.iq, frame.iq)
+    assert back.frequencies_hz == DVTOF
+    one = tmp_path / "one.npy"
+    io.write_npy(one, frame.iq[0])  # (2, H, W)
+    assert io.read_frame(one, frequencies_hz=(20e6,)).iq.shape == (1, 2, 12, 20)
+    with pytest.raises(InputError, match="pass the frequencies"):
+        io.read_frame(one)
+
+
+@pytest.mark.parametrize("suffix", [".npy", ".npz"])
+def test_truncated_numpy_files_give_input_error(tmp_path, suffix):
+    path = tmp_path / f"frame{suffix}"
+    if suffix == ".npy":
+        io.write_npy(path, make_frame().iq)
+    else:
+        io.write_frame(path, make_frame())
+    data = path.read_bytes()
+    path.write_bytes(data[:len(data) // 2])
+    with pytest.raises(InputError, match=f"frame\\{suffix}"):
+        io.read_frame(path)
+
+
+def test_wrong_typed_and_shaped_numpy_frames_are_rejected(tmp_path):
+    path = tmp_path / "bad.npy"
+    io.write_npy(path, np.zeros((3, 4, 5), np.float32))
+    with pytest.raises(InputError, match=r"\(F, 2, H, W\)"):
+        io.read_frame(path)
+    io.write_npy(path, np.array(["a", "b"]))
+    with pytest.raises(InputError):
+        io.read_frame(path)
+    npz = tmp_path / "bad.npz"
+    io.write_npz(npz, {"depth": np.zeros((4, 4))})
+    with pytest.raises(InputError, match="no 'iq'"):
+        io.read_frame(npz)
+    io.write_npz(npz, {"iq": np.zeros((3, 2, 4, 4)), "depth": np.zeros((5, 4))})
+    with pytest.raises(InputError, match="depth"):
+        io.read_frame(npz)
+    pickled = tmp_path / "obj.npy"
+    np.save(pickled, np.array([{"a": 1}], dtype=object), allow_pickle=True)
+    with pytest.raises(InputError, match="obj.npy"):
+        io.read_frame(pickled)
+
+
+def test_missing_file_and_unknown_format(tmp_path):
+    with pytest.raises(InputError, match="no such file"):
+        io.read_frame(tmp_path / "absent.exr")
+    other = tmp_path / "frame.png"
+    other.write_bytes(b"x")
+    with pytest.raises(InputError, match="unsupported"):
+        io.read_frame(other)
+    with pytest.raises(InputError, match="written as"):
+        io.write_frame(tmp_path / "frame.png", make_frame())
+
+
+# --- FLAT raw --------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("dtype", ["float32", "int32"])
+def test_flat_reader_layout_on_a_file_the_test_writes(tmp_path, dtype):
+    h, w = 424, 512
+    rng = np.random.default_rng(2)
+    raw = rng.integers(-3000, 3000, (h, w, 9)).astype(dtype)  # (424, 512, 9), C order
+    path = tmp_path / "1520215621736999"  # FLAT names files by timestamp, no suffix
+    raw.astype("<" + np.dtype(dtype).str[1:]).tofile(path)
+    frame = io.read_flat(path, dtype=dtype)
+    assert frame.iq.shape == (3, 2, h, w) and frame.iq.dtype == np.float32
+    for g in range(3):
+        np.testing.assert_array_equal(frame.iq[g, 0], raw[:, :, 3 * g + 1])  # I
+        np.testing.assert_array_equal(frame.iq[g, 1], raw[:, :, 3 * g])  # Q
+        np.testing.assert_array_equal(frame.channels[f"f{g}.amplitude"], raw[:, :, 3 * g + 2])
+    assert frame.frequencies_hz == DVTOF
+    # read_frame dispatches suffix-less files to the FLAT reader
+    np.testing.assert_array_equal(io.read_frame(path, flat_dtype=dtype).iq, frame.iq)
+
+
+@pytest.mark.parametrize("dtype", ["float32", "int32"])
+def test_flat_writer_inverts_reader(tmp_path, dtype):
+    frame = make_frame(h=8, w=10)
+    frame.iq[0, 0, 0, 0] = 5.0
+    path = tmp_path / "x.raw"
+    io.write_flat(path, frame, dtype=dtype)
+    back = io.read_flat(path, dtype=dtype, width=10, height=8)
+    want = np.rint(frame.iq) if dtype == "int32" else frame.iq
+    np.testing.assert_array_equal(back.iq, want)
+
+
+def test_flat_reader_checks_size_exactly(tmp_path):
+    path = tmp_path / "short.bin"
+    np.zeros(424 * 512 * 9 - 1, np.float32).tofile(path)
+    expected = 424 * 512 * 9 * 4
+    with pytest.raises(InputError, match=f"needs {expected} bytes, found {expected - 4}"):
+        io.read_flat(path)
+    with pytest.raises(InputError, match="dtype"):
+        io.read_flat(path, dtype="float64")
+
+
+# --- sequences and atomic writes ------------------------------------------------------------
+
+def test_list_sequence_natural_order(tmp_path):
+    names = ["frame10.exr", "frame2.exr", "frame1.exr", "Frame3.npz", "frame21.npy",
+             "notes.txt", ".frame0.tmp-1-ab.exr"]
+    for n in names:
+        (tmp_path / n).write_bytes(b"")
+    (tmp_path / "sub.exr").mkdir()
+    got = [p.name for p in io.list_sequence(tmp_path)]
+    assert got == ["frame1.exr", "frame2.exr", "Frame3.npz", "frame10.exr", "frame21.npy"]
+
+
+def test_list_sequence_bad_folders(tmp_path):
+    with pytest.raises(InputError, match="not a folder"):
+        io.list_sequence(tmp_path / "absent")
+    with pytest.raises(InputError, match="no frames"):
+        io.list_sequence(tmp_path)
+
+
+def test_atomic_write_leaves_nothing_on_exception(tmp_path):
+    target = tmp_path / "out.npz"
+    with pytest.raises(RuntimeError), io.atomic_write(target) as tmp:
+        tmp.write_bytes(b"half a file")
+        raise RuntimeError("interrupted")
+    assert list(tmp_path.iterdir()) == []
+    # an existing file survives a failed overwrite untouched
+    target.write_bytes(b"old")
+    with pytest.raises(KeyboardInterrupt), io.atomic_write(target) as tmp:
+        tmp.write_bytes(b"new")
+        raise KeyboardInterrupt
+    assert target.read_bytes() == b"old" and leftovers(tmp_path) == []
+
+
+def test_failed_frame_write_leaves_nothing(tmp_path, monkeypatch):
+    def broken_savez(fh, **arrays):
+        fh.write(b"partial")
+        raise OSError("disk full")
+
+    monkeypatch.setattr(np, "savez_compressed", broken_savez)
+    with pytest.raises(OSError):
+        io.write_frame(tmp_path / "frame.npz", make_frame())
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_atomic_write_into_missing_folder(tmp_path):
+    with pytest.raises(InputError, match="does not exist"):
+        io.write_frame(tmp_path / "nope" / "f.exr", make_frame())
+
+
+def test_frame_rejects_inconsistent_contents():
+    with pytest.raises(InputError, match="frequencies"):
+        io.Frame(np.zeros((3, 2, 4, 4)), (40e6,))
+    with pytest.raises(InputError, match=r"\(F, 2, H, W\)"):
+        io.Frame(np.zeros((3, 3, 4, 4)), DVTOF)
+    with pytest.raises(InputError, match="'depth'"):
+        io.Frame(np.zeros((3, 2, 4, 4)), DVTOF, {"depth": np.zeros((4, 5))})
