@@ -195,8 +195,8 @@ def load_model(path) -> tuple[dict[str, np.ndarray], dict]:
     try:
         with safe_open(str(path), framework="np") as f:
             header = f.metadata() or {}
-            tensors = {name: f.get_tensor(name) for name in f.keys()}
-    except Exception as e:  # safetensors raises its own error types for corrupt headers
+            tensors = {name: f.get_tensor(name) for name in f.keys()}  # noqa: SIM118
+    except Exception as e:  # noqa: BLE001  (safetensors raises its own types for corrupt files)
         raise ModelFileError(f"{path}: not a readable safetensors model file ({e})") from None
     if METADATA_KEY not in header:
         raise ModelFileError(f"{path}: no '{METADATA_KEY}' metadata in the safetensors header")

@@ -1,15 +1,15 @@
 """Import of the public GLRUN and GIGA-ToF release checkpoint layouts (MODEL.md §3, §4)."""
 import argparse
 
+import giga_tof_train
 import numpy as np
 import pytest
 import torch
+from giga_tof_train.checkpoint_import import import_checkpoint
 
-import giga_tof_train
 from giga_tof_cl.cli import main
 from giga_tof_cl.errors import GigaTofError, ModelFileError
 from giga_tof_cl.modelfile import load_model
-from giga_tof_train.checkpoint_import import import_checkpoint
 
 # The public key layouts, written out from MODEL.md (independent of the importer's table).
 CONV_BLOCKS = {"down.0": (2, 16, 16), "down.1": (16, 32, 32), "down.2": (32, 64, 64),

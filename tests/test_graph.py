@@ -1,9 +1,12 @@
 """The sparse mapped graph equals the literal dense construction (MODEL.md §4.3, §5 eq. (5))."""
 import pytest
 import torch
-
-from giga_tof_train.graph import (TAP_OFFSETS, dense_mapped_graph, sparse_mapped_graph,
-                                  window_offsets)
+from giga_tof_train.graph import (
+    TAP_OFFSETS,
+    dense_mapped_graph,
+    sparse_mapped_graph,
+    window_offsets,
+)
 
 # sizes of the H/8 grid: smaller than the 7x7 window, non-square, and one larger than it
 SIZES = [(1, 1), (1, 4), (2, 2), (3, 2), (3, 3), (5, 4), (8, 9)]

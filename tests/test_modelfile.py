@@ -5,8 +5,15 @@ import numpy as np
 import pytest
 
 from giga_tof_cl.errors import ModelFileError
-from giga_tof_cl.modelfile import (ARCHITECTURES, check_tensors, default_metadata,
-                                   expected_shapes, load_model, resolve_model, save_model)
+from giga_tof_cl.modelfile import (
+    ARCHITECTURES,
+    check_tensors,
+    default_metadata,
+    expected_shapes,
+    load_model,
+    resolve_model,
+    save_model,
+)
 from giga_tof_cl.padding import pad_to_multiple_of_8, padded_size
 
 

@@ -1,15 +1,15 @@
 """Reference networks (MODEL.md §2-5): layout, padding, streams, pieces, gradients."""
+import giga_tof_train
 import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
-
-import giga_tof_train
-from giga_tof_cl.modelfile import expected_shapes, save_model
-from giga_tof_cl.padding import pad_to_multiple_of_8
 from giga_tof_train import models
 from giga_tof_train.graph import TAP_OFFSETS, dense_mapped_graph, window_offsets
 from giga_tof_train.models import build_model, parameter_count, to_tensors
+
+from giga_tof_cl.modelfile import expected_shapes, save_model
+from giga_tof_cl.padding import pad_to_multiple_of_8
 
 ARCHS = ["glrun", "giga-tof", "giga-tof-paper"]
 

@@ -9,8 +9,9 @@ from __future__ import annotations
 
 def load_model(path, device: str = "cpu"):
     """Read a model file of ours -> torch.nn.Module in eval() mode, float32, on `device`."""
-    from giga_tof_cl.modelfile import load_model as read_model_file
     from giga_tof_train.models import build_model, from_tensors
+
+    from giga_tof_cl.modelfile import load_model as read_model_file
 
     tensors, metadata = read_model_file(path)
     model = build_model(metadata["architecture"], metadata)

@@ -69,7 +69,7 @@ def read_checkpoint(path) -> dict:
                                  f"({refused.group(1)}); only tensors and plain containers are "
                                  f"loaded (weights_only)") from None
         raise ModelFileError(f"{path}: not a readable torch checkpoint ({_first_line(e)})") from None
-    except Exception as e:
+    except Exception as e:  # noqa: BLE001  (any other failure of torch.load: one line)
         raise ModelFileError(f"{path}: not a readable torch checkpoint "
                              f"({type(e).__name__}: {_first_line(e)})") from None
 
@@ -95,7 +95,7 @@ def state_dict_of(checkpoint) -> dict:
 
 def recognise_layout(state: dict) -> str:
     """'giga-tof-release' if any GIGA-only key is present, else 'glrun-public'."""
-    if any(isinstance(k, str) and (k.startswith("pre_graph.") or k.startswith("GIGA."))
+    if any(isinstance(k, str) and k.startswith(("pre_graph.", "GIGA."))
            for k in state):
         return "giga-tof-release"
     return "glrun-public"

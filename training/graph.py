@@ -21,6 +21,7 @@ j = 7(dy+3) + (dx+3) for a 7x7 window.
 from __future__ import annotations
 
 import functools
+import math
 
 import torch
 
@@ -128,7 +129,7 @@ def sparse_mapped_graph(a: torch.Tensor, w: torch.Tensor, form: str = "release")
     batch, positions, h, width = a.shape
     comps = w.shape[1]
     n = h * width
-    plan = _plan(h, width, int(round(positions ** 0.5)))
+    plan = _plan(h, width, math.isqrt(positions))
     dev = a.device
     u, t = plan["u"].to(dev), plan["t"].to(dev)
 
@@ -159,7 +160,7 @@ def dense_mapped_graph(a: torch.Tensor, w: torch.Tensor, form: str = "release") 
     batch, positions, h, width = a.shape
     comps = w.shape[1]
     n = h * width
-    offsets_j = window_offsets(int(round(positions ** 0.5)))
+    offsets_j = window_offsets(math.isqrt(positions))
 
     def node(y, x, dy, dx):
         return min(max(y + dy, 0), h - 1) * width + min(max(x + dx, 0), width - 1)

@@ -39,12 +39,16 @@ import math
 import numpy as np
 import torch
 import torch.nn.functional as F
+from giga_tof_train.graph import TAP_OFFSETS, sparse_mapped_graph
 from torch import nn
 
-from giga_tof_cl.modelfile import (DEFAULT_CONSTANTS, default_metadata, expected_shapes,
-                                   normalize_ablation)
+from giga_tof_cl.modelfile import (
+    DEFAULT_CONSTANTS,
+    default_metadata,
+    expected_shapes,
+    normalize_ablation,
+)
 from giga_tof_cl.padding import padded_size
-from giga_tof_train.graph import TAP_OFFSETS, sparse_mapped_graph
 
 LRELU_SLOPE = 0.01
 FEATURES_H8 = 64           # e3 channels; the attention scales logits by 1/sqrt(64) = 1/8
