@@ -53,9 +53,12 @@ def divisor_at_most(n: int, cap: int) -> int:
     return 1
 
 
-def local_2d(width: int, height: int) -> tuple[int, int, int]:
-    """Local size for the per-pixel kernels: up to 16 x-neighbours, one row, one channel."""
-    return (divisor_at_most(width, 16), 1, 1)
+def local_2d(width: int, height: int, items: int = 256) -> tuple[int, int, int]:
+    """Local size for the per-pixel kernels: up to 64 x-neighbours times rows, about
+    `items` work-items, one channel. PoCL pays a fixed cost per work-group (~1 us,
+    measured), so small groups over a full-resolution image cost more than the work."""
+    lx = divisor_at_most(width, 64)
+    return (lx, divisor_at_most(height, max(1, items // lx)), 1)
 
 
 def i32(v):
@@ -147,7 +150,7 @@ def conv3x3(rt, a, b, weights: ConvWeights, out, cin_a: int, cin_b: int, h: int,
     """out = [lrelu](conv3x3(cat(a, b)) + bias), all BLK at h x w. b may be None (cin_b 0).
 
     Geometry: (ceil(w / XT), h, blocks / NB) work-items, each XT pixels x 16 NB channels;
-    local size up to 4 tiles along x (measured: the explicit choice matters on PoCL)."""
+    local size about 16 tiles, along x first (the explicit choice matters on PoCL)."""
     if cin_a + cin_b != weights.cin:
         raise ValueError(f"conv input channels {cin_a}+{cin_b} != weight's {weights.cin}")
     nb, xt = weights.nb, weights.xt
@@ -158,7 +161,7 @@ def conv3x3(rt, a, b, weights: ConvWeights, out, cin_a: int, cin_b: int, h: int,
     nbytes = F32 * h * w * (cin_a + cin_b + weights.cout)
     return _launch(rt, "conv.cl", "conv3x3",
                    (a, b if b is not None else a, weights.weight, weights.bias, out, i32(h), i32(w)),
-                   (tiles, h, groups), (divisor_at_most(tiles, 4), 1, 1), defines,
+                   (tiles, h, groups), local_2d(tiles, h, 16), defines,
                    (flops, nbytes), label)
 
 
