@@ -2,7 +2,7 @@
 with the torch reference's mapped graph (giga_tof_train.graph.sparse_mapped_graph, 2 threads)
 timed in the same run as a baseline.
 
-    .venv/bin/python bench/giga_ops.py [--sizes 30x40,53x64] [--reps 25]
+    .venv/bin/python bench/giga_ops.py [--sizes 30x40,53x64] [--reps 25] [--no-torch]
 
 Sizes are h x w at H/8 (30x40 = 240x320 input, 53x64 = 424x512). Prints medians in µs and
 writes bench/results/giga_ops.json.
@@ -23,13 +23,15 @@ from giga_tof_cl.runtime import Runtime
 RESULTS = Path(__file__).parent / "results"
 
 
-def device_us(rt, launch, reps: int) -> float:
-    launch().wait()  # build + warm-up
+def device_us(rt, call, reps: int) -> float:
+    """Median device time of one op from its first kernel's start to its last one's end
+    (an op may be several kernels: a padding pass, then the main kernel)."""
+    call().enqueue_all(rt)[-1].wait()  # build + warm-up
     times = []
     for _ in range(reps):
-        ev = launch()
-        ev.wait()
-        times.append((ev.profile.end - ev.profile.start) / 1e3)
+        events = call().enqueue_all(rt)
+        events[-1].wait()
+        times.append((events[-1].profile.end - events[0].profile.start) / 1e3)
     return statistics.median(times)
 
 
@@ -53,7 +55,7 @@ def torch_mapped_graph_us(a, wc, form, reps: int) -> float | None:
     return statistics.median(times)
 
 
-def bench_size(rt, h: int, w: int, reps: int) -> dict:
+def bench_size(rt, h: int, w: int, reps: int, torch_baseline: bool = True) -> dict:
     rng = np.random.default_rng(0)
     f32 = np.float32
     e3 = rt.upload(giga_ops.to_blk(rng.standard_normal((64, h, w)).astype(f32)))
@@ -67,17 +69,22 @@ def bench_size(rt, h: int, w: int, reps: int) -> dict:
     giga_ops.project(rt, e3, weight, bias, q, h, w)
     giga_ops.project(rt, e3, weight, bias, k, h, w)
     row = {
-        "project": device_us(rt, lambda: giga_ops.project(rt, e3, weight, bias, q, h, w), reps),
-        "attention": device_us(rt, lambda: giga_ops.attention(
+        "project": device_us(rt, lambda: giga_ops._project_call(e3, weight, bias, q, h, w), reps),
+        "attention": device_us(rt, lambda: giga_ops._attention_call(
             rt, q, k, la_w, la_b, attn, conf, h, w, True), reps),
         "reference_graph_softmax": device_us(
-            rt, lambda: giga_ops.reference_graph_softmax(rt, r, wc, h, w), reps),
+            rt, lambda: giga_ops._reference_graph_softmax_call(r, wc, h, w), reps),
     }
     for form in giga_ops.FORMS:
         row[f"mapped_graph[{form}]"] = device_us(
-            rt, lambda f=form: giga_ops.mapped_graph(rt, attn, wc, mapped, h, w, f), reps)
+            rt, lambda f=form: giga_ops._mapped_graph_call(rt, attn, wc, mapped, h, w, f), reps)
+    # a streaming giga-tof frame enqueues all of these once, project twice (q of frame t,
+    # k of frame t kept as the next frame's reference); summed device times
+    row["frame total[giga-tof]"] = (2 * row["project"] + row["reference_graph_softmax"]
+                                    + row["attention"] + row["mapped_graph[giga-tof]"])
     a_np = rt.download(attn, (49, h, w)) - np.eye(49, dtype=f32)[24][:, None, None]
-    torch_us = torch_mapped_graph_us(a_np, rt.download(wc, (18, h, w)), "release", reps)
+    torch_us = (torch_mapped_graph_us(a_np, rt.download(wc, (18, h, w)), "release", reps)
+                if torch_baseline else None)
     if torch_us is not None:
         row["torch sparse_mapped_graph[release]"] = torch_us
     rt.release()
@@ -88,12 +95,14 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sizes", default="30x40,53x64", help="h x w at H/8, comma-separated")
     ap.add_argument("--reps", type=int, default=25)
+    ap.add_argument("--no-torch", action="store_true", help="skip the torch baseline")
     args = ap.parse_args()
     rt = Runtime()
-    results = {"device": rt.device.name.strip(), "local_size": giga_ops.LOCAL_SIZE, "sizes": {}}
+    results = {"device": rt.device.name.strip(), "local_size": giga_ops.LOCAL_SIZE,
+               "vector_width": giga_ops.VECTOR_WIDTH, "sizes": {}}
     for size in args.sizes.split(","):
         h, w = (int(v) for v in size.lower().split("x"))
-        row = bench_size(rt, h, w, args.reps)
+        row = bench_size(rt, h, w, args.reps, not args.no_torch)
         results["sizes"][f"{h}x{w}"] = row
         print(f"h x w = {h} x {w} (median µs over {args.reps})")
         for name, us in row.items():

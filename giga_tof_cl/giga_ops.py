@@ -35,6 +35,7 @@ and download: for tests and `giga-tof validate`, not for the frame loop.
 """
 from __future__ import annotations
 
+import weakref
 from dataclasses import dataclass
 
 import numpy as np
@@ -48,14 +49,31 @@ TAPS = 9          # 3 x 3 graph stencil, d = 3(dy+1) + (dx+1)
 GRAPH_CHANNELS = 2 * TAPS  # W_c and mapped_c for c = I, Q
 FORMS = ("giga-tof", "giga-tof-paper")
 
-# One work-item per H/8 pixel, x as dimension 0. 8 x 4 tiles 30x40 and 53x64 with
-# little waste; global sizes are rounded up (kernels bounds-check).
+# Launch geometry. Per-pixel kernels (project, reference-graph softmax, graph tables):
+# one work-item per H/8 pixel, x as dimension 0, global sizes rounded up to LOCAL_SIZE
+# (kernels bounds-check). Vector kernels (pad, attention, mapped graph): one work-item per
+# VECTOR_WIDTH consecutive pixels of a row, a work-group per row (all of its vectors).
 LOCAL_SIZE = (8, 4)
+VECTOR_WIDTH = 8   # -D VW; 16 measured slower at 30x40 (a third of the lanes idle)
 FLOAT = 4
+PE_BORDER, QE_BORDER, K_BORDER = 1, 3, 3   # zero borders of the scratch copies (giga.cl)
 
 
 def _global_size(h: int, w: int) -> tuple[int, int]:
     return (-(-w // LOCAL_SIZE[0]) * LOCAL_SIZE[0], -(-h // LOCAL_SIZE[1]) * LOCAL_SIZE[1])
+
+
+def _vector_geometry(h: int, w: int, depth: int | None = None):
+    """(global, local) for the kernels with one work-item per VECTOR_WIDTH pixels."""
+    vectors = -(-w // VECTOR_WIDTH)
+    if depth is None:
+        return (vectors, h), (vectors, 1)
+    return (vectors, h, depth), (vectors, 1, 1)
+
+
+def padded_width(w: int, border: int) -> int:
+    """Row length of a zero-bordered scratch copy (giga.cl PADDED_W)."""
+    return -(-w // VECTOR_WIDTH) * VECTOR_WIDTH + 2 * border
 
 
 def blk_floats(channels: int, h: int, w: int) -> int:
@@ -77,30 +95,78 @@ def _hw(h: int, w: int):
     return np.int32(h), np.int32(w)
 
 
+# -- scratch buffers -----------------------------------------------------------------------
+# The zero-bordered copies (k for the attention, the Pe / Qe tables of the mapped graph) are
+# private to one op call: allocated once per runtime and size, their borders zeroed once,
+# only their interiors rewritten by each call. Calls on one runtime share its in-order
+# queue, so sharing the scratch between calls (and networks) of one size is safe.
+_SCRATCH: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
+
+
+def _scratch(rt, name: str, floats: int, h: int, w: int):
+    bufs = _SCRATCH.setdefault(rt, {})
+    key = (name, h, w, VECTOR_WIDTH)
+    buf = bufs.get(key)
+    # Runtime.release() frees every buffer it allocated, ours included: reallocate then.
+    if buf is None or rt._buffers.get(id(buf)) is not buf:
+        buf = bufs[key] = rt.alloc(floats * FLOAT, zero=True)
+    return buf
+
+
 # -- buffer forms (the engine's frame loop) ----------------------------------------------
-# Each op is described once by a _Call (kernel, defines, arguments, work); `op(...)`
-# enqueues it now on the shared kernel, `op_launch(...)` returns a giga_tof_cl.ops.Launch
-# (a kernel of its own, arguments set once) for a network that enqueues every frame.
+# Each op is a short list of kernel _Steps (the work of the op as a whole is on its last,
+# main kernel). `op(...)` enqueues them now on the shared kernels and returns the last
+# event; `op_launch(...)` returns a Launch (one kernel) or a Launches (several) whose
+# kernels are its own with arguments set once, for a network that enqueues every frame.
 
 @dataclass
-class _Call:
+class _Step:
     name: str
     defines: dict
     args: tuple
-    h: int
-    w: int
-    work: tuple  # (flops, bytes) for the profiler
+    global_size: tuple
+    local_size: tuple
+    work: tuple | None = None  # (flops, bytes) for the profiler
+
+
+@dataclass
+class Launches:
+    """Several Launches enqueued in order as one op; `.enqueue` returns the last event."""
+    parts: list
+
+    def enqueue(self, queue, wait_for=None):
+        event = None
+        for i, part in enumerate(self.parts):
+            event = part.enqueue(queue, wait_for=wait_for if i == 0 else None)
+        return event
+
+
+@dataclass
+class _Call:
+    steps: list
+
+    def enqueue_all(self, rt) -> list:
+        """Enqueue every step now; returns their events (the bench times the span)."""
+        return [rt.kernel(KERNEL_FILE, s.name, s.defines)(
+                    rt.queue, s.global_size, s.local_size, *s.args, work=s.work)
+                for s in self.steps]
 
     def enqueue(self, rt):
-        k = rt.kernel(KERNEL_FILE, self.name, self.defines)
-        return k(rt.queue, _global_size(self.h, self.w), LOCAL_SIZE, *self.args, work=self.work)
+        return self.enqueue_all(rt)[-1]
 
     def launch(self, rt):
         from giga_tof_cl.ops import Launch
 
-        k = rt.new_kernel(KERNEL_FILE, self.name, self.defines)
-        k.set_args(*self.args)
-        return Launch(k, _global_size(self.h, self.w), LOCAL_SIZE, self.work)
+        parts = []
+        for s in self.steps:
+            k = rt.new_kernel(KERNEL_FILE, s.name, s.defines)
+            k.set_args(*s.args)
+            parts.append(Launch(k, s.global_size, s.local_size, s.work))
+        return parts[0] if len(parts) == 1 else Launches(parts)
+
+
+def _defines(**extra) -> dict:
+    return {"VW": VECTOR_WIDTH, **extra}
 
 
 def _project_call(e3_blk, weight, bias, out, h, w) -> _Call:
@@ -109,11 +175,13 @@ def _project_call(e3_blk, weight, bias, out, h, w) -> _Call:
     _check_buffer(weight, FEATURES * FEATURES, "projection weight")
     _check_buffer(bias, FEATURES, "projection bias")
     _check_buffer(out, FEATURES * h * w, "projection output")
-    return _Call("giga_project", {}, (e3_blk, weight, bias, out, *_hw(h, w)), h, w,
-                 (2 * FEATURES * FEATURES * h * w, FLOAT * (2 * FEATURES * h * w + FEATURES**2)))
+    return _Call([_Step("giga_project", _defines(), (e3_blk, weight, bias, out, *_hw(h, w)),
+                        _global_size(h, w), LOCAL_SIZE,
+                        (2 * FEATURES * FEATURES * h * w,
+                         FLOAT * (2 * FEATURES * h * w + FEATURES**2)))])
 
 
-def _attention_call(q, k, conf_weight, conf_bias, attn, conf, h, w, self_loop) -> _Call:
+def _attention_call(rt, q, k, conf_weight, conf_bias, attn, conf, h, w, self_loop) -> _Call:
     _check_size(h, w)
     for buf, name in ((q, "q"), (k, "k")):
         _check_buffer(buf, FEATURES * h * w, name)
@@ -121,35 +189,53 @@ def _attention_call(q, k, conf_weight, conf_bias, attn, conf, h, w, self_loop) -
     _check_buffer(conf_bias, 1, "confidence bias")
     _check_buffer(attn, WINDOW * h * w, "attention output")
     _check_buffer(conf, h * w, "confidence output")
-    return _Call("giga_attention", {"SELF_LOOP": int(bool(self_loop))},
-                 (q, k, conf_weight, conf_bias, attn, conf, *_hw(h, w)), h, w,
-                 (2 * WINDOW * (FEATURES + 3) * h * w, FLOAT * (2 * FEATURES + WINDOW + 1) * h * w))
+    kw = padded_width(w, K_BORDER)
+    kpad = _scratch(rt, "k", FEATURES * h * kw, h, w)
+    pad_global, pad_local = _vector_geometry(h, w, FEATURES)
+    attn_global, attn_local = _vector_geometry(h, w)
+    return _Call([
+        _Step("giga_pad_x", _defines(), (k, kpad, *_hw(h, w), np.int32(kw), np.int32(K_BORDER)),
+              pad_global, pad_local, (0, FLOAT * 2 * FEATURES * h * w)),
+        _Step("giga_attention", _defines(SELF_LOOP=int(bool(self_loop))),
+              (q, kpad, conf_weight, conf_bias, attn, conf, *_hw(h, w)), attn_global, attn_local,
+              (2 * WINDOW * (FEATURES + 3) * h * w, FLOAT * (2 * FEATURES + WINDOW + 1) * h * w)),
+    ])
 
 
 def _reference_graph_softmax_call(r_blk, wc, h, w) -> _Call:
     _check_size(h, w)
     _check_buffer(r_blk, blk_floats(GRAPH_CHANNELS, h, w), "R")
     _check_buffer(wc, GRAPH_CHANNELS * h * w, "reference graph output")
-    return _Call("giga_reference_graph_softmax", {}, (r_blk, wc, *_hw(h, w)), h, w,
-                 (4 * GRAPH_CHANNELS * h * w, FLOAT * 2 * GRAPH_CHANNELS * h * w))
+    return _Call([_Step("giga_reference_graph_softmax", _defines(), (r_blk, wc, *_hw(h, w)),
+                        _global_size(h, w), LOCAL_SIZE,
+                        (4 * GRAPH_CHANNELS * h * w, FLOAT * 2 * GRAPH_CHANNELS * h * w))])
 
 
-def _mapped_graph_call(attn, wc, mapped, h, w, form) -> _Call:
+def _mapped_graph_call(rt, attn, wc, mapped, h, w, form) -> _Call:
     if form not in FORMS:
         raise InputError(f"mapped-graph form must be one of {', '.join(FORMS)}, got {form!r}")
     _check_size(h, w)
     _check_buffer(attn, WINDOW * h * w, "attention")
     _check_buffer(wc, GRAPH_CHANNELS * h * w, "reference graph")
     _check_buffer(mapped, GRAPH_CHANNELS * h * w, "mapped graph output")
-    # per pixel and component: <= 49 x 9 products for (P Q_c)[m, .], 9 x 49 for M_c
-    return _Call("giga_mapped_graph", {"W_PLUS_I": int(form == "giga-tof-paper")},
-                 (attn, wc, mapped, *_hw(h, w)), h, w,
-                 (2 * 2 * 2 * WINDOW * TAPS * h * w,
-                  FLOAT * (WINDOW + 2 * GRAPH_CHANNELS) * h * w))
+    pe = _scratch(rt, "Pe", WINDOW * (h + 2 * PE_BORDER) * padded_width(w, PE_BORDER), h, w)
+    qe = _scratch(rt, "Qe", GRAPH_CHANNELS * (h + 2 * QE_BORDER) * padded_width(w, QE_BORDER),
+                  h, w)
+    vec_global, vec_local = _vector_geometry(h, w)
+    return _Call([
+        _Step("giga_graph_tables", _defines(W_PLUS_I=int(form == "giga-tof-paper")),
+              (attn, wc, pe, qe, *_hw(h, w)), _global_size(h, w), LOCAL_SIZE,
+              (0, FLOAT * 2 * (WINDOW + GRAPH_CHANNELS) * h * w)),
+        # per pixel and component: 49 x 9 products for (P Q_c)[m, .], 9 x 49 for M_c
+        _Step("giga_mapped_graph", _defines(), (pe, qe, mapped, *_hw(h, w)),
+              vec_global, vec_local,
+              (2 * 2 * 2 * WINDOW * TAPS * h * w,
+               FLOAT * (WINDOW + 2 * GRAPH_CHANNELS) * h * w)),
+    ])
 
 
 def project(rt, e3_blk, weight, bias, out, h: int, w: int):
-    """y = W x + b per pixel, 64 -> 64. Geometry: global (w, h) rounded up to LOCAL_SIZE."""
+    """y = W x + b per pixel, 64 -> 64."""
     return _project_call(e3_blk, weight, bias, out, h, w).enqueue(rt)
 
 
@@ -158,17 +244,20 @@ def project_launch(rt, e3_blk, weight, bias, out, h: int, w: int):
 
 
 def attention(rt, q, k, conf_weight, conf_bias, attn, conf, h: int, w: int, self_loop: bool):
-    """7x7 windowed attention and its confidence. Geometry: global (w, h) rounded up."""
-    return _attention_call(q, k, conf_weight, conf_bias, attn, conf, h, w, self_loop).enqueue(rt)
+    """7x7 windowed attention and its confidence (a zero-bordered copy of k, then the
+    attention kernel)."""
+    return _attention_call(rt, q, k, conf_weight, conf_bias, attn, conf, h, w,
+                           self_loop).enqueue(rt)
 
 
 def attention_launch(rt, q, k, conf_weight, conf_bias, attn, conf, h: int, w: int,
                      self_loop: bool):
-    return _attention_call(q, k, conf_weight, conf_bias, attn, conf, h, w, self_loop).launch(rt)
+    return _attention_call(rt, q, k, conf_weight, conf_bias, attn, conf, h, w,
+                           self_loop).launch(rt)
 
 
 def reference_graph_softmax(rt, r_blk, wc, h: int, w: int):
-    """W_c = softmax over taps of R[:, 9c:9c+9]. Geometry: global (w, h) rounded up."""
+    """W_c = softmax over taps of R[:, 9c:9c+9]."""
     return _reference_graph_softmax_call(r_blk, wc, h, w).enqueue(rt)
 
 
@@ -177,12 +266,12 @@ def reference_graph_softmax_launch(rt, r_blk, wc, h: int, w: int):
 
 
 def mapped_graph(rt, attn, wc, mapped, h: int, w: int, form: str):
-    """Sparse P Q_c P^T (MODEL.md §4.3 / §5). Geometry: global (w, h) rounded up."""
-    return _mapped_graph_call(attn, wc, mapped, h, w, form).enqueue(rt)
+    """Sparse P Q_c P^T (MODEL.md §4.3 / §5): the Pe / Qe tables, then the two sums."""
+    return _mapped_graph_call(rt, attn, wc, mapped, h, w, form).enqueue(rt)
 
 
 def mapped_graph_launch(rt, attn, wc, mapped, h: int, w: int, form: str):
-    return _mapped_graph_call(attn, wc, mapped, h, w, form).launch(rt)
+    return _mapped_graph_call(rt, attn, wc, mapped, h, w, form).launch(rt)
 
 
 # -- numpy forms (tests, validate) -------------------------------------------------------

@@ -2,16 +2,20 @@
  * q = Lq e3(t), k = Lk e3(t-1), the 7x7 windowed attention with its confidence, the
  * reference-graph softmax, and the sparse mapped-graph composition M_c = P Q_c P^T.
  *
- * One work-item per pixel; x is dimension 0, y dimension 1. Global sizes are rounded
- * up to the local size by the wrappers (OpenCL C 1.2 has no ragged work-groups), so
- * every kernel starts with a bounds check.
- *
  * Stencils, row-major: window positions j = 7(dy+3) + (dx+3), dy, dx in -3..3;
  * taps d = 3(dy+1) + (dx+1), dy, dx in -1..1.
  *
+ * Speed on PoCL (docs/POCL.md): the attention and mapped-graph kernels give each
+ * work-item VW consecutive pixels of one row as one explicit vector (`floatv`), which the
+ * planar layout stores contiguously; x is dimension 0. Neighbour reads along x come from
+ * copies with a zero border (written by the wrappers), so the inner loops have no bounds
+ * checks; out-of-image rows are skipped as a whole. No fma/mad/select/vloadN builtins:
+ * plain a * b + c, ternaries, and an under-aligned vector type for unaligned access.
+ *
  * Defines:
+ *   VW        vector width in pixels (8 or 16; default 8).
  *   SELF_LOOP (giga_attention)  1: a'(m, 24) += 1 (release `giga-tof`); 0: paper form.
- *   W_PLUS_I  (giga_mapped_graph) 1: Q_c from W_c with +1 on its centre tap d = 4, the
+ *   W_PLUS_I  (giga_graph_tables) 1: Q_c from W_c with +1 on its centre tap d = 4, the
  *             paper's A (W + I) A^T, eq. (5); 0: release form (P Q_c P^T from a').
  */
 
@@ -27,11 +31,56 @@
 #define BOX_R (WIN_R + TAP_R) /* (P Q)[m, v] is non-zero only for v within 4 of m */
 #define BOX_SIDE (2 * BOX_R + 1)
 
-inline int clamp_coord(int v, int n) { return v < 0 ? 0 : (v > n - 1 ? n - 1 : v); }
+#ifndef VW
+#define VW 8
+#endif
+#define CAT_(a, b) a##b
+#define CAT(a, b) CAT_(a, b)
+typedef CAT(float, VW) floatv;
+typedef CAT(int, VW) intv;
+typedef floatv floatv_u __attribute__((aligned(4))); /* unaligned vector access */
+typedef float16 float16_u __attribute__((aligned(4)));
+typedef float2 float2_u __attribute__((aligned(4)));
+#if VW == 8
+#define LANES ((intv)(0, 1, 2, 3, 4, 5, 6, 7))
+#elif VW == 16
+#define LANES ((intv)(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15))
+#else
+#error "VW must be 8 or 16"
+#endif
+/* Row length of a zero-bordered copy: the row rounded up to whole vectors plus the border
+ * on both sides, so a vector read at any in-row offset of the stencil stays in the row.
+ * The wrappers compute the same (giga_ops.padded_width). */
+#define PADDED_W(w, border) ((((w) + VW - 1) / VW) * VW + 2 * (border))
 
-inline float sigmoid(float x) { return 1.0f / (1.0f + exp(-x)); }
-/* Maxima below use a ternary, not fmax(): PoCL may compile builtins to out-of-line calls
- * (docs/POCL.md). */
+inline floatv load_v(__global const float *p) { return *(__global const floatv_u *)p; }
+inline void store_v(__global float *p, floatv v) { *(__global floatv_u *)p = v; }
+
+/* The `n` valid lanes of a row segment (n < VW only for the last vector of a row); the
+ * rest read as 0. Never reads past the row's end. */
+inline floatv load_row(__global const float *p, int n)
+{
+    if (n >= VW)
+        return load_v(p);
+    float v[VW];
+    for (int i = 0; i < VW; i++)
+        v[i] = i < n ? p[i] : 0.0f;
+    return *(floatv_u *)v;
+}
+
+inline void store_row(__global float *p, floatv v, int n)
+{
+    if (n >= VW) {
+        store_v(p, v);
+        return;
+    }
+    float s[VW];
+    *(floatv_u *)s = v;
+    for (int i = 0; i < n; i++)
+        p[i] = s[i];
+}
+
+inline int clamp_coord(int v, int n) { return v < 0 ? 0 : (v > n - 1 ? n - 1 : v); }
 
 /* The clamped-assignment rule (MODEL.md §4.3) along one axis. Row-major enumeration
  * makes the rule separable: the LAST window index that maps centre c to the in-image
@@ -51,7 +100,7 @@ inline int last_index(int c, int v, int n, int r)
 /* ---------------------------------------------------------------------------------
  * y = W x + b per pixel, 64 -> 64, W stored [out, in] (MODEL.md §4.2: q = Lq e3(t),
  * k = Lk e3(t-1)). Input in the blocked layout (64 channels = 4 aligned blocks of 16
- * per pixel), output planar [64][h][w]. */
+ * per pixel), output planar [64][h][w]. One work-item per pixel. */
 __kernel void giga_project(__global const float16 *restrict e3,   /* BLK [4][h+2][w+2][16] */
                            __global const float16 *restrict weight, /* [64][64] = [64][4] x 16 */
                            __global const float *restrict bias,    /* [64] */
@@ -77,61 +126,88 @@ __kernel void giga_project(__global const float16 *restrict e3,   /* BLK [4][h+2
 }
 
 /* ---------------------------------------------------------------------------------
+ * Zero-bordered copy along x: dst[c][y][border + x] = src[c][y][x] (PL [C][h][w] ->
+ * [C][h][dst_w]). dst's border and slack are zero from allocation; only the interior is
+ * written. One work-item per VW pixels of a row of a channel. */
+__kernel void giga_pad_x(__global const float *restrict src,
+                         __global float *restrict dst,
+                         const int h, const int w, const int dst_w, const int border)
+{
+    const int x0 = get_global_id(0) * VW, y = get_global_id(1), c = get_global_id(2);
+    if (x0 >= w || y >= h)
+        return;
+    const int n = w - x0;
+    store_row(dst + (c * h + y) * dst_w + border + x0, load_row(src + PL(c, y, x0, h, w), n), n);
+}
+
+/* ---------------------------------------------------------------------------------
  * Windowed attention (MODEL.md §4.2). l(m, j) = <q(m), k(m + off_j)> / 8 with k = 0
  * outside the image (logit 0 there, no bias); conf(m) = sigmoid(La . l(m, :) + ba)
  * over the 49 pre-softmax logits in order j; a(m, :) = softmax over all 49 logits,
- * outside positions included; SELF_LOOP adds 1 at the centre j = 24. */
+ * outside positions included; SELF_LOOP adds 1 at the centre j = 24.
+ * k comes zero-bordered along x (giga_pad_x, border 3); rows outside are skipped. */
 __kernel void giga_attention(__global const float *restrict q,       /* PL [64][h][w] */
-                             __global const float *restrict k,       /* PL [64][h][w] */
+                             __global const float *restrict kpad,    /* [64][h][PADDED_W(w, 3)] */
                              __global const float *restrict la_w,    /* [49] */
                              __global const float *restrict la_b,    /* [1] */
                              __global float *restrict attn,          /* PL [49][h][w] */
                              __global float *restrict conf,          /* PL [1][h][w] */
                              const int h, const int w)
 {
-    const int x = get_global_id(0), y = get_global_id(1);
-    if (x >= w || y >= h)
+    const int x0 = get_global_id(0) * VW, y = get_global_id(1);
+    if (x0 >= w || y >= h)
         return;
-    const int plane = h * w;
-    float logit[WIN_SIZE];
+    const int n = w - x0, plane = h * w;
+    const int kw = PADDED_W(w, WIN_R), kplane = h * kw;
+    floatv qv[FEATURES];
+    for (int c = 0; c < FEATURES; c++)
+        qv[c] = load_row(q + PL(c, y, x0, h, w), n);
+
+    floatv logit[WIN_SIZE];
     for (int dy = -WIN_R; dy <= WIN_R; dy++) {
-        for (int dx = -WIN_R; dx <= WIN_R; dx++) {
-            const int ny = y + dy, nx = x + dx;
-            float dot = 0.0f;
-            if (ny >= 0 && ny < h && nx >= 0 && nx < w) {
-                __global const float *qm = q + PL(0, y, x, h, w);
-                __global const float *kn = k + PL(0, ny, nx, h, w);
-                for (int c = 0; c < FEATURES; c++)
-                    dot += qm[c * plane] * kn[c * plane];
+        floatv acc[WIN_SIDE];
+        for (int i = 0; i < WIN_SIDE; i++)
+            acc[i] = 0.0f;
+        if (y + dy >= 0 && y + dy < h) {
+            /* padded x of pixel x0 - 3 is x0 */
+            __global const float *krow = kpad + (y + dy) * kw + x0;
+            for (int c = 0; c < FEATURES; c++, krow += kplane) {
+                const floatv qc = qv[c];
+                for (int i = 0; i < WIN_SIDE; i++)
+                    acc[i] += qc * load_v(krow + i);
             }
-            logit[WIN_SIDE * (dy + WIN_R) + (dx + WIN_R)] = dot * 0.125f; /* / sqrt(64) */
         }
+        for (int i = 0; i < WIN_SIDE; i++)
+            logit[WIN_SIDE * (dy + WIN_R) + i] = acc[i] * 0.125f; /* / sqrt(64) */
     }
-    float conf_logit = la_b[0], top = logit[0];
+
+    floatv conf_logit = la_b[0], top = logit[0];
     for (int j = 0; j < WIN_SIZE; j++) {
         conf_logit += la_w[j] * logit[j];
         top = logit[j] > top ? logit[j] : top;
     }
-    conf[PL(0, y, x, h, w)] = sigmoid(conf_logit);
-    float total = 0.0f;
+    store_row(conf + PL(0, y, x0, h, w), 1.0f / (1.0f + exp(-conf_logit)), n);
+    floatv total = 0.0f;
     for (int j = 0; j < WIN_SIZE; j++) {
         logit[j] = exp(logit[j] - top);
         total += logit[j];
     }
-    const float inv_total = 1.0f / total;
+    const floatv inv_total = 1.0f / total;
     for (int j = 0; j < WIN_SIZE; j++) {
-        float a = logit[j] * inv_total;
+        floatv a = logit[j] * inv_total;
 #if SELF_LOOP
         if (j == WIN_CENTRE)
             a += 1.0f;
 #endif
-        attn[PL(j, y, x, h, w)] = a;
+        store_row(attn + PL(j, y, x0, h, w), a, n);
     }
 }
 
 /* ---------------------------------------------------------------------------------
  * Reference graph (MODEL.md §4.1): W_c = softmax over taps of R[:, 9c : 9c+9], c = 0, 1.
- * R is the 18-channel conv output in the blocked layout; W is planar [18][h][w]. */
+ * R is the 18-channel conv output in the blocked layout; W is planar [18][h][w].
+ * One work-item per pixel; the 18 values are one float16 (taps 0..15) and a float2
+ * (16, 17), so the exponentials run as two vector calls. */
 __kernel void giga_reference_graph_softmax(__global const float *restrict r, /* BLK 18 ch */
                                            __global float *restrict wc,      /* PL [18][h][w] */
                                            const int h, const int w)
@@ -139,36 +215,60 @@ __kernel void giga_reference_graph_softmax(__global const float *restrict r, /* 
     const int x = get_global_id(0), y = get_global_id(1);
     if (x >= w || y >= h)
         return;
-    for (int c = 0; c < 2; c++) {
-        float v[TAPS], top = r[BLK(TAPS * c, y, x, h, w)];
-        for (int d = 0; d < TAPS; d++) {
-            v[d] = r[BLK(TAPS * c + d, y, x, h, w)];
-            top = v[d] > top ? v[d] : top;
-        }
-        float total = 0.0f;
-        for (int d = 0; d < TAPS; d++) {
-            v[d] = exp(v[d] - top);
-            total += v[d];
-        }
-        const float inv_total = 1.0f / total;
-        for (int d = 0; d < TAPS; d++)
-            wc[PL(TAPS * c + d, y, x, h, w)] = v[d] * inv_total;
+    const float16 lo = *(__global const float16 *)(r + BLK(0, y, x, h, w));
+    const float2 hi = *(__global const float2 *)(r + BLK(16, y, x, h, w));
+    float top0 = lo.s0, top1 = lo.s9;
+    top0 = lo.s1 > top0 ? lo.s1 : top0;
+    top0 = lo.s2 > top0 ? lo.s2 : top0;
+    top0 = lo.s3 > top0 ? lo.s3 : top0;
+    top0 = lo.s4 > top0 ? lo.s4 : top0;
+    top0 = lo.s5 > top0 ? lo.s5 : top0;
+    top0 = lo.s6 > top0 ? lo.s6 : top0;
+    top0 = lo.s7 > top0 ? lo.s7 : top0;
+    top0 = lo.s8 > top0 ? lo.s8 : top0;
+    top1 = lo.sa > top1 ? lo.sa : top1;
+    top1 = lo.sb > top1 ? lo.sb : top1;
+    top1 = lo.sc > top1 ? lo.sc : top1;
+    top1 = lo.sd > top1 ? lo.sd : top1;
+    top1 = lo.se > top1 ? lo.se : top1;
+    top1 = lo.sf > top1 ? lo.sf : top1;
+    top1 = hi.s0 > top1 ? hi.s0 : top1;
+    top1 = hi.s1 > top1 ? hi.s1 : top1;
+    const float16 shift = (float16)(top0, top0, top0, top0, top0, top0, top0, top0, top0,
+                                    top1, top1, top1, top1, top1, top1, top1);
+    float e[16 + 2];
+    *(float16_u *)e = exp(lo - shift);
+    *(float2_u *)(e + 16) = exp(hi - top1);
+    float total0 = 0.0f, total1 = 0.0f;
+    for (int d = 0; d < TAPS; d++) {
+        total0 += e[d];
+        total1 += e[TAPS + d];
+    }
+    const float inv0 = 1.0f / total0, inv1 = 1.0f / total1;
+    for (int d = 0; d < TAPS; d++) {
+        wc[PL(d, y, x, h, w)] = e[d] * inv0;
+        wc[PL(TAPS + d, y, x, h, w)] = e[TAPS + d] * inv1;
     }
 }
 
 /* ---------------------------------------------------------------------------------
  * Mapped graph (MODEL.md §4.3; paper form §5, eq. (5)), without dense matrices.
  *
- * P[m, u] = a(m, jlast(m, u)) for u in m's clamped 7x7 window, Q_c[u, v] =
- * W_c(u, dlast(u, v)) for v in u's clamped 3x3 stencil ("last" = the clamped-assignment
- * rule, see last_index). Then
- *     M_c[m, n] = sum_v (P Q_c)[m, v] P[n, v],
- *     (P Q_c)[m, v] = sum_{u in win(m)} P[m, u] Q_c[u, v],
- * and (P Q_c)[m, .] lives in the 9x9 box around m, which also holds n's whole window
- * for every tap target n = clamp(m + off_d). So each pixel first accumulates its row
- * of P Q_c in a private 9x9 box (<= 49 x 9 terms), then reads it against P[n, .] for
- * each tap (<= 9 x 49 terms): linear in N.
- * mapped_c(m, d) = M_c[m, n], or 0 where Q_c[m, n] = 0 (an underflowed softmax weight). */
+ * Relative to a node, both sparse matrices become per-offset tables ("effective" P, Q):
+ *     Pe[o](m)   = P[m, m + o]     = a(m, jlast(m, m + o)),  o in the 7x7 window,
+ *     Qe_c[t](u) = Q_c[u, u + t]   = W_c(u, dlast(u, u + t)), t in the 3x3 stencil,
+ * zero where m + o (u + t) is outside the image ("last" = the clamped-assignment rule,
+ * see last_index; W_PLUS_I's +1 sits on the source tap d = 4). Then with v = m + b,
+ *     (P Q_c)[m, m + b] = sum_o Pe[o](m) Qe_c[b - o](m + o),   |b| <= 4 per axis,
+ *     M_c[m, n]         = sum_b (P Q_c)[m, m + b] Pe[b - (n - m)](n),
+ * and for tap d, n = clamp(m + off_d): mapped_c(m, d) = M_c[m, n], or 0 where
+ * Q_c[m, n] = Qe_c[n - m](m) = 0 (a softmax weight that underflowed to 0).
+ * giga_graph_tables builds Pe and Qe once (zero-bordered, so every read of a neighbour
+ * is in bounds and needs no check); giga_mapped_graph does the two sums on VW pixels at
+ * once, for all 9 unclamped offsets n - m, and picks the clamped one per lane. */
+
+#define PE_BORDER 1  /* Pe is read at n = m + (-1..1) */
+#define QE_BORDER 3  /* Qe is read at u = m + (-3..3) */
 
 inline float graph_weight(__global const float *wc, int c, int d, int y, int x, int h, int w)
 {
@@ -180,53 +280,109 @@ inline float graph_weight(__global const float *wc, int c, int d, int y, int x, 
 #endif
 }
 
-__kernel void giga_mapped_graph(__global const float *restrict attn,   /* PL [49][h][w]: a' or a */
-                                __global const float *restrict wc,     /* PL [18][h][w] */
-                                __global float *restrict mapped,       /* PL [18][h][w] */
+/* One work-item per pixel (scalar: a gather through the assignment rule). */
+__kernel void giga_graph_tables(__global const float *restrict attn,  /* PL [49][h][w]: a' or a */
+                                __global const float *restrict wc,    /* PL [18][h][w] */
+                                __global float *restrict pe,          /* [49][h+2][PADDED_W(w, 1)] */
+                                __global float *restrict qe,          /* [18][h+6][PADDED_W(w, 3)] */
                                 const int h, const int w)
 {
-    const int mx = get_global_id(0), my = get_global_id(1);
-    if (mx >= w || my >= h)
+    const int x = get_global_id(0), y = get_global_id(1);
+    if (x >= w || y >= h)
         return;
-    /* m's clamped window: distinct in-image nodes u (each assignment slot once) */
-    const int uy0 = max(my - WIN_R, 0), uy1 = min(my + WIN_R, h - 1);
-    const int ux0 = max(mx - WIN_R, 0), ux1 = min(mx + WIN_R, w - 1);
+    const int pw = PADDED_W(w, PE_BORDER), qw = PADDED_W(w, QE_BORDER);
+    __global float *p = pe + (y + PE_BORDER) * pw + x + PE_BORDER;
+    for (int oy = 0; oy < WIN_SIDE; oy++) {
+        const int iy = last_index(y, y + oy - WIN_R, h, WIN_R);
+        const bool in_y = y + oy - WIN_R >= 0 && y + oy - WIN_R < h;
+        for (int ox = 0; ox < WIN_SIDE; ox++, p += (h + 2 * PE_BORDER) * pw) {
+            const int ix = last_index(x, x + ox - WIN_R, w, WIN_R);
+            const bool in = in_y && x + ox - WIN_R >= 0 && x + ox - WIN_R < w;
+            *p = in ? attn[PL(WIN_SIDE * iy + ix, y, x, h, w)] : 0.0f;
+        }
+    }
+    __global float *qp = qe + (y + QE_BORDER) * qw + x + QE_BORDER;
     for (int c = 0; c < 2; c++) {
-        float pq[BOX_SIDE * BOX_SIDE]; /* (P Q_c)[m, v], v = m + (by - 4, bx - 4) */
-        for (int i = 0; i < BOX_SIDE * BOX_SIDE; i++)
-            pq[i] = 0.0f;
-        for (int uy = uy0; uy <= uy1; uy++) {
-            const int jy = last_index(my, uy, h, WIN_R);
-            for (int ux = ux0; ux <= ux1; ux++) {
-                const int jx = last_index(mx, ux, w, WIN_R);
-                const float p = attn[PL(WIN_SIDE * jy + jx, my, mx, h, w)];
-                for (int vy = max(uy - TAP_R, 0); vy <= min(uy + TAP_R, h - 1); vy++) {
-                    const int ty = last_index(uy, vy, h, TAP_R);
-                    for (int vx = max(ux - TAP_R, 0); vx <= min(ux + TAP_R, w - 1); vx++) {
-                        const int tx = last_index(ux, vx, w, TAP_R);
-                        const float qv = graph_weight(wc, c, TAP_SIDE * ty + tx, uy, ux, h, w);
-                        pq[(vy - my + BOX_R) * BOX_SIDE + (vx - mx + BOX_R)] += p * qv;
-                    }
-                }
+        for (int ty = 0; ty < TAP_SIDE; ty++) {
+            const int iy = last_index(y, y + ty - TAP_R, h, TAP_R);
+            const bool in_y = y + ty - TAP_R >= 0 && y + ty - TAP_R < h;
+            for (int tx = 0; tx < TAP_SIDE; tx++, qp += (h + 2 * QE_BORDER) * qw) {
+                const int ix = last_index(x, x + tx - TAP_R, w, TAP_R);
+                const bool in = in_y && x + tx - TAP_R >= 0 && x + tx - TAP_R < w;
+                *qp = in ? graph_weight(wc, c, TAP_SIDE * iy + ix, y, x, h, w) : 0.0f;
             }
         }
-        for (int d = 0; d < TAPS; d++) {
-            const int ny = clamp_coord(my + d / TAP_SIDE - TAP_R, h);
-            const int nx = clamp_coord(mx + d % TAP_SIDE - TAP_R, w);
-            /* Q_c[m, n] holds the last tap landing on n */
-            const int dlast = TAP_SIDE * last_index(my, ny, h, TAP_R) + last_index(mx, nx, w, TAP_R);
-            float sum = 0.0f;
-            if (graph_weight(wc, c, dlast, my, mx, h, w) != 0.0f) {
-                for (int vy = max(ny - WIN_R, 0); vy <= min(ny + WIN_R, h - 1); vy++) {
-                    const int jy = last_index(ny, vy, h, WIN_R);
-                    for (int vx = max(nx - WIN_R, 0); vx <= min(nx + WIN_R, w - 1); vx++) {
-                        const int jx = last_index(nx, vx, w, WIN_R);
-                        sum += pq[(vy - my + BOX_R) * BOX_SIDE + (vx - mx + BOX_R)]
-                             * attn[PL(WIN_SIDE * jy + jx, ny, nx, h, w)];
-                    }
+    }
+}
+
+__kernel void giga_mapped_graph(__global const float *restrict pe,  /* giga_graph_tables' */
+                                __global const float *restrict qe,
+                                __global float *restrict mapped,    /* PL [18][h][w] */
+                                const int h, const int w)
+{
+    const int x0 = get_global_id(0) * VW, my = get_global_id(1);
+    if (x0 >= w || my >= h)
+        return;
+    const int n = w - x0, plane = h * w;
+    const int pw = PADDED_W(w, PE_BORDER), pplane = (h + 2 * PE_BORDER) * pw;
+    const int qw = PADDED_W(w, QE_BORDER), qplane = (h + 2 * QE_BORDER) * qw;
+    const intv mx = x0 + LANES;
+    /* Pe at pixel (y, x0 + dx): pe_at + (y * pw + dx) */
+    __global const float *pe_at = pe + PE_BORDER * pw + x0 + PE_BORDER;
+    for (int c = 0; c < 2; c++) {
+        __global const float *qc = qe + c * TAPS * qplane;
+        /* (P Q_c)[m, m + b], b = (by - 4, bx - 4), one box row at a time in registers */
+        floatv box[BOX_SIDE * BOX_SIDE];
+        for (int by = 0; by < BOX_SIDE; by++) {
+            floatv row[BOX_SIDE];
+            for (int i = 0; i < BOX_SIDE; i++)
+                row[i] = 0.0f;
+            for (int ty = 0; ty < TAP_SIDE; ty++) {
+                const int oy = by - ty, uy = my + oy - WIN_R;
+                if (oy < 0 || oy >= WIN_SIDE || uy < 0 || uy >= h)
+                    continue; /* Pe[o](m) = 0: u outside the image */
+                for (int ox = 0; ox < WIN_SIDE; ox++) {
+                    const floatv p = load_v(pe_at + (WIN_SIDE * oy + ox) * pplane + my * pw);
+                    /* Qe_c[t](u) at u = (uy, x0 + ox - 3): padded x0 + ox */
+                    __global const float *qu = qc + (uy + QE_BORDER) * qw + x0 + ox
+                                               + TAP_SIDE * ty * qplane;
+                    for (int tx = 0; tx < TAP_SIDE; tx++)
+                        row[ox + tx] += p * load_v(qu + tx * qplane);
                 }
             }
-            mapped[PL(TAPS * c + d, my, mx, h, w)] = sum;
+            for (int i = 0; i < BOX_SIDE; i++)
+                box[BOX_SIDE * by + i] = row[i];
+        }
+        /* M_c[m, m + delta] for the 9 unclamped delta = off_d */
+        floatv m_delta[TAPS];
+        for (int dy = -TAP_R; dy <= TAP_R; dy++) {
+            const bool row_in = my + dy >= 0 && my + dy < h;
+            for (int dx = -TAP_R; dx <= TAP_R; dx++) {
+                floatv acc = 0.0f;
+                if (row_in) {
+                    for (int oy = 0; oy < WIN_SIDE; oy++) {
+                        __global const float *pn = pe_at + (my + dy) * pw + dx
+                                                   + WIN_SIDE * oy * pplane;
+                        const floatv *b = box + BOX_SIDE * (dy + TAP_R + oy) + dx + TAP_R;
+                        for (int ox = 0; ox < WIN_SIDE; ox++)
+                            acc += b[ox] * load_v(pn + ox * pplane);
+                    }
+                }
+                m_delta[TAP_SIDE * (dy + TAP_R) + dx + TAP_R] = acc;
+            }
+        }
+        /* tap d -> n = clamp(m + off_d): the row is uniform, the column per lane */
+        __global const float *q_m = qc + (my + QE_BORDER) * qw + x0 + QE_BORDER;
+        for (int d = 0; d < TAPS; d++) {
+            const int dy = d / TAP_SIDE - TAP_R, dx = d % TAP_SIDE - TAP_R;
+            const int ty = (my + dy >= 0 && my + dy < h) ? dy + TAP_R : TAP_R;
+            const int t = TAP_SIDE * ty + dx + TAP_R, t_centre = TAP_SIDE * ty + TAP_R;
+            const intv clamped = (mx + dx < 0) | (mx + dx >= w);
+            const floatv mv = clamped ? m_delta[t_centre] : m_delta[t];
+            const floatv q_mn = clamped ? load_v(q_m + t_centre * qplane)
+                                        : load_v(q_m + t * qplane);
+            store_row(mapped + PL(TAPS * c + d, my, x0, h, w),
+                      q_mn != 0.0f ? mv : (floatv)0.0f, n);
         }
     }
 }
