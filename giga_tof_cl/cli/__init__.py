@@ -21,6 +21,7 @@ COMMANDS = {
     "train": "giga_tof_cl.cli.train:train",
     "synth": "giga_tof_cl.cli.data:synth",
     "synth-dataset": "giga_tof_cl.cli.data:synth_dataset",
+    "eval": "giga_tof_cl.cli.data:evaluate",
 }
 
 

@@ -6,10 +6,12 @@ the commands so that the engine's CLI starts without moderngl or matplotlib.
 """
 from __future__ import annotations
 
+import json
 import time
 from pathlib import Path
 
 import click
+import numpy as np
 
 BASELINES = ("noisy", "bilateral")
 MODEL_METHODS = ("glrun", "giga-tof", "giga-tof-paper")
@@ -17,12 +19,12 @@ METHODS = BASELINES + MODEL_METHODS
 JSON_KEYS = ("method", "model", "frames", "MAE", "RMSE", "AbsRel", "delta1", "TEPE", "ms_per_frame")
 
 
-def _progress(total, desc):
+def _progress(total, desc, unit="frame"):
     from tqdm import tqdm
 
     from giga_tof_cl.cli import is_quiet
 
-    return tqdm(total=total, desc=desc, unit="frame", disable=is_quiet(), leave=False)
+    return tqdm(total=total, desc=desc, unit=unit, disable=is_quiet(), leave=False)
 
 
 @click.command("synth")
@@ -81,3 +83,186 @@ def synth_dataset(out, scenes, paths, frames, test_scenes, size, preset, seed, o
                               overwrite=overwrite, progress=bar.update)
     elapsed = time.perf_counter() - start
     click.echo(f"wrote {total} frames to {out} in {elapsed:.1f} s ({total / elapsed:.1f} frames/s)")
+
+
+# ---------------------------------------------------------------- eval
+
+DEFAULT_MODELS = {"glrun": "glrun-dvtof", "giga-tof": "giga-tof-dvtof",
+                  "giga-tof-paper": "giga-tof-paper-dvtof"}
+
+
+class _TorchEngine:
+    """The torch reference behind the Engine's sensor-space interface (--backend torch):
+    same streams (a GIGA frame's reference is the previous input frame of its frequency,
+    the first frame its own), same conversion and unwrapping (Engine.denoise)."""
+
+    def __init__(self, model, device=None):
+        import torch
+
+        from giga_tof_cl.engine import check_network_iq
+        from giga_tof_cl.modelfile import resolve_model
+        from giga_tof_train import load_model
+
+        self._torch, self._check = torch, check_network_iq
+        self.module = load_model(resolve_model(model), device or "cpu")
+        self.metadata = self.module.metadata
+        self.architecture = self.metadata["architecture"]
+        self.input_space = dict(self.metadata["input"])
+        self._device = device or "cpu"
+        self._previous = None
+
+    def denoise_iq(self, iq):
+        torch = self._torch
+        x = torch.from_numpy(self._check(iq)).to(self._device)  # (F, 2, H, W)
+        with torch.no_grad():
+            if self.architecture == "glrun":
+                out = self.module(x)
+            else:
+                ref = x if self._previous is None or self._previous.shape != x.shape else self._previous
+                out = self.module(x, ref)
+        self._previous = x
+        return out.cpu().numpy()
+
+    def reset(self):
+        self._previous = None
+
+    def close(self):
+        self._previous = None
+
+    def denoise(self, frame):
+        from giga_tof_cl.engine import Engine
+
+        return Engine.denoise(self, frame)  # the sensor-space logic lives once, in Engine
+
+
+def _predictor(method, model, device, backend):
+    """-> (predict(frame) -> depth, reset(), close(), model name or None)."""
+    from giga_tof_train import baselines
+
+    if method in baselines.BASELINES:
+        fn = baselines.BASELINES[method]
+        return (lambda fr: fn(fr.iq, fr.frequencies_hz)), (lambda: None), (lambda: None), None
+    model = model or DEFAULT_MODELS[method]
+    if backend == "torch":
+        engine = _TorchEngine(model, device)
+    else:
+        from giga_tof_cl import Engine
+
+        engine = Engine(model, device)
+    arch = engine.architecture
+    if arch != method:
+        raise InputError(f"model {model} is a {arch} model, not {method}")
+    return (lambda fr: engine.denoise(fr)["depth"]), engine.reset, engine.close, str(model)
+
+
+@click.command("eval")
+@click.argument("data", type=click.Path(exists=True, file_okay=False, path_type=Path))
+@click.option("--method", "-m", "methods", multiple=True, type=click.Choice(METHODS),
+              help="Repeatable [noisy and bilateral].")
+@click.option("--model", default=None, help="Model name or file for the model methods "
+              "[glrun-dvtof / giga-tof-dvtof / giga-tof-paper-dvtof].")
+@click.option("--device", default=None, help="OpenCL device (see `giga-tof devices`), or a torch "
+              "device with --backend torch.")
+@click.option("--backend", type=click.Choice(["opencl", "torch"]), default="opencl", show_default=True)
+@click.option("--json", "json_path", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="Write the rows as a JSON list.")
+@click.option("--figures", type=click.Path(file_okay=False, path_type=Path), default=None,
+              help="Write depth/error maps and x-t slices (PNG) of the first sequence here.")
+@click.option("--max-frames", type=int, default=None, help="Evaluate at most this many frames per sequence.")
+def evaluate(data, methods, model, device, backend, json_path, figures, max_frames):
+    """Table 1 metrics (MAE, RMSE, AbsRel, delta1, TEPE; DATA.md) of baselines and models on
+    synthetic data. DATA: a sequence folder or a split folder (e.g. DATA/test).
+    ms_per_frame is the median time per frame of the method alone (no file reading).
+
+    Example: giga-tof eval data/dvtof/test -m noisy -m bilateral -m giga-tof --json t1.json
+    """
+    from giga_tof_train import metrics
+    from giga_tof_train.synth.dataset import DATASET_MANIFEST, find_sequences, load_sequence
+
+    if (data / DATASET_MANIFEST).is_file():
+        raise InputError(f"{data} is a dataset root: pass one split, e.g. {data / 'test'} or "
+                         f"{data / 'test-edge'}")
+    if max_frames is not None and max_frames < 2:
+        raise InputError(f"--max-frames must be at least 2 (TEPE needs a predecessor), got {max_frames}")
+    methods = tuple(dict.fromkeys(methods or BASELINES))
+    model_methods = [m for m in methods if m in MODEL_METHODS]
+    if model and len(model_methods) != 1:
+        raise InputError("--model needs exactly one model method (--method glrun|giga-tof|giga-tof-paper)")
+    seqs = find_sequences(data)
+    predictors = {m: _predictor(m, model, device, backend) for m in methods}
+    rows = {m: [] for m in methods}
+    times = {m: [] for m in methods}
+    first = None  # the first sequence's depths, for the figures
+    try:
+        with _progress(len(seqs), "eval", unit="sequence") as bar:
+            for s_idx, seq in enumerate(seqs):
+                if max_frames:
+                    frames, _ = _load_prefix(load_sequence, seq, max_frames)
+                else:
+                    frames, _ = load_sequence(seq)
+                gts = [f.channels["gt.depth"] for f in frames]
+                flows = [np.stack([f.channels["gt.flow.u"], f.channels["gt.flow.v"]]) for f in frames]
+                occluded = [f.channels["gt.occluded"] > 0.5 for f in frames]
+                keep = {}
+                for m in methods:
+                    predict, reset, _, _ = predictors[m]
+                    reset()
+                    preds = []
+                    for fr in frames:
+                        t0 = time.perf_counter()
+                        preds.append(predict(fr))
+                        times[m].append(time.perf_counter() - t0)
+                    rows[m] += metrics.sequence_frame_metrics(preds, gts, flows, occluded)
+                    if s_idx == 0:
+                        keep[m] = np.stack(preds)
+                if s_idx == 0:
+                    first = (seq, np.stack(gts), keep)
+                bar.update(1)
+    finally:
+        for _, _, close, _ in predictors.values():
+            close()
+    table = []
+    for m in methods:
+        avg = metrics.average(rows[m])
+        row = {"method": m, "model": predictors[m][3], "frames": len(rows[m]),
+               **{k: avg[k] for k in ("MAE", "RMSE", "AbsRel", "delta1", "TEPE")},
+               "ms_per_frame": float(np.median(times[m]) * 1000)}
+        table.append((row, avg["TEPE_nocc"]))
+    _print_table(table)
+    if json_path:
+        from giga_tof_cl.io import atomic_write
+
+        json_path.parent.mkdir(parents=True, exist_ok=True)
+        with atomic_write(json_path) as tmp:
+            tmp.write_text(json.dumps([r for r, _ in table], indent=1) + "\n")
+    if figures:
+        _write_figures(figures, *first)
+
+
+def _load_prefix(load_sequence, seq, n):
+    from giga_tof_train.synth.dataset import read_manifest
+
+    count = len(read_manifest(seq)["frames"])
+    return load_sequence(seq, range(min(n, count)))
+
+
+def _print_table(table):
+    head = f"{'method':<16}{'frames':>7}{'MAE':>9}{'RMSE':>9}{'AbsRel':>9}{'delta1':>9}{'TEPE':>9}" \
+           f"{'TEPE_nocc':>11}{'ms/frame':>10}  model"
+    click.echo(head)
+    for r, nocc in table:
+        click.echo(f"{r['method']:<16}{r['frames']:>7}{r['MAE']:>9.4f}{r['RMSE']:>9.4f}"
+                   f"{r['AbsRel']:>9.4f}{r['delta1']:>9.4f}{r['TEPE']:>9.4f}{nocc:>11.4f}"
+                   f"{r['ms_per_frame']:>10.1f}  {r['model'] or '-'}")
+
+
+def _write_figures(folder, seq, gt, preds):
+    from giga_tof_train import figures
+
+    t = len(gt) // 2
+    row = gt.shape[1] // 2
+    figures.depth_error_figure(gt[t], {m: p[t] for m, p in preds.items()},
+                               folder / f"{seq.name}_frame{t:05d}.png", title=f"{seq.name} frame {t}")
+    figures.xt_slice_figure(gt, preds, row, folder / f"{seq.name}_xt_row{row}.png",
+                            title=f"{seq.name}: x-t slice at row {row}")
+    click.echo(f"figures in {folder}")

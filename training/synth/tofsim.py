@@ -44,14 +44,14 @@ import numpy as np
 from giga_tof_cl import tof
 
 
-# Defaults: tuned so the noisy input's MAE on the default test split is in DATA.md's
-# 5-15 cm band (see the report in docs / bench/results).
+# Defaults: chosen so that the noisy input's MAE on the default test split lies in DATA.md's
+# 5-15 cm band (most of it from wrong wrap counts at weak pixels, like a raw Kinect v2).
 @dataclass(frozen=True)
 class NoiseModel:
     white_wall_counts: float = 3000.0  # amplitude of a white wall facing the camera at 1 m
     ambient: float = 150.0  # counts per sample of reflected ambient light for albedo 1
-    sigma_read: float = 8.0  # read noise std per sample, counts
-    kappa: float = 1.0  # shot noise variance per count of sample value
+    sigma_read: float = 5.0  # read noise std per sample, counts
+    kappa: float = 0.5  # shot noise variance per count of sample value
     saturation: float = 12000.0  # per-sample clip, counts
 
     def as_dict(self):

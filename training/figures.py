@@ -1,0 +1,98 @@
+"""Figures of depth results (matplotlib, Agg backend; torch-free), reused by eval and the demo.
+
+- `depth_error_figure`: one frame's depth maps (ground truth and each method) with one
+  colormap and one shared depth scale, and their absolute error maps with one shared error
+  scale (paper Fig. 4 layout);
+- `xt_slice_figure`: x-t slices (paper Fig. 6): the depth along a fixed image row stacked over
+  time, per method, shared scale; flicker shows as horizontal streaks.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+COLORMAP = "turbo"
+
+
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _depth_range(gt):
+    g = np.asarray(gt)
+    g = g[(g > 0.01) & (g < 10)]
+    if g.size == 0:
+        return 0.0, 10.0
+    return float(np.percentile(g, 1)), float(np.percentile(g, 99))
+
+
+def _save(fig, path):
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.stem}.tmp.png")
+    fig.savefig(tmp, dpi=100, bbox_inches="tight")
+    tmp.replace(path)
+
+
+def depth_error_figure(gt, preds: dict, path, title=None, max_error=None):
+    """Row 1: GT and every prediction (depth, m); row 2: |pred - gt| where gt is valid (m).
+    Zero (dropped) predictions show black."""
+    plt = _pyplot()
+    gt = np.asarray(gt, np.float64)
+    lo, hi = _depth_range(gt)
+    valid = (gt > 0.01) & (gt < 10)
+    errors = {k: np.where(valid & (p > 0), np.abs(p - gt), np.nan) for k, p in preds.items()}
+    if max_error is None:
+        finite = np.concatenate([e[np.isfinite(e)] for e in errors.values()] or [np.zeros(1)])
+        max_error = float(np.percentile(finite, 99)) if finite.size else 0.1
+        max_error = max(max_error, 1e-3)
+    cols = len(preds) + 1
+    fig, axes = plt.subplots(2, cols, figsize=(3.2 * cols, 5.4), squeeze=False)
+    cmap = plt.get_cmap(COLORMAP).with_extremes(bad="black")
+    im_d = axes[0, 0].imshow(np.where(valid, gt, np.nan), cmap=cmap, vmin=lo, vmax=hi)
+    axes[0, 0].set_title("GT")
+    axes[1, 0].axis("off")
+    for j, (name, p) in enumerate(preds.items(), start=1):
+        axes[0, j].imshow(np.where(np.asarray(p) > 0, p, np.nan), cmap=cmap, vmin=lo, vmax=hi)
+        axes[0, j].set_title(name)
+        im_e = axes[1, j].imshow(errors[name], cmap=cmap, vmin=0, vmax=max_error)
+        axes[1, j].set_title(f"|error| {name}")
+    for ax in axes.flat:
+        ax.set_xticks([])
+        ax.set_yticks([])
+    fig.colorbar(im_d, ax=axes[0].tolist(), shrink=0.8, label="depth (m)")
+    if preds:
+        fig.colorbar(im_e, ax=axes[1].tolist(), shrink=0.8, label="|error| (m)")
+    if title:
+        fig.suptitle(title)
+    _save(fig, path)
+    plt.close(fig)
+
+
+def xt_slice_figure(gt_seq, preds_seq: dict, row: int, path, title=None):
+    """x-t slices along image `row`: (T, W) images of GT and each method, shared scale."""
+    plt = _pyplot()
+    gt_seq = np.asarray(gt_seq, np.float64)
+    lo, hi = _depth_range(gt_seq[:, row])
+    cols = len(preds_seq) + 1
+    fig, axes = plt.subplots(1, cols, figsize=(3.2 * cols, 4.0), squeeze=False)
+    cmap = plt.get_cmap(COLORMAP).with_extremes(bad="black")
+    items = [("GT", gt_seq)] + list(preds_seq.items())
+    for ax, (name, seq) in zip(axes[0], items):
+        s = np.asarray(seq, np.float64)[:, row]
+        im = ax.imshow(np.where(s > 0, s, np.nan), cmap=cmap, vmin=lo, vmax=hi, aspect="auto",
+                       interpolation="nearest")
+        ax.set_title(name)
+        ax.set_xlabel("x (pixel)")
+    axes[0, 0].set_ylabel("t (frame)")
+    fig.colorbar(im, ax=axes[0].tolist(), shrink=0.8, label=f"depth (m), row {row}")
+    if title:
+        fig.suptitle(title)
+    _save(fig, path)
+    plt.close(fig)
