@@ -13,6 +13,8 @@ from pathlib import Path
 import click
 import numpy as np
 
+from giga_tof_cl.errors import InputError
+
 BASELINES = ("noisy", "bilateral")
 MODEL_METHODS = ("glrun", "giga-tof", "giga-tof-paper")
 METHODS = BASELINES + MODEL_METHODS
@@ -98,10 +100,10 @@ class _TorchEngine:
 
     def __init__(self, model, device=None):
         import torch
+        from giga_tof_train import load_model
 
         from giga_tof_cl.engine import check_network_iq
         from giga_tof_cl.modelfile import resolve_model
-        from giga_tof_train import load_model
 
         self._torch, self._check = torch, check_network_iq
         self.module = load_model(resolve_model(model), device or "cpu")
