@@ -93,50 +93,6 @@ DEFAULT_MODELS = {"glrun": "glrun-dvtof", "giga-tof": "giga-tof-dvtof",
                   "giga-tof-paper": "giga-tof-paper-dvtof"}
 
 
-class _TorchEngine:
-    """The torch reference behind the Engine's sensor-space interface (--backend torch):
-    same streams (a GIGA frame's reference is the previous input frame of its frequency,
-    the first frame its own), same conversion and unwrapping (Engine.denoise)."""
-
-    def __init__(self, model, device=None):
-        import torch
-        from giga_tof_train import load_model
-
-        from giga_tof_cl.engine import check_network_iq
-        from giga_tof_cl.modelfile import resolve_model
-
-        self._torch, self._check = torch, check_network_iq
-        self.module = load_model(resolve_model(model), device or "cpu")
-        self.metadata = self.module.metadata
-        self.architecture = self.metadata["architecture"]
-        self.input_space = dict(self.metadata["input"])
-        self._device = device or "cpu"
-        self._previous = None
-
-    def denoise_iq(self, iq):
-        torch = self._torch
-        x = torch.from_numpy(self._check(iq)).to(self._device)  # (F, 2, H, W)
-        with torch.no_grad():
-            if self.architecture == "glrun":
-                out = self.module(x)
-            else:
-                ref = x if self._previous is None or self._previous.shape != x.shape else self._previous
-                out = self.module(x, ref)
-        self._previous = x
-        return out.cpu().numpy()
-
-    def reset(self):
-        self._previous = None
-
-    def close(self):
-        self._previous = None
-
-    def denoise(self, frame):
-        from giga_tof_cl.engine import Engine
-
-        return Engine.denoise(self, frame)  # the sensor-space logic lives once, in Engine
-
-
 def _predictor(method, model, device, backend):
     """-> (predict(frame) -> depth, reset(), close(), model name or None)."""
     from giga_tof_train import baselines
@@ -145,8 +101,10 @@ def _predictor(method, model, device, backend):
         fn = baselines.BASELINES[method]
         return (lambda fr: fn(fr.iq, fr.frequencies_hz)), (lambda: None), (lambda: None), None
     model = model or DEFAULT_MODELS[method]
-    if backend == "torch":
-        engine = _TorchEngine(model, device)
+    if backend == "torch":  # the torch reference behind the Engine's interface (CPU)
+        from giga_tof_train.torch_engine import TorchEngine
+
+        engine = TorchEngine(model)
     else:
         from giga_tof_cl import Engine
 
