@@ -25,7 +25,7 @@ import numpy as np
 
 from giga_tof_cl import tof
 from giga_tof_cl.errors import InputError
-from giga_tof_cl.modelfile import load_model, resolve_model
+from giga_tof_cl.modelfile import DEFAULT_MODEL, load_model, resolve_model
 from giga_tof_cl.network import GIGA_ARCHITECTURES, Network
 from giga_tof_cl.runtime import Runtime, get_runtime
 
@@ -48,10 +48,54 @@ def check_network_iq(iq) -> np.ndarray:
     return a if a.ndim == 4 else a[None]
 
 
+def check_stream_shape(stream_shape, x: np.ndarray) -> None:
+    """InputError when frame x (F, 2, H, W) does not continue a stream of `stream_shape`
+    (F, H, W) (None: no stream running)."""
+    f, _, h, w = x.shape
+    if stream_shape not in (None, (f, h, w)):
+        raise InputError(f"frame of shape {(f, 2, h, w)} in the middle of a stream of "
+                         f"{stream_shape[0]} x (2, {stream_shape[1]}, {stream_shape[2]}) "
+                         f"frames: call reset() to start a new stream")
+
+
+def denoise_frame(denoise_iq, frame, input_space: dict) -> dict:
+    """Sensor-space Frame -> dict(depth, amplitude, valid, confidence, iq) through a
+    network-space `denoise_iq` ((F, 2, H, W) -> same): radial depth (m) by phase
+    unwrapping of the denoised I/Q, the mean amplitude over frequencies, validity, the
+    unwrapping confidence, and the denoised sensor-space I/Q (F, 2, H, W). Non-finite
+    input pixels are zeroed before the network and come out invalid with depth 0 and
+    confidence 0 (their denoised I/Q is 0 too)."""
+    iq = np.asarray(frame.iq, dtype=np.float32)
+    freqs = tuple(frame.frequencies_hz)
+    if iq.ndim != 4 or iq.shape[1] != 2 or iq.shape[0] != len(freqs):
+        raise InputError(f"frame I/Q has shape {iq.shape}; expected ({len(freqs)}, 2, H, W)")
+    bad = ~np.all(np.isfinite(iq), axis=(0, 1))
+    if bad.any():
+        iq = np.where(bad[None, None], np.float32(0), iq)
+    scale, companding = input_space["scale"], input_space["companding"]
+    den = tof.from_network(denoise_iq(tof.to_network(iq, scale, companding)), scale, companding)
+    den[:, :, bad] = 0.0
+    phases, amplitudes = [], []
+    for k, f in enumerate(freqs):
+        phase, _, amplitude = tof.iq_to_phase_depth_amplitude(den[k, 0], den[k, 1], f)
+        phases.append(phase)
+        amplitudes.append(amplitude)
+    phases, amplitudes = np.stack(phases), np.stack(amplitudes)
+    depth, confidence, valid = tof.unwrap(phases, amplitudes, freqs)
+    valid = valid & ~bad
+    return {"depth": np.where(valid, depth, np.float32(0)).astype(np.float32),
+            "amplitude": amplitudes.mean(axis=0).astype(np.float32),
+            "valid": valid,
+            "confidence": np.where(valid, confidence, np.float32(0)).astype(np.float32),
+            "iq": den}
+
+
 class Engine:
     """OpenCL inference for one model (glrun, giga-tof or giga-tof-paper)."""
 
-    def __init__(self, model, device=None):
+    def __init__(self, model=None, device=None):
+        model = DEFAULT_MODEL if model is None else model
+        self.model_name = str(model)
         self.model_path = resolve_model(model)
         self.tensors, self.metadata = load_model(self.model_path)
         self.architecture = self.metadata["architecture"]
@@ -81,11 +125,8 @@ class Engine:
         single = np.ndim(iq) == 3
         x = check_network_iq(iq)
         f, _, h, w = x.shape
-        if self.streaming and self._stream_shape not in (None, (f, h, w)):
-            raise InputError(f"frame of shape {(f, 2, h, w)} in the middle of a stream of "
-                             f"{self._stream_shape[0]} x (2, {self._stream_shape[1]}, "
-                             f"{self._stream_shape[2]}) frames: call Engine.reset() to start "
-                             f"a new stream")
+        if self.streaming:
+            check_stream_shape(self._stream_shape, x)
         net = self._network(h, w)
         out = np.empty_like(x)
         for k in range(f):
@@ -118,35 +159,9 @@ class Engine:
 
     # -- sensor space ------------------------------------------------------------------
     def denoise(self, frame) -> dict:
-        """Sensor-space Frame (F frequencies) -> dict(depth, amplitude, valid, confidence,
-        iq): radial depth (m) by phase unwrapping of the denoised I/Q, the mean amplitude
-        over frequencies, validity, the unwrapping confidence, and the denoised sensor-space
-        I/Q (F, 2, H, W). Non-finite input pixels are zeroed before the network and come
-        out invalid with depth 0 and confidence 0."""
-        iq = np.asarray(frame.iq, dtype=np.float32)
-        freqs = tuple(frame.frequencies_hz)
-        if iq.ndim != 4 or iq.shape[1] != 2 or iq.shape[0] != len(freqs):
-            raise InputError(f"frame I/Q has shape {iq.shape}; expected ({len(freqs)}, 2, H, W)")
-        bad = ~np.all(np.isfinite(iq), axis=(0, 1))
-        if bad.any():
-            iq = np.where(bad[None, None], np.float32(0), iq)
-        scale, companding = self.input_space["scale"], self.input_space["companding"]
-        x = tof.to_network(iq, scale, companding)
-        den = tof.from_network(self.denoise_iq(x), scale, companding)
-        den[:, :, bad] = 0.0
-        phases, amplitudes = [], []
-        for k, f in enumerate(freqs):
-            phase, _, amplitude = tof.iq_to_phase_depth_amplitude(den[k, 0], den[k, 1], f)
-            phases.append(phase)
-            amplitudes.append(amplitude)
-        phases, amplitudes = np.stack(phases), np.stack(amplitudes)
-        depth, confidence, valid = tof.unwrap(phases, amplitudes, freqs)
-        valid = valid & ~bad
-        depth = np.where(valid, depth, np.float32(0))
-        confidence = np.where(valid, confidence, np.float32(0))
-        return {"depth": depth.astype(np.float32),
-                "amplitude": amplitudes.mean(axis=0).astype(np.float32),
-                "valid": valid, "confidence": confidence.astype(np.float32), "iq": den}
+        """Sensor-space Frame -> dict(depth, amplitude, valid, confidence, iq); see
+        `denoise_frame`. Each frequency continues its own stream."""
+        return denoise_frame(self.denoise_iq, frame, self.input_space)
 
     # -- lifetime ----------------------------------------------------------------------
     def close(self) -> None:

@@ -17,6 +17,7 @@ from giga_tof_cl.errors import GigaTofError
 COMMANDS = {
     "import": "giga_tof_cl.cli.importer:import_checkpoint",
     "devices": "giga_tof_cl.cli.devices:devices",
+    "denoise": "giga_tof_cl.cli.denoise:denoise",
     "profile": "giga_tof_cl.cli.profile:profile",
     "train": "giga_tof_cl.cli.train:train",
     "synth": "giga_tof_cl.cli.data:synth",

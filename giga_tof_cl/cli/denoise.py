@@ -1,0 +1,137 @@
+"""`giga-tof denoise INPUT -o OUTDIR`: run the engine (or the torch reference) on a frame
+file or a folder sequence.
+
+Inputs and outputs:
+- `.npy` of shape (2, H, W) or (F, 2, H, W): network-space I/Q; the network-space result
+  goes to OUTDIR/<same name>.npy (for exact comparisons between backends).
+- `.exr`, `.npz`, FLAT raw (no suffix, .raw, .bin): a sensor-space frame; the result is
+  OUTDIR/<stem>.exr with channels depth (radial m), amplitude, valid (0/1), confidence and
+  den.f{k}.I / den.f{k}.Q (denoised sensor-space I/Q), header attribute frequencies_hz.
+- a folder: one stream of frames in natural order (all .npy, or all sensor-space frames).
+
+Outputs are written atomically (temp file + rename). An existing output is an error unless
+--overwrite (write again) or --resume (keep it and skip the frame; the stream is primed
+with the frame before the first one processed, so the results equal an uninterrupted run).
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+import numpy as np
+
+from giga_tof_cl.errors import InputError
+
+NETWORK_SUFFIX = ".npy"
+
+
+def make_engine(backend: str, model, device):
+    if backend == "torch":
+        try:
+            from giga_tof_train.torch_engine import TorchEngine
+        except ImportError as e:
+            raise InputError(f"--backend torch needs the training extra (torch): {e}") from None
+        return TorchEngine(model)
+    from giga_tof_cl.engine import Engine
+    return Engine(model, device=device)
+
+
+def input_files(path: Path) -> list[Path]:
+    from giga_tof_cl.io import FLAT_EXTENSIONS, FRAME_EXTENSIONS, list_sequence
+
+    if not path.exists():
+        raise InputError(f"{path}: no such file or folder")
+    if path.is_dir():
+        files = list_sequence(path, tuple(FRAME_EXTENSIONS) + tuple(FLAT_EXTENSIONS))
+    else:
+        files = [path]
+    kinds = {f.suffix.lower() == NETWORK_SUFFIX for f in files}
+    if len(kinds) > 1:
+        raise InputError(f"{path}: mixes network-space .npy frames with sensor-space frames; "
+                         f"one stream must be one kind")
+    return files
+
+
+def output_path(outdir: Path, src: Path) -> Path:
+    if src.suffix.lower() == NETWORK_SUFFIX:
+        return outdir / src.name
+    return outdir / f"{src.stem if src.suffix else src.name}.exr"
+
+
+def read_input(path: Path, flat_dtype: str):
+    """-> network-space array (F, 2, H, W) / (2, H, W), or a sensor-space Frame."""
+    from giga_tof_cl import io
+
+    if path.suffix.lower() == NETWORK_SUFFIX:
+        return io.read_npy(path)
+    return io.read_frame(path, flat_dtype=flat_dtype)
+
+
+def process(engine, data, dst: Path) -> None:
+    from giga_tof_cl import io
+
+    if isinstance(data, np.ndarray):
+        io.write_npy(dst, engine.denoise_iq(data))
+        return
+    result = engine.denoise(data)
+    channels = {"depth": result["depth"], "amplitude": result["amplitude"],
+                "valid": result["valid"].astype(np.float32), "confidence": result["confidence"]}
+    for k in range(result["iq"].shape[0]):
+        channels[f"den.f{k}.I"] = result["iq"][k, 0]
+        channels[f"den.f{k}.Q"] = result["iq"][k, 1]
+    io.write_exr(dst, channels, attrs={io.FREQUENCIES_ATTR: ",".join(
+        repr(float(f)) for f in data.frequencies_hz)})
+
+
+@click.command()
+@click.argument("input_path", metavar="INPUT", type=click.Path(path_type=Path))
+@click.option("-o", "--output", "outdir", required=True, type=click.Path(path_type=Path),
+              help="Output folder (created if missing).")
+@click.option("--model", "-m", default=None, help="Model file or shipped name (default: giga-tof-dvtof).")
+@click.option("--device", "-d", default=None, help="OpenCL device: 'P:D' or a name substring.")
+@click.option("--backend", type=click.Choice(["opencl", "torch"]), default="opencl",
+              show_default=True, help="The engine, or the torch reference on the same model.")
+@click.option("--resume", is_flag=True, help="Skip frames whose output exists.")
+@click.option("--overwrite", is_flag=True, help="Replace existing outputs.")
+@click.option("--flat-dtype", type=click.Choice(["float32", "int32"]), default="float32",
+              show_default=True, help="Sample type of FLAT raw files.")
+def denoise(input_path, outdir, model, device, backend, resume, overwrite, flat_dtype):
+    """Denoise a ToF frame or a folder sequence (one stream, natural order).
+
+    Example: giga-tof denoise scans/ -o denoised/ --model giga-tof-dvtof
+    """
+    from tqdm import tqdm
+
+    from giga_tof_cl.cli import is_quiet
+
+    if resume and overwrite:
+        raise InputError("--resume and --overwrite exclude each other")
+    files = input_files(input_path)
+    outputs = [output_path(outdir, f) for f in files]
+    exists = [o.exists() for o in outputs]
+    if any(exists) and not (resume or overwrite):
+        first = outputs[exists.index(True)]
+        raise InputError(f"{first} exists (and {sum(exists) - 1} more); pass --resume to skip "
+                         f"done frames or --overwrite to replace them")
+    todo = [i for i, e in enumerate(exists) if overwrite or not e]
+    if not todo:
+        click.echo(f"nothing to do: all {len(files)} outputs exist in {outdir}")
+        return
+    outdir.mkdir(parents=True, exist_ok=True)
+    engine = make_engine(backend, model, device)
+    try:
+        previous = None
+        bar = tqdm(todo, unit="frame", disable=is_quiet() or len(todo) < 2)
+        for i in bar:
+            if engine.streaming and i > 0 and previous != i - 1:
+                # resuming mid-stream: the reference of frame i is frame i - 1's input
+                engine.reset()
+                prime = read_input(files[i - 1], flat_dtype)
+                engine.denoise_iq(prime) if isinstance(prime, np.ndarray) else engine.denoise(prime)
+            bar.set_postfix_str(files[i].name)
+            process(engine, read_input(files[i], flat_dtype), outputs[i])
+            previous = i
+    finally:
+        engine.close()
+    if not is_quiet():
+        click.echo(f"wrote {len(todo)} frame(s) to {outdir}")

@@ -1,0 +1,73 @@
+"""The torch reference behind the Engine's interface (`giga-tof denoise --backend torch`,
+`giga-tof validate`): same streams, same sensor-space pipeline, same checks.
+
+For the GIGA forms each frequency index is a stream whose reference is the previous
+call's input frame (the first after construction or reset() is its own), as
+giga_tof_cl.Engine does (MODEL.md §6); here the reference is simply recomputed.
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from giga_tof_cl.engine import check_network_iq, check_stream_shape, denoise_frame
+from giga_tof_cl.modelfile import DEFAULT_MODEL, resolve_model
+from giga_tof_train import load_model
+
+
+class TorchEngine:
+    def __init__(self, model=None, module: torch.nn.Module | None = None, metadata=None):
+        """A model file / shipped name, or an already built `module` with its metadata."""
+        if module is None:
+            model = DEFAULT_MODEL if model is None else model
+            self.model_name = str(model)
+            module = load_model(resolve_model(model))
+            metadata = module.metadata
+        else:
+            self.model_name = getattr(module, "architecture", "module")
+        self.module = module.eval()
+        self.metadata = metadata
+        self.architecture = module.architecture
+        self.input_space = dict(metadata["input"])
+        self._prev: dict[int, np.ndarray] = {}
+        self._stream_shape = None
+
+    @property
+    def streaming(self) -> bool:
+        return self.architecture != "glrun"
+
+    def denoise_iq(self, iq) -> np.ndarray:
+        single = np.ndim(iq) == 3
+        x = check_network_iq(iq)
+        if self.streaming:
+            check_stream_shape(self._stream_shape, x)
+        out = np.empty_like(x)
+        with torch.no_grad():
+            for k in range(x.shape[0]):
+                t = torch.from_numpy(x[k])[None]
+                if self.streaming:
+                    prev = self._prev.get(k)
+                    ref = None if prev is None else torch.from_numpy(prev)[None]
+                    out[k] = self.module(t, ref)[0].numpy()
+                    self._prev[k] = x[k].copy()
+                else:
+                    out[k] = self.module(t)[0].numpy()
+        if self.streaming:
+            self._stream_shape = (x.shape[0],) + x.shape[2:]
+        return out[0] if single else out
+
+    def denoise(self, frame) -> dict:
+        return denoise_frame(self.denoise_iq, frame, self.input_space)
+
+    def reset(self) -> None:
+        self._prev.clear()
+        self._stream_shape = None
+
+    def close(self) -> None:
+        self.reset()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
