@@ -1,10 +1,10 @@
 """Baselines: noisy = unwrapped input, bilateral = libfreenect2-style two-stage filter."""
 import numpy as np
 import pytest
-
-from giga_tof_cl import tof
 from giga_tof_train import baselines, metrics
 from giga_tof_train.synth import dataset
+
+from giga_tof_cl import tof
 
 
 @pytest.fixture(scope="module")

@@ -3,7 +3,6 @@ import math
 
 import numpy as np
 import pytest
-
 from giga_tof_train import metrics
 
 

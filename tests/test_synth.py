@@ -2,12 +2,12 @@
 import numpy as np
 import pytest
 from click.testing import CliRunner
-
-from giga_tof_cl import tof
-from giga_tof_cl.errors import InputError
 from giga_tof_train.metrics import warp_bilinear
 from giga_tof_train.synth import camera, dataset, scene, tofsim
 from giga_tof_train.synth.render import Renderer
+
+from giga_tof_cl import tof
+from giga_tof_cl.errors import InputError
 
 K = camera.intrinsics_for(96, 72)
 
@@ -206,10 +206,10 @@ def test_bad_input_is_refused(tmp_path):
         dataset.write_sequence(tmp_path / "full", spec)
     dataset.write_sequence(tmp_path / "full", spec, overwrite=True)
     assert not (tmp_path / "full" / "x").exists()
-    for bad in (dict(width=8), dict(width=100_000), dict(frames=0), dict(frames=10 ** 9),
-                dict(scene="castle"), dict(preset="nope")):
+    for bad in ({"width": 8}, {"width": 100_000}, {"frames": 0}, {"frames": 10 ** 9},
+                {"scene": "castle"}, {"preset": "nope"}):
         with pytest.raises(InputError):
-            dataset.SequenceSpec(**{**dict(width=32, height=24, frames=2), **bad}).resolved()
+            dataset.SequenceSpec(**{"width": 32, "height": 24, "frames": 2, **bad}).resolved()
     with pytest.raises(InputError):
         dataset.parse_size("320by240")
 
