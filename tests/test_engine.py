@@ -229,7 +229,13 @@ def test_no_buffer_leak_across_frames(rt, models, arch):
     engine.denoise_iq(xs[0])
     assert (rt.live_buffers, rt.allocated_bytes) == steady
     engine.close()
-    assert (rt.live_buffers, rt.allocated_bytes) == before
+    # what is left is giga_ops' per-runtime scratch (shared by every network of a size,
+    # kept by design); a second engine's lifetime must leave exactly the same
+    after_first = (rt.live_buffers, rt.allocated_bytes)
+    assert after_first[1] - before[1] < 0.05 * (steady[1] - before[1])
+    with Engine(models[arch][1], device=rt) as again:
+        again.denoise_iq(xs[0])
+    assert (rt.live_buffers, rt.allocated_bytes) == after_first
 
 
 @pytest.mark.slow
