@@ -3,7 +3,7 @@
 GIGA forms are timed as the module computes a stream step: the encoder runs on both the
 current and the reference frame (no cached reference state). Weights are random
 (He-scaled), checked free of subnormals. Prints medians and the ratio to glrun measured
-in the same run; writes bench/results/torch_reference.json.
+in the same run (architectures timed round-robin); writes bench/results/torch_reference.json.
 
     .venv/bin/python bench/torch_reference.py [--threads 2] [--runs 7]
 """
@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import statistics
 import time
@@ -35,15 +36,10 @@ def random_model(arch, seed=0):
     return model
 
 
-def time_call(fn, runs, warmup=2):
-    for _ in range(warmup):
-        fn()
-    times = []
-    for _ in range(runs):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times), times
+def make_call(model, x, ref):
+    if model.architecture == "glrun":
+        return lambda: model(x)
+    return lambda: model(x, ref)  # a stream step: encoder on both frames
 
 
 def main():
@@ -54,25 +50,40 @@ def main():
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     gen = torch.Generator().manual_seed(1)
+    models = {arch: random_model(arch) for arch in ARCHS}
     results = {"threads": args.threads, "runs": args.runs, "torch": torch.__version__,
-               "machine": platform.processor() or platform.machine(), "models": {}}
-    for arch in ARCHS:
-        model = random_model(arch)
-        entry = {"parameters": parameter_count(model), "median_s": {}, "all_s": {}}
-        for h, w in SIZES:
-            x = torch.randn(1, 2, h, w, generator=gen) * 0.5
-            ref = torch.randn(1, 2, h, w, generator=gen) * 0.5
-            with torch.inference_mode():
-                def call(model=model, x=x, ref=ref):
-                    return model(x) if model.architecture == "glrun" else model(x, ref)
-                med, times = time_call(call, args.runs)
-            entry["median_s"][f"{w}x{h}"] = med
-            entry["all_s"][f"{w}x{h}"] = times
-        results["models"][arch] = entry
+               "machine": platform.processor() or platform.machine(),
+               "load_average_before": os.getloadavg(),
+               "models": {arch: {"parameters": parameter_count(m), "median_s": {}, "min_s": {},
+                                 "all_s": {}} for arch, m in models.items()}}
+    for h, w in SIZES:
+        size = f"{w}x{h}"
+        x = torch.randn(1, 2, h, w, generator=gen) * 0.5
+        ref = torch.randn(1, 2, h, w, generator=gen) * 0.5
+        calls = {arch: make_call(m, x, ref) for arch, m in models.items()}
+        times = {arch: [] for arch in ARCHS}
+        with torch.inference_mode():
+            for call in calls.values():   # warm-up
+                call()
+            # round-robin so that all architectures see the same machine load
+            for _ in range(args.runs):
+                for arch, call in calls.items():
+                    t0 = time.perf_counter()
+                    call()
+                    times[arch].append(time.perf_counter() - t0)
+        for arch in ARCHS:
+            entry = results["models"][arch]
+            entry["median_s"][size] = statistics.median(times[arch])
+            entry["min_s"][size] = min(times[arch])
+            entry["all_s"][size] = times[arch]
+    results["load_average_after"] = os.getloadavg()
     base = results["models"]["glrun"]["median_s"]
-    print(f"torch {torch.__version__}, {args.threads} threads, median of {args.runs} runs")
+    print(f"torch {torch.__version__}, {args.threads} threads, median (min) of {args.runs} "
+          f"round-robin runs; load average {results['load_average_before'][0]:.1f} -> "
+          f"{results['load_average_after'][0]:.1f}")
     for arch, entry in results["models"].items():
-        cells = "  ".join(f"{size} {t * 1e3:8.1f} ms ({t / base[size]:.2f}x glrun)"
+        cells = "  ".join(f"{size} {t * 1e3:7.1f} ({entry['min_s'][size] * 1e3:6.1f}) ms "
+                          f"= {t / base[size]:.2f}x glrun"
                           for size, t in entry["median_s"].items())
         print(f"{arch:15s} {entry['parameters']:>8,d} params  {cells}")
     out = Path(args.out)
