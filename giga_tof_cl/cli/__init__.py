@@ -18,6 +18,7 @@ COMMANDS = {
     "import": "giga_tof_cl.cli.importer:import_checkpoint",
     "devices": "giga_tof_cl.cli.devices:devices",
     "denoise": "giga_tof_cl.cli.denoise:denoise",
+    "validate": "giga_tof_cl.cli.validate:validate",
     "profile": "giga_tof_cl.cli.profile:profile",
     "train": "giga_tof_cl.cli.train:train",
     "synth": "giga_tof_cl.cli.data:synth",
