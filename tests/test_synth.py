@@ -230,3 +230,12 @@ def test_synth_commands(tmp_path):
         assert len(dataset.find_sequences(tmp_path / "d" / split)) == 1
     info = __import__("json").loads((tmp_path / "d" / "dataset.json").read_text())
     assert not set(info["scene_seeds"]["train"]) & set(info["scene_seeds"]["test"])
+
+
+def test_dataset_written_by_worker_processes_is_identical(tmp_path):
+    dataset.write_dataset(tmp_path / "one", 2, 1, 2, width=32, height=24)
+    dataset.write_dataset(tmp_path / "two", 2, 1, 2, width=32, height=24, jobs=2)
+    files = sorted(p.relative_to(tmp_path / "one") for p in (tmp_path / "one").rglob("*") if p.is_file())
+    assert len(files) == 3 * 3 + 1  # 3 sequences of 2 frames + manifest, dataset.json
+    for f in files:
+        assert (tmp_path / "one" / f).read_bytes() == (tmp_path / "two" / f).read_bytes(), f

@@ -66,8 +66,10 @@ def synth(out, frames, size, preset, seed, scene, edge_noise, overwrite):
 @click.option("--size", default=None, help="WxH (default: the preset's).")
 @click.option("--preset", type=click.Choice(["dvtof", "kinect-v2"]), default="dvtof", show_default=True)
 @click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--jobs", "-j", type=int, default=1, show_default=True,
+              help="Sequences written at once, in worker processes (same files for any value).")
 @click.option("--overwrite", is_flag=True, help="Replace OUT if it exists and is not empty.")
-def synth_dataset(out, scenes, paths, frames, test_scenes, size, preset, seed, overwrite):
+def synth_dataset(out, scenes, paths, frames, test_scenes, size, preset, seed, jobs, overwrite):
     """Write a synthetic dataset: OUT/train, OUT/test (disjoint scene seeds) and OUT/test-edge
     (the test sequences with edge noise), one folder per camera path.
 
@@ -82,7 +84,7 @@ def synth_dataset(out, scenes, paths, frames, test_scenes, size, preset, seed, o
     start = time.perf_counter()
     with _progress(total, "synth-dataset") as bar:
         dataset.write_dataset(out, scenes, paths, frames, seed, test_scenes, preset, width, height,
-                              overwrite=overwrite, progress=bar.update)
+                              overwrite=overwrite, progress=bar.update, jobs=jobs)
     elapsed = time.perf_counter() - start
     click.echo(f"wrote {total} frames to {out} in {elapsed:.1f} s ({total / elapsed:.1f} frames/s)")
 

@@ -362,32 +362,64 @@ def dataset_plan(scenes_n: int, paths: int, frames: int, seed: int = 0, test_sce
 
 def write_dataset(out, scenes_n: int, paths: int, frames: int, seed: int = 0, test_scenes=None,
                   preset="dvtof", width=None, height=None, overwrite=False, progress=None,
-                  noise=None):
-    """Write train/, test/ and test-edge/ sequence folders plus dataset.json."""
+                  noise=None, jobs: int = 1):
+    """Write train/, test/ and test-edge/ sequence folders plus dataset.json. `jobs` > 1 writes
+    that many sequences at once in worker processes (each with its own GL context); the
+    files do not depend on it."""
     plan = dataset_plan(scenes_n, paths, frames, seed, test_scenes, preset, width, height, noise)
+    if not isinstance(jobs, (int, np.integer)) or not 1 <= jobs <= 64:
+        raise InputError(f"jobs must be an integer in [1, 64], got {jobs}")
     first = plan[0][2].resolved()
-    renderer = Renderer(camera.intrinsics_for(first.width, first.height))
-    try:
-        with _output_folder(out, overwrite) as tmp:
-            splits = {s: [] for s in SPLITS}
-            scene_seeds = {"train": set(), "test": set()}
-            for split, name, spec in plan:
-                folders = {False: tmp / split / name}
-                splits[split].append(f"{split}/{name}")
-                scene_seeds[split].add(spec.scene_seed)
-                if split == "test":
-                    folders[True] = tmp / "test-edge" / name
-                    splits["test-edge"].append(f"test-edge/{name}")
-                _write_sequences(folders, spec, renderer, progress)
-            _write_json(tmp / DATASET_MANIFEST, {
-                "generator_version": GENERATOR_VERSION, "seed": seed, "scenes": scenes_n,
-                "paths": paths, "frames": frames, "preset": preset,
-                "width": first.width, "height": first.height, "splits": splits,
-                "scene_seeds": {k: sorted(v) for k, v in scene_seeds.items()},
-            })
-    finally:
-        renderer.close()
+    with _output_folder(out, overwrite) as tmp:
+        splits = {s: [] for s in SPLITS}
+        scene_seeds = {"train": set(), "test": set()}
+        work = []
+        for split, name, spec in plan:
+            folders = {False: tmp / split / name}
+            splits[split].append(f"{split}/{name}")
+            scene_seeds[split].add(spec.scene_seed)
+            if split == "test":
+                folders[True] = tmp / "test-edge" / name
+                splits["test-edge"].append(f"test-edge/{name}")
+            work.append((folders, spec))
+        if jobs == 1:
+            renderer = Renderer(camera.intrinsics_for(first.width, first.height))
+            try:
+                for folders, spec in work:
+                    _write_sequences(folders, spec, renderer, progress)
+            finally:
+                renderer.close()
+        else:
+            import multiprocessing
+            from concurrent.futures import ProcessPoolExecutor, as_completed
+
+            ctx = multiprocessing.get_context("spawn")  # no GL state crosses a fork
+            with ProcessPoolExecutor(max_workers=jobs, mp_context=ctx) as pool:
+                futures = [pool.submit(_write_sequences_in_worker, folders, spec) for folders, spec in work]
+                for fut in as_completed(futures):
+                    done = fut.result()
+                    if progress is not None:
+                        progress(done)
+        _write_json(tmp / DATASET_MANIFEST, {
+            "generator_version": GENERATOR_VERSION, "seed": seed, "scenes": scenes_n,
+            "paths": paths, "frames": frames, "preset": preset,
+            "width": first.width, "height": first.height, "splits": splits,
+            "scene_seeds": {k: sorted(v) for k, v in scene_seeds.items()},
+        })
     return Path(out)
+
+
+_WORKER_RENDERERS = {}
+
+
+def _write_sequences_in_worker(folders, spec):
+    """Process-pool entry: one renderer per worker process and size, reused."""
+    spec = spec.resolved()
+    key = (spec.width, spec.height)
+    if key not in _WORKER_RENDERERS:
+        _WORKER_RENDERERS[key] = Renderer(camera.intrinsics_for(*key))
+    _write_sequences(folders, spec, _WORKER_RENDERERS[key])
+    return spec.frames * len(folders)
 
 
 def dataset_frame_count(scenes_n, paths, frames, test_scenes=None):

@@ -210,17 +210,20 @@ def backward_flow(geom_t, geom_prev, intrinsics, rel_tol=0.01, abs_tol=0.01):
     u, v = _pixel_grid(h, w)
     covered = geom_t.radial > 0
     flow = np.stack([np.where(covered, u1 - u, 0), np.where(covered, v1 - v, 0)]).astype(np.float32)
-    reproj = np.sqrt(x * x + y * y + z * z)
+    reproj = np.sqrt(x * x + y * y + z * z)  # float32
     inside = in_front & (u1 >= 0) & (u1 <= w - 1) & (v1 >= 0) & (v1 <= h - 1)
-    x0 = np.clip(np.where(inside, u1, 0).astype(np.int32), 0, w - 1)  # floor: u1 >= 0 here
-    y0 = np.clip(np.where(inside, v1, 0).astype(np.int32), 0, h - 1)
-    x1, y1 = np.minimum(x0 + 1, w - 1), np.minimum(y0 + 1, h - 1)
+    x0 = np.where(inside, u1, 0).astype(np.int32)  # floor, as u1 >= 0 where inside
+    y0 = np.where(inside, v1, 0).astype(np.int32)
+    # flat indices of the bilinear footprint (x0, y0), (x0+1, y0), (x0, y0+1), (x0+1, y0+1)
+    i00 = y0 * w + x0
+    dx = np.where(x0 < w - 1, 1, 0)
+    dy = np.where(y0 < h - 1, w, 0)
     tol = abs_tol + rel_tol * reproj
-    prev_r = np.where(geom_prev.valid, geom_prev.radial, -np.inf)  # invalid never agrees
+    prev_r = np.where(geom_prev.valid, geom_prev.radial, -np.inf).ravel()  # invalid never agrees
     agree = inside & geom_t.valid
-    for yy, xx in ((y0, x0), (y0, x1), (y1, x0), (y1, x1)):
-        agree &= np.abs(prev_r[yy, xx] - reproj) <= tol
-    return flow, ~agree, reproj.astype(np.float32)
+    for idx in (i00, i00 + dx, i00 + dy, i00 + dx + dy):
+        agree &= np.abs(prev_r[idx] - reproj) <= tol
+    return flow, ~agree, reproj
 
 
 @functools.lru_cache(maxsize=8)
