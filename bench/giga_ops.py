@@ -69,7 +69,7 @@ def bench_size(rt, h: int, w: int, reps: int, torch_baseline: bool = True) -> di
     giga_ops.project(rt, e3, weight, bias, q, h, w)
     giga_ops.project(rt, e3, weight, bias, k, h, w)
     row = {
-        "project": device_us(rt, lambda: giga_ops._project_call(e3, weight, bias, q, h, w), reps),
+        "project": device_us(rt, lambda: giga_ops._project_call(rt, e3, weight, bias, q, h, w), reps),
         "attention": device_us(rt, lambda: giga_ops._attention_call(
             rt, q, k, la_w, la_b, attn, conf, h, w, True), reps),
         "reference_graph_softmax": device_us(

@@ -55,6 +55,7 @@ FORMS = ("giga-tof", "giga-tof-paper")
 # VECTOR_WIDTH consecutive pixels of a row, a work-group per row (all of its vectors).
 LOCAL_SIZE = (8, 4)
 VECTOR_WIDTH = 8   # -D VW; 16 measured slower at 30x40 (a third of the lanes idle)
+PROJECT_XT = 4     # pixels per work-item of giga_project (giga.cl PROJECT_XT)
 FLOAT = 4
 PE_BORDER, QE_BORDER, K_BORDER = 1, 3, 3   # zero borders of the scratch copies (giga.cl)
 
@@ -63,9 +64,10 @@ def _global_size(h: int, w: int) -> tuple[int, int]:
     return (-(-w // LOCAL_SIZE[0]) * LOCAL_SIZE[0], -(-h // LOCAL_SIZE[1]) * LOCAL_SIZE[1])
 
 
-def _vector_geometry(h: int, w: int, depth: int | None = None):
-    """(global, local) for the kernels with one work-item per VECTOR_WIDTH pixels."""
-    vectors = -(-w // VECTOR_WIDTH)
+def _vector_geometry(h: int, w: int, depth: int | None = None, width: int | None = None):
+    """(global, local) for the kernels with one work-item per VECTOR_WIDTH (or `width`)
+    consecutive pixels of a row: a work-group per row."""
+    vectors = -(-w // (width or VECTOR_WIDTH))
     if depth is None:
         return (vectors, h), (vectors, 1)
     return (vectors, h, depth), (vectors, 1, 1)
@@ -169,16 +171,20 @@ def _defines(**extra) -> dict:
     return {"VW": VECTOR_WIDTH, **extra}
 
 
-def _project_call(e3_blk, weight, bias, out, h, w) -> _Call:
+def _project_call(rt, e3_blk, weight, bias, out, h, w) -> _Call:
     _check_size(h, w)
     _check_buffer(e3_blk, blk_floats(FEATURES, h, w), "e3")
     _check_buffer(weight, FEATURES * FEATURES, "projection weight")
     _check_buffer(bias, FEATURES, "projection bias")
     _check_buffer(out, FEATURES * h * w, "projection output")
-    return _Call([_Step("giga_project", _defines(), (e3_blk, weight, bias, out, *_hw(h, w)),
-                        _global_size(h, w), LOCAL_SIZE,
-                        (2 * FEATURES * FEATURES * h * w,
-                         FLOAT * (2 * FEATURES * h * w + FEATURES**2)))])
+    weight_t = _scratch(rt, "W^T", FEATURES * FEATURES, 0, 0)
+    return _Call([
+        _Step("giga_transpose_weight", _defines(), (weight, weight_t), (FEATURES, FEATURES),
+              (FEATURES, 1), (0, FLOAT * 2 * FEATURES**2)),
+        _Step("giga_project", _defines(), (e3_blk, weight_t, bias, out, *_hw(h, w)),
+              *_vector_geometry(h, w, width=PROJECT_XT),
+              (2 * FEATURES * FEATURES * h * w, FLOAT * (2 * FEATURES * h * w + FEATURES**2))),
+    ])
 
 
 def _attention_call(rt, q, k, conf_weight, conf_bias, attn, conf, h, w, self_loop) -> _Call:
@@ -224,7 +230,7 @@ def _mapped_graph_call(rt, attn, wc, mapped, h, w, form) -> _Call:
     vec_global, vec_local = _vector_geometry(h, w)
     return _Call([
         _Step("giga_graph_tables", _defines(W_PLUS_I=int(form == "giga-tof-paper")),
-              (attn, wc, pe, qe, *_hw(h, w)), _global_size(h, w), LOCAL_SIZE,
+              (attn, wc, pe, qe, *_hw(h, w)), vec_global, vec_local,
               (0, FLOAT * 2 * (WINDOW + GRAPH_CHANNELS) * h * w)),
         # per pixel and component: 49 x 9 products for (P Q_c)[m, .], 9 x 49 for M_c
         _Step("giga_mapped_graph", _defines(), (pe, qe, mapped, *_hw(h, w)),
@@ -236,11 +242,11 @@ def _mapped_graph_call(rt, attn, wc, mapped, h, w, form) -> _Call:
 
 def project(rt, e3_blk, weight, bias, out, h: int, w: int):
     """y = W x + b per pixel, 64 -> 64."""
-    return _project_call(e3_blk, weight, bias, out, h, w).enqueue(rt)
+    return _project_call(rt, e3_blk, weight, bias, out, h, w).enqueue(rt)
 
 
 def project_launch(rt, e3_blk, weight, bias, out, h: int, w: int):
-    return _project_call(e3_blk, weight, bias, out, h, w).launch(rt)
+    return _project_call(rt, e3_blk, weight, bias, out, h, w).launch(rt)
 
 
 def attention(rt, q, k, conf_weight, conf_bias, attn, conf, h: int, w: int, self_loop: bool):

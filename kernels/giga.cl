@@ -11,6 +11,9 @@
  * copies with a zero border (written by the wrappers), so the inner loops have no bounds
  * checks; out-of-image rows are skipped as a whole. No fma/mad/select/vloadN builtins:
  * plain a * b + c, ternaries, and an under-aligned vector type for unaligned access.
+ * Loops over stencil positions and accumulators are `#pragma unroll`ed: PoCL does not
+ * unroll them itself, and without it every accumulator array lives in memory (a load and
+ * a store around each multiply-add).
  *
  * Defines:
  *   VW        vector width in pixels (8 or 16; default 8).
@@ -99,29 +102,60 @@ inline int last_index(int c, int v, int n, int r)
 
 /* ---------------------------------------------------------------------------------
  * y = W x + b per pixel, 64 -> 64, W stored [out, in] (MODEL.md §4.2: q = Lq e3(t),
- * k = Lk e3(t-1)). Input in the blocked layout (64 channels = 4 aligned blocks of 16
- * per pixel), output planar [64][h][w]. One work-item per pixel. */
-__kernel void giga_project(__global const float16 *restrict e3,   /* BLK [4][h+2][w+2][16] */
-                           __global const float16 *restrict weight, /* [64][64] = [64][4] x 16 */
-                           __global const float *restrict bias,    /* [64] */
-                           __global float *restrict out,           /* PL [64][h][w] */
+ * k = Lk e3(t-1)). Input in the blocked layout, output planar [64][h][w].
+ * Vectorised over output channels: giga_transpose_weight first makes W^T ([in][out]),
+ * so each input value, broadcast, multiplies 4 float16 columns of 16 outputs; each
+ * work-item does PROJECT_XT pixels along x to reuse those 4 weight vectors. */
+#define PROJECT_XT 4
+
+__kernel void giga_transpose_weight(__global const float *restrict weight, /* [64][64] */
+                                    __global float *restrict weight_t)     /* [64][64] */
+{
+    const int i = get_global_id(0), o = get_global_id(1);
+    weight_t[i * FEATURES + o] = weight[o * FEATURES + i];
+}
+
+__kernel void giga_project(__global const float *restrict e3,         /* BLK [4][h+2][w+2][16] */
+                           __global const float16 *restrict weight_t, /* [64 in][4 x 16 out] */
+                           __global const float16 *restrict bias,     /* [64] = 4 x 16 */
+                           __global float *restrict out,              /* PL [64][h][w] */
                            const int h, const int w)
 {
-    const int x = get_global_id(0), y = get_global_id(1);
-    if (x >= w || y >= h)
+    const int x0 = get_global_id(0) * PROJECT_XT, y = get_global_id(1);
+    if (x0 >= w || y >= h)
         return;
-    /* BLK(c, y, x) / 16 for c = 0, 16, 32, 48: one float16 per channel block */
-    const int block_stride = (h + 2) * (w + 2);
-    const int pixel = (y + 1) * (w + 2) + (x + 1);
-    const float16 x0 = e3[pixel], x1 = e3[block_stride + pixel],
-                  x2 = e3[2 * block_stride + pixel], x3 = e3[3 * block_stride + pixel];
-    for (int o = 0; o < FEATURES; o++) {
-        __global const float16 *row = weight + 4 * o;
-        const float16 p = row[0] * x0 + row[1] * x1 + row[2] * x2 + row[3] * x3;
-        const float8 s8 = p.lo + p.hi;
-        const float4 s4 = s8.lo + s8.hi;
-        const float2 s2 = s4.lo + s4.hi;
-        out[PL(o, y, x, h, w)] = bias[o] + (s2.x + s2.y);
+    float16 acc[4][PROJECT_XT];
+    #pragma unroll
+    for (int b = 0; b < 4; b++)
+        #pragma unroll
+        for (int p = 0; p < PROJECT_XT; p++)
+            acc[b][p] = bias[b];
+    /* pixels past the row's end read the border and the next row: in bounds, discarded */
+    const int block_stride = (h + 2) * (w + 2) * 16;
+    __global const float *px = e3 + BLK(0, y, x0, h, w);
+    for (int cb = 0; cb < 4; cb++, px += block_stride) {
+        #pragma unroll
+        for (int ci = 0; ci < 16; ci++) {
+            __global const float16 *wt = weight_t + 4 * (16 * cb + ci);
+            const float16 w0 = wt[0], w1 = wt[1], w2 = wt[2], w3 = wt[3];
+            #pragma unroll
+            for (int p = 0; p < PROJECT_XT; p++) {
+                const float v = px[16 * p + ci];
+                acc[0][p] += w0 * v;
+                acc[1][p] += w1 * v;
+                acc[2][p] += w2 * v;
+                acc[3][p] += w3 * v;
+            }
+        }
+    }
+    const int n = w - x0 < PROJECT_XT ? w - x0 : PROJECT_XT;
+    for (int p = 0; p < n; p++) {
+        float s[FEATURES];
+        #pragma unroll
+        for (int b = 0; b < 4; b++)
+            *(float16_u *)(s + 16 * b) = acc[b][p];
+        for (int o = 0; o < FEATURES; o++)
+            out[PL(o, y, x0 + p, h, w)] = s[o];
     }
 }
 
@@ -166,6 +200,7 @@ __kernel void giga_attention(__global const float *restrict q,       /* PL [64][
     floatv logit[WIN_SIZE];
     for (int dy = -WIN_R; dy <= WIN_R; dy++) {
         floatv acc[WIN_SIDE];
+        #pragma unroll
         for (int i = 0; i < WIN_SIDE; i++)
             acc[i] = 0.0f;
         if (y + dy >= 0 && y + dy < h) {
@@ -173,26 +208,31 @@ __kernel void giga_attention(__global const float *restrict q,       /* PL [64][
             __global const float *krow = kpad + (y + dy) * kw + x0;
             for (int c = 0; c < FEATURES; c++, krow += kplane) {
                 const floatv qc = qv[c];
+                #pragma unroll
                 for (int i = 0; i < WIN_SIDE; i++)
                     acc[i] += qc * load_v(krow + i);
             }
         }
+        #pragma unroll
         for (int i = 0; i < WIN_SIDE; i++)
             logit[WIN_SIDE * (dy + WIN_R) + i] = acc[i] * 0.125f; /* / sqrt(64) */
     }
 
     floatv conf_logit = la_b[0], top = logit[0];
+    #pragma unroll
     for (int j = 0; j < WIN_SIZE; j++) {
         conf_logit += la_w[j] * logit[j];
         top = logit[j] > top ? logit[j] : top;
     }
     store_row(conf + PL(0, y, x0, h, w), 1.0f / (1.0f + exp(-conf_logit)), n);
     floatv total = 0.0f;
+    #pragma unroll
     for (int j = 0; j < WIN_SIZE; j++) {
         logit[j] = exp(logit[j] - top);
         total += logit[j];
     }
     const floatv inv_total = 1.0f / total;
+    #pragma unroll
     for (int j = 0; j < WIN_SIZE; j++) {
         floatv a = logit[j] * inv_total;
 #if SELF_LOOP
@@ -240,11 +280,13 @@ __kernel void giga_reference_graph_softmax(__global const float *restrict r, /* 
     *(float16_u *)e = exp(lo - shift);
     *(float2_u *)(e + 16) = exp(hi - top1);
     float total0 = 0.0f, total1 = 0.0f;
+    #pragma unroll
     for (int d = 0; d < TAPS; d++) {
         total0 += e[d];
         total1 += e[TAPS + d];
     }
     const float inv0 = 1.0f / total0, inv1 = 1.0f / total1;
+    #pragma unroll
     for (int d = 0; d < TAPS; d++) {
         wc[PL(d, y, x, h, w)] = e[d] * inv0;
         wc[PL(TAPS + d, y, x, h, w)] = e[TAPS + d] * inv1;
@@ -270,46 +312,65 @@ __kernel void giga_reference_graph_softmax(__global const float *restrict r, /* 
 #define PE_BORDER 1  /* Pe is read at n = m + (-1..1) */
 #define QE_BORDER 3  /* Qe is read at u = m + (-3..3) */
 
-inline float graph_weight(__global const float *wc, int c, int d, int y, int x, int h, int w)
+/* Pe, Qe: VW pixels per work-item. Along x the assignment rule only differs from the
+ * plain offset on the lanes whose neighbour is the last column (last_index: the largest
+ * offset wins there); those lanes take the last offset's value, out-of-image ones 0. */
+inline floatv assign_x(floatv plain, floatv last, intv vx, int w)
 {
-    const float v = wc[PL(TAPS * c + d, y, x, h, w)];
-#if W_PLUS_I
-    return d == TAP_CENTRE ? v + 1.0f : v;
-#else
-    return v;
-#endif
+    const floatv v = vx == w - 1 ? last : plain;
+    return ((vx < 0) | (vx >= w)) ? (floatv)0.0f : v;
 }
 
-/* One work-item per pixel (scalar: a gather through the assignment rule). */
 __kernel void giga_graph_tables(__global const float *restrict attn,  /* PL [49][h][w]: a' or a */
                                 __global const float *restrict wc,    /* PL [18][h][w] */
                                 __global float *restrict pe,          /* [49][h+2][PADDED_W(w, 1)] */
                                 __global float *restrict qe,          /* [18][h+6][PADDED_W(w, 3)] */
                                 const int h, const int w)
 {
-    const int x = get_global_id(0), y = get_global_id(1);
-    if (x >= w || y >= h)
+    const int x0 = get_global_id(0) * VW, y = get_global_id(1);
+    if (x0 >= w || y >= h)
         return;
+    const int n = w - x0;
+    const intv xs = x0 + LANES;
     const int pw = PADDED_W(w, PE_BORDER), qw = PADDED_W(w, QE_BORDER);
-    __global float *p = pe + (y + PE_BORDER) * pw + x + PE_BORDER;
+    __global float *p = pe + (y + PE_BORDER) * pw + x0 + PE_BORDER;
+    #pragma unroll
     for (int oy = 0; oy < WIN_SIDE; oy++) {
-        const int iy = last_index(y, y + oy - WIN_R, h, WIN_R);
-        const bool in_y = y + oy - WIN_R >= 0 && y + oy - WIN_R < h;
+        const int vy = y + oy - WIN_R;
+        const bool in_y = vy >= 0 && vy < h;
+        const int iy = last_index(y, vy, h, WIN_R);
+        const floatv last = in_y ? load_row(attn + PL(WIN_SIDE * iy + WIN_SIDE - 1, y, x0, h, w), n)
+                                 : 0.0f;
+        #pragma unroll
         for (int ox = 0; ox < WIN_SIDE; ox++, p += (h + 2 * PE_BORDER) * pw) {
-            const int ix = last_index(x, x + ox - WIN_R, w, WIN_R);
-            const bool in = in_y && x + ox - WIN_R >= 0 && x + ox - WIN_R < w;
-            *p = in ? attn[PL(WIN_SIDE * iy + ix, y, x, h, w)] : 0.0f;
+            const floatv plain = in_y ? load_row(attn + PL(WIN_SIDE * iy + ox, y, x0, h, w), n)
+                                      : 0.0f;
+            store_row(p, assign_x(plain, last, xs + ox - WIN_R, w), n);
         }
     }
-    __global float *qp = qe + (y + QE_BORDER) * qw + x + QE_BORDER;
+    __global float *qp = qe + (y + QE_BORDER) * qw + x0 + QE_BORDER;
     for (int c = 0; c < 2; c++) {
+        #pragma unroll
         for (int ty = 0; ty < TAP_SIDE; ty++) {
-            const int iy = last_index(y, y + ty - TAP_R, h, TAP_R);
-            const bool in_y = y + ty - TAP_R >= 0 && y + ty - TAP_R < h;
+            const int vy = y + ty - TAP_R;
+            const bool in_y = vy >= 0 && vy < h;
+            const int iy = last_index(y, vy, h, TAP_R);
+            /* the last column's source tap 3 iy + 2 is never the centre: no W_PLUS_I */
+            const floatv last = in_y ? load_row(wc + PL(TAPS * c + TAP_SIDE * iy + TAP_SIDE - 1,
+                                                        y, x0, h, w), n)
+                                     : 0.0f;
+            #pragma unroll
             for (int tx = 0; tx < TAP_SIDE; tx++, qp += (h + 2 * QE_BORDER) * qw) {
-                const int ix = last_index(x, x + tx - TAP_R, w, TAP_R);
-                const bool in = in_y && x + tx - TAP_R >= 0 && x + tx - TAP_R < w;
-                *qp = in ? graph_weight(wc, c, TAP_SIDE * iy + ix, y, x, h, w) : 0.0f;
+                const int d = TAP_SIDE * iy + tx;
+                floatv plain = 0.0f;
+                if (in_y) {
+                    plain = load_row(wc + PL(TAPS * c + d, y, x0, h, w), n);
+#if W_PLUS_I
+                    if (d == TAP_CENTRE)
+                        plain += 1.0f;
+#endif
+                }
+                store_row(qp, assign_x(plain, last, xs + tx - TAP_R, w), n);
             }
         }
     }
@@ -333,37 +394,47 @@ __kernel void giga_mapped_graph(__global const float *restrict pe,  /* giga_grap
         __global const float *qc = qe + c * TAPS * qplane;
         /* (P Q_c)[m, m + b], b = (by - 4, bx - 4), one box row at a time in registers */
         floatv box[BOX_SIDE * BOX_SIDE];
+        #pragma unroll
         for (int by = 0; by < BOX_SIDE; by++) {
             floatv row[BOX_SIDE];
+            #pragma unroll
             for (int i = 0; i < BOX_SIDE; i++)
                 row[i] = 0.0f;
+            #pragma unroll
             for (int ty = 0; ty < TAP_SIDE; ty++) {
                 const int oy = by - ty, uy = my + oy - WIN_R;
                 if (oy < 0 || oy >= WIN_SIDE || uy < 0 || uy >= h)
                     continue; /* Pe[o](m) = 0: u outside the image */
+                #pragma unroll
                 for (int ox = 0; ox < WIN_SIDE; ox++) {
                     const floatv p = load_v(pe_at + (WIN_SIDE * oy + ox) * pplane + my * pw);
                     /* Qe_c[t](u) at u = (uy, x0 + ox - 3): padded x0 + ox */
                     __global const float *qu = qc + (uy + QE_BORDER) * qw + x0 + ox
                                                + TAP_SIDE * ty * qplane;
+                    #pragma unroll
                     for (int tx = 0; tx < TAP_SIDE; tx++)
                         row[ox + tx] += p * load_v(qu + tx * qplane);
                 }
             }
+            #pragma unroll
             for (int i = 0; i < BOX_SIDE; i++)
                 box[BOX_SIDE * by + i] = row[i];
         }
         /* M_c[m, m + delta] for the 9 unclamped delta = off_d */
         floatv m_delta[TAPS];
+        #pragma unroll
         for (int dy = -TAP_R; dy <= TAP_R; dy++) {
             const bool row_in = my + dy >= 0 && my + dy < h;
+            #pragma unroll
             for (int dx = -TAP_R; dx <= TAP_R; dx++) {
                 floatv acc = 0.0f;
                 if (row_in) {
+                    #pragma unroll
                     for (int oy = 0; oy < WIN_SIDE; oy++) {
                         __global const float *pn = pe_at + (my + dy) * pw + dx
                                                    + WIN_SIDE * oy * pplane;
                         const floatv *b = box + BOX_SIDE * (dy + TAP_R + oy) + dx + TAP_R;
+                        #pragma unroll
                         for (int ox = 0; ox < WIN_SIDE; ox++)
                             acc += b[ox] * load_v(pn + ox * pplane);
                     }
@@ -373,6 +444,7 @@ __kernel void giga_mapped_graph(__global const float *restrict pe,  /* giga_grap
         }
         /* tap d -> n = clamp(m + off_d): the row is uniform, the column per lane */
         __global const float *q_m = qc + (my + QE_BORDER) * qw + x0 + QE_BORDER;
+        #pragma unroll
         for (int d = 0; d < TAPS; d++) {
             const int dy = d / TAP_SIDE - TAP_R, dx = d % TAP_SIDE - TAP_R;
             const int ty = (my + dy >= 0 && my + dy < h) ? dy + TAP_R : TAP_R;
