@@ -171,6 +171,35 @@ def test_ddp_two_processes_match_one_process(tmp_path):
     assert not math.isnan(val_two[0])
 
 
+# ----------------------------------------------------------------------------- command line
+def test_train_command_on_generated_sequences(tmp_path):
+    """`giga-tof train` end to end on a tiny generated split (synth files -> model file)."""
+    pytest.importorskip("moderngl")
+    from click.testing import CliRunner
+
+    from giga_tof_cl.cli import cli
+    from giga_tof_train import load_model
+    from giga_tof_train.synth.dataset import SequenceSpec, write_sequence
+
+    for i in range(2):
+        write_sequence(tmp_path / "data" / "train" / f"seq{i}",
+                       SequenceSpec(width=32, height=24, frames=4, seed=10 + i))
+    args = ["train", str(tmp_path / "data"), "--arch", "giga-tof", "--loss", "release",
+            "--out", str(tmp_path / "run"), "--epochs", "1", "--steps-per-epoch", "2",
+            "--crop", "16", "--batch", "2", "--val-frames", "1", "--threads", "1", "--no-progress"]
+    result = CliRunner().invoke(cli, args, catch_exceptions=False)
+    assert result.exit_code == 0, result.output
+    assert "best val L1" in result.output
+    model = load_model(tmp_path / "run" / "best.safetensors")
+    prov = model.metadata["provenance"]
+    assert prov["data"]["sequences"] == 2 and prov["data"]["preset"] == "dvtof"
+    assert prov["command"].startswith("giga-tof") and prov["validation"]["val_l1"] > 0
+    # An existing run is not overwritten without --resume.
+    from giga_tof_cl.errors import InputError
+    with pytest.raises(InputError, match="--resume"):
+        CliRunner().invoke(cli, args, catch_exceptions=False)
+
+
 if __name__ == "__main__":      # torchrun worker for the DDP test
     torch.set_num_threads(1)
     trainer = Trainer(tiny_config(**DDP_CONFIG), tiny_sequences(), Path(sys.argv[1]))

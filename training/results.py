@@ -5,7 +5,7 @@
         test metrics (from `report`'s cached evaluations) to its provenance.
 
     python -m giga_tof_train.results report --test data/test/test --edge data/test/test-edge \\
-        [--backend engine|torch] [--figures docs/figures] [EXTRA_MODEL ...]
+        [--backend opencl|torch] [--figures docs/figures] [EXTRA_MODEL ...]
         evaluates every row with `giga-tof eval ... --json` (cached in runs/eval/ per model
         file hash, backend and data set) and writes docs/RESULTS.md: Table 1 (both test sets),
         Table 2 (ablations), release vs paper form, l1 vs release loss, the targets of issue 6
@@ -50,7 +50,7 @@ class Row:
     label: str
     method: str                 # noisy | bilateral | glrun | giga-tof | giga-tof-paper
     model: str | None = None    # model file path or shipped name
-    backend: str | None = None  # engine | torch (None for the baselines)
+    backend: str | None = None  # opencl | torch (None for the baselines)
 
 
 def sha256(path) -> str:
@@ -70,14 +70,14 @@ def model_row(label, model, backend) -> Row:
     return Row(label, meta["architecture"], str(resolve_model(model)), backend)
 
 
-def evaluate(row: Row, data, refresh=False, figures=None) -> dict:
+def evaluate(row: Row, data, refresh=False) -> dict:
     """One `giga-tof eval` of a row on a data set -> its JSON object (cached)."""
     data = Path(data)
     key = {"method": row.method, "data": str(data.resolve()), "backend": row.backend,
            "model_sha256": sha256(row.model) if row.model else None}
     slug = hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:16]
     cache = EVAL_CACHE / f"{row.label.replace(' ', '_').replace('/', '_')}-{slug}.json"
-    if cache.is_file() and not refresh and figures is None:
+    if cache.is_file() and not refresh:
         return json.loads(cache.read_text())["result"]
     cache.parent.mkdir(parents=True, exist_ok=True)
     out_json = cache.with_suffix(".eval.json")
@@ -87,8 +87,6 @@ def evaluate(row: Row, data, refresh=False, figures=None) -> dict:
         cmd += ["--model", row.model]
     if row.backend == "torch":
         cmd += ["--backend", "torch"]
-    if figures is not None:
-        cmd += ["--figures", str(figures)]
     click.echo(f"eval {row.label} on {data.name} ({row.backend or 'numpy'}) ...", err=True)
     proc = subprocess.run(cmd, capture_output=True, text=True)
     if proc.returncode != 0:
@@ -100,6 +98,19 @@ def evaluate(row: Row, data, refresh=False, figures=None) -> dict:
     cache.write_text(json.dumps({"key": key, "command": " ".join(cmd[2:]), "result": result},
                                 indent=1))
     return result
+
+
+def write_figures(folder, data, backend):
+    """Error maps and the x-t slice (paper Fig. 6) of every Table 1 method, one figure each
+    (eval's figures of the first sequence; the model methods use the shipped models)."""
+    cmd = [sys.executable, "-m", "giga_tof_cl", "eval", str(data), "--backend", backend,
+           "--figures", str(folder), "--max-frames", "20"]
+    for m in ("noisy", "bilateral", "glrun", "giga-tof", "giga-tof-paper"):
+        cmd += ["--method", m]
+    click.echo(f"figures of {Path(data).name} -> {folder} ...", err=True)
+    proc = subprocess.run(cmd, capture_output=True, text=True)
+    if proc.returncode != 0:
+        raise InputError(f"giga-tof eval --figures failed: {proc.stderr.strip()[-300:]}")
 
 
 # ----------------------------------------------------------------------------- runs
@@ -151,7 +162,7 @@ def _fmt(result, key):
 def _runtime(result, backend):
     if not result or result.get("ms_per_frame") is None:
         return "-"
-    where = {"engine": "PoCL", "torch": "torch CPU", None: "numpy"}[backend]
+    where = {"opencl": "PoCL", "torch": "torch CPU", None: "numpy"}[backend]
     return f"{result['ms_per_frame']:.0f} ms ({where})"
 
 
@@ -226,13 +237,12 @@ def write_report(path, rows, ablation_rows, loss_rows, res_n, res_e, test, edge,
                  f"{s['hours']:.2f} | {s['best_val_l1']:.5f} ({s['best_epoch']}) |")
     if figures:
         L += ["", "## Figures", "",
-              f"Error maps and x-t slices (paper Fig. 6) per method: `{figures}/<method>/`."]
-        for row in rows:
-            d = Path(figures) / row.label
-            pngs = sorted(d.glob("*.png")) if d.is_dir() else []
-            for p in pngs[:3]:
-                rel = os.path.relpath(p, Path(path).parent)
-                L.append(f"- {row.label}: [{p.name}]({rel})")
+              "Depth and error maps (one colormap, shared scale) and an x-t slice along a "
+              "fixed row (paper Fig. 6) of noisy, bilateral and the three shipped models, on "
+              "the first test sequence:", ""]
+        for p in sorted(Path(figures).glob("*.png")):
+            rel = os.path.relpath(p, Path(path).parent)
+            L.append(f"![{p.stem}]({rel})")
     text = "\n".join(L) + "\n"
     Path(path).write_text(text)
     return text
@@ -261,7 +271,7 @@ def ship_cmd(run_dir, name):
 @cli.command("report")
 @click.option("--test", "test", required=True, type=click.Path(exists=True, file_okay=False))
 @click.option("--edge", "edge", required=True, type=click.Path(exists=True, file_okay=False))
-@click.option("--backend", default="engine", type=click.Choice(["engine", "torch"]),
+@click.option("--backend", default="opencl", type=click.Choice(["opencl", "torch"]),
               show_default=True)
 @click.option("--out", "out", default=str(REPO / "docs" / "RESULTS.md"), show_default=True)
 @click.option("--figures", default=None, help="Write eval figures (normal test set) here.")
@@ -288,9 +298,10 @@ def report_cmd(test, edge, backend, out, figures, refresh, extra_models):
                                        backend))
     res_n, res_e = {}, {}
     for row in rows + ablation_rows + loss_rows:
-        fig = (Path(figures) / row.label) if figures and row in rows else None
-        res_n[row.label] = evaluate(row, test, refresh, fig)
+        res_n[row.label] = evaluate(row, test, refresh)
         res_e[row.label] = evaluate(row, edge, refresh)
+    if figures:
+        write_figures(figures, test, backend)
     command = "python -m giga_tof_train.results report " + " ".join(sys.argv[2:])
     text = write_report(out, rows, ablation_rows, loss_rows, res_n, res_e, test, edge, backend,
                         figures, command)

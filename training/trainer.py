@@ -471,7 +471,8 @@ class Trainer:
                 self.elapsed += time.monotonic() - t0
                 if bar is not None:
                     bar.update(1)
-                    bar.set_postfix(epoch=self.epoch, loss=f"{window[-1]:.4f}", lr=f"{lr:.2e}")
+                    bar.set_postfix(epoch=self.epoch, loss=f"{window[-1]:.4f}", lr=f"{lr:.2e}",
+                                    refresh=False)
                 if self.step % cfg.log_every == 0 or self.step == spe:
                     self._log({"type": "train", "epoch": self.epoch, "step": self.step,
                                "global_step": self.epoch * spe + self.step,
