@@ -194,6 +194,14 @@ def test_train_command_on_generated_sequences(tmp_path):
     prov = model.metadata["provenance"]
     assert prov["data"]["sequences"] == 2 and prov["data"]["preset"] == "dvtof"
     assert prov["command"].startswith("giga-tof") and prov["validation"]["val_l1"] > 0
+    # The first load cached the network-space arrays; the cached load gives the same arrays.
+    from giga_tof_train.trainer import load_sequence
+    seq_dir = tmp_path / "data" / "train" / "seq0"
+    assert (seq_dir / ".train-cache" / "key.json").is_file()
+    cached, fresh = load_sequence(seq_dir), load_sequence(seq_dir, cache=False)
+    assert isinstance(cached.noisy, np.memmap)
+    for name in ("noisy", "gt", "mask"):
+        np.testing.assert_array_equal(getattr(cached, name), getattr(fresh, name))
     # An existing run is not overwritten without --resume.
     from giga_tof_cl.errors import InputError
     with pytest.raises(InputError, match="--resume"):

@@ -144,8 +144,22 @@ def sequence_dirs(data_dir) -> list[Path]:
     return dirs
 
 
-def load_sequence(seq_dir, input_space=RELEASE_INPUT) -> Sequence:
-    """Read one generated sequence (giga-tof synth; clean I/Q added by its loader)."""
+CACHE_DIR = ".train-cache"     # inside a sequence folder: its network-space arrays as .npy
+
+
+def load_sequence(seq_dir, input_space=RELEASE_INPUT, cache=True) -> Sequence:
+    """Read one generated sequence (giga-tof synth; clean I/Q added by its loader).
+
+    With `cache`, the network-space arrays are kept as .npy files in SEQ/.train-cache/ and
+    memory-mapped on later loads: concurrent runs then share one copy in the page cache
+    and start in seconds instead of decoding every EXR again."""
+    seq_dir = Path(seq_dir)
+    key = {"input": dict(input_space),
+           "manifest_mtime_ns": (seq_dir / "manifest.json").stat().st_mtime_ns}
+    cdir = seq_dir / CACHE_DIR
+    if cache and (cdir / "key.json").is_file() and json.loads((cdir / "key.json").read_text()) == key:
+        arrays = {n: np.load(cdir / f"{n}.npy", mmap_mode="r") for n in ("noisy", "gt", "mask")}
+        return Sequence(seq_dir.name, **arrays)
     from giga_tof_train.synth.dataset import load_sequence as load_frames
 
     frames, _ = load_frames(seq_dir)
@@ -161,7 +175,18 @@ def load_sequence(seq_dir, input_space=RELEASE_INPUT) -> Sequence:
         raise InputError(f"{seq_dir}: frames have no ground-truth channel {e.args[0]!r}; "
                          f"training needs synthetic data with ground truth") from None
     noisy = np.stack([fr.iq for fr in frames])
-    return sequence_from_sensor(Path(seq_dir).name, noisy, gt, depth, valid, input_space)
+    seq = sequence_from_sensor(seq_dir.name, noisy, gt, depth, valid, input_space)
+    if cache:
+        try:
+            cdir.mkdir(exist_ok=True)
+            for name in ("noisy", "gt", "mask"):
+                tmp = cdir / f".{name}.{os.getpid()}.npy"
+                np.save(tmp, getattr(seq, name))
+                os.replace(tmp, cdir / f"{name}.npy")
+            _atomic_write_text(cdir / "key.json", json.dumps(key))
+        except OSError:
+            pass       # a read-only data folder: no cache, nothing else changes
+    return seq
 
 
 def data_spec(data_dir, sequences) -> dict:
@@ -295,7 +320,7 @@ def _atomic_torch_save(obj, path: Path):
 
 
 def _atomic_write_text(path: Path, text: str):
-    tmp = path.with_name(f".{path.name}.tmp")
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     tmp.write_text(text)
     os.replace(tmp, path)
 
@@ -524,13 +549,14 @@ def _distributed_setup():
     return rank, world, device
 
 
-def train(data_dir, out_dir, cfg: TrainConfig, *, resume=False, command=None, progress=True):
+def train(data_dir, out_dir, cfg: TrainConfig, *, resume=False, command=None, progress=True,
+          cache=True):
     """Load DATA (a split folder of generated sequences), train, return the log records."""
     cfg.check()
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     dirs = sequence_dirs(data_dir)
-    sequences = [load_sequence(d) for d in dirs]
+    sequences = [load_sequence(d, cache=cache) for d in dirs]
     trainer = Trainer(cfg, sequences, out_dir, data_info=data_spec(data_dir, sequences),
                       command=command, resume=resume)
     try:

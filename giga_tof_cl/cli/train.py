@@ -41,8 +41,10 @@ from giga_tof_cl.errors import GigaTofError
 @click.option("--checkpoint-every", default=120.0, show_default=True, type=float,
               help="Seconds between mid-epoch checkpoints (also at every epoch end).")
 @click.option("--no-progress", is_flag=True, help="No progress bar.")
+@click.option("--no-cache", is_flag=True,
+              help="Do not keep network-space arrays in SEQ/.train-cache/ (decode EXRs each time).")
 def train(data, arch, ablation, loss, out_dir, epochs, steps_per_epoch, resume, crop, batch,
-          time_step, seed, lr, val_frames, threads, checkpoint_every, no_progress):
+          time_step, seed, lr, val_frames, threads, checkpoint_every, no_progress, no_cache):
     """Train a model on DATA (a split folder of `giga-tof synth-dataset`, or its root).
 
     Example: giga-tof train data/dvtof --arch giga-tof --out runs/giga-tof-dvtof --epochs 20
@@ -60,7 +62,7 @@ def train(data, arch, ablation, loss, out_dir, epochs, steps_per_epoch, resume, 
                       checkpoint_every_s=checkpoint_every, threads=threads)
     command = "giga-tof " + " ".join(shlex.quote(a) for a in sys.argv[1:])
     records = run_training(data, out_dir, cfg, resume=resume, command=command,
-                           progress=not no_progress)
+                           progress=not no_progress, cache=not no_cache)
     vals = [r for r in records if r["type"] == "val"]
     if vals:
         best = min(vals, key=lambda r: r["val_l1"])
