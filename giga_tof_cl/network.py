@@ -28,6 +28,25 @@ GIGA_ARCHITECTURES = ("giga-tof", "giga-tof-paper")
 F32 = 4
 
 
+def decoder_heads(t: dict, with_mu: bool) -> dict:
+    """The guide head g and the mu head mh read the same s1 (MODEL.md §2), so they run as
+    one conv pair: heads.0 = [guide.0; mu.0] (96 -> 22; the guide's 20 channels fill two
+    16-channel blocks anyway, mu's 2 ride in the padding), heads.1 block-diagonal
+    (22 -> 22: guide.1 on channels 0-19, mu.1 on 20-21). The zero cross terms add exact
+    zeros, so the values equal the separate convs'. Without mu: the guide alone."""
+    if not with_mu:
+        return {"heads.0": (t["guide.0.weight"], t["guide.0.bias"]),
+                "heads.1": (t["guide.1.weight"], t["guide.1.bias"])}
+    w0 = np.concatenate([t["guide.0.weight"], t["mu.0.weight"]])
+    b0 = np.concatenate([t["guide.0.bias"], t["mu.0.bias"]])
+    g, m = t["guide.1.weight"].shape[0], t["mu.1.weight"].shape[0]
+    w1 = np.zeros((g + m, g + m, 3, 3), np.float32)
+    w1[:g, :g] = t["guide.1.weight"]
+    w1[g:, g:] = t["mu.1.weight"]
+    b1 = np.concatenate([t["guide.1.bias"], t["mu.1.bias"]])
+    return {"heads.0": (w0, b0), "heads.1": (w1, b1)}
+
+
 class Network:
     """One architecture at one input size. `run(iq, stream)` denoises one frequency."""
 
@@ -58,19 +77,17 @@ class Network:
         sizes = [(H >> s, W >> s) for s in range(4)]       # full, H/2, H/4, H/8
 
         # -- weights (uploaded once, in the conv kernel's layout) ---------------------
-        convs = ["e0.0", "e0.1", "e1.0", "e1.1", "e2.0", "e2.1", "e3.0", "e3.1",
-                 "d0.0", "d0.1", "guide.0", "guide.1"]
-        level = {"e0": 0, "e1": 1, "e2": 2, "e3": 3, "d0": 2, "guide": 1, "mu": 1,
-                 "ref_graph": 3}
-        if architecture != "giga-tof-paper":
-            convs += ["mu.0", "mu.1"]
-        if self.giga:
-            convs += ["ref_graph.0", "ref_graph.1"]
+        convs = {name: (t[f"{name}.weight"], t[f"{name}.bias"]) for name in
+                 ("e0.0", "e0.1", "e1.0", "e1.1", "e2.0", "e2.1", "e3.0", "e3.1",
+                  "d0.0", "d0.1", "ref_graph.0", "ref_graph.1") if f"{name}.weight" in t}
+        convs.update(decoder_heads(t, with_mu=architecture != "giga-tof-paper"))
+        level = {"e0": 0, "e1": 1, "e2": 2, "e3": 3, "d0": 2, "heads": 1, "ref_graph": 3}
         self.weights = {}
-        for name in convs:
+        for name, (weight, bias) in convs.items():
             width = sizes[level[name.split(".")[0]]][1]
-            self.weights[name] = self._track(ops.ConvWeights(
-                rt, t[f"{name}.weight"], t[f"{name}.bias"], width), "weight", "bias")
+            self.weights[name] = self._track(ops.ConvWeights(rt, weight, bias, width),
+                                             "weight", "bias")
+        heads = self.weights["heads.1"].cout       # 20 guide channels (+ 2 mu logits)
 
         # -- activations ---------------------------------------------------------------
         blk, pl = self._blk, self._pl
@@ -85,8 +102,8 @@ class Network:
         p2, e3a, e3 = blk(64, h3, w3), blk(64, h3, w3), blk(64, h3, w3)
         u3, d0a, d0 = blk(64, h2, w2), blk(64, h2, w2), blk(64, h2, w2)
         u0 = blk(64, h1, w1)
-        ga, g = blk(20, h1, w1), blk(20, h1, w1)
-        g_pl, G = pl(20, h1, w1), pl(20, H, W)
+        ha, hb = blk(heads, h1, w1), blk(heads, h1, w1)
+        hb_pl, G = pl(heads, h1, w1), pl(heads, H, W)
         glr_out = pl(2, H, W)
 
         conv = self._conv
@@ -105,20 +122,14 @@ class Network:
             ops.upsample_blk(rt, e3, u3, 64, h3, w3, h2, w2),
             conv("d0.0", u3, e2, d0a, 64, 64, 2, True), conv("d0.1", d0a, None, d0, 64, 0, 2, True),
             ops.upsample_blk(rt, d0, u0, 64, h2, w2, h1, w1),
-            conv("guide.0", u0, e1, ga, 64, 32, 1, True), conv("guide.1", ga, None, g, 20, 0, 1, False),
-            ops.blk_to_pl(rt, g, g_pl, 20, h1, w1),
-            ops.upsample_pl(rt, g_pl, G, 20, h1, w1, H, W),
+            conv("heads.0", u0, e1, ha, 64, 32, 1, True), conv("heads.1", ha, None, hb, heads, 0, 1, False),
+            ops.blk_to_pl(rt, hb, hb_pl, heads, h1, w1),
+            ops.upsample_pl(rt, hb_pl, G, heads, h1, w1, H, W),
         ]
         mu = None
-        if architecture != "giga-tof-paper":
-            mha, mh = blk(2, h1, w1), blk(2, h1, w1)
-            mh_pl, mh_up, mu = pl(2, h1, w1), pl(2, H, W), pl(2, H, W)
-            decoder += [
-                conv("mu.0", u0, e1, mha, 64, 32, 1, True), conv("mu.1", mha, None, mh, 2, 0, 1, False),
-                ops.blk_to_pl(rt, mh, mh_pl, 2, h1, w1),
-                ops.upsample_pl(rt, mh_pl, mh_up, 2, h1, w1, H, W),
-                ops.sigmoid_pl(rt, mh_up, mu, 2 * H * W),
-            ]
+        if heads > 20:                              # mu = sigmoid(up2(mh)), mh at G[20:22]
+            mu = pl(2, H, W)
+            decoder.append(ops.sigmoid_pl(rt, G, mu, 2 * H * W, 20 * H * W))
 
         self.encoder = encoder
         self.reference = []          # this frame's own k and W_c (next frame's reference)

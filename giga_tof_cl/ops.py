@@ -237,43 +237,57 @@ def crop_pl(rt, src, dst, channels, h, w, oh, ow) -> Launch:
 
 
 # ----------------------------------------------------------------------------- glr.cl
+# Vectorised along x by VW pixels per work-item (kernels/glr.cl): 8 when the width allows
+# (always, at the network's padded full resolution), else 1.
+def vector_width(w: int) -> int:
+    return 8 if w % 8 == 0 else 1
+
+
+def _glr(rt, name, args, w, h, planes, work):
+    vw = vector_width(w)
+    gsize = (w // vw, h) if planes is None else (w // vw, h, planes)
+    lsize = local_2d(w // vw, h, 64)
+    return _launch(rt, "glr.cl", name, args, gsize, lsize[:len(gsize)], {"VW": vw}, work)
+
+
 def stencil_softmax(rt, logits, kernel, group: int, h: int, w: int) -> Launch:
     """Softmax over the 9 taps of each of 2 components; component c's logits at channels
-    c * group .. c * group + 8 of a PL tensor. Out: PL [2][9][h][w]. Per pixel and component."""
-    return _launch(rt, "glr.cl", "stencil_softmax", (logits, kernel, i32(group), i32(h), i32(w)),
-                   (w, h, 2), local_2d(w, h), work=(2 * 9 * 4 * h * w, F32 * 2 * 18 * h * w))
+    c * group .. c * group + 8 of a PL tensor. Out: PL [2][9][h][w]. Per VW pixels and
+    component."""
+    return _glr(rt, "stencil_softmax", (logits, kernel, i32(group), i32(h), i32(w)), w, h, 2,
+                (2 * 9 * 4 * h * w, F32 * 2 * 18 * h * w))
 
 
-def sigmoid_pl(rt, src, dst, n: int) -> Launch:
-    """Elementwise logistic over n floats."""
-    return _launch(rt, "glr.cl", "sigmoid_pl", (src, dst), (n,), (divisor_at_most(n, 64),),
-                   work=(4 * n, F32 * 2 * n))
+def sigmoid_pl(rt, src, dst, n: int, src_offset: int = 0) -> Launch:
+    """Elementwise logistic of n floats from src[src_offset:] into dst."""
+    vw = vector_width(n)
+    return _launch(rt, "glr.cl", "sigmoid_pl", (src, dst, i32(src_offset)), (n // vw,),
+                   (divisor_at_most(n // vw, 64),), {"VW": vw}, (4 * n, F32 * 2 * n))
 
 
 def glr_iteration(rt, x, x0, mu, kernel, bias, out, h, w, anchor: float, add_bias: bool,
                   bias_group: int = 10, bias_offset: int = 9) -> Launch:
     """One GLR iteration of MODEL.md §3 for both components; `bias` is the guide G whose
     channel bias_group c + bias_offset is added when add_bias (the last iteration).
-    Per pixel and component."""
-    return _launch(rt, "glr.cl", "glr_iteration",
-                   (x, x0, mu, kernel, bias, out, f32(anchor), i32(add_bias),
-                    i32(bias_group), i32(bias_offset), i32(h), i32(w)),
-                   (w, h, 2), local_2d(w, h),
-                   work=(2 * 9 * 6 * h * w, F32 * 2 * (9 + 5) * h * w))
+    Per VW pixels and component."""
+    return _glr(rt, "glr_iteration",
+                (x, x0, mu, kernel, bias, out, f32(anchor), i32(add_bias),
+                 i32(bias_group), i32(bias_offset), i32(h), i32(w)), w, h, 2,
+                (2 * (9 * 2 + 4) * h * w, F32 * 2 * (9 + 5) * h * w))
 
 
 def fuse_release(rt, G, conf, mapped, kernel, h, w) -> Launch:
     """giga-tof fusion (MODEL.md §4.4) at full resolution: kernel [2][9] from the guide's
     tap logits, up8(conf) [1] and up8(mapped) [2][9]."""
-    return _launch(rt, "glr.cl", "fuse_release", (G, conf, mapped, kernel, i32(h), i32(w)),
-                   (w, h, 2), local_2d(w, h), work=(2 * 9 * 8 * h * w, F32 * 2 * 28 * h * w))
+    return _glr(rt, "fuse_release", (G, conf, mapped, kernel, i32(h), i32(w)), w, h, 2,
+                (2 * 9 * 8 * h * w, F32 * 2 * 28 * h * w))
 
 
 def fuse_paper(rt, G, conf, mapped, weights, degree, lambda0, h, w, lambda_max) -> Launch:
     """giga-tof-paper eq. (6) fused graph Wt [2][9], degree Dt [2] and Lambda0 [2]."""
-    return _launch(rt, "glr.cl", "fuse_paper",
-                   (G, conf, mapped, weights, degree, lambda0, f32(lambda_max), i32(h), i32(w)),
-                   (w, h, 2), local_2d(w, h), work=(2 * 9 * 7 * h * w, F32 * 2 * 40 * h * w))
+    return _glr(rt, "fuse_paper",
+                (G, conf, mapped, weights, degree, lambda0, f32(lambda_max), i32(h), i32(w)),
+                w, h, 2, (2 * 9 * 7 * h * w, F32 * 2 * 40 * h * w))
 
 
 def softplus(v: float) -> float:
@@ -285,16 +299,16 @@ def paper_lambda(rt, x, lam_out, component: int, lam_c: float, lambda_max: float
     """Lambda of a later stage for one component (MODEL.md §5) from the GLR state x [2],
     strength 2 softplus(lam_c) precomputed here (a weight, constant per engine)."""
     strength = np.float32(2.0) * np.float32(softplus(lam_c))
-    return _launch(rt, "glr.cl", "paper_lambda",
-                   (x, lam_out, i32(component), f32(strength), f32(lambda_max), i32(h), i32(w)),
-                   (w, h), local_2d(w, h)[:2], work=(7 * h * w, F32 * 3 * h * w))
+    return _glr(rt, "paper_lambda",
+                (x, lam_out, i32(component), f32(strength), f32(lambda_max), i32(h), i32(w)),
+                w, h, None, (7 * h * w, F32 * 3 * h * w))
 
 
 def paper_glr_iteration(rt, x, z, weights, degree, lam, out, component: int, h, w) -> Launch:
     """One inner iteration of eq. (14) for one component (out may be x, never z)."""
-    return _launch(rt, "glr.cl", "paper_glr_iteration",
-                   (x, z, weights, degree, lam, out, i32(component), i32(h), i32(w)),
-                   (w, h), local_2d(w, h)[:2], work=(9 * 2 * 5 * h * w, F32 * 23 * h * w))
+    return _glr(rt, "paper_glr_iteration",
+                (x, z, weights, degree, lam, out, i32(component), i32(h), i32(w)), w, h, None,
+                (9 * 2 * 5 * h * w, F32 * 23 * h * w))
 
 
 class Copy:

@@ -2,8 +2,14 @@
  *
  * All tensors planar PL [C][H][W]; per-pixel 3x3 stencils as [2][9][H][W] (component,
  * tap). Taps are row-major, tap d = 3(dy+1) + (dx+1); a tap reads zero outside the image.
- * One work-item per pixel and component: (x, y, c), x is dimension 0. Sizes are kernel
- * arguments, global sizes exact.
+ * Sizes are kernel arguments, global sizes exact.
+ *
+ * Vectorised along x: each work-item handles VW (-D, 8 or 1) consecutive pixels of one
+ * row as a floatv. The network's full-resolution W is a multiple of 8 (the padding rule),
+ * so the engine always runs VW = 8; VW = 1 serves other widths. Why: PoCL did not
+ * vectorise these kernels across work-items, and its vector exp() is ~20x faster per
+ * pixel than the scalar one (measured on the softmax: 30 ms -> 1.4 ms at 320x240).
+ * Work-item (x / VW, y, c), x is dimension 0.
  *
  * Each GLR iteration is one launch: an iteration reads its neighbours' values of the
  * previous one, so fusing iterations needs halos (a later, measured optimisation).
@@ -11,23 +17,38 @@
 
 #define TAPS 9
 
-inline float sigmoid(float x) { return 1.0f / (1.0f + exp(-x)); }
+#if VW == 8
+typedef float8 floatv;
+/* the pixel row shifted by one: value at x - 1 (`l` enters at lane 0), at x + 1 (`r` at lane 7) */
+#define FROM_LEFT(l, v) ((floatv)((l), (v).s0123, (v).s456))
+#define FROM_RIGHT(v, r) ((floatv)((v).s1234, (v).s567, (r)))
+#elif VW == 1
+typedef float floatv;
+#define FROM_LEFT(l, v) (l)
+#define FROM_RIGHT(v, r) (r)
+#else
+#error "VW must be 8 or 1"
+#endif
+/* VW consecutive floats at p (aligned: every row offset is a multiple of VW) */
+#define V(p) (*(__global const floatv *)(p))
+#define V_OUT(p) (*(__global floatv *)(p))
+
+inline floatv sigmoid_v(floatv x) { return 1.0f / (1.0f + exp(-x)); }
 
 /* Softmax over the 9 taps of one component, max-subtracted as torch does. `taps` points
- * at the component's first tap logit of this pixel; taps are `hw` floats apart. Loops
- * are unrolled and indices hoisted: measured 2.4x faster than PL() per access on PoCL. */
-inline void tap_softmax(__global const float *taps, int hw, float k[TAPS])
+ * at the component's first tap logit of this work-item's pixels; taps are hw floats apart. */
+inline void tap_softmax(__global const float *taps, int hw, floatv k[TAPS])
 {
-    float m = taps[0];
+    floatv m = V(taps);
     _Pragma("unroll")
     for (int d = 1; d < TAPS; ++d) {
-        const float v = taps[d * hw];
+        const floatv v = V(taps + d * hw);
         m = v > m ? v : m;
     }
-    float s = 0.0f;
+    floatv s = 0.0f;
     _Pragma("unroll")
     for (int d = 0; d < TAPS; ++d) {
-        k[d] = exp(taps[d * hw] - m);
+        k[d] = exp(V(taps + d * hw) - m);
         s += k[d];
     }
     _Pragma("unroll")
@@ -35,58 +56,72 @@ inline void tap_softmax(__global const float *taps, int hw, float k[TAPS])
         k[d] = k[d] / s;
 }
 
-/* kernel_c = softmax over taps (glrun §3; W_c of the reference graph §4.1). Component c's
- * logits are channels c * group .. c * group + 8 (group 10 for the 20-channel guide G,
- * 9 for the 18-channel R). */
+/* kernel_c = softmax over taps (glrun §3). Component c's logits are channels
+ * c * group .. c * group + 8 (group 10 for the 20-channel guide G). */
 __kernel void stencil_softmax(__global const float *restrict logits,
                               __global float *restrict stencil,     /* [2][9][H][W] */
                               const int group, const int H, const int W)
 {
-    const int x = get_global_id(0), y = get_global_id(1), c = get_global_id(2);
+    const int x = get_global_id(0) * VW, y = get_global_id(1), c = get_global_id(2);
     const int hw = H * W, p = y * W + x;
-    float k[TAPS];
+    floatv k[TAPS];
     tap_softmax(logits + c * group * hw + p, hw, k);
-    __global float *dst = stencil + c * TAPS * hw + p;
     _Pragma("unroll")
     for (int d = 0; d < TAPS; ++d)
-        dst[d * hw] = k[d];
+        V_OUT(stencil + (c * TAPS + d) * hw + p) = k[d];
 }
 
-/* Elementwise logistic: mu = sigmoid(up2(mh)) (MODEL.md §2). */
-__kernel void sigmoid_pl(__global const float *restrict in, __global float *restrict out)
+/* Elementwise logistic over n floats from in + offset: mu = sigmoid(up2(mh)) (MODEL.md §2).
+ * Work-item i handles floats VW i .. VW i + VW - 1 (n a multiple of VW). */
+__kernel void sigmoid_pl(__global const float *restrict in, __global float *restrict out,
+                         const int offset)
 {
-    const int i = get_global_id(0);
-    out[i] = sigmoid(in[i]);
+    const int i = get_global_id(0) * VW;
+    V_OUT(out + i) = sigmoid_v(V(in + offset + i));
 }
 
 /* One GLR iteration of glrun / giga-tof (MODEL.md §3), both components:
  *     f(q)   = (mu(q) x(q) + anchor x0(q)) / (mu(q) + anchor)
  *     out(p) = sum_d kernel_d(p) f(p + off_d)          (f = 0 outside the image)
- * and on the last iteration (add_bias) out += G[bias_group c + bias_offset]. */
+ * and on the last iteration (add_bias) out += bias[bias_group c + bias_offset].
+ * f is evaluated once per row of the 3 x (VW + 2) neighbourhood, not once per tap. */
+inline float fidelity(__global const float *x, __global const float *x0,
+                      __global const float *mu, int q, float anchor)
+{
+    return (mu[q] * x[q] + anchor * x0[q]) / (mu[q] + anchor);
+}
+
 __kernel void glr_iteration(__global const float *restrict x,       /* [2][H][W] */
                             __global const float *restrict x0,      /* [2][H][W] */
                             __global const float *restrict mu,      /* [2][H][W] */
-                            __global const float *restrict stencil,  /* [2][9][H][W] */
+                            __global const float *restrict stencil, /* [2][9][H][W] */
                             __global const float *restrict bias,    /* [.][H][W] */
                             __global float *restrict out,           /* [2][H][W] */
                             const float anchor, const int add_bias,
                             const int bias_group, const int bias_offset,
                             const int H, const int W)
 {
-    const int px = get_global_id(0), py = get_global_id(1), c = get_global_id(2);
-    float s = 0.0f;
+    const int px = get_global_id(0) * VW, py = get_global_id(1), c = get_global_id(2);
+    const int hw = H * W, p = py * W + px;
+    __global const float *k = stencil + c * TAPS * hw + p;
+    floatv s = 0.0f;
     _Pragma("unroll")
-    for (int d = 0; d < TAPS; ++d) {
-        const int qy = py + d / 3 - 1, qx = px + d % 3 - 1;
-        if (qy < 0 || qy >= H || qx < 0 || qx >= W)
+    for (int dy = -1; dy <= 1; ++dy) {
+        const int qy = py + dy;
+        if (qy < 0 || qy >= H)
             continue;
-        const int q = PL(c, qy, qx, H, W);
-        const float f = (mu[q] * x[q] + anchor * x0[q]) / (mu[q] + anchor);
-        s += stencil[PL(c * TAPS + d, py, px, H, W)] * f;
+        const int q = c * hw + qy * W + px;
+        const floatv fc = (V(mu + q) * V(x + q) + anchor * V(x0 + q)) / (V(mu + q) + anchor);
+        const float fl = px > 0 ? fidelity(x, x0, mu, q - 1, anchor) : 0.0f;
+        const float fr = px + VW < W ? fidelity(x, x0, mu, q + VW, anchor) : 0.0f;
+        const int d = 3 * (dy + 1);
+        s += V(k + d * hw) * FROM_LEFT(fl, fc);
+        s += V(k + (d + 1) * hw) * fc;
+        s += V(k + (d + 2) * hw) * FROM_RIGHT(fc, fr);
     }
     if (add_bias)
-        s += bias[PL(c * bias_group + bias_offset, py, px, H, W)];
-    out[PL(c, py, px, H, W)] = s;
+        s += V(bias + (c * bias_group + bias_offset) * hw + p);
+    V_OUT(out + c * hw + p) = s;
 }
 
 /* giga-tof fusion at full resolution (MODEL.md §4.4):
@@ -94,23 +129,24 @@ __kernel void glr_iteration(__global const float *restrict x,       /* [2][H][W]
 __kernel void fuse_release(__global const float *restrict G,        /* [20][H][W] */
                            __global const float *restrict conf,     /* [1][H][W] = up8(conf) */
                            __global const float *restrict mapped,   /* [2][9][H][W] = up8(mapped) */
-                           __global float *restrict stencil,         /* [2][9][H][W] */
+                           __global float *restrict stencil,        /* [2][9][H][W] */
                            const int H, const int W)
 {
-    const int x = get_global_id(0), y = get_global_id(1), c = get_global_id(2);
-    float k[TAPS];
-    tap_softmax(G + 10 * c * H * W + y * W + x, H * W, k);
-    const float cf = conf[PL(0, y, x, H, W)];
-    float s = 0.0f;
+    const int x = get_global_id(0) * VW, y = get_global_id(1), c = get_global_id(2);
+    const int hw = H * W, p = y * W + x;
+    floatv k[TAPS];
+    tap_softmax(G + 10 * c * hw + p, hw, k);
+    const floatv cf = V(conf + p);
+    floatv s = 0.0f;
     _Pragma("unroll")
     for (int d = 0; d < TAPS; ++d) {
-        k[d] = k[d] + cf * mapped[PL(c * TAPS + d, y, x, H, W)];
+        k[d] = k[d] + cf * V(mapped + (c * TAPS + d) * hw + p);
         s += k[d];
     }
     s = s > 1e-10f ? s : 1e-10f;
     _Pragma("unroll")
     for (int d = 0; d < TAPS; ++d)
-        stencil[PL(c * TAPS + d, y, x, H, W)] = k[d] / s;
+        V_OUT(stencil + (c * TAPS + d) * hw + p) = k[d] / s;
 }
 
 /* giga-tof-paper fused graph, eq. (6), and the stage-1 Lambda (MODEL.md §5):
@@ -124,42 +160,44 @@ __kernel void fuse_paper(__global const float *restrict G,
                          __global float *restrict lambda0,          /* [2][H][W] */
                          const float lambda_max, const int H, const int W)
 {
-    const int x = get_global_id(0), y = get_global_id(1), c = get_global_id(2);
-    float k[TAPS];
-    tap_softmax(G + 10 * c * H * W + y * W + x, H * W, k);
-    const float cf = conf[PL(0, y, x, H, W)];
-    float s = 0.0f;
+    const int x = get_global_id(0) * VW, y = get_global_id(1), c = get_global_id(2);
+    const int hw = H * W, p = y * W + x;
+    floatv k[TAPS];
+    tap_softmax(G + 10 * c * hw + p, hw, k);
+    const floatv cf = V(conf + p);
+    floatv s = 0.0f;
     _Pragma("unroll")
     for (int d = 0; d < TAPS; ++d) {
-        const float wt = cf * mapped[PL(c * TAPS + d, y, x, H, W)] + k[d];
-        weights[PL(c * TAPS + d, y, x, H, W)] = wt;
+        const floatv wt = cf * V(mapped + (c * TAPS + d) * hw + p) + k[d];
+        V_OUT(weights + (c * TAPS + d) * hw + p) = wt;
         s += wt;
     }
-    degree[PL(c, y, x, H, W)] = s;
-    lambda0[PL(c, y, x, H, W)] = lambda_max * sigmoid(G[PL(10 * c + 9, y, x, H, W)]);
+    V_OUT(degree + c * hw + p) = s;
+    V_OUT(lambda0 + c * hw + p) = lambda_max * sigmoid_v(V(G + (10 * c + 9) * hw + p));
 }
 
 /* Lambda of a later stage, eq. (15) as MODEL.md §5 writes it, for component c:
  *     L = min(lambda_max, strength (xI^2 + xQ^2) / (o^2 + 1e-3)),  strength = 2 softplus(lam_c),
  * o the other component, read from the current GLR state x = (xI, xQ): within a stage I
  * is updated before Q's Lambda is computed (giga_tof_train.models.glr_paper).
- * Work-item (x, y); writes plane c of `lambda`. */
+ * Work-item (x / VW, y); writes plane c of `lambda`. */
 __kernel void paper_lambda(__global const float *restrict x,        /* [2][H][W] */
                            __global float *restrict lambda,         /* [2][H][W] */
                            const int c, const float strength, const float lambda_max,
                            const int H, const int W)
 {
-    const int p = PL(0, get_global_id(1), get_global_id(0), H, W);
-    const float a = x[p], b = x[H * W + p];
-    const float o = c == 0 ? b : a;
-    const float L = strength * (a * a + b * b) / (o * o + 1e-3f);
-    lambda[c * H * W + p] = L < lambda_max ? L : lambda_max;
+    const int hw = H * W, p = get_global_id(1) * W + get_global_id(0) * VW;
+    const floatv a = V(x + p), b = V(x + hw + p);
+    const floatv o = c == 0 ? b : a;
+    const floatv L = strength * (a * a + b * b) / (o * o + 1e-3f);
+    V_OUT(lambda + c * hw + p) = L < lambda_max ? L : lambda_max;
 }
 
 /* One inner iteration of the paper's GLR, eq. (14), for component c:
  *     z'(p) = (x_c(p) + L_c(p) sum_d Wt_c[d](p) z_c(p + off_d)) / (1 + L_c(p) Dt_c(p)),
  * x the stage input x^{r-1}. `out` may be `x` itself on the last inner iteration (each
- * work-item reads x only at its own pixel before writing it), never `z`. Work-item (x, y). */
+ * work-item reads x only at its own pixels before writing them), never `z`.
+ * Work-item (x / VW, y). */
 __kernel void paper_glr_iteration(__global const float *x,                 /* [2][H][W] */
                                   __global const float *restrict z,        /* [2][H][W] */
                                   __global const float *restrict weights,  /* [2][9][H][W] */
@@ -168,15 +206,25 @@ __kernel void paper_glr_iteration(__global const float *x,                 /* [2
                                   __global float *out,                     /* [2][H][W] */
                                   const int c, const int H, const int W)
 {
-    const int px = get_global_id(0), py = get_global_id(1);
-    float s = 0.0f;
+    const int px = get_global_id(0) * VW, py = get_global_id(1);
+    const int hw = H * W, p = py * W + px;
+    __global const float *wt = weights + c * TAPS * hw + p;
+    floatv s = 0.0f;
     _Pragma("unroll")
-    for (int d = 0; d < TAPS; ++d) {
-        const int qy = py + d / 3 - 1, qx = px + d % 3 - 1;
-        if (qy < 0 || qy >= H || qx < 0 || qx >= W)
+    for (int dy = -1; dy <= 1; ++dy) {
+        const int qy = py + dy;
+        if (qy < 0 || qy >= H)
             continue;
-        s += weights[PL(c * TAPS + d, py, px, H, W)] * z[PL(c, qy, qx, H, W)];
+        const int q = c * hw + qy * W + px;
+        const floatv zc = V(z + q);
+        const float zl = px > 0 ? z[q - 1] : 0.0f;
+        const float zr = px + VW < W ? z[q + VW] : 0.0f;
+        const int d = 3 * (dy + 1);
+        s += V(wt + d * hw) * FROM_LEFT(zl, zc);
+        s += V(wt + (d + 1) * hw) * zc;
+        s += V(wt + (d + 2) * hw) * FROM_RIGHT(zc, zr);
     }
-    const int p = PL(c, py, px, H, W);
-    out[p] = (x[p] + lambda[p] * s) / (1.0f + lambda[p] * degree[p]);
+    const int i = c * hw + p;
+    const floatv L = V(lambda + i);
+    V_OUT(out + i) = (V(x + i) + L * s) / (1.0f + L * V(degree + i));
 }

@@ -29,7 +29,7 @@ END_TO_END_TOLERANCE = 1e-4
 DEFAULT_SIZES = ((1, 1), (17, 30), (24, 40), (240, 320))    # (H, W)
 STREAM_FRAMES = 3
 
-# (name, cin_a, cin_b, cout, level, lrelu): every conv of the networks (MODEL.md §2, §4.1)
+# (name, cin_a, cin_b, cout, level, lrelu): every conv the engine runs (MODEL.md §2, §4.1)
 CONV_LAYERS = [
     ("e0.0", 2, 0, 16, 0, True), ("e0.1", 16, 0, 16, 0, True),
     ("e1.0", 16, 0, 32, 1, True), ("e1.1", 32, 0, 32, 1, True),
@@ -37,7 +37,8 @@ CONV_LAYERS = [
     ("e3.0", 64, 0, 64, 3, True), ("e3.1", 64, 0, 64, 3, True),
     ("d0.0", 64, 64, 64, 2, True), ("d0.1", 64, 0, 64, 2, True),
     ("guide.0", 64, 32, 20, 1, True), ("guide.1", 20, 0, 20, 1, False),
-    ("mu.0", 64, 32, 2, 1, True), ("mu.1", 2, 0, 2, 1, False),
+    # glrun / giga-tof run guide and mu heads as one pair (giga_tof_cl.network.decoder_heads)
+    ("heads.0", 64, 32, 22, 1, True), ("heads.1", 22, 0, 22, 1, False),
     ("ref_graph.0", 64, 0, 18, 3, True), ("ref_graph.1", 18, 0, 18, 3, False),
 ]
 
