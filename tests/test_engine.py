@@ -238,6 +238,47 @@ def test_no_buffer_leak_across_frames(rt, models, arch):
     assert (rt.live_buffers, rt.allocated_bytes) == after_first
 
 
+def imported_release_model(tmp_path, layout, seed=7):
+    """A checkpoint in a public layout (random weights, some subnormals), imported."""
+    from giga_tof_train.checkpoint_import import LAYOUTS, import_checkpoint
+    arch, names = LAYOUTS[layout]
+    canonical = to_tensors(random_model(arch, seed))
+    state = {}
+    for public, ours in names.items():
+        value = torch.from_numpy(canonical[ours].copy())
+        if ours.startswith("e3.") and ours.endswith("weight"):
+            value.view(-1)[::3] = 1e-40            # subnormal: flushed at import
+        state[public] = value
+    ckpt = tmp_path / f"{layout}.pth"
+    torch.save({"model_state_dict": state, "optimizer_state_dict": {}, "epoch": 1,
+                "loss": 0.1}, ckpt)
+    out = tmp_path / f"{layout}.safetensors"
+    import_checkpoint(ckpt, out)
+    return out
+
+
+@pytest.mark.parametrize("layout", ["glrun-public", "giga-tof-release"])
+def test_imported_checkpoints_match_torch(rt, tmp_path, layout):
+    from giga_tof_train.torch_engine import TorchEngine
+    path = imported_release_model(tmp_path, layout)
+    xs = frames(3, 17, 30, seed=8)
+    with Engine(path, device=rt) as engine, TorchEngine(path) as reference:
+        for x in xs:
+            assert_close(engine.denoise_iq(x), reference.denoise_iq(x))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("layout", ["glrun-public", "giga-tof-release"])
+@pytest.mark.parametrize("h,w", [(240, 320), (424, 512)])
+def test_imported_checkpoints_match_torch_large(rt, tmp_path, layout, h, w):
+    from giga_tof_train.torch_engine import TorchEngine
+    path = imported_release_model(tmp_path, layout)
+    xs = frames(3, h, w, seed=9)
+    with Engine(path, device=rt) as engine, TorchEngine(path) as reference:
+        for x in xs:
+            assert_close(engine.denoise_iq(x), reference.denoise_iq(x))
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("arch", ARCHS)
 @pytest.mark.parametrize("h,w", [(240, 320), (424, 512)])
