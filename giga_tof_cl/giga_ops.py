@@ -56,6 +56,7 @@ FORMS = ("giga-tof", "giga-tof-paper")
 LOCAL_SIZE = (8, 4)
 VECTOR_WIDTH = 8   # -D VW; 16 measured slower at 30x40 (a third of the lanes idle)
 PROJECT_XT = 4     # pixels per work-item of giga_project (giga.cl PROJECT_XT)
+VECTOR_LOCAL = (1, 1)   # measured: (1..4, 1..2) all within noise; 1 x 1 wastes nothing
 FLOAT = 4
 PE_BORDER, QE_BORDER, K_BORDER = 1, 3, 3   # zero borders of the scratch copies (giga.cl)
 
@@ -66,11 +67,13 @@ def _global_size(h: int, w: int) -> tuple[int, int]:
 
 def _vector_geometry(h: int, w: int, depth: int | None = None, width: int | None = None):
     """(global, local) for the kernels with one work-item per VECTOR_WIDTH (or `width`)
-    consecutive pixels of a row: a work-group per row."""
+    consecutive pixels of a row."""
     vectors = -(-w // (width or VECTOR_WIDTH))
+    lx, ly = VECTOR_LOCAL
+    gx, gy = -(-vectors // lx) * lx, -(-h // ly) * ly
     if depth is None:
-        return (vectors, h), (vectors, 1)
-    return (vectors, h, depth), (vectors, 1, 1)
+        return (gx, gy), (lx, ly)
+    return (gx, gy, depth), (lx, ly, 1)
 
 
 def padded_width(w: int, border: int) -> int:

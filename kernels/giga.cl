@@ -125,20 +125,19 @@ __kernel void giga_project(__global const float *restrict e3,         /* BLK [4]
     if (x0 >= w || y >= h)
         return;
     float16 acc[4][PROJECT_XT];
-    #pragma unroll
+#pragma unroll
     for (int b = 0; b < 4; b++)
-        #pragma unroll
+#pragma unroll
         for (int p = 0; p < PROJECT_XT; p++)
             acc[b][p] = bias[b];
     /* pixels past the row's end read the border and the next row: in bounds, discarded */
     const int block_stride = (h + 2) * (w + 2) * 16;
     __global const float *px = e3 + BLK(0, y, x0, h, w);
     for (int cb = 0; cb < 4; cb++, px += block_stride) {
-        #pragma unroll
         for (int ci = 0; ci < 16; ci++) {
             __global const float16 *wt = weight_t + 4 * (16 * cb + ci);
             const float16 w0 = wt[0], w1 = wt[1], w2 = wt[2], w3 = wt[3];
-            #pragma unroll
+#pragma unroll
             for (int p = 0; p < PROJECT_XT; p++) {
                 const float v = px[16 * p + ci];
                 acc[0][p] += w0 * v;
@@ -148,14 +147,16 @@ __kernel void giga_project(__global const float *restrict e3,         /* BLK [4]
             }
         }
     }
-    const int n = w - x0 < PROJECT_XT ? w - x0 : PROJECT_XT;
-    for (int p = 0; p < n; p++) {
-        float s[FEATURES];
-        #pragma unroll
-        for (int b = 0; b < 4; b++)
-            *(float16_u *)(s + 16 * b) = acc[b][p];
-        for (int o = 0; o < FEATURES; o++)
-            out[PL(o, y, x0 + p, h, w)] = s[o];
+#pragma unroll
+    for (int p = 0; p < PROJECT_XT; p++) {
+        if (x0 + p < w) {
+            float s[FEATURES];
+#pragma unroll
+            for (int b = 0; b < 4; b++)
+                *(float16_u *)(s + 16 * b) = acc[b][p];
+            for (int o = 0; o < FEATURES; o++)
+                out[PL(o, y, x0 + p, h, w)] = s[o];
+        }
     }
 }
 
@@ -200,7 +201,7 @@ __kernel void giga_attention(__global const float *restrict q,       /* PL [64][
     floatv logit[WIN_SIZE];
     for (int dy = -WIN_R; dy <= WIN_R; dy++) {
         floatv acc[WIN_SIDE];
-        #pragma unroll
+#pragma unroll
         for (int i = 0; i < WIN_SIDE; i++)
             acc[i] = 0.0f;
         if (y + dy >= 0 && y + dy < h) {
@@ -208,31 +209,28 @@ __kernel void giga_attention(__global const float *restrict q,       /* PL [64][
             __global const float *krow = kpad + (y + dy) * kw + x0;
             for (int c = 0; c < FEATURES; c++, krow += kplane) {
                 const floatv qc = qv[c];
-                #pragma unroll
+#pragma unroll
                 for (int i = 0; i < WIN_SIDE; i++)
                     acc[i] += qc * load_v(krow + i);
             }
         }
-        #pragma unroll
+#pragma unroll
         for (int i = 0; i < WIN_SIDE; i++)
             logit[WIN_SIDE * (dy + WIN_R) + i] = acc[i] * 0.125f; /* / sqrt(64) */
     }
 
     floatv conf_logit = la_b[0], top = logit[0];
-    #pragma unroll
     for (int j = 0; j < WIN_SIZE; j++) {
         conf_logit += la_w[j] * logit[j];
         top = logit[j] > top ? logit[j] : top;
     }
     store_row(conf + PL(0, y, x0, h, w), 1.0f / (1.0f + exp(-conf_logit)), n);
     floatv total = 0.0f;
-    #pragma unroll
     for (int j = 0; j < WIN_SIZE; j++) {
         logit[j] = exp(logit[j] - top);
         total += logit[j];
     }
     const floatv inv_total = 1.0f / total;
-    #pragma unroll
     for (int j = 0; j < WIN_SIZE; j++) {
         floatv a = logit[j] * inv_total;
 #if SELF_LOOP
@@ -280,13 +278,13 @@ __kernel void giga_reference_graph_softmax(__global const float *restrict r, /* 
     *(float16_u *)e = exp(lo - shift);
     *(float2_u *)(e + 16) = exp(hi - top1);
     float total0 = 0.0f, total1 = 0.0f;
-    #pragma unroll
+#pragma unroll
     for (int d = 0; d < TAPS; d++) {
         total0 += e[d];
         total1 += e[TAPS + d];
     }
     const float inv0 = 1.0f / total0, inv1 = 1.0f / total1;
-    #pragma unroll
+#pragma unroll
     for (int d = 0; d < TAPS; d++) {
         wc[PL(d, y, x, h, w)] = e[d] * inv0;
         wc[PL(TAPS + d, y, x, h, w)] = e[TAPS + d] * inv1;
@@ -334,14 +332,12 @@ __kernel void giga_graph_tables(__global const float *restrict attn,  /* PL [49]
     const intv xs = x0 + LANES;
     const int pw = PADDED_W(w, PE_BORDER), qw = PADDED_W(w, QE_BORDER);
     __global float *p = pe + (y + PE_BORDER) * pw + x0 + PE_BORDER;
-    #pragma unroll
     for (int oy = 0; oy < WIN_SIDE; oy++) {
         const int vy = y + oy - WIN_R;
         const bool in_y = vy >= 0 && vy < h;
         const int iy = last_index(y, vy, h, WIN_R);
         const floatv last = in_y ? load_row(attn + PL(WIN_SIDE * iy + WIN_SIDE - 1, y, x0, h, w), n)
                                  : 0.0f;
-        #pragma unroll
         for (int ox = 0; ox < WIN_SIDE; ox++, p += (h + 2 * PE_BORDER) * pw) {
             const floatv plain = in_y ? load_row(attn + PL(WIN_SIDE * iy + ox, y, x0, h, w), n)
                                       : 0.0f;
@@ -350,7 +346,6 @@ __kernel void giga_graph_tables(__global const float *restrict attn,  /* PL [49]
     }
     __global float *qp = qe + (y + QE_BORDER) * qw + x0 + QE_BORDER;
     for (int c = 0; c < 2; c++) {
-        #pragma unroll
         for (int ty = 0; ty < TAP_SIDE; ty++) {
             const int vy = y + ty - TAP_R;
             const bool in_y = vy >= 0 && vy < h;
@@ -359,7 +354,6 @@ __kernel void giga_graph_tables(__global const float *restrict attn,  /* PL [49]
             const floatv last = in_y ? load_row(wc + PL(TAPS * c + TAP_SIDE * iy + TAP_SIDE - 1,
                                                         y, x0, h, w), n)
                                      : 0.0f;
-            #pragma unroll
             for (int tx = 0; tx < TAP_SIDE; tx++, qp += (h + 2 * QE_BORDER) * qw) {
                 const int d = TAP_SIDE * iy + tx;
                 floatv plain = 0.0f;
@@ -394,47 +388,42 @@ __kernel void giga_mapped_graph(__global const float *restrict pe,  /* giga_grap
         __global const float *qc = qe + c * TAPS * qplane;
         /* (P Q_c)[m, m + b], b = (by - 4, bx - 4), one box row at a time in registers */
         floatv box[BOX_SIDE * BOX_SIDE];
-        #pragma unroll
         for (int by = 0; by < BOX_SIDE; by++) {
             floatv row[BOX_SIDE];
-            #pragma unroll
+#pragma unroll
             for (int i = 0; i < BOX_SIDE; i++)
                 row[i] = 0.0f;
-            #pragma unroll
             for (int ty = 0; ty < TAP_SIDE; ty++) {
                 const int oy = by - ty, uy = my + oy - WIN_R;
                 if (oy < 0 || oy >= WIN_SIDE || uy < 0 || uy >= h)
                     continue; /* Pe[o](m) = 0: u outside the image */
-                #pragma unroll
+#pragma unroll
                 for (int ox = 0; ox < WIN_SIDE; ox++) {
                     const floatv p = load_v(pe_at + (WIN_SIDE * oy + ox) * pplane + my * pw);
                     /* Qe_c[t](u) at u = (uy, x0 + ox - 3): padded x0 + ox */
                     __global const float *qu = qc + (uy + QE_BORDER) * qw + x0 + ox
                                                + TAP_SIDE * ty * qplane;
-                    #pragma unroll
+#pragma unroll
                     for (int tx = 0; tx < TAP_SIDE; tx++)
                         row[ox + tx] += p * load_v(qu + tx * qplane);
                 }
             }
-            #pragma unroll
+#pragma unroll
             for (int i = 0; i < BOX_SIDE; i++)
                 box[BOX_SIDE * by + i] = row[i];
         }
         /* M_c[m, m + delta] for the 9 unclamped delta = off_d */
         floatv m_delta[TAPS];
-        #pragma unroll
         for (int dy = -TAP_R; dy <= TAP_R; dy++) {
             const bool row_in = my + dy >= 0 && my + dy < h;
-            #pragma unroll
             for (int dx = -TAP_R; dx <= TAP_R; dx++) {
                 floatv acc = 0.0f;
                 if (row_in) {
-                    #pragma unroll
                     for (int oy = 0; oy < WIN_SIDE; oy++) {
                         __global const float *pn = pe_at + (my + dy) * pw + dx
                                                    + WIN_SIDE * oy * pplane;
                         const floatv *b = box + BOX_SIDE * (dy + TAP_R + oy) + dx + TAP_R;
-                        #pragma unroll
+#pragma unroll
                         for (int ox = 0; ox < WIN_SIDE; ox++)
                             acc += b[ox] * load_v(pn + ox * pplane);
                     }
@@ -444,7 +433,6 @@ __kernel void giga_mapped_graph(__global const float *restrict pe,  /* giga_grap
         }
         /* tap d -> n = clamp(m + off_d): the row is uniform, the column per lane */
         __global const float *q_m = qc + (my + QE_BORDER) * qw + x0 + QE_BORDER;
-        #pragma unroll
         for (int d = 0; d < TAPS; d++) {
             const int dy = d / TAP_SIDE - TAP_R, dx = d % TAP_SIDE - TAP_R;
             const int ty = (my + dy >= 0 && my + dy < h) ? dy + TAP_R : TAP_R;
