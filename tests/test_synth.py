@@ -239,3 +239,15 @@ def test_dataset_written_by_worker_processes_is_identical(tmp_path):
     assert len(files) == 3 * 3 + 1  # 3 sequences of 2 frames + manifest, dataset.json
     for f in files:
         assert (tmp_path / "one" / f).read_bytes() == (tmp_path / "two" / f).read_bytes(), f
+
+
+def test_random_access_generation_equals_sequential():
+    spec = dataset.SequenceSpec(width=40, height=30, frames=5, seed=8)
+    sequential = list(dataset.generate_frames(spec))
+    picked = list(dataset.generate_frames(spec, frames=[3, 1]))
+    for got, t in zip(picked, [3, 1]):
+        np.testing.assert_array_equal(got.iq, sequential[t].iq)
+        for k, a in sequential[t].channels.items():
+            np.testing.assert_array_equal(got.channels[k], a)
+    with pytest.raises(InputError):
+        list(dataset.generate_frames(spec, frames=[5]))

@@ -103,8 +103,18 @@ BASELINES = {"noisy": lambda iq, freqs: noisy_depth(iq, freqs), "bilateral": bil
 
 # ---------------------------------------------------------------- tuning
 
-GRID = {"sigma_spatial": (0.5, 0.8, 1.2, 2.0), "sigma_range": (0.15, 0.3, 0.6, 1.2),
-        "max_spread_rel": (0.01, 0.02, 0.04, 0.08, 0.16, 1e9)}
+GRID = {"sigma_spatial": (0.7, 1.0, 1.5, 3.0), "sigma_range": (0.3, 0.6, 1.2, 2.4, 4.8),
+        "max_spread_rel": (0.02, 0.04, 0.08, 0.12, 0.16, 0.24, 0.32, 1e9)}
+
+
+def _dataset_info(train_dir):
+    """The generating parameters of the dataset the split belongs to (None if unknown)."""
+    path = Path(train_dir).parent / "dataset.json"
+    if not path.is_file():
+        return None
+    info = json.loads(path.read_text())
+    return {k: info.get(k) for k in ("generator_version", "seed", "scenes", "paths", "frames",
+                                     "preset", "width", "height", "scene_seeds")}
 
 
 def tune_bilateral(train_dir, max_frames=48, grid=GRID, out=PARAMS_FILE):
@@ -152,7 +162,8 @@ def tune_bilateral(train_dir, max_frames=48, grid=GRID, out=PARAMS_FILE):
     if out is not None:
         record = {
             "params": params,
-            "tuned_on": {"train_dir": str(train_dir), "sequences": len(seqs), "frames": len(frames)},
+            "tuned_on": {"train_dir": str(train_dir), "sequences": len(seqs), "frames": len(frames),
+                         "dataset": _dataset_info(train_dir)},
             "method": (f"grid search {dict(grid)}; minimise mean per-frame MAE (DATA.md metrics) "
                        f"subject to keeping >= {MIN_KEPT_SHARE} of the pixels the noisy baseline "
                        "keeps"),

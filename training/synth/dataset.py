@@ -150,8 +150,10 @@ def plan_sequence(spec: SequenceSpec):
     return scene, camera_path(spec, scene), camera.intrinsics_for(spec.width, spec.height)
 
 
-def generate(spec: SequenceSpec, variants=None, renderer: Renderer | None = None, plan=None):
-    """Yield (t, {edge_noise: Frame}) for every frame of the sequence; `variants` lists the
+def generate(spec: SequenceSpec, variants=None, renderer: Renderer | None = None, plan=None,
+             frames=None):
+    """Yield (t, {edge_noise: Frame}) for every frame of the sequence, or for the indices in
+    `frames` (random access: frame t is the same either way); `variants` lists the
     edge-noise settings to simulate from the same render (default: the spec's). The read/shot
     noise of frame t is the same in every variant. Frames as written to disk (without the
     derived gt.f{k} channels; see `with_clean_iq`)."""
@@ -166,10 +168,14 @@ def generate(spec: SequenceSpec, variants=None, renderer: Renderer | None = None
         raise ValueError("renderer intrinsics differ from the sequence's")
     try:
         renderer.set_scene(scene)
-        previous = None
-        for t, pose in enumerate(poses):
-            geom = renderer.render(pose)
-            if previous is None:
+        previous, previous_t = None, None
+        for t in range(len(poses)) if frames is None else frames:
+            if not 0 <= t < len(poses):
+                raise InputError(f"frame {t} is not in a sequence of {len(poses)} frames")
+            geom = renderer.render(poses[t])
+            if t > 0 and previous_t != t - 1:
+                previous = renderer.render(poses[t - 1])
+            if t == 0:
                 flow = np.zeros((2, spec.height, spec.width), np.float32)
                 occluded = np.ones((spec.height, spec.width), bool)
             else:
@@ -189,18 +195,19 @@ def generate(spec: SequenceSpec, variants=None, renderer: Renderer | None = None
                 out[edge] = io.Frame(iq, freqs, {
                     **gt, "gt.amplitude": np.where(valid, amp, 0).astype(np.float32)})
             yield t, out
-            previous = geom
+            previous, previous_t = geom, t
     finally:
         if own:
             renderer.close()
 
 
-def generate_frames(spec: SequenceSpec, renderer=None):
-    """On-the-fly generation for training: yields the same Frames `load_sequence` returns
-    for a written sequence of this spec (gt.f{k}.I/Q included)."""
+def generate_frames(spec: SequenceSpec, renderer=None, frames=None):
+    """On-the-fly generation for training: yields the Frames `load_sequence` returns for a
+    written sequence of this spec (gt.f{k}.I/Q included; flow in float32 rather than the
+    file's half), for all frames or the indices in `frames`."""
     spec = spec.resolved()
-    for _, frames in generate(spec, renderer=renderer):
-        yield with_clean_iq(frames[spec.edge_noise])
+    for _, variants in generate(spec, renderer=renderer, frames=frames):
+        yield with_clean_iq(variants[spec.edge_noise])
 
 
 def with_clean_iq(frame: io.Frame) -> io.Frame:

@@ -201,8 +201,10 @@ def backward_flow(geom_t, geom_prev, intrinsics, rel_tol=0.01, abs_tol=0.01):
     k = intrinsics
     h, w = geom_t.radial.shape
     rel = np.linalg.inv(geom_prev.pose) @ geom_t.pose  # camera t -> camera t-1
-    p = geom_t.points.reshape(-1, 3) @ rel[:3, :3].T.astype(np.float32) + rel[:3, 3].astype(np.float32)
-    x, y, z = (p[:, i].reshape(h, w) for i in range(3))
+    # written out per component: a (H*W, 3) x (3, 3) BLAS call is far slower than 9 axpys
+    px, py, pz = (geom_t.points[..., i] for i in range(3))
+    r, t = rel[:3, :3].astype(np.float32), rel[:3, 3].astype(np.float32)
+    x, y, z = (r[i, 0] * px + r[i, 1] * py + r[i, 2] * pz + t[i] for i in range(3))
     in_front = z > 1e-6
     inv_z = 1.0 / np.where(in_front, z, 1.0)
     u1 = k.fx * x * inv_z + k.cx
