@@ -2,8 +2,11 @@
 
 h, w are the H/8 feature size. Tensors are float32 cl.Buffers in the engine layouts
 (docs: PREAMBLE "Engine tensor layouts"): BLK = `[ceil(C/16)][h+2][w+2][16]` with a zero
-border, PL = `[C][h][w]`. Each buffer wrapper enqueues one kernel on `rt.queue` and returns
-its cl.Event (profiling is enabled on the runtime's queue); nothing waits.
+border, PL = `[C][h][w]`. Each buffer wrapper enqueues its kernels on `rt.queue` (project:
+W^T then the projection; attention: a zero-bordered copy of k, then the attention;
+mapped graph: the Pe / Qe tables, then the two sums; softmax: one kernel) and returns the
+last one's cl.Event (profiling is enabled on the runtime's queue); nothing waits. The
+intermediate copies are scratch buffers of giga_ops, allocated once per runtime and size.
 
     project(rt, e3_blk, weight, bias, out, h, w)
         e3_blk  BLK, 64 channels (e3 of frame t or t-1)
@@ -27,8 +30,9 @@ its cl.Event (profiling is enabled on the runtime's queue); nothing waits.
         form    'giga-tof' (P Q_c P^T) or 'giga-tof-paper' (A (W_c + I) A^T, eq. (5))
 
 Each op also has a `<op>_launch(...)` form with the same arguments returning a
-`giga_tof_cl.ops.Launch` (own kernel, arguments set once, (flops, bytes) for the profiler):
-build once per size, `.enqueue(rt.queue)` every frame.
+`giga_tof_cl.ops.Launch` (one kernel) or a `Launches` (several, in order) — own kernels,
+arguments set once, (flops, bytes) for the profiler: build once per size,
+`.enqueue(rt.queue)` every frame (returns the last event).
 
 The `*_np` forms take and return planar numpy arrays ((C, h, w) float32), upload, run
 and download: for tests and `giga-tof validate`, not for the frame loop.

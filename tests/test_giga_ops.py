@@ -297,3 +297,63 @@ def test_mapped_graph_matches_torch_reference(rt, h, w, form):
     for oracle in (graph.dense_mapped_graph, graph.sparse_mapped_graph):
         ref = oracle(ta, tw, TORCH_FORM[form]).reshape(18, h, w).numpy()
         assert_close(got, ref)
+
+
+# -- vector kernels: row tails, vector width, scratch ------------------------------------
+
+@pytest.mark.parametrize("h, w", [(4, 19), (3, 8), (2, 17)])
+def test_vector_row_tails_match_references(rt, h, w):
+    """Rows of whole vectors plus a tail (w = 19: 2 x 8 + 3), and exactly one vector."""
+    rng = np.random.default_rng(h * 31 + w)
+    q = rng.standard_normal((64, h, w)).astype(np.float32)
+    k = rng.standard_normal((64, h, w)).astype(np.float32)
+    la_w = rng.standard_normal((1, 49)).astype(np.float32) / 7
+    a, conf = giga_ops.attention_np(rt, q, k, la_w, [0.5], True)
+    ref_a, ref_conf = ref_attention(q, k, la_w, np.array([0.5]), True)
+    assert_close(a, ref_a)
+    assert_close(conf, ref_conf)
+    a, wc = random_attention(rng, h, w), random_graph(rng, h, w)
+    for form in giga_ops.FORMS:
+        got = giga_ops.mapped_graph_np(rt, with_self_loop(a, form), wc, form)
+        assert_close(got, dense_mapped_graph(a, wc, form))
+    e3 = rng.standard_normal((64, h, w)).astype(np.float32)
+    weight = rng.standard_normal((64, 64)).astype(np.float32) / 8
+    bias = rng.standard_normal(64).astype(np.float32)
+    assert_close(giga_ops.project_np(rt, e3, weight, bias),
+                 np.einsum("oi,ihw->ohw", weight.astype(np.float64), e3) + bias[:, None, None])
+
+
+def test_vector_width_16_gives_the_same_results(rt, monkeypatch):
+    h, w = 5, 21
+    rng = np.random.default_rng(16)
+    q = rng.standard_normal((64, h, w)).astype(np.float32)
+    k = rng.standard_normal((64, h, w)).astype(np.float32)
+    la_w = rng.standard_normal((1, 49)).astype(np.float32) / 7
+    a, wc = random_attention(rng, h, w), random_graph(rng, h, w)
+    results = []
+    for width in (8, 16):
+        monkeypatch.setattr(giga_ops, "VECTOR_WIDTH", width)
+        results.append((giga_ops.attention_np(rt, q, k, la_w, [0.0], False),
+                        giga_ops.mapped_graph_np(rt, a, wc, "giga-tof-paper")))
+    (a8, c8), m8 = results[0]
+    (a16, c16), m16 = results[1]
+    assert_close(a16, a8.astype(np.float64))
+    assert_close(c16, c8.astype(np.float64))
+    assert_close(m16, dense_mapped_graph(a, wc, "giga-tof-paper"))
+    assert_close(m8, dense_mapped_graph(a, wc, "giga-tof-paper"))
+
+
+def test_scratch_survives_runtime_release():
+    """Runtime.release() frees giga_ops' scratch copies with everything else; the next call
+    of the same size allocates them again instead of using freed buffers."""
+    from giga_tof_cl.runtime import Runtime
+
+    own = Runtime()
+    rng = np.random.default_rng(3)
+    a, wc = random_attention(rng, 4, 9), random_graph(rng, 4, 9)
+    ref = dense_mapped_graph(a, wc, "giga-tof")
+    assert_close(giga_ops.mapped_graph_np(own, with_self_loop(a, "giga-tof"), wc, "giga-tof"), ref)
+    own.release()
+    assert own.live_buffers == 0
+    assert_close(giga_ops.mapped_graph_np(own, with_self_loop(a, "giga-tof"), wc, "giga-tof"), ref)
+    own.release()
