@@ -108,6 +108,12 @@ def test_refusals(tmp_path, model_path):
     io.write_frame(mixed / "b.exr", io.Frame(np.ones((3, 2, 8, 8), np.float32), FREQS))
     with pytest.raises(InputError, match="mixes"):
         run(mixed, "-o", tmp_path / "out", "--model", model_path)
+    sizes = tmp_path / "sizes"
+    sizes.mkdir()
+    np.save(sizes / "a1.npy", network_frames(1, 16, 16)[0])
+    np.save(sizes / "a2.npy", network_frames(1, 8, 16)[0])
+    with pytest.raises(InputError, match="a2.npy.*middle of a stream"):
+        run(sizes, "-o", tmp_path / "out3", "--model", model_path)
     np.save(tmp_path / "bad.npy", np.zeros((3, 8, 8), np.float32))
     with pytest.raises(InputError):
         run(tmp_path / "bad.npy", "-o", tmp_path / "out2", "--model", model_path)

@@ -129,7 +129,13 @@ def denoise(input_path, outdir, model, device, backend, resume, overwrite, flat_
                 prime = read_input(files[i - 1], flat_dtype)
                 engine.denoise_iq(prime) if isinstance(prime, np.ndarray) else engine.denoise(prime)
             bar.set_postfix_str(files[i].name)
-            process(engine, read_input(files[i], flat_dtype), outputs[i])
+            try:
+                process(engine, read_input(files[i], flat_dtype), outputs[i])
+            except InputError as e:
+                message = str(e)
+                if not message.startswith(str(files[i])):
+                    message = f"{files[i]}: {message}"
+                raise InputError(message) from None
             previous = i
     finally:
         engine.close()
