@@ -99,11 +99,11 @@ def main():
     args = ap.parse_args()
     rt = Runtime()
     results = {"device": rt.device.name.strip(), "local_size": giga_ops.LOCAL_SIZE,
-               "vector_width": giga_ops.VECTOR_WIDTH, "sizes": {}}
+               "sizes": {}}
     for size in args.sizes.split(","):
         h, w = (int(v) for v in size.lower().split("x"))
         row = bench_size(rt, h, w, args.reps, not args.no_torch)
-        results["sizes"][f"{h}x{w}"] = row
+        results["sizes"][f"{h}x{w}"] = {"vector_width": giga_ops.vector_width(w), **row}
         print(f"h x w = {h} x {w} (median µs over {args.reps})")
         for name, us in row.items():
             print(f"  {name:40s} {us:9.1f}")

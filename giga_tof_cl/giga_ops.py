@@ -53,12 +53,13 @@ TAPS = 9          # 3 x 3 graph stencil, d = 3(dy+1) + (dx+1)
 GRAPH_CHANNELS = 2 * TAPS  # W_c and mapped_c for c = I, Q
 FORMS = ("giga-tof", "giga-tof-paper")
 
-# Launch geometry. Per-pixel kernels (project, reference-graph softmax, graph tables):
-# one work-item per H/8 pixel, x as dimension 0, global sizes rounded up to LOCAL_SIZE
-# (kernels bounds-check). Vector kernels (pad, attention, mapped graph): one work-item per
-# VECTOR_WIDTH consecutive pixels of a row, a work-group per row (all of its vectors).
+# Launch geometry, x as dimension 0, global sizes rounded up to the local size (kernels
+# bounds-check). The reference-graph softmax: one work-item per H/8 pixel, LOCAL_SIZE.
+# The others: one work-item per vector_width(w) consecutive pixels of a row (pad,
+# attention, graph tables, mapped graph) or PROJECT_XT (project), VECTOR_LOCAL.
 LOCAL_SIZE = (8, 4)
-VECTOR_WIDTH = 8   # -D VW; 16 measured slower at 30x40 (a third of the lanes idle)
+# -D VW. None: per size (vector_width); 8 or 16 forces one (tests compare them).
+VECTOR_WIDTH: int | None = None
 PROJECT_XT = 4     # pixels per work-item of giga_project (giga.cl PROJECT_XT)
 VECTOR_LOCAL = (1, 1)   # measured: (1..4, 1..2) all within noise; 1 x 1 wastes nothing
 FLOAT = 4
@@ -69,10 +70,19 @@ def _global_size(h: int, w: int) -> tuple[int, int]:
     return (-(-w // LOCAL_SIZE[0]) * LOCAL_SIZE[0], -(-h // LOCAL_SIZE[1]) * LOCAL_SIZE[1])
 
 
-def _vector_geometry(h: int, w: int, depth: int | None = None, width: int | None = None):
-    """(global, local) for the kernels with one work-item per VECTOR_WIDTH (or `width`)
-    consecutive pixels of a row."""
-    vectors = -(-w // (width or VECTOR_WIDTH))
+def vector_width(w: int) -> int:
+    """Pixels per vector for rows of w pixels: 16 where that leaves no more lanes idle
+    than 8 does (w = 64 at 424x512: 16 measured ~25% faster), else 8 (w = 40 at 240x320:
+    16 would idle a sixth of the lanes, measured no faster)."""
+    if VECTOR_WIDTH is not None:
+        return VECTOR_WIDTH
+    return 16 if (-w) % 16 == (-w) % 8 else 8
+
+
+def _vector_geometry(h: int, w: int, width: int, depth: int | None = None):
+    """(global, local) for the kernels with one work-item per `width` consecutive pixels
+    of a row."""
+    vectors = -(-w // width)
     lx, ly = VECTOR_LOCAL
     gx, gy = -(-vectors // lx) * lx, -(-h // ly) * ly
     if depth is None:
@@ -82,7 +92,8 @@ def _vector_geometry(h: int, w: int, depth: int | None = None, width: int | None
 
 def padded_width(w: int, border: int) -> int:
     """Row length of a zero-bordered scratch copy (giga.cl PADDED_W)."""
-    return -(-w // VECTOR_WIDTH) * VECTOR_WIDTH + 2 * border
+    vw = vector_width(w)
+    return -(-w // vw) * vw + 2 * border
 
 
 def blk_floats(channels: int, h: int, w: int) -> int:
@@ -114,7 +125,7 @@ _SCRATCH: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
 
 def _scratch(rt, name: str, floats: int, h: int, w: int):
     bufs = _SCRATCH.setdefault(rt, {})
-    key = (name, h, w, VECTOR_WIDTH)
+    key = (name, h, w, vector_width(w))
     buf = bufs.get(key)
     # Runtime.release() frees every buffer it allocated, ours included: reallocate then.
     if buf is None or rt._buffers.get(id(buf)) is not buf:
@@ -174,8 +185,8 @@ class _Call:
         return parts[0] if len(parts) == 1 else Launches(parts)
 
 
-def _defines(**extra) -> dict:
-    return {"VW": VECTOR_WIDTH, **extra}
+def _defines(w: int, **extra) -> dict:
+    return {"VW": vector_width(w), **extra}
 
 
 def _project_call(rt, e3_blk, weight, bias, out, h, w) -> _Call:
@@ -186,10 +197,10 @@ def _project_call(rt, e3_blk, weight, bias, out, h, w) -> _Call:
     _check_buffer(out, FEATURES * h * w, "projection output")
     weight_t = _scratch(rt, "W^T", FEATURES * FEATURES, 0, 0)
     return _Call([
-        _Step("giga_transpose_weight", _defines(), (weight, weight_t), (FEATURES, FEATURES),
+        _Step("giga_transpose_weight", _defines(w), (weight, weight_t), (FEATURES, FEATURES),
               (FEATURES, 1), (0, FLOAT * 2 * FEATURES**2)),
-        _Step("giga_project", _defines(), (e3_blk, weight_t, bias, out, *_hw(h, w)),
-              *_vector_geometry(h, w, width=PROJECT_XT),
+        _Step("giga_project", _defines(w), (e3_blk, weight_t, bias, out, *_hw(h, w)),
+              *_vector_geometry(h, w, PROJECT_XT),
               (2 * FEATURES * FEATURES * h * w, FLOAT * (2 * FEATURES * h * w + FEATURES**2))),
     ])
 
@@ -204,12 +215,12 @@ def _attention_call(rt, q, k, conf_weight, conf_bias, attn, conf, h, w, self_loo
     _check_buffer(conf, h * w, "confidence output")
     kw = padded_width(w, K_BORDER)
     kpad = _scratch(rt, "k", FEATURES * h * kw, h, w)
-    pad_global, pad_local = _vector_geometry(h, w, FEATURES)
-    attn_global, attn_local = _vector_geometry(h, w)
+    pad_global, pad_local = _vector_geometry(h, w, vector_width(w), FEATURES)
+    attn_global, attn_local = _vector_geometry(h, w, vector_width(w))
     return _Call([
-        _Step("giga_pad_x", _defines(), (k, kpad, *_hw(h, w), np.int32(kw), np.int32(K_BORDER)),
+        _Step("giga_pad_x", _defines(w), (k, kpad, *_hw(h, w), np.int32(kw), np.int32(K_BORDER)),
               pad_global, pad_local, (0, FLOAT * 2 * FEATURES * h * w)),
-        _Step("giga_attention", _defines(SELF_LOOP=int(bool(self_loop))),
+        _Step("giga_attention", _defines(w, SELF_LOOP=int(bool(self_loop))),
               (q, kpad, conf_weight, conf_bias, attn, conf, *_hw(h, w)), attn_global, attn_local,
               (2 * WINDOW * (FEATURES + 3) * h * w, FLOAT * (2 * FEATURES + WINDOW + 1) * h * w)),
     ])
@@ -219,7 +230,7 @@ def _reference_graph_softmax_call(r_blk, wc, h, w) -> _Call:
     _check_size(h, w)
     _check_buffer(r_blk, blk_floats(GRAPH_CHANNELS, h, w), "R")
     _check_buffer(wc, GRAPH_CHANNELS * h * w, "reference graph output")
-    return _Call([_Step("giga_reference_graph_softmax", _defines(), (r_blk, wc, *_hw(h, w)),
+    return _Call([_Step("giga_reference_graph_softmax", _defines(w), (r_blk, wc, *_hw(h, w)),
                         _global_size(h, w), LOCAL_SIZE,
                         (4 * GRAPH_CHANNELS * h * w, FLOAT * 2 * GRAPH_CHANNELS * h * w))])
 
@@ -234,13 +245,13 @@ def _mapped_graph_call(rt, attn, wc, mapped, h, w, form) -> _Call:
     pe = _scratch(rt, "Pe", WINDOW * (h + 2 * PE_BORDER) * padded_width(w, PE_BORDER), h, w)
     qe = _scratch(rt, "Qe", GRAPH_CHANNELS * (h + 2 * QE_BORDER) * padded_width(w, QE_BORDER),
                   h, w)
-    vec_global, vec_local = _vector_geometry(h, w)
+    vec_global, vec_local = _vector_geometry(h, w, vector_width(w))
     return _Call([
-        _Step("giga_graph_tables", _defines(W_PLUS_I=int(form == "giga-tof-paper")),
+        _Step("giga_graph_tables", _defines(w, W_PLUS_I=int(form == "giga-tof-paper")),
               (attn, wc, pe, qe, *_hw(h, w)), vec_global, vec_local,
               (0, FLOAT * 2 * (WINDOW + GRAPH_CHANNELS) * h * w)),
         # per pixel and component: 49 x 9 products for (P Q_c)[m, .], 9 x 49 for M_c
-        _Step("giga_mapped_graph", _defines(), (pe, qe, mapped, *_hw(h, w)),
+        _Step("giga_mapped_graph", _defines(w), (pe, qe, mapped, *_hw(h, w)),
               vec_global, vec_local,
               (2 * 2 * 2 * WINDOW * TAPS * h * w,
                FLOAT * (WINDOW + 2 * GRAPH_CHANNELS) * h * w)),
