@@ -94,9 +94,12 @@ class Network:
         self.input = pl(2, h, w)                      # network-space (2, h, w) upload
         self.output = pl(2, h, w)                     # cropped result, downloaded
         x0 = pl(2, H, W)                              # padded input: the GLR's anchor
-        xb = blk(2, H, W)
         (h1, w1), (h2, w2), (h3, w3) = sizes[1], sizes[2], sizes[3]
         e0a, e0 = blk(16, H, W), blk(16, H, W)
+        # The padded input (2 channels in one 16-channel block) is dead once e0.0 has run,
+        # so it shares e0's buffer (-5 MB at 320x240). Lanes 2-15 then hold the previous
+        # frame's e0 when the next input is written; e0.0 reads lanes 0-1 only.
+        xb = e0
         p0, e1a, e1 = blk(16, h1, w1), blk(32, h1, w1), blk(32, h1, w1)
         p1, e2a, e2 = blk(32, h2, w2), blk(64, h2, w2), blk(64, h2, w2)
         p2, e3a, e3 = blk(64, h3, w3), blk(64, h3, w3), blk(64, h3, w3)
