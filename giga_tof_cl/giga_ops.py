@@ -60,7 +60,7 @@ FORMS = ("giga-tof", "giga-tof-paper")
 LOCAL_SIZE = (8, 4)
 # -D VW. None: per size (vector_width); 8 or 16 forces one (tests compare them).
 VECTOR_WIDTH: int | None = None
-PROJECT_XT = 4     # pixels per work-item of giga_project (giga.cl PROJECT_XT)
+PROJECT_XT = 2     # pixels per work-item of giga_project (giga.cl PROJECT_XT); 4 spills
 VECTOR_LOCAL = (1, 1)   # measured: (1..4, 1..2) all within noise; 1 x 1 wastes nothing
 FLOAT = 4
 PE_BORDER, QE_BORDER, K_BORDER = 1, 3, 3   # zero borders of the scratch copies (giga.cl)

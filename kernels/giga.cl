@@ -105,8 +105,9 @@ inline int last_index(int c, int v, int n, int r)
  * k = Lk e3(t-1)). Input in the blocked layout, output planar [64][h][w].
  * Vectorised over output channels: giga_transpose_weight first makes W^T ([in][out]),
  * so each input value, broadcast, multiplies 4 float16 columns of 16 outputs; each
- * work-item does PROJECT_XT pixels along x to reuse those 4 weight vectors. */
-#define PROJECT_XT 4
+ * work-item does PROJECT_XT pixels along x to reuse those 4 weight vectors (PoCL splits a
+ * float16 into two 256-bit registers: 4 x 2 accumulators fit, 4 x 4 spill). */
+#define PROJECT_XT 2
 
 __kernel void giga_transpose_weight(__global const float *restrict weight, /* [64][64] */
                                     __global float *restrict weight_t)     /* [64][64] */
