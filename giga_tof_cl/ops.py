@@ -106,12 +106,13 @@ def from_blk(flat: np.ndarray, channels: int, h: int, w: int) -> np.ndarray:
 # ----------------------------------------------------------------------------- conv.cl
 def conv_tile(cout: int, width: int) -> tuple[int, int]:
     """(NB, XT) register tile (docs/POCL.md): 2 x 16 output channels x 8-10 pixels when
-    there are >= 2 output blocks, else 1 x 16 x up to 20 pixels. XT prefers a divisor of
-    the width (no partial tile); NB must divide the output block count."""
+    there are >= 2 output blocks, else 1 x 16 x 10-16 pixels (XT = 20 spilled here:
+    16->16 at 320x240 ran 3x slower than XT = 12-16). XT prefers a divisor of the width
+    (no partial tile); NB must divide the output block count."""
     nblk = blocks(cout)
     nb = 2 if nblk % 2 == 0 else 1
-    target = 10 if nb == 2 else 20
-    low = 8 if nb == 2 else 16
+    target = 10 if nb == 2 else 16
+    low = 8 if nb == 2 else 10
     for xt in range(target, low - 1, -1):
         if width % xt == 0:
             return nb, xt
