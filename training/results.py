@@ -42,7 +42,7 @@ ABLATION_RUNS = [
     ("graph fusion w/o attention", "runs/paper-no-attention"),
     ("feature fusion", "runs/paper-feature-fusion"),
 ]
-LOSS_RUNS = {"l1": "runs/giga-tof-l1", "release": "runs/giga-tof-release"}
+LOSS_RUNS = {"l1": "runs/giga-tof-l1", "release": "runs/giga-tof-dvtof"}
 
 
 @dataclass
@@ -88,7 +88,9 @@ def evaluate(row: Row, data, refresh=False) -> dict:
     if row.backend == "torch":
         cmd += ["--backend", "torch"]
     click.echo(f"eval {row.label} on {data.name} ({row.backend or 'numpy'}) ...", err=True)
-    proc = subprocess.run(cmd, capture_output=True, text=True)
+    # One torch thread: on this shared 2-core machine two threads ran ~10x slower (TRAINING.md).
+    env = {**os.environ, "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", "1")}
+    proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
     if proc.returncode != 0:
         raise InputError(f"giga-tof eval failed for {row.label} on {data}: "
                          f"{(proc.stderr or proc.stdout).strip().splitlines()[-1:]}")
