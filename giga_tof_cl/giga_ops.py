@@ -128,7 +128,7 @@ def _scratch(rt, name: str, floats: int, h: int, w: int):
     key = (name, h, w, vector_width(w))
     buf = bufs.get(key)
     # Runtime.release() frees every buffer it allocated, ours included: reallocate then.
-    if buf is None or rt._buffers.get(id(buf)) is not buf:
+    if not rt.owns(buf):
         buf = bufs[key] = rt.alloc(floats * FLOAT, zero=True)
     return buf
 

@@ -279,6 +279,10 @@ class Runtime:
         self._buffers.clear()
         self.allocated_bytes = 0
 
+    def owns(self, buf) -> bool:
+        """True while `buf` is a live buffer of this runtime (not freed or released)."""
+        return buf is not None and self._buffers.get(id(buf)) is buf
+
     @property
     def live_buffers(self) -> int:
         return len(self._buffers)
