@@ -4,7 +4,9 @@
   colormap and one shared depth scale, and their absolute error maps with one shared error
   scale (paper Fig. 4 layout);
 - `xt_slice_figure`: x-t slices (paper Fig. 6): the depth along a fixed image row stacked over
-  time, per method, shared scale; flicker shows as horizontal streaks.
+  time, per method, shared scale; flicker shows as horizontal streaks;
+- `preview_strip`: a fast per-frame PNG of labelled panels (PIL, no figure layout) in the
+  same colormap, for the demo's per-frame previews.
 """
 from __future__ import annotations
 
@@ -96,3 +98,53 @@ def xt_slice_figure(gt_seq, preds_seq: dict, row: int, path, title=None):
         fig.suptitle(title)
     _save(fig, path)
     plt.close(fig)
+
+
+def colorize(values, lo: float, hi: float, mask=None) -> np.ndarray:
+    """(H, W) values -> (H, W, 3) uint8 in COLORMAP over [lo, hi]; black where `mask` is
+    False or the value is not finite. For fast per-frame previews (no figure layout)."""
+    from matplotlib import colormaps
+
+    lut = (colormaps[COLORMAP](np.linspace(0, 1, 256))[:, :3] * 255).astype(np.uint8)
+    v = np.asarray(values, np.float64)
+    good = np.isfinite(v) if mask is None else np.isfinite(v) & np.asarray(mask, bool)
+    idx = np.clip((np.where(good, v, lo) - lo) / max(hi - lo, 1e-12) * 255, 0, 255)
+    rgb = lut[idx.astype(np.uint8)]
+    rgb[~good] = 0
+    return rgb
+
+
+def preview_strip(panels, path, depth_range, max_error):
+    """One PNG of labelled panels side by side, all in COLORMAP: `panels` is a list of
+    (label, values, kind) with kind 'depth' (shown over depth_range (lo, hi) m, black where
+    <= 0) or 'error' (over [0, max_error] m, black where NaN). Callers pass the same
+    depth_range and max_error for every frame of a sequence, so frames compare."""
+    from PIL import Image, ImageDraw
+
+    lo, hi = depth_range
+    images = []
+    for label, values, kind in panels:
+        values = np.asarray(values, np.float64)
+        if kind == "depth":
+            rgb = colorize(values, lo, hi, values > 0)
+            label = f"{label} [{lo:.2f}-{hi:.2f} m]"
+        else:
+            rgb = colorize(values, 0.0, max_error)
+            label = f"{label} [0-{max_error:.2f} m]"
+        image = Image.fromarray(rgb)
+        draw = ImageDraw.Draw(image)
+        draw.rectangle((0, 0, 8 + 6 * len(label), 13), fill=(0, 0, 0))
+        draw.text((3, 1), label, fill=(255, 255, 255))
+        images.append(image)
+    gap = 4
+    width = sum(im.width for im in images) + gap * (len(images) - 1)
+    strip = Image.new("RGB", (width, max(im.height for im in images)), (255, 255, 255))
+    x = 0
+    for im in images:
+        strip.paste(im, (x, 0))
+        x += im.width + gap
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.stem}.tmp.png")
+    strip.save(tmp, format="PNG", compress_level=1)
+    tmp.replace(path)

@@ -24,6 +24,7 @@ COMMANDS = {
     "synth": "giga_tof_cl.cli.data:synth",
     "synth-dataset": "giga_tof_cl.cli.data:synth_dataset",
     "eval": "giga_tof_cl.cli.data:evaluate",
+    "demo": "giga_tof_cl.cli.demo:demo",
 }
 
 
@@ -69,7 +70,10 @@ def main(argv=None):
     except GigaTofError as e:
         if verbose:
             raise
-        click.echo(f"error: {e}", err=True)
+        # one line; a longer message (e.g. a compiler's build log) is shown with --verbose
+        first, *more = str(e).strip().splitlines() or [type(e).__name__]
+        hint = f" ({len(more)} more lines with --verbose)" if more else ""
+        click.echo(f"error: {first}{hint}", err=True)
         sys.exit(1)
     except KeyboardInterrupt:
         click.echo("error: interrupted", err=True)
@@ -77,7 +81,9 @@ def main(argv=None):
     except Exception as e:  # an unexpected failure still gets one line unless --verbose
         if verbose:
             raise
-        click.echo(f"error: {type(e).__name__}: {e} (run with --verbose for the traceback)", err=True)
+        first = (str(e).strip().splitlines() or [""])[0]
+        click.echo(f"error: {type(e).__name__}: {first} (run with --verbose for the traceback)",
+                   err=True)
         sys.exit(1)
     sys.exit(rv if isinstance(rv, int) else 0)
 

@@ -73,14 +73,19 @@ def process(engine, data, dst: Path) -> None:
     if isinstance(data, np.ndarray):
         io.write_npy(dst, engine.denoise_iq(data))
         return
-    result = engine.denoise(data)
+    io.write_exr(dst, result_channels(engine.denoise(data)), attrs={io.FREQUENCIES_ATTR: ",".join(
+        repr(float(f)) for f in data.frequencies_hz)})
+
+
+def result_channels(result: dict) -> dict:
+    """Engine.denoise's result -> the output EXR's channels (docs/FORMATS.md): depth,
+    amplitude, valid (0/1), confidence, den.f{k}.I / den.f{k}.Q."""
     channels = {"depth": result["depth"], "amplitude": result["amplitude"],
                 "valid": result["valid"].astype(np.float32), "confidence": result["confidence"]}
     for k in range(result["iq"].shape[0]):
         channels[f"den.f{k}.I"] = result["iq"][k, 0]
         channels[f"den.f{k}.Q"] = result["iq"][k, 1]
-    io.write_exr(dst, channels, attrs={io.FREQUENCIES_ATTR: ",".join(
-        repr(float(f)) for f in data.frequencies_hz)})
+    return channels
 
 
 @click.command()
