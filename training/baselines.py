@@ -103,8 +103,9 @@ BASELINES = {"noisy": lambda iq, freqs: noisy_depth(iq, freqs), "bilateral": bil
 
 # ---------------------------------------------------------------- tuning
 
-GRID = {"sigma_spatial": (0.7, 1.0, 1.5, 3.0), "sigma_range": (0.3, 0.6, 1.2, 2.4, 4.8),
-        "max_spread_rel": (0.02, 0.04, 0.08, 0.12, 0.16, 0.24, 0.32, 1e9)}
+# 1e9 stands for "off" (a flat spatial kernel, no range term, no dropping)
+GRID = {"sigma_spatial": (0.7, 1.0, 1.5, 3.0, 1e9), "sigma_range": (0.6, 1.2, 2.4, 4.8, 1e9),
+        "max_spread_rel": (0.04, 0.08, 0.12, 0.16, 0.24, 1e9)}
 
 
 def _dataset_info(train_dir):
