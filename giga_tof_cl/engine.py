@@ -15,9 +15,10 @@ stream is an InputError: call `reset()` first, then any size is accepted. glrun 
 stream state and takes any size at any time (buffers are rebuilt on a size change).
 
 Bad input: `denoise_iq` raises InputError for a wrong rank, shape or dtype and for
-non-finite values. `denoise` (sensor space) instead replaces non-finite input pixels by
-0 before the network and marks them invalid (depth 0, confidence 0) in the output; NaN
-never spreads.
+non-finite values. `denoise` (sensor space) instead replaces unusable input pixels
+(non-finite, |I| or |Q| above 2^24 counts, or I = Q = 0 at every frequency) by 0 before
+the network and marks them invalid (depth 0, confidence 0) in the output; NaN never
+spreads.
 """
 from __future__ import annotations
 
@@ -58,18 +59,33 @@ def check_stream_shape(stream_shape, x: np.ndarray) -> None:
                          f"frames: call reset() to start a new stream")
 
 
+# No ToF sensor's I/Q counts come near this (ADCs have 11-16 bits; a few phase steps are
+# summed); a larger |I| or |Q| is a corrupt value, and would overflow float32 on the way
+# through the network and back (sqrt companding squares it).
+MAX_SENSOR_IQ = float(2 ** 24)
+
+
+def unusable_pixels(iq) -> np.ndarray:
+    """(H, W) bool of sensor I/Q (F, 2, H, W): any non-finite value, any |I| or |Q| above
+    MAX_SENSOR_IQ, or no signal at all (I = Q = 0 at every frequency: a dead or saturated
+    pixel, whose equal clipped correlation samples cancel)."""
+    with np.errstate(invalid="ignore"):
+        out_of_range = ~np.all(np.abs(iq) <= MAX_SENSOR_IQ, axis=(0, 1))   # NaN fails <=
+    return out_of_range | np.all(iq == 0, axis=(0, 1))
+
+
 def denoise_frame(denoise_iq, frame, input_space: dict) -> dict:
     """Sensor-space Frame -> dict(depth, amplitude, valid, confidence, iq) through a
     network-space `denoise_iq` ((F, 2, H, W) -> same): radial depth (m) by phase
     unwrapping of the denoised I/Q, the mean amplitude over frequencies, validity, the
-    unwrapping confidence, and the denoised sensor-space I/Q (F, 2, H, W). Non-finite
-    input pixels are zeroed before the network and come out invalid with depth 0 and
-    confidence 0 (their denoised I/Q is 0 too)."""
+    unwrapping confidence, and the denoised sensor-space I/Q (F, 2, H, W). Unusable
+    input pixels (`unusable_pixels`) are zeroed before the network and come out invalid
+    with depth 0 and confidence 0 (their denoised I/Q is 0 too)."""
     iq = np.asarray(frame.iq, dtype=np.float32)
     freqs = tuple(frame.frequencies_hz)
     if iq.ndim != 4 or iq.shape[1] != 2 or iq.shape[0] != len(freqs):
         raise InputError(f"frame I/Q has shape {iq.shape}; expected ({len(freqs)}, 2, H, W)")
-    bad = ~np.all(np.isfinite(iq), axis=(0, 1))
+    bad = unusable_pixels(iq)
     if bad.any():
         iq = np.where(bad[None, None], np.float32(0), iq)
     scale, companding = input_space["scale"], input_space["companding"]

@@ -47,6 +47,9 @@ class Frame:
             raise InputError(f"frame I/Q must be numeric, got dtype {iq.dtype}")
         self.iq = np.ascontiguousarray(iq, dtype=np.float32)
         self.frequencies_hz = tuple(float(f) for f in self.frequencies_hz)
+        if not all(np.isfinite(f) and f > 0 for f in self.frequencies_hz):
+            raise InputError(f"frame frequencies_hz {self.frequencies_hz} must be positive "
+                             f"and finite")
         if len(self.frequencies_hz) != iq.shape[0]:
             raise InputError(f"frame has {iq.shape[0]} frequencies of I/Q but "
                              f"{len(self.frequencies_hz)} frequencies_hz")
@@ -258,9 +261,13 @@ def write_flat(path, frame: Frame, dtype="float32") -> None:
 def read_npy(path) -> np.ndarray:
     path = _check_readable(path)
     try:
-        return np.load(path, allow_pickle=False)
+        array = np.load(path, allow_pickle=False)
     except Exception as e:  # noqa: BLE001 -- ValueError/EOFError/OSError/... by damage
         raise InputError(f"{path}: not a readable .npy file ({e})") from None
+    if not isinstance(array, np.ndarray):  # np.load opens an .npz archive by its content
+        array.close()
+        raise InputError(f"{path}: is an .npz archive, not a .npy array")
+    return array
 
 
 def write_npy(path, array) -> None:

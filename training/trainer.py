@@ -158,7 +158,7 @@ def load_sequence(seq_dir, input_space=RELEASE_INPUT, cache=True) -> Sequence:
            "manifest_mtime_ns": (seq_dir / "manifest.json").stat().st_mtime_ns}
     cdir = seq_dir / CACHE_DIR
     if cache and (cdir / "key.json").is_file() and json.loads((cdir / "key.json").read_text()) == key:
-        arrays = {n: np.load(cdir / f"{n}.npy", mmap_mode="r") for n in ("noisy", "gt", "mask")}
+        arrays = {n: np.load(cdir / f"{n}.npy", mmap_mode="r", allow_pickle=False) for n in ("noisy", "gt", "mask")}
         return Sequence(seq_dir.name, **arrays)
     from giga_tof_train.synth.dataset import load_sequence as load_frames
 

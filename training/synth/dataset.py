@@ -442,9 +442,20 @@ def read_manifest(directory) -> dict:
     if not path.is_file():
         raise InputError(f"{directory}: not a synthetic sequence (no {MANIFEST})")
     try:
-        return json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as e:
-        raise InputError(f"{path}: unreadable manifest ({e})") from None
+        manifest = json.loads(path.read_text())
+    except (OSError, ValueError, RecursionError) as e:  # JSONDecodeError, UnicodeDecodeError
+        raise InputError(f"{path}: unreadable manifest ({type(e).__name__}: {e})") from None
+    frames = manifest.get("frames") if isinstance(manifest, dict) else None
+    if not isinstance(frames, list) or not frames:
+        raise InputError(f"{path}: manifest has no 'frames' list")
+    for i, entry in enumerate(frames):
+        name = entry.get("file") if isinstance(entry, dict) else None
+        # a bare file name: a manifest must not point outside its own folder
+        if not isinstance(name, str) or name in ("", ".", "..") or Path(name).name != name \
+                or "\0" in name:
+            raise InputError(f"{path}: frame {i}: 'file' must be a file name inside the "
+                             f"sequence folder, got {name!r}")
+    return manifest
 
 
 def load_sequence(directory, frames=None):
@@ -456,6 +467,8 @@ def load_sequence(directory, frames=None):
     indices = range(len(entries)) if frames is None else frames
     out = []
     for t in indices:
+        if not 0 <= t < len(entries):
+            raise InputError(f"{directory}: frame {t} is not in a sequence of {len(entries)} frames")
         path = directory / entries[t]["file"]
         frame = io.read_frame(path)
         if "gt.depth" in frame.channels and "gt.amplitude" in frame.channels:
