@@ -1,8 +1,9 @@
 """docs/RESULTS.md and the shipped models, from the training runs (one command each).
 
-    python -m giga_tof_train.results ship runs/giga-tof-dvtof giga-tof-dvtof --test data/test
-        copies a run's best checkpoint into giga_tof_cl/models/<name>.safetensors, adding the
-        test metrics (from `report`'s cached evaluations) to its provenance.
+    python -m giga_tof_train.results ship runs/giga-tof-dvtof giga-tof-dvtof \
+        --test data/dvtof-test/test --edge data/dvtof-test/test-edge
+        evaluates a run's best checkpoint (cached) and copies it into
+        giga_tof_cl/models/<name>.safetensors with the test metrics in its provenance.
 
     python -m giga_tof_train.results report --test data/test/test --edge data/test/test-edge \\
         [--backend opencl|torch] [--figures docs/figures] [EXTRA_MODEL ...]
@@ -146,6 +147,28 @@ def run_summary(run_dir) -> dict | None:
             "command": start.get("command")}
 
 
+def cached_metrics(model_path) -> dict:
+    """{data set name: metrics} of every cached evaluation of these weights."""
+    wanted, metrics = weights_hash(model_path), {}
+    for f in sorted(EVAL_CACHE.glob("*.json")):
+        entry = json.loads(f.read_text())
+        if entry["key"].get("weights_sha256") == wanted:
+            metrics[Path(entry["key"]["data"]).name] = {
+                k: entry["result"].get(k) for k in ("frames", "MAE", "RMSE", "AbsRel", "delta1",
+                                                    "TEPE")}
+    return metrics
+
+
+def write_run_summary(run_dir, metrics, shipped_as=None):
+    """runs/<name>/summary.json: the run's final record beside its log (both committed;
+    checkpoints are not)."""
+    best = Path(run_dir) / "best.safetensors"
+    summary = {"shipped_as": shipped_as, "training": run_summary(run_dir),
+               "validation": load_model(best)[1]["provenance"].get("validation"),
+               "test_metrics": metrics}
+    (Path(run_dir) / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
+
+
 def ship(run_dir, name, metrics: dict | None = None) -> Path:
     """Copy a run's best model into the package as <name>, metrics added to its provenance."""
     src = Path(run_dir) / "best.safetensors"
@@ -158,6 +181,7 @@ def ship(run_dir, name, metrics: dict | None = None) -> Path:
     prov["training_summary"] = run_summary(run_dir)
     if metrics:
         prov["metrics"] = metrics
+    write_run_summary(run_dir, metrics, shipped_as=name)
     return save_model(MODELS_DIR / f"{name}.safetensors", tensors, meta)
 
 
@@ -269,16 +293,18 @@ def cli():
 @cli.command("ship")
 @click.argument("run_dir", type=click.Path(exists=True, file_okay=False))
 @click.argument("name")
-def ship_cmd(run_dir, name):
-    """Copy RUN_DIR/best.safetensors into the package as NAME, with its cached test metrics."""
-    metrics = {}
-    for f in sorted(EVAL_CACHE.glob("*.json")):
-        entry = json.loads(f.read_text())
-        if entry["key"].get("weights_sha256") == weights_hash(Path(run_dir) / "best.safetensors"):
-            metrics[Path(entry["key"]["data"]).name] = {k: entry["result"].get(k) for k in
-                                                        ("frames", "MAE", "RMSE", "AbsRel",
-                                                         "delta1", "TEPE")}
-    click.echo(ship(run_dir, name, metrics or None))
+@click.option("--test", "test", type=click.Path(exists=True, file_okay=False), default=None,
+              help="Evaluate on this test set first (cached) so the metrics go into the file.")
+@click.option("--edge", "edge", type=click.Path(exists=True, file_okay=False), default=None)
+@click.option("--backend", default="opencl", type=click.Choice(["opencl", "torch"]),
+              show_default=True)
+def ship_cmd(run_dir, name, test, edge, backend):
+    """Copy RUN_DIR/best.safetensors into the package as NAME, with its test metrics."""
+    best = Path(run_dir) / "best.safetensors"
+    for data in (test, edge):
+        if data:
+            evaluate(model_row(name, best, backend), data)
+    click.echo(ship(run_dir, name, cached_metrics(best) or None))
 
 
 @cli.command("report")
@@ -320,6 +346,9 @@ def report_cmd(test, edge, backend, out, figures, refresh, extra_models):
         res_e[row.label] = evaluate(row, edge, refresh)
     if figures:
         write_figures(figures, test, backend)
+    for d in [d for _, d in ABLATION_RUNS] + list(LOSS_RUNS.values()):
+        if (REPO / d / "best.safetensors").is_file() and d not in SHIPPED.values():
+            write_run_summary(REPO / d, cached_metrics(REPO / d / "best.safetensors"))
     command = "python -m giga_tof_train.results report " + " ".join(sys.argv[2:])
     text = write_report(out, rows, ablation_rows, loss_rows, res_n, res_e, test, edge, backend,
                         figures, command)
