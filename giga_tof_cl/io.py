@@ -131,6 +131,9 @@ def write_exr(path, channels: dict, half=(), attrs: dict | None = None) -> None:
         if not isinstance(value, (str, int, float)):
             raise InputError(f"{path}: header attribute '{key}' must be str, int or float, "
                              f"got {type(value).__name__}")
+        if isinstance(value, int) and not -2**31 <= value < 2**31:  # EXR ints are 32-bit
+            raise InputError(f"{path}: header attribute '{key}' = {value} does not fit in "
+                             f"a 32-bit integer")
         header[key] = value
     with atomic_write(path) as tmp:
         OpenEXR.File(header, pixels).write(str(tmp))

@@ -1,0 +1,555 @@
+"""Robustness of every entry point: fuzzed readers and manifests, hostile paths, unusable
+pixels, sizes, device failures, bad model files, SIGINT during `denoise` and --resume,
+memory over a long stream, and the no-unpickling rules."""
+import ast
+import json
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from hypothesis.extra import numpy as hnp
+
+from giga_tof_cl import io, runtime
+from giga_tof_cl.cli import main
+from giga_tof_cl.engine import MAX_SENSOR_IQ, Engine
+from giga_tof_cl.errors import GigaTofError, InputError, ModelFileError
+from giga_tof_cl.modelfile import METADATA_KEY, default_metadata, save_model
+from giga_tof_cl.tof import PRESETS
+from giga_tof_train.models import build_model, to_tensors
+from giga_tof_train.synth import dataset
+
+REPO = Path(__file__).resolve().parents[1]
+DVTOF = PRESETS["dvtof"].frequencies_hz
+FUZZ = settings(max_examples=40, deadline=None,
+                suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
+
+
+@pytest.fixture(scope="module")
+def models(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("models")
+    torch.manual_seed(0)
+    return {arch: save_model(folder / f"{arch}.safetensors", to_tensors(build_model(arch)),
+                             default_metadata(arch))
+            for arch in ("glrun", "giga-tof")}
+
+
+def sensor_frame(h=12, w=20, seed=0):
+    rng = np.random.default_rng(seed)
+    iq = (300 * rng.standard_normal((3, 2, h, w)) + 500).astype(np.float32)
+    return io.Frame(iq, DVTOF, {"gt.depth": rng.uniform(0.5, 5, (h, w)).astype(np.float32)})
+
+
+def cli(*args):
+    """Run the real entry point in-process -> (exit code, stdout, stderr)."""
+    import contextlib
+    import io as _io
+    out, err = _io.StringIO(), _io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        try:
+            main([str(a) for a in args])
+            code = 0
+        except SystemExit as e:
+            code = e.code
+    return code, out.getvalue(), err.getvalue()
+
+
+def assert_one_line_error(code, err, pattern=None):
+    assert code == 1, err
+    # progress-bar redraws (tqdm, on stderr) aside, the error is one line
+    lines = [ln for ln in err.replace("\r", "\n").splitlines() if ln.strip() and "%|" not in ln]
+    assert len(lines) == 1 and lines[0].startswith("error: "), err
+    assert "Traceback" not in err
+    if pattern:
+        assert pattern in lines[0], lines[0]
+
+
+def read_or_input_error(path, **kw):
+    try:
+        return io.read_flat(path, **kw) if kw else io.read_frame(path)
+    except InputError:
+        return None
+
+
+# ---------------------------------------------------------------- fuzzed readers
+
+def _valid_bytes(suffix):
+    with tempfile.TemporaryDirectory() as d:
+        path = Path(d) / f"f{suffix}"
+        if suffix == ".npy":
+            io.write_npy(path, sensor_frame(4, 5).iq)
+        elif suffix == ".raw":
+            io.write_flat(path, sensor_frame(4, 5))
+        else:
+            io.write_frame(path, sensor_frame(4, 5))
+        return path.read_bytes()
+
+
+@pytest.mark.parametrize("suffix", [".exr", ".npz", ".npy", ".raw"])
+@FUZZ
+@given(data=st.data())
+def test_damaged_files_give_frame_or_input_error(suffix, data):
+    raw = bytearray(_valid_bytes(suffix))
+    kind = data.draw(st.sampled_from(["truncate", "flip", "garbage"]))
+    if kind == "truncate":
+        raw = raw[:data.draw(st.integers(0, len(raw) - 1))]
+    elif kind == "flip":
+        for _ in range(data.draw(st.integers(1, 8))):
+            raw[data.draw(st.integers(0, len(raw) - 1))] ^= data.draw(st.integers(1, 255))
+    else:
+        raw = data.draw(st.binary(max_size=2048))
+    with tempfile.TemporaryDirectory() as d:
+        path = Path(d) / f"f{suffix}"
+        path.write_bytes(bytes(raw))
+        frame = read_or_input_error(path, width=5, height=4) if suffix == ".raw" \
+            else read_or_input_error(path)
+    if frame is not None:   # a flip that left a readable file must still give a valid Frame
+        assert frame.iq.dtype == np.float32 and frame.iq.ndim == 4
+
+
+@FUZZ
+@given(arr=hnp.arrays(dtype=st.one_of(hnp.scalar_dtypes(), hnp.byte_string_dtypes(),
+                                      hnp.unicode_string_dtypes()),
+                      shape=hnp.array_shapes(min_dims=0, max_dims=5, max_side=4)),
+       container=st.sampled_from(["npy", "npz-iq", "npz-channel", "npz-freqs"]))
+def test_wrong_typed_numpy_frames_give_frame_or_input_error(arr, container):
+    with tempfile.TemporaryDirectory() as d:
+        if container == "npy":
+            path = Path(d) / "f.npy"
+            np.save(path, arr)
+        else:
+            path = Path(d) / "f.npz"
+            good = sensor_frame(4, 4).iq
+            content = {"npz-iq": {"iq": arr},
+                       "npz-channel": {"iq": good, "depth": arr},
+                       "npz-freqs": {"iq": good, "frequencies_hz": arr}}[container]
+            np.savez(path, **content)
+        frame = read_or_input_error(path)
+    if frame is not None:
+        assert frame.iq.dtype == np.float32
+        assert all(np.isfinite(f) and f > 0 for f in frame.frequencies_hz)
+
+
+def test_pickled_numpy_content_is_refused(tmp_path):
+    np.save(tmp_path / "obj.npy", np.array([{"a": 1}], dtype=object), allow_pickle=True)
+    with pytest.raises(InputError, match="not a readable"):
+        io.read_frame(tmp_path / "obj.npy")
+    np.savez(tmp_path / "obj.npz", iq=np.array([None], dtype=object))
+    with pytest.raises(InputError):
+        io.read_frame(tmp_path / "obj.npz")
+
+
+@FUZZ
+@given(header=st.dictionaries(st.text(min_size=1, max_size=12),
+                              st.one_of(st.text(max_size=20), st.integers(), st.floats()),
+                              max_size=3),
+       freqs=st.one_of(st.none(), st.text(max_size=30),
+                       st.lists(st.floats(allow_nan=True), min_size=1, max_size=4).map(
+                           lambda v: ",".join(map(repr, v)))))
+def test_exr_hostile_header_attributes(header, freqs):
+    attrs = {k: v for k, v in header.items() if k not in io._EXR_STANDARD_ATTRS
+             and k != io.FREQUENCIES_ATTR}
+    if freqs is not None:
+        attrs[io.FREQUENCIES_ATTR] = freqs
+    frame = sensor_frame(3, 4)
+    channels = {f"f{k}.{c}": frame.iq[k, j] for k in range(3) for j, c in enumerate("IQ")}
+    with tempfile.TemporaryDirectory() as d:
+        path = Path(d) / "f.exr"
+        try:
+            io.write_exr(path, channels, attrs=attrs)
+        except (InputError, TypeError, ValueError, OverflowError, RuntimeError):
+            return   # the binding refuses some attribute values; nothing to read then
+        got = read_or_input_error(path)
+    if got is not None:
+        assert len(got.frequencies_hz) == 3 and all(f > 0 for f in got.frequencies_hz)
+
+
+# ---------------------------------------------------------------- manifests and paths
+
+json_values = st.recursive(
+    st.none() | st.booleans() | st.integers() | st.floats() | st.text(max_size=10),
+    lambda inner: st.lists(inner, max_size=3) | st.dictionaries(st.text(max_size=6), inner,
+                                                                max_size=3),
+    max_leaves=10)
+hostile_names = st.sampled_from(["../secret.exr", "/etc/passwd", "sub/../../secret.exr",
+                                 "..", ".", "", "a/b.exr", "frame\0.exr"]) | json_values
+
+
+@FUZZ
+@given(manifest=st.one_of(
+    json_values,
+    st.fixed_dictionaries({"frames": json_values}),
+    st.fixed_dictionaries({"frames": st.lists(st.fixed_dictionaries({"file": hostile_names}),
+                                              min_size=1, max_size=3)})))
+def test_hostile_manifests_give_input_error(manifest):
+    with tempfile.TemporaryDirectory() as d:
+        root = Path(d)
+        io.write_frame(root / "secret.exr", sensor_frame(4, 4))   # outside the sequence
+        seq = root / "seq"
+        seq.mkdir()
+        (seq / "manifest.json").write_text(json.dumps(manifest))
+        with pytest.raises(InputError):
+            dataset.load_sequence(seq)
+
+
+def test_manifest_cannot_read_outside_its_folder(tmp_path):
+    io.write_frame(tmp_path / "secret.exr", sensor_frame(4, 4))
+    seq = tmp_path / "seq"
+    seq.mkdir()
+    for name in ("../secret.exr", str(tmp_path / "secret.exr")):
+        (seq / "manifest.json").write_text(json.dumps({"frames": [{"file": name}]}))
+        with pytest.raises(InputError, match="inside the sequence folder"):
+            dataset.load_sequence(seq)
+    (seq / "manifest.json").write_text(b"\xff\xfe garbage".decode("latin-1"))
+    with pytest.raises(InputError, match="unreadable manifest"):
+        dataset.read_manifest(seq)
+    (seq / "manifest.json").write_text(json.dumps({"frames": [{"file": "a.exr"}]}))
+    with pytest.raises(InputError, match="frame 3 is not in"):
+        dataset.load_sequence(seq, [3])
+
+
+@pytest.mark.parametrize("name", ["../escape.exr", "/abs/escape.exr"])
+def test_outputs_stay_in_the_output_folder(tmp_path, models, name):
+    """denoise names outputs by the input's file name only: a symlinked or oddly named
+    input cannot place a file outside -o."""
+    src = tmp_path / "in"
+    src.mkdir()
+    io.write_frame(src / "frame.exr", sensor_frame())
+    out = tmp_path / "deep" / "out"
+    code, _, err = cli("-q", "denoise", src, "-o", out, "--model", models["glrun"])
+    assert code == 0, err
+    written = [p for p in tmp_path.rglob("*") if p.is_file() and src not in p.parents]
+    assert written == [out / "frame.exr"]
+    from giga_tof_cl.cli.denoise import output_path
+    assert output_path(out, Path(name)).parent == out
+
+
+# ---------------------------------------------------------------- unusable pixels
+
+def unusable_frame(h=16, w=24):
+    frame = sensor_frame(h, w, seed=3)
+    iq = frame.iq.copy()
+    bad = {(1, 1): np.nan, (2, 3): np.inf, (3, 5): -np.inf,
+           (4, 7): np.finfo(np.float32).max, (5, 9): -np.finfo(np.float32).max,
+           (6, 11): 2 * MAX_SENSOR_IQ}
+    for (y, x), v in bad.items():
+        iq[:, :, y, x] = v
+    iq[0, 1, 7, 2] = np.nan          # one component of one frequency is enough
+    iq[:, :, 8, 8] = 0               # no signal: dead or saturated (clipped samples cancel)
+    return io.Frame(iq, DVTOF), list(bad) + [(7, 2), (8, 8)]
+
+
+@pytest.mark.parametrize("arch", ["glrun", "giga-tof"])
+def test_unusable_pixels_come_out_invalid_and_never_nan(rt, models, arch):
+    frame, bad = unusable_frame()
+    with Engine(models[arch], device=rt) as engine:
+        for _ in range(2):          # GIGA: own reference, then the previous frame's
+            with np.errstate(all="raise"):   # no overflow anywhere on the way
+                out = engine.denoise(frame)
+            for name, a in out.items():
+                assert np.all(np.isfinite(a)), name
+            for y, x in bad:
+                assert not out["valid"][y, x] and out["depth"][y, x] == 0, (y, x)
+                assert out["confidence"][y, x] == 0 and np.all(out["iq"][:, :, y, x] == 0)
+            assert out["valid"].mean() > 0.5
+
+
+def test_denoise_cli_with_unusable_pixels(tmp_path, models):
+    frame, bad = unusable_frame()
+    io.write_frame(tmp_path / "bad.exr", frame)
+    code, _, err = cli("-q", "denoise", tmp_path / "bad.exr", "-o", tmp_path / "out",
+                       "--model", models["giga-tof"])
+    assert code == 0, err
+    channels, _ = io.read_exr(tmp_path / "out" / "bad.exr")
+    for name, a in channels.items():
+        assert np.all(np.isfinite(a)), name
+    for y, x in bad:
+        assert channels["valid"][y, x] == 0 and channels["depth"][y, x] == 0
+    # network-space input with NaN: refused, one line, nothing written
+    x = np.zeros((2, 8, 8), np.float32)
+    x[0, 1, 1] = np.nan
+    np.save(tmp_path / "nan.npy", x)
+    code, _, err = cli("denoise", tmp_path / "nan.npy", "-o", tmp_path / "out2",
+                       "--model", models["glrun"])
+    assert_one_line_error(code, err, "non-finite")
+    assert not list((tmp_path / "out2").glob("*.npy"))
+
+
+# ---------------------------------------------------------------- sizes
+
+@pytest.mark.parametrize("arch", ["glrun", "giga-tof"])
+@pytest.mark.parametrize("h,w", [(1, 1), (1, 9), (7, 1), (8, 8), (13, 21)])
+def test_small_sizes(rt, models, arch, h, w):
+    with Engine(models[arch], device=rt) as engine:
+        for seed in range(2):
+            out = engine.denoise(sensor_frame(h, w, seed))
+            assert out["depth"].shape == (h, w) and out["iq"].shape == (3, 2, h, w)
+            assert all(np.all(np.isfinite(a)) for a in out.values())
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("arch", ["glrun", "giga-tof"])
+def test_largest_size(rt, models, arch):
+    with Engine(models[arch], device=rt) as engine:
+        out = engine.denoise(sensor_frame(960, 1280))
+    assert out["depth"].shape == (960, 1280)
+    assert all(np.all(np.isfinite(a)) for a in out.values())
+
+
+def test_size_change_in_a_sequence(rt, models, tmp_path):
+    """Documented (engine.py): glrun takes any size at any time; a GIGA stream refuses a
+    new size until reset(); the denoise CLI names the frame file."""
+    a, b = sensor_frame(12, 20), sensor_frame(16, 24)
+    with Engine(models["glrun"], device=rt) as engine:
+        assert engine.denoise(b)["depth"].shape == (16, 24)
+        assert engine.denoise(a)["depth"].shape == (12, 20)
+    with Engine(models["giga-tof"], device=rt) as engine:
+        engine.denoise(a)
+        with pytest.raises(InputError, match="reset"):
+            engine.denoise(b)
+        engine.reset()
+        assert engine.denoise(b)["depth"].shape == (16, 24)
+    seq = tmp_path / "seq"
+    seq.mkdir()
+    io.write_frame(seq / "f1.exr", a)
+    io.write_frame(seq / "f2.exr", b)
+    code, _, err = cli("denoise", seq, "-o", tmp_path / "out", "--model", models["giga-tof"])
+    assert_one_line_error(code, err, "f2.exr")
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["f1.exr"]
+    code, _, err = cli("-q", "denoise", seq, "-o", tmp_path / "out2", "--model", models["glrun"])
+    assert code == 0, err
+
+
+# ---------------------------------------------------------------- devices
+
+@pytest.fixture
+def fresh_runtimes(monkeypatch):
+    monkeypatch.setattr(runtime, "_RUNTIMES", {})
+
+
+def test_no_opencl_platform(monkeypatch, fresh_runtimes, tmp_path, models):
+    import pyopencl
+    monkeypatch.setattr(pyopencl, "get_platforms", lambda: [])
+    code, _, err = cli("devices")
+    assert_one_line_error(code, err, "no OpenCL platform")
+    np.save(tmp_path / "x.npy", np.zeros((2, 8, 8), np.float32))
+    code, _, err = cli("denoise", tmp_path / "x.npy", "-o", tmp_path / "out", "--model",
+                       models["glrun"])
+    assert_one_line_error(code, err, "pocl-binary-distribution")
+
+
+def test_device_spec_that_matches_nothing(tmp_path, models):
+    np.save(tmp_path / "x.npy", np.zeros((2, 8, 8), np.float32))
+    code, _, err = cli("denoise", tmp_path / "x.npy", "-o", tmp_path / "out", "--model",
+                       models["glrun"], "--device", "no-such-device-xyz")
+    assert_one_line_error(code, err, "no OpenCL device matches 'no-such-device-xyz'")
+    code, _, err = cli("devices")
+    assert code == 0
+    code, _, err = cli("denoise", tmp_path / "x.npy", "-o", tmp_path / "out", "--model",
+                       models["glrun"], "--device", "9:9")
+    assert_one_line_error(code, err, "no OpenCL device matches '9:9'")
+
+
+def test_kernel_build_failure(monkeypatch, fresh_runtimes, tmp_path, models):
+    real = runtime.kernel_source
+    monkeypatch.setattr(runtime, "kernel_source",
+                        lambda name: real(name) + "\n__kernel void broken( { syntax error\n")
+    monkeypatch.setenv("GIGA_TOF_CACHE_DIR", str(tmp_path / "cache"))
+    np.save(tmp_path / "x.npy", np.zeros((2, 8, 8), np.float32))
+    args = ("denoise", tmp_path / "x.npy", "-o", tmp_path / "out", "--model", models["glrun"])
+    code, _, err = cli(*args)
+    assert_one_line_error(code, err, "kernel build failed")
+    assert "more lines with --verbose" in err
+    assert not (tmp_path / "out" / "x.npy").exists()
+    with pytest.raises(GigaTofError, match="kernel build failed"):   # -v: the exception
+        main(["-v", *map(str, args)])
+
+
+class SmallDevice:
+    """The real device, reporting 4 MiB of global memory."""
+
+    global_mem_size = 4 << 20
+
+    def __init__(self, device):
+        self._device = device
+
+    def __getattr__(self, name):
+        return getattr(self._device, name)
+
+
+def test_request_larger_than_device_memory(monkeypatch, fresh_runtimes, tmp_path, models):
+    rt = runtime.get_runtime(None)
+    real_alloc, device = rt.alloc, rt.device
+
+    def alloc(nbytes, zero=False):     # the real check, against a 4 MiB device
+        rt.device = SmallDevice(device)
+        try:
+            return real_alloc(nbytes, zero)
+        finally:
+            rt.device = device
+
+    monkeypatch.setattr(rt, "alloc", alloc)
+    np.save(tmp_path / "x.npy", np.zeros((2, 240, 320), np.float32))
+    code, _, err = cli("denoise", tmp_path / "x.npy", "-o", tmp_path / "out", "--model",
+                       models["giga-tof"])
+    assert_one_line_error(code, err, "not enough device memory")
+    assert not (tmp_path / "out" / "x.npy").exists()
+    assert rt.allocated_bytes == 0 or rt.allocated_bytes < (4 << 20)
+
+
+# ---------------------------------------------------------------- model files
+
+def test_bad_model_files_at_the_cli(tmp_path, models):
+    from safetensors.numpy import save_file
+    np.save(tmp_path / "x.npy", np.zeros((2, 8, 8), np.float32))
+    glrun = to_tensors(build_model("glrun"))
+
+    def attempt(name, tensors, meta):
+        path = tmp_path / f"{name}.safetensors"
+        save_file(tensors, str(path), metadata={METADATA_KEY: json.dumps(meta)})
+        with pytest.raises(ModelFileError):
+            Engine(path)
+        code, _, err = cli("denoise", tmp_path / "x.npy", "-o", tmp_path / name,
+                           "--model", path)
+        assert code == 1 and "Traceback" not in err and len(err.strip().splitlines()) == 1
+        return err
+
+    assert "ref_graph.0.weight" in attempt("wrong-arch", glrun, default_metadata("giga-tof"))
+    missing = {k: v for k, v in glrun.items() if k != "e1.0.bias"}
+    assert "e1.0.bias" in attempt("missing", missing, default_metadata("glrun"))
+    extra = {**glrun, "attn.q.weight": np.zeros((64, 64), np.float32)}
+    assert "attn.q.weight" in attempt("extra", extra, default_metadata("glrun"))
+    meta = default_metadata("glrun")
+    meta["format_version"] = 2
+    assert "format_version" in attempt("version", glrun, meta)
+    meta = default_metadata("glrun")
+    del meta["input"]
+    assert "input" in attempt("no-input", glrun, meta)
+    wrong = dict(glrun, **{"e0.0.weight": np.zeros((16, 2, 5, 5), np.float32)})
+    assert "e0.0.weight" in attempt("shape", wrong, default_metadata("glrun"))
+    (tmp_path / "garbage.safetensors").write_bytes(b"\x10\x00\x00\x00\x00\x00\x00\x00{not json")
+    code, _, err = cli("denoise", tmp_path / "x.npy", "-o", tmp_path / "g", "--model",
+                       tmp_path / "garbage.safetensors")
+    assert_one_line_error(code, err, "not a readable safetensors")
+
+
+# ---------------------------------------------------------------- SIGINT and --resume
+
+def test_sigint_leaves_no_partial_file_and_resume_completes(tmp_path, models):
+    rng = np.random.default_rng(0)
+    seq = tmp_path / "seq"
+    seq.mkdir()
+    xs = [(0.5 * rng.standard_normal((2, 96, 128))).astype(np.float32) for _ in range(60)]
+    for i, x in enumerate(xs):
+        np.save(seq / f"f{i}.npy", x)
+    out = tmp_path / "out"
+    cmd = [sys.executable, "-m", "giga_tof_cl", "-q", "denoise", str(seq), "-o", str(out),
+           "--model", str(models["giga-tof"])]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 120
+    while time.time() < deadline and len(list(out.glob("f*.npy"))) < 3:
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err
+    assert err.strip().splitlines()[-1] == "error: interrupted"
+    done = sorted(out.iterdir())
+    assert 3 <= len(done) < len(xs), "interrupted too late to test anything"
+    assert not [p for p in done if p.name.startswith(".")], "a temporary file was left"
+    for p in done:
+        assert np.load(p).shape == (2, 96, 128)        # every file there is complete
+    code, _, err = cli("-q", "denoise", seq, "-o", out, "--model", models["giga-tof"], "--resume")
+    assert code == 0, err
+    with Engine(models["giga-tof"]) as engine:
+        for i, x in enumerate(xs):
+            assert np.array_equal(np.load(out / f"f{i}.npy"), engine.denoise_iq(x)), i
+    before = {p: p.stat().st_mtime_ns for p in out.iterdir()}
+    code, out_text, _ = cli("denoise", seq, "-o", out, "--model", models["giga-tof"], "--resume")
+    assert code == 0 and "nothing to do" in out_text
+    assert {p: p.stat().st_mtime_ns for p in out.iterdir()} == before
+
+
+# ---------------------------------------------------------------- long streams
+
+def rss_bytes():
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) * 1024
+    return 0
+
+
+@pytest.mark.slow
+def test_thousand_frame_stream_has_flat_memory(rt, models, capsys):
+    frames = [sensor_frame(120, 160, seed) for seed in range(4)]
+    figures = {}
+    with Engine(models["giga-tof"], device=rt) as engine:
+        for t in range(1, 1001):
+            engine.denoise(frames[t % 4])
+            if t in (100, 1000):
+                figures[t] = (rss_bytes(), rt.allocated_bytes, rt.live_buffers)
+    with capsys.disabled():
+        print(f"\n1000-frame stream 160x120 giga-tof: RSS {figures[100][0] / 2**20:.1f} MiB at "
+              f"frame 100, {figures[1000][0] / 2**20:.1f} MiB at 1000; device "
+              f"{figures[100][1] / 2**20:.2f} / {figures[1000][1] / 2**20:.2f} MiB")
+    assert figures[1000][1:] == figures[100][1:]          # device: not one byte more
+    assert figures[1000][0] - figures[100][0] < 16 * 2**20  # host: no per-frame growth
+
+
+# ---------------------------------------------------------------- security
+
+def _calls(path):
+    tree = ast.parse(path.read_text())
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute):
+            base = node.func.value
+            base_name = base.id if isinstance(base, ast.Name) else getattr(base, "attr", None)
+            yield base_name, node.func.attr, {k.arg: k.value for k in node.keywords}, node.lineno
+
+
+def _sources():
+    return [p for d in ("giga_tof_cl", "training", "bench") for p in (REPO / d).rglob("*.py")]
+
+
+def test_nothing_unpickles():
+    problems = []
+    for path in _sources():
+        for base, attr, kw, line in _calls(path):
+            where = f"{path.relative_to(REPO)}:{line}"
+            if base in ("np", "numpy") and attr == "load":
+                v = kw.get("allow_pickle")
+                if not (isinstance(v, ast.Constant) and v.value is False):
+                    problems.append(f"{where}: np.load without allow_pickle=False")
+            if base == "torch" and attr == "load":
+                v = kw.get("weights_only")
+                if not (isinstance(v, ast.Constant) and v.value is True):
+                    problems.append(f"{where}: torch.load without weights_only=True")
+            if base in ("pickle", "cPickle", "dill", "joblib") and attr in ("load", "loads", "Unpickler"):
+                problems.append(f"{where}: {base}.{attr}")
+        if path.is_relative_to(REPO / "giga_tof_cl"):
+            text = path.read_text()
+            # the torch-side commands (train, import) import torch when they run
+            torch_ok = path.is_relative_to(REPO / "giga_tof_cl" / "cli")
+            for banned in ("import pickle",) + (() if torch_ok else ("import torch", "from torch")):
+                if banned in text:
+                    problems.append(f"{path.relative_to(REPO)}: '{banned}' in the engine")
+    assert not problems, "\n".join(problems)
+
+
+def test_engine_cli_does_not_import_torch(tmp_path, models):
+    np.save(tmp_path / "x.npy", np.zeros((2, 8, 8), np.float32))
+    code = ("import sys\nfrom giga_tof_cl.cli import main\n"
+            "try:\n    main(sys.argv[1:])\nexcept SystemExit as e:\n    assert e.code == 0, e.code\n"
+            "assert 'torch' not in sys.modules, 'torch imported'\n")
+    r = subprocess.run([sys.executable, "-c", code, "-q", "denoise", str(tmp_path / "x.npy"),
+                        "-o", str(tmp_path / "out"), "--model", str(models["glrun"])],
+                       capture_output=True, text=True, timeout=300,
+                       env={**os.environ, "PYTHONPATH": str(REPO)})
+    assert r.returncode == 0, r.stderr
