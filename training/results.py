@@ -75,9 +75,10 @@ def model_row(label, model, backend) -> Row:
     return Row(label, meta["architecture"], str(resolve_model(model)), backend)
 
 
-def cache_path(label, key) -> Path:
+def cache_path(key) -> Path:
+    """One cached evaluation per (method, data set, backend, weights), whatever its label."""
     slug = hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:16]
-    return EVAL_CACHE / f"{label.replace(' ', '_').replace('/', '_')}-{slug}.json"
+    return EVAL_CACHE / f"{key['method']}-{slug}.json"
 
 
 def evaluate(row: Row, data, refresh=False) -> dict:
@@ -85,7 +86,7 @@ def evaluate(row: Row, data, refresh=False) -> dict:
     data = Path(data)
     key = {"method": row.method, "data": str(data.resolve()), "backend": row.backend,
            "weights_sha256": weights_hash(row.model) if row.model else None}
-    cache = cache_path(row.label, key)
+    cache = cache_path(key)
     if cache.is_file() and not refresh:
         return json.loads(cache.read_text())["result"]
     cache.parent.mkdir(parents=True, exist_ok=True)
