@@ -29,6 +29,13 @@ def _progress(total, desc, unit="frame"):
     return tqdm(total=total, desc=desc, unit=unit, disable=is_quiet(), leave=False)
 
 
+def _report(line):
+    from giga_tof_cl.cli import is_quiet
+
+    if not is_quiet():
+        click.echo(line)
+
+
 @click.command("synth")
 @click.argument("out", type=click.Path(file_okay=False, path_type=Path))
 @click.option("--frames", "-n", type=int, default=250, show_default=True, help="Frames in the sequence.")
@@ -53,7 +60,7 @@ def synth(out, frames, size, preset, seed, scene, edge_noise, overwrite):
     with _progress(frames, "synth") as bar:
         dataset.write_sequence(out, spec, overwrite=overwrite, progress=bar.update)
     elapsed = time.perf_counter() - start
-    click.echo(f"wrote {frames} frames {spec.width}x{spec.height} ({preset}) to {out} "
+    _report(f"wrote {frames} frames {spec.width}x{spec.height} ({preset}) to {out} "
                f"in {elapsed:.1f} s ({frames / elapsed:.1f} frames/s)")
 
 
@@ -86,7 +93,7 @@ def synth_dataset(out, scenes, paths, frames, test_scenes, size, preset, seed, j
         dataset.write_dataset(out, scenes, paths, frames, seed, test_scenes, preset, width, height,
                               overwrite=overwrite, progress=bar.update, jobs=jobs)
     elapsed = time.perf_counter() - start
-    click.echo(f"wrote {total} frames to {out} in {elapsed:.1f} s ({total / elapsed:.1f} frames/s)")
+    _report(f"wrote {total} frames to {out} in {elapsed:.1f} s ({total / elapsed:.1f} frames/s)")
 
 
 # ---------------------------------------------------------------- eval

@@ -56,13 +56,15 @@ def train(data, arch, ablation, loss, out_dir, epochs, steps_per_epoch, resume, 
     from giga_tof_train.trainer import TrainConfig
     from giga_tof_train.trainer import train as run_training
 
+    from giga_tof_cl.cli import is_quiet
+
     cfg = TrainConfig(arch=arch, loss=loss, ablation=ablation, epochs=epochs,
                       steps_per_epoch=steps_per_epoch, crop=crop, batch=batch,
                       time_step=time_step, seed=seed, lr=lr, val_frames=val_frames,
                       checkpoint_every_s=checkpoint_every, threads=threads)
     command = "giga-tof " + " ".join(shlex.quote(a) for a in sys.argv[1:])
     records = run_training(data, out_dir, cfg, resume=resume, command=command,
-                           progress=not no_progress, cache=not no_cache)
+                           progress=not (no_progress or is_quiet()), cache=not no_cache)
     vals = [r for r in records if r["type"] == "val"]
     if vals:
         best = min(vals, key=lambda r: r["val_l1"])

@@ -1,0 +1,126 @@
+"""CLI conventions of every command in COMMANDS (docs/CLI.md): --help with an Example
+line, -q/-v, --json where a command reports, exit codes 0/1/2, one-line errors."""
+import contextlib
+import io as _io
+import json
+import re
+import sys
+
+import click
+import pytest
+
+from giga_tof_cl.cli import COMMANDS, LazyGroup, cli, main
+from giga_tof_cl.errors import InputError
+
+REPORTING_WITH_JSON = {"devices", "eval", "validate", "profile", "demo"}
+
+
+def run(*args):
+    out, err = _io.StringIO(), _io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        try:
+            main([str(a) for a in args])
+            code = 0
+        except SystemExit as e:
+            code = e.code
+    return code, out.getvalue(), err.getvalue()
+
+
+def command(name):
+    return LazyGroup().get_command(None, name)
+
+
+@pytest.mark.parametrize("name", sorted(COMMANDS))
+def test_help_has_an_example_using_real_options(name):
+    code, out, _ = run(name, "--help")
+    assert code == 0
+    m = re.search(rf"Example: (giga-tof {re.escape(name)}\b.*)", out)
+    assert m, f"`giga-tof {name} --help` has no 'Example: giga-tof {name} ...' line"
+    known = {opt for p in command(name).params for opt in getattr(p, "opts", [])}
+    for token in m.group(1).split():
+        if token.startswith("-"):
+            assert token.split("=")[0] in known, f"example of {name} uses unknown {token}"
+
+
+@pytest.mark.parametrize("name", sorted(COMMANDS))
+def test_unknown_option_is_a_usage_error(name):
+    code, _, err = run(name, "--no-such-option")
+    assert code == 2 and "No such option" in err
+
+
+@pytest.mark.parametrize("name", sorted(REPORTING_WITH_JSON))
+def test_reporting_commands_have_json(name):
+    assert "--json" in {opt for p in command(name).params for opt in getattr(p, "opts", [])}
+
+
+def test_group_options_and_usage_errors():
+    code, out, _ = run("--help")
+    assert code == 0 and "--quiet" in out and "--verbose" in out and "Example: giga-tof" in out
+    for name in COMMANDS:
+        assert name in out
+    assert run("--version")[0] == 0
+    assert run("no-such-command")[0] == 2
+    assert run("demo", "--frames", "0")[0] == 2
+    assert run("denoise")[0] == 2   # missing argument
+
+
+@click.command("boom")
+@click.option("--kind", type=click.Choice(["input", "multi", "bug", "interrupt"]))
+def boom(kind):
+    """Fails on purpose (registered by the tests only).
+
+    Example: giga-tof boom --kind input
+    """
+    if kind == "input":
+        raise InputError("frame.exr: broken on purpose")
+    if kind == "multi":
+        raise InputError("first line\nsecond line\nthird line")
+    if kind == "interrupt":
+        raise KeyboardInterrupt
+    raise ZeroDivisionError("a bug")
+
+
+@pytest.fixture
+def with_boom(monkeypatch):
+    monkeypatch.setitem(COMMANDS, "boom", f"{__name__}:boom")
+    monkeypatch.setitem(sys.modules, __name__, sys.modules[__name__])
+
+
+def test_errors_are_one_line_exit_1(with_boom):
+    code, out, err = run("boom", "--kind", "input")
+    assert (code, out, err) == (1, "", "error: frame.exr: broken on purpose\n")
+    code, _, err = run("boom", "--kind", "multi")
+    assert (code, err) == (1, "error: first line (2 more lines with --verbose)\n")
+    code, _, err = run("boom", "--kind", "bug")
+    assert code == 1 and len(err.splitlines()) == 1
+    assert err.startswith("error: ZeroDivisionError: a bug") and "--verbose" in err
+    code, _, err = run("boom", "--kind", "interrupt")
+    assert (code, err.strip()) == (130, "error: interrupted")   # click ends the ^C line first
+
+
+def test_verbose_gives_the_traceback(with_boom):
+    with pytest.raises(InputError, match="broken on purpose"):
+        main(["-v", "boom", "--kind", "input"])
+    with pytest.raises(ZeroDivisionError):
+        main(["--verbose", "boom", "--kind", "bug"])
+
+
+def test_devices_json_is_machine_readable():
+    code, out, _ = run("devices", "--json")
+    assert code == 0
+    rows = json.loads(out)
+    assert rows and sum(r["default"] for r in rows) == 1
+    assert {"index", "platform", "device", "global_mem_mb"} <= set(rows[0])
+
+
+def test_quiet_silences_reports(tmp_path):
+    code, out, err = run("-q", "synth", tmp_path / "seq", "--frames", "2", "--size", "16x16")
+    assert code == 0 and out == "" and err == ""
+    code, out, _ = run("synth", tmp_path / "seq2", "--frames", "2", "--size", "16x16")
+    assert code == 0 and "wrote 2 frames" in out
+    code, _, err = run("synth", tmp_path / "seq", "--frames", "2", "--size", "16x16")
+    assert code == 1 and "not empty" in err and len(err.splitlines()) == 1
+
+
+def test_cli_group_is_the_entry_point():
+    assert cli.name and isinstance(cli, LazyGroup)
