@@ -1,0 +1,140 @@
+"""`giga-tof demo` end to end on a tiny sequence with random-weight models (the shipped
+ones are trained separately): files, metrics consistent with the EXRs, reruns, refusals,
+no torch import."""
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from PIL import Image
+
+from giga_tof_cl import io
+from giga_tof_cl.cli import demo as demo_module
+from giga_tof_cl.errors import ModelFileError
+from giga_tof_cl.modelfile import default_metadata, save_model
+from giga_tof_train import metrics
+from giga_tof_train.models import build_model, to_tensors
+
+REPO = Path(__file__).resolve().parents[1]
+W, H, N = 40, 24, 3
+
+
+@pytest.fixture(scope="module")
+def model_dir(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("demo-models")
+    torch.manual_seed(1)
+    for arch, name in (("glrun", "glrun-dvtof"), ("giga-tof", "giga-tof-dvtof")):
+        save_model(folder / f"{name}.safetensors", to_tensors(build_model(arch)),
+                   default_metadata(arch))
+    return folder
+
+
+def demo(out, model_dir, *extra):
+    """The demo in a fresh interpreter that fails if torch gets imported."""
+    code = ("import sys\nfrom giga_tof_cl.cli import main\ncode = 0\n"
+            "try:\n    main(sys.argv[1:])\nexcept SystemExit as e:\n    code = e.code\n"
+            "assert 'torch' not in sys.modules, 'the demo imported torch'\nsys.exit(code)\n")
+    args = ["demo", "--out", str(out), "--frames", str(N), "--size", f"{W}x{H}",
+            "--model-dir", str(model_dir), *map(str, extra)]
+    return subprocess.run([sys.executable, "-c", code, *args], capture_output=True, text=True,
+                          timeout=600, env={**os.environ, "PYTHONPATH": str(REPO)})
+
+
+def test_demo_writes_everything_and_metrics_match_the_files(tmp_path, model_dir):
+    out = tmp_path / "demo"
+    r = demo(out, model_dir, "--json")
+    assert r.returncode == 0, r.stderr
+    summary = json.loads(r.stdout)
+    assert summary == json.loads((out / "metrics.json").read_text())
+    rows = {row["method"]: row for row in summary["methods"]}
+    assert list(rows) == ["noisy", "glrun-dvtof", "giga-tof-dvtof"]
+    for row in rows.values():
+        assert set(row) == {"method", "model", "frames", "MAE", "RMSE", "AbsRel", "delta1",
+                            "TEPE", "ms_per_frame"}
+        assert row["frames"] == N and row["ms_per_frame"] > 0
+        assert all(np.isfinite(row[k]) for k in ("MAE", "AbsRel", "delta1", "TEPE"))
+    assert summary["sequence"]["width"] == W and summary["sequence"]["height"] == H
+
+    exrs = sorted((out / "exr").glob("*.exr"))
+    assert [p.name for p in exrs] == [f"frame_{t:05d}.exr" for t in range(N)]
+    preds, gts = [], []
+    for p in exrs:
+        channels, attrs = io.read_exr(p)
+        assert {"depth", "amplitude", "valid", "confidence", "gt.depth", "gt.valid",
+                "den.f0.I", "den.f2.Q"} <= set(channels)
+        assert channels["depth"].shape == (H, W)
+        assert len(attrs["frequencies_hz"].split(",")) == 3
+        preds.append(channels["depth"])
+        gts.append(channels["gt.depth"])
+    # the table's giga-tof row is the metric of the depths in the EXRs
+    frame_rows = [metrics.frame_metrics(p, g) for p, g in zip(preds, gts)]
+    mae = metrics.average(frame_rows)["MAE"]
+    assert abs(mae - rows["giga-tof-dvtof"]["MAE"]) < 1e-6
+
+    previews = sorted((out / "previews").glob("*.png"))
+    assert len(previews) == N
+    with Image.open(previews[0]) as im:
+        assert im.size == (4 * W + 3 * 4, H)       # noisy | denoised | gt | error
+    assert (out / "xt_slice.png").stat().st_size > 1000
+    md = (out / "metrics.md").read_text()
+    for name in rows:
+        assert f"| {name} |" in md
+    assert not [p for p in out.rglob(".*")], "temporary files left"
+
+    # a rerun into its own earlier output works without --overwrite and is deterministic
+    r = demo(out, model_dir, "--json")
+    assert r.returncode == 0, r.stderr
+    again = {row["method"]: row for row in json.loads(r.stdout)["methods"]}
+    for name in rows:
+        assert again[name]["MAE"] == rows[name]["MAE"]
+        assert again[name]["TEPE"] == rows[name]["TEPE"]
+
+
+def test_demo_table_and_paths_are_printed(tmp_path, model_dir):
+    r = demo(tmp_path / "d", model_dir)
+    assert r.returncode == 0, r.stderr
+    for text in ("noisy", "glrun-dvtof", "giga-tof-dvtof", "MAE", "TEPE", "ms/frame",
+                 str(tmp_path / "d" / "xt_slice.png"), str(tmp_path / "d" / "metrics.md")):
+        assert text in r.stdout
+
+
+def test_demo_refusals(tmp_path, model_dir):
+    foreign = tmp_path / "foreign"
+    foreign.mkdir()
+    (foreign / "thesis.tex").write_text("mine")
+    r = demo(foreign, model_dir)
+    assert r.returncode == 1 and r.stderr.count("\n") == 1 and "not empty" in r.stderr
+    assert sorted(p.name for p in foreign.iterdir()) == ["thesis.tex"]
+    (tmp_path / "file").write_text("x")
+    r = demo(tmp_path / "file", model_dir)
+    assert r.returncode in (1, 2) and "Traceback" not in r.stderr
+    empty = tmp_path / "no-models"
+    empty.mkdir()
+    r = demo(tmp_path / "d2", empty)
+    assert r.returncode == 1 and r.stderr.count("\n") == 1
+    assert "glrun-dvtof" in r.stderr and "missing" in r.stderr
+    assert not (tmp_path / "d2").exists()          # nothing written before the check
+
+
+def test_missing_shipped_model_is_one_clear_error(tmp_path, monkeypatch):
+    monkeypatch.setattr(demo_module, "MODELS_DIR", tmp_path)
+    with pytest.raises(ModelFileError, match="needs the model glrun-dvtof"):
+        demo_module.demo_models(None)
+
+
+def test_demo_scene_is_held_out_of_training():
+    """The demo's scene seed is a test scene of TEST_SET, never a training scene."""
+    from giga_tof_train.synth import dataset
+    spec = demo_module.demo_spec(5, 32, 24, None)
+    plan = dataset.dataset_plan(frames=5, **demo_module.TEST_SET)
+    train = {s.scene_seed for split, _, s in plan if split == "train"}
+    test = {s.scene_seed for split, _, s in plan if split == "test"}
+    assert spec.scene_seed in test and spec.scene_seed not in train
+    # nor a scene of the shipped models' training set (docs/TRAINING.md's recipe)
+    shipped_train = dataset.dataset_plan(7, 4, 5, seed=0, test_scenes=1)
+    assert spec.scene_seed not in {s.scene_seed for _, _, s in shipped_train}
+    assert demo_module.demo_spec(5, 32, 24, 7).scene_seed == spec.scene_seed
