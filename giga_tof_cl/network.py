@@ -106,7 +106,9 @@ class Network:
         u3, d0a, d0 = blk(64, h2, w2), blk(64, h2, w2), blk(64, h2, w2)
         u0 = blk(64, h1, w1)
         ha, hb = blk(heads, h1, w1), blk(heads, h1, w1)
-        hb_pl, G = pl(heads, h1, w1), pl(heads, H, W)
+        # G = up2(heads) as x step (straight from BLK) then y step (ops.resample_x/_y)
+        g_rows, G = pl(heads, h1, W), pl(heads, H, W)
+        up2_x, up2_y = self._table(ops.up_matrix(w1, 2)), self._table(ops.up_matrix(h1, 2))
         glr_out = pl(2, H, W)
 
         conv = self._conv
@@ -126,8 +128,8 @@ class Network:
             conv("d0.0", u3, e2, d0a, 64, 64, 2, True), conv("d0.1", d0a, None, d0, 64, 0, 2, True),
             ops.upsample_blk(rt, d0, u0, 64, h2, w2, h1, w1),
             conv("heads.0", u0, e1, ha, 64, 32, 1, True), conv("heads.1", ha, None, hb, heads, 0, 1, False),
-            ops.blk_to_pl(rt, hb, hb_pl, heads, h1, w1),
-            ops.upsample_pl(rt, hb_pl, G, heads, h1, w1, H, W),
+            ops.resample_x(rt, hb, g_rows, up2_x, heads, h1, w1, src_blk=True),
+            ops.resample_y(rt, g_rows, G, up2_y, heads, h1, W),
         ]
         mu = None
         if heads > 20:                              # mu = sigmoid(up2(mh)), mh at G[20:22]
@@ -139,7 +141,7 @@ class Network:
         self.fusion_inputs = []      # attention + mapped graph at H/8, up8 to full size
         if self.giga:
             self._build_giga(t, e3, h3, w3)
-            stencil_in = (self.conf_up, self.mapped_up)
+            stencil_in = (self.conf_rows, self.mapped_rows)
         self.decoder = decoder
 
         # -- graph fusion and GLR at full resolution -----------------------------------
@@ -147,14 +149,14 @@ class Network:
         if architecture == "giga-tof-paper":
             weights, degree, lambda0 = pl(18, H, W), pl(2, H, W), pl(2, H, W)
             glr = [ops.fuse_paper(rt, G, *stencil_in, weights, degree, lambda0, H, W,
-                                  c["lambda_max"])]
+                                  c["lambda_max"], rows=self.up8_rows)]
             scratch = [pl(2, H, W) for _ in range(3)]
             glr += ops.paper_glr(rt, x0, weights, degree, lambda0, t["glr.lam"], glr_out, H, W,
                                  c["inner_iterations"], c["lambda_max"], scratch)
         else:
             stencil = pl(18, H, W)
             if architecture == "giga-tof":
-                glr = [ops.fuse_release(rt, G, *stencil_in, stencil, H, W)]
+                glr = [ops.fuse_release(rt, G, *stencil_in, stencil, H, W, rows=self.up8_rows)]
             else:
                 glr = [ops.stencil_softmax(rt, G, stencil, 10, H, W)]
             ping = [pl(2, H, W), pl(2, H, W)]
@@ -186,6 +188,10 @@ class Network:
         self._owned.append(buf)
         return buf
 
+    def _table(self, matrix):
+        table = ops.ResampleTable(self.rt, matrix)
+        return self._track(table, "index", "weight")
+
     def _upload(self, array):
         buf = self.rt.upload(np.ascontiguousarray(array, np.float32))
         self._owned.append(buf)
@@ -216,11 +222,16 @@ class Network:
         self.attn = self._pl(giga_ops.WINDOW, h3, w3)
         self.conf = self._pl(1, h3, w3)
         self.mapped = self._pl(18, h3, w3)
-        H, W = self.H, self.W
-        self.conf_up, self.mapped_up = self._pl(1, H, W), self._pl(18, H, W)
-        tmp2, tmp4 = self._pl(18, 2 * h3, 2 * w3), self._pl(18, 4 * h3, 4 * w3)
-        self.upsample_graph = (ops.up8_pl(rt, self.conf, tmp2, tmp4, self.conf_up, 1, h3, w3)
-                               + ops.up8_pl(rt, self.mapped, tmp2, tmp4, self.mapped_up, 18, h3, w3))
+        # up8 of conf and mapped: the x step here, the y step inside the fusion kernel
+        # (ops.fuse_release / fuse_paper rows=...), so the 19 full-resolution planes are
+        # never written (ops.up_matrix: the composed three up2 steps).
+        W = self.W
+        self.conf_rows, self.mapped_rows = self._pl(1, h3, W), self._pl(18, h3, W)
+        up8_x = self._table(ops.up_matrix(w3, 8))
+        self.up8_rows = (self._table(ops.up_matrix(h3, 8)), h3)
+        self.upsample_graph = [
+            ops.resample_x(rt, self.conf, self.conf_rows, up8_x, 1, h3, w3),
+            ops.resample_x(rt, self.mapped, self.mapped_rows, up8_x, 18, h3, w3)]
 
     def _fusion(self, k_ref, wc_ref) -> list:
         """Attention and mapped graph against a given reference (k, W_c), then up8."""

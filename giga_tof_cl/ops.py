@@ -138,16 +138,16 @@ def conv_weights(weight: np.ndarray, bias: np.ndarray, nb: int):
 class ConvWeights:
     """A conv layer's weights on the device, in the layout its tile wants."""
 
-    def __init__(self, rt, weight: np.ndarray, bias: np.ndarray, width: int):
+    def __init__(self, rt, weight: np.ndarray, bias: np.ndarray, width: int, tile=None):
         self.cout, self.cin = weight.shape[:2]
-        self.nb, self.xt = conv_tile(self.cout, width)
+        self.nb, self.xt = conv_tile(self.cout, width) if tile is None else tile
         w, b = conv_weights(weight, bias, self.nb)
         self.weight = rt.upload(w)
         self.bias = rt.upload(b)
 
 
 def conv3x3(rt, a, b, weights: ConvWeights, out, cin_a: int, cin_b: int, h: int, w: int,
-            lrelu: bool, label: str | None = None) -> Launch:
+            lrelu: bool, label: str | None = None, group_tiles: int = 16) -> Launch:
     """out = [lrelu](conv3x3(cat(a, b)) + bias), all BLK at h x w. b may be None (cin_b 0).
 
     Geometry: (ceil(w / XT), h, blocks / NB) work-items, each XT pixels x 16 NB channels;
@@ -162,7 +162,7 @@ def conv3x3(rt, a, b, weights: ConvWeights, out, cin_a: int, cin_b: int, h: int,
     nbytes = F32 * h * w * (cin_a + cin_b + weights.cout)
     return _launch(rt, "conv.cl", "conv3x3",
                    (a, b if b is not None else a, weights.weight, weights.bias, out, i32(h), i32(w)),
-                   (tiles, h, groups), local_2d(tiles, h, 16), defines,
+                   (tiles, h, groups), local_2d(tiles, h, group_tiles), defines,
                    (flops, nbytes), label)
 
 
@@ -199,6 +199,82 @@ def up8_pl(rt, src, tmp2, tmp4, dst, channels: int, h: int, w: int) -> list[Laun
     return [upsample_pl(rt, src, tmp2, channels, h, w, 2 * h, 2 * w),
             upsample_pl(rt, tmp2, tmp4, channels, 2 * h, 2 * w, 4 * h, 4 * w),
             upsample_pl(rt, tmp4, dst, channels, 4 * h, 4 * w, 8 * h, 8 * w)]
+
+
+# Separable resampling by tables (resample.cl): the engine's upsampling of PL outputs.
+def bilinear_matrix(n_in: int, n_out: int) -> np.ndarray:
+    """The 1-D bilinear align_corners=True interpolation n_in -> n_out as a dense float64
+    (n_out, n_in) matrix whose entries are torch's float32 weights: scale = (n_in - 1) /
+    (n_out - 1) in float32, src = scale o, i0 = floor(src), lambda = src - i0, i1 = i0 + 1
+    clamped (the same arithmetic as resample.cl ac_scale)."""
+    m = np.zeros((n_out, n_in))
+    scale = np.float32(n_in - 1) / np.float32(n_out - 1) if n_out > 1 else np.float32(0)
+    for o in range(n_out):
+        src = np.float32(scale * np.float32(o))
+        i0 = int(src)
+        i1 = i0 + 1 if i0 < n_in - 1 else i0
+        lam = np.float32(src - np.float32(i0))
+        m[o, i0] += np.float32(1) - lam
+        m[o, i1] += lam
+    return m
+
+
+def up_matrix(n: int, factor: int) -> np.ndarray:
+    """1-D form of upsample by `factor`: one bilinear step for 2 and 4, and for 8 the
+    composition of three x2 steps (MODEL.md §2 up8). The 2-D operators are tensor products
+    of these, so up8 along y of up8 along x equals up2 three times up to float32 rounding
+    (products of the float32 weights are formed in float64, rounded once)."""
+    if factor == 8:
+        return bilinear_matrix(4 * n, 8 * n) @ bilinear_matrix(2 * n, 4 * n) @ bilinear_matrix(n, 2 * n)
+    return bilinear_matrix(n, factor * n)
+
+
+class ResampleTable:
+    """A 1-D resampling matrix as (index, weight) [n_out][taps] on the device: each row's
+    nonzero entries (at most 2 for a bilinear step, 3 for up8), padded with weight 0."""
+
+    def __init__(self, rt, matrix: np.ndarray):
+        n_out = matrix.shape[0]
+        nonzero = [np.flatnonzero(row) for row in matrix]
+        self.taps = max(len(nz) for nz in nonzero)
+        index = np.zeros((n_out, self.taps), np.int32)
+        weight = np.zeros((n_out, self.taps), np.float32)
+        for o, nz in enumerate(nonzero):
+            index[o, :len(nz)] = nz
+            index[o, len(nz):] = nz[-1]
+            weight[o, :len(nz)] = matrix[o, nz]
+        self.n_out = n_out
+        self.index, self.weight = rt.upload(index), rt.upload(weight)
+
+    def release(self, rt):
+        rt.free(self.index)
+        rt.free(self.weight)
+
+
+def resample_x(rt, src, rows, table: ResampleTable, channels: int, h: int, w: int,
+               src_blk: bool = False) -> Launch:
+    """x step: PL (or BLK, src_blk) (C, h, w) -> PL rows (C, h, table.n_out). Per output."""
+    ow = table.n_out
+    if src_blk:     # per 16-channel block (contiguous in BLK)
+        args = (src, rows, table.index, table.weight, i32(channels), i32(h), i32(w), i32(ow))
+        grid = (ow, h, blocks(channels))
+    else:
+        args = (src, rows, table.index, table.weight, i32(h), i32(w), i32(ow))
+        grid = (ow, h, channels)
+    return _launch(rt, "resample.cl", "resample_x_blk" if src_blk else "resample_x_pl",
+                   args, grid, local_2d(ow, h, 64), {"TAPS": table.taps},
+                   work=(2 * table.taps * channels * h * ow,
+                         F32 * (table.taps + 1) * channels * h * ow))
+
+
+def resample_y(rt, rows, dst, table: ResampleTable, channels: int, h: int, w: int) -> Launch:
+    """y step: PL rows (C, h, w) -> PL (C, table.n_out, w), VW pixels per work-item."""
+    oh, vw = table.n_out, vector_width(w)
+    return _launch(rt, "resample.cl", "resample_y",
+                   (rows, dst, table.index, table.weight, i32(h), i32(oh), i32(w)),
+                   (w // vw, oh, channels), local_2d(w // vw, oh, 64),
+                   {"TAPS": table.taps, "VW": vw},
+                   work=(2 * table.taps * channels * oh * w, F32 * 2 * channels * oh * w))
 
 
 def _layout(rt, name, src, dst, channels, h, w) -> Launch:
@@ -244,11 +320,12 @@ def vector_width(w: int) -> int:
     return 8 if w % 8 == 0 else 1
 
 
-def _glr(rt, name, args, w, h, planes, work):
+def _glr(rt, name, args, w, h, planes, work, defines=None):
     vw = vector_width(w)
     gsize = (w // vw, h) if planes is None else (w // vw, h, planes)
     lsize = local_2d(w // vw, h, 64)
-    return _launch(rt, "glr.cl", name, args, gsize, lsize[:len(gsize)], {"VW": vw}, work)
+    return _launch(rt, "glr.cl", name, args, gsize, lsize[:len(gsize)],
+                   {"VW": vw, **(defines or {})}, work)
 
 
 def stencil_softmax(rt, logits, kernel, group: int, h: int, w: int) -> Launch:
@@ -277,18 +354,33 @@ def glr_iteration(rt, x, x0, mu, kernel, bias, out, h, w, anchor: float, add_bia
                 (2 * (9 * 2 + 4) * h * w, F32 * 2 * (9 + 5) * h * w))
 
 
-def fuse_release(rt, G, conf, mapped, kernel, h, w) -> Launch:
+def _up_rows_args(rows):
+    """Kernel arguments and defines for the fusion kernels' up8 inputs: rows = None (conf
+    and mapped at full resolution) or (table, hr): x-resampled rows (C, hr, W) and the y
+    table that finishes up8 inside the kernel (glr.cl UP_ROWS)."""
+    if rows is None:
+        return (None, None, i32(0)), {"UP_ROWS": 0}
+    table, hr = rows
+    return (table.index, table.weight, i32(hr)), {"UP_ROWS": 1, "YT": table.taps}
+
+
+def fuse_release(rt, G, conf, mapped, kernel, h, w, rows=None) -> Launch:
     """giga-tof fusion (MODEL.md §4.4) at full resolution: kernel [2][9] from the guide's
-    tap logits, up8(conf) [1] and up8(mapped) [2][9]."""
-    return _glr(rt, "fuse_release", (G, conf, mapped, kernel, i32(h), i32(w)), w, h, 2,
-                (2 * 9 * 8 * h * w, F32 * 2 * 28 * h * w))
+    tap logits, up8(conf) [1] and up8(mapped) [2][9] (or their x-resampled rows, `rows`
+    as in _up_rows_args)."""
+    table_args, defines = _up_rows_args(rows)
+    return _glr(rt, "fuse_release", (G, conf, mapped, kernel, *table_args, i32(h), i32(w)),
+                w, h, 2, (2 * 9 * 8 * h * w, F32 * 2 * 28 * h * w), defines)
 
 
-def fuse_paper(rt, G, conf, mapped, weights, degree, lambda0, h, w, lambda_max) -> Launch:
+def fuse_paper(rt, G, conf, mapped, weights, degree, lambda0, h, w, lambda_max,
+               rows=None) -> Launch:
     """giga-tof-paper eq. (6) fused graph Wt [2][9], degree Dt [2] and Lambda0 [2]."""
+    table_args, defines = _up_rows_args(rows)
     return _glr(rt, "fuse_paper",
-                (G, conf, mapped, weights, degree, lambda0, f32(lambda_max), i32(h), i32(w)),
-                w, h, 2, (2 * 9 * 7 * h * w, F32 * 2 * 40 * h * w))
+                (G, conf, mapped, weights, degree, lambda0, *table_args, f32(lambda_max),
+                 i32(h), i32(w)),
+                w, h, 2, (2 * 9 * 7 * h * w, F32 * 2 * 40 * h * w), defines)
 
 
 def softplus(v: float) -> float:

@@ -35,6 +35,30 @@ typedef float floatv;
 
 inline floatv sigmoid_v(floatv x) { return 1.0f / (1.0f + exp(-x)); }
 
+/* The fusion kernels read up8(conf) and up8(mapped) (MODEL.md §4.4). With UP_ROWS = 1
+ * they get them as x-resampled rows (C, hr, W) (resample.cl resample_x_pl) and apply the
+ * y step here from the table (index, weight) [H][YT], so the full-resolution 19-channel
+ * tensors are never written. With UP_ROWS = 0 they read full-resolution tensors. */
+#ifndef UP_ROWS
+#define UP_ROWS 0
+#endif
+#if UP_ROWS
+#define UP_IN(t, ch) up_rows((t) + (ch) * hr * W, yindex, yweight, y, x, W)
+inline floatv up_rows(__global const float *plane, __global const int *index,
+                      __global const float *weight, int y, int x, int W)
+{
+    floatv s = weight[y * YT] * V(plane + index[y * YT] * W + x);
+    _Pragma("unroll")
+    for (int t = 1; t < YT; ++t)
+        s += weight[y * YT + t] * V(plane + index[y * YT + t] * W + x);
+    return s;
+}
+#else
+#define UP_IN(t, ch) V((t) + (ch) * hw + p)
+#endif
+#define UP_TABLE_ARGS __global const int *restrict yindex, __global const float *restrict yweight, \
+                      const int hr
+
 /* Softmax over the 9 taps of one component, max-subtracted as torch does. `taps` points
  * at the component's first tap logit of this work-item's pixels; taps are hw floats apart. */
 inline void tap_softmax(__global const float *taps, int hw, floatv k[TAPS])
@@ -130,17 +154,17 @@ __kernel void fuse_release(__global const float *restrict G,        /* [20][H][W
                            __global const float *restrict conf,     /* [1][H][W] = up8(conf) */
                            __global const float *restrict mapped,   /* [2][9][H][W] = up8(mapped) */
                            __global float *restrict stencil,        /* [2][9][H][W] */
-                           const int H, const int W)
+                           UP_TABLE_ARGS, const int H, const int W)
 {
     const int x = get_global_id(0) * VW, y = get_global_id(1), c = get_global_id(2);
     const int hw = H * W, p = y * W + x;
     floatv k[TAPS];
     tap_softmax(G + 10 * c * hw + p, hw, k);
-    const floatv cf = V(conf + p);
+    const floatv cf = UP_IN(conf, 0);
     floatv s = 0.0f;
     _Pragma("unroll")
     for (int d = 0; d < TAPS; ++d) {
-        k[d] = k[d] + cf * V(mapped + (c * TAPS + d) * hw + p);
+        k[d] = k[d] + cf * UP_IN(mapped, c * TAPS + d);
         s += k[d];
     }
     s = s > 1e-10f ? s : 1e-10f;
@@ -158,17 +182,17 @@ __kernel void fuse_paper(__global const float *restrict G,
                          __global float *restrict weights,          /* [2][9][H][W] */
                          __global float *restrict degree,           /* [2][H][W] */
                          __global float *restrict lambda0,          /* [2][H][W] */
-                         const float lambda_max, const int H, const int W)
+                         UP_TABLE_ARGS, const float lambda_max, const int H, const int W)
 {
     const int x = get_global_id(0) * VW, y = get_global_id(1), c = get_global_id(2);
     const int hw = H * W, p = y * W + x;
     floatv k[TAPS];
     tap_softmax(G + 10 * c * hw + p, hw, k);
-    const floatv cf = V(conf + p);
+    const floatv cf = UP_IN(conf, 0);
     floatv s = 0.0f;
     _Pragma("unroll")
     for (int d = 0; d < TAPS; ++d) {
-        const floatv wt = cf * V(mapped + (c * TAPS + d) * hw + p) + k[d];
+        const floatv wt = cf * UP_IN(mapped, c * TAPS + d) + k[d];
         V_OUT(weights + (c * TAPS + d) * hw + p) = wt;
         s += wt;
     }

@@ -102,3 +102,77 @@ __kernel void crop_pl(__global const float *restrict in, __global float *restric
     const int x = get_global_id(0), y = get_global_id(1), c = get_global_id(2);
     out[PL(c, y, x, h, w)] = in[PL(c, y, x, H, W)];
 }
+
+/* ---------------------------------------------------------------------------------
+ * Separable resampling by tables: bilinear align_corners=True is a tensor product of two
+ * 1-D interpolations, x first then y as torch evaluates it, and up8 (up2 three times) is
+ * the tensor product of the composed 1-D steps (3 taps each). The tables (built once by
+ * giga_tof_cl.ops.ResampleTable) give, per output index o, TAPS source indices and
+ * weights: v(o) = sum_t weight[o][t] in(index[o][t]).
+ *
+ * resample_x_*: (C, h, w) -> rows (C, h, W), one work-item per output (X, y, c); the
+ * rows tensor is small (h = H/2 or H/8). resample_y: rows (C, h, W) -> PL (C, H, W),
+ * VW output pixels along x per work-item (rows are contiguous: vector loads). Consumers
+ * that read an up8 tensor once (kernels/glr.cl, UP_ROWS) apply the y step themselves. */
+#ifndef TAPS
+#define TAPS 2
+#endif
+
+__kernel void resample_x_pl(__global const float *restrict in,      /* PL (C, h, w) */
+                            __global float *restrict out,           /* PL (C, h, W) */
+                            __global const int *restrict index,     /* [W][TAPS] */
+                            __global const float *restrict weight,  /* [W][TAPS] */
+                            const int h, const int w, const int W)
+{
+    const int X = get_global_id(0), y = get_global_id(1), c = get_global_id(2);
+    __global const float *row = in + PL(c, y, 0, h, w);
+    float s = weight[X * TAPS] * row[index[X * TAPS]];
+    _Pragma("unroll")
+    for (int t = 1; t < TAPS; ++t)
+        s += weight[X * TAPS + t] * row[index[X * TAPS + t]];
+    out[PL(c, y, X, h, W)] = s;
+}
+
+/* The same from a BLK tensor (the decoder's last conv output), no layout change first:
+ * work-item (X, y, block) interpolates a block's 16 channels as one float16 (they are
+ * contiguous in BLK) and stores the C real channels' planes. */
+__kernel void resample_x_blk(__global const float16 *restrict in,   /* BLK (C, h, w) */
+                             __global float *restrict out,          /* PL (C, h, W) */
+                             __global const int *restrict index,
+                             __global const float *restrict weight,
+                             const int C, const int h, const int w, const int W)
+{
+    const int X = get_global_id(0), y = get_global_id(1), cb = get_global_id(2);
+    __global const float16 *row = in + (cb * (h + 2) + y + 1) * (w + 2) + 1;
+    float16 s = weight[X * TAPS] * row[index[X * TAPS]];
+    _Pragma("unroll")
+    for (int t = 1; t < TAPS; ++t)
+        s += weight[X * TAPS + t] * row[index[X * TAPS + t]];
+    const float v[16] = {s.s0, s.s1, s.s2, s.s3, s.s4, s.s5, s.s6, s.s7,
+                         s.s8, s.s9, s.sa, s.sb, s.sc, s.sd, s.se, s.sf};
+    const int n = C - 16 * cb < 16 ? C - 16 * cb : 16;
+    for (int i = 0; i < n; ++i)
+        out[PL(16 * cb + i, y, X, h, W)] = v[i];
+}
+
+#if VW == 8
+typedef float8 floatv;
+#elif VW == 1
+typedef float floatv;
+#endif
+#ifdef VW
+__kernel void resample_y(__global const float *restrict rows,       /* PL (C, h, W) */
+                         __global float *restrict out,              /* PL (C, H, W) */
+                         __global const int *restrict index,        /* [H][TAPS] */
+                         __global const float *restrict weight,     /* [H][TAPS] */
+                         const int h, const int H, const int W)
+{
+    const int X = get_global_id(0) * VW, Y = get_global_id(1), c = get_global_id(2);
+    __global const float *src = rows + c * h * W + X;
+    floatv s = weight[Y * TAPS] * *(__global const floatv *)(src + index[Y * TAPS] * W);
+    _Pragma("unroll")
+    for (int t = 1; t < TAPS; ++t)
+        s += weight[Y * TAPS + t] * *(__global const floatv *)(src + index[Y * TAPS + t] * W);
+    *(__global floatv *)(out + PL(c, Y, X, H, W)) = s;
+}
+#endif

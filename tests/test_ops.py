@@ -136,6 +136,64 @@ def test_up8_is_up2_three_times(rt):
     check(got, ref.up8(t(a))[0].numpy())
 
 
+def table_up_case(rt, c, h, w, factor, src_blk):
+    """The engine's separable form: x step (from PL or BLK) then y step, by tables."""
+    a = rand((c, h, w), 30 + factor)
+    tx = ops.ResampleTable(rt, ops.up_matrix(w, factor))
+    ty = ops.ResampleTable(rt, ops.up_matrix(h, factor))
+    rows = rt.alloc(c * h * factor * w * 4)
+    out = rt.alloc(c * factor * h * factor * w * 4)
+    src = rt.upload(ops.to_blk(a) if src_blk else a)
+    for launch in (ops.resample_x(rt, src, rows, tx, c, h, w, src_blk=src_blk),
+                   ops.resample_y(rt, rows, out, ty, c, h, factor * w)):
+        launch.enqueue(rt.queue)
+    got = rt.download(out, (c, factor * h, factor * w))
+    want = ref.up8(t(a)) if factor == 8 else F.interpolate(
+        t(a), scale_factor=factor, mode="bilinear", align_corners=True)
+    check(got, want[0].numpy())
+
+
+def test_table_up2_from_blk(rt): table_up_case(rt, 22, 12, 20, 2, True)
+def test_table_up2_from_blk_1x1(rt): table_up_case(rt, 2, 1, 1, 2, True)
+def test_table_up4_pl(rt): table_up_case(rt, 3, 5, 7, 4, False)
+def test_table_up8_is_up2_three_times(rt): table_up_case(rt, 18, 3, 5, 8, False)
+def test_table_up8_wide(rt): table_up_case(rt, 1, 4, 40, 8, False)
+
+
+def test_up8_table_has_three_taps():
+    for n in (1, 2, 3, 30, 53):
+        m = ops.up_matrix(n, 8)
+        assert m.shape == (8 * n, n) and max(np.count_nonzero(r) for r in m) <= 3
+        np.testing.assert_allclose(m.sum(axis=1), 1.0, rtol=1e-6)
+
+
+@pytest.mark.parametrize("paper", [False, True])
+def test_fuse_up8_rows(rt, paper):
+    """Fusion reading up8(conf), up8(mapped) as x-resampled rows + the y table (the
+    engine's path) equals fusing torch's up8 of them."""
+    h8, w8 = 2, 3
+    h, w = 8 * h8, 8 * w8
+    G = rand((20, h, w), 40, 2.0)
+    conf = torch.sigmoid(t(rand((1, h8, w8), 41))).numpy()[0]
+    mapped = np.abs(rand((18, h8, w8), 42))
+    taps, _ = ref.split_guide(t(G))
+    conf_up, mapped_up = ref.up8(t(conf)), ref.up8(t(mapped)).reshape(1, 2, 9, h, w)
+    fuse = ref.fuse_paper if paper else ref.fuse_release
+    want = fuse(taps, conf_up, mapped_up)[0].numpy()
+    tx = ops.ResampleTable(rt, ops.up_matrix(w8, 8))
+    rows = (ops.ResampleTable(rt, ops.up_matrix(h8, 8)), h8)
+    c_rows, m_rows = rt.alloc(h8 * w * 4), rt.alloc(18 * h8 * w * 4)
+
+    def launches(g, c, m, out):
+        seq = [ops.resample_x(rt, c, c_rows, tx, 1, h8, w8),
+               ops.resample_x(rt, m, m_rows, tx, 18, h8, w8)]
+        if paper:
+            return seq + [ops.fuse_paper(rt, g, c_rows, m_rows, out, rt.alloc(2 * h * w * 4),
+                                         rt.alloc(2 * h * w * 4), h, w, 10.0, rows=rows)]
+        return seq + [ops.fuse_release(rt, g, c_rows, m_rows, out, h, w, rows=rows)]
+    check(run_pl(rt, launches, [G, conf, mapped], (2, 9, h, w)), want)
+
+
 def test_blk_pl_roundtrip(rt):
     a = rand((20, 5, 7), 9)
     pl = rt.upload(a)
