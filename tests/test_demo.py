@@ -10,14 +10,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from giga_tof_train import metrics
+from giga_tof_train.models import build_model, to_tensors
 from PIL import Image
 
 from giga_tof_cl import io
 from giga_tof_cl.cli import demo as demo_module
 from giga_tof_cl.errors import ModelFileError
 from giga_tof_cl.modelfile import default_metadata, save_model
-from giga_tof_train import metrics
-from giga_tof_train.models import build_model, to_tensors
 
 REPO = Path(__file__).resolve().parents[1]
 W, H, N = 40, 24, 3
@@ -41,7 +41,7 @@ def demo(out, model_dir, *extra):
     args = ["demo", "--out", str(out), "--frames", str(N), "--size", f"{W}x{H}",
             "--model-dir", str(model_dir), *map(str, extra)]
     return subprocess.run([sys.executable, "-c", code, *args], capture_output=True, text=True,
-                          timeout=600, env={**os.environ, "PYTHONPATH": str(REPO)})
+                          check=False, timeout=600, env={**os.environ, "PYTHONPATH": str(REPO)})
 
 
 def test_demo_writes_everything_and_metrics_match_the_files(tmp_path, model_dir):

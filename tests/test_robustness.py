@@ -14,6 +14,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from giga_tof_train.models import build_model, to_tensors
+from giga_tof_train.synth import dataset
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
@@ -24,8 +26,6 @@ from giga_tof_cl.engine import MAX_SENSOR_IQ, Engine
 from giga_tof_cl.errors import GigaTofError, InputError, ModelFileError
 from giga_tof_cl.modelfile import METADATA_KEY, default_metadata, save_model
 from giga_tof_cl.tof import PRESETS
-from giga_tof_train.models import build_model, to_tensors
-from giga_tof_train.synth import dataset
 
 REPO = Path(__file__).resolve().parents[1]
 DVTOF = PRESETS["dvtof"].frequencies_hz
@@ -337,7 +337,7 @@ def fresh_runtimes(monkeypatch):
 
 def test_no_opencl_platform(monkeypatch, fresh_runtimes, tmp_path, models):
     import pyopencl
-    monkeypatch.setattr(pyopencl, "get_platforms", lambda: [])
+    monkeypatch.setattr(pyopencl, "get_platforms", list)
     code, _, err = cli("devices")
     assert_one_line_error(code, err, "no OpenCL platform")
     np.save(tmp_path / "x.npy", np.zeros((2, 8, 8), np.float32))
@@ -550,6 +550,6 @@ def test_engine_cli_does_not_import_torch(tmp_path, models):
             "assert 'torch' not in sys.modules, 'torch imported'\n")
     r = subprocess.run([sys.executable, "-c", code, "-q", "denoise", str(tmp_path / "x.npy"),
                         "-o", str(tmp_path / "out"), "--model", str(models["glrun"])],
-                       capture_output=True, text=True, timeout=300,
+                       capture_output=True, text=True, check=False, timeout=300,
                        env={**os.environ, "PYTHONPATH": str(REPO)})
     assert r.returncode == 0, r.stderr

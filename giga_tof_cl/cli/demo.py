@@ -215,13 +215,14 @@ def demo(out, frames, device, size, seed, as_json, overwrite, model_dir):
 
 def metrics_markdown(summary: dict) -> str:
     seq = summary["sequence"]
-    lines = [f"# giga-tof demo: {seq['frames']} frames {seq['width']}x{seq['height']} "
-             f"({seq['preset']}, held-out scene {seq['scene_seed']}) on {summary['device']}", "",
+    title = (f"# giga-tof demo: {seq['frames']} frames {seq['width']}x{seq['height']} "
+             f"({seq['preset']}, held-out scene {seq['scene_seed']}) on {summary['device']}")
+    lines = [title, "",
              "| method | MAE (m) | RMSE (m) | AbsRel | delta1 | TEPE (m) | ms/frame |",
              "|---|---:|---:|---:|---:|---:|---:|"]
     for r in summary["methods"]:
         lines.append(f"| {r['method']} | {r['MAE']:.4f} | {r['RMSE']:.4f} | {r['AbsRel']:.4f} | "
                      f"{r['delta1']:.4f} | {r['TEPE']:.4f} | {r['ms_per_frame']:.1f} |")
-    lines += ["", "Metrics as defined in DATA.md (the GIGA-ToF release's); ms/frame is the "
-              "median time of the method alone (sensor I/Q in, depth out)."]
+    lines += ["", ("Metrics as defined in DATA.md (the GIGA-ToF release's); ms/frame is the "
+                   "median time of the method alone (sensor I/Q in, depth out).")]
     return "\n".join(lines) + "\n"
