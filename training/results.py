@@ -246,9 +246,11 @@ def write_report(path, rows, ablation_rows, loss_rows, res_n, res_e, test, edge,
         L.append(f"- bilateral MAE / giga-tof-dvtof MAE = {f:.2f} (target >= 3: "
                  f"{'met' if f >= 3 else 'missed'}).")
     if ablation_rows:
-        L += ["", "## Table 2: ablation (giga-tof-paper, l1 loss, torch backend)", "",
+        L += ["", "## Table 2: ablation (giga-tof-paper, l1 loss)", "",
               "Every row trained with the same data, schedule (30 x 60 steps) and seed. "
-              "Ablation switches as giga_tof_train.models documents them.", ""]
+              "Ablation switches as giga_tof_train.models documents them; ablated models run on "
+              "the torch reference (the engine has no ablation switches), the others reuse "
+              "their Table 1 evaluation.", ""]
         L += _table(ablation_rows, res_n, res_e)
     L += ["", "## Release form vs paper form, l1 vs release loss", "",
           "giga-tof (MODEL.md §4, the authors' code) against giga-tof-paper (§5, the paper's "
@@ -333,9 +335,10 @@ def report_cmd(test, edge, backend, out, figures, refresh, extra_models):
                                  if (REPO / d / "best.safetensors").is_file()):
         # No single-frame GIGA run: glrun-dvtof (same backbone, release GLR) stands in.
         if (MODELS_DIR / "glrun-dvtof.safetensors").is_file():
-            ablation_rows.insert(0, model_row("single frame (glrun-dvtof)", "glrun-dvtof", "torch"))
+            ablation_rows.insert(0, model_row("single frame (glrun-dvtof)", "glrun-dvtof", backend))
     if (MODELS_DIR / "giga-tof-paper-dvtof.safetensors").is_file() and ablation_rows:
-        ablation_rows.append(model_row("full GIGA-ToF (paper form)", "giga-tof-paper-dvtof", "torch"))
+        ablation_rows.append(model_row("full GIGA-ToF (paper form)", "giga-tof-paper-dvtof",
+                                       backend))
     loss_rows = []
     for loss, d in LOSS_RUNS.items():
         if (REPO / d / "best.safetensors").is_file():
