@@ -138,3 +138,14 @@ def test_demo_scene_is_held_out_of_training():
     shipped_train = dataset.dataset_plan(7, 4, 5, seed=0, test_scenes=1)
     assert spec.scene_seed not in {s.scene_seed for _, _, s in shipped_train}
     assert demo_module.demo_spec(5, 32, 24, 7).scene_seed == spec.scene_seed
+
+
+def test_demo_checks_each_models_architecture(tmp_path, model_dir):
+    import shutil
+    swapped = tmp_path / "swapped"
+    swapped.mkdir()
+    shutil.copy(model_dir / "giga-tof-dvtof.safetensors", swapped / "glrun-dvtof.safetensors")
+    shutil.copy(model_dir / "giga-tof-dvtof.safetensors", swapped / "giga-tof-dvtof.safetensors")
+    r = demo(tmp_path / "d", swapped)
+    assert r.returncode == 1 and r.stderr.count("\n") == 1
+    assert "is a giga-tof model, the demo expects glrun" in r.stderr

@@ -86,7 +86,7 @@ def parse_size(text: str) -> tuple[int, int]:
 @click.command("demo")
 @click.option("--out", "-o", "out", default="demo-out", show_default=True,
               type=click.Path(file_okay=False, path_type=Path), help="Output folder.")
-@click.option("--frames", "-n", default=30, show_default=True, type=click.IntRange(2, 500),
+@click.option("--frames", "-n", default=30, show_default=True, type=click.IntRange(2, 300),
               help="Frames in the sequence.")
 @click.option("--device", "-d", default=None, help="OpenCL device: 'P:D' or a name substring.")
 @click.option("--size", default="320x240", show_default=True, help="Frame size WxH.")
@@ -122,6 +122,9 @@ def demo(out, frames, device, size, seed, as_json, overwrite, model_dir):
     try:
         for method, path in models.items():
             engines[method] = Engine(path, device=device)
+            if engines[method].architecture != method:
+                raise ModelFileError(f"{path} is a {engines[method].architecture} model, "
+                                     f"the demo expects {method} there")
         (out / "exr").mkdir(parents=True, exist_ok=True)
         (out / "previews").mkdir(exist_ok=True)
         methods = [m for m, _ in DEMO_METHODS]
