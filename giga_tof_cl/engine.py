@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from giga_tof_cl import tof
+from giga_tof_cl import tof, tof_ops
 from giga_tof_cl.errors import InputError
 from giga_tof_cl.modelfile import DEFAULT_MODEL, load_model, resolve_model
 from giga_tof_cl.network import GIGA_ARCHITECTURES, Network
@@ -74,20 +74,43 @@ def unusable_pixels(iq) -> np.ndarray:
     return out_of_range | np.all(iq == 0, axis=(0, 1))
 
 
-def denoise_frame(denoise_iq, frame, input_space: dict) -> dict:
-    """Sensor-space Frame -> dict(depth, amplitude, valid, confidence, iq) through a
-    network-space `denoise_iq` ((F, 2, H, W) -> same): radial depth (m) by phase
-    unwrapping of the denoised I/Q, the mean amplitude over frequencies, validity, the
-    unwrapping confidence, and the denoised sensor-space I/Q (F, 2, H, W). Unusable
-    input pixels (`unusable_pixels`) are zeroed before the network and come out invalid
-    with depth 0 and confidence 0 (their denoised I/Q is 0 too)."""
+def sensor_input(frame):
+    """A Frame's sensor I/Q checked and masked: (iq float32 (F, 2, H, W) with non-finite
+    pixels replaced by 0, frequencies tuple, bad (H, W) bool: the masked pixels)."""
     iq = np.asarray(frame.iq, dtype=np.float32)
     freqs = tuple(frame.frequencies_hz)
     if iq.ndim != 4 or iq.shape[1] != 2 or iq.shape[0] != len(freqs):
         raise InputError(f"frame I/Q has shape {iq.shape}; expected ({len(freqs)}, 2, H, W)")
-    bad = unusable_pixels(iq)
+    bad = ~np.all(np.isfinite(iq), axis=(0, 1))
     if bad.any():
         iq = np.where(bad[None, None], np.float32(0), iq)
+    return np.ascontiguousarray(iq), freqs, bad
+
+
+def frame_result(den, amplitudes, depth, confidence, valid, bad) -> dict:
+    """The denoise() dict from the denoised sensor I/Q (F, 2, H, W), per-frequency
+    amplitudes (F, H, W) and the unwrapping outputs; masked (`bad`) pixels come out
+    invalid with depth, confidence, amplitude and I/Q 0."""
+    den[:, :, bad] = 0.0
+    valid = valid & ~bad
+    amplitude = amplitudes.mean(axis=0).astype(np.float32)
+    amplitude[bad] = 0.0
+    return {"depth": np.where(valid, depth, np.float32(0)).astype(np.float32),
+            "amplitude": amplitude,
+            "valid": valid,
+            "confidence": np.where(valid, confidence, np.float32(0)).astype(np.float32),
+            "iq": den}
+
+
+def denoise_frame(denoise_iq, frame, input_space: dict) -> dict:
+    """Sensor-space Frame -> dict(depth, amplitude, valid, confidence, iq) through a
+    network-space `denoise_iq` ((F, 2, H, W) -> same), on the host (numpy; the torch
+    backend's path; Engine.denoise runs the same steps on the device): radial depth (m)
+    by phase unwrapping of the denoised I/Q, the mean amplitude over frequencies,
+    validity, the unwrapping confidence, and the denoised sensor-space I/Q (F, 2, H, W).
+    Non-finite input pixels are zeroed before the network and come out invalid with
+    depth 0 and confidence 0 (their denoised I/Q is 0 too)."""
+    iq, freqs, bad = sensor_input(frame)
     scale, companding = input_space["scale"], input_space["companding"]
     den = tof.from_network(denoise_iq(tof.to_network(iq, scale, companding)), scale, companding)
     den[:, :, bad] = 0.0
@@ -98,12 +121,26 @@ def denoise_frame(denoise_iq, frame, input_space: dict) -> dict:
         amplitudes.append(amplitude)
     phases, amplitudes = np.stack(phases), np.stack(amplitudes)
     depth, confidence, valid = tof.unwrap(phases, amplitudes, freqs)
-    valid = valid & ~bad
-    return {"depth": np.where(valid, depth, np.float32(0)).astype(np.float32),
-            "amplitude": amplitudes.mean(axis=0).astype(np.float32),
-            "valid": valid,
-            "confidence": np.where(valid, confidence, np.float32(0)).astype(np.float32),
-            "iq": den}
+    return frame_result(den, amplitudes, depth, confidence, valid, bad)
+
+
+class SensorBuffers:
+    """Device buffers of Engine.denoise for one (frequencies, H, W): the I/Q (converted in
+    place: sensor -> network space -> denoised -> sensor space), per-frequency phase,
+    depth and amplitude, and the unwrapping outputs."""
+
+    def __init__(self, rt, freqs, h, w):
+        f = len(freqs)
+        self.key, self.rt = (freqs, h, w), rt
+        self.plan = tof.unwrap_plan(freqs)
+        self.iq = rt.alloc(f * 2 * h * w * 4)
+        self.phase, self.fdepth, self.amplitude = (rt.alloc(f * h * w * 4) for _ in range(3))
+        self.depth, self.confidence, self.valid = (rt.alloc(h * w * 4) for _ in range(3))
+
+    def release(self):
+        for buf in (self.iq, self.phase, self.fdepth, self.amplitude, self.depth,
+                    self.confidence, self.valid):
+            self.rt.free(buf)
 
 
 class Engine:
@@ -118,6 +155,7 @@ class Engine:
         self.input_space = dict(self.metadata["input"])
         self.rt = device if isinstance(device, Runtime) else get_runtime(device)
         self._net: Network | None = None
+        self._sensor: SensorBuffers | None = None
         self._stream_frames = 0          # GIGA frames since reset (per stream, all streams)
         self._stream_shape = None        # (F, H, W) of the running stream
 
@@ -175,9 +213,40 @@ class Engine:
 
     # -- sensor space ------------------------------------------------------------------
     def denoise(self, frame) -> dict:
-        """Sensor-space Frame -> dict(depth, amplitude, valid, confidence, iq); see
-        `denoise_frame`. Each frequency continues its own stream."""
-        return denoise_frame(self.denoise_iq, frame, self.input_space)
+        """Sensor-space Frame -> dict(depth, amplitude, valid, confidence, iq); the steps of
+        `denoise_frame`, as one chain on the device (giga_tof_cl.tof_ops: to_network, the
+        network per frequency, from_network, amplitude, unwrapping), one upload and one
+        download. Each frequency continues its own stream."""
+        iq, freqs, bad = sensor_input(frame)
+        f, _, h, w = iq.shape
+        if self.streaming:
+            check_stream_shape(self._stream_shape, iq)
+        net = self._network(h, w)
+        if self._sensor is None or self._sensor.key != (freqs, h, w):
+            if self._sensor is not None:
+                self._sensor.release()
+                self._sensor = None
+            self._sensor = SensorBuffers(self.rt, freqs, h, w)
+        b, rt, q = self._sensor, self.rt, self.rt.queue
+        scale, companding = self.input_space["scale"], self.input_space["companding"]
+        rt.cl.enqueue_copy(q, b.iq, iq)
+        tof_ops.enqueue_to_network(rt, b.iq, b.iq, scale, companding, f, h, w)
+        for k in range(f):
+            offset = k * 2 * h * w * 4
+            net.enqueue_device(b.iq, offset, b.iq, offset, stream=k)
+        tof_ops.enqueue_from_network(rt, b.iq, b.iq, scale, companding, f, h, w)
+        tof_ops.enqueue_iq_to_phase_depth_amplitude(rt, b.iq, b.phase, b.fdepth, b.amplitude,
+                                                    freqs, h, w)
+        tof_ops.enqueue_unwrap_iq(rt, b.iq, b.depth, b.confidence, b.valid, b.plan, h, w)
+        den = rt.download(b.iq, (f, 2, h, w))
+        amplitudes = rt.download(b.amplitude, (f, h, w))
+        depth = rt.download(b.depth, (h, w))
+        confidence = rt.download(b.confidence, (h, w))
+        valid = rt.download(b.valid, (h, w)) > 0.5
+        if self.streaming:
+            self._stream_shape = (f, h, w)
+            self._stream_frames += 1
+        return frame_result(den, amplitudes, depth, confidence, valid, bad)
 
     # -- lifetime ----------------------------------------------------------------------
     def close(self) -> None:
@@ -185,6 +254,9 @@ class Engine:
         if self._net is not None:
             self._net.release()
             self._net = None
+        if self._sensor is not None:
+            self._sensor.release()
+            self._sensor = None
         self.reset()
 
     def __enter__(self):

@@ -274,15 +274,29 @@ class Network:
     def _download(self):
         return self.rt.download(self.output, (2, self.h, self.w))
 
+    def _chain(self, stream):
+        """The launches of the next frame of `stream` (GIGA forms: marks it primed)."""
+        if not self.giga:
+            return self._single
+        s = self._stream(stream)
+        chain = s["next"] if s["primed"] else s["first"]
+        s["primed"] = True
+        return chain
+
     def run(self, iq: np.ndarray, stream=0) -> np.ndarray:
         """Denoise one network-space (2, h, w) frame; GIGA forms continue stream `stream`."""
-        if not self.giga:
-            self._enqueue(self._single, iq)
-            return self._download()
-        s = self._stream(stream)
-        self._enqueue(s["next"] if s["primed"] else s["first"], iq)
-        s["primed"] = True
+        self._enqueue(self._chain(stream), iq)
         return self._download()
+
+    def enqueue_device(self, src, src_offset: int, dst, dst_offset: int, stream=0) -> None:
+        """Enqueue one frame that is already on the device: network-space (2, h, w) at byte
+        `src_offset` of buffer src, the result written at `dst_offset` of dst (may be src).
+        Nothing waits: the caller downloads once after its whole chain."""
+        q, cl, n = self.rt.queue, self.rt.cl, 2 * self.h * self.w * F32
+        cl.enqueue_copy(q, self.input, src, byte_count=n, src_offset=src_offset)
+        for launch in self._chain(stream):
+            launch.enqueue(q)
+        cl.enqueue_copy(q, dst, self.output, byte_count=n, dst_offset=dst_offset)
 
     def run_pair(self, iq: np.ndarray, iq_ref: np.ndarray | None) -> np.ndarray:
         """Recompute: frame iq against reference iq_ref (None: its own), no stream state
