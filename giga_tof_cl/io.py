@@ -165,8 +165,13 @@ def _format_frequencies(freqs) -> str:
 
 
 def _parse_frequencies(text, path) -> tuple:
+    if isinstance(text, (int, float)):
+        text = repr(text)
+    if not isinstance(text, str):  # e.g. an attribute of a corrupt type: an opaque object
+        raise InputError(f"{path}: header attribute {FREQUENCIES_ATTR} is not a string "
+                         f"(type {type(text).__name__}; a corrupt header?)")
     try:
-        freqs = tuple(float(s) for s in str(text).split(","))
+        freqs = tuple(float(s) for s in text.split(","))
     except ValueError:
         raise InputError(f"{path}: header attribute {FREQUENCIES_ATTR}='{text}' is not a "
                          f"comma-separated list of numbers") from None

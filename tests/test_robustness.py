@@ -29,7 +29,8 @@ from giga_tof_cl.tof import PRESETS
 
 REPO = Path(__file__).resolve().parents[1]
 DVTOF = PRESETS["dvtof"].frequencies_hz
-FUZZ = settings(max_examples=40, deadline=None,
+# GIGA_TOF_FUZZ_EXAMPLES=500 for a deeper (slower) search
+FUZZ = settings(max_examples=int(os.environ.get("GIGA_TOF_FUZZ_EXAMPLES", 40)), deadline=None,
                 suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
 
 
@@ -113,6 +114,17 @@ def test_damaged_files_give_frame_or_input_error(suffix, data):
             else read_or_input_error(path)
     if frame is not None:   # a flip that left a readable file must still give a valid Frame
         assert frame.iq.dtype == np.float32 and frame.iq.ndim == 4
+
+
+def test_exr_attribute_of_a_corrupt_type(tmp_path):
+    """Found by the fuzzer: a damaged attribute type name reads back as an opaque object,
+    whose str() raised UnicodeDecodeError."""
+    raw = bytearray(_valid_bytes(".exr"))
+    at = raw.index(b"frequencies_hz\0string\0") + len(b"frequencies_hz\0")
+    raw[at + 1] ^= 0x80                       # "string" -> "\xf3tring"
+    (tmp_path / "f.exr").write_bytes(bytes(raw))
+    with pytest.raises(InputError, match="frequencies_hz is not a string"):
+        io.read_frame(tmp_path / "f.exr")
 
 
 @FUZZ
