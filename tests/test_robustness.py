@@ -30,7 +30,7 @@ from giga_tof_cl.tof import PRESETS
 REPO = Path(__file__).resolve().parents[1]
 DVTOF = PRESETS["dvtof"].frequencies_hz
 # GIGA_TOF_FUZZ_EXAMPLES=500 for a deeper (slower) search
-FUZZ = settings(max_examples=int(os.environ.get("GIGA_TOF_FUZZ_EXAMPLES", 40)), deadline=None,
+FUZZ = settings(max_examples=int(os.environ.get("GIGA_TOF_FUZZ_EXAMPLES", "40")), deadline=None,
                 suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
 
 
