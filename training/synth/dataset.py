@@ -10,7 +10,7 @@ A sequence folder holds `frame_00000.exr`, ... and `manifest.json`. Each EXR (ZI
     gt.amplitude        half    clean signal amplitude A (0 where not gt.valid)
     gt.valid            half    1 where the geometry lies within 0.3-10 m
     gt.flow.u, gt.flow.v half    backward flow to the previous frame, pixels (0 in frame 0);
-                                error <= 0.004 px below 8 px, 0.008 px below 16 px
+                                rounding error <= 0.002 px below 8 px, 0.004 px below 16 px
     gt.occluded         half    1 where the flow has no counterpart in the previous frame
                                 (all of frame 0)
 

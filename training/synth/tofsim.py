@@ -50,8 +50,8 @@ from giga_tof_cl import tof
 class NoiseModel:
     white_wall_counts: float = 3000.0  # amplitude of a white wall facing the camera at 1 m
     ambient: float = 150.0  # counts per sample of reflected ambient light for albedo 1
-    sigma_read: float = 5.0  # read noise std per sample, counts
-    kappa: float = 0.5  # shot noise variance per count of sample value
+    sigma_read: float = 9.0  # read noise std per sample, counts
+    kappa: float = 1.2  # shot noise variance per count of sample value
     saturation: float = 12000.0  # per-sample clip, counts
 
     def as_dict(self):
