@@ -244,6 +244,16 @@ def test_outputs_stay_in_the_output_folder(tmp_path, models, name):
     assert output_path(out, Path(name)).parent == out
 
 
+def test_two_inputs_never_share_an_output(tmp_path, models):
+    seq = tmp_path / "seq"
+    seq.mkdir()
+    io.write_frame(seq / "a.exr", sensor_frame())
+    io.write_frame(seq / "a.npz", sensor_frame(seed=1))
+    code, _, err = cli("denoise", seq, "-o", tmp_path / "out", "--model", models["glrun"])
+    assert_one_line_error(code, err, "a.exr and a.npz would both be written")
+    assert not (tmp_path / "out").exists()
+
+
 # ---------------------------------------------------------------- unusable pixels
 
 def unusable_frame(h=16, w=24):

@@ -113,6 +113,12 @@ def denoise(input_path, outdir, model, device, backend, resume, overwrite, flat_
         raise InputError("--resume and --overwrite exclude each other")
     files = input_files(input_path)
     outputs = [output_path(outdir, f) for f in files]
+    seen = {}
+    for src, dst in zip(files, outputs):   # a.exr and a.npz would both write a.exr
+        if dst in seen:
+            raise InputError(f"{seen[dst].name} and {src.name} would both be written to "
+                             f"{dst}; rename one")
+        seen[dst] = src
     exists = [o.exists() for o in outputs]
     if any(exists) and not (resume or overwrite):
         first = outputs[exists.index(True)]
