@@ -252,6 +252,13 @@ def test_two_inputs_never_share_an_output(tmp_path, models):
     code, _, err = cli("denoise", seq, "-o", tmp_path / "out", "--model", models["glrun"])
     assert_one_line_error(code, err, "a.exr and a.npz would both be written")
     assert not (tmp_path / "out").exists()
+    # an output onto its own input (same folder, --overwrite) is refused, input intact
+    x = np.ones((2, 8, 8), np.float32)
+    np.save(tmp_path / "x.npy", x)
+    code, _, err = cli("denoise", tmp_path / "x.npy", "-o", tmp_path, "--overwrite",
+                       "--model", models["glrun"])
+    assert_one_line_error(code, err, "is an input")
+    assert np.array_equal(np.load(tmp_path / "x.npy"), x)
 
 
 # ---------------------------------------------------------------- unusable pixels

@@ -114,7 +114,10 @@ def denoise(input_path, outdir, model, device, backend, resume, overwrite, flat_
     files = input_files(input_path)
     outputs = [output_path(outdir, f) for f in files]
     seen = {}
+    inputs = {f.resolve() for f in files}
     for src, dst in zip(files, outputs):   # a.exr and a.npz would both write a.exr
+        if dst.resolve() in inputs:
+            raise InputError(f"{dst} is an input; write the output to another folder")
         if dst in seen:
             raise InputError(f"{seen[dst].name} and {src.name} would both be written to "
                              f"{dst}; rename one")
