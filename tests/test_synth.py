@@ -251,3 +251,17 @@ def test_random_access_generation_equals_sequential():
             np.testing.assert_array_equal(got.channels[k], a)
     with pytest.raises(InputError):
         list(dataset.generate_frames(spec, frames=[5]))
+
+
+def test_missing_egl_names_the_debian_packages(monkeypatch):
+    import moderngl
+    from giga_tof_train.synth.render import create_context
+
+    from giga_tof_cl.errors import DeviceError
+
+    def no_egl(**kwargs):
+        raise Exception("libEGL.so.1: cannot open shared object file")  # noqa: TRY002 -- as glcontext does
+
+    monkeypatch.setattr(moderngl, "create_standalone_context", no_egl)
+    with pytest.raises(DeviceError, match="libegl1.*libegl-mesa0.*libgl1-mesa-dri"):
+        create_context()
