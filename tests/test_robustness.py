@@ -476,7 +476,7 @@ def test_sigint_leaves_no_partial_file_and_resume_completes(tmp_path, models):
     rng = np.random.default_rng(0)
     seq = tmp_path / "seq"
     seq.mkdir()
-    xs = [(0.5 * rng.standard_normal((2, 96, 128))).astype(np.float32) for _ in range(60)]
+    xs = [(0.5 * rng.standard_normal((2, 96, 128))).astype(np.float32) for _ in range(100)]
     for i, x in enumerate(xs):
         np.save(seq / f"f{i}.npy", x)
     out = tmp_path / "out"
