@@ -159,15 +159,21 @@ class Network:
                 glr = [ops.fuse_release(rt, G, *stencil_in, stencil, H, W, rows=self.up8_rows)]
             else:
                 glr = [ops.stencil_softmax(rt, G, stencil, 10, H, W)]
-            ping = [pl(2, H, W), pl(2, H, W)]
-            src = x0
             n = c["glr_iterations"]
-            for i in range(n):
-                last = i == n - 1
-                dst = glr_out if last else ping[i % 2]
-                glr.append(ops.glr_iteration(rt, src, x0, mu, stencil, G, dst, H, W,
-                                             c["mu_anchor"], last))
-                src = dst
+            if ops.glr_fused_pays(rt):
+                scratch = rt.alloc(ops.glr_fused_scratch_nbytes(H, W, n))
+                self._owned.append(scratch)
+                glr.append(ops.glr_fused(rt, x0, mu, stencil, G, glr_out, scratch, H, W,
+                                         c["mu_anchor"], n))
+            else:
+                ping = [pl(2, H, W), pl(2, H, W)]
+                src = x0
+                for i in range(n):
+                    last = i == n - 1
+                    dst = glr_out if last else ping[i % 2]
+                    glr.append(ops.glr_iteration(rt, src, x0, mu, stencil, G, dst, H, W,
+                                                 c["mu_anchor"], last))
+                    src = dst
         glr.append(ops.crop_pl(rt, glr_out, self.output, 2, H, W, h, w))
         self.glr = glr
         self._single = encoder + decoder + glr

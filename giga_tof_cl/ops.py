@@ -354,6 +354,34 @@ def glr_iteration(rt, x, x0, mu, kernel, bias, out, h, w, anchor: float, add_bia
                 (2 * (9 * 2 + 4) * h * w, F32 * 2 * (9 + 5) * h * w))
 
 
+GLR_BAND = 16     # rows per band of glr_fused (halo overhead (n - 1) / 16)
+
+
+def glr_fused_pays(rt) -> bool:
+    """glr_fused on CPU devices: one work-item per band and component keeps a band in cache
+    (measured on PoCL: 0.6x the time of 5 launches at 320x240 and 512x424, bitwise equal).
+    A GPU wants many work-items per iteration instead: one launch per iteration there."""
+    return bool(rt.device.type & rt.cl.device_type.CPU)
+
+
+def glr_fused_scratch_nbytes(h: int, w: int, iterations: int, band: int = GLR_BAND) -> int:
+    return -(-h // band) * 2 * 2 * (band + 2 * iterations) * w * F32
+
+
+def glr_fused(rt, x0, mu, kernel, bias, out, scratch, h, w, anchor: float, iterations: int,
+              bias_group: int = 10, bias_offset: int = 9, band: int = GLR_BAND) -> Launch:
+    """All `iterations` GLR iterations of glr_iteration (the last adding the bias) in one
+    launch: work-item (band of `band` rows, component), halos recomputed (glr.cl
+    glr_fused); scratch of glr_fused_scratch_nbytes bytes."""
+    bands = -(-h // band)
+    # useful work (halos not counted); each input read once from memory
+    work = (2 * (9 * 2 + 4) * h * w * iterations, F32 * 2 * (9 + 5) * h * w)
+    return _launch(rt, "glr.cl", "glr_fused",
+                   (x0, mu, kernel, bias, out, scratch, f32(anchor), i32(bias_group),
+                    i32(bias_offset), i32(iterations), i32(h), i32(w)),
+                   (bands, 2), (1, 1), {"VW": vector_width(w), "BAND": band}, work)
+
+
 def _up_rows_args(rows):
     """Kernel arguments and defines for the fusion kernels' up8 inputs: rows = None (conf
     and mapped at full resolution) or (table, hr): x-resampled rows (C, hr, W) and the y

@@ -11,8 +11,8 @@
  * pixel than the scalar one (measured on the softmax: 30 ms -> 1.4 ms at 320x240).
  * Work-item (x / VW, y, c), x is dimension 0.
  *
- * Each GLR iteration is one launch: an iteration reads its neighbours' values of the
- * previous one, so fusing iterations needs halos (a later, measured optimisation).
+ * glr_iteration is one GLR iteration per launch; glr_fused runs all of them in one
+ * launch over row bands with halos (see there).
  */
 
 #define TAPS 9
@@ -147,6 +147,70 @@ __kernel void glr_iteration(__global const float *restrict x,       /* [2][H][W]
         s += V(bias + (c * bias_group + bias_offset) * hw + p);
     V_OUT(out + c * hw + p) = s;
 }
+
+/* All n GLR iterations of glr_iteration for component c over one band of BAND (-D) rows,
+ * in one work-item (work-item (band, c)): iteration i is evaluated on the band grown by
+ * n - i rows on each side (its halo), so a band needs nothing from the others and the
+ * image never leaves the cache between iterations. What an iteration passes to the next
+ * is its fidelity term f = (mu x + anchor x0) / (mu + anchor) (glr_iteration computes
+ * the same f of the same x from the previous launch's output), kept per band in two row
+ * buffers of `scratch` (ping-pong; row r holds image row y0 - n + r). f0 is of x = x0.
+ * The last iteration adds bias[bias_group c + bias_offset] and writes `out`. Extra work:
+ * the halos, (n - 1) / BAND of the rows on average. */
+#ifdef BAND
+__kernel void glr_fused(__global const float *restrict x0,      /* [2][H][W] */
+                        __global const float *restrict mu,      /* [2][H][W] */
+                        __global const float *restrict stencil, /* [2][9][H][W] */
+                        __global const float *restrict bias,    /* [.][H][W] */
+                        __global float *restrict out,           /* [2][H][W] */
+                        __global float *restrict scratch,       /* [bands][2][2][BAND + 2n][W] */
+                        const float anchor, const int bias_group, const int bias_offset,
+                        const int n, const int H, const int W)
+{
+    const int band = get_global_id(0), c = get_global_id(1);
+    const int hw = H * W, y0 = band * BAND, y1 = min(y0 + BAND, H);
+    const int rows = BAND + 2 * n;
+    __global float *f[2];
+    f[0] = scratch + (band * 2 + c) * 2 * rows * W;
+    f[1] = f[0] + rows * W;
+    for (int y = max(0, y0 - n); y < min(H, y1 + n); ++y)
+        for (int px = 0; px < W; px += VW) {
+            const int q = c * hw + y * W + px;
+            V_OUT(f[0] + (y - y0 + n) * W + px) =
+                (V(mu + q) * V(x0 + q) + anchor * V(x0 + q)) / (V(mu + q) + anchor);
+        }
+    for (int i = 1; i <= n; ++i) {
+        __global const float *src = f[(i - 1) & 1];
+        __global float *dst = f[i & 1];
+        for (int py = max(0, y0 - (n - i)); py < min(H, y1 + (n - i)); ++py)
+            for (int px = 0; px < W; px += VW) {
+                const int p = py * W + px;
+                __global const float *k = stencil + c * TAPS * hw + p;
+                floatv s = 0.0f;
+                _Pragma("unroll")
+                for (int dy = -1; dy <= 1; ++dy) {
+                    const int qy = py + dy;
+                    if (qy < 0 || qy >= H)
+                        continue;
+                    __global const float *row = src + (qy - y0 + n) * W + px;
+                    const floatv fc = V(row);
+                    const float fl = px > 0 ? row[-1] : 0.0f;
+                    const float fr = px + VW < W ? row[VW] : 0.0f;
+                    const int d = 3 * (dy + 1);
+                    s += V(k + d * hw) * FROM_LEFT(fl, fc);
+                    s += V(k + (d + 1) * hw) * fc;
+                    s += V(k + (d + 2) * hw) * FROM_RIGHT(fc, fr);
+                }
+                const int q = c * hw + p;
+                if (i < n)
+                    V_OUT(dst + (py - y0 + n) * W + px) =
+                        (V(mu + q) * s + anchor * V(x0 + q)) / (V(mu + q) + anchor);
+                else
+                    V_OUT(out + q) = s + V(bias + (c * bias_group + bias_offset) * hw + p);
+            }
+    }
+}
+#endif
 
 /* giga-tof fusion at full resolution (MODEL.md §4.4):
  *     K = softmax(G taps of c) + conf * mapped_c,  kernel_c = K / max(sum_d K, 1e-10). */

@@ -259,6 +259,23 @@ def test_glr_release_iterations(rt, h, w):
     check(run_pl(rt, launches, [x0, mu, kernel, G], (2, h, w)), want, 1e-5)
 
 
+@pytest.mark.parametrize("h,w,band,n", [(8, 8, 16, 5), (40, 24, 16, 5), (37, 16, 4, 5),
+                                         (3, 5, 2, 1), (24, 40, 8, 3)])
+def test_glr_fused(rt, h, w, band, n):
+    """All iterations in one launch over row bands with halos (last band partial, band
+    smaller than the halo, one iteration) equal torch's iterations."""
+    x0 = rand((2, h, w), 44)
+    mu = torch.sigmoid(t(rand((2, h, w), 45))).numpy()[0]
+    G = rand((20, h, w), 46, 2.0)
+    kernel = ref.split_guide(t(G))[0].softmax(dim=2)[0].numpy()
+    want = ref.glr_release(t(x0), t(kernel), t(mu), ref.split_guide(t(G))[1], n, 0.1)[0].numpy()
+
+    def launches(x0b, mub, kb, gb, out):
+        scratch = rt.alloc(ops.glr_fused_scratch_nbytes(h, w, n, band))
+        return ops.glr_fused(rt, x0b, mub, kb, gb, out, scratch, h, w, 0.1, n, band=band)
+    check(run_pl(rt, launches, [x0, mu, kernel, G], (2, h, w)), want, 1e-5)
+
+
 def test_fuse_release(rt):
     h, w = 8, 16
     G, conf = rand((20, h, w), 17, 2.0), torch.sigmoid(t(rand((1, h, w), 18))).numpy()[0]
