@@ -75,13 +75,14 @@ def unusable_pixels(iq) -> np.ndarray:
 
 
 def sensor_input(frame):
-    """A Frame's sensor I/Q checked and masked: (iq float32 (F, 2, H, W) with non-finite
-    pixels replaced by 0, frequencies tuple, bad (H, W) bool: the masked pixels)."""
+    """A Frame's sensor I/Q checked and masked: (iq float32 (F, 2, H, W) with unusable
+    pixels (`unusable_pixels`) replaced by 0, frequencies tuple, bad (H, W) bool: the
+    masked pixels)."""
     iq = np.asarray(frame.iq, dtype=np.float32)
     freqs = tuple(frame.frequencies_hz)
     if iq.ndim != 4 or iq.shape[1] != 2 or iq.shape[0] != len(freqs):
         raise InputError(f"frame I/Q has shape {iq.shape}; expected ({len(freqs)}, 2, H, W)")
-    bad = ~np.all(np.isfinite(iq), axis=(0, 1))
+    bad = unusable_pixels(iq)
     if bad.any():
         iq = np.where(bad[None, None], np.float32(0), iq)
     return np.ascontiguousarray(iq), freqs, bad
@@ -108,8 +109,8 @@ def denoise_frame(denoise_iq, frame, input_space: dict) -> dict:
     backend's path; Engine.denoise runs the same steps on the device): radial depth (m)
     by phase unwrapping of the denoised I/Q, the mean amplitude over frequencies,
     validity, the unwrapping confidence, and the denoised sensor-space I/Q (F, 2, H, W).
-    Non-finite input pixels are zeroed before the network and come out invalid with
-    depth 0 and confidence 0 (their denoised I/Q is 0 too)."""
+    Unusable input pixels (`unusable_pixels`) are zeroed before the network and come out
+    invalid with depth 0 and confidence 0 (their denoised I/Q is 0 too)."""
     iq, freqs, bad = sensor_input(frame)
     scale, companding = input_space["scale"], input_space["companding"]
     den = tof.from_network(denoise_iq(tof.to_network(iq, scale, companding)), scale, companding)

@@ -291,6 +291,21 @@ def test_unusable_pixels_come_out_invalid_and_never_nan(rt, models, arch):
             assert out["valid"].mean() > 0.5
 
 
+@pytest.mark.parametrize("arch", ["glrun", "giga-tof"])
+@settings(max_examples=15, deadline=None,
+          suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
+@given(iq=hnp.arrays(np.float32, (3, 2, 6, 9),
+                     elements=st.floats(width=32, allow_nan=True, allow_infinity=True)))
+def test_any_float32_input_gives_finite_output(rt, models, arch, iq):
+    with Engine(models[arch], device=rt) as engine:
+        with np.errstate(over="raise", invalid="raise"):
+            out = engine.denoise(io.Frame(iq, DVTOF))
+    for name, a in out.items():
+        assert np.all(np.isfinite(a)), name
+    unusable = ~np.all(np.abs(iq) <= MAX_SENSOR_IQ, axis=(0, 1)) | np.all(iq == 0, axis=(0, 1))
+    assert not out["valid"][unusable].any()
+
+
 def test_denoise_cli_with_unusable_pixels(tmp_path, models):
     frame, bad = unusable_frame()
     io.write_frame(tmp_path / "bad.exr", frame)
