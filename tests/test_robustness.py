@@ -297,9 +297,8 @@ def test_unusable_pixels_come_out_invalid_and_never_nan(rt, models, arch):
 @given(iq=hnp.arrays(np.float32, (3, 2, 6, 9),
                      elements=st.floats(width=32, allow_nan=True, allow_infinity=True)))
 def test_any_float32_input_gives_finite_output(rt, models, arch, iq):
-    with Engine(models[arch], device=rt) as engine:
-        with np.errstate(over="raise", invalid="raise"):
-            out = engine.denoise(io.Frame(iq, DVTOF))
+    with Engine(models[arch], device=rt) as engine, np.errstate(over="raise", invalid="raise"):
+        out = engine.denoise(io.Frame(iq, DVTOF))
     for name, a in out.items():
         assert np.all(np.isfinite(a)), name
     unusable = ~np.all(np.abs(iq) <= MAX_SENSOR_IQ, axis=(0, 1)) | np.all(iq == 0, axis=(0, 1))
