@@ -27,6 +27,8 @@ def test_wheel_ships_every_kernel_source_and_model(wheel):
     for model in (ROOT / "giga_tof_cl" / "models").glob("*.safetensors"):
         assert f"giga_tof_cl/models/{model.name}" in names
     assert any(n.startswith("giga_tof_train/") for n in names)
+    for data in (ROOT / "training").glob("*.json"):
+        assert f"giga_tof_train/{data.name}" in names
 
 
 def test_installed_wheel_builds_kernels_from_another_folder(wheel, tmp_path):
