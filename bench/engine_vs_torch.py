@@ -59,13 +59,19 @@ def bench_case(arch, h, w, reps, folder, device):
     run_engine(0), run_torch(0), run_engine(1), run_torch(1)  # warm-up
     t_engine, t_torch = [], []
     for i in range(2, reps + 2):
+        # the sleeps let each side's worker threads go idle before the other is timed
+        # (torch's OpenMP threads spin after a call and slowed what ran next here)
+        time.sleep(0.02)
         t0 = time.perf_counter(); out_e = run_engine(i); t_engine.append(time.perf_counter() - t0)
+        time.sleep(0.02)
         t0 = time.perf_counter(); out_t = run_torch(i); t_torch.append(time.perf_counter() - t0)
     err = float(np.abs(out_e - out_t[0].numpy()).max() / max(np.abs(out_t[0].numpy()).max(), 1e-12))
     mem = engine.rt.allocated_bytes / 2**20
     engine.close()
     e, t = 1e3 * statistics.median(t_engine), 1e3 * statistics.median(t_torch)
     return {"arch": arch, "size": f"{w}x{h}", "engine_ms": e, "torch_ms": t, "ratio": e / t,
+            "engine_min_ms": 1e3 * min(t_engine), "torch_min_ms": 1e3 * min(t_torch),
+            "min_ratio": min(t_engine) / min(t_torch),
             "max_rel_err": err, "engine_device_mb": mem, "reps": reps}
 
 
@@ -86,7 +92,9 @@ def main():
                 r = bench_case(arch, h, w, args.reps, Path(tmp), args.device)
                 rows.append(r)
                 print(f"{arch:15s} {r['size']:>8s}  engine {r['engine_ms']:8.2f} ms  torch "
-                      f"{r['torch_ms']:8.2f} ms  engine/torch {r['ratio']:.2f}  "
+                      f"{r['torch_ms']:8.2f} ms  engine/torch {r['ratio']:.2f} "
+                      f"(minima {r['engine_min_ms']:.1f} / {r['torch_min_ms']:.1f} ms: "
+                      f"{r['min_ratio']:.2f})  "
                       f"(max rel err {r['max_rel_err']:.1e}, {r['engine_device_mb']:.1f} MiB)",
                       flush=True)
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)

@@ -106,9 +106,13 @@ class Network:
         u3, d0a, d0 = blk(64, h2, w2), blk(64, h2, w2), blk(64, h2, w2)
         u0 = blk(64, h1, w1)
         ha, hb = blk(heads, h1, w1), blk(heads, h1, w1)
-        # G = up2(heads) as x step (straight from BLK) then y step (ops.resample_x/_y)
-        g_rows, G = pl(heads, h1, W), pl(heads, H, W)
+        # The guide G = up2(heads) is never written at full resolution: its x step runs
+        # here (straight from BLK) into g_rows, and each reader does the y step
+        # (ops.resample_y, or G_ROWS inside the glr.cl kernels: g_up below). Only the
+        # GLR bias (channels 9, 19) and mu are made as full-resolution planes.
+        g_rows = pl(heads, h1, W)
         up2_x, up2_y = self._table(ops.up_matrix(w1, 2)), self._table(ops.up_matrix(h1, 2))
+        g_up = (up2_y, h1)
         glr_out = pl(2, H, W)
 
         conv = self._conv
@@ -129,12 +133,14 @@ class Network:
             ops.upsample_blk(rt, d0, u0, 64, h2, w2, h1, w1),
             conv("heads.0", u0, e1, ha, 64, 32, 1, True), conv("heads.1", ha, None, hb, heads, 0, 1, False),
             ops.resample_x(rt, hb, g_rows, up2_x, heads, h1, w1, src_blk=True),
-            ops.resample_y(rt, g_rows, G, up2_y, heads, h1, W),
         ]
-        mu = None
+        mu = bias = None
         if heads > 20:                              # mu = sigmoid(up2(mh)), mh at G[20:22]
-            mu = pl(2, H, W)
-            decoder.append(ops.sigmoid_pl(rt, G, mu, 2 * H * W, 20 * H * W))
+            mu, mh, bias = pl(2, H, W), pl(2, H, W), pl(2, H, W)
+            decoder += [ops.resample_y(rt, g_rows, mh, up2_y, 2, h1, W, first=20),
+                        ops.sigmoid_pl(rt, mh, mu, 2 * H * W),
+                        # the GLR's bias: guide channels 9 and 19
+                        ops.resample_y(rt, g_rows, bias, up2_y, 2, h1, W, first=9, step=10)]
 
         self.encoder = encoder
         self.reference = []          # this frame's own k and W_c (next frame's reference)
@@ -148,31 +154,33 @@ class Network:
         c = self.constants
         if architecture == "giga-tof-paper":
             weights, degree, lambda0 = pl(18, H, W), pl(2, H, W), pl(2, H, W)
-            glr = [ops.fuse_paper(rt, G, *stencil_in, weights, degree, lambda0, H, W,
-                                  c["lambda_max"], rows=self.up8_rows)]
+            glr = [ops.fuse_paper(rt, g_rows, *stencil_in, weights, degree, lambda0, H, W,
+                                  c["lambda_max"], rows=self.up8_rows, g_rows=g_up)]
             scratch = [pl(2, H, W) for _ in range(3)]
             glr += ops.paper_glr(rt, x0, weights, degree, lambda0, t["glr.lam"], glr_out, H, W,
                                  c["inner_iterations"], c["lambda_max"], scratch)
         else:
             stencil = pl(18, H, W)
             if architecture == "giga-tof":
-                glr = [ops.fuse_release(rt, G, *stencil_in, stencil, H, W, rows=self.up8_rows)]
+                glr = [ops.fuse_release(rt, g_rows, *stencil_in, stencil, H, W,
+                                        rows=self.up8_rows, g_rows=g_up)]
             else:
-                glr = [ops.stencil_softmax(rt, G, stencil, 10, H, W)]
+                glr = [ops.stencil_softmax(rt, g_rows, stencil, 10, H, W, g_rows=g_up)]
             n = c["glr_iterations"]
             if ops.glr_fused_pays(rt):
                 scratch = rt.alloc(ops.glr_fused_scratch_nbytes(H, W, n))
                 self._owned.append(scratch)
-                glr.append(ops.glr_fused(rt, x0, mu, stencil, G, glr_out, scratch, H, W,
-                                         c["mu_anchor"], n))
+                glr.append(ops.glr_fused(rt, x0, mu, stencil, bias, glr_out, scratch, H, W,
+                                         c["mu_anchor"], n, bias_group=1, bias_offset=0))
             else:
                 ping = [pl(2, H, W), pl(2, H, W)]
                 src = x0
                 for i in range(n):
                     last = i == n - 1
                     dst = glr_out if last else ping[i % 2]
-                    glr.append(ops.glr_iteration(rt, src, x0, mu, stencil, G, dst, H, W,
-                                                 c["mu_anchor"], last))
+                    glr.append(ops.glr_iteration(rt, src, x0, mu, stencil, bias, dst, H, W,
+                                                 c["mu_anchor"], last, bias_group=1,
+                                                 bias_offset=0))
                     src = dst
         glr.append(ops.crop_pl(rt, glr_out, self.output, 2, H, W, h, w))
         self.glr = glr

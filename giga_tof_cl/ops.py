@@ -267,11 +267,14 @@ def resample_x(rt, src, rows, table: ResampleTable, channels: int, h: int, w: in
                          F32 * (table.taps + 1) * channels * h * ow))
 
 
-def resample_y(rt, rows, dst, table: ResampleTable, channels: int, h: int, w: int) -> Launch:
-    """y step: PL rows (C, h, w) -> PL (C, table.n_out, w), VW pixels per work-item."""
+def resample_y(rt, rows, dst, table: ResampleTable, channels: int, h: int, w: int,
+               first: int = 0, step: int = 1) -> Launch:
+    """y step: PL rows (., h, w) -> PL (C, table.n_out, w), VW pixels per work-item; output
+    channel c from rows channel first + step c."""
     oh, vw = table.n_out, vector_width(w)
     return _launch(rt, "resample.cl", "resample_y",
-                   (rows, dst, table.index, table.weight, i32(h), i32(oh), i32(w)),
+                   (rows, dst, table.index, table.weight, i32(first), i32(step), i32(h),
+                    i32(oh), i32(w)),
                    (w // vw, oh, channels), local_2d(w // vw, oh, 64),
                    {"TAPS": table.taps, "VW": vw},
                    work=(2 * table.taps * channels * oh * w, F32 * 2 * channels * oh * w))
@@ -328,12 +331,13 @@ def _glr(rt, name, args, w, h, planes, work, defines=None):
                    {"VW": vw, **(defines or {})}, work)
 
 
-def stencil_softmax(rt, logits, kernel, group: int, h: int, w: int) -> Launch:
+def stencil_softmax(rt, logits, kernel, group: int, h: int, w: int, g_rows=None) -> Launch:
     """Softmax over the 9 taps of each of 2 components; component c's logits at channels
-    c * group .. c * group + 8 of a PL tensor. Out: PL [2][9][h][w]. Per VW pixels and
-    component."""
-    return _glr(rt, "stencil_softmax", (logits, kernel, i32(group), i32(h), i32(w)), w, h, 2,
-                (2 * 9 * 4 * h * w, F32 * 2 * 18 * h * w))
+    c * group .. c * group + 8 of a PL tensor (or its x-resampled rows, g_rows as in
+    _up_rows_args). Out: PL [2][9][h][w]. Per VW pixels and component."""
+    g_args, g_defines = _g_rows_args(g_rows)
+    return _glr(rt, "stencil_softmax", (logits, kernel, i32(group), *g_args, i32(h), i32(w)),
+                w, h, 2, (2 * 9 * 4 * h * w, F32 * 2 * 18 * h * w), g_defines)
 
 
 def sigmoid_pl(rt, src, dst, n: int, src_offset: int = 0) -> Launch:
@@ -382,33 +386,41 @@ def glr_fused(rt, x0, mu, kernel, bias, out, scratch, h, w, anchor: float, itera
                    (bands, 2), (1, 1), {"VW": vector_width(w), "BAND": band}, work)
 
 
-def _up_rows_args(rows):
-    """Kernel arguments and defines for the fusion kernels' up8 inputs: rows = None (conf
-    and mapped at full resolution) or (table, hr): x-resampled rows (C, hr, W) and the y
-    table that finishes up8 inside the kernel (glr.cl UP_ROWS)."""
+def _up_rows_args(rows, flag="UP_ROWS", taps="YT"):
+    """Kernel arguments and defines for an upsampled input of the glr.cl kernels: rows =
+    None (the input at full resolution) or (table, hr): the input is x-resampled rows
+    (C, hr, W) and the y table finishes the upsampling inside the kernel. UP_ROWS: the
+    fusion kernels' up8(conf), up8(mapped); G_ROWS: the guide G."""
     if rows is None:
-        return (None, None, i32(0)), {"UP_ROWS": 0}
+        return (None, None, i32(0)), {flag: 0}
     table, hr = rows
-    return (table.index, table.weight, i32(hr)), {"UP_ROWS": 1, "YT": table.taps}
+    return (table.index, table.weight, i32(hr)), {flag: 1, taps: table.taps}
 
 
-def fuse_release(rt, G, conf, mapped, kernel, h, w, rows=None) -> Launch:
+def _g_rows_args(g_rows):
+    return _up_rows_args(g_rows, "G_ROWS", "GT")
+
+
+def fuse_release(rt, G, conf, mapped, kernel, h, w, rows=None, g_rows=None) -> Launch:
     """giga-tof fusion (MODEL.md §4.4) at full resolution: kernel [2][9] from the guide's
-    tap logits, up8(conf) [1] and up8(mapped) [2][9] (or their x-resampled rows, `rows`
-    as in _up_rows_args)."""
+    tap logits, up8(conf) [1] and up8(mapped) [2][9] (or their x-resampled rows, `rows`,
+    and G's, `g_rows`, as in _up_rows_args)."""
     table_args, defines = _up_rows_args(rows)
-    return _glr(rt, "fuse_release", (G, conf, mapped, kernel, *table_args, i32(h), i32(w)),
-                w, h, 2, (2 * 9 * 8 * h * w, F32 * 2 * 28 * h * w), defines)
+    g_args, g_defines = _g_rows_args(g_rows)
+    return _glr(rt, "fuse_release",
+                (G, conf, mapped, kernel, *table_args, *g_args, i32(h), i32(w)),
+                w, h, 2, (2 * 9 * 8 * h * w, F32 * 2 * 28 * h * w), {**defines, **g_defines})
 
 
 def fuse_paper(rt, G, conf, mapped, weights, degree, lambda0, h, w, lambda_max,
-               rows=None) -> Launch:
+               rows=None, g_rows=None) -> Launch:
     """giga-tof-paper eq. (6) fused graph Wt [2][9], degree Dt [2] and Lambda0 [2]."""
     table_args, defines = _up_rows_args(rows)
+    g_args, g_defines = _g_rows_args(g_rows)
     return _glr(rt, "fuse_paper",
-                (G, conf, mapped, weights, degree, lambda0, *table_args, f32(lambda_max),
-                 i32(h), i32(w)),
-                w, h, 2, (2 * 9 * 7 * h * w, F32 * 2 * 40 * h * w), defines)
+                (G, conf, mapped, weights, degree, lambda0, *table_args, *g_args,
+                 f32(lambda_max), i32(h), i32(w)),
+                w, h, 2, (2 * 9 * 7 * h * w, F32 * 2 * 40 * h * w), {**defines, **g_defines})
 
 
 def softplus(v: float) -> float:

@@ -35,44 +35,53 @@ typedef float floatv;
 
 inline floatv sigmoid_v(floatv x) { return 1.0f / (1.0f + exp(-x)); }
 
-/* The fusion kernels read up8(conf) and up8(mapped) (MODEL.md §4.4). With UP_ROWS = 1
- * they get them as x-resampled rows (C, hr, W) (resample.cl resample_x_pl) and apply the
- * y step here from the table (index, weight) [H][YT], so the full-resolution 19-channel
- * tensors are never written. With UP_ROWS = 0 they read full-resolution tensors. */
+/* Upsampled inputs read through their x-resampled rows (C, hr, W) (resample.cl
+ * resample_x_*) and a y table (index, weight) [H][taps]: the y step of the separable
+ * upsampling is done here, so the full-resolution tensor is never written.
+ *   UP_ROWS = 1: up8(conf), up8(mapped) of the fusion kernels (MODEL.md §4.4), YT taps;
+ *   G_ROWS = 1:  the guide G = up2(heads) (its tap logits and Lambda0 logits), GT taps.
+ * With 0 they read full-resolution PL tensors. */
 #ifndef UP_ROWS
 #define UP_ROWS 0
 #endif
-#if UP_ROWS
-#define UP_IN(t, ch) up_rows((t) + (ch) * hr * W, yindex, yweight, y, x, W)
+#ifndef G_ROWS
+#define G_ROWS 0
+#endif
 inline floatv up_rows(__global const float *plane, __global const int *index,
-                      __global const float *weight, int y, int x, int W)
+                      __global const float *weight, const int taps, int y, int x, int W)
 {
-    floatv s = weight[y * YT] * V(plane + index[y * YT] * W + x);
+    floatv s = weight[y * taps] * V(plane + index[y * taps] * W + x);
     _Pragma("unroll")
-    for (int t = 1; t < YT; ++t)
-        s += weight[y * YT + t] * V(plane + index[y * YT + t] * W + x);
+    for (int t = 1; t < taps; ++t)
+        s += weight[y * taps + t] * V(plane + index[y * taps + t] * W + x);
     return s;
 }
+#if UP_ROWS
+#define UP_IN(t, ch) up_rows((t) + (ch) * hr * W, yindex, yweight, YT, y, x, W)
 #else
 #define UP_IN(t, ch) V((t) + (ch) * hw + p)
 #endif
+#if G_ROWS
+#define G_IN(t, ch) up_rows((t) + (ch) * ghr * W, gindex, gweight, GT, y, x, W)
+#else
+#define G_IN(t, ch) V((t) + (ch) * hw + p)
+#endif
 #define UP_TABLE_ARGS __global const int *restrict yindex, __global const float *restrict yweight, \
                       const int hr
+#define G_TABLE_ARGS __global const int *restrict gindex, __global const float *restrict gweight, \
+                     const int ghr
 
-/* Softmax over the 9 taps of one component, max-subtracted as torch does. `taps` points
- * at the component's first tap logit of this work-item's pixels; taps are hw floats apart. */
-inline void tap_softmax(__global const float *taps, int hw, floatv k[TAPS])
+/* Softmax over the 9 tap logits l of one component, max-subtracted as torch does. */
+inline void tap_softmax(const floatv l[TAPS], floatv k[TAPS])
 {
-    floatv m = V(taps);
+    floatv m = l[0];
     _Pragma("unroll")
-    for (int d = 1; d < TAPS; ++d) {
-        const floatv v = V(taps + d * hw);
-        m = v > m ? v : m;
-    }
+    for (int d = 1; d < TAPS; ++d)
+        m = l[d] > m ? l[d] : m;
     floatv s = 0.0f;
     _Pragma("unroll")
     for (int d = 0; d < TAPS; ++d) {
-        k[d] = exp(V(taps + d * hw) - m);
+        k[d] = exp(l[d] - m);
         s += k[d];
     }
     _Pragma("unroll")
@@ -80,16 +89,24 @@ inline void tap_softmax(__global const float *taps, int hw, floatv k[TAPS])
         k[d] = k[d] / s;
 }
 
+/* The 9 tap logits of component c: channels c * group .. c * group + 8 of G. */
+#define TAP_LOGITS(l, G, c, group)                                                  \
+    floatv l[TAPS];                                                                 \
+    _Pragma("unroll")                                                               \
+    for (int d = 0; d < TAPS; ++d)                                                  \
+        l[d] = G_IN(G, (c) * (group) + d);
+
 /* kernel_c = softmax over taps (glrun §3). Component c's logits are channels
  * c * group .. c * group + 8 (group 10 for the 20-channel guide G). */
 __kernel void stencil_softmax(__global const float *restrict logits,
                               __global float *restrict stencil,     /* [2][9][H][W] */
-                              const int group, const int H, const int W)
+                              const int group, G_TABLE_ARGS, const int H, const int W)
 {
     const int x = get_global_id(0) * VW, y = get_global_id(1), c = get_global_id(2);
     const int hw = H * W, p = y * W + x;
+    TAP_LOGITS(l, logits, c, group)
     floatv k[TAPS];
-    tap_softmax(logits + c * group * hw + p, hw, k);
+    tap_softmax(l, k);
     _Pragma("unroll")
     for (int d = 0; d < TAPS; ++d)
         V_OUT(stencil + (c * TAPS + d) * hw + p) = k[d];
@@ -218,12 +235,13 @@ __kernel void fuse_release(__global const float *restrict G,        /* [20][H][W
                            __global const float *restrict conf,     /* [1][H][W] = up8(conf) */
                            __global const float *restrict mapped,   /* [2][9][H][W] = up8(mapped) */
                            __global float *restrict stencil,        /* [2][9][H][W] */
-                           UP_TABLE_ARGS, const int H, const int W)
+                           UP_TABLE_ARGS, G_TABLE_ARGS, const int H, const int W)
 {
     const int x = get_global_id(0) * VW, y = get_global_id(1), c = get_global_id(2);
     const int hw = H * W, p = y * W + x;
+    TAP_LOGITS(l, G, c, 10)
     floatv k[TAPS];
-    tap_softmax(G + 10 * c * hw + p, hw, k);
+    tap_softmax(l, k);
     const floatv cf = UP_IN(conf, 0);
     floatv s = 0.0f;
     _Pragma("unroll")
@@ -246,12 +264,14 @@ __kernel void fuse_paper(__global const float *restrict G,
                          __global float *restrict weights,          /* [2][9][H][W] */
                          __global float *restrict degree,           /* [2][H][W] */
                          __global float *restrict lambda0,          /* [2][H][W] */
-                         UP_TABLE_ARGS, const float lambda_max, const int H, const int W)
+                         UP_TABLE_ARGS, G_TABLE_ARGS, const float lambda_max,
+                         const int H, const int W)
 {
     const int x = get_global_id(0) * VW, y = get_global_id(1), c = get_global_id(2);
     const int hw = H * W, p = y * W + x;
+    TAP_LOGITS(l, G, c, 10)
     floatv k[TAPS];
-    tap_softmax(G + 10 * c * hw + p, hw, k);
+    tap_softmax(l, k);
     const floatv cf = UP_IN(conf, 0);
     floatv s = 0.0f;
     _Pragma("unroll")
@@ -261,7 +281,7 @@ __kernel void fuse_paper(__global const float *restrict G,
         s += wt;
     }
     V_OUT(degree + c * hw + p) = s;
-    V_OUT(lambda0 + c * hw + p) = lambda_max * sigmoid_v(V(G + (10 * c + 9) * hw + p));
+    V_OUT(lambda0 + c * hw + p) = lambda_max * sigmoid_v(G_IN(G, 10 * c + 9));
 }
 
 /* Lambda of a later stage, eq. (15) as MODEL.md §5 writes it, for component c:

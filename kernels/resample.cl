@@ -161,14 +161,17 @@ typedef float8 floatv;
 typedef float floatv;
 #endif
 #ifdef VW
-__kernel void resample_y(__global const float *restrict rows,       /* PL (C, h, W) */
+/* Output channel c reads rows channel first + step c (e.g. the guide's two bias
+ * channels 9 and 19: first 9, step 10). */
+__kernel void resample_y(__global const float *restrict rows,       /* PL (., h, W) */
                          __global float *restrict out,              /* PL (C, H, W) */
                          __global const int *restrict index,        /* [H][TAPS] */
                          __global const float *restrict weight,     /* [H][TAPS] */
+                         const int first, const int step,
                          const int h, const int H, const int W)
 {
     const int X = get_global_id(0) * VW, Y = get_global_id(1), c = get_global_id(2);
-    __global const float *src = rows + c * h * W + X;
+    __global const float *src = rows + (first + step * c) * h * W + X;
     floatv s = weight[Y * TAPS] * *(__global const floatv *)(src + index[Y * TAPS] * W);
     _Pragma("unroll")
     for (int t = 1; t < TAPS; ++t)
