@@ -92,6 +92,13 @@ def test_demo_writes_everything_and_metrics_match_the_files(tmp_path, model_dir)
     for name in rows:
         assert again[name]["MAE"] == rows[name]["MAE"]
         assert again[name]["TEPE"] == rows[name]["TEPE"]
+    # a shorter rerun leaves none of the longer run's frames behind; others' files stay
+    (out / "exr" / "notes.txt").write_text("mine")
+    r = demo(out, model_dir, "--frames", 2)
+    assert r.returncode == 0, r.stderr
+    assert sorted(p.name for p in (out / "exr").iterdir()) == [
+        "frame_00000.exr", "frame_00001.exr", "notes.txt"]
+    assert len(list((out / "previews").iterdir())) == 2
 
 
 def test_demo_table_and_paths_are_printed(tmp_path, model_dir):

@@ -77,6 +77,21 @@ def check_out(out: Path, overwrite: bool) -> None:
                          f"(pass --overwrite to write the demo's files into it anyway)")
 
 
+def remove_earlier_frames(out: Path) -> None:
+    """An earlier demo's per-frame files (it may have had more frames): only in a folder
+    holding the demo's marker, only the demo's own file names."""
+    import re
+
+    if not (out / MARKER).is_file():
+        return
+    for sub, suffix in (("exr", "exr"), ("previews", "png")):
+        folder = out / sub
+        if folder.is_dir():
+            for p in folder.iterdir():
+                if p.is_file() and re.fullmatch(rf"frame_\d{{5}}\.{suffix}", p.name):
+                    p.unlink()
+
+
 def parse_size(text: str) -> tuple[int, int]:
     from giga_tof_train.synth.dataset import parse_size as parse
 
@@ -125,6 +140,7 @@ def demo(out, frames, device, size, seed, as_json, overwrite, model_dir):
             if engines[method].architecture != method:
                 raise ModelFileError(f"{path} is a {engines[method].architecture} model, "
                                      f"the demo expects {method} there")
+        remove_earlier_frames(out)
         (out / "exr").mkdir(parents=True, exist_ok=True)
         (out / "previews").mkdir(exist_ok=True)
         methods = [m for m, _ in DEMO_METHODS]
