@@ -164,7 +164,7 @@ def demo(out, frames, device, size, seed, as_json, overwrite, model_dir):
             channels = result_channels(result)  # the default model's (last in DEMO_METHODS)
             channels.update({"gt.depth": fr.channels["gt.depth"], "gt.valid": fr.channels["gt.valid"]})
             io.write_exr(out / "exr" / dataset.frame_name(t), channels,
-                         attrs={io.FREQUENCIES_ATTR: ",".join(repr(f) for f in fr.frequencies_hz)})
+                         attrs={io.FREQUENCIES_ATTR: io._format_frequencies(fr.frequencies_hz)})
             bar.update(1)
         bar.close()
     finally:
