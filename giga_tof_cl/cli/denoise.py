@@ -129,7 +129,8 @@ def denoise(input_path, outdir, model, device, backend, resume, overwrite, flat_
                          f"done frames or --overwrite to replace them")
     todo = [i for i, e in enumerate(exists) if overwrite or not e]
     if not todo:
-        click.echo(f"nothing to do: all {len(files)} outputs exist in {outdir}")
+        if not is_quiet():
+            click.echo(f"nothing to do: all {len(files)} outputs exist in {outdir}")
         return
     outdir.mkdir(parents=True, exist_ok=True)
     engine = make_engine(backend, model, device)
