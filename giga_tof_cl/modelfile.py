@@ -16,13 +16,12 @@ from __future__ import annotations
 
 import copy
 import json
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
 from giga_tof_cl.errors import ModelFileError
+from giga_tof_cl.io import atomic_write
 
 FORMAT_VERSION = 1
 METADATA_KEY = "giga_tof"
@@ -176,14 +175,8 @@ def save_model(path, tensors: dict, metadata: dict) -> Path:
             raise ModelFileError(f"tensor {name!r} has non-finite values")
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
-        save_file(arrays, tmp, metadata={METADATA_KEY: json.dumps(metadata, sort_keys=True)})
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_write(path) as tmp:
+        save_file(arrays, str(tmp), metadata={METADATA_KEY: json.dumps(metadata, sort_keys=True)})
     return path
 
 
