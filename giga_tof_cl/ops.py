@@ -298,8 +298,8 @@ def pad_edge_pl_to_blk(rt, src, dst, channels, h, w, oh, ow) -> Launch:
     """MODEL.md §1 padding of the network input: PL (C, h, w) -> BLK (C, oh, ow) (oh, ow
     from giga_tof_cl.padding.padded_size), bottom/right edge replication."""
     return _launch(rt, "resample.cl", "pad_edge_pl_to_blk",
-                   (src, dst, i32(h), i32(w), i32(oh), i32(ow)),
-                   (ow, oh, channels), local_2d(ow, oh), work=(0, F32 * 2 * channels * oh * ow))
+                   (src, dst, i32(channels), i32(h), i32(w), i32(oh), i32(ow)),
+                   (ow, oh), local_2d(ow, oh)[:2], work=(0, F32 * 2 * channels * oh * ow))
 
 
 def pad_edge_pl(rt, src, dst, channels, h, w, oh, ow) -> Launch:

@@ -77,13 +77,16 @@ __kernel void pl_to_blk(__global const float *restrict in, __global float *restr
 }
 
 /* MODEL.md §1 padding: PL (C, h, w) -> BLK (C, H, W), H >= h and W >= w the network size
- * (giga_tof_cl.padding), extended at the bottom and right by edge replication. */
+ * (giga_tof_cl.padding), extended at the bottom and right by edge replication.
+ * Work-item (x, y) writes all C channels of its pixel: they share a cache line in BLK
+ * (one work-item per channel wrote each line C times, far apart: 5x slower for C = 2). */
 __kernel void pad_edge_pl_to_blk(__global const float *restrict in, __global float *restrict out,
-                                 const int h, const int w, const int H, const int W)
+                                 const int C, const int h, const int w, const int H, const int W)
 {
-    const int x = get_global_id(0), y = get_global_id(1), c = get_global_id(2);
+    const int x = get_global_id(0), y = get_global_id(1);
     const int sy = y < h ? y : h - 1, sx = x < w ? x : w - 1;
-    out[BLK(c, y, x, H, W)] = in[PL(c, sy, sx, h, w)];
+    for (int c = 0; c < C; ++c)
+        out[BLK(c, y, x, H, W)] = in[PL(c, sy, sx, h, w)];
 }
 
 /* The same padding for planar tensors: PL (C, h, w) -> PL (C, H, W). */
