@@ -146,7 +146,6 @@ class Renderer:
         self._buffers = []
         self.vao = None
         self.scene = None
-        self._out = [np.empty((intrinsics.height, intrinsics.width, 4), np.float32) for _ in range(2)]
 
     def set_scene(self, scene):
         for b in self._buffers:
@@ -174,18 +173,29 @@ class Renderer:
         self.ctx.disable(self.ctx.CULL_FACE)
         self.fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
         self.vao.render()
-        for k in range(2):
-            self.fbo.read_into(self._out[k], attachment=k, components=4, dtype="f4")
-        pa, nc = self._out
-        points = pa[..., :3].copy()
-        radial = np.sqrt(np.einsum("hwc,hwc->hw", points, points))
+        # fresh arrays each frame: the returned frame keeps views of them (no copies)
+        pa, nc = (np.empty((self.intrinsics.height, self.intrinsics.width, 4), np.float32)
+                  for _ in range(2))
+        self.fbo.read_into(pa, attachment=0, components=4, dtype="f4")
+        self.fbo.read_into(nc, attachment=1, components=4, dtype="f4")
+        points, normal = pa[..., :3], nc[..., :3]
+        x, y, z = pa[..., 0], pa[..., 1], pa[..., 2]
+        radial = x * x
+        radial += y * y
+        radial += z * z
+        np.sqrt(radial, out=radial)
         covered = nc[..., 3] > 0.5
-        normal = nc[..., :3].copy()
-        cos_inc = np.where(covered, -np.einsum("hwc,hwc->hw", normal, points) / np.maximum(radial, 1e-9), 0)
+        # cos(incidence) = -n . p / |p|, 0 where nothing was rendered
+        cos_inc = nc[..., 0] * x
+        cos_inc += nc[..., 1] * y
+        cos_inc += nc[..., 2] * z
+        cos_inc /= -np.maximum(radial, np.float32(1e-9))
+        cos_inc[~covered] = 0
+        np.clip(cos_inc, 0, 1, out=cos_inc)
         valid = covered & (radial >= VALID_RANGE_M[0]) & (radial < VALID_RANGE_M[1])
-        radial = np.where(covered, radial, 0).astype(np.float32)
-        return GeometryFrame(radial, points, pa[..., 3].copy(), normal,
-                             np.clip(cos_inc, 0, 1).astype(np.float32), valid, pose)
+        radial[~covered] = 0
+        return GeometryFrame(radial, points, np.ascontiguousarray(pa[..., 3]), normal, cos_inc,
+                             valid, pose)
 
     def close(self):
         for obj in self._buffers + self._targets + [self._depth, self.fbo, self.program]:

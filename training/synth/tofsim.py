@@ -69,47 +69,78 @@ class EdgeNoise:
 
 
 def amplitude(geom, noise: NoiseModel):
-    """A = k albedo cos(incidence) / r^2 (0 where nothing was rendered)."""
-    r = geom.radial.astype(np.float64)
+    """A = k albedo cos(incidence) / r^2 (0 where nothing was rendered), float32."""
+    r = geom.radial
     covered = r > 0
-    a = noise.white_wall_counts * geom.albedo * geom.cos_incidence / np.where(covered, r * r, 1.0)
-    return np.where(covered, a, 0.0).astype(np.float32)
+    a = np.float32(noise.white_wall_counts) * geom.albedo * geom.cos_incidence
+    a /= np.where(covered, r * r, np.float32(1))
+    a[~covered] = 0
+    return a
 
 
-def clean_iq(radial, amp, freqs):
-    """(F, 2, H, W) float32 ground-truth I/Q per frequency."""
+def clean_iq(radial, amp, freqs, precision=np.float64):
+    """(F, 2, H, W) float32 ground-truth I/Q per frequency (`precision`: see
+    tof.depth_amplitude_to_iq; the simulation uses float32)."""
     out = np.empty((len(freqs), 2) + radial.shape, np.float32)
     for k, f in enumerate(freqs):
-        out[k, 0], out[k, 1] = tof.depth_amplitude_to_iq(radial, amp, f)
+        out[k, 0], out[k, 1] = tof.depth_amplitude_to_iq(radial, amp, f, precision)
     return out
+
+
+def standard_normal(rng, shape):
+    """float32 N(0, 1) draws by the Box-Muller transform of float32 uniforms: three times
+    faster than numpy's float32 ziggurat here (the log/sqrt/cos/sin are SIMD ufuncs); the
+    uniforms' 2^-24 resolution caps |z| at 5.8 (probability 2e-8 beyond that)."""
+    n = int(np.prod(shape))
+    half = (n + 1) // 2
+    u = rng.random(2 * half, dtype=np.float32)
+    radius, angle = u[:half], u[half:]
+    np.subtract(np.float32(1), radius, out=radius)  # (0, 1]: log is finite
+    np.log(radius, out=radius)
+    radius *= np.float32(-2)
+    np.sqrt(radius, out=radius)
+    angle *= np.float32(2 * np.pi)
+    z = np.empty(2 * half, np.float32)
+    np.cos(angle, out=z[:half])
+    np.sin(angle, out=z[half:])
+    z[:half] *= radius
+    z[half:] *= radius
+    return z[:n].reshape(shape)
 
 
 def correlation_samples(iq, amp, albedo, thetas, noise: NoiseModel, rng):
     """Noisy, clipped, integer correlation samples (N, F, H, W) float32 for phasors iq
-    (F, 2, H, W) with signal amplitude `amp` (for the DC term) and `albedo` (ambient)."""
+    (F, 2, H, W) with signal amplitude `amp` (for the DC term) and `albedo` (ambient).
+    The noise is drawn per frequency, (N, H, W) at a time, in frequency order."""
     n = len(thetas)
-    shape = (n,) + iq[:, 0].shape
-    c = np.empty(shape, np.float32)
-    dc = ((2.0 / n) * amp + noise.ambient * albedo).astype(np.float32)  # (H, W)
-    for k, theta in enumerate(thetas):  # c_k = (2/N) Re(Z exp(j theta_k)) + beta
-        np.multiply(iq[:, 0], np.float32(2.0 / n * np.cos(theta)), out=c[k])
-        c[k] -= iq[:, 1] * np.float32(2.0 / n * np.sin(theta))
-        c[k] += dc
-    std = np.maximum(c, 0)
-    std *= np.float32(noise.kappa)
-    std += np.float32(noise.sigma_read ** 2)
-    np.sqrt(std, out=std)
-    std *= rng.standard_normal(shape, dtype=np.float32)
-    c += std
-    np.clip(c, 0.0, noise.saturation, out=c)
-    return np.rint(c, out=c)
+    c = np.empty((n,) + iq[:, 0].shape, np.float32)
+    dc = np.float32(2.0 / n) * amp
+    dc += np.float32(noise.ambient) * albedo  # (H, W)
+    tmp = np.empty((n,) + amp.shape, np.float32)
+    # one frequency at a time: its N samples (1.2 MB at 320x240) stay in the cache
+    for f in range(iq.shape[0]):
+        cf = c[:, f]
+        for k, theta in enumerate(thetas):  # c_k = (2/N) Re(Z exp(j theta_k)) + beta
+            np.multiply(iq[f, 0], np.float32(2.0 / n * np.cos(theta)), out=cf[k])
+            np.multiply(iq[f, 1], np.float32(2.0 / n * np.sin(theta)), out=tmp[k])
+            cf[k] -= tmp[k]
+            cf[k] += dc
+        std = np.maximum(cf, np.float32(0), out=tmp)
+        std *= np.float32(noise.kappa)
+        std += np.float32(noise.sigma_read ** 2)
+        np.sqrt(std, out=std)
+        std *= standard_normal(rng, std.shape)
+        cf += std
+        np.clip(cf, np.float32(0), np.float32(noise.saturation), out=cf)
+        np.rint(cf, out=cf)
+    return c
 
 
 def simulate(geom, freqs, thetas, noise: NoiseModel, rng, edge: EdgeNoise | None = None,
              edge_rng=None):
     """Noisy sensor I/Q (F, 2, H, W) float32 and the clean amplitude (H, W) of one view."""
     amp = amplitude(geom, noise)
-    z = clean_iq(geom.radial, amp, freqs)
+    z = clean_iq(geom.radial, amp, freqs, np.float32)
     if edge is not None:
         z, _ = apply_edge_noise(z, geom.radial, amp, geom.valid, freqs, edge, edge_rng)
     samples = correlation_samples(z, amp, geom.albedo, thetas, noise, rng)
