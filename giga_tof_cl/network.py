@@ -83,10 +83,11 @@ class Network:
         convs.update(decoder_heads(t, with_mu=architecture != "giga-tof-paper"))
         level = {"e0": 0, "e1": 1, "e2": 2, "e3": 3, "d0": 2, "heads": 1, "ref_graph": 3}
         self.weights = {}
+        pooled = ("e0.1", "e1.1", "e2.1")       # the encoder's pool is fused into these
         for name, (weight, bias) in convs.items():
             width = sizes[level[name.split(".")[0]]][1]
-            self.weights[name] = self._track(ops.ConvWeights(rt, weight, bias, width),
-                                             "weight", "bias")
+            cw = ops.ConvWeights(rt, weight, bias, width, even=name in pooled)
+            self.weights[name] = self._track(cw, "weight", "bias")
         heads = self.weights["heads.1"].cout       # 20 guide channels (+ 2 mu logits)
 
         # -- activations ---------------------------------------------------------------
@@ -95,11 +96,11 @@ class Network:
         self.output = pl(2, h, w)                     # cropped result, downloaded
         x0 = pl(2, H, W)                              # padded input: the GLR's anchor
         (h1, w1), (h2, w2), (h3, w3) = sizes[1], sizes[2], sizes[3]
-        e0a, e0 = blk(16, H, W), blk(16, H, W)
-        # The padded input (2 channels in one 16-channel block) is dead once e0.0 has run,
-        # so it shares e0's buffer (-5 MB at 320x240). Lanes 2-15 then hold the previous
-        # frame's e0 when the next input is written; e0.0 reads lanes 0-1 only.
-        xb = e0
+        # e0 (full resolution) is never written: e0.1 writes only its pool p0 (nothing
+        # else reads e0), so the padded input (2 channels in one 16-channel block) has
+        # the buffer to itself; e0 names it as e0.1's unused full-resolution output.
+        e0a, xb = blk(16, H, W), blk(16, H, W)
+        e0 = xb
         p0, e1a, e1 = blk(16, h1, w1), blk(32, h1, w1), blk(32, h1, w1)
         p1, e2a, e2 = blk(32, h2, w2), blk(64, h2, w2), blk(64, h2, w2)
         p2, e3a, e3 = blk(64, h3, w3), blk(64, h3, w3), blk(64, h3, w3)
@@ -116,15 +117,17 @@ class Network:
         glr_out = pl(2, H, W)
 
         conv = self._conv
+        # pooling fused into e0.1 / e1.1 / e2.1 (ops.conv3x3 pooled=); e0 itself is read by
+        # nothing else, so e0.1 writes only its pool p0
         encoder = [
             ops.pad_edge_pl_to_blk(rt, self.input, xb, 2, h, w, H, W),
             ops.pad_edge_pl(rt, self.input, x0, 2, h, w, H, W),
-            conv("e0.0", xb, None, e0a, 2, 0, 0, True), conv("e0.1", e0a, None, e0, 16, 0, 0, True),
-            ops.avgpool2_blk(rt, e0, p0, 16, H, W),
-            conv("e1.0", p0, None, e1a, 16, 0, 1, True), conv("e1.1", e1a, None, e1, 32, 0, 1, True),
-            ops.avgpool2_blk(rt, e1, p1, 32, h1, w1),
-            conv("e2.0", p1, None, e2a, 32, 0, 2, True), conv("e2.1", e2a, None, e2, 64, 0, 2, True),
-            ops.avgpool2_blk(rt, e2, p2, 64, h2, w2),
+            conv("e0.0", xb, None, e0a, 2, 0, 0, True),
+            conv("e0.1", e0a, None, e0, 16, 0, 0, True, pooled=p0, store_full=False),
+            conv("e1.0", p0, None, e1a, 16, 0, 1, True),
+            conv("e1.1", e1a, None, e1, 32, 0, 1, True, pooled=p1),
+            conv("e2.0", p1, None, e2a, 32, 0, 2, True),
+            conv("e2.1", e2a, None, e2, 64, 0, 2, True, pooled=p2),
             conv("e3.0", p2, None, e3a, 64, 0, 3, True), conv("e3.1", e3a, None, e3, 64, 0, 3, True),
         ]
         decoder = [
@@ -211,10 +214,11 @@ class Network:
         self._owned.append(buf)
         return buf
 
-    def _conv(self, name, a, b, out, cin_a, cin_b, level, lrelu):
+    def _conv(self, name, a, b, out, cin_a, cin_b, level, lrelu, pooled=None, store_full=True):
         h, w = self.H >> level, self.W >> level
         return ops.conv3x3(self.rt, a, b, self.weights[name], out, cin_a, cin_b, h, w, lrelu,
-                           label=f"conv3x3 {name}")
+                           label=f"conv3x3 {name}" + (" + pool" if pooled else ""),
+                           pooled=pooled, store_full=store_full)
 
     def _build_giga(self, t, e3, h3, w3):
         rt, up = self.rt, self._upload

@@ -104,19 +104,20 @@ def from_blk(flat: np.ndarray, channels: int, h: int, w: int) -> np.ndarray:
 
 
 # ----------------------------------------------------------------------------- conv.cl
-def conv_tile(cout: int, width: int) -> tuple[int, int]:
+def conv_tile(cout: int, width: int, even: bool = False) -> tuple[int, int]:
     """(NB, XT) register tile (docs/POCL.md): 2 x 16 output channels x 8-10 pixels when
     there are >= 2 output blocks, else 1 x 16 x 10-16 pixels (XT = 20 spilled here:
     16->16 at 320x240 ran 3x slower than XT = 12-16). XT prefers a divisor of the width
-    (no partial tile); NB must divide the output block count."""
+    (no partial tile); NB must divide the output block count. even: XT even (fused
+    pooling, conv.cl POOL)."""
     nblk = blocks(cout)
     nb = 2 if nblk % 2 == 0 else 1
     target = 10 if nb == 2 else 16
     low = 8 if nb == 2 else 10
     for xt in range(target, low - 1, -1):
-        if width % xt == 0:
+        if width % xt == 0 and not (even and xt % 2):
             return nb, xt
-    if width <= target:
+    if width <= target and not (even and width % 2):
         return nb, width
     return nb, target
 
@@ -138,31 +139,44 @@ def conv_weights(weight: np.ndarray, bias: np.ndarray, nb: int):
 class ConvWeights:
     """A conv layer's weights on the device, in the layout its tile wants."""
 
-    def __init__(self, rt, weight: np.ndarray, bias: np.ndarray, width: int, tile=None):
+    def __init__(self, rt, weight: np.ndarray, bias: np.ndarray, width: int, tile=None,
+                 even: bool = False):
         self.cout, self.cin = weight.shape[:2]
-        self.nb, self.xt = conv_tile(self.cout, width) if tile is None else tile
+        self.nb, self.xt = conv_tile(self.cout, width, even) if tile is None else tile
         w, b = conv_weights(weight, bias, self.nb)
         self.weight = rt.upload(w)
         self.bias = rt.upload(b)
 
 
 def conv3x3(rt, a, b, weights: ConvWeights, out, cin_a: int, cin_b: int, h: int, w: int,
-            lrelu: bool, label: str | None = None, group_tiles: int = 16) -> Launch:
+            lrelu: bool, label: str | None = None, group_tiles: int = 16, pooled=None,
+            store_full: bool = True) -> Launch:
     """out = [lrelu](conv3x3(cat(a, b)) + bias), all BLK at h x w. b may be None (cin_b 0).
+    With `pooled` (BLK at h/2 x w/2) also its 2x2 average pooling (conv.cl POOL; then out
+    is written only if store_full).
 
-    Geometry: (ceil(w / XT), h, blocks / NB) work-items, each XT pixels x 16 NB channels;
-    local size about 16 tiles, along x first (the explicit choice matters on PoCL)."""
+    Geometry: (ceil(w / XT), h, blocks / NB) work-items, each XT pixels x 16 NB channels
+    (with pooled: rows 2y and 2y + 1, h / 2 work-items along y); local size about 16
+    tiles, along x first (the explicit choice matters on PoCL)."""
     if cin_a + cin_b != weights.cin:
         raise ValueError(f"conv input channels {cin_a}+{cin_b} != weight's {weights.cin}")
     nb, xt = weights.nb, weights.xt
+    pool = pooled is not None
+    if pool and (xt % 2 or w % 2 or h % 2):
+        raise ValueError(f"fused pooling needs even XT and size, got XT {xt} at {h}x{w}")
     tiles = -(-w // xt)
+    rows = h // 2 if pool else h
     groups = blocks(weights.cout) // nb
-    defines = {"CIN_A": cin_a, "CIN_B": cin_b, "NB": nb, "XT": xt, "LRELU": int(lrelu)}
-    flops = 2 * 9 * (cin_a + cin_b) * weights.cout * h * w
-    nbytes = F32 * h * w * (cin_a + cin_b + weights.cout)
+    defines = {"CIN_A": cin_a, "CIN_B": cin_b, "NB": nb, "XT": xt, "LRELU": int(lrelu),
+               "POOL": int(pool), "STORE_FULL": int(store_full or not pool)}
+    flops = 2 * 9 * (cin_a + cin_b) * weights.cout * h * w + (weights.cout * h * w if pool else 0)
+    written = (weights.cout * h * w if defines["STORE_FULL"] else 0) + (
+        weights.cout * h * w // 4 if pool else 0)
+    nbytes = F32 * ((cin_a + cin_b) * h * w + written)
     return _launch(rt, "conv.cl", "conv3x3",
-                   (a, b if b is not None else a, weights.weight, weights.bias, out, i32(h), i32(w)),
-                   (tiles, h, groups), local_2d(tiles, h, group_tiles), defines,
+                   (a, b if b is not None else a, weights.weight, weights.bias, out,
+                    pooled if pool else out, i32(h), i32(w)),
+                   (tiles, rows, groups), local_2d(tiles, rows, group_tiles), defines,
                    (flops, nbytes), label)
 
 

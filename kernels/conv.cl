@@ -16,11 +16,18 @@
  *   NB            16-channel output blocks per work-item
  *   XT            pixels per work-item along x
  *   LRELU         1: LeakyReLU after the bias
+ *   POOL          1: also write the 2x2 average pooling of the output (MODEL.md §2: the
+ *                 encoder's pool follows e0.1, e1.1, e2.1) to `pooled` (BLK at H/2 x
+ *                 W/2): work-item (tx, y, g) then computes rows 2y and 2y + 1 and sums
+ *                 each 2x2 window in the pool kernel's order (row by row, then x 1/4).
+ *                 Needs XT and W even.
+ *   STORE_FULL    0: with POOL, do not write the full-resolution output (e0 is read by
+ *                 nothing but its pool)
  * Weights are reordered by the wrapper to [Cout/(16 NB)][CIN_A + CIN_B][3][3][16 NB]
  * (zero rows pad Cout to a multiple of 16 NB, so padded output channels stay 0), the
  * bias to [Cout padded].
  *
- * Work-item (tx, y, g): pixels x = tx XT .. tx XT + XT - 1 of row y, output blocks
+ * Work-item (tx, y, g) (POOL 0): pixels x = tx XT .. tx XT + XT - 1 of row y, output blocks
  * g NB .. g NB + NB - 1. When W is not a multiple of XT the last tile reads past the row
  * (into the next row or the buffer's slack, see ops.BLK_SLACK_PIXELS) and stores only
  * x < W.
@@ -48,19 +55,31 @@
         }                                                                         \
     }
 
+#ifndef POOL
+#define POOL 0
+#endif
+#ifndef STORE_FULL
+#define STORE_FULL 1
+#endif
+
 __kernel void conv3x3(__global const float *restrict a,      /* BLK, CIN_A channels */
                       __global const float *restrict b,      /* BLK, CIN_B channels (unused if 0) */
                       __global const float16 *restrict weight,
                       __global const float16 *restrict bias,
                       __global float16 *restrict out,        /* BLK, Cout channels */
+                      __global float16 *restrict pooled,     /* BLK at H/2 x W/2 (POOL) */
                       const int H, const int W)
 {
     const int x0 = get_global_id(0) * XT;
-    const int y = get_global_id(1);
     const int g = get_global_id(2);
     const int wp = W + 2;
     const int plane = (H + 2) * wp * 16;          /* floats per channel block */
+#if POOL
+    float16 pool[NB][XT / 2];
+#endif
 
+    for (int r = 0; r <= POOL; ++r) {
+    const int y = POOL ? 2 * get_global_id(1) + r : get_global_id(1);
     float16 acc[NB][XT];
     _Pragma("unroll")
     for (int nb = 0; nb < NB; ++nb) {
@@ -92,12 +111,33 @@ __kernel void conv3x3(__global const float *restrict a,      /* BLK, CIN_A chann
         __global float16 *dst = out + (g * NB + nb) * (plane / 16) + row;
         _Pragma("unroll")
         for (int i = 0; i < XT; ++i) {
-            float16 r = acc[nb][i];
+            float16 v = acc[nb][i];
 #if LRELU
-            r = r > 0.0f ? r : LRELU_SLOPE * r;
+            v = v > 0.0f ? v : LRELU_SLOPE * v;
 #endif
-            if (x0 + i < W)
-                dst[i] = r;
+            acc[nb][i] = v;
+            if (STORE_FULL && x0 + i < W)
+                dst[i] = v;
         }
+#if POOL
+        _Pragma("unroll")
+        for (int i = 0; i < XT / 2; ++i)
+            pool[nb][i] = r == 0 ? acc[nb][2 * i] + acc[nb][2 * i + 1]
+                                 : (pool[nb][i] + acc[nb][2 * i]) + acc[nb][2 * i + 1];
+#endif
     }
+    }
+
+#if POOL
+    const int ph = H / 2, pw = W / 2;
+    const int prow = (get_global_id(1) + 1) * (pw + 2) + x0 / 2 + 1;
+    _Pragma("unroll")
+    for (int nb = 0; nb < NB; ++nb) {
+        __global float16 *dst = pooled + (g * NB + nb) * (ph + 2) * (pw + 2) + prow;
+        _Pragma("unroll")
+        for (int i = 0; i < XT / 2; ++i)
+            if (x0 + 2 * i < W)
+                dst[i] = pool[nb][i] * 0.25f;
+    }
+#endif
 }

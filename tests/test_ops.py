@@ -84,6 +84,29 @@ def test_conv_20_to_20_prime_width(rt): conv_case(rt, 20, 0, 20, 3, 53, lrelu=Fa
 def test_conv_partial_tile(rt): conv_case(rt, 16, 0, 16, 4, 37)
 
 
+@pytest.mark.parametrize("cin,cout,h,w,store_full", [(16, 16, 8, 32, False), (16, 32, 6, 20, True),
+                                                   (32, 64, 4, 10, True), (2, 16, 2, 2, True)])
+def test_conv_fused_pool(rt, cin, cout, h, w, store_full):
+    """conv + LeakyReLU with the 2x2 average pool fused (the encoder's e0.1-e2.1): the
+    pooled output, and the full one when stored, equal torch's."""
+    a = rand((cin, h, w), 50)
+    weight, bias = rand((cout, cin, 3, 3), 51, 0.2), rand((cout,), 52)
+    full = ref.lrelu(F.conv2d(t(a), torch.from_numpy(weight), torch.from_numpy(bias), padding=1))
+    cw = ops.ConvWeights(rt, weight, bias, w, even=True)
+    out, pooled = ops.alloc_blk(rt, cout, h, w), ops.alloc_blk(rt, cout, h // 2, w // 2)
+    ops.conv3x3(rt, rt.upload(ops.to_blk(a)), None, cw, out, cin, 0, h, w, True,
+                pooled=pooled, store_full=store_full).enqueue(rt.queue)
+    flat = rt.download(pooled, (ops.blk_nbytes(cout, h // 2, w // 2) // 4,))
+    got = ops.from_blk(flat, cout, h // 2, w // 2)
+    assert np.array_equal(flat, ops.to_blk(got)), "pool wrote outside the interior"
+    check(got, F.avg_pool2d(full, 2)[0].numpy())
+    got_full = ops.from_blk(rt.download(out, (ops.blk_nbytes(cout, h, w) // 4,)), cout, h, w)
+    if store_full:
+        check(got_full, full[0].numpy())
+    else:
+        assert not got_full.any()
+
+
 def test_conv_tile_divides_blocks():
     for cout in (2, 16, 18, 20, 32, 64):
         for width in (1, 5, 37, 40, 53, 320):
