@@ -101,11 +101,21 @@ def _check_readable(path) -> Path:
 
 # --- OpenEXR ---------------------------------------------------------------------------------
 
-def write_exr(path, channels: dict, half=(), attrs: dict | None = None) -> None:
-    """Write named (H, W) channels as one scanline EXR, ZIP-compressed: float32, or half for
-    the names in `half`. attrs: custom header attributes (str, int or float values)."""
+#: write_exr's compressions. All are lossless except pxr24 on float32 channels, which it
+#: rounds to 16 significant bits (lossless on float32 data already rounded so, and on half).
+EXR_COMPRESSIONS = ("zip", "zips", "pxr24", "piz", "zstd", "none")
+
+
+def write_exr(path, channels: dict, half=(), attrs: dict | None = None,
+              compression: str = "zip") -> None:
+    """Write named (H, W) channels as one scanline EXR, `compression` (EXR_COMPRESSIONS;
+    default ZIP): float32, or half for the names in `half`. attrs: custom header attributes
+    (str, int or float values)."""
     import OpenEXR
 
+    if compression not in EXR_COMPRESSIONS:
+        raise InputError(f"{path}: unknown EXR compression {compression!r} "
+                         f"(known: {', '.join(EXR_COMPRESSIONS)})")
     if not channels:
         raise InputError(f"{path}: no channels to write")
     unknown_half = set(half) - set(channels)
@@ -124,7 +134,8 @@ def write_exr(path, channels: dict, half=(), attrs: dict | None = None) -> None:
         elif a.shape != shape:
             raise InputError(f"{path}: channel '{name}' has shape {a.shape}, others {shape}")
         pixels[name] = np.ascontiguousarray(a, dtype=np.float16 if name in half else np.float32)
-    header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
+    header = {"compression": getattr(OpenEXR, f"{compression.upper()}_COMPRESSION"),
+              "type": OpenEXR.scanlineimage}
     for key, value in (attrs or {}).items():
         if key in _EXR_STANDARD_ATTRS:
             raise InputError(f"{path}: '{key}' is a reserved EXR header attribute")
@@ -353,9 +364,10 @@ def _checked_frame(iq, freqs, channels, path) -> Frame:
         raise InputError(f"{path}: {e}") from None
 
 
-def write_frame(path, frame: Frame, half=()) -> None:
+def write_frame(path, frame: Frame, half=(), compression: str = "zip") -> None:
     """Write a frame as .exr (channels f{k}.I/Q + frame.channels; frequencies in the header
-    attribute 'frequencies_hz') or .npz (keys 'iq', 'frequencies_hz', channel names)."""
+    attribute 'frequencies_hz'; `half` and `compression` as in write_exr) or .npz (keys
+    'iq', 'frequencies_hz', channel names)."""
     path = Path(path)
     suffix = path.suffix.lower()
     if suffix == ".exr":
@@ -367,7 +379,7 @@ def write_frame(path, frame: Frame, half=()) -> None:
             if _IQ_NAME.match(name):
                 raise InputError(f"frame channel '{name}' clashes with the I/Q channel names")
             channels[name] = a
-        write_exr(path, channels, half=half,
+        write_exr(path, channels, half=half, compression=compression,
                   attrs={FREQUENCIES_ATTR: _format_frequencies(frame.frequencies_hz)})
     elif suffix == ".npz":
         reserved = {"iq", FREQUENCIES_ATTR} & set(frame.channels)

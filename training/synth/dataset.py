@@ -1,12 +1,12 @@
 """Synthetic DVToF-like sequences and datasets: generation, writing and reading (torch-free).
 
-A sequence folder holds `frame_00000.exr`, ... and `manifest.json`. Each EXR (ZIP) stores
+A sequence folder holds `frame_00000.exr`, ... and `manifest.json`. Each EXR (PXR24) stores
 
     f{k}.I, f{k}.Q      half    noisy sensor I/Q per frequency (integer ADC counts summed by
                                 eq. (3): exact in half up to 2048, 11 significant bits above)
     gt.depth            float32 radial distance in metres, 0 where not gt.valid, rounded to
                                 16 significant bits (relative error <= 1.5e-5: 0.15 mm at
-                                10 m) so that ZIP can compress it
+                                10 m): PXR24 stores it losslessly in 3 bytes
     gt.amplitude        half    clean signal amplitude A (0 where not gt.valid)
     gt.valid            half    1 where the geometry lies within 0.3-10 m
     gt.flow.u, gt.flow.v half    backward flow to the previous frame, pixels (0 in frame 0);
@@ -28,13 +28,13 @@ folders, and `dataset.json`. Train and test scenes come from disjoint scene seed
 """
 from __future__ import annotations
 
+import collections
 import contextlib
 import json
 import os
-import queue
 import secrets
 import shutil
-import threading
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -48,13 +48,14 @@ from . import scene as scenes
 from .render import Renderer
 from .tofsim import EdgeNoise, NoiseModel, backward_flow, simulate
 
-GENERATOR_VERSION = "1"
+GENERATOR_VERSION = "2"  # 2: float32 simulation, Box-Muller noise, PXR24 files
 MANIFEST = "manifest.json"
 DATASET_MANIFEST = "dataset.json"
 MIN_SIZE, MAX_SIZE = 16, 4096
 MAX_FRAMES = 100_000
 HALF_CHANNELS = ("gt.amplitude", "gt.valid", "gt.occluded", "gt.flow.u", "gt.flow.v")
 DEPTH_SIGNIFICANT_BITS = 16
+EXR_COMPRESSION = "pxr24"
 SPLITS = ("train", "test", "test-edge")
 
 
@@ -108,7 +109,7 @@ def parse_size(text: str):
 
 def round_significand(a, bits: int):
     """float32 `a` rounded to `bits` significant bits (round half up on the magnitude): the
-    dropped low mantissa bits become zero bytes that ZIP removes."""
+    dropped low mantissa bits are zero (PXR24 then stores the value losslessly)."""
     u = np.ascontiguousarray(a, dtype=np.float32).view(np.uint32)
     drop = 24 - bits
     u = (u + np.uint32(1 << (drop - 1))) & np.uint32((0xFFFFFFFF << drop) & 0xFFFFFFFF)
@@ -159,8 +160,13 @@ def generate(spec: SequenceSpec, variants=None, renderer: Renderer | None = None
     derived gt.f{k} channels; see `with_clean_iq`)."""
     spec = spec.resolved()
     variants = (spec.edge_noise,) if variants is None else tuple(variants)
-    preset = tof.get_preset(spec.preset)
-    freqs, thetas = preset.frequencies_hz, preset.thetas
+    for t, geom, gt in _geometry(spec, renderer, plan, frames):
+        yield t, simulate_frame(spec, t, geom, gt, variants)
+
+
+def _geometry(spec: SequenceSpec, renderer, plan, frames):
+    """Yield (t, GeometryFrame, ground-truth channels without gt.amplitude) of a resolved
+    spec: the part of a frame that needs the renderer (one GL context, one thread)."""
     scene, poses, intrinsics = plan or plan_sequence(spec)
     own = renderer is None
     renderer = renderer or Renderer(intrinsics)
@@ -187,18 +193,26 @@ def generate(spec: SequenceSpec, variants=None, renderer: Renderer | None = None
                 "gt.flow.u": flow[0], "gt.flow.v": flow[1],
                 "gt.occluded": occluded.astype(np.float32),
             }
-            out = {}
-            for edge in variants:
-                rng = _seed_rng(spec.seed, t, 0x70F)
-                iq, amp = simulate(geom, freqs, thetas, spec.noise, rng,
-                                   spec.edge if edge else None, _seed_rng(spec.seed, t, 0xED6E))
-                out[edge] = io.Frame(iq, freqs, {
-                    **gt, "gt.amplitude": np.where(valid, amp, 0).astype(np.float32)})
-            yield t, out
+            yield t, geom, gt
             previous, previous_t = geom, t
     finally:
         if own:
             renderer.close()
+
+
+def simulate_frame(spec: SequenceSpec, t: int, geom, gt: dict, variants) -> dict:
+    """{edge_noise: Frame} of frame t of a resolved spec from its render and ground truth.
+    Depends on nothing but its arguments (the noise is seeded by (seed, t)), so frames can be
+    simulated in any order or thread."""
+    preset = tof.get_preset(spec.preset)
+    out = {}
+    for edge in variants:
+        rng = _seed_rng(spec.seed, t, 0x70F)
+        iq, amp = simulate(geom, preset.frequencies_hz, preset.thetas, spec.noise, rng,
+                           spec.edge if edge else None, _seed_rng(spec.seed, t, 0xED6E))
+        amp[~geom.valid] = 0
+        out[edge] = io.Frame(iq, preset.frequencies_hz, {**gt, "gt.amplitude": amp})
+    return out
 
 
 def generate_frames(spec: SequenceSpec, renderer=None, frames=None):
@@ -220,43 +234,22 @@ def with_clean_iq(frame: io.Frame) -> io.Frame:
 
 def write_frame(path, frame: io.Frame):
     half = tuple(f"f{k}.{c}" for k in range(frame.iq.shape[0]) for c in "IQ") + HALF_CHANNELS
-    io.write_frame(path, frame, half=half)
+    # PXR24: lossless here (half channels, and gt.depth already has 16 significant bits),
+    # smaller and faster than ZIP on these frames
+    io.write_frame(path, frame, half=half, compression=EXR_COMPRESSION)
 
 
-class _BackgroundWriter:
-    """One writer thread behind a short queue (the OpenEXR binding releases the GIL while it
-    compresses); the first write error is raised in the caller's thread."""
+#: threads that simulate and write frames while the calling thread renders the next ones
+#: (numpy's ufuncs and the OpenEXR compressor release the GIL); frames in flight at most
+PIPELINE_THREADS = 2
+PIPELINE_DEPTH = 6
 
-    def __init__(self, depth=4):
-        self.queue = queue.Queue(maxsize=depth)
-        self.error = None
-        self.thread = threading.Thread(target=self._run, daemon=True)
 
-    def _run(self):
-        while True:
-            item = self.queue.get()
-            if item is None:
-                return
-            if self.error is None:
-                try:
-                    write_frame(*item)
-                except Exception as e:  # noqa: BLE001 -- reported by submit/close
-                    self.error = e
-
-    def submit(self, path, frame):
-        if self.error is not None:
-            raise self.error
-        self.queue.put((path, frame))
-
-    def __enter__(self):
-        self.thread.start()
-        return self
-
-    def __exit__(self, *exc):
-        self.queue.put(None)
-        self.thread.join()
-        if self.error is not None and exc[0] is None:
-            raise self.error
+def _simulate_and_write(spec, t, geom, gt, folders):
+    frames = simulate_frame(spec, t, geom, gt, tuple(folders))
+    for edge, frame in frames.items():
+        write_frame(folders[edge] / frame_name(t), frame)
+    return len(frames)
 
 
 # ---------------------------------------------------------------- folders
@@ -314,12 +307,24 @@ def _write_sequences(folders: dict, spec: SequenceSpec, renderer, progress=None)
     for folder in folders.values():
         folder.mkdir(parents=True, exist_ok=True)
     plan = plan_sequence(spec)
-    with _BackgroundWriter() as writer:  # EXR compression overlaps the next frame's render
-        for t, frames in generate(spec, variants=tuple(folders), renderer=renderer, plan=plan):
-            for edge, frame in frames.items():
-                writer.submit(folders[edge] / frame_name(t), frame)
-            if progress is not None:
-                progress(len(frames))
+    # The renderer (and flow) run here, simulation and EXR writing in worker threads; every
+    # frame depends only on its own render and seed, so the files do not depend on timing.
+    with ThreadPoolExecutor(PIPELINE_THREADS, thread_name_prefix="synth") as pool:
+        pending = collections.deque()
+        try:
+            for t, geom, gt in _geometry(spec, renderer, plan, None):
+                pending.append(pool.submit(_simulate_and_write, spec, t, geom, gt, folders))
+                while len(pending) > PIPELINE_DEPTH or (pending and pending[0].done()):
+                    done = pending.popleft().result()
+                    if progress is not None:
+                        progress(done)
+            while pending:
+                done = pending.popleft().result()
+                if progress is not None:
+                    progress(done)
+        finally:
+            for fut in pending:  # after an error: stop what has not started
+                fut.cancel()
     for edge, folder in folders.items():
         _write_json(folder / MANIFEST, manifest_for(spec, plan[2], plan[1], edge))
 
