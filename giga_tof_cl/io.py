@@ -134,8 +134,8 @@ def write_exr(path, channels: dict, half=(), attrs: dict | None = None,
         elif a.shape != shape:
             raise InputError(f"{path}: channel '{name}' has shape {a.shape}, others {shape}")
         pixels[name] = np.ascontiguousarray(a, dtype=np.float16 if name in half else np.float32)
-    header = {"compression": getattr(OpenEXR, f"{compression.upper()}_COMPRESSION"),
-              "type": OpenEXR.scanlineimage}
+    method = "NO" if compression == "none" else compression.upper()
+    header = {"compression": getattr(OpenEXR, f"{method}_COMPRESSION"), "type": OpenEXR.scanlineimage}
     for key, value in (attrs or {}).items():
         if key in _EXR_STANDARD_ATTRS:
             raise InputError(f"{path}: '{key}' is a reserved EXR header attribute")

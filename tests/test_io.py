@@ -69,6 +69,23 @@ def test_exr_half_channels_within_half_precision(tmp_path):
     assert attrs["note"] == "x" and attrs["n"] == 3
 
 
+@pytest.mark.parametrize("compression", io.EXR_COMPRESSIONS)
+def test_exr_compressions_round_trip(tmp_path, compression):
+    rng = np.random.default_rng(2)
+    full = rng.uniform(-100, 100, (19, 11)).astype(np.float32)
+    halfc = rng.normal(0, 3000, (19, 11)).astype(np.float16)
+    path = tmp_path / "c.exr"
+    io.write_exr(path, {"a": full, "b": halfc}, half=("b",), compression=compression)
+    channels, _ = io.read_exr(path)
+    np.testing.assert_array_equal(channels["b"], halfc.astype(np.float32))
+    if compression == "pxr24":  # float32 rounded to 16 significant bits, never more
+        np.testing.assert_allclose(channels["a"], full, rtol=2 ** -16)
+    else:
+        np.testing.assert_array_equal(channels["a"], full)
+    with pytest.raises(InputError, match="compression"):
+        io.write_exr(tmp_path / "x.exr", {"a": full}, compression="lzw")
+
+
 def test_exr_writer_rejects_bad_channels(tmp_path):
     path = tmp_path / "bad.exr"
     with pytest.raises(InputError, match="shape"):

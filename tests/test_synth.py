@@ -6,7 +6,7 @@ from giga_tof_train.metrics import warp_bilinear
 from giga_tof_train.synth import camera, dataset, scene, tofsim
 from giga_tof_train.synth.render import Renderer
 
-from giga_tof_cl import tof
+from giga_tof_cl import io, tof
 from giga_tof_cl.errors import InputError
 
 K = camera.intrinsics_for(96, 72)
@@ -265,3 +265,42 @@ def test_missing_egl_names_the_debian_packages(monkeypatch):
     monkeypatch.setattr(moderngl, "create_standalone_context", no_egl)
     with pytest.raises(DeviceError, match="libegl1.*libegl-mesa0.*libgl1-mesa-dri"):
         create_context()
+
+
+def test_box_muller_normals_have_standard_normal_moments():
+    z = tofsim.standard_normal(np.random.default_rng(5), (3, 333, 1001))  # odd count
+    assert z.shape == (3, 333, 1001) and z.dtype == np.float32 and np.isfinite(z).all()
+    flat = z.ravel().astype(np.float64)
+    assert abs(flat.mean()) < 5e-3 and abs(flat.std() - 1) < 5e-3
+    assert abs(np.mean(flat ** 4) - 3) < 0.05  # Gaussian kurtosis, not e.g. uniform's 1.8
+    assert abs(np.mean(np.abs(flat) > 3) - 2.7e-3) < 5e-4  # the tails are there
+    half = flat.size // 2  # the cos and sin halves of each pair are uncorrelated
+    assert abs(np.corrcoef(flat[:half], flat[half:2 * half])[0, 1]) < 5e-3
+
+
+def test_frame_files_store_each_channel_losslessly_at_its_type(tmp_path):
+    spec = dataset.SequenceSpec(width=40, height=24, frames=2, seed=6)
+    out = dataset.write_sequence(tmp_path / "s", spec)
+    for t, variants in dataset.generate(spec):
+        want = variants[False]
+        got = io.read_frame(out / dataset.frame_name(t))
+        np.testing.assert_array_equal(got.iq, want.iq.astype(np.float16).astype(np.float32))
+        assert set(got.channels) == set(want.channels)
+        for name, a in want.channels.items():
+            kind = np.float16 if name in dataset.HALF_CHANNELS else np.float32
+            np.testing.assert_array_equal(got.channels[name], a.astype(kind).astype(np.float32), name)
+        assert np.any(got.channels["gt.depth"] != got.channels["gt.depth"].astype(np.float16))
+
+
+def test_a_failing_frame_write_leaves_no_output(tmp_path, monkeypatch):
+    real = dataset.write_frame
+
+    def fail_on_frame_2(path, frame):
+        if path.name == dataset.frame_name(2):
+            raise OSError("disk full")
+        real(path, frame)
+
+    monkeypatch.setattr(dataset, "write_frame", fail_on_frame_2)
+    with pytest.raises(OSError, match="disk full"):
+        dataset.write_sequence(tmp_path / "s", dataset.SequenceSpec(width=32, height=24, frames=5))
+    assert not any(tmp_path.iterdir())
