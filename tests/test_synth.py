@@ -304,3 +304,13 @@ def test_a_failing_frame_write_leaves_no_output(tmp_path, monkeypatch):
     with pytest.raises(OSError, match="disk full"):
         dataset.write_sequence(tmp_path / "s", dataset.SequenceSpec(width=32, height=24, frames=5))
     assert not any(tmp_path.iterdir())
+
+
+def test_files_do_not_depend_on_the_pipeline_threads(tmp_path, monkeypatch):
+    spec = dataset.SequenceSpec(width=40, height=30, frames=4, seed=13)
+    a = dataset.write_sequence(tmp_path / "a", spec)
+    monkeypatch.setattr(dataset, "PIPELINE_THREADS", 1)
+    monkeypatch.setattr(dataset, "PIPELINE_DEPTH", 1)
+    b = dataset.write_sequence(tmp_path / "b", spec)
+    for p in sorted(a.iterdir()):
+        assert p.read_bytes() == (b / p.name).read_bytes(), p.name
