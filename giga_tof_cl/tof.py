@@ -124,8 +124,8 @@ def depth_amplitude_to_iq(depth, amplitude, f, precision=np.float64):
     The phase is formed from the fractional number of cycles 2 f r / c so that long
     ranges keep their precision. Returns (i, q) float32, broadcast over depth and amplitude.
     `precision` float32 computes in float32 (several times faster; the phase is then good
-    to ~1e-7 cycles per cycle of range, 3e-6 rad at 10 m and 60 MHz: for simulation, where
-    the noise is far larger; ground truth uses the float64 default)."""
+    to ~1.5e-6 rad at 10 m and 59 MHz, 5e-6 rad at 120 MHz: for simulation, where the noise
+    is far larger; ground truth uses the float64 default)."""
     precision = np.dtype(precision)
     if precision not in (np.float32, np.float64):
         raise InputError(f"precision must be float32 or float64, got {precision}")
