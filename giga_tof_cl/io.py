@@ -8,6 +8,7 @@ temporary file in the destination folder and renames it into place (`atomic_writ
 from __future__ import annotations
 
 import contextlib
+import functools
 import os
 import re
 import secrets
@@ -104,6 +105,35 @@ def _check_readable(path) -> Path:
 #: write_exr's compressions. All are lossless except pxr24 on float32 channels, which it
 #: rounds to 16 significant bits (lossless on float32 data already rounded so, and on half).
 EXR_COMPRESSIONS = ("zip", "zips", "pxr24", "piz", "zstd", "none")
+
+
+def set_zip_compression_level(level: int) -> bool:
+    """Set the deflate level (1 fastest .. 9 smallest; OpenEXR's default is 4) that OpenEXR
+    uses from now on, in this process, for ZIP, ZIPS and PXR24 -- all still lossless. The
+    Python binding has no per-file setting, so this calls OpenEXRCore's C function
+    exr_set_default_zip_compression_level in the binding's own library. Returns False, and
+    changes nothing, where that function is not found."""
+    if not isinstance(level, int) or not 1 <= level <= 9:
+        raise InputError(f"zip compression level must be an integer in [1, 9], got {level!r}")
+    setter = _zip_level_setter()
+    if setter is None:
+        return False
+    setter(level)
+    return True
+
+
+@functools.lru_cache(maxsize=1)
+def _zip_level_setter():
+    import ctypes
+
+    import OpenEXR
+
+    try:
+        setter = ctypes.CDLL(OpenEXR.__file__).exr_set_default_zip_compression_level
+    except (OSError, AttributeError):
+        return None
+    setter.argtypes, setter.restype = [ctypes.c_int], None
+    return setter
 
 
 def write_exr(path, channels: dict, half=(), attrs: dict | None = None,

@@ -86,6 +86,26 @@ def test_exr_compressions_round_trip(tmp_path, compression):
         io.write_exr(tmp_path / "x.exr", {"a": full}, compression="lzw")
 
 
+def test_zip_compression_level_trades_size_and_stays_lossless(tmp_path):
+    y, x = np.mgrid[:64, :96]
+    noisy = (1000 * np.sin(x / 7.0) * np.cos(y / 5.0)
+             + np.random.default_rng(3).normal(0, 3, x.shape)).astype(np.float16)
+    sizes = {}
+    try:
+        for level in (1, 9):
+            assert io.set_zip_compression_level(level)
+            path = tmp_path / f"l{level}.exr"
+            io.write_exr(path, {"a": noisy}, half=("a",))
+            np.testing.assert_array_equal(io.read_exr(path)[0]["a"], noisy.astype(np.float32))
+            sizes[level] = path.stat().st_size
+    finally:
+        io.set_zip_compression_level(4)  # OpenEXR's default
+    assert sizes[9] < sizes[1]
+    for bad in (0, 10, 2.5, "1"):
+        with pytest.raises(InputError, match="level"):
+            io.set_zip_compression_level(bad)
+
+
 def test_exr_writer_rejects_bad_channels(tmp_path):
     path = tmp_path / "bad.exr"
     with pytest.raises(InputError, match="shape"):
