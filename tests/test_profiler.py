@@ -1,0 +1,43 @@
+"""`giga-tof profile` end to end and giga_tof_cl.profiler: every launch of a frame is
+recorded with its analytic (FLOP, byte) counts, so every kernel row has GFLOP/s and GB/s;
+--json, --trace (Chrome trace events) and --plot (PNG) are written."""
+import json
+
+import pytest
+import torch
+
+from giga_tof_cl.cli import main
+from giga_tof_cl.modelfile import default_metadata, save_model
+from giga_tof_train.models import build_model, to_tensors
+
+
+@pytest.fixture(scope="module")
+def model_path(tmp_path_factory):
+    torch.manual_seed(0)
+    path = tmp_path_factory.mktemp("model") / "giga-tof.safetensors"
+    return save_model(path, to_tensors(build_model("giga-tof").eval()),
+                      default_metadata("giga-tof"))
+
+
+def test_profile_json_trace_plot(tmp_path, model_path, capsys):
+    report, trace, plot = tmp_path / "p.json", tmp_path / "p.trace.json", tmp_path / "p.png"
+    with pytest.raises(SystemExit) as e:
+        main(["profile", "--model", str(model_path), "--size", "40x24", "--frames", "2",
+              "--json", str(report), "--trace", str(trace), "--plot", str(plot)])
+    assert e.value.code in (0, None)
+    assert "ms/frame wall" in capsys.readouterr().out
+    r = json.loads(report.read_text())
+    assert r["frames"] == 2 and r["architecture"] == "giga-tof" and r["device_memory_mb"] > 0
+    assert 0 < r["device_ms"] <= r["frame_ms"]
+    kernels = {k["kernel"]: k for k in r["kernels"]}
+    for name in ("conv3x3 heads.0", "conv3x3 e0.1 + pool", "fuse_release", "giga_attention"):
+        assert name in kernels, name
+    for k in r["kernels"]:
+        assert k["gflops"] is not None and k["gbytes_s"] is not None, k["kernel"]
+        assert k["launches"] % 2 == 0, k["kernel"]       # the same chain each frame
+    assert abs(sum(k["share"] for k in r["kernels"]) - 1) < 1e-6
+    events = json.loads(trace.read_text())["traceEvents"]
+    assert len(events) == sum(k["launches"] for k in r["kernels"])
+    assert {ev["args"]["frame"] for ev in events} == {0, 1}
+    assert all(ev["ph"] == "X" and ev["dur"] >= 0 for ev in events)
+    assert plot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
