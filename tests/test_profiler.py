@@ -5,10 +5,10 @@ import json
 
 import pytest
 import torch
+from giga_tof_train.models import build_model, to_tensors
 
 from giga_tof_cl.cli import main
 from giga_tof_cl.modelfile import default_metadata, save_model
-from giga_tof_train.models import build_model, to_tensors
 
 
 @pytest.fixture(scope="module")
