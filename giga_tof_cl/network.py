@@ -160,8 +160,13 @@ class Network:
             glr = [ops.fuse_paper(rt, g_rows, *stencil_in, weights, degree, lambda0, H, W,
                                   c["lambda_max"], rows=self.up8_rows, g_rows=g_up)]
             scratch = [pl(2, H, W) for _ in range(3)]
+            band_scratch = None
+            if ops.glr_fused_pays(rt):
+                band_scratch = rt.alloc(ops.paper_glr_fused_scratch_nbytes(
+                    H, W, c["inner_iterations"]))
+                self._owned.append(band_scratch)
             glr += ops.paper_glr(rt, x0, weights, degree, lambda0, t["glr.lam"], glr_out, H, W,
-                                 c["inner_iterations"], c["lambda_max"], scratch)
+                                 c["inner_iterations"], c["lambda_max"], scratch, band_scratch)
         else:
             stencil = pl(18, H, W)
             if architecture == "giga-tof":

@@ -471,12 +471,31 @@ class Copy:
                                        wait_for=wait_for)
 
 
+def paper_glr_fused_scratch_nbytes(h: int, w: int, inner_iterations: int,
+                                   band: int = GLR_BAND) -> int:
+    return -(-h // band) * 2 * (band + 2 * inner_iterations) * w * F32
+
+
+def paper_glr_fused(rt, x, weights, degree, lam, out, scratch, component: int, h, w,
+                    inner_iterations: int, band: int = GLR_BAND) -> Launch:
+    """All P inner iterations of eq. (14) for one component in one launch (glr.cl
+    paper_glr_fused, row bands with halos): out [h][w] = the component's new state."""
+    work = (9 * 2 * 5 * h * w * inner_iterations, F32 * 23 * h * w)
+    return _launch(rt, "glr.cl", "paper_glr_fused",
+                   (x, weights, degree, lam, out, scratch, i32(component),
+                    i32(inner_iterations), i32(h), i32(w)),
+                   (-(-h // band),), (1,), {"VW": vector_width(w), "BAND": band}, work)
+
+
 def paper_glr(rt, y, weights, degree, lambda0, lam, out, h, w, inner_iterations: int,
-              lambda_max: float, scratch) -> list:
+              lambda_max: float, scratch, band_scratch=None, band: int = GLR_BAND) -> list:
     """giga-tof-paper unrolled GLR, eq. (14)-(15) (MODEL.md §5, schedule as
     giga_tof_train.models.glr_paper): R = 1 + len(lam) stages, components I then Q, P inner
     iterations each. `out` [2][h][w] holds the GLR state x (x^0 = y, updated per component);
-    scratch = three [2][h][w] buffers (two inner-iteration planes, the later stages' Lambda)."""
+    scratch = three [2][h][w] buffers (two inner-iteration planes, the later stages' Lambda).
+    With band_scratch (paper_glr_fused_scratch_nbytes(h, w, P, band) bytes) each
+    component's P inner iterations are one paper_glr_fused launch and a copy back into out
+    (CPU devices)."""
     z = scratch[:2]
     lam_buf = scratch[2]
     plane = h * w * F32
@@ -489,6 +508,11 @@ def paper_glr(rt, y, weights, degree, lambda0, lam, out, h, w, inner_iterations:
             else:
                 seq.append(paper_lambda(rt, out, lam_buf, c, float(lam[r - 2, c]), lambda_max, h, w))
                 lam_c = lam_buf
+            if band_scratch is not None:
+                seq += [paper_glr_fused(rt, out, weights, degree, lam_c, z[0], band_scratch, c,
+                                        h, w, inner_iterations, band),
+                        Copy(rt, z[0], out, plane, 0, c * plane)]
+                continue
             for i in range(inner_iterations):
                 src = out if i == 0 else z[(i - 1) % 2]
                 last = i == inner_iterations - 1

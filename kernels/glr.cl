@@ -336,3 +336,60 @@ __kernel void paper_glr_iteration(__global const float *x,                 /* [2
     const floatv L = V(lambda + i);
     V_OUT(out + i) = (V(x + i) + L * s) / (1.0f + L * V(degree + i));
 }
+
+/* All n inner iterations of paper_glr_iteration for component c in one launch, over row
+ * bands with halos as glr_fused (work-item: one band of BAND rows): z^0 = x_c, then
+ * z^i = (x_c + L_c sum_d Wt_c[d] z^{i-1}(p + off_d)) / (1 + L_c Dt_c) on the band grown
+ * by n - i rows each side, kept in two row buffers of `scratch`; z^n is written to `out`
+ * ([H][W], not x: other bands still read x_c for their halos). */
+#ifdef BAND
+__kernel void paper_glr_fused(__global const float *restrict x,        /* [2][H][W] */
+                              __global const float *restrict weights,  /* [2][9][H][W] */
+                              __global const float *restrict degree,   /* [2][H][W] */
+                              __global const float *restrict lambda,   /* [2][H][W] */
+                              __global float *restrict out,            /* [H][W] */
+                              __global float *restrict scratch,        /* [bands][2][BAND + 2n][W] */
+                              const int c, const int n, const int H, const int W)
+{
+    const int band = get_global_id(0);
+    const int hw = H * W, y0 = band * BAND, y1 = min(y0 + BAND, H);
+    const int rows = BAND + 2 * n;
+    __global float *z[2];
+    z[0] = scratch + band * 2 * rows * W;
+    z[1] = z[0] + rows * W;
+    for (int y = max(0, y0 - n); y < min(H, y1 + n); ++y)
+        for (int px = 0; px < W; px += VW)
+            V_OUT(z[0] + (y - y0 + n) * W + px) = V(x + c * hw + y * W + px);
+    for (int it = 1; it <= n; ++it) {
+        __global const float *src = z[(it - 1) & 1];
+        __global float *dst = z[it & 1];
+        for (int py = max(0, y0 - (n - it)); py < min(H, y1 + (n - it)); ++py)
+            for (int px = 0; px < W; px += VW) {
+                const int p = py * W + px;
+                __global const float *wt = weights + c * TAPS * hw + p;
+                floatv s = 0.0f;
+                _Pragma("unroll")
+                for (int dy = -1; dy <= 1; ++dy) {
+                    const int qy = py + dy;
+                    if (qy < 0 || qy >= H)
+                        continue;
+                    __global const float *row = src + (qy - y0 + n) * W + px;
+                    const floatv zc = V(row);
+                    const float zl = px > 0 ? row[-1] : 0.0f;
+                    const float zr = px + VW < W ? row[VW] : 0.0f;
+                    const int d = 3 * (dy + 1);
+                    s += V(wt + d * hw) * FROM_LEFT(zl, zc);
+                    s += V(wt + (d + 1) * hw) * zc;
+                    s += V(wt + (d + 2) * hw) * FROM_RIGHT(zc, zr);
+                }
+                const int i = c * hw + p;
+                const floatv L = V(lambda + i);
+                const floatv v = (V(x + i) + L * s) / (1.0f + L * V(degree + i));
+                if (it < n)
+                    V_OUT(dst + (py - y0 + n) * W + px) = v;
+                else
+                    V_OUT(out + p) = v;
+            }
+    }
+}
+#endif

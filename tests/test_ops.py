@@ -299,6 +299,22 @@ def test_glr_fused(rt, h, w, band, n):
     check(run_pl(rt, launches, [x0, mu, kernel, G], (2, h, w)), want, 1e-5)
 
 
+@pytest.mark.parametrize("h,w,band", [(8, 8, 16), (37, 16, 4), (24, 40, 16)])
+def test_glr_paper_fused(rt, h, w, band):
+    """The paper's GLR with each component's inner iterations in one banded launch."""
+    y = rand((2, h, w), 53)
+    weights = np.abs(rand((2, 9, h, w), 54, 0.3))
+    lambda0 = 10 * torch.sigmoid(t(rand((2, h, w), 55))).numpy()[0]
+    lam = np.array([[0.3, -0.7]], np.float32)
+    want = ref.glr_paper(t(y), t(weights), t(lambda0), torch.from_numpy(lam), 3, 10.0)[0].numpy()
+
+    def launches(yb, wb, db, l0b, out):
+        band_scratch = rt.alloc(ops.paper_glr_fused_scratch_nbytes(h, w, 3, band))
+        return ops.paper_glr(rt, yb, wb, db, l0b, lam, out, h, w, 3, 10.0,
+                             [rt.alloc(y.nbytes) for _ in range(3)], band_scratch, band)
+    check(run_pl(rt, launches, [y, weights, weights.sum(axis=1), lambda0], (2, h, w)), want, 1e-5)
+
+
 def test_fuse_release(rt):
     h, w = 8, 16
     G, conf = rand((20, h, w), 17, 2.0), torch.sigmoid(t(rand((1, h, w), 18))).numpy()[0]
