@@ -269,14 +269,17 @@ def resample_x(rt, src, rows, table: ResampleTable, channels: int, h: int, w: in
                src_blk: bool = False) -> Launch:
     """x step: PL (or BLK, src_blk) (C, h, w) -> PL rows (C, h, table.n_out). Per output."""
     ow = table.n_out
-    if src_blk:     # per 16-channel block (contiguous in BLK)
+    defines = {"TAPS": table.taps}
+    if src_blk:     # per 16-channel block (contiguous in BLK), XR outputs per work-item
+        xr = vector_width(ow)
         args = (src, rows, table.index, table.weight, i32(channels), i32(h), i32(w), i32(ow))
-        grid = (ow, h, blocks(channels))
+        grid = (ow // xr, h, blocks(channels))
+        defines["XR"] = xr
     else:
         args = (src, rows, table.index, table.weight, i32(h), i32(w), i32(ow))
         grid = (ow, h, channels)
     return _launch(rt, "resample.cl", "resample_x_blk" if src_blk else "resample_x_pl",
-                   args, grid, local_2d(ow, h, 64), {"TAPS": table.taps},
+                   args, grid, local_2d(grid[0], h, 64), defines,
                    work=(2 * table.taps * channels * h * ow,
                          F32 * (table.taps + 1) * channels * h * ow))
 

@@ -137,25 +137,45 @@ __kernel void resample_x_pl(__global const float *restrict in,      /* PL (C, h,
 }
 
 /* The same from a BLK tensor (the decoder's last conv output), no layout change first:
- * work-item (X, y, block) interpolates a block's 16 channels as one float16 (they are
- * contiguous in BLK) and stores the C real channels' planes. */
+ * work-item (X / XR, y, block) interpolates a block's 16 channels as float16 (they are
+ * contiguous in BLK) at XR (-D, 8 or 1) consecutive outputs, then stores each real
+ * channel's XR outputs as one contiguous run. Why runs: the 16 planes are h W floats
+ * apart, a multiple of 4 KiB at 512x424, so 16 single-float stores per output hit one
+ * cache set (11 ms instead of 2.8 ms for one more row of padding). */
+#ifndef XR
+#define XR 1
+#endif
 __kernel void resample_x_blk(__global const float16 *restrict in,   /* BLK (C, h, w) */
                              __global float *restrict out,          /* PL (C, h, W) */
                              __global const int *restrict index,
                              __global const float *restrict weight,
                              const int C, const int h, const int w, const int W)
 {
-    const int X = get_global_id(0), y = get_global_id(1), cb = get_global_id(2);
+    const int X0 = get_global_id(0) * XR, y = get_global_id(1), cb = get_global_id(2);
     __global const float16 *row = in + (cb * (h + 2) + y + 1) * (w + 2) + 1;
-    float16 s = weight[X * TAPS] * row[index[X * TAPS]];
+    float16 v[XR];
     _Pragma("unroll")
-    for (int t = 1; t < TAPS; ++t)
-        s += weight[X * TAPS + t] * row[index[X * TAPS + t]];
-    const float v[16] = {s.s0, s.s1, s.s2, s.s3, s.s4, s.s5, s.s6, s.s7,
-                         s.s8, s.s9, s.sa, s.sb, s.sc, s.sd, s.se, s.sf};
+    for (int j = 0; j < XR; ++j) {
+        const int X = X0 + j;
+        float16 s = weight[X * TAPS] * row[index[X * TAPS]];
+        _Pragma("unroll")
+        for (int t = 1; t < TAPS; ++t)
+            s += weight[X * TAPS + t] * row[index[X * TAPS + t]];
+        v[j] = s;
+    }
+    const float *f = (const float *)v;          /* f[16 j + lane] */
     const int n = C - 16 * cb < 16 ? C - 16 * cb : 16;
-    for (int i = 0; i < n; ++i)
-        out[PL(16 * cb + i, y, X, h, W)] = v[i];
+    for (int i = 0; i < n; ++i) {
+        __global float *dst = out + PL(16 * cb + i, y, X0, h, W);
+#if XR == 8
+        *(__global float8 *)dst = (float8)(f[i], f[16 + i], f[32 + i], f[48 + i],
+                                           f[64 + i], f[80 + i], f[96 + i], f[112 + i]);
+#elif XR == 1
+        dst[0] = f[i];
+#else
+#error "XR must be 8 or 1"
+#endif
+    }
 }
 
 #if VW == 8
