@@ -245,6 +245,17 @@ def write_report(path, rows, ablation_rows, loss_rows, res_n, res_e, test, edge,
         f = _ratio(bil["MAE"], res_n["giga-tof-dvtof"]["MAE"])
         L.append(f"- bilateral MAE / giga-tof-dvtof MAE = {f:.2f} (target >= 3: "
                  f"{'met' if f >= 3 else 'missed'}).")
+    if bil and res_n.get("noisy"):
+        L += ["", "Reading the numbers:", "",
+              "- The metric mask keeps only pixels with a prediction > 0 (DATA.md). The "
+              "bilateral baseline's edge-aware stage sets pixels with a large local depth "
+              "spread to 0, so its MAE is taken over the pixels it keeps; the networks "
+              "predict every pixel.",
+              f"- Phase-unwrapping outliers dominate the errors: on the normal test set the "
+              f"noisy input has RMSE {res_n['noisy']['RMSE']:.3f} m against MAE "
+              f"{res_n['noisy']['MAE']:.3f} m"
+              + "".join(f", {k} RMSE {res_n[k]['RMSE']:.3f} m" for k in
+                        ("glrun-dvtof", "giga-tof-dvtof") if res_n.get(k)) + "."]
     if ablation_rows:
         L += ["", "## Table 2: ablation (giga-tof-paper, l1 loss)", "",
               "Every row trained with the same data, schedule (30 x 60 steps) and seed. "
@@ -259,15 +270,19 @@ def write_report(path, rows, ablation_rows, loss_rows, res_n, res_e, test, edge,
           "giga-tof (l1 loss) against giga-tof-paper-dvtof (l1).", ""]
     compare, seen = [], set()
     for row in [r for r in rows if r.label in ("giga-tof-dvtof", "giga-tof-paper-dvtof")] + loss_rows:
-        if row.model not in seen:
-            seen.add(row.model)
+        if weights_hash(row.model) not in seen:
+            seen.add(weights_hash(row.model))
             compare.append(row)
     L += _table(compare, res_n, res_e)
     L += ["", "## Training runs", "",
-          "| model | arch | loss | ablation | epochs | steps | crop x batch | hours | best val L1 (epoch) |",
+          "| model | arch | loss | ablation | epochs | steps | crop x batch | hours (steps, shared CPU) "
+          "| best val L1 (epoch) |",
           "|---|---|---|---|---|---|---|---|---|"]
     run_dirs = {**{k: v for k, v in SHIPPED.items()}, **{lbl: d for lbl, d in ABLATION_RUNS},
                 **{f"giga-tof ({k} loss)": d for k, d in LOSS_RUNS.items()}}
+    for row in rows:   # extra model files that are run checkpoints
+        if row.model and Path(row.model).name == "best.safetensors" and row.label not in run_dirs:
+            run_dirs[row.label] = os.path.relpath(Path(row.model).resolve().parent, REPO)
     for label, d in run_dirs.items():
         s = run_summary(REPO / d)
         if s is None or label == "giga-tof (release loss)":   # = giga-tof-dvtof
@@ -326,7 +341,9 @@ def report_cmd(test, edge, backend, out, figures, refresh, extra_models):
         if (MODELS_DIR / f"{name}.safetensors").is_file():
             rows.append(model_row(name, name, backend))
     for m in extra_models:
-        rows.append(model_row(Path(m).stem, m, backend))
+        p = Path(m)    # runs/<name>/best.safetensors is labelled by its run folder
+        label = p.parent.name if p.stem in ("best", "last") else p.stem
+        rows.append(model_row(label, m, backend))
     ablation_rows = []
     for label, d in ABLATION_RUNS:
         if (REPO / d / "best.safetensors").is_file():
@@ -348,11 +365,14 @@ def report_cmd(test, edge, backend, out, figures, refresh, extra_models):
     for row in rows + ablation_rows + loss_rows:
         res_n[row.label] = evaluate(row, test, refresh)
         res_e[row.label] = evaluate(row, edge, refresh)
-    if figures:
+    if figures and (refresh or not any(Path(figures).glob("*.png"))):
         write_figures(figures, test, backend)
-    for d in [d for _, d in ABLATION_RUNS] + list(LOSS_RUNS.values()):
-        if (REPO / d / "best.safetensors").is_file() and d not in SHIPPED.values():
-            write_run_summary(REPO / d, cached_metrics(REPO / d / "best.safetensors"))
+    run_dirs = [REPO / d for _, d in ABLATION_RUNS] + [REPO / d for d in LOSS_RUNS.values()]
+    run_dirs += [Path(m).resolve().parent for m in extra_models if Path(m).name == "best.safetensors"]
+    for d in run_dirs:
+        shipped = any(d == (REPO / s).resolve() for s in SHIPPED.values())
+        if (d / "best.safetensors").is_file() and (d / "log.jsonl").is_file() and not shipped:
+            write_run_summary(d, cached_metrics(d / "best.safetensors"))
     command = "python -m giga_tof_train.results report " + " ".join(sys.argv[2:])
     text = write_report(out, rows, ablation_rows, loss_rows, res_n, res_e, test, edge, backend,
                         figures, command)
