@@ -17,8 +17,8 @@ import pytest
 
 torch = pytest.importorskip("torch") if __name__ != "__main__" else __import__("torch")
 
-from giga_tof_train.losses import l1_loss, phase_fraction, release_loss  # noqa: E402
-from giga_tof_train.trainer import PairSampler, Sequence, TrainConfig, Trainer  # noqa: E402
+from giga_tof_train.losses import l1_loss, phase_fraction, release_loss
+from giga_tof_train.trainer import PairSampler, Sequence, TrainConfig, Trainer
 
 
 def tiny_sequences(n_seq=2, frames=6, n_freq=2, size=24, seed=0):
@@ -41,9 +41,9 @@ def tiny_sequences(n_seq=2, frames=6, n_freq=2, size=24, seed=0):
 
 
 def tiny_config(**kw):
-    base = dict(arch="glrun", loss="l1", epochs=2, steps_per_epoch=6, crop=16, batch=4,
-                val_frames=1, val_crop=16, val_samples=4, log_every=1, checkpoint_every_s=1e9,
-                seed=3)
+    base = {"arch": "glrun", "loss": "l1", "epochs": 2, "steps_per_epoch": 6, "crop": 16, "batch": 4,
+                "val_frames": 1, "val_crop": 16, "val_samples": 4, "log_every": 1, "checkpoint_every_s": 1e9,
+                "seed": 3}
     base.update(kw)
     return TrainConfig(**base)
 
@@ -99,7 +99,7 @@ def test_sampler_holds_out_last_frames_and_pairs_reference_time_step_earlier():
     sampler = PairSampler(seqs, cfg)
     assert sampler.train[:, 1].min() == 2 and sampler.train[:, 1].max() == 5
     assert set(sampler.val[:, 1]) == {6, 7}
-    x_t, x_ref, gt, mask = sampler._gather(np.array([[1, 5, 1]]), [3], [4], 16)
+    x_t, x_ref, gt, _mask = sampler._gather(np.array([[1, 5, 1]]), [3], [4], 16)
     np.testing.assert_array_equal(x_t[0].numpy(), seqs[1].noisy[5, 1, :, 3:19, 4:20])
     np.testing.assert_array_equal(x_ref[0].numpy(), seqs[1].noisy[3, 1, :, 3:19, 4:20])
     np.testing.assert_array_equal(gt[0].numpy(), seqs[1].gt[5, 1, :, 3:19, 4:20])
@@ -150,7 +150,7 @@ def test_giga_forms_train_with_both_losses(tmp_path):
 
 
 # ----------------------------------------------------------------------------- data parallel
-DDP_CONFIG = dict(epochs=1, steps_per_epoch=5, batch=4)
+DDP_CONFIG = {"epochs": 1, "steps_per_epoch": 5, "batch": 4}
 
 
 @pytest.mark.slow
@@ -176,10 +176,10 @@ def test_train_command_on_generated_sequences(tmp_path):
     """`giga-tof train` end to end on a tiny generated split (synth files -> model file)."""
     pytest.importorskip("moderngl")
     from click.testing import CliRunner
-
-    from giga_tof_cl.cli import cli
     from giga_tof_train import load_model
     from giga_tof_train.synth.dataset import SequenceSpec, write_sequence
+
+    from giga_tof_cl.cli import cli
 
     for i in range(2):
         write_sequence(tmp_path / "data" / "train" / f"seq{i}",

@@ -39,12 +39,12 @@ from pathlib import Path
 import numpy as np
 import torch
 import torch.distributed as dist
+from giga_tof_train.losses import LOSSES, compute_loss, l1_loss
+from giga_tof_train.models import build_model, model_metadata
 from torch import nn
 
 from giga_tof_cl.errors import InputError
 from giga_tof_cl.modelfile import ARCHITECTURES, RELEASE_INPUT, normalize_ablation, save_model
-from giga_tof_train.losses import LOSSES, compute_loss, l1_loss
-from giga_tof_train.models import build_model, model_metadata
 
 STATE_FORMAT = 1
 # Config fields that must match for --resume (the rest, e.g. threads, may change).
@@ -286,7 +286,7 @@ class PairSampler:
             ref.append(s.noisy[t - dt, f][(slice(None),) + win])
             gt.append(s.gt[t, f][(slice(None),) + win])
             mask.append(s.mask[t][win][None])
-        as_tensor = lambda arrs: torch.from_numpy(np.ascontiguousarray(np.stack(arrs)))  # noqa: E731
+        as_tensor = lambda arrs: torch.from_numpy(np.ascontiguousarray(np.stack(arrs)))
         return as_tensor(cur), as_tensor(ref), as_tensor(gt), as_tensor(mask)
 
 
