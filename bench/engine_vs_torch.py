@@ -81,9 +81,11 @@ def main():
     ap.add_argument("--arch", default="glrun,giga-tof,giga-tof-paper")
     ap.add_argument("--reps", type=int, default=7)
     ap.add_argument("--device", default=None)
+    ap.add_argument("--torch-threads", type=int, default=2,
+                    help="torch threads (2 = the issue's setting; 1 = a reference on a loaded machine)")
     ap.add_argument("--out", default=str(RESULTS / "engine_vs_torch.json"))
     args = ap.parse_args()
-    torch.set_num_threads(2)
+    torch.set_num_threads(args.torch_threads)
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for size in args.sizes.split(","):
@@ -98,7 +100,8 @@ def main():
                       f"(max rel err {r['max_rel_err']:.1e}, {r['engine_device_mb']:.1f} MiB)",
                       flush=True)
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps({"torch_threads": 2, "rows": rows}, indent=2))
+    Path(args.out).write_text(json.dumps({"torch_threads": args.torch_threads, "rows": rows},
+                                         indent=2))
     print(f"wrote {args.out}")
 
 
