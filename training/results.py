@@ -154,7 +154,7 @@ def cached_metrics(model_path) -> dict:
     for f in sorted(EVAL_CACHE.glob("*.json")):
         entry = json.loads(f.read_text())
         if entry["key"].get("weights_sha256") == wanted:
-            metrics[Path(entry["key"]["data"]).name] = {
+            metrics[os.path.relpath(entry["key"]["data"], REPO)] = {
                 k: entry["result"].get(k) for k in ("frames", "MAE", "RMSE", "AbsRel", "delta1",
                                                     "TEPE")}
     return metrics
@@ -180,6 +180,15 @@ def ship(run_dir, name, metrics: dict | None = None) -> Path:
     prov["shipped_as"] = name
     prov["run"] = str(Path(run_dir))
     prov["training_summary"] = run_summary(run_dir)
+    # The generator settings of the training data (synth-dataset's dataset.json).
+    data_root = Path(prov.get("data", {}).get("path", ""))
+    for candidate in (data_root, data_root.parent):
+        if (candidate / "dataset.json").is_file():
+            info = json.loads((candidate / "dataset.json").read_text())
+            prov["data"]["dataset"] = {k: info.get(k) for k in (
+                "generator_version", "seed", "scenes", "paths", "frames", "preset", "width",
+                "height", "scene_seeds")}
+            break
     if metrics:
         prov["metrics"] = metrics
     write_run_summary(run_dir, metrics, shipped_as=name)
