@@ -234,7 +234,8 @@ def write_report(path, rows, ablation_rows, loss_rows, res_n, res_e, test, edge,
          (f"Test sets: `{test}` (normal) and `{edge}` (edge noise): scenes never seen in "
          "training (docs/TRAINING.md). Metrics as DATA.md (the GIGA-ToF release's "
          "definitions), metres, averaged over frames. Runtime per frame: the eval command's "
-         f"timing on this shared 2-core CPU while other jobs ran (indicative only); models "
+         "median per frame (method alone, no file reading) on this shared 2-core CPU while "
+         "other jobs ran, so indicative only (bench/ has the controlled timings); models "
          f"ran on the `{backend}` backend unless the runtime column says otherwise."), "",
          "## Table 1: denoising accuracy (normal | edge noise)", ""]
     L += _table(rows, res_n, res_e)
