@@ -1,11 +1,19 @@
 """`giga-tof validate` on small sizes: every row passes, the table and JSON are written,
-and a failing row makes the command exit 1."""
+a failing row makes the command exit 1, and every kernel the engine launches (each
+architecture, CPU and GPU GLR paths, Engine.denoise's ToF kernels) is checked."""
 import json
+import re
 
+import numpy as np
 import pytest
-
-from giga_tof_cl.cli import main
+from giga_tof_train import models as ref
 from giga_tof_train import validate as validation
+
+from giga_tof_cl import ops, tof
+from giga_tof_cl.cli import main
+from giga_tof_cl.engine import Engine
+from giga_tof_cl.io import Frame
+from giga_tof_cl.modelfile import ARCHITECTURES, default_metadata, save_model
 
 
 def run_cli(argv, capsys):
@@ -22,11 +30,16 @@ def test_validate_passes_on_small_sizes(tmp_path, capsys):
     assert code == 0 and not failed, failed
     checks = {r["check"] for r in report["rows"]}
     # every kernel family and every architecture is in the table
-    for needle in ("conv3x3 d0.0", "avgpool2_blk", "upsample_blk x2", "upsample_pl x4",
-                   "pad_edge_pl", "crop_pl", "stencil_softmax", "glr_iteration x5 + bias",
-                   "fuse_release", "fuse_paper weights", "paper_glr (lambda + iterations)",
-                   "giga attention + self-loop", "giga mapped_graph (release)",
-                   "giga mapped_graph (paper)", "tof to_network"):
+    for needle in ("conv3x3 d0.0", "conv3x3 e1.1 + pool", "avgpool2_blk", "upsample_blk x2",
+                   "upsample_pl x4", "pad_edge_pl", "crop_pl", "stencil_softmax",
+                   "stencil_softmax (guide rows)", "resample_x_blk up2 (x step)", "resample_y up8",
+                   "glr_iteration x5 + bias", "glr_fused (5 iterations + bias)",
+                   "fuse_release", "fuse_release (rows)", "fuse_paper (rows) weights",
+                   "paper_glr_fused + paper_lambda (3 + 3 iterations)",
+                   "giga_attention + self-loop (after giga_pad_x)",
+                   "giga_mapped_graph release (after giga_graph_tables)",
+                   "giga_mapped_graph paper (after giga_graph_tables)", "to_network (sqrt)",
+                   "phase_unwrap_iq depth (scene)"):
         assert needle in checks, needle
     for arch in ("glrun", "giga-tof", "giga-tof-paper"):
         assert any(c.startswith(f"end to end {arch} (random") for c in checks), arch
@@ -53,3 +66,56 @@ def test_a_failing_check_exits_1(monkeypatch, capsys, tmp_path):
     assert code == 1
     assert "FAIL" in out and "1 FAILED" in out
     assert json.loads((tmp_path / "f.json").read_text())["failed"] == 1
+
+
+def engine_kernel_names(rt, path, glr_fused: bool, monkeypatch) -> set:
+    """Names of every kernel one Engine launches: two frames of a stream (the first is its
+    own reference) and one sensor-space frame (Engine.denoise's ToF kernels)."""
+    monkeypatch.setattr(ops, "glr_fused_pays", lambda rt: glr_fused)
+    freqs = tof.PRESETS["dvtof"].frequencies_hz
+    rng = np.random.default_rng(0)
+    with Engine(path, device=rt) as engine:
+        rt.trace = []
+        try:
+            for _ in range(2):
+                engine.denoise_iq((0.5 * rng.standard_normal((2, 17, 30))).astype(np.float32))
+            engine.reset()
+            engine.denoise(Frame(iq=(100 * rng.standard_normal((3, 2, 17, 30))).astype(np.float32),
+                                 frequencies_hz=freqs, channels={}))
+            return {name for name, _, _ in rt.trace}
+        finally:
+            rt.trace = None
+
+
+def names_a_kernel(check: str, kernel: str) -> bool:
+    """A check row covers a kernel when it is named by it: the whole name, its first words
+    or one of its words (e.g. 'giga_project (after giga_transpose_weight)')."""
+    return (check == kernel or check.startswith(kernel + " ")
+            or kernel in re.split(r"[\s(),+]+", check))
+
+
+def test_every_kernel_the_engine_launches_is_checked(rt, tmp_path, monkeypatch):
+    rt.trace = []
+    try:
+        rows = list(validation.kernel_checks(rt, sizes=((1, 1), (17, 30))))
+        validated = {name for name, _, _ in rt.trace}
+    finally:
+        rt.trace = None
+    failed = [r for r in rows if not r.passed]
+    assert not failed, failed
+    checks = [r.check for r in rows]
+    launched = {}
+    for arch in ARCHITECTURES:
+        path = save_model(tmp_path / f"{arch}.safetensors",
+                          ref.to_tensors(validation.random_model(arch)), default_metadata(arch))
+        for glr_fused in (True, False):            # CPU and GPU paths (ops.glr_fused_pays)
+            for name in engine_kernel_names(rt, path, glr_fused, monkeypatch):
+                launched.setdefault(name, set()).add(arch)
+    assert {"glr_fused", "glr_iteration", "paper_glr_fused", "paper_glr_iteration",
+            "resample_y", "phase_unwrap_iq"} <= set(launched)
+    unchecked = {n: sorted(a) for n, a in launched.items()
+                 if not any(names_a_kernel(c, n) for c in checks)}
+    assert not unchecked, f"engine kernels without a validate check: {unchecked}"
+    # ... and validate's checks really launch each of them
+    not_run = {n: sorted(a) for n, a in launched.items() if n not in validated}
+    assert not not_run, f"engine kernels validate's checks never launch: {not_run}"

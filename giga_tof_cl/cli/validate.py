@@ -68,10 +68,9 @@ def validate(device, models, json_path, sizes, seed):
             sys.stdout.flush()
     failed = [r for r in rows if not r.passed]
     if json_path:
-        with atomic_write(json_path) as tmp:
-            with open(tmp, "w") as f:
-                json.dump({"device": rt.device.name.strip(), "rows": [r.as_dict() for r in rows],
-                           "failed": len(failed)}, f, indent=2)
+        with atomic_write(json_path) as tmp, open(tmp, "w") as f:
+            json.dump({"device": rt.device.name.strip(), "rows": [r.as_dict() for r in rows],
+                       "failed": len(failed)}, f, indent=2)
     click.echo(f"{len(rows) - len(failed)}/{len(rows)} checks passed"
                + (f"; {len(failed)} FAILED" if failed else ""))
     return 1 if failed else 0
