@@ -121,6 +121,31 @@ __kernel void sigmoid_pl(__global const float *restrict in, __global float *rest
     V_OUT(out + i) = sigmoid_v(V(in + offset + i));
 }
 
+/* sum_d k[d](p) f(p + off_d) for the VW pixels at (py, px..px+VW-1), f = 0 outside the
+ * image; row y of f is at f_rows + (y - row0) W (a whole plane: row0 = 0; a band's row
+ * buffer: row0 = its first row). k: tap planes [9][H][W] at the pixel (hw apart). */
+inline floatv stencil_sum(__global const float *k, __global const float *f_rows, int row0,
+                          int py, int px, int H, int W)
+{
+    const int hw = H * W;
+    floatv s = 0.0f;
+    _Pragma("unroll")
+    for (int dy = -1; dy <= 1; ++dy) {
+        const int qy = py + dy;
+        if (qy < 0 || qy >= H)
+            continue;
+        __global const float *row = f_rows + (qy - row0) * W + px;
+        const floatv fc = V(row);
+        const float fl = px > 0 ? row[-1] : 0.0f;
+        const float fr = px + VW < W ? row[VW] : 0.0f;
+        const int d = 3 * (dy + 1);
+        s += V(k + d * hw) * FROM_LEFT(fl, fc);
+        s += V(k + (d + 1) * hw) * fc;
+        s += V(k + (d + 2) * hw) * FROM_RIGHT(fc, fr);
+    }
+    return s;
+}
+
 /* One GLR iteration of glrun / giga-tof (MODEL.md §3), both components:
  *     f(q)   = (mu(q) x(q) + anchor x0(q)) / (mu(q) + anchor)
  *     out(p) = sum_d kernel_d(p) f(p + off_d)          (f = 0 outside the image)
@@ -203,21 +228,7 @@ __kernel void glr_fused(__global const float *restrict x0,      /* [2][H][W] */
             for (int px = 0; px < W; px += VW) {
                 const int p = py * W + px;
                 __global const float *k = stencil + c * TAPS * hw + p;
-                floatv s = 0.0f;
-                _Pragma("unroll")
-                for (int dy = -1; dy <= 1; ++dy) {
-                    const int qy = py + dy;
-                    if (qy < 0 || qy >= H)
-                        continue;
-                    __global const float *row = src + (qy - y0 + n) * W + px;
-                    const floatv fc = V(row);
-                    const float fl = px > 0 ? row[-1] : 0.0f;
-                    const float fr = px + VW < W ? row[VW] : 0.0f;
-                    const int d = 3 * (dy + 1);
-                    s += V(k + d * hw) * FROM_LEFT(fl, fc);
-                    s += V(k + (d + 1) * hw) * fc;
-                    s += V(k + (d + 2) * hw) * FROM_RIGHT(fc, fr);
-                }
+                const floatv s = stencil_sum(k, src, y0 - n, py, px, H, W);
                 const int q = c * hw + p;
                 if (i < n)
                     V_OUT(dst + (py - y0 + n) * W + px) =
@@ -316,22 +327,7 @@ __kernel void paper_glr_iteration(__global const float *x,                 /* [2
 {
     const int px = get_global_id(0) * VW, py = get_global_id(1);
     const int hw = H * W, p = py * W + px;
-    __global const float *wt = weights + c * TAPS * hw + p;
-    floatv s = 0.0f;
-    _Pragma("unroll")
-    for (int dy = -1; dy <= 1; ++dy) {
-        const int qy = py + dy;
-        if (qy < 0 || qy >= H)
-            continue;
-        const int q = c * hw + qy * W + px;
-        const floatv zc = V(z + q);
-        const float zl = px > 0 ? z[q - 1] : 0.0f;
-        const float zr = px + VW < W ? z[q + VW] : 0.0f;
-        const int d = 3 * (dy + 1);
-        s += V(wt + d * hw) * FROM_LEFT(zl, zc);
-        s += V(wt + (d + 1) * hw) * zc;
-        s += V(wt + (d + 2) * hw) * FROM_RIGHT(zc, zr);
-    }
+    const floatv s = stencil_sum(weights + c * TAPS * hw + p, z + c * hw, 0, py, px, H, W);
     const int i = c * hw + p;
     const floatv L = V(lambda + i);
     V_OUT(out + i) = (V(x + i) + L * s) / (1.0f + L * V(degree + i));
@@ -367,21 +363,7 @@ __kernel void paper_glr_fused(__global const float *restrict x,        /* [2][H]
             for (int px = 0; px < W; px += VW) {
                 const int p = py * W + px;
                 __global const float *wt = weights + c * TAPS * hw + p;
-                floatv s = 0.0f;
-                _Pragma("unroll")
-                for (int dy = -1; dy <= 1; ++dy) {
-                    const int qy = py + dy;
-                    if (qy < 0 || qy >= H)
-                        continue;
-                    __global const float *row = src + (qy - y0 + n) * W + px;
-                    const floatv zc = V(row);
-                    const float zl = px > 0 ? row[-1] : 0.0f;
-                    const float zr = px + VW < W ? row[VW] : 0.0f;
-                    const int d = 3 * (dy + 1);
-                    s += V(wt + d * hw) * FROM_LEFT(zl, zc);
-                    s += V(wt + (d + 1) * hw) * zc;
-                    s += V(wt + (d + 2) * hw) * FROM_RIGHT(zc, zr);
-                }
+                const floatv s = stencil_sum(wt, src, y0 - n, py, px, H, W);
                 const int i = c * hw + p;
                 const floatv L = V(lambda + i);
                 const floatv v = (V(x + i) + L * s) / (1.0f + L * V(degree + i));
