@@ -76,6 +76,10 @@ class Frame:
 
 # --- atomic writes -------------------------------------------------------------------------
 
+_UMASK = os.umask(0)  # read the process umask (there is no getter) and restore it
+os.umask(_UMASK)
+
+
 @contextlib.contextmanager
 def atomic_write(path):
     """Yield a temporary path in the destination folder; on success rename it to `path`,
@@ -86,6 +90,8 @@ def atomic_write(path):
     tmp = path.with_name(f".{path.stem}.tmp-{os.getpid()}-{secrets.token_hex(4)}{path.suffix}")
     try:
         yield tmp
+        # Some writers (safetensors) create 0600 files: give the result the usual mode.
+        os.chmod(tmp, 0o666 & ~_UMASK)
         os.replace(tmp, path)
     except BaseException:
         with contextlib.suppress(OSError):

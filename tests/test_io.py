@@ -1,4 +1,5 @@
 """File formats: EXR, npy/npz, FLAT raw, sequences, atomic writes, and their bad inputs."""
+import os
 import numpy as np
 import pytest
 
@@ -328,3 +329,11 @@ def test_frame_rejects_inconsistent_contents():
         io.Frame(np.zeros((3, 3, 4, 4)), DVTOF)
     with pytest.raises(InputError, match="'depth'"):
         io.Frame(np.zeros((3, 2, 4, 4)), DVTOF, {"depth": np.zeros((4, 5))})
+
+
+def test_atomic_write_gives_the_usual_file_mode_whatever_the_writer_used(tmp_path):
+    target = tmp_path / "out.bin"
+    with io.atomic_write(target) as tmp:
+        fd = os.open(tmp, os.O_CREAT | os.O_WRONLY, 0o600)  # like safetensors' writer
+        os.close(fd)
+    assert target.stat().st_mode & 0o777 == 0o666 & ~io._UMASK
