@@ -1,5 +1,6 @@
 """File formats: EXR, npy/npz, FLAT raw, sequences, atomic writes, and their bad inputs."""
 import os
+
 import numpy as np
 import pytest
 
