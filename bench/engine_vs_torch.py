@@ -18,10 +18,10 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from giga_tof_train.models import build_model, model_metadata, to_tensors
 
 from giga_tof_cl import Engine
 from giga_tof_cl.modelfile import save_model
-from giga_tof_train.models import build_model, model_metadata, to_tensors
 
 RESULTS = Path(__file__).parent / "results"
 

@@ -2,7 +2,7 @@
 from giga_tof_cl.errors import DeviceError, GigaTofError, InputError, ModelFileError
 
 __version__ = "0.1.0"
-__all__ = ["Engine", "GigaTofError", "InputError", "DeviceError", "ModelFileError"]
+__all__ = ["DeviceError", "Engine", "GigaTofError", "InputError", "ModelFileError"]
 
 
 def __getattr__(name):

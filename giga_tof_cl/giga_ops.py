@@ -120,7 +120,7 @@ def _hw(h: int, w: int):
 # private to one op call: allocated once per runtime and size, their borders zeroed once,
 # only their interiors rewritten by each call. Calls on one runtime share its in-order
 # queue, so sharing the scratch between calls (and networks) of one size is safe.
-_SCRATCH: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
+_SCRATCH: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
 
 def _scratch(rt, name: str, floats: int, h: int, w: int):

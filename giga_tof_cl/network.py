@@ -61,7 +61,7 @@ class Network:
             raise ModelFileError(f"the engine's attention window has {giga_ops.WINDOW} "
                                  f"positions, the model's window is {self.constants['window']}")
         self.h, self.w = h, w
-        self.H, self.W = H, W = padded_size(h), padded_size(w)
+        self.H, self.W = padded_size(h), padded_size(w)
         self.giga = architecture in GIGA_ARCHITECTURES
         self._owned: list = []
         self._streams: dict = {}

@@ -94,9 +94,8 @@ class Profiler:
         events = [{"name": name, "ph": "X", "pid": 0, "tid": 0, "ts": (s - t0) / 1e3,
                    "dur": (e - s) / 1e3, "args": {"frame": frame}}
                   for name, s, e, _, frame in self.records]
-        with atomic_write(path) as tmp:
-            with open(tmp, "w") as f:
-                json.dump({"traceEvents": events, "displayTimeUnit": "ms"}, f)
+        with atomic_write(path) as tmp, open(tmp, "w") as f:
+            json.dump({"traceEvents": events, "displayTimeUnit": "ms"}, f)
 
     def plot(self, path) -> None:
         import matplotlib

@@ -80,7 +80,6 @@ def _device_type(bits: int) -> str:
 
 
 def _describe(pi: int, di: int, platform, device) -> DeviceInfo:
-    cl = _cl()
     ext = device.extensions.split()
     return DeviceInfo(
         index=f"{pi}:{di}",
@@ -227,7 +226,7 @@ class Runtime:
             log.debug("could not write binary cache %s: %s", path, e)
         return prog
 
-    def kernel(self, filename: str, name: str, defines: dict | None = None) -> "Kernel":
+    def kernel(self, filename: str, name: str, defines: dict | None = None) -> Kernel:
         key = (filename, name, tuple(sorted((defines or {}).items())))
         k = self._kernels.get(key)
         if k is None:

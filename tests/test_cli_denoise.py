@@ -4,13 +4,13 @@ import numpy as np
 import pytest
 import torch
 from click.testing import CliRunner
+from giga_tof_train.models import build_model, to_tensors
 
 from giga_tof_cl import io
 from giga_tof_cl.cli import cli
 from giga_tof_cl.engine import Engine
 from giga_tof_cl.errors import InputError
 from giga_tof_cl.modelfile import default_metadata, save_model
-from giga_tof_train.models import build_model, to_tensors
 
 FREQS = (40e6, 100e6 / 3.3, 100e6 / 1.7)
 

@@ -5,12 +5,12 @@ import json
 import numpy as np
 import pytest
 import torch
+from giga_tof_train.models import build_model, to_tensors
 
 from giga_tof_cl.engine import Engine
 from giga_tof_cl.errors import DeviceError, InputError, ModelFileError
 from giga_tof_cl.io import Frame
 from giga_tof_cl.modelfile import METADATA_KEY, default_metadata, save_model
-from giga_tof_train.models import build_model, to_tensors
 
 ARCHS = ("glrun", "giga-tof", "giga-tof-paper")
 E2E_RTOL = 1e-4          # end to end: max abs error <= 1e-4 max|ref|
@@ -150,9 +150,8 @@ def test_glrun_takes_any_size(rt, models):
     np.zeros((2, 0, 16), np.float32),          # empty
 ])
 def test_bad_network_input_is_input_error(rt, models, bad):
-    with Engine(models["glrun"][1], device=rt) as engine:
-        with pytest.raises(InputError):
-            engine.denoise_iq(bad)
+    with Engine(models["glrun"][1], device=rt) as engine, pytest.raises(InputError):
+        engine.denoise_iq(bad)
 
 
 def test_non_finite_network_input_is_input_error(rt, models):

@@ -5,9 +5,9 @@ import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
+from giga_tof_train import models as ref
 
 from giga_tof_cl import ops
-from giga_tof_train import models as ref
 
 RTOL = 1e-5
 
@@ -349,7 +349,6 @@ def test_fuse_paper(rt):
 
 @pytest.mark.parametrize("h,w", [(8, 8), (5, 7)])
 def test_glr_paper_two_stages(rt, h, w):
-    pass
     y = rand((2, h, w), 23)
     weights = np.abs(rand((2, 9, h, w), 24, 0.3))
     lambda0 = 10 * torch.sigmoid(t(rand((2, h, w), 25))).numpy()[0]

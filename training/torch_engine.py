@@ -9,10 +9,10 @@ from __future__ import annotations
 
 import numpy as np
 import torch
+from giga_tof_train import load_model
 
 from giga_tof_cl.engine import check_network_iq, check_stream_shape, denoise_frame
 from giga_tof_cl.modelfile import DEFAULT_MODEL, resolve_model
-from giga_tof_train import load_model
 
 
 class TorchEngine:

@@ -51,9 +51,8 @@ def profile(model, device, size, frames, json_path, trace, plot):
                   device=engine.rt.device.name.strip(),
                   device_memory_mb=engine.rt.allocated_bytes / 2**20)
     if json_path:
-        with atomic_write(json_path) as tmp:
-            with open(tmp, "w") as f:
-                json.dump(report, f, indent=2)
+        with atomic_write(json_path) as tmp, open(tmp, "w") as f:
+            json.dump(report, f, indent=2)
     if trace:
         prof.write_chrome_trace(trace)
     if plot:
