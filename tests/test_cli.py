@@ -124,3 +124,16 @@ def test_quiet_silences_reports(tmp_path):
 
 def test_cli_group_is_the_entry_point():
     assert cli.name and isinstance(cli, LazyGroup)
+
+
+def test_torch_side_commands_without_torch_say_how_to_install(monkeypatch):
+    import importlib.util
+
+    from giga_tof_cl.cli import require_torch
+    from giga_tof_cl.errors import GigaTofError
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec",
+                        lambda name, *a: None if name == "torch" else real(name, *a))
+    with pytest.raises(GigaTofError, match=r"validate needs PyTorch: pip install 'giga-tof-cl\[train\]'"):
+        require_torch("validate")

@@ -88,6 +88,15 @@ def main(argv=None):
     sys.exit(rv if isinstance(rv, int) else 0)
 
 
+def require_torch(what: str) -> None:
+    """One clear error where a torch-side feature is asked for without the `train` extra
+    (checked without importing torch: the engine never imports it)."""
+    import importlib.util
+
+    if importlib.util.find_spec("torch") is None:
+        raise GigaTofError(f"{what} needs PyTorch: pip install 'giga-tof-cl[train]'")
+
+
 def is_quiet() -> bool:
     ctx = click.get_current_context(silent=True)
     return bool(ctx and ctx.find_root().obj and ctx.find_root().obj.get("quiet"))

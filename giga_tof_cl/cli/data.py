@@ -13,6 +13,7 @@ from pathlib import Path
 import click
 import numpy as np
 
+from giga_tof_cl.cli import require_torch
 from giga_tof_cl.errors import InputError
 
 BASELINES = ("noisy", "bilateral")
@@ -111,6 +112,7 @@ def _predictor(method, model, device, backend):
         return (lambda fr: fn(fr.iq, fr.frequencies_hz)), (lambda: None), (lambda: None), None
     model = model or DEFAULT_MODELS[method]
     if backend == "torch":  # the torch reference behind the Engine's interface (CPU)
+        require_torch("--backend torch")
         from giga_tof_train.torch_engine import TorchEngine
 
         engine = TorchEngine(model)

@@ -20,6 +20,7 @@ from pathlib import Path
 import click
 import numpy as np
 
+from giga_tof_cl.cli import require_torch
 from giga_tof_cl.errors import InputError
 
 NETWORK_SUFFIX = ".npy"
@@ -27,10 +28,9 @@ NETWORK_SUFFIX = ".npy"
 
 def make_engine(backend: str, model, device):
     if backend == "torch":
-        try:
-            from giga_tof_train.torch_engine import TorchEngine
-        except ImportError as e:
-            raise InputError(f"--backend torch needs the training extra (torch): {e}") from None
+        require_torch("--backend torch")
+        from giga_tof_train.torch_engine import TorchEngine
+
         return TorchEngine(model)
     from giga_tof_cl.engine import Engine
     return Engine(model, device=device)

@@ -3,8 +3,7 @@ from pathlib import Path
 
 import click
 
-from giga_tof_cl.cli import is_quiet
-from giga_tof_cl.errors import GigaTofError
+from giga_tof_cl.cli import is_quiet, require_torch
 
 
 @click.command("import")
@@ -20,10 +19,7 @@ def import_checkpoint(checkpoint, output):
 
     Example: giga-tof import glrun.pth -o glrun-dvtof.safetensors
     """
-    try:
-        import torch  # noqa: F401  (the importer reads torch pickles)
-    except ImportError:
-        raise GigaTofError("giga-tof import needs PyTorch: pip install 'giga-tof-cl[train]'") from None
+    require_torch("giga-tof import")  # the importer reads torch pickles
     from giga_tof_train.checkpoint_import import import_checkpoint as convert
 
     metadata = convert(checkpoint, output)

@@ -10,7 +10,7 @@ import sys
 
 import click
 
-from giga_tof_cl.errors import GigaTofError
+from giga_tof_cl.cli import require_torch
 
 
 @click.command("train")
@@ -49,10 +49,7 @@ def train(data, arch, ablation, loss, out_dir, epochs, steps_per_epoch, resume, 
 
     Example: giga-tof train data/dvtof --arch giga-tof --out runs/giga-tof-dvtof --epochs 20
     """
-    try:
-        import torch  # noqa: F401
-    except ImportError:
-        raise GigaTofError("training needs PyTorch: pip install 'giga-tof-cl[train]'") from None
+    require_torch("training")
     from giga_tof_train.trainer import TrainConfig
     from giga_tof_train.trainer import train as run_training
 

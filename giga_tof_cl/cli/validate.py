@@ -6,6 +6,7 @@ import sys
 
 import click
 
+from giga_tof_cl.cli import require_torch
 from giga_tof_cl.errors import InputError
 
 HEADER = ("check", "shape", "max abs err", "err / max|ref|", "tolerance", "pass")
@@ -46,10 +47,9 @@ def validate(device, models, json_path, sizes, seed):
 
     Example: giga-tof validate --json validate.json
     """
-    try:
-        from giga_tof_train.validate import validate as run_validation
-    except ImportError as e:
-        raise InputError(f"validate needs the training extra (torch): {e}") from None
+    require_torch("validate")
+    from giga_tof_train.validate import validate as run_validation
+
     from giga_tof_cl.cli import is_quiet
     from giga_tof_cl.io import atomic_write
     from giga_tof_cl.runtime import get_runtime
