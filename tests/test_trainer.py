@@ -158,9 +158,10 @@ def test_ddp_two_processes_match_one_process(tmp_path):
     torch.set_num_threads(1)
     single = Trainer(tiny_config(**DDP_CONFIG), tiny_sequences(), tmp_path / "one").fit(progress=False)
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone",
-                    "--nproc_per_node", "2", __file__, str(tmp_path / "two")],
-                   check=True, env=env, timeout=300, capture_output=True)
+    run = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone",
+                          "--nproc_per_node", "2", __file__, str(tmp_path / "two")],
+                         check=False, env=env, timeout=300, capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr[-3000:]
     lines = (tmp_path / "two" / "log.jsonl").read_text().splitlines()
     records = [json.loads(line) for line in lines]
     assert records[0]["world_size"] == 2
