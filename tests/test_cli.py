@@ -1,13 +1,12 @@
 """CLI conventions of every command in COMMANDS (docs/CLI.md): --help with an Example
 line, -q/-v, --json where a command reports, exit codes 0/1/2, one-line errors."""
-import contextlib
-import io as _io
 import json
 import re
 import sys
 
 import click
 import pytest
+from cli_runner import run_main
 
 from giga_tof_cl.cli import COMMANDS, LazyGroup, cli, main
 from giga_tof_cl.errors import InputError
@@ -15,15 +14,7 @@ from giga_tof_cl.errors import InputError
 REPORTING_WITH_JSON = {"devices", "eval", "validate", "profile", "demo"}
 
 
-def run(*args):
-    out, err = _io.StringIO(), _io.StringIO()
-    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-        try:
-            main([str(a) for a in args])
-            code = 0
-        except SystemExit as e:
-            code = e.code
-    return code, out.getvalue(), err.getvalue()
+run = run_main
 
 
 def command(name):

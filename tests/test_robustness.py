@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from cli_runner import run_main
 from giga_tof_train.models import build_model, to_tensors
 from giga_tof_train.synth import dataset
 from hypothesis import HealthCheck, given, settings
@@ -49,18 +50,7 @@ def sensor_frame(h=12, w=20, seed=0):
     return io.Frame(iq, DVTOF, {"gt.depth": rng.uniform(0.5, 5, (h, w)).astype(np.float32)})
 
 
-def cli(*args):
-    """Run the real entry point in-process -> (exit code, stdout, stderr)."""
-    import contextlib
-    import io as _io
-    out, err = _io.StringIO(), _io.StringIO()
-    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-        try:
-            main([str(a) for a in args])
-            code = 0
-        except SystemExit as e:
-            code = e.code
-    return code, out.getvalue(), err.getvalue()
+cli = run_main  # the real entry point in-process -> (exit code, stdout, stderr)
 
 
 def assert_one_line_error(code, err, pattern=None):
