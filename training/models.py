@@ -353,6 +353,15 @@ class _GigaBase(Backbone):
         """x_t, x_ref (B, 2, H, W) network space (x_ref None: first frame) -> (B, 2, H, W)."""
         return self.forward_aux(x_t, x_ref)["out"]
 
+    def forward_aux(self, x_t, x_ref=None):
+        """-> dict(out, conf, attention, logits, mapped, ... and the form's GLR inputs)."""
+        aux = self._common(x_t, x_ref)
+        h, w = aux.pop("size")
+        x = aux.pop("x")
+        out = x + aux["bias"] if self.has("no-glr") else self.graph_glr(x, aux)
+        aux["out"] = out[..., :h, :w]
+        return aux
+
 
 class GigaToF(_GigaBase):
     """MODEL.md §4: GIGA-ToF as the authors' release computes it (the default)."""
@@ -363,20 +372,11 @@ class GigaToF(_GigaBase):
     def __init__(self, constants=None, ablation=None):
         super().__init__(True, constants, ablation)
 
-    def forward_aux(self, x_t, x_ref=None):
-        """-> dict(out, mu, conf, attention, logits, mapped, kernel, ...); maps at padded size."""
-        aux = self._common(x_t, x_ref)
-        h, w = aux.pop("size")
-        x = aux.pop("x")
-        if self.has("no-glr"):
-            out = x + aux["bias"]
-        else:
-            kernel = fuse_release(aux["taps"], aux["conf"], aux["mapped"])
-            out = glr_release(x, kernel, aux["mu"], aux["bias"],
-                              self.constants["glr_iterations"], self.constants["mu_anchor"])
-            aux["kernel"] = kernel
-        aux["out"] = out[..., :h, :w]
-        return aux
+    def graph_glr(self, x, aux):
+        """§4.4-4.5: normalised fused kernel, then GLR (adds aux['kernel']); maps at padded size."""
+        aux["kernel"] = fuse_release(aux["taps"], aux["conf"], aux["mapped"])
+        return glr_release(x, aux["kernel"], aux["mu"], aux["bias"],
+                           self.constants["glr_iterations"], self.constants["mu_anchor"])
 
 
 class GigaToFPaper(_GigaBase):
@@ -390,21 +390,12 @@ class GigaToFPaper(_GigaBase):
         self.glr = nn.Module()
         self.glr.lam = nn.Parameter(torch.zeros(self.constants["stages"] - 1, 2))
 
-    def forward_aux(self, x_t, x_ref=None):
-        """-> dict(out, lambda0, conf, attention, logits, mapped, weights, ...)."""
-        aux = self._common(x_t, x_ref)
-        h, w = aux.pop("size")
-        x = aux.pop("x")
-        if self.has("no-glr"):
-            out = x + aux["bias"]
-        else:
-            lambda0 = self.constants["lambda_max"] * torch.sigmoid(aux["bias"])
-            weights = fuse_paper(aux["taps"], aux["conf"], aux["mapped"])
-            out = glr_paper(x, weights, lambda0, self.glr.lam,
-                            self.constants["inner_iterations"], self.constants["lambda_max"])
-            aux.update(lambda0=lambda0, weights=weights)
-        aux["out"] = out[..., :h, :w]
-        return aux
+    def graph_glr(self, x, aux):
+        """Eq. (6) fusion, then eq. (14)-(15) GLR (adds aux['lambda0'], aux['weights'])."""
+        aux["lambda0"] = self.constants["lambda_max"] * torch.sigmoid(aux["bias"])
+        aux["weights"] = fuse_paper(aux["taps"], aux["conf"], aux["mapped"])
+        return glr_paper(x, aux["weights"], aux["lambda0"], self.glr.lam,
+                         self.constants["inner_iterations"], self.constants["lambda_max"])
 
 
 MODEL_CLASSES = {"glrun": GLRUN, "giga-tof": GigaToF, "giga-tof-paper": GigaToFPaper}
