@@ -39,14 +39,7 @@ class Frame:
     channels: dict = field(default_factory=dict)
 
     def __post_init__(self):
-        iq = np.asarray(self.iq)
-        if iq.ndim == 3 and iq.shape[0] == 2:
-            iq = iq[None]
-        if iq.ndim != 4 or iq.shape[1] != 2:
-            raise InputError(f"frame I/Q has shape {iq.shape}; expected (F, 2, H, W)")
-        if iq.dtype.kind not in "fiu":
-            raise InputError(f"frame I/Q must be numeric, got dtype {iq.dtype}")
-        self.iq = np.ascontiguousarray(iq, dtype=np.float32)
+        self.iq = iq = np.ascontiguousarray(_frame_iq(self.iq, "frame"), dtype=np.float32)
         self.frequencies_hz = tuple(float(f) for f in self.frequencies_hz)
         if not all(np.isfinite(f) and f > 0 for f in self.frequencies_hz):
             raise InputError(f"frame frequencies_hz {self.frequencies_hz} must be positive "
@@ -382,14 +375,15 @@ def read_frame(path, frequencies_hz=None, flat_dtype="float32") -> Frame:
                      f"(supported: {', '.join(FRAME_EXTENSIONS)}, FLAT raw)")
 
 
-def _frame_iq(iq, path) -> np.ndarray:
+def _frame_iq(iq, where) -> np.ndarray:
+    """(2, H, W) or (F, 2, H, W) numeric -> (F, 2, H, W); `where` names the source in errors."""
     iq = np.asarray(iq)
     if iq.ndim == 3 and iq.shape[0] == 2:
         iq = iq[None]
     if iq.ndim != 4 or iq.shape[1] != 2:
-        raise InputError(f"{path}: I/Q array has shape {iq.shape}; expected (F, 2, H, W)")
+        raise InputError(f"{where}: I/Q array has shape {iq.shape}; expected (F, 2, H, W)")
     if iq.dtype.kind not in "fiu":
-        raise InputError(f"{path}: I/Q array must be numeric, got dtype {iq.dtype}")
+        raise InputError(f"{where}: I/Q array must be numeric, got dtype {iq.dtype}")
     return iq
 
 
