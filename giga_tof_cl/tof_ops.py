@@ -163,22 +163,26 @@ def _network_kernel(rt, name, companding):
     return rt.kernel(SOURCE, name, {"COMPANDING": tof.COMPANDINGS.index(companding)})
 
 
-def enqueue_to_network(rt, iq_buf, out_buf, scale, companding, num_freqs, height, width,
-                       wait_for=None):
-    """Sensor I/Q (F, 2, H, W) -> network space; out_buf may be iq_buf (in place)."""
-    k = _network_kernel(rt, "to_network", companding)
+def _enqueue_network(name, rt, iq_buf, out_buf, scale, companding, num_freqs, height, width,
+                     wait_for):
+    k = _network_kernel(rt, name, companding)
     pixels = height * width
     gs, ls = _pixel_grid(pixels, num_freqs)
     return k(rt.queue, gs, ls, iq_buf, out_buf, _f32(scale), _i32(pixels), wait_for=wait_for)
+
+
+def enqueue_to_network(rt, iq_buf, out_buf, scale, companding, num_freqs, height, width,
+                       wait_for=None):
+    """Sensor I/Q (F, 2, H, W) -> network space; out_buf may be iq_buf (in place)."""
+    return _enqueue_network("to_network", rt, iq_buf, out_buf, scale, companding, num_freqs,
+                            height, width, wait_for)
 
 
 def enqueue_from_network(rt, iq_buf, out_buf, scale, companding, num_freqs, height, width,
                          wait_for=None):
     """Network-space I/Q (F, 2, H, W) -> sensor space; out_buf may be iq_buf (in place)."""
-    k = _network_kernel(rt, "from_network", companding)
-    pixels = height * width
-    gs, ls = _pixel_grid(pixels, num_freqs)
-    return k(rt.queue, gs, ls, iq_buf, out_buf, _f32(scale), _i32(pixels), wait_for=wait_for)
+    return _enqueue_network("from_network", rt, iq_buf, out_buf, scale, companding, num_freqs,
+                            height, width, wait_for)
 
 
 def _network(rt, enqueue, iq, scale, companding):
