@@ -5,6 +5,7 @@ after each frame; `prof.summary()` aggregates per kernel name."""
 from __future__ import annotations
 
 import json
+import statistics
 import time
 from collections import defaultdict
 from dataclasses import asdict, dataclass
@@ -18,8 +19,11 @@ class KernelStats:
     launches: int
     total_ms: float
     mean_us: float
+    median_us: float
     share: float
-    gflops: float | None
+    gflops: float | None           # total FLOP / total time
+    gflops_median: float | None    # median over launches of FLOP / time (robust to a
+                                   # shared machine's disturbed launches)
     gbytes_s: float | None
 
 
@@ -74,8 +78,11 @@ class Profiler:
             known = len(flops) == len(items) and ns > 0
             rows.append(KernelStats(
                 kernel=name, launches=len(items), total_ms=ns / 1e6 / self.frames,
-                mean_us=ns / 1e3 / len(items), share=ns / total_ns,
+                mean_us=ns / 1e3 / len(items),
+                median_us=statistics.median(t for t, _ in items) / 1e3, share=ns / total_ns,
                 gflops=sum(flops) / ns if known else None,
+                gflops_median=statistics.median(w[0] / max(t, 1) for t, w in items)
+                if known else None,
                 gbytes_s=sum(nbytes) / ns if known else None))
         return sorted(rows, key=lambda r: -r.total_ms)
 

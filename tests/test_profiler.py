@@ -9,6 +9,7 @@ from giga_tof_train.models import build_model, to_tensors
 
 from giga_tof_cl.cli import main
 from giga_tof_cl.modelfile import default_metadata, save_model
+from giga_tof_cl.profiler import Profiler
 
 
 @pytest.fixture(scope="module")
@@ -34,6 +35,7 @@ def test_profile_json_trace_plot(tmp_path, model_path, capsys):
         assert name in kernels, name
     for k in r["kernels"]:
         assert k["gflops"] is not None and k["gbytes_s"] is not None, k["kernel"]
+        assert k["gflops_median"] is not None and k["median_us"] > 0, k["kernel"]
         assert k["launches"] % 2 == 0, k["kernel"]       # the same chain each frame
     assert abs(sum(k["share"] for k in r["kernels"]) - 1) < 1e-6
     events = json.loads(trace.read_text())["traceEvents"]
@@ -41,3 +43,16 @@ def test_profile_json_trace_plot(tmp_path, model_path, capsys):
     assert {ev["args"]["frame"] for ev in events} == {0, 1}
     assert all(ev["ph"] == "X" and ev["dur"] >= 0 for ev in events)
     assert plot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_summary_median_is_robust_to_a_disturbed_launch():
+    prof = Profiler(rt=None)
+    # three launches of one kernel, 2000 FLOP and 400 bytes each: 1 us, 1 us and a
+    # disturbed 10 us
+    prof.records = [("k", 0, 1000, (2000, 400), 0), ("k", 0, 1000, (2000, 400), 0),
+                    ("k", 0, 10000, (2000, 400), 0)]
+    prof.frame_wall_s = [20e-6]
+    (k,) = prof.summary()
+    assert k.launches == 3 and k.mean_us == pytest.approx(4.0) and k.median_us == 1.0
+    assert k.gflops == pytest.approx(6000 / 12000)        # FLOP per ns = GFLOP/s
+    assert k.gflops_median == pytest.approx(2.0)

@@ -61,10 +61,12 @@ def profile(model, device, size, frames, json_path, trace, plot):
                f"{report['frame_ms']:.2f} ms/frame wall, {report['device_ms']:.2f} ms device, "
                f"{report['host_overhead_ms']:.2f} ms host overhead, "
                f"{report['device_memory_mb']:.1f} MiB device memory")
-    click.echo(f"{'kernel':32s} {'launches':>8s} {'ms/frame':>9s} {'mean us':>9s} {'share':>6s} "
-               f"{'GFLOP/s':>8s} {'GB/s':>7s}")
+    click.echo(f"{'kernel':32s} {'launches':>8s} {'ms/frame':>9s} {'mean us':>9s} "
+               f"{'median us':>9s} {'share':>6s} {'GFLOP/s':>8s} {'(median)':>8s} {'GB/s':>7s}")
     for k in report["kernels"]:
         gf = f"{k['gflops']:.1f}" if k["gflops"] is not None else "-"
+        gm = f"{k['gflops_median']:.1f}" if k["gflops_median"] is not None else "-"
         gb = f"{k['gbytes_s']:.1f}" if k["gbytes_s"] is not None else "-"
         click.echo(f"{k['kernel']:32s} {k['launches'] // report['frames']:8d} {k['total_ms']:9.3f} "
-                   f"{k['mean_us']:9.1f} {100 * k['share']:5.1f}% {gf:>8s} {gb:>7s}")
+                   f"{k['mean_us']:9.1f} {k['median_us']:9.1f} {100 * k['share']:5.1f}% {gf:>8s} "
+                   f"{gm:>8s} {gb:>7s}")
