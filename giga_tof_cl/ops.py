@@ -104,12 +104,15 @@ def from_blk(flat: np.ndarray, channels: int, h: int, w: int) -> np.ndarray:
 
 
 # ----------------------------------------------------------------------------- conv.cl
-def conv_tile(cout: int, width: int, even: bool = False) -> tuple[int, int]:
+def conv_tile(cout: int, width: int, even: bool = False, gpu: bool = False) -> tuple[int, int]:
     """(NB, XT) register tile (docs/POCL.md): 2 x 16 output channels x 8-10 pixels when
     there are >= 2 output blocks, else 1 x 16 x 10-16 pixels (XT = 20 spilled here:
     16->16 at 320x240 ran 3x slower than XT = 12-16). XT prefers a divisor of the width
     (no partial tile); NB must divide the output block count. even: XT even (fused
-    pooling, conv.cl POOL)."""
+    pooling, conv.cl POOL). gpu: 1 x 16 channels x 2 pixels (32 accumulator registers
+    per work-item: the CPU tile's 320 would spill on a GPU; not timed on one yet)."""
+    if gpu:
+        return 1, 2 if width >= 2 or even else 1
     nblk = blocks(cout)
     nb = 2 if nblk % 2 == 0 else 1
     target = 10 if nb == 2 else 16
@@ -137,27 +140,31 @@ def conv_weights(weight: np.ndarray, bias: np.ndarray, nb: int):
 
 
 class ConvWeights:
-    """A conv layer's weights on the device, in the layout its tile wants."""
+    """A conv layer's weights on the device, in the layout its tile wants, and the tile's
+    work-group size in tiles (CPU: ~16 tiles, PoCL pays per work-item; GPU: 128)."""
 
     def __init__(self, rt, weight: np.ndarray, bias: np.ndarray, width: int, tile=None,
                  even: bool = False):
         self.cout, self.cin = weight.shape[:2]
-        self.nb, self.xt = conv_tile(self.cout, width, even) if tile is None else tile
+        gpu = not rt.device.type & rt.cl.device_type.CPU
+        self.nb, self.xt = conv_tile(self.cout, width, even, gpu) if tile is None else tile
+        self.group_tiles = 128 if gpu else 16
         w, b = conv_weights(weight, bias, self.nb)
         self.weight = rt.upload(w)
         self.bias = rt.upload(b)
 
 
 def conv3x3(rt, a, b, weights: ConvWeights, out, cin_a: int, cin_b: int, h: int, w: int,
-            lrelu: bool, label: str | None = None, group_tiles: int = 16, pooled=None,
+            lrelu: bool, label: str | None = None, group_tiles: int | None = None, pooled=None,
             store_full: bool = True) -> Launch:
     """out = [lrelu](conv3x3(cat(a, b)) + bias), all BLK at h x w. b may be None (cin_b 0).
     With `pooled` (BLK at h/2 x w/2) also its 2x2 average pooling (conv.cl POOL; then out
     is written only if store_full).
 
     Geometry: (ceil(w / XT), h, blocks / NB) work-items, each XT pixels x 16 NB channels
-    (with pooled: rows 2y and 2y + 1, h / 2 work-items along y); local size about 16
-    tiles, along x first (the explicit choice matters on PoCL)."""
+    (with pooled: rows 2y and 2y + 1, h / 2 work-items along y); local size about
+    `group_tiles` tiles (default: the weights' choice per device), along x first (the
+    explicit choice matters on PoCL)."""
     if cin_a + cin_b != weights.cin:
         raise ValueError(f"conv input channels {cin_a}+{cin_b} != weight's {weights.cin}")
     nb, xt = weights.nb, weights.xt
@@ -166,6 +173,7 @@ def conv3x3(rt, a, b, weights: ConvWeights, out, cin_a: int, cin_b: int, h: int,
         raise ValueError(f"fused pooling needs even XT and size, got XT {xt} at {h}x{w}")
     tiles = -(-w // xt)
     rows = h // 2 if pool else h
+    group_tiles = weights.group_tiles if group_tiles is None else group_tiles
     groups = blocks(weights.cout) // nb
     defines = {"CIN_A": cin_a, "CIN_B": cin_b, "NB": nb, "XT": xt, "LRELU": int(lrelu),
                "POOL": int(pool), "STORE_FULL": int(store_full or not pool)}

@@ -29,11 +29,11 @@ def t(a):
 
 
 # ----------------------------------------------------------------------------- runners
-def run_conv(rt, a, b, weight, bias, lrelu):
+def run_conv(rt, a, b, weight, bias, lrelu, tile=None):
     cin_a, h, w = a.shape
     cin_b = 0 if b is None else b.shape[0]
     cout = weight.shape[0]
-    cw = ops.ConvWeights(rt, weight, bias, w)
+    cw = ops.ConvWeights(rt, weight, bias, w, tile=tile)
     out = ops.alloc_blk(rt, cout, h, w)
     ops.conv3x3(rt, rt.upload(ops.to_blk(a)), None if b is None else rt.upload(ops.to_blk(b)),
                 cw, out, cin_a, cin_b, h, w, lrelu).enqueue(rt.queue)
@@ -44,7 +44,7 @@ def run_conv(rt, a, b, weight, bias, lrelu):
     return interior
 
 
-def conv_case(rt, cin_a, cin_b, cout, h, w, lrelu=True, seed=0):
+def conv_case(rt, cin_a, cin_b, cout, h, w, lrelu=True, seed=0, tile=None):
     a = rand((cin_a, h, w), seed)
     b = rand((cin_b, h, w), seed + 1) if cin_b else None
     weight = rand((cout, cin_a + cin_b, 3, 3), seed + 2, 0.2)
@@ -53,11 +53,11 @@ def conv_case(rt, cin_a, cin_b, cout, h, w, lrelu=True, seed=0):
     want = F.conv2d(x, torch.from_numpy(weight), torch.from_numpy(bias), padding=1)
     if lrelu:
         want = ref.lrelu(want)
-    check(run_conv(rt, a, b, weight, bias, lrelu), want[0].numpy())
+    check(run_conv(rt, a, b, weight, bias, lrelu, tile), want[0].numpy())
 
 
 def run_blk(rt, launch_fn, a, out_c, oh, ow):
-    c, h, w = a.shape
+    _c, _h, _w = a.shape
     out = ops.alloc_blk(rt, out_c, oh, ow)
     launch_fn(rt.upload(ops.to_blk(a)), out).enqueue(rt.queue)
     return ops.from_blk(rt.download(out, (ops.blk_nbytes(out_c, oh, ow) // 4,)), out_c, oh, ow)
@@ -110,8 +110,19 @@ def test_conv_fused_pool(rt, cin, cout, h, w, store_full):
 def test_conv_tile_divides_blocks():
     for cout in (2, 16, 18, 20, 32, 64):
         for width in (1, 5, 37, 40, 53, 320):
-            nb, xt = ops.conv_tile(cout, width)
-            assert ops.blocks(cout) % nb == 0 and 1 <= xt <= 20
+            for gpu in (False, True):
+                nb, xt = ops.conv_tile(cout, width, gpu=gpu)
+                assert ops.blocks(cout) % nb == 0 and 1 <= xt <= 20
+                assert not gpu or nb * xt <= 2      # <= 32 accumulator registers
+            assert ops.conv_tile(cout, width + width % 2, even=True, gpu=True)[1] % 2 == 0
+
+
+@pytest.mark.parametrize("cin_a,cin_b,cout,h,w", [(16, 0, 32, 12, 21), (64, 32, 22, 6, 10),
+                                                  (2, 0, 16, 1, 1)])
+def test_conv_gpu_tile(rt, cin_a, cin_b, cout, h, w):
+    """The tile a GPU device gets (ops.conv_tile gpu=True), run here on the CPU device:
+    the same kernel source, so the same results."""
+    conv_case(rt, cin_a, cin_b, cout, h, w, tile=ops.conv_tile(cout, w, gpu=True))
 
 
 # ----------------------------------------------------------------------------- resample
@@ -338,7 +349,7 @@ def test_fuse_paper(rt):
     h, w = 8, 16
     G, conf = rand((20, h, w), 20, 2.0), torch.sigmoid(t(rand((1, h, w), 21))).numpy()[0]
     mapped = np.abs(rand((2, 9, h, w), 22))
-    taps, bias = ref.split_guide(t(G))
+    taps, _bias = ref.split_guide(t(G))
     weights = ref.fuse_paper(taps, t(conf), t(mapped))
 
     def launches(g, c, m, out):
