@@ -1,5 +1,6 @@
 """Engine end to end against the torch reference (giga_tof_train.models), stream cache vs
 recomputation (bitwise), first-frame self reference, bad inputs, no buffer leaks."""
+import itertools
 import json
 
 import numpy as np
@@ -90,7 +91,7 @@ def test_stream_cache_equals_recomputation_exactly(rt, models, arch):
     with Engine(models[arch][1], device=rt) as engine:
         streamed = [engine.denoise_iq(x) for x in xs]
         recomputed = [engine.denoise_pair(xs[0])] + [
-            engine.denoise_pair(x, prev) for prev, x in zip(xs, xs[1:])]
+            engine.denoise_pair(x, prev) for prev, x in itertools.pairwise(xs)]
     for s, r in zip(streamed, recomputed):
         assert np.array_equal(s, r)
     # and the reference really matters: frame 1 against itself differs
@@ -157,9 +158,9 @@ def test_bad_network_input_is_input_error(rt, models, bad):
 def test_non_finite_network_input_is_input_error(rt, models):
     x = frames(1, 8, 8)[0]
     x[0, 3, 3] = np.nan
-    with Engine(models["glrun"][1], device=rt) as engine:
-        with pytest.raises(InputError, match="non-finite"):
-            engine.denoise_iq(x)
+    with Engine(models["glrun"][1], device=rt) as engine, \
+            pytest.raises(InputError, match="non-finite"):
+        engine.denoise_iq(x)
 
 
 def test_denoise_frame_masks_non_finite_pixels(rt, models):

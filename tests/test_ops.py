@@ -57,7 +57,6 @@ def conv_case(rt, cin_a, cin_b, cout, h, w, lrelu=True, seed=0, tile=None):
 
 
 def run_blk(rt, launch_fn, a, out_c, oh, ow):
-    _c, _h, _w = a.shape
     out = ops.alloc_blk(rt, out_c, oh, ow)
     launch_fn(rt.upload(ops.to_blk(a)), out).enqueue(rt.queue)
     return ops.from_blk(rt.download(out, (ops.blk_nbytes(out_c, oh, ow) // 4,)), out_c, oh, ow)

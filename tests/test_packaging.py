@@ -44,12 +44,11 @@ def test_installed_wheel_builds_kernels_from_another_folder(wheel, tmp_path):
     run_dir = tmp_path / "elsewhere"
     run_dir.mkdir()
     code = ("import giga_tof_cl, giga_tof_cl.runtime as r; "
-            "assert giga_tof_cl.__file__.startswith(%r), giga_tof_cl.__file__; "
+            f"assert giga_tof_cl.__file__.startswith({site!r}), giga_tof_cl.__file__; "
             "import importlib.resources as res; "
             "names = [p.name for p in res.files('giga_tof_cl.kernels').iterdir() if p.name.endswith('.cl')]; "
-            "texts = [r.kernel_source(n) for n in names]; r.Runtime(); print(len(names))"
-            % site)
-    p = subprocess.run([str(py), "-c", code], cwd=run_dir, capture_output=True, text=True,
+            "texts = [r.kernel_source(n) for n in names]; r.Runtime(); print(len(names))")
+    p = subprocess.run([str(py), "-c", code], cwd=run_dir, capture_output=True, text=True, check=False,
                        env={"PYTHONPATH": deps, "PATH": "/usr/bin:/bin", "HOME": str(tmp_path)})
     assert p.returncode == 0, p.stderr
     assert int(p.stdout) == len(list((ROOT / "kernels").glob("*.cl")))

@@ -44,7 +44,7 @@ def test_no_platform_prints_install_hint_and_exits_1(tmp_path):
     none = str(tmp_path / "no-vendors")  # a vendors folder that does not exist: no ICD loads
     env = dict(os.environ, OCL_ICD_VENDORS=none, OPENCL_VENDOR_PATH=none)
     p = subprocess.run([sys.executable, "-m", "giga_tof_cl", "devices"], env=env,
-                       capture_output=True, text=True)
+                       capture_output=True, text=True, check=False)
     assert p.returncode == 1
     lines = p.stderr.strip().splitlines()
     assert len(lines) == 1 and "pip install pocl-binary-distribution" in lines[0]
