@@ -118,3 +118,22 @@ def test_refusals(tmp_path, model_path):
     with pytest.raises(InputError):
         run(tmp_path / "bad.npy", "-o", tmp_path / "out2", "--model", model_path)
     assert not list((tmp_path / "out2").glob("*.npy"))     # nothing half-written
+
+
+def test_corrupt_frame_mid_sequence_keeps_earlier_results(tmp_path, model_path, rt):
+    """Frames are read ahead and written behind in an I/O thread: a corrupt third frame
+    stops the run with its name, after frames 1 and 2 are fully written (and no output,
+    not even a temporary file, for frames 3 and 4)."""
+    xs = network_frames(4, seed=4)
+    seq = tmp_path / "seq"
+    seq.mkdir()
+    for k, x in enumerate(xs):
+        np.save(seq / f"f{k}.npy", x)
+    (seq / "f2.npy").write_bytes(b"\x93NUMPY truncated")
+    with pytest.raises(InputError, match="f2.npy"):
+        run(seq, "-o", tmp_path / "out", "--model", model_path)
+    with Engine(model_path, device=rt) as engine:
+        for k in (0, 1):
+            assert np.array_equal(np.load(tmp_path / "out" / f"f{k}.npy"),
+                                  engine.denoise_iq(xs[k]))
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["f0.npy", "f1.npy"]

@@ -15,6 +15,8 @@ with the frame before the first one processed, so the results equal an uninterru
 """
 from __future__ import annotations
 
+import contextlib
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import click
@@ -67,14 +69,32 @@ def read_input(path: Path, flat_dtype: str):
     return io.read_frame(path, flat_dtype=flat_dtype)
 
 
-def process(engine, data, dst: Path) -> None:
+def run_engine(engine, data):
+    """A network-space array -> its denoised array; a sensor-space Frame -> Engine.denoise's
+    result dict."""
+    return engine.denoise_iq(data) if isinstance(data, np.ndarray) else engine.denoise(data)
+
+
+def write_result(result, data, dst: Path) -> None:
     from giga_tof_cl import io
 
     if isinstance(data, np.ndarray):
-        io.write_npy(dst, engine.denoise_iq(data))
+        io.write_npy(dst, result)
         return
-    io.write_exr(dst, result_channels(engine.denoise(data)), attrs={io.FREQUENCIES_ATTR: ",".join(
+    io.write_exr(dst, result_channels(result), attrs={io.FREQUENCIES_ATTR: ",".join(
         repr(float(f)) for f in data.frequencies_hz)})
+
+
+@contextlib.contextmanager
+def naming(path: Path):
+    """Prefix an InputError's message with the frame file it is about."""
+    try:
+        yield
+    except InputError as e:
+        message = str(e)
+        if not message.startswith(str(path)):
+            message = f"{path}: {message}"
+        raise InputError(message) from None
 
 
 def result_channels(result: dict) -> dict:
@@ -134,25 +154,35 @@ def denoise(input_path, outdir, model, device, backend, resume, overwrite, flat_
         return
     outdir.mkdir(parents=True, exist_ok=True)
     engine = make_engine(backend, model, device)
+    # One I/O thread reads frame n + 1 and writes frame n - 1's result while the device
+    # denoises frame n (the main thread then waits in OpenCL, GIL released; the EXR
+    # codec holds the GIL, so a second I/O thread would gain nothing). Every result is
+    # written, in order, before an error of a later frame is raised.
+    io_thread = ThreadPoolExecutor(max_workers=1)
     try:
-        previous = None
+        previous, writing = None, None
+        reading = io_thread.submit(read_input, files[todo[0]], flat_dtype)
         bar = tqdm(todo, unit="frame", disable=is_quiet() or len(todo) < 2)
-        for i in bar:
+        for n, i in enumerate(bar):
             if engine.streaming and i > 0 and previous != i - 1:
                 # resuming mid-stream: the reference of frame i is frame i - 1's input
                 engine.reset()
-                prime = read_input(files[i - 1], flat_dtype)
-                engine.denoise_iq(prime) if isinstance(prime, np.ndarray) else engine.denoise(prime)
+                with naming(files[i - 1]):
+                    run_engine(engine, read_input(files[i - 1], flat_dtype))
             bar.set_postfix_str(files[i].name)
-            try:
-                process(engine, read_input(files[i], flat_dtype), outputs[i])
-            except InputError as e:
-                message = str(e)
-                if not message.startswith(str(files[i])):
-                    message = f"{files[i]}: {message}"
-                raise InputError(message) from None
+            with naming(files[i]):
+                data = reading.result()
+            if n + 1 < len(todo):
+                reading = io_thread.submit(read_input, files[todo[n + 1]], flat_dtype)
+            with naming(files[i]):
+                result = run_engine(engine, data)
+            if writing is not None:
+                writing.result()
+            writing = io_thread.submit(write_result, result, data, outputs[i])
             previous = i
+        writing.result()
     finally:
+        io_thread.shutdown(wait=True)    # queued writes finish (a queued read is harmless)
         engine.close()
     if not is_quiet():
         click.echo(f"wrote {len(todo)} frame(s) to {outdir}")
