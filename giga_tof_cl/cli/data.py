@@ -132,8 +132,8 @@ def _predictor(method, model, device, backend):
               help="Repeatable [noisy and bilateral].")
 @click.option("--model", default=None, help="Model name or file for the model methods "
               "[glrun-dvtof / giga-tof-dvtof / giga-tof-paper-dvtof].")
-@click.option("--device", default=None, help="OpenCL device (see `giga-tof devices`), or a torch "
-              "device with --backend torch.")
+@click.option("--device", default=None, help="OpenCL device (see `giga-tof devices`); unused with "
+              "--backend torch (CPU).")
 @click.option("--backend", type=click.Choice(["opencl", "torch"]), default="opencl", show_default=True)
 @click.option("--json", "json_path", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="Write the rows as a JSON list.")
