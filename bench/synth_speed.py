@@ -56,19 +56,22 @@ def main():
         stages[name][1].append(time.process_time() - c0)
         return out
 
+    dataset._keep_freed_memory()  # as write_sequence does
     previous = None
     for t, pose in enumerate(poses):
-        geom = timed("render", renderer.render, pose)
+        geom = timed("render", renderer.render, pose, None if previous is None else previous.pose)
         flow, occluded = np.zeros((2, h, w), np.float32), np.ones((h, w), bool)
         if previous is not None:
-            flow, occluded, _ = timed("flow", tofsim.backward_flow, geom, previous, intrinsics)
+            flow, occluded, _ = timed("flow", tofsim.backward_flow, geom, previous)
         rng = np.random.default_rng(t)
         iq, amp = timed("simulate", tofsim.simulate, geom, preset.frequencies_hz, preset.thetas,
                         spec.noise, rng)
-        frame = dataset.io.Frame(iq, preset.frequencies_hz, {
-            "gt.depth": dataset.round_significand(geom.radial, dataset.DEPTH_SIGNIFICANT_BITS),
-            "gt.amplitude": amp, "gt.valid": geom.valid.astype(np.float32),
-            "gt.flow.u": flow[0], "gt.flow.v": flow[1], "gt.occluded": occluded.astype(np.float32)})
+        amp[~geom.valid] = 0
+        frame = dataset.io.Frame(iq, preset.frequencies_hz, {  # the channels write_sequence writes
+            "gt.depth": dataset.round_significand(np.where(geom.valid, geom.radial, 0),
+                                                  dataset.DEPTH_SIGNIFICANT_BITS),
+            "gt.amplitude": amp, "gt.flow.u": flow[0], "gt.flow.v": flow[1],
+            "gt.occluded": occluded.astype(np.float32)})
         timed("write", dataset.write_frame, tmp / "f.exr", frame)
         previous = geom
 

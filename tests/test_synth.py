@@ -65,7 +65,7 @@ def _room_views(renderer, second_pose_from_first):
     renderer.set_scene(room)
     pose0 = camera.random_path(room, 1, seed=4)[0]
     pose1 = second_pose_from_first(pose0)
-    return renderer.render(pose0), renderer.render(pose1)
+    return renderer.render(pose0), renderer.render(pose1, previous_pose=pose0)
 
 
 def test_flow_of_pure_rotation_warps_previous_depth_onto_current(renderer):
@@ -75,7 +75,7 @@ def test_flow_of_pure_rotation_warps_previous_depth_onto_current(renderer):
         return q
 
     g0, g1 = _room_views(renderer, rotate)
-    flow, occluded, _ = tofsim.backward_flow(g1, g0, K)
+    flow, occluded, _ = tofsim.backward_flow(g1, g0)
     ok = ~occluded
     assert ok.mean() > 0.6 and np.abs(flow).max() > 1.0
     # a pure rotation moves pixels by the homography K R K^-1, whatever the depth
@@ -98,7 +98,7 @@ def test_flow_of_translation_warps_previous_depth_onto_reprojected_depth(rendere
         return q
 
     g0, g1 = _room_views(renderer, move)
-    flow, occluded, _ = tofsim.backward_flow(g1, g0, K)
+    flow, occluded, _ = tofsim.backward_flow(g1, g0)
     ok = ~occluded
     assert ok.mean() > 0.6 and occluded.mean() > 0  # translation reveals/hides something
     # the distance camera t-1 sees at the flow target = |frame t's point in camera t-1|,
@@ -175,7 +175,7 @@ def test_load_sequence_returns_ground_truth_and_manifest(tmp_path):
     frames, manifest = dataset.load_sequence(out)
     assert len(frames) == 3 and manifest["preset"] == "dvtof" and len(manifest["frames"]) == 3
     assert manifest["intrinsics"]["width"] == 36 and manifest["noise"]["sigma_read"] > 0
-    generated = [dataset.with_clean_iq(f[False]) for _, f in dataset.generate(spec)]
+    generated = [dataset.with_derived(f[False]) for _, f in dataset.generate(spec)]
     for f, g in zip(frames, generated):
         assert f.iq.shape == (3, 2, 20, 36)
         np.testing.assert_array_equal(f.iq, g.iq.astype(np.float16).astype(np.float32))
@@ -267,15 +267,16 @@ def test_missing_egl_names_the_debian_packages(monkeypatch):
         create_context()
 
 
-def test_box_muller_normals_have_standard_normal_moments():
+def test_standard_normal_draws_have_standard_normal_moments():
     z = tofsim.standard_normal(np.random.default_rng(5), (3, 333, 1001))  # odd count
     assert z.shape == (3, 333, 1001) and z.dtype == np.float32 and np.isfinite(z).all()
     flat = z.ravel().astype(np.float64)
     assert abs(flat.mean()) < 5e-3 and abs(flat.std() - 1) < 5e-3
     assert abs(np.mean(flat ** 4) - 3) < 0.05  # Gaussian kurtosis, not e.g. uniform's 1.8
     assert abs(np.mean(np.abs(flat) > 3) - 2.7e-3) < 5e-4  # the tails are there
-    half = flat.size // 2  # the cos and sin halves of each pair are uncorrelated
+    half = flat.size // 2  # draws are uncorrelated, also neighbours (from one random word)
     assert abs(np.corrcoef(flat[:half], flat[half:2 * half])[0, 1]) < 5e-3
+    assert abs(np.corrcoef(flat[:-1], flat[1:])[0, 1]) < 5e-3
 
 
 def test_frame_files_store_each_channel_losslessly_at_its_type(tmp_path):

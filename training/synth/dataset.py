@@ -7,17 +7,18 @@ A sequence folder holds `frame_00000.exr`, ... and `manifest.json`. Each EXR (PX
     gt.depth            float32 radial distance in metres, 0 where not gt.valid, rounded to
                                 16 significant bits (relative error <= 1.5e-5: 0.15 mm at
                                 10 m): PXR24 stores it losslessly in 3 bytes
-    gt.amplitude        half    clean signal amplitude A (0 where not gt.valid)
-    gt.valid            half    1 where the geometry lies within 0.3-10 m
+    gt.amplitude        half    clean signal amplitude A (0 where not valid)
     gt.flow.u, gt.flow.v half    backward flow to the previous frame, pixels (0 in frame 0);
                                 rounding error <= 0.002 px below 8 px, 0.004 px below 16 px
     gt.occluded         half    1 where the flow has no counterpart in the previous frame
                                 (all of frame 0)
 
-The clean I/Q per frequency are not stored: they are exactly
+Derived channels are not stored: the clean I/Q per frequency are exactly
 `depth_amplitude_to_iq(gt.depth, gt.amplitude, f)` (that is how the generator makes them),
-so `load_sequence` adds `gt.f{k}.I` / `gt.f{k}.Q` channels computed from the two above. That
-keeps a 320x240 frame under 1 MB (about 0.85 MB with the default noise) and the write fast.
+and the valid mask (geometry within 0.3-10 m) is exactly gt.depth > 0. `load_sequence`
+(and `generate_frames`) add them as `gt.f{k}.I` / `gt.f{k}.Q` and `gt.valid` (`with_derived`).
+That keeps a 320x240 frame under 1 MB (about 0.84 MB with the default noise) and the write
+fast. (Generator version 2 files also store gt.valid; the readers take it from the file.)
 
 manifest.json: generator version, preset, frequencies, phase steps, size, intrinsics, noise
 and edge-noise parameters, seeds, scene, and per-frame file name and camera-to-world pose.
@@ -30,6 +31,8 @@ from __future__ import annotations
 
 import collections
 import contextlib
+import ctypes
+import functools
 import json
 import os
 import secrets
@@ -48,12 +51,13 @@ from . import scene as scenes
 from .render import Renderer
 from .tofsim import EdgeNoise, NoiseModel, backward_flow, simulate
 
-GENERATOR_VERSION = "2"  # 2: float32 simulation, Box-Muller noise, PXR24 files
+# 2: float32 simulation, Box-Muller noise, PXR24 files; 3: gt.valid no longer stored
+GENERATOR_VERSION = "3"
 MANIFEST = "manifest.json"
 DATASET_MANIFEST = "dataset.json"
 MIN_SIZE, MAX_SIZE = 16, 4096
 MAX_FRAMES = 100_000
-HALF_CHANNELS = ("gt.amplitude", "gt.valid", "gt.occluded", "gt.flow.u", "gt.flow.v")
+HALF_CHANNELS = ("gt.amplitude", "gt.occluded", "gt.flow.u", "gt.flow.v")
 DEPTH_SIGNIFICANT_BITS = 16
 EXR_COMPRESSION = "pxr24"
 EXR_ZIP_LEVEL = 1
@@ -158,7 +162,7 @@ def generate(spec: SequenceSpec, variants=None, renderer: Renderer | None = None
     `frames` (random access: frame t is the same either way); `variants` lists the
     edge-noise settings to simulate from the same render (default: the spec's). The read/shot
     noise of frame t is the same in every variant. Frames as written to disk (without the
-    derived gt.f{k} channels; see `with_clean_iq`)."""
+    derived gt.valid and gt.f{k} channels; see `with_derived`)."""
     spec = spec.resolved()
     variants = (spec.edge_noise,) if variants is None else tuple(variants)
     for t, geom, gt in _geometry(spec, renderer, plan, frames):
@@ -168,6 +172,7 @@ def generate(spec: SequenceSpec, variants=None, renderer: Renderer | None = None
 def _geometry(spec: SequenceSpec, renderer, plan, frames):
     """Yield (t, GeometryFrame, ground-truth channels without gt.amplitude) of a resolved
     spec: the part of a frame that needs the renderer (one GL context, one thread)."""
+    _keep_freed_memory()
     scene, poses, intrinsics = plan or plan_sequence(spec)
     own = renderer is None
     renderer = renderer or Renderer(intrinsics)
@@ -179,18 +184,18 @@ def _geometry(spec: SequenceSpec, renderer, plan, frames):
         for t in range(len(poses)) if frames is None else frames:
             if not 0 <= t < len(poses):
                 raise InputError(f"frame {t} is not in a sequence of {len(poses)} frames")
-            geom = renderer.render(poses[t])
+            geom = renderer.render(poses[t], poses[t - 1] if t > 0 else None)
             if t > 0 and previous_t != t - 1:
                 previous = renderer.render(poses[t - 1])
             if t == 0:
                 flow = np.zeros((2, spec.height, spec.width), np.float32)
                 occluded = np.ones((spec.height, spec.width), bool)
             else:
-                flow, occluded, _ = backward_flow(geom, previous, intrinsics)
-            valid = geom.valid
+                flow, occluded, _ = backward_flow(geom, previous)
+            # gt.depth > 0 exactly where valid (valid distances are >= 0.3 m): gt.valid is
+            # derived from it when reading (with_derived)
             gt = {
-                "gt.depth": round_significand(np.where(valid, geom.radial, 0), DEPTH_SIGNIFICANT_BITS),
-                "gt.valid": valid.astype(np.float32),
+                "gt.depth": round_significand(np.where(geom.valid, geom.radial, 0), DEPTH_SIGNIFICANT_BITS),
                 "gt.flow.u": flow[0], "gt.flow.v": flow[1],
                 "gt.occluded": occluded.astype(np.float32),
             }
@@ -199,6 +204,22 @@ def _geometry(spec: SequenceSpec, renderer, plan, frames):
     finally:
         if own:
             renderer.close()
+
+
+@functools.cache
+def _keep_freed_memory():
+    """Let glibc's malloc keep freed memory for reuse instead of handing it back to the
+    system. A frame's arrays (300 KB each at 320x240) are above glibc's mmap threshold, so
+    by default each is a fresh mapping whose pages fault in again when first written:
+    2,400 page faults and ~4 ms of kernel time per simulated frame, about 45 % of the
+    simulation's CPU time (measured). Process-wide; nothing happens where the C library
+    has no mallopt (not glibc)."""
+    mallopt = getattr(ctypes.CDLL(None), "mallopt", None)
+    if mallopt is None:
+        return
+    m_trim_threshold, m_mmap_threshold = -1, -3  # <malloc.h>
+    mallopt(m_mmap_threshold, 32 << 20)  # glibc's largest: allocations below it reuse memory
+    mallopt(m_trim_threshold, 256 << 20)  # keep up to 256 MB of freed memory
 
 
 def simulate_frame(spec: SequenceSpec, t: int, geom, gt: dict, variants) -> dict:
@@ -218,16 +239,19 @@ def simulate_frame(spec: SequenceSpec, t: int, geom, gt: dict, variants) -> dict
 
 def generate_frames(spec: SequenceSpec, renderer=None, frames=None):
     """On-the-fly generation for training: yields the Frames `load_sequence` returns for a
-    written sequence of this spec (gt.f{k}.I/Q included; flow in float32 rather than the
-    file's half), for all frames or the indices in `frames`."""
+    written sequence of this spec (gt.valid and gt.f{k}.I/Q included; flow in float32 rather
+    than the file's half), for all frames or the indices in `frames`."""
     spec = spec.resolved()
     for _, variants in generate(spec, renderer=renderer, frames=frames):
-        yield with_clean_iq(variants[spec.edge_noise])
+        yield with_derived(variants[spec.edge_noise])
 
 
-def with_clean_iq(frame: io.Frame) -> io.Frame:
-    """Add gt.f{k}.I / gt.f{k}.Q (clean I/Q) computed from gt.depth and gt.amplitude."""
+def with_derived(frame: io.Frame) -> io.Frame:
+    """Add the channels the files do not store: gt.valid (gt.depth > 0, unless the file has
+    it) and gt.f{k}.I / gt.f{k}.Q (clean I/Q) computed from gt.depth and gt.amplitude."""
     ch = dict(frame.channels)
+    if "gt.valid" not in ch:
+        ch["gt.valid"] = (ch["gt.depth"] > 0).astype(np.float32)
     for k, f in enumerate(frame.frequencies_hz):
         ch[f"gt.f{k}.I"], ch[f"gt.f{k}.Q"] = tof.depth_amplitude_to_iq(ch["gt.depth"], ch["gt.amplitude"], f)
     return io.Frame(frame.iq, frame.frequencies_hz, ch)
@@ -468,8 +492,8 @@ def read_manifest(directory) -> dict:
 
 
 def load_sequence(directory, frames=None):
-    """(list of Frame, manifest) of a sequence folder, gt.f{k}.I/Q added; `frames`: optional
-    indices to load (default all)."""
+    """(list of Frame, manifest) of a sequence folder, gt.valid and gt.f{k}.I/Q added
+    (`with_derived`); `frames`: optional indices to load (default all)."""
     directory = Path(directory)
     manifest = read_manifest(directory)
     entries = manifest["frames"]
@@ -481,7 +505,7 @@ def load_sequence(directory, frames=None):
         path = directory / entries[t]["file"]
         frame = io.read_frame(path)
         if "gt.depth" in frame.channels and "gt.amplitude" in frame.channels:
-            frame = with_clean_iq(frame)
+            frame = with_derived(frame)
         out.append(frame)
     return out, manifest
 

@@ -1,14 +1,20 @@
 """Headless OpenGL rendering of the ground-truth geometry (moderngl, EGL).
 
-One draw call per frame renders everything into two float32 RGBA targets (multiple render
-targets): (camera-space position xyz, albedo) and (camera-space normal xyz, coverage).
-The radial distance is the length of the interpolated camera-space position, not a value
-reconstructed from the depth buffer, so it is exact to float precision on planar
-triangles (the depth buffer only resolves visibility). The program, framebuffer and the
-scene's vertex array are created once; a frame only sets one uniform.
+One draw call per frame renders everything into single-channel float32 targets (multiple
+render targets), each read back as one contiguous (H, W) array: radial distance, albedo,
+cos(incidence), and the backward flow to a previous camera pose (flow u, flow v and the
+distance of the pixel's point from the previous camera). The radial distance is the length
+of the interpolated camera-space position, not a value reconstructed from the depth
+buffer, so it is exact to float precision on planar triangles (the depth buffer only
+resolves visibility); the previous camera's view of the point is interpolated the same way
+(a point's position in any camera is affine in its world position). The program,
+framebuffer and the scene's vertex array are created once; a frame sets two uniforms.
 """
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
+import os
 from dataclasses import dataclass
 
 import numpy as np
@@ -23,18 +29,21 @@ NEAR, FAR = 0.05, 100.0
 _VERTEX_SHADER = """
 #version 330
 uniform mat4 world_to_camera;
+uniform mat4 world_to_previous;   // the previous frame's camera (the flow's target)
 uniform vec4 intrinsics;   // fx, fy, cx, cy
 uniform vec2 size;         // width, height
 in vec3 in_position;
 in vec3 in_normal;
 in vec4 in_material;
 out vec3 p_cam;
+out vec3 p_prev;
 out vec3 n_cam;
 out vec3 p_world;
 flat out vec4 material;
 void main() {
     vec4 pc = world_to_camera * vec4(in_position, 1.0);
     p_cam = pc.xyz;
+    p_prev = (world_to_previous * vec4(in_position, 1.0)).xyz;
     n_cam = mat3(world_to_camera) * in_normal;
     p_world = in_position;
     material = in_material;
@@ -51,12 +60,19 @@ void main() {
 
 _FRAGMENT_SHADER = """
 #version 330
+uniform vec4 intrinsics;   // fx, fy, cx, cy
 in vec3 p_cam;
+in vec3 p_prev;
 in vec3 n_cam;
 in vec3 p_world;
 flat in vec4 material;   // albedo a, albedo b, pattern id, pattern frequency (1/m)
-layout(location = 0) out vec4 out_position_albedo;
-layout(location = 1) out vec4 out_normal_coverage;
+// one target per output (TARGETS in the Python code); where nothing is drawn all stay 0
+layout(location = 0) out float out_radial;
+layout(location = 1) out float out_albedo;
+layout(location = 2) out float out_cos_incidence;
+layout(location = 3) out float out_flow_u;
+layout(location = 4) out float out_flow_v;
+layout(location = 5) out float out_previous_radial;
 
 uint hash(uvec3 q) {
     uint h = q.x * 1597334677u ^ q.y * 3812015801u ^ q.z * 2798796415u;
@@ -89,13 +105,29 @@ void main() {
     } else {
         t = 0.0;
     }
-    float albedo = clamp(mix(material.x, material.y, t), 0.05, 1.0);
-    vec3 n = normalize(n_cam);
-    if (dot(n, p_cam) > 0.0) n = -n;   // normals face the camera (rooms are seen from inside)
-    out_position_albedo = vec4(p_cam, albedo);
-    out_normal_coverage = vec4(n, 1.0);
+    out_albedo = clamp(mix(material.x, material.y, t), 0.05, 1.0);
+    float r = length(p_cam);
+    out_radial = r;
+    // cos(incidence) = |n . p| / |p| (normals are turned to face the camera: rooms are
+    // seen from inside)
+    out_cos_incidence = clamp(abs(dot(normalize(n_cam), p_cam)) / r, 0.0, 1.0);
+    // backward flow: where the previous camera sees this point, minus this pixel (u, v),
+    // whose centre is at window (u + 0.5, v + 0.5); behind the previous camera: no flow and
+    // previous radial -1 (never agrees with a rendered distance)
+    if (p_prev.z > 1e-6) {
+        out_flow_u = intrinsics.x * p_prev.x / p_prev.z + intrinsics.z - (gl_FragCoord.x - 0.5);
+        out_flow_v = intrinsics.y * p_prev.y / p_prev.z + intrinsics.w - (gl_FragCoord.y - 0.5);
+        out_previous_radial = length(p_prev);
+    } else {
+        out_flow_u = 0.0;
+        out_flow_v = 0.0;
+        out_previous_radial = -1.0;
+    }
 }
 """
+
+#: the render targets, in the fragment shader's output locations
+TARGETS = ("radial", "albedo", "cos_incidence", "flow_u", "flow_v", "previous_radial")
 
 
 @dataclass
@@ -103,12 +135,16 @@ class GeometryFrame:
     """Per-pixel ground truth of one rendered view (H, W arrays, float32)."""
 
     radial: np.ndarray  # radial distance along the pixel ray, metres (0 where no geometry)
-    points: np.ndarray  # (H, W, 3) camera-space position
     albedo: np.ndarray
-    normal: np.ndarray  # (H, W, 3) camera-space unit normal facing the camera
     cos_incidence: np.ndarray  # cosine between normal and the direction back to the camera
     valid: np.ndarray  # bool: geometry within VALID_RANGE_M
     pose: np.ndarray  # (4, 4) camera-to-world
+    # towards the camera at previous_pose: flow (2, H, W) such that the pixel (u, v) sees
+    # the point that camera sees at (u + flow[0], v + flow[1]), and that point's distance
+    # from it (-1 behind it; 0 where no geometry)
+    previous_pose: np.ndarray
+    flow: np.ndarray
+    previous_radial: np.ndarray
 
 
 def create_context():
@@ -126,6 +162,18 @@ def create_context():
         ) from e
 
 
+def _gl_finish_releasing_the_gil():
+    """glFinish of the OpenGL library moderngl's EGL context uses (glcontext's choice),
+    called through ctypes, which releases the GIL during the call; None where not found."""
+    name = os.environ.get("GLCONTEXT_LINUX_LIBGL") or ctypes.util.find_library("GL")
+    try:
+        gl_finish = ctypes.CDLL(name).glFinish
+    except (OSError, AttributeError, TypeError):  # TypeError: no library name found
+        return None
+    gl_finish.argtypes, gl_finish.restype = [], None
+    return gl_finish
+
+
 class Renderer:
     """Renders a Scene from camera poses at fixed intrinsics. Reuse one instance for many
     frames and scenes; `close()` releases the GL objects."""
@@ -140,12 +188,16 @@ class Renderer:
         self.program = self.ctx.program(vertex_shader=vs, fragment_shader=_FRAGMENT_SHADER)
         self.program["intrinsics"].value = (intrinsics.fx, intrinsics.fy, intrinsics.cx, intrinsics.cy)
         self.program["size"].value = size
-        self._targets = [self.ctx.texture(size, 4, dtype="f4") for _ in range(2)]
+        self._targets = [self.ctx.texture(size, 1, dtype="f4") for _ in TARGETS]
         self._depth = self.ctx.depth_renderbuffer(size)
         self.fbo = self.ctx.framebuffer(self._targets, self._depth)
         self._buffers = []
         self.vao = None
         self.scene = None
+        # moderngl keeps the GIL while the driver works (llvmpipe rasterises on the CPU):
+        # waiting in a ctypes glFinish instead lets the pipeline's simulation and writing
+        # threads run Python meanwhile (write_sequence: ~8 % more frames/s, measured)
+        self._finish = _gl_finish_releasing_the_gil() or self.ctx.finish
 
     def set_scene(self, scene):
         for b in self._buffers:
@@ -162,40 +214,32 @@ class Renderer:
             index_buffer=ibo, index_element_size=4)
         self.scene = scene
 
-    def render(self, pose) -> GeometryFrame:
+    def render(self, pose, previous_pose=None) -> GeometryFrame:
+        """The view from camera-to-world `pose`, with the backward flow to the camera at
+        `previous_pose` (default: `pose` itself, so no motion)."""
         if self.vao is None:
             raise RuntimeError("Renderer.set_scene() first")
         pose = np.asarray(pose, np.float64)
-        world_to_camera = np.linalg.inv(pose)
-        self.program["world_to_camera"].write(world_to_camera.T.astype(np.float32).tobytes())
+        previous_pose = pose if previous_pose is None else np.asarray(previous_pose, np.float64)
+        for name, p in (("world_to_camera", pose), ("world_to_previous", previous_pose)):
+            self.program[name].write(np.linalg.inv(p).T.astype(np.float32).tobytes())
         self.fbo.use()
         self.ctx.enable(self.ctx.DEPTH_TEST)
         self.ctx.disable(self.ctx.CULL_FACE)
         self.fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
         self.vao.render()
-        # fresh arrays each frame: the returned frame keeps views of them (no copies)
-        pa, nc = (np.empty((self.intrinsics.height, self.intrinsics.width, 4), np.float32)
-                  for _ in range(2))
-        self.fbo.read_into(pa, attachment=0, components=4, dtype="f4")
-        self.fbo.read_into(nc, attachment=1, components=4, dtype="f4")
-        points, normal = pa[..., :3], nc[..., :3]
-        x, y, z = pa[..., 0], pa[..., 1], pa[..., 2]
-        radial = x * x
-        radial += y * y
-        radial += z * z
-        np.sqrt(radial, out=radial)
-        covered = nc[..., 3] > 0.5
-        # cos(incidence) = -n . p / |p|, 0 where nothing was rendered
-        cos_inc = nc[..., 0] * x
-        cos_inc += nc[..., 1] * y
-        cos_inc += nc[..., 2] * z
-        cos_inc /= -np.maximum(radial, np.float32(1e-9))
-        cos_inc[~covered] = 0
-        np.clip(cos_inc, 0, 1, out=cos_inc)
-        valid = covered & (radial >= VALID_RANGE_M[0]) & (radial < VALID_RANGE_M[1])
-        radial[~covered] = 0
-        return GeometryFrame(radial, points, np.ascontiguousarray(pa[..., 3]), normal, cos_inc,
-                             valid, pose)
+        self._finish()  # the read-backs below then only copy
+        # fresh arrays each frame: the returned frame keeps them
+        h, w = self.intrinsics.height, self.intrinsics.width
+        flow = np.empty((2, h, w), np.float32)
+        out = {"flow_u": flow[0], "flow_v": flow[1]}
+        for k, name in enumerate(TARGETS):
+            a = out.setdefault(name, np.empty((h, w), np.float32))
+            self.fbo.read_into(a, attachment=k, components=1, dtype="f4")
+        radial = out["radial"]
+        valid = (radial >= VALID_RANGE_M[0]) & (radial < VALID_RANGE_M[1])
+        return GeometryFrame(radial, out["albedo"], out["cos_incidence"], valid, pose,
+                             previous_pose, flow, out["previous_radial"])
 
     def close(self):
         for obj in self._buffers + self._targets + [self._depth, self.fbo, self.program]:

@@ -29,14 +29,16 @@ The ground truth stays the unmixed scene.
 
 Ground-truth flow: backward flow flow_t such that frame t-1 sampled at
 (u + flow_t[0], v + flow_t[1]) lands on frame t's pixel (u, v): frame t's 3D points are moved
-into camera t-1 and projected. A pixel is `occluded` when that point is not what camera t-1
-saw: it projects outside the image or behind the camera, or any of the four pixels of its
-bilinear footprint in frame t-1 is not valid or has a radial distance that differs from the
-reprojected point's by more than 1 cm + 1 %.
+into camera t-1 and projected (by the renderer, render.py, given camera t-1's pose). A pixel
+is `occluded` when that point is not what camera t-1 saw: it projects outside the image or
+behind the camera, or any of the four pixels of its bilinear footprint in frame t-1 is not
+valid or has a radial distance that differs from the reprojected point's by more than
+1 cm + 1 %.
 """
 from __future__ import annotations
 
 import functools
+import statistics
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -88,24 +90,27 @@ def clean_iq(radial, amp, freqs, precision=np.float64):
 
 
 def standard_normal(rng, shape):
-    """float32 N(0, 1) draws by the Box-Muller transform of float32 uniforms: three times
-    faster than numpy's float32 ziggurat here (the log/sqrt/cos/sin are SIMD ufuncs); the
-    uniforms' 2^-24 resolution caps |z| at 5.8 (probability 2e-8 beyond that)."""
+    """float32 N(0, 1) draws: 16 random bits each pick one of 65,536 equally likely normal
+    quantiles (`_normal_quantiles`). Twice as fast as Box-Muller on float32 uniforms here,
+    six times numpy's float32 ziggurat: four draws from one 64-bit random word and a table
+    look-up (the table stays in the L2 cache). The draws are within 4.3 of 0 (probability
+    1.5e-5 beyond that for a normal); neighbouring quantiles are 4e-5 apart near 0, far
+    finer than the integer counts the noise is rounded to."""
     n = int(np.prod(shape))
-    half = (n + 1) // 2
-    u = rng.random(2 * half, dtype=np.float32)
-    radius, angle = u[:half], u[half:]
-    np.subtract(np.float32(1), radius, out=radius)  # (0, 1]: log is finite
-    np.log(radius, out=radius)
-    radius *= np.float32(-2)
-    np.sqrt(radius, out=radius)
-    angle *= np.float32(2 * np.pi)
-    z = np.empty(2 * half, np.float32)
-    np.cos(angle, out=z[:half])
-    np.sin(angle, out=z[half:])
-    z[:half] *= radius
-    z[half:] *= radius
-    return z[:n].reshape(shape)
+    bits = rng.bit_generator.random_raw((n + 3) // 4).view(np.uint16)[:n]
+    return np.take(_normal_quantiles(), bits).reshape(shape)
+
+
+@functools.lru_cache(maxsize=1)
+def _normal_quantiles():
+    """The normal quantiles at the centres of 65,536 equal-probability bins, scaled to unit
+    variance (the bins' centres alone give 0.99998), float32."""
+    nd = statistics.NormalDist()
+    q = np.array([nd.inv_cdf((k + 0.5) / 65536) for k in range(65536)])
+    q /= np.sqrt(np.mean(q * q))
+    q = q.astype(np.float32)
+    q.flags.writeable = False
+    return q
 
 
 def correlation_samples(iq, amp, albedo, thetas, noise: NoiseModel, rng):
@@ -143,8 +148,13 @@ def simulate(geom, freqs, thetas, noise: NoiseModel, rng, edge: EdgeNoise | None
     z = clean_iq(geom.radial, amp, freqs, np.float32)
     if edge is not None:
         z, _ = apply_edge_noise(z, geom.radial, amp, geom.valid, freqs, edge, edge_rng)
-    samples = correlation_samples(z, amp, geom.albedo, thetas, noise, rng)
-    return samples_to_iq(samples, thetas), amp
+    iq = np.empty_like(z)
+    # one frequency at a time, so eq. (3) reads the samples while they are in the cache;
+    # the noise comes in the order correlation_samples of all frequencies would draw it
+    for f in range(len(freqs)):
+        samples = correlation_samples(z[f:f + 1], amp, geom.albedo, thetas, noise, rng)
+        iq[f] = samples_to_iq(samples, thetas)[0]
+    return iq, amp
 
 
 def samples_to_iq(samples, thetas):
@@ -226,36 +236,30 @@ def apply_edge_noise(iq, radial, amp, valid, freqs, edge: EdgeNoise, rng):
 
 # ---------------------------------------------------------------- ground-truth flow
 
-def backward_flow(geom_t, geom_prev, intrinsics, rel_tol=0.01, abs_tol=0.01):
+def backward_flow(geom_t, geom_prev, rel_tol=0.01, abs_tol=0.01):
     """(flow (2, H, W) float32, occluded (H, W) bool, reprojected radial (H, W) float32) of
-    frame t relative to frame t-1 (module docstring)."""
-    k = intrinsics
+    frame t relative to frame t-1 (module docstring). Frame t must have been rendered with
+    previous_pose = frame t-1's pose: the renderer projects the points, this adds the
+    occlusion test against frame t-1's distances."""
+    if not np.array_equal(geom_t.previous_pose, geom_prev.pose):
+        raise ValueError("frame t was not rendered with previous_pose = frame t-1's pose")
     h, w = geom_t.radial.shape
-    rel = np.linalg.inv(geom_prev.pose) @ geom_t.pose  # camera t -> camera t-1
-    # written out per component: a (H*W, 3) x (3, 3) BLAS call is far slower than 9 axpys
-    px, py, pz = (geom_t.points[..., i] for i in range(3))
-    r, t = rel[:3, :3].astype(np.float32), rel[:3, 3].astype(np.float32)
-    x, y, z = (r[i, 0] * px + r[i, 1] * py + r[i, 2] * pz + t[i] for i in range(3))
-    in_front = z > 1e-6
-    inv_z = 1.0 / np.where(in_front, z, 1.0)
-    u1 = k.fx * x * inv_z + k.cx
-    v1 = k.fy * y * inv_z + k.cy
+    flow, reproj = geom_t.flow, geom_t.previous_radial  # reproj <= 0: behind camera t-1 or nothing
     u, v = _pixel_grid(h, w)
-    covered = geom_t.radial > 0
-    flow = np.stack([np.where(covered, u1 - u, 0), np.where(covered, v1 - v, 0)]).astype(np.float32)
-    reproj = np.sqrt(x * x + y * y + z * z)  # float32
-    inside = in_front & (u1 >= 0) & (u1 <= w - 1) & (v1 >= 0) & (v1 <= h - 1)
+    u1 = u + flow[0]
+    v1 = v + flow[1]
+    inside = (reproj > 0) & (u1 >= 0) & (u1 <= w - 1) & (v1 >= 0) & (v1 <= h - 1)
     x0 = np.where(inside, u1, 0).astype(np.int32)  # floor, as u1 >= 0 where inside
     y0 = np.where(inside, v1, 0).astype(np.int32)
     # flat indices of the bilinear footprint (x0, y0), (x0+1, y0), (x0, y0+1), (x0+1, y0+1)
     i00 = y0 * w + x0
-    dx = np.where(x0 < w - 1, 1, 0)
-    dy = np.where(y0 < h - 1, w, 0)
+    dx = np.where(x0 < w - 1, np.int32(1), np.int32(0))
+    dy = np.where(y0 < h - 1, np.int32(w), np.int32(0))
     tol = abs_tol + rel_tol * reproj
     prev_r = np.where(geom_prev.valid, geom_prev.radial, -np.inf).ravel()  # invalid never agrees
     agree = inside & geom_t.valid
     for idx in (i00, i00 + dx, i00 + dy, i00 + dx + dy):
-        agree &= np.abs(prev_r[idx] - reproj) <= tol
+        agree &= np.abs(np.take(prev_r, idx) - reproj) <= tol  # take: 2x faster than prev_r[idx]
     return flow, ~agree, reproj
 
 
