@@ -1,5 +1,6 @@
-# The README's two commands: `make demo` (the main job on the embedded default data) and
-# `make test` (the test suite). Both bootstrap .venv on first use and are idempotent.
+# The README's two commands: `make demo` (the main job on the embedded default: a sequence the
+# synthetic generator renders, no download) and `make test` (the test suite). Both bootstrap
+# .venv on first use and are idempotent.
 PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python

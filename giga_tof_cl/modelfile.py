@@ -79,7 +79,12 @@ def normalize_ablation(ablation) -> list[str] | None:
     for name in names:
         if name not in ABLATIONS:
             raise ModelFileError(f"unknown ablation {name!r} (known: {', '.join(ABLATIONS)})")
-    return sorted(set(names))
+    chosen = set(names)
+    if "no-glr" in chosen and len(chosen) > 1:
+        raise ModelFileError("ablation 'no-glr' does not combine with others")
+    if "no-fusion" in chosen and chosen & {"feature-fusion", "no-attention"}:
+        raise ModelFileError("ablation 'no-fusion' does not combine with fusion ablations")
+    return sorted(chosen)
 
 
 def check_metadata(meta: dict) -> None:

@@ -137,3 +137,11 @@ def test_corrupt_frame_mid_sequence_keeps_earlier_results(tmp_path, model_path, 
             assert np.array_equal(np.load(tmp_path / "out" / f"f{k}.npy"),
                                   engine.denoise_iq(xs[k]))
     assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["f0.npy", "f1.npy"]
+
+
+def test_torch_backend_refuses_a_device(tmp_path, model_path):
+    np.save(tmp_path / "x.npy", network_frames(1)[0])
+    with pytest.raises(InputError, match="--backend torch"):
+        run(tmp_path / "x.npy", "-o", tmp_path / "out", "--model", model_path,
+            "--backend", "torch", "--device", "0:0")
+    assert not (tmp_path / "out" / "x.npy").exists()

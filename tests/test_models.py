@@ -8,6 +8,7 @@ from giga_tof_train import models
 from giga_tof_train.graph import TAP_OFFSETS, dense_mapped_graph, window_offsets
 from giga_tof_train.models import build_model, parameter_count, to_tensors
 
+from giga_tof_cl.errors import ModelFileError
 from giga_tof_cl.modelfile import expected_shapes, save_model
 from giga_tof_cl.padding import pad_to_multiple_of_8
 
@@ -269,6 +270,15 @@ def test_unknown_ablation_is_rejected():
         build_model("giga-tof", ablation="no-such-thing")
     with pytest.raises(ValueError):
         build_model("glrun", ablation="no-glr")
+
+
+@pytest.mark.parametrize("ablation", ["no-glr+no-fusion", "no-fusion+feature-fusion",
+                                      "no-attention+no-fusion"])
+def test_invalid_ablation_combination_is_a_model_file_error(ablation):
+    """A user's bad --ablation gets the one-line GigaTofError, not a crash."""
+    with pytest.raises(ModelFileError, match="does not combine"):
+        build_model("giga-tof-paper", ablation=ablation)
+    build_model("giga-tof-paper", ablation="no-attention+feature-fusion")   # a valid pair
 
 
 # --- model files ---------------------------------------------------------------------

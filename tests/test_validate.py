@@ -13,7 +13,13 @@ from giga_tof_cl import ops, tof
 from giga_tof_cl.cli import main
 from giga_tof_cl.engine import Engine
 from giga_tof_cl.io import Frame
-from giga_tof_cl.modelfile import ARCHITECTURES, default_metadata, save_model
+from giga_tof_cl.modelfile import (
+    ARCHITECTURES,
+    default_metadata,
+    resolve_model,
+    save_model,
+    shipped_models,
+)
 
 
 def run_cli(argv, capsys):
@@ -119,3 +125,16 @@ def test_every_kernel_the_engine_launches_is_checked(rt, tmp_path, monkeypatch):
     # ... and validate's checks really launch each of them
     not_run = {n: sorted(a) for n, a in launched.items() if n not in validated}
     assert not not_run, f"engine kernels validate's checks never launch: {not_run}"
+
+
+def test_a_shipped_model_given_again_is_checked_once(rt):
+    name = shipped_models()[0]
+    rows = list(validation.validate(rt, models=[name, str(resolve_model(name))], sizes=[(1, 1)],
+                         kernels=False))
+    mine = [r for r in rows if f" {name} " in f" {r.check} "]
+    assert mine and len(mine) == len({r.check + r.shape for r in mine}), [r.check for r in mine]
+
+
+def test_bad_sizes_fail_before_anything_prints(capsys):
+    code, out = run_cli(["validate", "--sizes", "0x3"], capsys)
+    assert code == 1 and "device:" not in out

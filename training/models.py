@@ -296,12 +296,7 @@ class _GigaBase(Backbone):
     def __init__(self, with_mu, constants=None, ablation=None):
         super().__init__(with_mu)
         self.constants = {**DEFAULT_CONSTANTS, **(constants or {})}
-        self.ablation = normalize_ablation(ablation)
-        abl = set(self.ablation or ())
-        if "no-glr" in abl and len(abl) > 1:
-            raise ValueError("ablation 'no-glr' does not combine with others")
-        if "no-fusion" in abl and abl & {"feature-fusion", "no-attention"}:
-            raise ValueError("ablation 'no-fusion' does not combine with fusion ablations")
+        self.ablation = normalize_ablation(ablation)   # also refuses invalid combinations
         self.window = self.constants["window"]
         self.ref_graph = ConvPair(FEATURES_H8, 18, 18, final_activation=False)
         self.attn = Attention(self.window)

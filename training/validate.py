@@ -522,6 +522,8 @@ def validate(rt, models=(), sizes=DEFAULT_SIZES, workdir=None, seed: int = 0, ke
             path = save_model(Path(tmp) / f"{arch}.safetensors", ref.to_tensors(model),
                               default_metadata(arch))
             yield from end_to_end(rt, path, f"{arch} (random weights)", sizes, seed)
-    given = [resolve_model(m) for m in models]
-    for path in [resolve_model(n) for n in shipped_models()] + given:
+    shipped = [resolve_model(n).resolve() for n in shipped_models()]
+    given = [p for p in dict.fromkeys(resolve_model(m).resolve() for m in models)
+             if p not in shipped]
+    for path in shipped + given:            # each model file once
         yield from end_to_end(rt, path, path.stem, sizes, seed)

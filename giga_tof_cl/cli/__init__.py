@@ -11,7 +11,7 @@ import sys
 
 import click
 
-from giga_tof_cl.errors import GigaTofError
+from giga_tof_cl.errors import GigaTofError, InputError
 
 # command name -> "module:attribute" (a click.Command)
 COMMANDS = {
@@ -95,6 +95,15 @@ def require_torch(what: str) -> None:
 
     if importlib.util.find_spec("torch") is None:
         raise GigaTofError(f"{what} needs PyTorch: pip install 'giga-tof-cl[train]'")
+
+
+def torch_backend(device) -> None:
+    """--backend torch: the torch reference, which runs on the CPU; a --device (an OpenCL
+    device) with it is a contradiction, not something to ignore silently."""
+    if device is not None:
+        raise InputError(f"--device {device} selects an OpenCL device, but --backend torch "
+                         f"runs the torch reference on the CPU: drop one of them")
+    require_torch("--backend torch")
 
 
 def is_quiet() -> bool:

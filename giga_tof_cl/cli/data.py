@@ -13,7 +13,7 @@ from pathlib import Path
 import click
 import numpy as np
 
-from giga_tof_cl.cli import require_torch
+from giga_tof_cl.cli import torch_backend
 from giga_tof_cl.errors import InputError
 
 BASELINES = ("noisy", "bilateral")
@@ -112,7 +112,7 @@ def _predictor(method, model, device, backend):
         return (lambda fr: fn(fr.iq, fr.frequencies_hz)), (lambda: None), (lambda: None), None
     model = model or DEFAULT_MODELS[method]
     if backend == "torch":  # the torch reference behind the Engine's interface (CPU)
-        require_torch("--backend torch")
+        torch_backend(device)
         from giga_tof_train.torch_engine import TorchEngine
 
         engine = TorchEngine(model)
@@ -132,8 +132,8 @@ def _predictor(method, model, device, backend):
               help="Repeatable [noisy and bilateral].")
 @click.option("--model", default=None, help="Model name or file for the model methods "
               "[glrun-dvtof / giga-tof-dvtof / giga-tof-paper-dvtof].")
-@click.option("--device", default=None, help="OpenCL device (see `giga-tof devices`); unused with "
-              "--backend torch (CPU).")
+@click.option("--device", default=None, help="OpenCL device (see `giga-tof devices`); not "
+              "with --backend torch (the CPU).")
 @click.option("--backend", type=click.Choice(["opencl", "torch"]), default="opencl", show_default=True)
 @click.option("--json", "json_path", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="Write the rows as a JSON list.")

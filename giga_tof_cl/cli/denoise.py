@@ -22,7 +22,7 @@ from pathlib import Path
 import click
 import numpy as np
 
-from giga_tof_cl.cli import require_torch
+from giga_tof_cl.cli import torch_backend
 from giga_tof_cl.errors import InputError
 
 NETWORK_SUFFIX = ".npy"
@@ -30,7 +30,7 @@ NETWORK_SUFFIX = ".npy"
 
 def make_engine(backend: str, model, device):
     if backend == "torch":
-        require_torch("--backend torch")
+        torch_backend(device)
         from giga_tof_train.torch_engine import TorchEngine
 
         return TorchEngine(model)

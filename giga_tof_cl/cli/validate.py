@@ -54,6 +54,7 @@ def validate(device, models, json_path, sizes, seed):
     from giga_tof_cl.io import atomic_write
     from giga_tof_cl.runtime import get_runtime
 
+    sizes = parse_sizes(sizes)           # a bad --sizes fails before anything prints
     rt = get_runtime(device)
     quiet = is_quiet()
     if not quiet:
@@ -61,7 +62,7 @@ def validate(device, models, json_path, sizes, seed):
         click.echo(f"{HEADER[0]:46s} {HEADER[1]:>12s} {HEADER[2]:>12s} {HEADER[3]:>14s} "
                    f"{HEADER[4]:>9s}  {HEADER[5]}")
     rows = []
-    for row in run_validation(rt, models=models, sizes=parse_sizes(sizes), seed=seed):
+    for row in run_validation(rt, models=models, sizes=sizes, seed=seed):
         rows.append(row)
         if not quiet or not row.passed:
             click.echo(format_row(row))
