@@ -46,7 +46,7 @@ def main():
     renderer.set_scene(scene)
     load_before = os.getloadavg()
 
-    stages = {k: ([], []) for k in ("render", "flow", "simulate", "write")}
+    stages = {k: ([], []) for k in ("render", "simulate", "write")}
     tmp = Path(tempfile.mkdtemp(prefix="synth_speed_"))
 
     def timed(name, fn, *a):
@@ -59,10 +59,7 @@ def main():
     dataset._keep_freed_memory()  # as write_sequence does
     previous = None
     for t, pose in enumerate(poses):
-        geom = timed("render", renderer.render, pose, None if previous is None else previous.pose)
-        flow, occluded = np.zeros((2, h, w), np.float32), np.ones((h, w), bool)
-        if previous is not None:
-            flow, occluded, _ = timed("flow", tofsim.backward_flow, geom, previous)
+        geom = timed("render", renderer.render, pose, previous)  # with flow and occlusion
         rng = np.random.default_rng(t)
         iq, amp = timed("simulate", tofsim.simulate, geom, preset.frequencies_hz, preset.thetas,
                         spec.noise, rng)
@@ -70,8 +67,8 @@ def main():
         frame = dataset.io.Frame(iq, preset.frequencies_hz, {  # the channels write_sequence writes
             "gt.depth": dataset.round_significand(np.where(geom.valid, geom.radial, 0),
                                                   dataset.DEPTH_SIGNIFICANT_BITS),
-            "gt.amplitude": amp, "gt.flow.u": flow[0], "gt.flow.v": flow[1],
-            "gt.occluded": occluded.astype(np.float32)})
+            "gt.amplitude": amp, "gt.flow.u": geom.flow[0], "gt.flow.v": geom.flow[1],
+            "gt.occluded": geom.occluded.astype(np.float32)})
         timed("write", dataset.write_frame, tmp / "f.exr", frame)
         previous = geom
 

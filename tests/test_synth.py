@@ -65,7 +65,8 @@ def _room_views(renderer, second_pose_from_first):
     renderer.set_scene(room)
     pose0 = camera.random_path(room, 1, seed=4)[0]
     pose1 = second_pose_from_first(pose0)
-    return renderer.render(pose0), renderer.render(pose1, previous_pose=pose0)
+    g0 = renderer.render(pose0)
+    return g0, renderer.render(pose1, previous=g0)
 
 
 def test_flow_of_pure_rotation_warps_previous_depth_onto_current(renderer):
@@ -75,7 +76,7 @@ def test_flow_of_pure_rotation_warps_previous_depth_onto_current(renderer):
         return q
 
     g0, g1 = _room_views(renderer, rotate)
-    flow, occluded, _ = tofsim.backward_flow(g1, g0)
+    flow, occluded = g1.flow, g1.occluded
     ok = ~occluded
     assert ok.mean() > 0.6 and np.abs(flow).max() > 1.0
     # a pure rotation moves pixels by the homography K R K^-1, whatever the depth
@@ -98,7 +99,7 @@ def test_flow_of_translation_warps_previous_depth_onto_reprojected_depth(rendere
         return q
 
     g0, g1 = _room_views(renderer, move)
-    flow, occluded, _ = tofsim.backward_flow(g1, g0)
+    flow, occluded = g1.flow, g1.occluded
     ok = ~occluded
     assert ok.mean() > 0.6 and occluded.mean() > 0  # translation reveals/hides something
     # the distance camera t-1 sees at the flow target = |frame t's point in camera t-1|,

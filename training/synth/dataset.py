@@ -49,7 +49,7 @@ from giga_tof_cl.errors import InputError
 from . import camera
 from . import scene as scenes
 from .render import Renderer
-from .tofsim import EdgeNoise, NoiseModel, backward_flow, simulate
+from .tofsim import EdgeNoise, NoiseModel, simulate
 
 # 2: float32 simulation, Box-Muller noise, PXR24 files; 3: gt.valid no longer stored
 GENERATOR_VERSION = "3"
@@ -184,20 +184,15 @@ def _geometry(spec: SequenceSpec, renderer, plan, frames):
         for t in range(len(poses)) if frames is None else frames:
             if not 0 <= t < len(poses):
                 raise InputError(f"frame {t} is not in a sequence of {len(poses)} frames")
-            geom = renderer.render(poses[t], poses[t - 1] if t > 0 else None)
             if t > 0 and previous_t != t - 1:
                 previous = renderer.render(poses[t - 1])
-            if t == 0:
-                flow = np.zeros((2, spec.height, spec.width), np.float32)
-                occluded = np.ones((spec.height, spec.width), bool)
-            else:
-                flow, occluded, _ = backward_flow(geom, previous)
+            geom = renderer.render(poses[t], previous if t > 0 else None)
             # gt.depth > 0 exactly where valid (valid distances are >= 0.3 m): gt.valid is
             # derived from it when reading (with_derived)
             gt = {
                 "gt.depth": round_significand(np.where(geom.valid, geom.radial, 0), DEPTH_SIGNIFICANT_BITS),
-                "gt.flow.u": flow[0], "gt.flow.v": flow[1],
-                "gt.occluded": occluded.astype(np.float32),
+                "gt.flow.u": geom.flow[0], "gt.flow.v": geom.flow[1],
+                "gt.occluded": geom.occluded.astype(np.float32),
             }
             yield t, geom, gt
             previous, previous_t = geom, t

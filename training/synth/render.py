@@ -2,13 +2,21 @@
 
 One draw call per frame renders everything into single-channel float32 targets (multiple
 render targets), each read back as one contiguous (H, W) array: radial distance, albedo,
-cos(incidence), and the backward flow to a previous camera pose (flow u, flow v and the
-distance of the pixel's point from the previous camera). The radial distance is the length
-of the interpolated camera-space position, not a value reconstructed from the depth
-buffer, so it is exact to float precision on planar triangles (the depth buffer only
-resolves visibility); the previous camera's view of the point is interpolated the same way
-(a point's position in any camera is affine in its world position). The program,
-framebuffer and the scene's vertex array are created once; a frame sets two uniforms.
+cos(incidence), and the backward flow to the previous frame with its occlusion test. The
+radial distance is the length of the interpolated camera-space position, not a value
+reconstructed from the depth buffer, so it is exact to float precision on planar
+triangles (the depth buffer only resolves visibility). The program, framebuffer and the
+scene's vertex array are created once; a frame sets a few uniforms (and uploads the
+previous frame's distances).
+
+Ground-truth flow: backward flow flow_t such that frame t-1 sampled at
+(u + flow_t[0], v + flow_t[1]) lands on frame t's pixel (u, v): the point frame t sees is
+moved into camera t-1 and projected (interpolated like the camera-space position: a
+point's position in any camera is affine in its world position). A pixel is `occluded`
+when that point is not what camera t-1 saw: it projects outside the image or behind the
+camera, or any of the four pixels of its bilinear footprint in frame t-1 is not valid or
+has a radial distance that differs from the reprojected point's by more than
+OCCLUSION_TOLERANCE (1 cm + 1 %). Without a previous frame (frame 0): flow 0, all occluded.
 """
 from __future__ import annotations
 
@@ -25,6 +33,7 @@ from .camera import Intrinsics
 
 VALID_RANGE_M = (0.3, 10.0)  # DATA.md: ground-truth valid = finite geometry within 0.3-10 m
 NEAR, FAR = 0.05, 100.0
+OCCLUSION_TOLERANCE = (0.01, 0.01)  # metres + fraction of the reprojected distance
 
 _VERTEX_SHADER = """
 #version 330
@@ -61,6 +70,8 @@ void main() {
 _FRAGMENT_SHADER = """
 #version 330
 uniform vec4 intrinsics;   // fx, fy, cx, cy
+uniform bool has_previous;
+uniform sampler2D previous_radial;   // frame t-1's radial distance, texel (u, v) = pixel
 in vec3 p_cam;
 in vec3 p_prev;
 in vec3 n_cam;
@@ -72,7 +83,27 @@ layout(location = 1) out float out_albedo;
 layout(location = 2) out float out_cos_incidence;
 layout(location = 3) out float out_flow_u;
 layout(location = 4) out float out_flow_v;
-layout(location = 5) out float out_previous_radial;
+layout(location = 5) out float out_visible_before;   // 1 - occluded
+
+bool is_valid(float r) { return r >= VALID_RANGE_MIN && r < VALID_RANGE_MAX; }
+
+// the pixel's point seen from camera t-1 at distance r_prev, projected to (u1, v1): does
+// every pixel of the bilinear footprint there in frame t-1 see it (within the tolerance)?
+bool seen_before(float u1, float v1, float r_prev) {
+    ivec2 last = textureSize(previous_radial, 0) - 1;
+    if (u1 < 0.0 || u1 > float(last.x) || v1 < 0.0 || v1 > float(last.y)) return false;
+    ivec2 p0 = ivec2(floor(vec2(u1, v1)));
+    ivec2 p1 = min(p0 + 1, last);
+    float tol = OCCLUSION_ABS + OCCLUSION_REL * r_prev;
+    vec4 r = vec4(texelFetch(previous_radial, p0, 0).r,
+                  texelFetch(previous_radial, ivec2(p1.x, p0.y), 0).r,
+                  texelFetch(previous_radial, ivec2(p0.x, p1.y), 0).r,
+                  texelFetch(previous_radial, p1, 0).r);
+    for (int i = 0; i < 4; i++) {
+        if (!is_valid(r[i]) || abs(r[i] - r_prev) > tol) return false;
+    }
+    return true;
+}
 
 uint hash(uvec3 q) {
     uint h = q.x * 1597334677u ^ q.y * 3812015801u ^ q.z * 2798796415u;
@@ -112,22 +143,22 @@ void main() {
     // seen from inside)
     out_cos_incidence = clamp(abs(dot(normalize(n_cam), p_cam)) / r, 0.0, 1.0);
     // backward flow: where the previous camera sees this point, minus this pixel (u, v),
-    // whose centre is at window (u + 0.5, v + 0.5); behind the previous camera: no flow and
-    // previous radial -1 (never agrees with a rendered distance)
-    if (p_prev.z > 1e-6) {
-        out_flow_u = intrinsics.x * p_prev.x / p_prev.z + intrinsics.z - (gl_FragCoord.x - 0.5);
-        out_flow_v = intrinsics.y * p_prev.y / p_prev.z + intrinsics.w - (gl_FragCoord.y - 0.5);
-        out_previous_radial = length(p_prev);
-    } else {
-        out_flow_u = 0.0;
-        out_flow_v = 0.0;
-        out_previous_radial = -1.0;
+    // whose centre is at window (u + 0.5, v + 0.5); none behind the previous camera
+    out_flow_u = 0.0;
+    out_flow_v = 0.0;
+    out_visible_before = 0.0;
+    if (has_previous && p_prev.z > 1e-6) {
+        float u1 = intrinsics.x * p_prev.x / p_prev.z + intrinsics.z;
+        float v1 = intrinsics.y * p_prev.y / p_prev.z + intrinsics.w;
+        out_flow_u = u1 - (gl_FragCoord.x - 0.5);
+        out_flow_v = v1 - (gl_FragCoord.y - 0.5);
+        out_visible_before = float(is_valid(r) && seen_before(u1, v1, length(p_prev)));
     }
 }
 """
 
 #: the render targets, in the fragment shader's output locations
-TARGETS = ("radial", "albedo", "cos_incidence", "flow_u", "flow_v", "previous_radial")
+TARGETS = ("radial", "albedo", "cos_incidence", "flow_u", "flow_v", "visible_before")
 
 
 @dataclass
@@ -139,12 +170,10 @@ class GeometryFrame:
     cos_incidence: np.ndarray  # cosine between normal and the direction back to the camera
     valid: np.ndarray  # bool: geometry within VALID_RANGE_M
     pose: np.ndarray  # (4, 4) camera-to-world
-    # towards the camera at previous_pose: flow (2, H, W) such that the pixel (u, v) sees
-    # the point that camera sees at (u + flow[0], v + flow[1]), and that point's distance
-    # from it (-1 behind it; 0 where no geometry)
-    previous_pose: np.ndarray
+    # backward flow (2, H, W) to the previous frame and its occlusion mask (bool), module
+    # docstring; without a previous frame 0 and all True
     flow: np.ndarray
-    previous_radial: np.ndarray
+    occluded: np.ndarray
 
 
 def create_context():
@@ -174,6 +203,11 @@ def _gl_finish_releasing_the_gil():
     return gl_finish
 
 
+def _world_to_camera(pose) -> bytes:
+    """The uniform of camera-to-world `pose` (4x4): its inverse, column-major float32."""
+    return np.linalg.inv(pose).T.astype(np.float32).tobytes()
+
+
 class Renderer:
     """Renders a Scene from camera poses at fixed intrinsics. Reuse one instance for many
     frames and scenes; `close()` releases the GL objects."""
@@ -183,12 +217,19 @@ class Renderer:
         self.ctx = ctx or create_context()
         self._own_ctx = ctx is None
         size = (intrinsics.width, intrinsics.height)
-        defines = f"#define NEAR {NEAR:.6f}\n#define FAR {FAR:.6f}\n"
-        vs = _VERTEX_SHADER.replace("#version 330\n", "#version 330\n" + defines, 1)
-        self.program = self.ctx.program(vertex_shader=vs, fragment_shader=_FRAGMENT_SHADER)
+        defines = (f"#define NEAR {NEAR:.6f}\n#define FAR {FAR:.6f}\n"
+                   f"#define VALID_RANGE_MIN {VALID_RANGE_M[0]:.6f}\n"
+                   f"#define VALID_RANGE_MAX {VALID_RANGE_M[1]:.6f}\n"
+                   f"#define OCCLUSION_ABS {OCCLUSION_TOLERANCE[0]:.6f}\n"
+                   f"#define OCCLUSION_REL {OCCLUSION_TOLERANCE[1]:.6f}\n")
+        vs, fs = (src.replace("#version 330\n", "#version 330\n" + defines, 1)
+                  for src in (_VERTEX_SHADER, _FRAGMENT_SHADER))
+        self.program = self.ctx.program(vertex_shader=vs, fragment_shader=fs)
         self.program["intrinsics"].value = (intrinsics.fx, intrinsics.fy, intrinsics.cx, intrinsics.cy)
         self.program["size"].value = size
         self._targets = [self.ctx.texture(size, 1, dtype="f4") for _ in TARGETS]
+        self._previous_radial = self.ctx.texture(size, 1, dtype="f4")
+        self.program["previous_radial"].value = 0  # texture unit 0
         self._depth = self.ctx.depth_renderbuffer(size)
         self.fbo = self.ctx.framebuffer(self._targets, self._depth)
         self._buffers = []
@@ -214,15 +255,18 @@ class Renderer:
             index_buffer=ibo, index_element_size=4)
         self.scene = scene
 
-    def render(self, pose, previous_pose=None) -> GeometryFrame:
-        """The view from camera-to-world `pose`, with the backward flow to the camera at
-        `previous_pose` (default: `pose` itself, so no motion)."""
+    def render(self, pose, previous: GeometryFrame | None = None) -> GeometryFrame:
+        """The view from camera-to-world `pose`, with the backward flow to `previous` (the
+        frame before, rendered by this renderer) and its occlusion mask."""
         if self.vao is None:
             raise RuntimeError("Renderer.set_scene() first")
         pose = np.asarray(pose, np.float64)
-        previous_pose = pose if previous_pose is None else np.asarray(previous_pose, np.float64)
-        for name, p in (("world_to_camera", pose), ("world_to_previous", previous_pose)):
-            self.program[name].write(np.linalg.inv(p).T.astype(np.float32).tobytes())
+        self.program["world_to_camera"].write(_world_to_camera(pose))
+        self.program["has_previous"].value = previous is not None
+        if previous is not None:
+            self.program["world_to_previous"].write(_world_to_camera(previous.pose))
+            self._previous_radial.write(np.ascontiguousarray(previous.radial, np.float32))
+            self._previous_radial.use(0)
         self.fbo.use()
         self.ctx.enable(self.ctx.DEPTH_TEST)
         self.ctx.disable(self.ctx.CULL_FACE)
@@ -238,11 +282,12 @@ class Renderer:
             self.fbo.read_into(a, attachment=k, components=1, dtype="f4")
         radial = out["radial"]
         valid = (radial >= VALID_RANGE_M[0]) & (radial < VALID_RANGE_M[1])
-        return GeometryFrame(radial, out["albedo"], out["cos_incidence"], valid, pose,
-                             previous_pose, flow, out["previous_radial"])
+        return GeometryFrame(radial, out["albedo"], out["cos_incidence"], valid, pose, flow,
+                             out["visible_before"] == 0)
 
     def close(self):
-        for obj in self._buffers + self._targets + [self._depth, self.fbo, self.program]:
+        for obj in self._buffers + self._targets + [self._previous_radial, self._depth, self.fbo,
+                                                    self.program]:
             obj.release()
         if self.vao is not None:
             self.vao.release()

@@ -1,4 +1,5 @@
-"""Time-of-Flight simulation of a rendered view, and the per-frame ground truth (DATA.md).
+"""Time-of-Flight simulation of a rendered view (DATA.md); the ground-truth flow and
+occlusion come from the renderer (render.py).
 
 Signal model, per pixel and modulation frequency f (same amplitude for every frequency):
 
@@ -26,14 +27,6 @@ samples are formed, so read/shot noise comes on top:
   at a distance uniformly between its own and the other side's, with its own amplitude --
   a consistent wrong depth, unlike the frequency-dependent phase of a mixed pixel.
 The ground truth stays the unmixed scene.
-
-Ground-truth flow: backward flow flow_t such that frame t-1 sampled at
-(u + flow_t[0], v + flow_t[1]) lands on frame t's pixel (u, v): frame t's 3D points are moved
-into camera t-1 and projected (by the renderer, render.py, given camera t-1's pose). A pixel
-is `occluded` when that point is not what camera t-1 saw: it projects outside the image or
-behind the camera, or any of the four pixels of its bilinear footprint in frame t-1 is not
-valid or has a radial distance that differs from the reprojected point's by more than
-1 cm + 1 %.
 """
 from __future__ import annotations
 
@@ -232,39 +225,3 @@ def apply_edge_noise(iq, radial, amp, valid, freqs, edge: EdgeNoise, rng):
     out = np.where(band, mixed, iq)
     out = np.where(flying, fly_iq, out)
     return out.astype(np.float32), band
-
-
-# ---------------------------------------------------------------- ground-truth flow
-
-def backward_flow(geom_t, geom_prev, rel_tol=0.01, abs_tol=0.01):
-    """(flow (2, H, W) float32, occluded (H, W) bool, reprojected radial (H, W) float32) of
-    frame t relative to frame t-1 (module docstring). Frame t must have been rendered with
-    previous_pose = frame t-1's pose: the renderer projects the points, this adds the
-    occlusion test against frame t-1's distances."""
-    if not np.array_equal(geom_t.previous_pose, geom_prev.pose):
-        raise ValueError("frame t was not rendered with previous_pose = frame t-1's pose")
-    h, w = geom_t.radial.shape
-    flow, reproj = geom_t.flow, geom_t.previous_radial  # reproj <= 0: behind camera t-1 or nothing
-    u, v = _pixel_grid(h, w)
-    u1 = u + flow[0]
-    v1 = v + flow[1]
-    inside = (reproj > 0) & (u1 >= 0) & (u1 <= w - 1) & (v1 >= 0) & (v1 <= h - 1)
-    x0 = np.where(inside, u1, 0).astype(np.int32)  # floor, as u1 >= 0 where inside
-    y0 = np.where(inside, v1, 0).astype(np.int32)
-    # flat indices of the bilinear footprint (x0, y0), (x0+1, y0), (x0, y0+1), (x0+1, y0+1)
-    i00 = y0 * w + x0
-    dx = np.where(x0 < w - 1, np.int32(1), np.int32(0))
-    dy = np.where(y0 < h - 1, np.int32(w), np.int32(0))
-    tol = abs_tol + rel_tol * reproj
-    prev_r = np.where(geom_prev.valid, geom_prev.radial, -np.inf).ravel()  # invalid never agrees
-    agree = inside & geom_t.valid
-    for idx in (i00, i00 + dx, i00 + dy, i00 + dx + dy):
-        agree &= np.abs(np.take(prev_r, idx) - reproj) <= tol  # take: 2x faster than prev_r[idx]
-    return flow, ~agree, reproj
-
-
-@functools.lru_cache(maxsize=8)
-def _pixel_grid(h, w):
-    u, v = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
-    u.flags.writeable = v.flags.writeable = False
-    return u, v
