@@ -17,7 +17,7 @@ Derived channels are not stored: the clean I/Q per frequency are exactly
 `depth_amplitude_to_iq(gt.depth, gt.amplitude, f)` (that is how the generator makes them),
 and the valid mask (geometry within 0.3-10 m) is exactly gt.depth > 0. `load_sequence`
 (and `generate_frames`) add them as `gt.f{k}.I` / `gt.f{k}.Q` and `gt.valid` (`with_derived`).
-That keeps a 320x240 frame under 1 MB (about 0.84 MB with the default noise) and the write
+That keeps a 320x240 frame under 1 MB (about 0.85 MB with the default noise) and the write
 fast. (Generator version 2 files also store gt.valid; the readers take it from the file.)
 
 manifest.json: generator version, preset, frequencies, phase steps, size, intrinsics, noise

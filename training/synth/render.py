@@ -237,7 +237,7 @@ class Renderer:
         self.scene = None
         # moderngl keeps the GIL while the driver works (llvmpipe rasterises on the CPU):
         # waiting in a ctypes glFinish instead lets the pipeline's simulation and writing
-        # threads run Python meanwhile (write_sequence: ~8 % more frames/s, measured)
+        # threads run Python meanwhile (write_sequence: ~10 % more frames/s, measured)
         self._finish = _gl_finish_releasing_the_gil() or self.ctx.finish
 
     def set_scene(self, scene):
