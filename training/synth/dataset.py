@@ -209,8 +209,9 @@ def _keep_freed_memory():
     2,400 page faults and ~4 ms of kernel time per simulated frame, about 45 % of the
     simulation's CPU time (measured). Process-wide; nothing happens where the C library
     has no mallopt (not glibc)."""
-    mallopt = getattr(ctypes.CDLL(None), "mallopt", None)
-    if mallopt is None:
+    try:
+        mallopt = ctypes.CDLL(None).mallopt
+    except (OSError, TypeError, AttributeError):  # no handle on the C library, or not glibc
         return
     m_trim_threshold, m_mmap_threshold = -1, -3  # <malloc.h>
     mallopt(m_mmap_threshold, 32 << 20)  # glibc's largest: allocations below it reuse memory
