@@ -155,9 +155,9 @@ def denoise(input_path, outdir, model, device, backend, resume, overwrite, flat_
     outdir.mkdir(parents=True, exist_ok=True)
     engine = make_engine(backend, model, device)
     # One I/O thread reads frame n + 1 and writes frame n - 1's result while the device
-    # denoises frame n (the main thread then waits in OpenCL, GIL released; the EXR
-    # codec holds the GIL, so a second I/O thread would gain nothing). Every result is
-    # written, in order, before an error of a later frame is raised.
+    # denoises frame n (the main thread then waits in OpenCL, GIL released; a second I/O
+    # thread measured no faster on 2 cores). Every result is written, in order, before an
+    # error of a later frame is raised.
     io_thread = ThreadPoolExecutor(max_workers=1)
     try:
         previous, writing = None, None
