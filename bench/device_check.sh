@@ -39,9 +39,11 @@ step() {  # step NAME SECONDS CMD...: run with a time limit, keep going on failu
     log "$name"
     timeout "$limit" "$@" 2>&1 | tee "$OUT/$name.log" | tail -25
 }
-step devices 60 $PY -m giga_tof_cl devices --json
-step validate 240 $PY -m giga_tof_cl validate --device "$DEVICE" --json "$OUT/validate.json"
-step profile 90 $PY -m giga_tof_cl profile --device "$DEVICE" --model giga-tof-dvtof \
+# -P: the checkout's own giga_tof_cl/ (its kernels are mapped in by the install) must not
+# shadow the installed package
+step devices 60 $PY -P -m giga_tof_cl devices --json
+step validate 240 $PY -P -m giga_tof_cl validate --device "$DEVICE" --json "$OUT/validate.json"
+step profile 90 $PY -P -m giga_tof_cl profile --device "$DEVICE" --model giga-tof-dvtof \
     --frames 50 --json "$OUT/profile.json"
 step engine_vs_torch 240 $PY bench/engine_vs_torch.py --device "$DEVICE" --reps 9 \
     --out "$OUT/engine_vs_torch.json"
