@@ -28,22 +28,16 @@ from pathlib import Path
 import numpy as np
 import torch
 import torch.nn.functional as F
+from giga_tof_train.validate import CONV_LAYERS
 
 from giga_tof_cl import ops
 from giga_tof_cl.padding import padded_size
 from giga_tof_cl.runtime import get_runtime
 
 RESULTS = Path(__file__).parent / "results"
-# name, cin_a, cin_b, cout, level (H >> level), LeakyReLU
-LAYERS = [
-    ("e0.0", 2, 0, 16, 0, True), ("e0.1", 16, 0, 16, 0, True),
-    ("e1.0", 16, 0, 32, 1, True), ("e1.1", 32, 0, 32, 1, True),
-    ("e2.0", 32, 0, 64, 2, True), ("e2.1", 64, 0, 64, 2, True),
-    ("e3.0", 64, 0, 64, 3, True), ("e3.1", 64, 0, 64, 3, True),
-    ("d0.0", 64, 64, 64, 2, True), ("d0.1", 64, 0, 64, 2, True),
-    ("heads.0", 64, 32, 22, 1, True), ("heads.1", 22, 0, 22, 1, False),
-    ("ref_graph.0", 64, 0, 18, 3, True), ("ref_graph.1", 18, 0, 18, 3, False),
-]
+# (name, cin_a, cin_b, cout, level (H >> level), LeakyReLU): every conv the engine runs,
+# as validate lists them, but for the guide pair that giga-tof-paper runs instead of heads
+LAYERS = [layer for layer in CONV_LAYERS if not layer[0].startswith("guide.")]
 
 
 def timed(fn, calls):
