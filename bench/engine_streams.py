@@ -1,6 +1,6 @@
 """Engine per-frame time of giga-tof and giga-tof-paper streams against glrun, interleaved in
 one process (glrun, giga-tof, giga-tof-paper, glrun, ...), same random-init weights and
-input stream as bench/engine_vs_torch.py (issue 7 target: giga-tof <= 1.3 x glrun).
+input stream as bench/engine_vs_torch.py (the goal: giga-tof <= 1.3 x glrun).
 
     .venv/bin/python bench/engine_streams.py [--sizes 320x240,512x424] [--reps 15]
 

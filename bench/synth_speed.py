@@ -1,4 +1,4 @@
-"""Speed and size of the synthetic generator at 320x240 (issue 5 targets: >= 50 frames/s for
+"""Speed and size of the synthetic generator at 320x240 (goals: >= 50 frames/s for
 render + simulation + writing in one process, <= 1 MB a frame on disk).
 
 Prints, per stage (run one after another in this thread), the median milliseconds per frame

@@ -6,7 +6,7 @@ and local size, and its analytic (FLOP, byte) counts for the profiler. A network
 its launches once per size and enqueues them every frame; a test builds one and
 enqueues it once.
 
-Layouts (the lead's decision, docs in kernels/common.h):
+Layouts (one for the convs, one for everything else; kernels/common.h):
   BLK  [ceil(C/16)][H+2][W+2][16], zero border and zero padding channels, written at
        allocation; kernels write only the interior. Conv activations.
   PL   [C][H][W]. Everything else.
