@@ -105,7 +105,7 @@ def from_blk(flat: np.ndarray, channels: int, h: int, w: int) -> np.ndarray:
 
 # ----------------------------------------------------------------------------- conv.cl
 def conv_tile(cout: int, width: int, even: bool = False, gpu: bool = False) -> tuple[int, int]:
-    """(NB, XT) register tile (docs/POCL.md): 2 x 16 output channels x 8-10 pixels when
+    """(NB, XT) register tile (docs/ENGINE.md, PoCL): 2 x 16 output channels x 8-10 pixels when
     there are >= 2 output blocks, else 1 x 16 x 10-16 pixels (XT = 20 spilled here:
     16->16 at 320x240 ran 3x slower than XT = 12-16). XT prefers a divisor of the width
     (no partial tile); NB must divide the output block count. even: XT even (fused

@@ -5,7 +5,7 @@
  * The input is the channel concatenation cat(a, b) of two BLK tensors of the same size
  * (cat puts the upsampled tensor first: a = up2(...), b = the skip), read in place.
  *
- * Why it looks like this (docs/POCL.md): PoCL does not vectorise the channel loop by
+ * Why it looks like this (docs/ENGINE.md, PoCL): PoCL does not vectorise the channel loop by
  * itself, so each work-item keeps NB x XT float16 accumulators = 16 NB output channels
  * x XT pixels along x; every input value is broadcast into 3 NB weight vectors per row,
  * and every weight vector is reused across XT pixels. No fma()/mad()/vloadN/vstoreN/

@@ -5,7 +5,7 @@
  * Stencils, row-major: window positions j = 7(dy+3) + (dx+3), dy, dx in -3..3;
  * taps d = 3(dy+1) + (dx+1), dy, dx in -1..1.
  *
- * Speed on PoCL (docs/POCL.md): the attention and mapped-graph kernels give each
+ * Speed on PoCL (docs/ENGINE.md, PoCL): the attention and mapped-graph kernels give each
  * work-item VW consecutive pixels of one row as one explicit vector (`floatv`), which the
  * planar layout stores contiguously; x is dimension 0. Neighbour reads along x come from
  * copies with a zero border (written by the wrappers), so the inner loops have no bounds
