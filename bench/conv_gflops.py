@@ -28,16 +28,15 @@ from pathlib import Path
 import numpy as np
 import torch
 import torch.nn.functional as F
-from giga_tof_train.validate import CONV_LAYERS
 
 from giga_tof_cl import ops
+from giga_tof_cl.layers import engine_convs
 from giga_tof_cl.padding import padded_size
 from giga_tof_cl.runtime import get_runtime
 
 RESULTS = Path(__file__).parent / "results"
-# (name, cin_a, cin_b, cout, level (H >> level), LeakyReLU): every conv the engine runs,
-# as validate lists them, but for the guide pair that giga-tof-paper runs instead of heads
-LAYERS = [layer for layer in CONV_LAYERS if not layer[0].startswith("guide.")]
+# every conv giga-tof runs (the others run a subset, or the same at 20 head channels)
+LAYERS = engine_convs("giga-tof")
 
 
 def timed(fn, calls):
@@ -56,7 +55,8 @@ class LayerBench:
 
     def __init__(self, rt, layer, H, W, calls, variants):
         self.rt, self.calls = rt, calls
-        self.name, cin_a, cin_b, cout, level, lrelu = layer
+        self.name, cin_a, cin_b, cout = layer.name, layer.cin_a, layer.cin_b, layer.cout
+        level, lrelu = layer.level, layer.lrelu
         h, w = H >> level, W >> level
         rng = np.random.default_rng(0)
         a = rng.standard_normal((cin_a, h, w)).astype(np.float32)
@@ -174,7 +174,7 @@ def main():
 
     names = set(args.layers.split(",")) if args.layers else None
     benches = [LayerBench(rt, layer, H, W, args.calls, variants) for layer in LAYERS
-               if not names or layer[0] in names]
+               if not names or layer.name in names]
     # Round robin over the layers: a disturbance of the shared machine (seconds long)
     # then spreads over every layer's samples instead of spoiling one layer's median.
     for _ in range(args.reps):

@@ -22,10 +22,10 @@ import numpy as np
 
 from giga_tof_cl.errors import ModelFileError
 from giga_tof_cl.io import atomic_write
+from giga_tof_cl.layers import ARCHITECTURES, model_convs
 
 FORMAT_VERSION = 1
 METADATA_KEY = "giga_tof"
-ARCHITECTURES = ("glrun", "giga-tof", "giga-tof-paper")
 COMPANDINGS = ("none", "sqrt")
 # Table 2 switches of the reference side (giga_tof_train.models documents each one).
 ABLATIONS = ("no-glr", "no-fusion", "feature-fusion", "no-attention")
@@ -41,19 +41,6 @@ DEFAULT_CONSTANTS = {
 RELEASE_INPUT = {"scale": 1.0 / 500.0, "companding": "sqrt"}
 DEFAULT_MODEL = "giga-tof-dvtof"
 MODELS_DIR = Path(__file__).parent / "models"
-
-# (name, in, out) of every 3x3 conv, in network order.
-_BACKBONE_CONVS = [
-    ("e0.0", 2, 16), ("e0.1", 16, 16),
-    ("e1.0", 16, 32), ("e1.1", 32, 32),
-    ("e2.0", 32, 64), ("e2.1", 64, 64),
-    ("e3.0", 64, 64), ("e3.1", 64, 64),
-    ("d0.0", 128, 64), ("d0.1", 64, 64),
-    ("guide.0", 96, 20), ("guide.1", 20, 20),
-]
-_MU_CONVS = [("mu.0", 96, 2), ("mu.1", 2, 2)]
-_REF_GRAPH_CONVS = [("ref_graph.0", 64, 18), ("ref_graph.1", 18, 18)]
-
 
 def default_metadata(architecture: str, *, input_space: dict | None = None,
                      constants: dict | None = None, ablation=None,
@@ -128,15 +115,10 @@ def expected_shapes(architecture: str, metadata: dict | None = None) -> dict[str
         raise ModelFileError(f"unknown architecture {architecture!r} "
                              f"(known: {', '.join(ARCHITECTURES)})")
     consts = {**DEFAULT_CONSTANTS, **((metadata or {}).get("constants") or {})}
-    convs = list(_BACKBONE_CONVS)
-    if architecture in ("glrun", "giga-tof"):
-        convs += _MU_CONVS
-    if architecture != "glrun":
-        convs += _REF_GRAPH_CONVS
     shapes = {}
-    for name, cin, cout in convs:
-        shapes[f"{name}.weight"] = (cout, cin, 3, 3)
-        shapes[f"{name}.bias"] = (cout,)
+    for conv in model_convs(architecture):
+        shapes[f"{conv.name}.weight"] = (conv.cout, conv.cin, 3, 3)
+        shapes[f"{conv.name}.bias"] = (conv.cout,)
     if architecture != "glrun":
         window_positions = consts["window"] ** 2
         shapes.update({

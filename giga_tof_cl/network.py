@@ -21,11 +21,16 @@ import numpy as np
 
 from giga_tof_cl import giga_ops, ops
 from giga_tof_cl.errors import ModelFileError
+from giga_tof_cl.layers import GIGA_ARCHITECTURES, WITH_MU, engine_convs
 from giga_tof_cl.modelfile import DEFAULT_CONSTANTS, check_tensors
 from giga_tof_cl.padding import padded_size
 
-GIGA_ARCHITECTURES = ("giga-tof", "giga-tof-paper")
 F32 = 4
+
+
+def conv_label(conv) -> str:
+    """The profiler's and validate's name of a table conv's launch."""
+    return f"conv3x3 {conv.name}" + (" + pool" if conv.pool else "")
 
 
 def decoder_heads(t: dict, with_mu: bool) -> dict:
@@ -77,18 +82,15 @@ class Network:
         sizes = [(H >> s, W >> s) for s in range(4)]       # full, H/2, H/4, H/8
 
         # -- weights (uploaded once, in the conv kernel's layout) ---------------------
-        convs = {name: (t[f"{name}.weight"], t[f"{name}.bias"]) for name in
-                 ("e0.0", "e0.1", "e1.0", "e1.1", "e2.0", "e2.1", "e3.0", "e3.1",
-                  "d0.0", "d0.1", "ref_graph.0", "ref_graph.1") if f"{name}.weight" in t}
-        convs.update(decoder_heads(t, with_mu=architecture != "giga-tof-paper"))
-        level = {"e0": 0, "e1": 1, "e2": 2, "e3": 3, "d0": 2, "heads": 1, "ref_graph": 3}
+        self.convs = {c.name: c for c in engine_convs(architecture)}
+        head_weights = decoder_heads(t, with_mu=architecture in WITH_MU)
         self.weights = {}
-        pooled = ("e0.1", "e1.1", "e2.1")       # the encoder's pool is fused into these
-        for name, (weight, bias) in convs.items():
-            width = sizes[level[name.split(".")[0]]][1]
-            cw = ops.ConvWeights(rt, weight, bias, width, even=name in pooled)
+        for name, conv in self.convs.items():
+            weight, bias = head_weights.get(name) or (t[f"{name}.weight"], t[f"{name}.bias"])
+            # the encoder's pool is fused into its conv, which wants an even tile then
+            cw = ops.ConvWeights(rt, weight, bias, sizes[conv.level][1], even=conv.pool)
             self.weights[name] = self._track(cw, "weight", "bias")
-        heads = self.weights["heads.1"].cout       # 20 guide channels (+ 2 mu logits)
+        heads = self.convs["heads.1"].cout         # 20 guide channels (+ 2 mu logits)
 
         # -- activations ---------------------------------------------------------------
         blk, pl = self._blk, self._pl
@@ -117,24 +119,21 @@ class Network:
         glr_out = pl(2, H, W)
 
         conv = self._conv
-        # pooling fused into e0.1 / e1.1 / e2.1 (ops.conv3x3 pooled=); e0 itself is read by
+        # pooling fused into e0.1 / e1.1 / e2.1 (layers.Conv.pool); e0 itself is read by
         # nothing else, so e0.1 writes only its pool p0
         encoder = [
             ops.pad_edge_pl_to_blk(rt, self.input, xb, 2, h, w, H, W),
             ops.pad_edge_pl(rt, self.input, x0, 2, h, w, H, W),
-            conv("e0.0", xb, None, e0a, 2, 0, 0, True),
-            conv("e0.1", e0a, None, e0, 16, 0, 0, True, pooled=p0, store_full=False),
-            conv("e1.0", p0, None, e1a, 16, 0, 1, True),
-            conv("e1.1", e1a, None, e1, 32, 0, 1, True, pooled=p1),
-            conv("e2.0", p1, None, e2a, 32, 0, 2, True),
-            conv("e2.1", e2a, None, e2, 64, 0, 2, True, pooled=p2),
-            conv("e3.0", p2, None, e3a, 64, 0, 3, True), conv("e3.1", e3a, None, e3, 64, 0, 3, True),
+            conv("e0.0", xb, None, e0a), conv("e0.1", e0a, None, e0, pooled=p0),
+            conv("e1.0", p0, None, e1a), conv("e1.1", e1a, None, e1, pooled=p1),
+            conv("e2.0", p1, None, e2a), conv("e2.1", e2a, None, e2, pooled=p2),
+            conv("e3.0", p2, None, e3a), conv("e3.1", e3a, None, e3),
         ]
         decoder = [
             ops.upsample_blk(rt, e3, u3, 64, h3, w3, h2, w2),
-            conv("d0.0", u3, e2, d0a, 64, 64, 2, True), conv("d0.1", d0a, None, d0, 64, 0, 2, True),
+            conv("d0.0", u3, e2, d0a), conv("d0.1", d0a, None, d0),
             ops.upsample_blk(rt, d0, u0, 64, h2, w2, h1, w1),
-            conv("heads.0", u0, e1, ha, 64, 32, 1, True), conv("heads.1", ha, None, hb, heads, 0, 1, False),
+            conv("heads.0", u0, e1, ha), conv("heads.1", ha, None, hb),
             ops.resample_x(rt, hb, g_rows, up2_x, heads, h1, w1, src_blk=True),
         ]
         mu = bias = None
@@ -219,11 +218,17 @@ class Network:
         self._owned.append(buf)
         return buf
 
-    def _conv(self, name, a, b, out, cin_a, cin_b, level, lrelu, pooled=None, store_full=True):
-        h, w = self.H >> level, self.W >> level
-        return ops.conv3x3(self.rt, a, b, self.weights[name], out, cin_a, cin_b, h, w, lrelu,
-                           label=f"conv3x3 {name}" + (" + pool" if pooled else ""),
-                           pooled=pooled, store_full=store_full)
+    def _conv(self, name, a, b, out, pooled=None):
+        """The launch of table conv `name` (giga_tof_cl.layers) from a (and the skip b)
+        into out (and its pool into `pooled` for the convs the pool follows)."""
+        conv = self.convs[name]
+        if (pooled is not None) != conv.pool:
+            raise ValueError(f"conv {name}: pooled output given {pooled is not None}, "
+                             f"the layer table says pool {conv.pool}")
+        h, w = self.H >> conv.level, self.W >> conv.level
+        return ops.conv3x3(self.rt, a, b, self.weights[name], out, conv.cin_a, conv.cin_b, h, w,
+                           conv.lrelu, label=conv_label(conv), pooled=pooled,
+                           store_full=conv.store_full)
 
     def _build_giga(self, t, e3, h3, w3):
         rt, up = self.rt, self._upload
@@ -236,8 +241,8 @@ class Network:
         self.conf_w, self.conf_b = up(t["attn.conf.weight"]), up(t["attn.conf.bias"])
         self.reference = [
             giga_ops.project_launch(rt, e3, lk_w, lk_b, self.k_cur, h3, w3),
-            self._conv("ref_graph.0", e3, None, ra, 64, 0, 3, True),
-            self._conv("ref_graph.1", ra, None, r, 18, 0, 3, False),
+            self._conv("ref_graph.0", e3, None, ra),
+            self._conv("ref_graph.1", ra, None, r),
             giga_ops.reference_graph_softmax_launch(rt, r, self.wc_cur, h3, w3),
         ]
         self.project_q = giga_ops.project_launch(rt, e3, lq_w, lq_b, q, h3, w3)

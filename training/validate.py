@@ -26,7 +26,7 @@ import torch.nn.functional as F
 from giga_tof_train import graph
 from giga_tof_train import models as ref
 
-from giga_tof_cl import giga_ops, ops, tof, tof_ops
+from giga_tof_cl import giga_ops, layers, ops, tof, tof_ops
 from giga_tof_cl.modelfile import ARCHITECTURES, default_metadata, save_model, shipped_models
 from giga_tof_cl.padding import padded_size
 
@@ -35,20 +35,20 @@ END_TO_END_TOLERANCE = 1e-4
 DEFAULT_SIZES = ((1, 1), (17, 30), (24, 40), (240, 320))    # (H, W)
 STREAM_FRAMES = 3
 
-# (name, cin_a, cin_b, cout, level, lrelu): every conv the engine runs (MODEL.md §2, §4.1)
-CONV_LAYERS = [
-    ("e0.0", 2, 0, 16, 0, True), ("e0.1", 16, 0, 16, 0, True),
-    ("e1.0", 16, 0, 32, 1, True), ("e1.1", 32, 0, 32, 1, True),
-    ("e2.0", 32, 0, 64, 2, True), ("e2.1", 64, 0, 64, 2, True),
-    ("e3.0", 64, 0, 64, 3, True), ("e3.1", 64, 0, 64, 3, True),
-    ("d0.0", 64, 64, 64, 2, True), ("d0.1", 64, 0, 64, 2, True),
-    ("guide.0", 64, 32, 20, 1, True), ("guide.1", 20, 0, 20, 1, False),
-    # glrun / giga-tof run guide and mu heads as one pair (giga_tof_cl.network.decoder_heads)
-    ("heads.0", 64, 32, 22, 1, True), ("heads.1", 22, 0, 22, 1, False),
-    ("ref_graph.0", 64, 0, 18, 3, True), ("ref_graph.1", 18, 0, 18, 3, False),
-]
-# (name, channels, level, store_full): the convs the engine runs with the 2x2 pool fused
-POOLED_CONVS = [("e0.1", 16, 0, False), ("e1.1", 32, 1, True), ("e2.1", 64, 2, True)]
+
+
+def _engine_conv_layers() -> list:
+    """Every conv the engine runs (giga_tof_cl.layers), once per distinct shape: glrun and
+    giga-tof run the guide and mu heads as one 22-channel pair, giga-tof-paper the guide
+    alone (20 channels)."""
+    found = {}
+    for arch in ARCHITECTURES:
+        for conv in layers.engine_convs(arch):
+            found.setdefault((conv.name, conv.cin_a, conv.cin_b, conv.cout), conv)
+    return list(found.values())
+
+
+CONV_LAYERS = _engine_conv_layers()
 
 
 @dataclass
@@ -174,27 +174,34 @@ def kernel_checks(rt, sizes=DEFAULT_SIZES, seed: int = 0):
         dev.run(ops.crop_pl(rt, dev.upload(want), out, 2, H, W, h, w))
         yield row("crop_pl", (2, H, W), dev.get(out, 2, h, w), x)
 
-        for name, cin_a, cin_b, cout, level, lrelu in CONV_LAYERS:
-            lh, lw = levels[level]
-            if (name, lh, lw) in seen_levels:
+        names = [conv.name for conv in CONV_LAYERS]
+        for conv in CONV_LAYERS:
+            lh, lw = levels[conv.level]
+            cin_a, cin_b, cout = conv.cin_a, conv.cin_b, conv.cout
+            # a name the architectures run at two shapes (heads.*) says which
+            label = f"conv3x3 {conv.name}" + (
+                f" ({cout} channels)" if names.count(conv.name) > 1 else "")
+            if (label, lh, lw) in seen_levels:
                 continue
-            seen_levels.add((name, lh, lw))
+            seen_levels.add((label, lh, lw))
             a, b = rand(cin_a, lh, lw), (rand(cin_b, lh, lw) if cin_b else None)
             weight, bias = rand(cout, cin_a + cin_b, 3, 3, scale=0.2), rand(cout)
             xin = _t(a) if b is None else torch.cat([_t(a), _t(b)], dim=1)
             want = F.conv2d(xin, torch.from_numpy(weight), torch.from_numpy(bias), padding=1)
-            want = (ref.lrelu(want) if lrelu else want)[0].numpy()
+            want = (ref.lrelu(want) if conv.lrelu else want)[0].numpy()
             cw = ops.ConvWeights(rt, weight, bias, lw)
             dev._bufs += [cw.weight, cw.bias]
             out = dev.alloc_blk(cout, lh, lw)
             dev.run(ops.conv3x3(rt, dev.blk(a), None if b is None else dev.blk(b), cw, out,
-                                cin_a, cin_b, lh, lw, lrelu, label=f"conv3x3 {name}"))
-            yield row(f"conv3x3 {name}", (cin_a + cin_b, lh, lw), dev.get_blk(out, cout, lh, lw),
-                      want)
+                                cin_a, cin_b, lh, lw, conv.lrelu, label=f"conv3x3 {conv.name}"))
+            yield row(label, (cin_a + cin_b, lh, lw), dev.get_blk(out, cout, lh, lw), want)
 
         # the encoder's 2x2 pool fused into e0.1 (pool only), e1.1, e2.1 (ops.conv3x3 pooled=)
-        for name, c, level, store_full in POOLED_CONVS:
-            lh, lw = levels[level]
+        for conv in CONV_LAYERS:
+            if not conv.pool:
+                continue
+            name, c, store_full = conv.name, conv.cout, conv.store_full
+            lh, lw = levels[conv.level]
             a, weight, bias = rand(c, lh, lw), rand(c, c, 3, 3, scale=0.2), rand(c)
             full = ref.lrelu(F.conv2d(_t(a), torch.from_numpy(weight), torch.from_numpy(bias),
                                       padding=1))
