@@ -1,4 +1,4 @@
-"""PyTorch reference networks, exactly as ../shared/docs/MODEL.md defines them.
+"""PyTorch reference networks, exactly as docs/MODEL.md defines them.
 
 `GLRUN` (§3), `GigaToF` (§4, the authors' release, default) and `GigaToFPaper` (§5, the
 paper's equations). All take network-space I/Q (B, 2, H, W) (MODEL.md §1), pad H and W
@@ -174,7 +174,7 @@ def glr_paper(y, weights, lambda0, lam, inner_iterations=3, lambda_max=10.0):
     (eq. (11)-(12), Algorithm 1): Q's Lambda is computed with I already updated in this
     stage, i.e. L_Q uses (x^r_I, x^{r-1}_Q) and L_I uses (x^{r-1}_I, x^{r-1}_Q):
         L = min(lambda_max, 2 softplus(lam_c) (xI^2 + xQ^2) / (o^2 + 1e-3)),
-    o the other component. (MODEL.md's "values from stage r-1" for everything would make
+    o the other component. (Taking "values from stage r-1" for everything would make
     the alternation a no-op; this is our reading, documented in docs/ too.)
     The inner fixed point anchors at the stage input x^{r-1}_c:
         z = (x^{r-1}_c + L sum_d Wt_c[d] z(p + off_d)) / (1 + L Dt_c),  Dt_c = sum_d Wt_c[d].
