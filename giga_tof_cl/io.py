@@ -200,7 +200,7 @@ def read_exr(path):
     return channels, attrs
 
 
-def _format_frequencies(freqs) -> str:
+def format_frequencies(freqs) -> str:
     return ",".join(repr(float(f)) for f in freqs)  # repr round-trips float64 exactly
 
 
@@ -410,7 +410,7 @@ def write_frame(path, frame: Frame, half=(), compression: str = "zip") -> None:
                 raise InputError(f"frame channel '{name}' clashes with the I/Q channel names")
             channels[name] = a
         write_exr(path, channels, half=half, compression=compression,
-                  attrs={FREQUENCIES_ATTR: _format_frequencies(frame.frequencies_hz)})
+                  attrs={FREQUENCIES_ATTR: format_frequencies(frame.frequencies_hz)})
     elif suffix == ".npz":
         reserved = {"iq", FREQUENCIES_ATTR} & set(frame.channels)
         if reserved:
