@@ -6,7 +6,7 @@ from click.testing import CliRunner
 from giga_tof_train.synth import dataset
 
 from giga_tof_cl.cli import cli
-from giga_tof_cl.cli.data import JSON_KEYS
+from giga_tof_train.cli.data import JSON_KEYS
 from giga_tof_cl.errors import InputError
 
 

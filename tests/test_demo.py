@@ -15,7 +15,7 @@ from giga_tof_train.models import build_model, to_tensors
 from PIL import Image
 
 from giga_tof_cl import io
-from giga_tof_cl.cli import demo as demo_module
+from giga_tof_train.cli import demo as demo_module
 from giga_tof_cl.errors import ModelFileError
 from giga_tof_cl.modelfile import default_metadata, save_model
 

@@ -14,17 +14,19 @@ import click
 from giga_tof_cl.errors import GigaTofError, InputError
 
 # command name -> "module:attribute" (a click.Command)
+# The torch-side and data commands live in the training package (giga_tof_train.cli): the
+# engine's own commands import no training code.
 COMMANDS = {
-    "import": "giga_tof_cl.cli.importer:import_checkpoint",
+    "import": "giga_tof_train.cli.importer:import_checkpoint",
     "devices": "giga_tof_cl.cli.devices:devices",
     "denoise": "giga_tof_cl.cli.denoise:denoise",
-    "validate": "giga_tof_cl.cli.validate:validate",
+    "validate": "giga_tof_train.cli.validate:validate",
     "profile": "giga_tof_cl.cli.profile:profile",
     "train": "giga_tof_cl.cli.train:train",
-    "synth": "giga_tof_cl.cli.data:synth",
-    "synth-dataset": "giga_tof_cl.cli.data:synth_dataset",
-    "eval": "giga_tof_cl.cli.data:evaluate",
-    "demo": "giga_tof_cl.cli.demo:demo",
+    "synth": "giga_tof_train.cli.data:synth",
+    "synth-dataset": "giga_tof_train.cli.data:synth_dataset",
+    "eval": "giga_tof_train.cli.data:evaluate",
+    "demo": "giga_tof_train.cli.demo:demo",
 }
 
 

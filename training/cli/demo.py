@@ -124,7 +124,7 @@ def demo(out, frames, device, size, seed, as_json, overwrite, model_dir):
 
     from giga_tof_cl import io
     from giga_tof_cl.cli import is_quiet
-    from giga_tof_cl.cli.data import JSON_KEYS, _print_table
+    from giga_tof_train.cli.data import JSON_KEYS, _print_table
     from giga_tof_cl.cli.denoise import result_channels
     from giga_tof_cl.engine import Engine
 
