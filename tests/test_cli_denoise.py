@@ -2,24 +2,19 @@
 EXR, --resume equal to an uninterrupted run, --backend torch, refusals."""
 import numpy as np
 import pytest
-import torch
 from click.testing import CliRunner
-from giga_tof_train.models import build_model, to_tensors
 
 from giga_tof_cl import io
 from giga_tof_cl.cli import cli
 from giga_tof_cl.engine import Engine
 from giga_tof_cl.errors import InputError
-from giga_tof_cl.modelfile import default_metadata, save_model
 
 FREQS = (40e6, 100e6 / 3.3, 100e6 / 1.7)
 
 
 @pytest.fixture(scope="module")
-def model_path(tmp_path_factory):
-    torch.manual_seed(0)
-    path = tmp_path_factory.mktemp("model") / "giga.safetensors"
-    return save_model(path, to_tensors(build_model("giga-tof")), default_metadata("giga-tof"))
+def model_path(models):
+    return models["giga-tof"].path
 
 
 def run(*args):

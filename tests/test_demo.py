@@ -3,33 +3,30 @@ ones are trained separately): files, metrics consistent with the EXRs, reruns, r
 no torch import."""
 import json
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
 from giga_tof_train import metrics
-from giga_tof_train.models import build_model, to_tensors
 from PIL import Image
 
 from giga_tof_cl import io
 from giga_tof_train.cli import demo as demo_module
 from giga_tof_cl.errors import ModelFileError
-from giga_tof_cl.modelfile import default_metadata, save_model
 
 REPO = Path(__file__).resolve().parents[1]
 W, H, N = 40, 24, 3
 
 
 @pytest.fixture(scope="module")
-def model_dir(tmp_path_factory):
+def model_dir(tmp_path_factory, models):
+    """The shared random-weight models under the shipped names the demo loads."""
     folder = tmp_path_factory.mktemp("demo-models")
-    torch.manual_seed(1)
     for arch, name in (("glrun", "glrun-dvtof"), ("giga-tof", "giga-tof-dvtof")):
-        save_model(folder / f"{name}.safetensors", to_tensors(build_model(arch)),
-                   default_metadata(arch))
+        shutil.copy(models[arch].path, folder / f"{name}.safetensors")
     return folder
 
 
@@ -148,7 +145,6 @@ def test_demo_scene_is_held_out_of_training():
 
 
 def test_demo_checks_each_models_architecture(tmp_path, model_dir):
-    import shutil
     swapped = tmp_path / "swapped"
     swapped.mkdir()
     shutil.copy(model_dir / "giga-tof-dvtof.safetensors", swapped / "glrun-dvtof.safetensors")

@@ -6,35 +6,16 @@ import json
 import numpy as np
 import pytest
 import torch
-from giga_tof_train.models import build_model, to_tensors
+from giga_tof_train.models import to_tensors
+from giga_tof_train.validate import random_model
 
 from giga_tof_cl.engine import Engine
 from giga_tof_cl.errors import DeviceError, InputError, ModelFileError
 from giga_tof_cl.io import Frame
-from giga_tof_cl.modelfile import METADATA_KEY, default_metadata, save_model
+from giga_tof_cl.modelfile import METADATA_KEY, default_metadata
 
 ARCHS = ("glrun", "giga-tof", "giga-tof-paper")
 E2E_RTOL = 1e-4          # end to end: max abs error <= 1e-4 max|ref|
-
-
-def random_model(arch, seed=0):
-    torch.manual_seed(seed)
-    model = build_model(arch).eval()
-    if arch == "giga-tof-paper":
-        with torch.no_grad():
-            model.glr.lam.copy_(torch.tensor([[0.4, -0.6]]))
-    return model
-
-
-@pytest.fixture(scope="module")
-def models(tmp_path_factory):
-    root = tmp_path_factory.mktemp("models")
-    out = {}
-    for arch in ARCHS:
-        model = random_model(arch)
-        path = save_model(root / f"{arch}.safetensors", to_tensors(model), default_metadata(arch))
-        out[arch] = (model, path)
-    return out
 
 
 def frames(n, h, w, seed=1, f=None):

@@ -1,4 +1,5 @@
 """A non-editable install into a fresh venv, run from another folder, finds its kernels."""
+import shutil
 import subprocess
 import sys
 import sysconfig
@@ -10,11 +11,24 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 
 
+# What the wheel is built from: pyproject.toml's packages (giga_tof_cl, and kernels/ and
+# training/ under their package names) and the readme it names.
+SOURCES = ("pyproject.toml", "README.md", "giga_tof_cl", "kernels", "training")
+
+
 @pytest.fixture(scope="module")
 def wheel(tmp_path_factory):
+    # Build from a copy: setuptools writes build/ and *.egg-info beside the sources.
+    src = tmp_path_factory.mktemp("source")
+    for name in SOURCES:
+        if (ROOT / name).is_dir():
+            shutil.copytree(ROOT / name, src / name,
+                            ignore=shutil.ignore_patterns("__pycache__", ".*"))
+        else:
+            shutil.copy2(ROOT / name, src / name)
     out = tmp_path_factory.mktemp("wheel")
     subprocess.run([sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "--no-build-isolation",
-                    str(ROOT), "-w", str(out)], check=True, cwd=out)
+                    str(src), "-w", str(out)], check=True, cwd=out)
     (whl,) = out.glob("giga_tof_cl-*.whl")
     return whl
 

@@ -4,20 +4,14 @@ recorded with its analytic (FLOP, byte) counts, so every kernel row has GFLOP/s 
 import json
 
 import pytest
-import torch
-from giga_tof_train.models import build_model, to_tensors
 
 from giga_tof_cl.cli import main
-from giga_tof_cl.modelfile import default_metadata, save_model
 from giga_tof_cl.profiler import Profiler
 
 
 @pytest.fixture(scope="module")
-def model_path(tmp_path_factory):
-    torch.manual_seed(0)
-    path = tmp_path_factory.mktemp("model") / "giga-tof.safetensors"
-    return save_model(path, to_tensors(build_model("giga-tof").eval()),
-                      default_metadata("giga-tof"))
+def model_path(models):
+    return models["giga-tof"].path
 
 
 def test_profile_json_trace_plot(tmp_path, model_path, capsys):

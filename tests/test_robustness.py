@@ -13,7 +13,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
 from cli_runner import run_main
 from giga_tof_train.models import build_model, to_tensors
 from giga_tof_train.synth import dataset
@@ -25,7 +24,7 @@ from giga_tof_cl import io, runtime
 from giga_tof_cl.cli import main
 from giga_tof_cl.engine import MAX_SENSOR_IQ, Engine
 from giga_tof_cl.errors import GigaTofError, InputError, ModelFileError
-from giga_tof_cl.modelfile import METADATA_KEY, default_metadata, save_model
+from giga_tof_cl.modelfile import METADATA_KEY, default_metadata
 from giga_tof_cl.tof import PRESETS
 
 REPO = Path(__file__).resolve().parents[1]
@@ -33,15 +32,6 @@ DVTOF = PRESETS["dvtof"].frequencies_hz
 # GIGA_TOF_FUZZ_EXAMPLES=500 for a deeper (slower) search
 FUZZ = settings(max_examples=int(os.environ.get("GIGA_TOF_FUZZ_EXAMPLES", "40")), deadline=None,
                 suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
-
-
-@pytest.fixture(scope="module")
-def models(tmp_path_factory):
-    folder = tmp_path_factory.mktemp("models")
-    torch.manual_seed(0)
-    return {arch: save_model(folder / f"{arch}.safetensors", to_tensors(build_model(arch)),
-                             default_metadata(arch))
-            for arch in ("glrun", "giga-tof")}
 
 
 def sensor_frame(h=12, w=20, seed=0):
@@ -226,7 +216,7 @@ def test_outputs_stay_in_the_output_folder(tmp_path, models, name):
     src.mkdir()
     io.write_frame(src / "frame.exr", sensor_frame())
     out = tmp_path / "deep" / "out"
-    code, _, err = cli("-q", "denoise", src, "-o", out, "--model", models["glrun"])
+    code, _, err = cli("-q", "denoise", src, "-o", out, "--model", models["glrun"].path)
     assert code == 0, err
     written = [p for p in tmp_path.rglob("*") if p.is_file() and src not in p.parents]
     assert written == [out / "frame.exr"]
@@ -239,14 +229,14 @@ def test_two_inputs_never_share_an_output(tmp_path, models):
     seq.mkdir()
     io.write_frame(seq / "a.exr", sensor_frame())
     io.write_frame(seq / "a.npz", sensor_frame(seed=1))
-    code, _, err = cli("denoise", seq, "-o", tmp_path / "out", "--model", models["glrun"])
+    code, _, err = cli("denoise", seq, "-o", tmp_path / "out", "--model", models["glrun"].path)
     assert_one_line_error(code, err, "a.exr and a.npz would both be written")
     assert not (tmp_path / "out").exists()
     # an output onto its own input (same folder, --overwrite) is refused, input intact
     x = np.ones((2, 8, 8), np.float32)
     np.save(tmp_path / "x.npy", x)
     code, _, err = cli("denoise", tmp_path / "x.npy", "-o", tmp_path, "--overwrite",
-                       "--model", models["glrun"])
+                       "--model", models["glrun"].path)
     assert_one_line_error(code, err, "is an input")
     assert np.array_equal(np.load(tmp_path / "x.npy"), x)
 
@@ -269,7 +259,7 @@ def unusable_frame(h=16, w=24):
 @pytest.mark.parametrize("arch", ["glrun", "giga-tof"])
 def test_unusable_pixels_come_out_invalid_and_never_nan(rt, models, arch):
     frame, bad = unusable_frame()
-    with Engine(models[arch], device=rt) as engine:
+    with Engine(models[arch].path, device=rt) as engine:
         for _ in range(2):          # GIGA: own reference, then the previous frame's
             with np.errstate(all="raise"):   # no overflow anywhere on the way
                 out = engine.denoise(frame)
@@ -287,7 +277,7 @@ def test_unusable_pixels_come_out_invalid_and_never_nan(rt, models, arch):
 @given(iq=hnp.arrays(np.float32, (3, 2, 6, 9),
                      elements=st.floats(width=32, allow_nan=True, allow_infinity=True)))
 def test_any_float32_input_gives_finite_output(rt, models, arch, iq):
-    with Engine(models[arch], device=rt) as engine, np.errstate(over="raise", invalid="raise"):
+    with Engine(models[arch].path, device=rt) as engine, np.errstate(over="raise", invalid="raise"):
         out = engine.denoise(io.Frame(iq, DVTOF))
     for name, a in out.items():
         assert np.all(np.isfinite(a)), name
@@ -299,7 +289,7 @@ def test_denoise_cli_with_unusable_pixels(tmp_path, models):
     frame, bad = unusable_frame()
     io.write_frame(tmp_path / "bad.exr", frame)
     code, _, err = cli("-q", "denoise", tmp_path / "bad.exr", "-o", tmp_path / "out",
-                       "--model", models["giga-tof"])
+                       "--model", models["giga-tof"].path)
     assert code == 0, err
     channels, _ = io.read_exr(tmp_path / "out" / "bad.exr")
     for name, a in channels.items():
@@ -311,7 +301,7 @@ def test_denoise_cli_with_unusable_pixels(tmp_path, models):
     x[0, 1, 1] = np.nan
     np.save(tmp_path / "nan.npy", x)
     code, _, err = cli("denoise", tmp_path / "nan.npy", "-o", tmp_path / "out2",
-                       "--model", models["glrun"])
+                       "--model", models["glrun"].path)
     assert_one_line_error(code, err, "non-finite")
     assert not list((tmp_path / "out2").glob("*.npy"))
 
@@ -321,7 +311,7 @@ def test_denoise_cli_with_unusable_pixels(tmp_path, models):
 @pytest.mark.parametrize("arch", ["glrun", "giga-tof"])
 @pytest.mark.parametrize("h,w", [(1, 1), (1, 9), (7, 1), (8, 8), (13, 21)])
 def test_small_sizes(rt, models, arch, h, w):
-    with Engine(models[arch], device=rt) as engine:
+    with Engine(models[arch].path, device=rt) as engine:
         for seed in range(2):
             out = engine.denoise(sensor_frame(h, w, seed))
             assert out["depth"].shape == (h, w) and out["iq"].shape == (3, 2, h, w)
@@ -331,7 +321,7 @@ def test_small_sizes(rt, models, arch, h, w):
 @pytest.mark.slow
 @pytest.mark.parametrize("arch", ["glrun", "giga-tof"])
 def test_largest_size(rt, models, arch):
-    with Engine(models[arch], device=rt) as engine:
+    with Engine(models[arch].path, device=rt) as engine:
         out = engine.denoise(sensor_frame(960, 1280))
     assert out["depth"].shape == (960, 1280)
     assert all(np.all(np.isfinite(a)) for a in out.values())
@@ -341,10 +331,10 @@ def test_size_change_in_a_sequence(rt, models, tmp_path):
     """Documented (engine.py): glrun takes any size at any time; a GIGA stream refuses a
     new size until reset(); the denoise CLI names the frame file."""
     a, b = sensor_frame(12, 20), sensor_frame(16, 24)
-    with Engine(models["glrun"], device=rt) as engine:
+    with Engine(models["glrun"].path, device=rt) as engine:
         assert engine.denoise(b)["depth"].shape == (16, 24)
         assert engine.denoise(a)["depth"].shape == (12, 20)
-    with Engine(models["giga-tof"], device=rt) as engine:
+    with Engine(models["giga-tof"].path, device=rt) as engine:
         engine.denoise(a)
         with pytest.raises(InputError, match="reset"):
             engine.denoise(b)
@@ -354,10 +344,11 @@ def test_size_change_in_a_sequence(rt, models, tmp_path):
     seq.mkdir()
     io.write_frame(seq / "f1.exr", a)
     io.write_frame(seq / "f2.exr", b)
-    code, _, err = cli("denoise", seq, "-o", tmp_path / "out", "--model", models["giga-tof"])
+    code, _, err = cli("denoise", seq, "-o", tmp_path / "out", "--model", models["giga-tof"].path)
     assert_one_line_error(code, err, "f2.exr")
     assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["f1.exr"]
-    code, _, err = cli("-q", "denoise", seq, "-o", tmp_path / "out2", "--model", models["glrun"])
+    code, _, err = cli("-q", "denoise", seq, "-o", tmp_path / "out2",
+                       "--model", models["glrun"].path)
     assert code == 0, err
 
 
@@ -375,19 +366,19 @@ def test_no_opencl_platform(monkeypatch, fresh_runtimes, tmp_path, models):
     assert_one_line_error(code, err, "no OpenCL platform")
     np.save(tmp_path / "x.npy", np.zeros((2, 8, 8), np.float32))
     code, _, err = cli("denoise", tmp_path / "x.npy", "-o", tmp_path / "out", "--model",
-                       models["glrun"])
+                       models["glrun"].path)
     assert_one_line_error(code, err, "pocl-binary-distribution")
 
 
 def test_device_spec_that_matches_nothing(tmp_path, models):
     np.save(tmp_path / "x.npy", np.zeros((2, 8, 8), np.float32))
     code, _, err = cli("denoise", tmp_path / "x.npy", "-o", tmp_path / "out", "--model",
-                       models["glrun"], "--device", "no-such-device-xyz")
+                       models["glrun"].path, "--device", "no-such-device-xyz")
     assert_one_line_error(code, err, "no OpenCL device matches 'no-such-device-xyz'")
     code, _, err = cli("devices")
     assert code == 0
     code, _, err = cli("denoise", tmp_path / "x.npy", "-o", tmp_path / "out", "--model",
-                       models["glrun"], "--device", "9:9")
+                       models["glrun"].path, "--device", "9:9")
     assert_one_line_error(code, err, "no OpenCL device matches '9:9'")
 
 
@@ -397,7 +388,7 @@ def test_kernel_build_failure(monkeypatch, fresh_runtimes, tmp_path, models):
                         lambda name: real(name) + "\n__kernel void broken( { syntax error\n")
     monkeypatch.setenv("GIGA_TOF_CACHE_DIR", str(tmp_path / "cache"))
     np.save(tmp_path / "x.npy", np.zeros((2, 8, 8), np.float32))
-    args = ("denoise", tmp_path / "x.npy", "-o", tmp_path / "out", "--model", models["glrun"])
+    args = ("denoise", tmp_path / "x.npy", "-o", tmp_path / "out", "--model", models["glrun"].path)
     code, _, err = cli(*args)
     assert_one_line_error(code, err, "kernel build failed")
     assert "more lines with --verbose" in err
@@ -432,7 +423,7 @@ def test_request_larger_than_device_memory(monkeypatch, fresh_runtimes, tmp_path
     monkeypatch.setattr(rt, "alloc", alloc)
     np.save(tmp_path / "x.npy", np.zeros((2, 240, 320), np.float32))
     code, _, err = cli("denoise", tmp_path / "x.npy", "-o", tmp_path / "out", "--model",
-                       models["giga-tof"])
+                       models["giga-tof"].path)
     assert_one_line_error(code, err, "not enough device memory")
     assert not (tmp_path / "out" / "x.npy").exists()
     assert rt.allocated_bytes == 0 or rt.allocated_bytes < (4 << 20)
@@ -485,7 +476,7 @@ def test_sigint_leaves_no_partial_file_and_resume_completes(tmp_path, models):
         np.save(seq / f"f{i}.npy", x)
     out = tmp_path / "out"
     cmd = [sys.executable, "-m", "giga_tof_cl", "-q", "denoise", str(seq), "-o", str(out),
-           "--model", str(models["giga-tof"])]
+           "--model", str(models["giga-tof"].path)]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.time() + 120
     while time.time() < deadline and len(list(out.glob("f*.npy"))) < 3:
@@ -499,13 +490,15 @@ def test_sigint_leaves_no_partial_file_and_resume_completes(tmp_path, models):
     assert not [p for p in done if p.name.startswith(".")], "a temporary file was left"
     for p in done:
         assert np.load(p).shape == (2, 96, 128)        # every file there is complete
-    code, _, err = cli("-q", "denoise", seq, "-o", out, "--model", models["giga-tof"], "--resume")
+    code, _, err = cli("-q", "denoise", seq, "-o", out, "--model", models["giga-tof"].path,
+                       "--resume")
     assert code == 0, err
-    with Engine(models["giga-tof"]) as engine:
+    with Engine(models["giga-tof"].path) as engine:
         for i, x in enumerate(xs):
             assert np.array_equal(np.load(out / f"f{i}.npy"), engine.denoise_iq(x)), i
     before = {p: p.stat().st_mtime_ns for p in out.iterdir()}
-    code, out_text, _ = cli("denoise", seq, "-o", out, "--model", models["giga-tof"], "--resume")
+    code, out_text, _ = cli("denoise", seq, "-o", out, "--model", models["giga-tof"].path,
+                            "--resume")
     assert code == 0 and "nothing to do" in out_text
     assert {p: p.stat().st_mtime_ns for p in out.iterdir()} == before
 
@@ -523,7 +516,7 @@ def rss_bytes():
 def test_thousand_frame_stream_has_flat_memory(rt, models, capsys):
     frames = [sensor_frame(120, 160, seed) for seed in range(4)]
     figures = {}
-    with Engine(models["giga-tof"], device=rt) as engine:
+    with Engine(models["giga-tof"].path, device=rt) as engine:
         for t in range(1, 1001):
             engine.denoise(frames[t % 4])
             if t in (100, 1000):
@@ -582,7 +575,7 @@ def test_engine_cli_does_not_import_torch(tmp_path, models):
             "try:\n    main(sys.argv[1:])\nexcept SystemExit as e:\n    assert e.code == 0, e.code\n"
             "assert 'torch' not in sys.modules, 'torch imported'\n")
     r = subprocess.run([sys.executable, "-c", code, "-q", "denoise", str(tmp_path / "x.npy"),
-                        "-o", str(tmp_path / "out"), "--model", str(models["glrun"])],
+                        "-o", str(tmp_path / "out"), "--model", str(models["glrun"].path)],
                        capture_output=True, text=True, check=False, timeout=300,
                        env={**os.environ, "PYTHONPATH": str(REPO)})
     assert r.returncode == 0, r.stderr

@@ -107,7 +107,8 @@ def test_build_failure_names_file_and_includes_log(probe_kernel):
     assert "error" in str(err.value).lower()
 
 
-def test_buffers_are_released_deterministically_over_many_frames(rt):
+def test_buffers_are_released_deterministically_over_many_frames(own_rt):
+    rt = own_rt  # released below: not the session's runtime
     before = (rt.live_buffers, rt.allocated_bytes)
     for _ in range(200):
         buf = rt.alloc(4096)

@@ -5,32 +5,21 @@ import json
 import re
 
 import numpy as np
-import pytest
-from giga_tof_train import models as ref
+from cli_runner import run_main
 from giga_tof_train import validate as validation
 
 from giga_tof_cl import ops, tof
-from giga_tof_cl.cli import main
 from giga_tof_cl.engine import Engine
 from giga_tof_cl.io import Frame
 from giga_tof_cl.modelfile import (
     ARCHITECTURES,
-    default_metadata,
     resolve_model,
-    save_model,
     shipped_models,
 )
 
 
-def run_cli(argv, capsys):
-    with pytest.raises(SystemExit) as exit_info:
-        main(argv)
-    return exit_info.value.code, capsys.readouterr().out
-
-
-def test_validate_passes_on_small_sizes(tmp_path, capsys):
-    code, out = run_cli(["validate", "--sizes", "1x1,30x17", "--json", str(tmp_path / "v.json")],
-                        capsys)
+def test_validate_passes_on_small_sizes(tmp_path):
+    code, out, _ = run_main("validate", "--sizes", "1x1,30x17", "--json", tmp_path / "v.json")
     report = json.loads((tmp_path / "v.json").read_text())
     failed = [r for r in report["rows"] if not r["passed"]]
     assert code == 0 and not failed, failed
@@ -43,8 +32,8 @@ def test_validate_passes_on_small_sizes(tmp_path, capsys):
                    "fuse_release", "fuse_release (rows)", "fuse_paper (rows) weights",
                    "paper_glr_fused + paper_lambda (3 + 3 iterations)",
                    "giga_attention + self-loop (after giga_pad_x)",
-                   "giga_mapped_graph release (after giga_graph_tables)",
-                   "giga_mapped_graph paper (after giga_graph_tables)", "to_network (sqrt)",
+                   "giga_mapped_graph giga-tof (after giga_graph_tables)",
+                   "giga_mapped_graph giga-tof-paper (after giga_graph_tables)", "to_network (sqrt)",
                    "phase_unwrap_iq depth (scene)"):
         assert needle in checks, needle
     for arch in ("glrun", "giga-tof", "giga-tof-paper"):
@@ -62,13 +51,13 @@ def test_compare_flags_errors_and_non_finite():
     assert not validation.compare("x", (2,), [1.0], [1.0, 2.0], 1e-5).passed
 
 
-def test_a_failing_check_exits_1(monkeypatch, capsys, tmp_path):
+def test_a_failing_check_exits_1(monkeypatch, tmp_path):
     def fake(rt, models=(), sizes=(), seed=0):
         yield validation.Row("conv3x3 e0.0", "2x8x8", 1.0, 0.5, 1e-5, False)
         yield validation.Row("crop_pl", "2x8x8", 0.0, 0.0, 1e-5, True)
 
     monkeypatch.setattr(validation, "validate", fake)
-    code, out = run_cli(["validate", "--json", str(tmp_path / "f.json")], capsys)
+    code, out, _ = run_main("validate", "--json", tmp_path / "f.json")
     assert code == 1
     assert "FAIL" in out and "1 FAILED" in out
     assert json.loads((tmp_path / "f.json").read_text())["failed"] == 1
@@ -100,7 +89,7 @@ def names_a_kernel(check: str, kernel: str) -> bool:
             or kernel in re.split(r"[\s(),+]+", check))
 
 
-def test_every_kernel_the_engine_launches_is_checked(rt, tmp_path, monkeypatch):
+def test_every_kernel_the_engine_launches_is_checked(rt, models, monkeypatch):
     rt.trace = []
     try:
         rows = list(validation.kernel_checks(rt, sizes=((1, 1), (17, 30))))
@@ -112,8 +101,7 @@ def test_every_kernel_the_engine_launches_is_checked(rt, tmp_path, monkeypatch):
     checks = [r.check for r in rows]
     launched = {}
     for arch in ARCHITECTURES:
-        path = save_model(tmp_path / f"{arch}.safetensors",
-                          ref.to_tensors(validation.random_model(arch)), default_metadata(arch))
+        path = models[arch].path
         for glr_fused in (True, False):            # CPU and GPU paths (ops.glr_fused_pays)
             for name in engine_kernel_names(rt, path, glr_fused, monkeypatch):
                 launched.setdefault(name, set()).add(arch)
@@ -135,6 +123,6 @@ def test_a_shipped_model_given_again_is_checked_once(rt):
     assert mine and len(mine) == len({r.check + r.shape for r in mine}), [r.check for r in mine]
 
 
-def test_bad_sizes_fail_before_anything_prints(capsys):
-    code, out = run_cli(["validate", "--sizes", "0x3"], capsys)
+def test_bad_sizes_fail_before_anything_prints():
+    code, out, _ = run_main("validate", "--sizes", "0x3")
     assert code == 1 and "device:" not in out
