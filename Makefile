@@ -21,12 +21,14 @@ demo: $(STAMP)
 	$(VENV)/bin/giga-tof demo
 
 # Default suite (slow tests deselected). pytest exit 5 (no tests collected) is a failure.
+# The suite writes nothing into the checkout; bytecode caches go to the temp folder too.
+PYCACHE := PYTHONPYCACHEPREFIX=$${TMPDIR:-/tmp}/giga-tof-cl-pycache
 test: $(STAMP)
-	@$(PY) -m pytest -m "not slow" -q; rc=$$?; \
+	@$(PYCACHE) $(PY) -m pytest -m "not slow" -q; rc=$$?; \
 	if [ $$rc -eq 5 ]; then echo "pytest collected no tests: failing"; exit 1; fi; exit $$rc
 
 test-all: $(STAMP)
-	@$(PY) -m pytest -q; rc=$$?; \
+	@$(PYCACHE) $(PY) -m pytest -q; rc=$$?; \
 	if [ $$rc -eq 5 ]; then echo "pytest collected no tests: failing"; exit 1; fi; exit $$rc
 
 bench: $(STAMP)
