@@ -230,22 +230,31 @@ class Network:
                            conv.lrelu, label=conv_label(conv), pooled=pooled,
                            store_full=conv.store_full)
 
+    def _scratch(self, nbytes):
+        """A zeroed scratch buffer of this network (kernels rewrite only its interior)."""
+        buf = self.rt.alloc(nbytes, zero=True)
+        self._owned.append(buf)
+        return buf
+
     def _build_giga(self, t, e3, h3, w3):
         rt, up = self.rt, self._upload
         self.h8, self.w8 = h3, w3
         q, self.k_cur = self._pl(64, h3, w3), self._pl(64, h3, w3)
         ra, r = self._blk(18, h3, w3), self._blk(18, h3, w3)
         self.wc_cur = self._pl(18, h3, w3)
-        lq_w, lq_b = up(t["attn.q.weight"]), up(t["attn.q.bias"])
-        lk_w, lk_b = up(t["attn.k.weight"]), up(t["attn.k.bias"])
+        lq_w, lq_b = up(giga_ops.project_weight(t["attn.q.weight"])), up(t["attn.q.bias"])
+        lk_w, lk_b = up(giga_ops.project_weight(t["attn.k.weight"])), up(t["attn.k.bias"])
         self.conf_w, self.conf_b = up(t["attn.conf.weight"]), up(t["attn.conf.bias"])
+        self.k_padded = self._scratch(giga_ops.attention_scratch_nbytes(h3, w3))
+        self.pe, self.qe = (self._scratch(n) for n in
+                            giga_ops.mapped_graph_scratch_nbytes(h3, w3))
         self.reference = [
-            giga_ops.project_launch(rt, e3, lk_w, lk_b, self.k_cur, h3, w3),
+            giga_ops.project(rt, e3, lk_w, lk_b, self.k_cur, h3, w3),
             self._conv("ref_graph.0", e3, None, ra),
             self._conv("ref_graph.1", ra, None, r),
-            giga_ops.reference_graph_softmax_launch(rt, r, self.wc_cur, h3, w3),
+            giga_ops.reference_graph_softmax(rt, r, self.wc_cur, h3, w3),
         ]
-        self.project_q = giga_ops.project_launch(rt, e3, lq_w, lq_b, q, h3, w3)
+        self.project_q = giga_ops.project(rt, e3, lq_w, lq_b, q, h3, w3)
         self.q = q
         self.attn = self._pl(giga_ops.WINDOW, h3, w3)
         self.conf = self._pl(1, h3, w3)
@@ -264,13 +273,13 @@ class Network:
     def _fusion(self, k_ref, wc_ref) -> list:
         """Attention and mapped graph against a given reference (k, W_c), then up8."""
         rt, h3, w3 = self.rt, self.h8, self.w8
-        release = self.architecture == "giga-tof"
         return [
             self.project_q,
-            giga_ops.attention_launch(rt, self.q, k_ref, self.conf_w, self.conf_b, self.attn,
-                 self.conf, h3, w3, release),
-            giga_ops.mapped_graph_launch(rt, self.attn, wc_ref, self.mapped, h3, w3,
-                 self.architecture),
+            *giga_ops.attention(rt, self.q, k_ref, self.k_padded, self.conf_w, self.conf_b,
+                                self.attn, self.conf, h3, w3,
+                                self_loop=self.architecture == "giga-tof"),
+            *giga_ops.mapped_graph(rt, self.attn, wc_ref, self.pe, self.qe, self.mapped,
+                                   h3, w3, self.architecture),
             *self.upsample_graph,
         ]
 

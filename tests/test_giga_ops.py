@@ -3,8 +3,9 @@ MODEL.md §4.1-§4.3 and §5. The mapped-graph oracle is the dense N x N constru
 deliberately naive (independent of the kernel's sparse derivation)."""
 import numpy as np
 import pytest
+from giga_tof_train import validate as validation
 
-from giga_tof_cl import giga_ops
+from giga_tof_cl import giga_ops, ops
 from giga_tof_cl.errors import InputError
 
 RTOL = 1e-5  # float32, relative to max |reference|
@@ -115,7 +116,7 @@ def test_project_is_per_pixel_linear_map(rt, h, w):
     weight = rng.standard_normal((64, 64)).astype(np.float32) / 8
     bias = rng.standard_normal(64).astype(np.float32)
     ref = np.einsum("oi,ihw->ohw", weight.astype(np.float64), e3) + bias[:, None, None]
-    assert_close(giga_ops.project_np(rt, e3, weight, bias), ref)
+    assert_close(validation.giga_project(rt, e3, weight, bias), ref)
 
 
 def test_project_reads_only_the_blocked_interior(rt):
@@ -124,13 +125,12 @@ def test_project_reads_only_the_blocked_interior(rt):
     e3 = rng.standard_normal((64, h, w)).astype(np.float32)
     weight = rng.standard_normal((64, 64)).astype(np.float32)
     bias = np.zeros(64, np.float32)
-    blk = giga_ops.to_blk(e3).reshape(4, h + 2, w + 2, 16)
+    flat = ops.to_blk(e3)
+    blk = flat[:4 * (h + 2) * (w + 2) * 16].reshape(4, h + 2, w + 2, 16)
     blk[:, 0], blk[:, -1], blk[:, :, 0], blk[:, :, -1] = np.nan, np.nan, np.nan, np.nan
-    bufs = [rt.upload(blk), rt.upload(weight), rt.upload(bias), rt.alloc(64 * h * w * 4)]
-    giga_ops.project(rt, *bufs, h, w)
-    got = rt.download(bufs[3], (64, h, w))
-    for b in bufs:
-        rt.free(b)
+    (got,) = ops.run_numpy(
+        rt, lambda e, wt, b, out: giga_ops.project(rt, e, wt, b, out, h, w),
+        [flat, giga_ops.project_weight(weight), bias], [(64, h, w)])
     assert_close(got, np.einsum("oi,ihw->ohw", weight.astype(np.float64), e3))
 
 
@@ -144,7 +144,7 @@ def test_attention_matches_reference(rt, h, w, self_loop):
     k = (2 * rng.standard_normal((64, h, w))).astype(np.float32)
     la_w = rng.standard_normal((1, 49)).astype(np.float32) / 7
     la_b = rng.standard_normal(1).astype(np.float32)
-    a, conf = giga_ops.attention_np(rt, q, k, la_w, la_b, self_loop)
+    a, conf = validation.giga_attention(rt, q, k, la_w, la_b, self_loop)
     ref_a, ref_conf = ref_attention(q, k, la_w, la_b, self_loop)
     assert_close(a, ref_a)
     assert_close(conf, ref_conf)
@@ -160,7 +160,7 @@ def test_attention_confidence_sees_pre_softmax_logits(rt):
     q = rng.standard_normal((64, h, w)).astype(np.float32) / 4
     la_w = np.zeros((1, 49), np.float32)
     la_w[0, 24] = 1.0
-    _, conf = giga_ops.attention_np(rt, q, q, la_w, [0.25], True)
+    _, conf = validation.giga_attention(rt, q, q, la_w, [0.25], True)
     expected = sigmoid((q.astype(np.float64) ** 2).sum(0) / 8 + 0.25)
     assert_close(conf[0], expected)
 
@@ -172,13 +172,13 @@ def test_reference_graph_softmax_per_component(rt, h, w):
     rng = np.random.default_rng(h + w)
     r = (3 * rng.standard_normal((18, h, w))).astype(np.float32)
     ref = np.concatenate([softmax(r[:9].astype(np.float64)), softmax(r[9:].astype(np.float64))])
-    assert_close(giga_ops.reference_graph_softmax_np(rt, r), ref)
+    assert_close(validation.giga_reference_graph_softmax(rt, r), ref)
 
 
 def test_reference_graph_softmax_underflows_to_exact_zero(rt):
     r = np.zeros((18, 2, 3), np.float32)
     r[0] = 200.0  # every other I tap underflows: exp(-200) = 0 in float32
-    wc = giga_ops.reference_graph_softmax_np(rt, r)
+    wc = validation.giga_reference_graph_softmax(rt, r)
     assert np.all(wc[0] == 1.0) and np.all(wc[1:9] == 0.0)
     np.testing.assert_allclose(wc[9:], 1 / 9, rtol=1e-6)
 
@@ -190,7 +190,7 @@ def test_reference_graph_softmax_underflows_to_exact_zero(rt):
 def test_mapped_graph_matches_dense_construction(rt, h, w, form):
     rng = np.random.default_rng(1000 * h + w)
     a, wc = random_attention(rng, h, w), random_graph(rng, h, w)
-    got = giga_ops.mapped_graph_np(rt, with_self_loop(a, form), wc, form)
+    got = validation.giga_mapped_graph(rt, with_self_loop(a, form), wc, form)
     assert_close(got, dense_mapped_graph(a, wc, form))
 
 
@@ -199,7 +199,7 @@ def test_mapped_graph_matches_dense_at_engine_size(rt, form):
     h, w = 30, 40  # 240x320 input
     rng = np.random.default_rng(3040)
     a, wc = random_attention(rng, h, w, spread=4.0), random_graph(rng, h, w, spread=3.0)
-    got = giga_ops.mapped_graph_np(rt, with_self_loop(a, form), wc, form)
+    got = validation.giga_mapped_graph(rt, with_self_loop(a, form), wc, form)
     assert_close(got, dense_mapped_graph(a, wc, form))
 
 
@@ -210,7 +210,7 @@ def test_mapped_graph_is_zero_where_graph_weight_underflowed(rt, h, w, form):
     a, wc = random_attention(rng, h, w), random_graph(rng, h, w)
     wc[rng.random(wc.shape) < 0.3] = 0.0  # softmax weights that underflowed to exactly 0
     a[rng.random(a.shape) < 0.2] = 0.0
-    got = giga_ops.mapped_graph_np(rt, with_self_loop(a, form), wc, form)
+    got = validation.giga_mapped_graph(rt, with_self_loop(a, form), wc, form)
     ref = dense_mapped_graph(a, wc, form)
     assert_close(got, ref)
     assert np.all(got[ref == 0.0] == 0.0)
@@ -221,13 +221,15 @@ def test_mapped_graph_forms_differ_in_the_interior(rt):
     # P Q P^T with a' = a + I vs A (W + I) A^T: different graphs away from the border
     rng = np.random.default_rng(5)
     a, wc = random_attention(rng, 9, 9), random_graph(rng, 9, 9)
-    release = giga_ops.mapped_graph_np(rt, with_self_loop(a, "giga-tof"), wc, "giga-tof")
-    paper = giga_ops.mapped_graph_np(rt, a, wc, "giga-tof-paper")
+    release = validation.giga_mapped_graph(rt, with_self_loop(a, "giga-tof"), wc, "giga-tof")
+    paper = validation.giga_mapped_graph(rt, a, wc, "giga-tof-paper")
     assert np.abs(release[:, 4, 4] - paper[:, 4, 4]).max() > 1e-3
 
 
 def test_kernels_chain_from_features_to_mapped_graph(rt):
-    """attention -> mapped graph through device buffers, as the engine chains them."""
+    """attention -> mapped graph through device buffers, as the engine chains them:
+    launches built once (arguments set once, scratch allocated once) and enqueued twice
+    give the same values."""
     h, w = 6, 7
     rng = np.random.default_rng(11)
     q = rng.standard_normal((64, h, w)).astype(np.float32)
@@ -236,52 +238,52 @@ def test_kernels_chain_from_features_to_mapped_graph(rt):
     wc = random_graph(rng, h, w)
     bufs = {"q": rt.upload(q), "k": rt.upload(k), "la_w": rt.upload(la_w),
             "la_b": rt.upload(la_b), "wc": rt.upload(wc), "a": rt.alloc(49 * h * w * 4),
-            "conf": rt.alloc(h * w * 4), "mapped": rt.alloc(18 * h * w * 4)}
-    giga_ops.attention(rt, bufs["q"], bufs["k"], bufs["la_w"], bufs["la_b"], bufs["a"],
-                       bufs["conf"], h, w, self_loop=True)
-    giga_ops.mapped_graph(rt, bufs["a"], bufs["wc"], bufs["mapped"], h, w, "giga-tof")
-    got = rt.download(bufs["mapped"], (18, h, w))
-    # the prebuilt form (arguments set once, enqueued per frame) gives the same values
-    launches = [giga_ops.attention_launch(rt, bufs["q"], bufs["k"], bufs["la_w"], bufs["la_b"],
-                                          bufs["a"], bufs["conf"], h, w, self_loop=True),
-                giga_ops.mapped_graph_launch(rt, bufs["a"], bufs["wc"], bufs["mapped"], h, w,
-                                             "giga-tof")]
-    cl_fill = rt.cl.enqueue_fill_buffer
-    cl_fill(rt.queue, bufs["mapped"], np.float32(0), 0, 18 * h * w * 4)
-    for launch in launches:
-        launch.enqueue(rt.queue)
-    np.testing.assert_array_equal(rt.download(bufs["mapped"], (18, h, w)), got)
-    for b in bufs.values():
-        rt.free(b)
+            "conf": rt.alloc(h * w * 4), "mapped": rt.alloc(18 * h * w * 4),
+            "kpad": rt.alloc(giga_ops.attention_scratch_nbytes(h, w), zero=True)}
+    bufs["pe"], bufs["qe"] = (rt.alloc(n, zero=True)
+                              for n in giga_ops.mapped_graph_scratch_nbytes(h, w))
+    b = bufs
+    launches = [*giga_ops.attention(rt, b["q"], b["k"], b["kpad"], b["la_w"], b["la_b"], b["a"],
+                                    b["conf"], h, w, self_loop=True),
+                *giga_ops.mapped_graph(rt, b["a"], b["wc"], b["pe"], b["qe"], b["mapped"], h, w,
+                                       "giga-tof")]
+    results = []
+    for _ in range(2):
+        rt.cl.enqueue_fill_buffer(rt.queue, b["mapped"], np.float32(0), 0, 18 * h * w * 4)
+        for launch in launches:
+            launch.enqueue(rt.queue)
+        results.append(rt.download(b["mapped"], (18, h, w)))
+    for buf in bufs.values():
+        rt.free(buf)
+    np.testing.assert_array_equal(results[1], results[0])
     a, _ = ref_attention(q, k, la_w, la_b, self_loop=False)
-    assert_close(got, dense_mapped_graph(a, wc, "giga-tof"))
+    assert_close(results[0], dense_mapped_graph(a, wc, "giga-tof"))
 
 
 # -- bad input ----------------------------------------------------------------------------
 
 def test_bad_inputs_raise_input_error(rt):
-    a = np.zeros((49, 3, 3), np.float32)
     with pytest.raises(InputError, match="form"):
-        giga_ops.mapped_graph_np(rt, a, np.zeros((18, 3, 3), np.float32), "dense")
-    with pytest.raises(InputError, match=r"W must have shape \(18, h, w\)"):
-        giga_ops.mapped_graph_np(rt, a, np.zeros((9, 3, 3), np.float32), "giga-tof")
-    with pytest.raises(InputError, match="differ in size"):
-        giga_ops.mapped_graph_np(rt, a, np.zeros((18, 3, 4), np.float32), "giga-tof")
+        validation.giga_mapped_graph(rt, np.zeros((49, 3, 3), np.float32),
+                                     np.zeros((18, 3, 3), np.float32), "dense")
     with pytest.raises(InputError, match="projection weight"):
-        giga_ops.project_np(rt, np.zeros((64, 2, 2)), np.zeros((64, 32)), np.zeros(64))
-    bufs = [rt.upload(a), rt.upload(np.zeros((18, 3, 3), np.float32)), rt.alloc(16)]
+        giga_ops.project_weight(np.zeros((64, 32)))
+    bufs = [rt.upload(np.zeros((49, 3, 3), np.float32)),
+            rt.upload(np.zeros((18, 3, 3), np.float32)), rt.alloc(16)]
+    pe, qe = (rt.alloc(n, zero=True) for n in giga_ops.mapped_graph_scratch_nbytes(3, 3))
     try:
         with pytest.raises(InputError, match="mapped graph output buffer"):
-            giga_ops.mapped_graph(rt, *bufs, 3, 3, "giga-tof")
+            giga_ops.mapped_graph(rt, bufs[0], bufs[1], pe, qe, bufs[2], 3, 3, "giga-tof")
+        with pytest.raises(InputError, match="Pe table buffer"):
+            giga_ops.mapped_graph(rt, bufs[0], bufs[1], bufs[2], qe, bufs[1], 3, 3, "giga-tof")
+        with pytest.raises(InputError, match="at least 1x1"):
+            giga_ops.reference_graph_softmax(rt, bufs[1], bufs[1], 0, 3)
     finally:
-        for b in bufs:
-            rt.free(b)
+        for buf in bufs + [pe, qe]:
+            rt.free(buf)
 
 
 # -- against the torch reference (giga_tof_train.graph) -----------------------------------
-
-TORCH_FORM = {"giga-tof": "release", "giga-tof-paper": "paper"}
-
 
 @pytest.mark.parametrize("form", giga_ops.FORMS)
 @pytest.mark.parametrize("h, w", [(1, 1), (2, 5), (3, 3), (5, 2), (8, 11)])
@@ -291,11 +293,11 @@ def test_mapped_graph_matches_torch_reference(rt, h, w, form):
     rng = np.random.default_rng(500 + 10 * h + w)
     a, wc = random_attention(rng, h, w), random_graph(rng, h, w)
     wc[rng.random(wc.shape) < 0.1] = 0.0
-    got = giga_ops.mapped_graph_np(rt, with_self_loop(a, form), wc, form)
+    got = validation.giga_mapped_graph(rt, with_self_loop(a, form), wc, form)
     ta = torch.from_numpy(a.astype(np.float64))[None]
     tw = torch.from_numpy(wc.astype(np.float64)).reshape(1, 2, 9, h, w)
     for oracle in (graph.dense_mapped_graph, graph.sparse_mapped_graph):
-        ref = oracle(ta, tw, TORCH_FORM[form]).reshape(18, h, w).numpy()
+        ref = oracle(ta, tw, form).reshape(18, h, w).numpy()
         assert_close(got, ref)
 
 
@@ -308,22 +310,22 @@ def test_vector_row_tails_match_references(rt, h, w):
     q = rng.standard_normal((64, h, w)).astype(np.float32)
     k = rng.standard_normal((64, h, w)).astype(np.float32)
     la_w = rng.standard_normal((1, 49)).astype(np.float32) / 7
-    a, conf = giga_ops.attention_np(rt, q, k, la_w, [0.5], True)
+    a, conf = validation.giga_attention(rt, q, k, la_w, [0.5], True)
     ref_a, ref_conf = ref_attention(q, k, la_w, np.array([0.5]), True)
     assert_close(a, ref_a)
     assert_close(conf, ref_conf)
     a, wc = random_attention(rng, h, w), random_graph(rng, h, w)
     for form in giga_ops.FORMS:
-        got = giga_ops.mapped_graph_np(rt, with_self_loop(a, form), wc, form)
+        got = validation.giga_mapped_graph(rt, with_self_loop(a, form), wc, form)
         assert_close(got, dense_mapped_graph(a, wc, form))
     e3 = rng.standard_normal((64, h, w)).astype(np.float32)
     weight = rng.standard_normal((64, 64)).astype(np.float32) / 8
     bias = rng.standard_normal(64).astype(np.float32)
-    assert_close(giga_ops.project_np(rt, e3, weight, bias),
+    assert_close(validation.giga_project(rt, e3, weight, bias),
                  np.einsum("oi,ihw->ohw", weight.astype(np.float64), e3) + bias[:, None, None])
 
 
-def test_vector_width_16_gives_the_same_results(rt, monkeypatch):
+def test_vector_width_16_gives_the_same_results(rt):
     h, w = 5, 21
     rng = np.random.default_rng(16)
     q = rng.standard_normal((64, h, w)).astype(np.float32)
@@ -332,28 +334,11 @@ def test_vector_width_16_gives_the_same_results(rt, monkeypatch):
     a, wc = random_attention(rng, h, w), random_graph(rng, h, w)
     results = []
     for width in (8, 16):
-        monkeypatch.setattr(giga_ops, "VECTOR_WIDTH", width)
-        results.append((giga_ops.attention_np(rt, q, k, la_w, [0.0], False),
-                        giga_ops.mapped_graph_np(rt, a, wc, "giga-tof-paper")))
+        results.append((validation.giga_attention(rt, q, k, la_w, [0.0], False, vw=width),
+                        validation.giga_mapped_graph(rt, a, wc, "giga-tof-paper", vw=width)))
     (a8, c8), m8 = results[0]
     (a16, c16), m16 = results[1]
     assert_close(a16, a8.astype(np.float64))
     assert_close(c16, c8.astype(np.float64))
     assert_close(m16, dense_mapped_graph(a, wc, "giga-tof-paper"))
     assert_close(m8, dense_mapped_graph(a, wc, "giga-tof-paper"))
-
-
-def test_scratch_survives_runtime_release():
-    """Runtime.release() frees giga_ops' scratch copies with everything else; the next call
-    of the same size allocates them again instead of using freed buffers."""
-    from giga_tof_cl.runtime import Runtime
-
-    own = Runtime()
-    rng = np.random.default_rng(3)
-    a, wc = random_attention(rng, 4, 9), random_graph(rng, 4, 9)
-    ref = dense_mapped_graph(a, wc, "giga-tof")
-    assert_close(giga_ops.mapped_graph_np(own, with_self_loop(a, "giga-tof"), wc, "giga-tof"), ref)
-    own.release()
-    assert own.live_buffers == 0
-    assert_close(giga_ops.mapped_graph_np(own, with_self_loop(a, "giga-tof"), wc, "giga-tof"), ref)
-    own.release()

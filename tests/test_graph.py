@@ -2,6 +2,7 @@
 import pytest
 import torch
 from giga_tof_train.graph import (
+    FORMS,
     TAP_OFFSETS,
     dense_mapped_graph,
     sparse_mapped_graph,
@@ -25,7 +26,7 @@ def test_offsets_are_row_major():
     assert len(offs) == 49 and offs[24] == (0, 0) and offs[7 * 1 + 3] == (-2, 0)
 
 
-@pytest.mark.parametrize("form", ["release", "paper"])
+@pytest.mark.parametrize("form", FORMS)
 @pytest.mark.parametrize("h,w", SIZES)
 def test_sparse_equals_dense_every_pixel(form, h, w):
     a, weights = random_inputs(h, w, seed=h * 10 + w)
@@ -37,7 +38,7 @@ def test_sparse_equals_dense_every_pixel(form, h, w):
     assert dense.abs().min() > 0  # no accidental zeros: every entry is compared
 
 
-@pytest.mark.parametrize("form", ["release", "paper"])
+@pytest.mark.parametrize("form", FORMS)
 def test_sparse_equals_dense_float32(form):
     a, weights = random_inputs(6, 5, dtype=torch.float32, seed=3)
     torch.testing.assert_close(sparse_mapped_graph(a, weights, form),
@@ -47,8 +48,8 @@ def test_sparse_equals_dense_float32(form):
 def test_underflowed_weight_zeroes_that_tap():
     a, weights = random_inputs(4, 4, seed=7)
     weights[0, 1, 2, 1, 1] = 0.0  # tap d=2 of node (1,1), component Q: Q[m, n] = 0
-    sparse = sparse_mapped_graph(a, weights, "release")
-    dense = dense_mapped_graph(a, weights, "release")
+    sparse = sparse_mapped_graph(a, weights, "giga-tof")
+    dense = dense_mapped_graph(a, weights, "giga-tof")
     torch.testing.assert_close(sparse, dense, rtol=1e-12, atol=1e-14)
     assert sparse[0, 1, 2, 1, 1] == 0 and sparse[0, 0, 2, 1, 1] != 0
 
@@ -57,7 +58,7 @@ def test_release_border_is_lopsided():
     """At the bottom-right corner later clamped positions overwrite the self-loop entry,
     so the corner value differs from what a symmetric (zero-outside) rule would give."""
     a, weights = random_inputs(3, 3, seed=1)
-    mapped = sparse_mapped_graph(a, weights, "release")
+    mapped = sparse_mapped_graph(a, weights, "giga-tof")
     # taps that clamp onto the same node repeat the same M[m, n]
     corner = mapped[:, :, :, 2, 2]
     torch.testing.assert_close(corner[:, :, 4], corner[:, :, 5])   # (0,+1) clamps to (0,0)
@@ -70,13 +71,13 @@ def test_tiny_grid_last_window_position_wins():
     with the paper form's +1 on the centre tap also overwritten by tap 8."""
     a, weights = random_inputs(1, 1, seed=2)
     expected = a[:, 48, 0, 0, None] ** 2 * weights[:, :, 8, 0, 0]
-    for form in ("release", "paper"):
+    for form in FORMS:
         mapped = sparse_mapped_graph(a, weights, form)
         for d in range(9):
             torch.testing.assert_close(mapped[:, :, d, 0, 0], expected)
 
 
-@pytest.mark.parametrize("form", ["release", "paper"])
+@pytest.mark.parametrize("form", FORMS)
 def test_gradcheck_mapped_graph(form):
     a, weights = random_inputs(3, 4, batch=1, seed=5)
     a.requires_grad_(True)

@@ -10,8 +10,8 @@ the reference graph W_c (taps d, 9) by the *clamped-assignment* rule:
     P[m, clamp(m + off_j)] = a'(m, j)   for j = 0..J-1 in order (a later j replaces)
     Q_c[k, clamp(k + off_d)] = W'_c(k, d)   for d = 0..8 in order
 
-"release" (giga-tof, §4): a' = a with a'(m, centre) += 1 (self-loop), W' = W.
-"paper" (giga-tof-paper, eq. (5) A (W + I) A^T): a' = a, W' = W with W'(k, 4) += 1.
+"giga-tof" (§4): a' = a with a'(m, centre) += 1 (self-loop), W' = W.
+"giga-tof-paper" (eq. (5) A (W + I) A^T): a' = a, W' = W with W'(k, 4) += 1.
 
 `dense_mapped_graph` builds P and Q literally (the test oracle, small images only);
 `sparse_mapped_graph` computes the same numbers with gathers and one scatter-add and is
@@ -25,7 +25,7 @@ import math
 
 import torch
 
-FORMS = ("release", "paper")
+from giga_tof_cl.giga_ops import FORMS  # the forms are named after their architectures
 
 
 def window_offsets(size: int) -> list[tuple[int, int]]:
@@ -41,7 +41,7 @@ def _apply_form(a, w, form):
     """a (B, J, h, w), w (B, C, 9, h, w) -> (a', W') of the chosen form (see module doc)."""
     if form not in FORMS:
         raise ValueError(f"form must be one of {FORMS}, got {form!r}")
-    if form == "release":
+    if form == "giga-tof":
         centre = a.shape[1] // 2
         a = a + torch.nn.functional.one_hot(torch.tensor(centre), a.shape[1]).to(a).view(1, -1, 1, 1)
     else:
@@ -101,11 +101,11 @@ def _plan(h: int, w: int, window: int):
             "r_index": r_index, "s_index": s_index, "box": side * side}
 
 
-def sparse_mapped_graph(a: torch.Tensor, w: torch.Tensor, form: str = "release") -> torch.Tensor:
+def sparse_mapped_graph(a: torch.Tensor, w: torch.Tensor, form: str = "giga-tof") -> torch.Tensor:
     """Mapped graph without N x N matrices; equals `dense_mapped_graph` exactly.
 
     a: (B, J, h, w) attention over the J = window^2 positions (softmax output, before the
-       release's self-loop). w: (B, C, 9, h, w) reference graph weights per component c.
+       giga-tof self-loop). w: (B, C, 9, h, w) reference graph weights per component c.
     Returns mapped: (B, C, 9, h, w). Differentiable in a and w.
 
     Formula (port this). Write u_j(m) = clamp(m + off_j), t_d(m) = clamp(m + off_d).
@@ -154,7 +154,7 @@ def sparse_mapped_graph(a: torch.Tensor, w: torch.Tensor, form: str = "release")
     return mapped.transpose(2, 3).reshape(batch, comps, 9, h, width)
 
 
-def dense_mapped_graph(a: torch.Tensor, w: torch.Tensor, form: str = "release") -> torch.Tensor:
+def dense_mapped_graph(a: torch.Tensor, w: torch.Tensor, form: str = "giga-tof") -> torch.Tensor:
     """Test oracle: the literal N x N construction of MODEL.md §4.3 (small images only)."""
     a, w = _apply_form(a, w, form)
     batch, positions, h, width = a.shape

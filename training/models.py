@@ -362,7 +362,7 @@ class GigaToF(_GigaBase):
     """MODEL.md §4: GIGA-ToF as the authors' release computes it (the default)."""
 
     architecture = "giga-tof"
-    graph_form = "release"
+    graph_form = "giga-tof"
 
     def __init__(self, constants=None, ablation=None):
         super().__init__(True, constants, ablation)
@@ -378,7 +378,7 @@ class GigaToFPaper(_GigaBase):
     """MODEL.md §5: GIGA-ToF as the paper's equations (5), (6), (14), (15) write it."""
 
     architecture = "giga-tof-paper"
-    graph_form = "paper"
+    graph_form = "giga-tof-paper"
 
     def __init__(self, constants=None, ablation=None):
         super().__init__(False, constants, ablation)

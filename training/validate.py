@@ -441,6 +441,43 @@ def tof_checks(rt, h, w, rand, rng):
                       KERNEL_TOLERANCE)
 
 
+# Numpy forms of the GIGA ops through their engine launches (ops.run_numpy); the tests
+# of giga_tof_cl.giga_ops call these too. vw forces giga.cl's vector width.
+def giga_project(rt, e3, weight, bias, vw=None):
+    """e3 (64, h, w), W [64, 64] ([out, in]), b [64] -> (64, h, w)."""
+    _, h, w = e3.shape
+    return ops.run_numpy(
+        rt, lambda e, wt, b, out: giga_ops.project(rt, e, wt, b, out, h, w, vw),
+        [ops.to_blk(e3), giga_ops.project_weight(weight), bias], [(64, h, w)])[0]
+
+
+def giga_attention(rt, q, k, conf_weight, conf_bias, self_loop, vw=None):
+    """q, k (64, h, w), La [1, 49], ba [1] -> (attn (49, h, w), conf (1, h, w))."""
+    _, h, w = q.shape
+    return tuple(ops.run_numpy(
+        rt, lambda qb, kb, lw, lb, attn, conf, kpad: giga_ops.attention(
+            rt, qb, kb, kpad, lw, lb, attn, conf, h, w, self_loop, vw),
+        [q, k, conf_weight, conf_bias], [(49, h, w), (1, h, w)],
+        [giga_ops.attention_scratch_nbytes(h, w, vw)]))
+
+
+def giga_reference_graph_softmax(rt, r):
+    """R (18, h, w) -> W (18, h, w), softmax over each component's 9 taps."""
+    _, h, w = r.shape
+    return ops.run_numpy(rt, lambda rb, wc: giga_ops.reference_graph_softmax(rt, rb, wc, h, w),
+                         [ops.to_blk(r)], [(18, h, w)])[0]
+
+
+def giga_mapped_graph(rt, attn, wc, form, vw=None):
+    """attn (49, h, w) (a' for giga-tof, a for giga-tof-paper), W (18, h, w) -> mapped
+    (18, h, w)."""
+    _, h, w = attn.shape
+    return ops.run_numpy(
+        rt, lambda ab, wb, out, pe, qe: giga_ops.mapped_graph(rt, ab, wb, pe, qe, out, h, w,
+                                                              form, vw),
+        [attn, wc], [(18, h, w)], giga_ops.mapped_graph_scratch_nbytes(h, w, vw))[0]
+
+
 def giga_checks(rt, h, w, rand):
     e3 = rand(64, h, w)
     lin = torch.nn.Linear(64, 64)
@@ -448,9 +485,8 @@ def giga_checks(rt, h, w, rand):
         lin.weight.copy_(torch.from_numpy(rand(64, 64, scale=0.125)))
         lin.bias.copy_(torch.from_numpy(rand(64)))
     want = ref.linear_per_pixel(lin, _t(e3)).detach()[0].numpy()
-    got = giga_ops.project_np(rt, e3, lin.weight.detach().numpy(), lin.bias.detach().numpy())
-    yield compare("giga_project (after giga_transpose_weight)", (64, h, w), got, want,
-                  KERNEL_TOLERANCE)
+    got = giga_project(rt, e3, lin.weight.detach().numpy(), lin.bias.detach().numpy())
+    yield compare("giga_project", (64, h, w), got, want, KERNEL_TOLERANCE)
 
     q, k = rand(64, h, w), rand(64, h, w)
     conf_w, conf_b = rand(1, 49, scale=0.2), rand(1)
@@ -462,7 +498,7 @@ def giga_checks(rt, h, w, rand):
         a_want = a.clone()
         if self_loop:
             a_want[:, 24] += 1
-        attn, c = giga_ops.attention_np(rt, q, k, conf_w, conf_b, self_loop)
+        attn, c = giga_attention(rt, q, k, conf_w, conf_b, self_loop)
         name = "giga_attention" + (" + self-loop" if self_loop else "")
         yield compare(f"{name} (after giga_pad_x)", (64, h, w), attn, a_want[0].numpy(),
                       KERNEL_TOLERANCE)
@@ -471,15 +507,15 @@ def giga_checks(rt, h, w, rand):
     r = rand(18, h, w, scale=2.0)
     wc = ref.stack_components(_t(r)).softmax(dim=2)
     yield compare("giga_reference_graph_softmax", (18, h, w),
-                  giga_ops.reference_graph_softmax_np(rt, r), wc[0].reshape(18, h, w).numpy(),
+                  giga_reference_graph_softmax(rt, r), wc[0].reshape(18, h, w).numpy(),
                   KERNEL_TOLERANCE)
 
-    for form, arch in (("release", "giga-tof"), ("paper", "giga-tof-paper")):
+    for form in giga_ops.FORMS:
         want = graph.sparse_mapped_graph(a, wc, form)[0].reshape(18, h, w).numpy()
         attn = a.clone()
-        if form == "release":
+        if form == "giga-tof":
             attn[:, 24] += 1
-        got = giga_ops.mapped_graph_np(rt, attn[0].numpy(), wc[0].reshape(18, h, w).numpy(), arch)
+        got = giga_mapped_graph(rt, attn[0].numpy(), wc[0].reshape(18, h, w).numpy(), form)
         yield compare(f"giga_mapped_graph {form} (after giga_graph_tables)", (49, h, w), got,
                       want, KERNEL_TOLERANCE)
 
