@@ -46,7 +46,8 @@ def main():
             split = "test-edge" if edge else "test"
             for m, fn in baselines.BASELINES.items():
                 for a, b in zip(frames[0::2], frames[1::2]):  # (t-1, t) pairs
-                    pa, pb = fn(a.iq, a.frequencies_hz), fn(b.iq, b.frequencies_hz)
+                    pa, pb = (metrics.delivered_depth(**{k: o[k] for k in ("depth", "valid")})
+                              for o in (fn(a.iq, a.frequencies_hz), fn(b.iq, b.frequencies_hz)))
                     row = metrics.frame_metrics(pb, b.channels["gt.depth"])
                     flow = np.stack([b.channels["gt.flow.u"], b.channels["gt.flow.v"]])
                     row["TEPE"] = metrics.tepe(pa, pb, a.channels["gt.depth"], b.channels["gt.depth"], flow)

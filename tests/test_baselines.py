@@ -43,9 +43,31 @@ def test_bilateral_beats_noisy_in_mae_on_a_generated_sequence(sequence):
     rows = {m: [] for m in baselines.BASELINES}
     for f in sequence:
         for m, fn in baselines.BASELINES.items():
-            rows[m].append(metrics.frame_metrics(fn(f.iq, f.frequencies_hz), f.channels["gt.depth"]))
+            out = fn(f.iq, f.frequencies_hz)
+            rows[m].append(metrics.frame_metrics(metrics.delivered_depth(out["depth"], out["valid"]),
+                                                 f.channels["gt.depth"]))
     mae = {m: metrics.average(r)["MAE"] for m, r in rows.items()}
     assert mae["bilateral"] < 0.8 * mae["noisy"], mae
+
+
+def test_bilateral_returns_its_mask_and_the_depth_it_would_have_kept(sequence):
+    """The edge-aware stage marks pixels invalid instead of zeroing them, so coverage sees
+    every pixel it drops; the delivered depth is the one the stage used to return."""
+    f = sequence[1]
+    params = baselines.load_params()
+    out = baselines.bilateral(f.iq, f.frequencies_hz, params)
+    assert set(out) == {"depth", "valid", "confidence"} and out["confidence"] is None
+    filtered = baselines.joint_bilateral_iq(f.iq, params["sigma_spatial"], params["sigma_range"])
+    depth, _, unwrapped = baselines.unwrap_iq(filtered, f.frequencies_hz)
+    np.testing.assert_array_equal(out["depth"], depth)
+    dropped = unwrapped & ~out["valid"]
+    assert dropped.any() and (out["depth"][dropped] > 0).all()
+    np.testing.assert_array_equal(metrics.delivered_depth(out["depth"], out["valid"]),
+                                  baselines.edge_aware_drop(depth, unwrapped, params["max_spread_rel"]))
+    noisy = baselines.noisy(f.iq, f.frequencies_hz)
+    gt = f.channels["gt.depth"]
+    assert (metrics.coverage_metrics(out["depth"], out["valid"], gt)["coverage"]
+            < metrics.coverage_metrics(noisy["depth"], noisy["valid"], gt)["coverage"])
 
 
 def test_tuning_uses_the_training_split_and_keeps_pixels(tmp_path):

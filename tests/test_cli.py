@@ -128,3 +128,36 @@ def test_torch_side_commands_without_torch_say_how_to_install(monkeypatch):
                         lambda name, *a: None if name == "torch" else real(name, *a))
     with pytest.raises(GigaTofError, match=r"validate needs PyTorch: pip install 'giga-tof-cl\[train\]'"):
         require_torch("validate")
+
+
+def test_missing_training_extra_is_one_line_naming_what_to_install(monkeypatch):
+    import importlib.util
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec",
+                        lambda name, *a: None if name in ("moderngl", "torch") else real(name, *a))
+    code, out, err = run("demo", "--out", "never-written")
+    assert (code, out) == (1, "")
+    assert err == "error: demo needs moderngl: pip install 'giga-tof-cl[train]'\n"
+    code, _, err = run("synth", "never-written", "--frames", "2")
+    assert code == 1 and err == "error: synth needs moderngl: pip install 'giga-tof-cl[train]'\n"
+    code, _, err = run("validate")
+    assert code == 1 and err == "error: validate needs PyTorch: pip install 'giga-tof-cl[train]'\n"
+
+
+def test_engine_commands_import_no_training_code():
+    """The engine's own CLI modules (and the group, which lists the training package's
+    commands by name) load nothing of giga_tof_train until such a command runs."""
+    import subprocess
+
+    engine_modules = [name for name, target in COMMANDS.items()
+                      if target.startswith("giga_tof_cl.")]
+    assert {"devices", "denoise", "profile"} <= set(engine_modules)
+    imports = "; ".join(f"import {COMMANDS[n].split(':')[0]}" for n in engine_modules)
+    code = (f"import sys; import giga_tof_cl.cli; {imports}; "
+            "loaded = sorted(m for m in sys.modules if m.startswith('giga_tof_train')); "
+            "assert not loaded, loaded")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=False)
+    assert proc.returncode == 0, proc.stderr
+    assert all(target.startswith(("giga_tof_cl.cli.", "giga_tof_train.cli."))
+               for target in COMMANDS.values())

@@ -1,12 +1,15 @@
-"""`giga-tof eval` (the synth commands are exercised in test_synth.py)."""
+"""`giga-tof eval` and the library behind it, giga_tof_train.evaluation (the synth commands
+are exercised in test_synth.py)."""
 import json
 
+import numpy as np
 import pytest
 from click.testing import CliRunner
+from giga_tof_train import evaluation, metrics
+from giga_tof_train.evaluation import JSON_KEYS
 from giga_tof_train.synth import dataset
 
 from giga_tof_cl.cli import cli
-from giga_tof_train.cli.data import JSON_KEYS
 from giga_tof_cl.errors import InputError
 
 
@@ -30,14 +33,38 @@ def test_eval_writes_rows_with_exactly_the_documented_keys(data, tmp_path):
         assert tuple(r) == JSON_KEYS
         assert r["frames"] == 2 * 3 and r["model"] is None and 0 < r["MAE"] < 1
         assert 0 < r["delta1"] <= 1 and r["TEPE"] > 0
-    assert "noisy" in res.output and "TEPE_nocc" in res.output
+        assert 0 < r["coverage"] <= 1 and 0 <= r["outliers"] <= r["coverage"]
+        assert r["MAE_valid"] > 0 and r["RMSE_valid"] >= r["MAE_valid"]
+        curve = r["sparsification"]
+        assert curve["coverage"] == list(metrics.SPARSIFICATION_COVERAGES)
+        assert len(curve["MAE"]) == len(curve["coverage"])
+        # no value above the method's own coverage, a value at or below it
+        for c, mae in zip(curve["coverage"], curve["MAE"]):
+            assert (mae is None) == (c > r["coverage"] + 1e-12)
+        assert (r["MAE_at_95"] is None) == (r["coverage"] < 0.95)
+    bilateral = rows[1]
+    assert bilateral["coverage"] < rows[0]["coverage"]     # its edge-aware stage drops pixels
+    for text in ("noisy", "TEPE_nocc", "coverage", "outliers", "MAE@95", "MAE_valid", "RMSE_valid"):
+        assert text in res.output
+
+
+def test_eval_prints_one_line_per_method_with_no_value_as_a_dash(data):
+    res = run(data / "test", "-m", "noisy", "-m", "bilateral")
+    assert res.exit_code == 0, res.output
+    lines = res.output.strip().splitlines()
+    assert lines[0].split() == ["method", "frames", "MAE", "RMSE", "AbsRel", "delta1", "TEPE",
+                                "TEPE_nocc", "coverage", "outliers", "MAE@95", "MAE_valid",
+                                "RMSE_valid", "ms/frame", "model"]
+    assert [ln.split()[0] for ln in lines[1:]] == ["noisy", "bilateral"]
+    assert all(len(ln.split()) == 15 for ln in lines[1:])
+    assert lines[2].split()[-1] == "-"                    # a baseline runs no model
 
 
 def test_eval_figures_are_pngs(data, tmp_path):
     res = run(data / "test-edge" / "scene01_path00", "--figures", tmp_path / "fig")
     assert res.exit_code == 0, res.output
     pngs = sorted(p.name for p in (tmp_path / "fig").glob("*.png"))
-    assert len(pngs) == 2 and any("xt_row" in p for p in pngs)
+    assert len(pngs) == 3 and any("xt_row" in p for p in pngs) and "sparsification.png" in pngs
     assert all((tmp_path / "fig" / p).read_bytes()[:4] == b"\x89PNG" for p in pngs)
 
 
@@ -46,6 +73,8 @@ def test_eval_refuses_a_dataset_root_and_a_model_for_baselines(data):
     assert isinstance(res.exception, InputError) and "split" in str(res.exception)
     res = run(data / "test", "-m", "noisy", "--model", "x")
     assert isinstance(res.exception, InputError)
+    res = run(data / "test", "--max-frames", "1")
+    assert res.exit_code == 2 and "--max-frames" in res.output
 
 
 def test_eval_runs_a_model_through_the_engine(data, tmp_path, rt):
@@ -65,3 +94,93 @@ def test_eval_runs_a_model_through_the_engine(data, tmp_path, rt):
         out[backend] = json.loads((tmp_path / f"{backend}.json").read_text())[0]
     assert out["opencl"]["model"].endswith("m.safetensors") and out["opencl"]["frames"] == 3
     assert out["opencl"]["MAE"] == pytest.approx(out["torch"]["MAE"], rel=1e-3)
+    assert out["opencl"]["coverage"] == pytest.approx(out["torch"]["coverage"], abs=1e-3)
+
+
+# ---------------------------------------------------------------- the library
+
+def test_evaluate_on_a_tiny_sequence_matches_the_metrics_of_its_outputs(data):
+    """evaluate() = the release metrics per frame averaged + the equal-coverage metrics
+    pooled over the sequence, of what each method returned; reset before the sequence."""
+    seen, resets = [], []
+
+    def predict(frame):
+        out = {"depth": frame.channels["gt.depth"] + 0.05, "valid": frame.channels["gt.valid"] > 0,
+               "confidence": None}
+        out["valid"][0, :] = False                      # drops the top row
+        seen.append(out)
+        return out
+
+    mine = evaluation.Method("offset", predict, reset=lambda: resets.append(1))
+    result = evaluation.evaluate(data / "test" / "scene01_path00", [mine, "noisy"],
+                                 keep_first=True)
+    assert [r["method"] for r in result.rows] == ["offset", "noisy"] and resets == [1]
+    row = result.rows[0]
+    assert tuple(row) == JSON_KEYS and row["frames"] == 3 and row["model"] is None
+    frames, _ = dataset.load_sequence(data / "test" / "scene01_path00")
+    gts = [f.channels["gt.depth"] for f in frames]
+    delivered = [metrics.delivered_depth(o["depth"], o["valid"]) for o in seen]
+    flows = [np.stack([f.channels["gt.flow.u"], f.channels["gt.flow.v"]]) for f in frames]
+    expected = metrics.sequence_metrics(delivered, gts, flows)
+    for k in evaluation.RELEASE_METRICS:
+        assert row[k] == pytest.approx(expected[k], rel=1e-9)
+    pooled = metrics.coverage_metrics(np.stack([o["depth"] for o in seen]),
+                                      np.stack([o["valid"] for o in seen]), np.stack(gts))
+    for k in metrics.COVERAGE_METRICS:
+        assert row[k] == pytest.approx(pooled[k], rel=1e-9)
+    assert row["MAE_valid"] == pytest.approx(0.05, abs=1e-4) and row["outliers"] == 0
+    gt_valid = np.stack([metrics.gt_valid(g) for g in gts])
+    assert row["coverage"] == pytest.approx(1 - gt_valid[:, 0, :].sum() / gt_valid.sum())
+    assert result.first.name == "scene01_path00" and result.first.gt.shape == (3, 36, 44)
+    np.testing.assert_array_equal(result.first.depth["offset"], np.stack(delivered))
+
+
+def test_evaluate_takes_sequences_in_memory_and_reports_every_frame(data):
+    frames, _ = dataset.load_sequence(data / "test" / "scene01_path01")
+    calls = []
+    result = evaluation.evaluate(
+        [evaluation.Sequence("in-memory", iter(frames))], ["noisy", "bilateral"],
+        on_frame=lambda s, t, frame, outputs: calls.append((s, t, sorted(outputs))))
+    assert calls == [(0, t, ["bilateral", "noisy"]) for t in range(3)]
+    assert result.first is None and all(r["frames"] == 3 for r in result.rows)
+
+
+def test_evaluate_refusals(data):
+    with pytest.raises(InputError, match="dataset root"):
+        evaluation.evaluate(data, ["noisy"])
+    with pytest.raises(InputError, match="at least 2"):
+        evaluation.evaluate(data / "test", ["noisy"], max_frames=1)
+    with pytest.raises(InputError, match="unknown method"):
+        evaluation.evaluate(data / "test", ["median"])
+    with pytest.raises(InputError, match="must differ"):
+        evaluation.evaluate(data / "test", ["noisy", evaluation.baseline_method("noisy")])
+    with pytest.raises(InputError, match="exactly one model method"):
+        evaluation.open_methods(["noisy", "glrun", "giga-tof"], model="x.safetensors")
+    frame = dataset.load_sequence(data / "test" / "scene01_path00", [0])[0][0]
+    frame.channels.pop("gt.depth")
+    with pytest.raises(InputError, match="no ground truth"):
+        evaluation.evaluate([evaluation.Sequence("bare", [frame])], ["noisy"])
+
+
+def test_engine_options_reach_the_engine(monkeypatch):
+    """eval and demo hand their Engine options to the constructor as one dict."""
+    import giga_tof_cl.engine
+
+    got = {}
+
+    class FakeEngine:
+        architecture = "giga-tof"
+
+        def __init__(self, model, device, **options):
+            got.update(model=model, device=device, options=options)
+
+        def denoise(self, frame):
+            raise AssertionError("not called")
+
+        reset = close = lambda self: None
+
+    monkeypatch.setattr(giga_tof_cl.engine, "Engine", FakeEngine)
+    method = evaluation.open_method("giga-tof", "m.safetensors", "cpu",
+                                    engine_options={"min_confidence": 0.5})
+    assert got == {"model": "m.safetensors", "device": "cpu", "options": {"min_confidence": 0.5}}
+    assert method.model == "m.safetensors" and method.name == "giga-tof"

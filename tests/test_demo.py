@@ -10,11 +10,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from giga_tof_train import demo as demo_module
 from giga_tof_train import metrics
+from giga_tof_train.evaluation import JSON_KEYS
 from PIL import Image
 
 from giga_tof_cl import io
-from giga_tof_train.cli import demo as demo_module
 from giga_tof_cl.errors import ModelFileError
 
 REPO = Path(__file__).resolve().parents[1]
@@ -50,10 +51,10 @@ def test_demo_writes_everything_and_metrics_match_the_files(tmp_path, model_dir)
     rows = {row["method"]: row for row in summary["methods"]}
     assert list(rows) == ["noisy", "glrun-dvtof", "giga-tof-dvtof"]
     for row in rows.values():
-        assert set(row) == {"method", "model", "frames", "MAE", "RMSE", "AbsRel", "delta1",
-                            "TEPE", "ms_per_frame"}
+        assert tuple(row) == JSON_KEYS          # the rows of `giga-tof eval`
         assert row["frames"] == N and row["ms_per_frame"] > 0
         assert all(np.isfinite(row[k]) for k in ("MAE", "AbsRel", "delta1", "TEPE"))
+        assert 0 < row["coverage"] <= 1 and row["MAE_valid"] > 0
     assert summary["sequence"]["width"] == W and summary["sequence"]["height"] == H
 
     exrs = sorted((out / "exr").glob("*.exr"))
@@ -71,6 +72,11 @@ def test_demo_writes_everything_and_metrics_match_the_files(tmp_path, model_dir)
     frame_rows = [metrics.frame_metrics(p, g) for p, g in zip(preds, gts)]
     mae = metrics.average(frame_rows)["MAE"]
     assert abs(mae - rows["giga-tof-dvtof"]["MAE"]) < 1e-6
+    valid = np.stack([io.read_exr(p)[0]["valid"] > 0.5 for p in exrs])
+    confidence = np.stack([io.read_exr(p)[0]["confidence"] for p in exrs])
+    pooled = metrics.coverage_metrics(np.stack(preds), valid, np.stack(gts), confidence)
+    assert pooled["coverage"] == pytest.approx(rows["giga-tof-dvtof"]["coverage"], abs=1e-12)
+    assert pooled["MAE_valid"] == pytest.approx(rows["giga-tof-dvtof"]["MAE_valid"], rel=1e-5)
 
     previews = sorted((out / "previews").glob("*.png"))
     assert len(previews) == N
@@ -102,6 +108,7 @@ def test_demo_table_and_paths_are_printed(tmp_path, model_dir):
     r = demo(tmp_path / "d", model_dir)
     assert r.returncode == 0, r.stderr
     for text in ("noisy", "glrun-dvtof", "giga-tof-dvtof", "MAE", "TEPE", "ms/frame",
+                 "coverage", "outliers", "MAE@95",
                  str(tmp_path / "d" / "xt_slice.png"), str(tmp_path / "d" / "metrics.md")):
         assert text in r.stdout
 

@@ -1,4 +1,5 @@
 """Metrics equal hand-computed values (DATA.md definitions), masks and clamped warping included."""
+import itertools
 import math
 
 import numpy as np
@@ -67,3 +68,103 @@ def test_sequence_metrics_average_frames_and_skip_tepe_of_the_first():
     m = metrics.sequence_metrics(preds, gts, flows)
     assert m["MAE"] == pytest.approx(0.15) and m["TEPE"] == pytest.approx(0.3)
     assert m["delta1"] == 1.0
+
+
+# ---------------------------------------------------------------- equal coverage
+
+def test_coverage_and_outliers_exact_on_a_constructed_frame():
+    gt = np.array([[1.0, 2.0, 3.0, 4.0, 0.005],
+                   [2.0, 2.0, 2.0, 12.0, 5.0]])          # 0.005 and 12 m are not gt-valid
+    depth = np.array([[1.5, 2.3, 3.0, 4.1, 9.0],
+                      [2.0, 7.0, 2.0, 3.0, 5.2]])
+    valid = np.array([[True, True, True, True, True],
+                      [True, False, True, True, True]])   # (1, 1) dropped: its 5 m error hides
+    m = metrics.coverage_metrics(depth, valid, gt)
+    # 8 gt-valid pixels, 7 of them marked valid; errors 0.5, 0.3, 0, 0.1, 0, 0, 0.2
+    assert m["coverage"] == pytest.approx(7 / 8)
+    assert m["outliers"] == pytest.approx(1 / 8)          # only 0.5 m is > 0.3 m
+    assert m["MAE_valid"] == pytest.approx(1.1 / 7)
+    assert m["RMSE_valid"] == pytest.approx(math.sqrt((0.25 + 0.09 + 0.01 + 0.04) / 7))
+    assert m["MAE_at_95"] is None                         # keeps 87.5 % < 95 %
+
+
+def test_mae_at_95_ranks_by_confidence_and_splits_the_boundary_pixel():
+    gt = np.full(10, 2.0)
+    errors = np.arange(10) / 100.0                       # 0.00 ... 0.09
+    depth = gt + errors
+    confidence = 1.0 - np.arange(10) / 10.0             # the worst pixel is the least trusted
+    m = metrics.coverage_metrics(depth, np.ones(10, bool), gt, confidence)
+    # 95 % of 10 pixels = 9.5: the nine most trusted pixels and half of the tenth
+    assert m["MAE_at_95"] == pytest.approx((errors[:9].sum() + 0.5 * errors[9]) / 9.5)
+    curve = dict(zip(m["sparsification"]["coverage"], m["sparsification"]["MAE"]))
+    assert curve[1.0] == pytest.approx(errors.mean())
+    assert curve[0.8] == pytest.approx(errors[:8].mean())
+    assert m["sparsification"]["coverage"][0] == 1.0 and m["sparsification"]["coverage"][-1] == 0.8
+    assert len(m["sparsification"]["coverage"]) == 21
+    values = m["sparsification"]["MAE"]
+    assert all(a >= b for a, b in itertools.pairwise(values))   # a useful confidence: falls
+
+
+def test_a_method_without_confidence_ranks_its_kept_pixels_as_ties():
+    gt = np.full(20, 3.0)
+    errors = np.linspace(0.0, 0.19, 20)
+    m = metrics.coverage_metrics(gt + errors, np.ones(20, bool), gt)
+    # all 20 tied: any 19 of them are expected to average the mean error
+    assert m["MAE_at_95"] == pytest.approx(errors.mean())
+    assert m["MAE_at_95"] == pytest.approx(m["MAE_valid"])
+    assert all(v == pytest.approx(errors.mean()) for v in m["sparsification"]["MAE"])
+
+
+def test_dropping_pixels_cannot_win_mae_at_95():
+    """A method that drops its worst pixels wins the release MAE (which ignores them) but has
+    no MAE_at_95 below 95 % coverage, and at 95 % coverage exactly it equals a method that
+    keeps every pixel and ranks the same ones last."""
+    gt = np.full(20, 2.0)
+    errors = np.r_[np.full(18, 0.01), 0.5, 0.8]
+    depth = gt + errors
+    keep_all = np.ones(20, bool)
+    drop_two = np.r_[np.ones(18, bool), False, False]
+    drop_one = np.r_[np.ones(19, bool), False]
+    release = {name: metrics.frame_metrics(metrics.delivered_depth(depth, v), gt)["MAE"]
+               for name, v in (("all", keep_all), ("drop_two", drop_two))}
+    assert release["drop_two"] < release["all"]          # the release metric is gamed ...
+    assert metrics.coverage_metrics(depth, drop_two, gt)["MAE_at_95"] is None   # ... this is not
+    confident = metrics.coverage_metrics(depth, keep_all, gt, np.r_[np.ones(19), 0.0])
+    dropping = metrics.coverage_metrics(depth, drop_one, gt)
+    assert dropping["coverage"] == pytest.approx(0.95)
+    assert dropping["MAE_at_95"] == pytest.approx(confident["MAE_at_95"])
+    assert dropping["MAE_at_95"] == pytest.approx((18 * 0.01 + 0.5) / 19)
+    # ranked by its mask alone, keeping everything costs it the two outliers' share
+    untrusted = metrics.coverage_metrics(depth, keep_all, gt)
+    assert untrusted["MAE_at_95"] == pytest.approx(errors.mean())
+    assert untrusted["MAE_at_95"] > confident["MAE_at_95"]
+
+
+def test_coverage_metrics_pool_pixels_over_frames():
+    """Pixels of all frames are pooled (one ranking over the set), not averaged per frame."""
+    gt_a, gt_b = np.full((2, 5), 2.0), np.full((6, 5), 4.0)
+    depth_a, depth_b = gt_a + 0.1, gt_b + 0.02
+    valid_a, valid_b = np.ones((2, 5), bool), np.ones((6, 5), bool)
+    valid_a[0, 0] = False
+    pool = metrics.CoveragePool()
+    pool.add(depth_a, valid_a, gt_a)
+    pool.add(depth_b, valid_b, gt_b)
+    m = pool.result()
+    assert m["coverage"] == pytest.approx(39 / 40)         # not (0.9 + 1.0) / 2
+    assert m["MAE_valid"] == pytest.approx((9 * 0.1 + 30 * 0.02) / 39)
+    stacked = metrics.coverage_metrics(np.concatenate([depth_a, depth_b]),
+                                       np.concatenate([valid_a, valid_b]),
+                                       np.concatenate([gt_a, gt_b]))
+    for k in metrics.COVERAGE_METRICS:
+        assert stacked[k] == pytest.approx(m[k], rel=1e-12)
+
+
+def test_coverage_metrics_of_nothing_to_score_are_none_and_shapes_are_checked():
+    m = metrics.coverage_metrics(np.ones((2, 2)), np.ones((2, 2), bool), np.zeros((2, 2)))
+    assert all(m[k] is None for k in metrics.COVERAGE_METRICS)
+    assert all(v is None for v in m["sparsification"]["MAE"])
+    with pytest.raises(ValueError, match="shape"):
+        metrics.coverage_metrics(np.ones((2, 2)), np.ones((2, 3), bool), np.ones((2, 2)))
+    # a pixel marked valid with a non-finite depth is not covered
+    m = metrics.coverage_metrics(np.array([np.nan, 2.0]), np.ones(2, bool), np.full(2, 2.0))
+    assert m["coverage"] == 0.5 and m["MAE_valid"] == 0.0

@@ -1,14 +1,18 @@
 """Classical baselines of Table 1 (DATA.md, "Baselines"); numpy, torch-free.
 
+Each baseline is a method like Engine.denoise: sensor I/Q -> dict(depth, valid, confidence).
+Neither has a confidence (None): the equal-coverage metrics rank their pixels by the mask.
+
 - `noisy`: the raw input's I/Q unwrapped (giga_tof_cl.tof.unwrap, 0-10 m).
 - `bilateral`: the libfreenect2 recipe in two stages:
   1. a 3x3 joint bilateral filter on every frequency's I/Q before unwrapping: neighbour q of
      pixel p gets the weight g(|q - p|; sigma_spatial) * exp(-D^2 / (2 sigma_range^2)) with
      D^2 the mean over frequencies of |z_q - z_p|^2 / |z_p|^2 (the phasor difference relative
      to the centre's amplitude), one weight shared by all frequencies (hence "joint");
-  2. after unwrapping, an edge-aware filter that drops (sets to 0) every pixel whose 3x3
+  2. after unwrapping, an edge-aware filter that drops (marks invalid) every pixel whose 3x3
      neighbourhood spreads over more than `max_spread_rel` of its depth (max - min of the
-     valid neighbours), i.e. the flying pixels between surfaces.
+     valid neighbours), i.e. the flying pixels between surfaces. The depth stays what
+     unwrapping gave; `valid` says which pixels the filter keeps.
   The three parameters are tuned on the training split only (`tune_bilateral`); the tuned
   values and how they were found are in bilateral_params.json beside this module.
 """
@@ -44,6 +48,12 @@ def noisy_depth(iq, freqs):
     return unwrap_iq(iq, freqs)[0]
 
 
+def noisy(iq, freqs) -> dict:
+    """The `noisy` method: the unwrapped input and its validity."""
+    depth, _, valid = unwrap_iq(iq, freqs)
+    return {"depth": depth, "valid": valid, "confidence": None}
+
+
 def _shifted(a, dy, dx):
     """out[..., y, x] = a[..., y + dy, x + dx] with edge replication."""
     h, w = a.shape[-2:]
@@ -77,17 +87,24 @@ def local_spread(depth, valid):
     return np.where(valid, mx - mn, 0.0)
 
 
+def edge_aware_keep(depth, valid, max_spread_rel):
+    """Stage 2: the valid pixels whose local spread is at most max_spread_rel of their depth."""
+    return valid & (local_spread(depth, valid) <= max_spread_rel * depth)
+
+
 def edge_aware_drop(depth, valid, max_spread_rel):
-    """Stage 2: depth with pixels of large local spread set to 0."""
-    keep = valid & (local_spread(depth, valid) <= max_spread_rel * depth)
-    return np.where(keep, depth, 0).astype(np.float32)
+    """Stage 2 as a depth map: pixels the filter drops set to 0."""
+    return np.where(edge_aware_keep(depth, valid, max_spread_rel), depth, 0).astype(np.float32)
 
 
-def bilateral_depth(iq, freqs, params=None):
+def bilateral(iq, freqs, params=None) -> dict:
+    """The `bilateral` method: the filtered, unwrapped depth of every pixel, valid where
+    unwrapping succeeded and the edge-aware stage keeps the pixel."""
     params = params or load_params()
     filtered = joint_bilateral_iq(iq, params["sigma_spatial"], params["sigma_range"])
     depth, _, valid = unwrap_iq(filtered, freqs)
-    return edge_aware_drop(depth, valid, params["max_spread_rel"])
+    return {"depth": depth, "valid": edge_aware_keep(depth, valid, params["max_spread_rel"]),
+            "confidence": None}
 
 
 def load_params(path=PARAMS_FILE) -> dict:
@@ -98,7 +115,8 @@ def load_params(path=PARAMS_FILE) -> dict:
     return {k: float(v) for k, v in json.loads(path.read_text())["params"].items()}
 
 
-BASELINES = {"noisy": lambda iq, freqs: noisy_depth(iq, freqs), "bilateral": bilateral_depth}
+# name -> method(iq, freqs) -> dict(depth, valid, confidence)
+BASELINES = {"noisy": noisy, "bilateral": bilateral}
 
 
 # ---------------------------------------------------------------- tuning
@@ -148,8 +166,8 @@ def tune_bilateral(train_dir, max_frames=48, grid=GRID, out=PARAMS_FILE):
     def mae(depths):
         return metrics.average([metrics.frame_metrics(d, g) for d, g in zip(depths, gts)])["MAE"]
 
-    noisy = [noisy_depth(f.iq, f.frequencies_hz) for f in frames]
-    noisy_kept, noisy_mae = kept(noisy), mae(noisy)
+    noisy_depths = [noisy_depth(f.iq, f.frequencies_hz) for f in frames]
+    noisy_kept, noisy_mae = kept(noisy_depths), mae(noisy_depths)
     best, results = None, []
     for ss, sr in itertools.product(grid["sigma_spatial"], grid["sigma_range"]):
         unwrapped = [unwrap_iq(joint_bilateral_iq(f.iq, ss, sr), f.frequencies_hz) for f in frames]

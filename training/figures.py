@@ -6,7 +6,9 @@
 - `xt_slice_figure`: x-t slices (paper Fig. 6): the depth along a fixed image row stacked over
   time, per method, shared scale; flicker shows as horizontal streaks;
 - `preview_strip`: a fast per-frame PNG of labelled panels (PIL, no figure layout) in the
-  same colormap, for the demo's per-frame previews.
+  same colormap, for the demo's per-frame previews;
+- `sparsification_figure`: MAE against coverage (100 % down to 80 %) per method, the
+  equal-coverage comparison of metrics.CoveragePool.
 """
 from __future__ import annotations
 
@@ -26,7 +28,9 @@ def _pyplot():
     return plt
 
 
-def _depth_range(gt):
+def depth_range(gt):
+    """(lo, hi) of a depth scale for ground truth `gt`: its 1st and 99th percentile over the
+    gt-valid pixels (0-10 m when there are none)."""
     g = np.asarray(gt)
     g = g[(g > 0.01) & (g < 10)]
     if g.size == 0:
@@ -47,7 +51,7 @@ def depth_error_figure(gt, preds: dict, path, title=None, max_error=None):
     Zero (dropped) predictions show black."""
     plt = _pyplot()
     gt = np.asarray(gt, np.float64)
-    lo, hi = _depth_range(gt)
+    lo, hi = depth_range(gt)
     valid = (gt > 0.01) & (gt < 10)
     errors = {k: np.where(valid & (p > 0), np.abs(p - gt), np.nan) for k, p in preds.items()}
     if max_error is None:
@@ -81,7 +85,7 @@ def xt_slice_figure(gt_seq, preds_seq: dict, row: int, path, title=None):
     """x-t slices along image `row`: (T, W) images of GT and each method, shared scale."""
     plt = _pyplot()
     gt_seq = np.asarray(gt_seq, np.float64)
-    lo, hi = _depth_range(gt_seq[:, row])
+    lo, hi = depth_range(gt_seq[:, row])
     cols = len(preds_seq) + 1
     fig, axes = plt.subplots(1, cols, figsize=(3.2 * cols, 4.0), squeeze=False)
     cmap = plt.get_cmap(COLORMAP).with_extremes(bad="black")
@@ -148,3 +152,33 @@ def preview_strip(panels, path, depth_range, max_error):
     tmp = path.with_name(f".{path.stem}.tmp.png")
     strip.save(tmp, format="PNG", compress_level=1)
     tmp.replace(path)
+
+
+def sparsification_figure(panels: dict, path, title=None):
+    """One panel per entry of `panels` (panel title -> {method: curve}), a curve being
+    {"coverage": [...], "MAE": [...]} (metrics.CoveragePool.result()["sparsification"]);
+    points without a value (coverage above what the method keeps) are left out, and a
+    method without any point is named in the legend as such."""
+    plt = _pyplot()
+    cols = max(len(panels), 1)
+    fig, axes = plt.subplots(1, cols, figsize=(5.0 * cols, 3.8), squeeze=False)
+    for ax, (name, curves) in zip(axes[0], panels.items()):
+        for method, curve in curves.items():
+            pts = [(100 * c, m) for c, m in zip(curve["coverage"], curve["MAE"]) if m is not None]
+            if pts:
+                x, y = zip(*pts)
+                ax.plot(x, y, marker="o", markersize=3, label=method)
+            else:
+                ax.plot([], [], label=f"{method} (keeps < {100 * min(curve['coverage']):.0f} %)")
+        ax.set_xlabel("coverage (% of ground-truth-valid pixels)")
+        ax.set_ylabel("MAE (m)")
+        ax.set_yscale("log")   # the input's MAE is several times the methods'
+        ax.invert_xaxis()      # left to right: fewer pixels kept
+        ax.grid(True, alpha=0.3)
+        ax.legend(fontsize=8)
+        if name:
+            ax.set_title(name)
+    if title:
+        fig.suptitle(title)
+    _save(fig, path)
+    plt.close(fig)

@@ -8,15 +8,38 @@ mean |(Wp(gt_{t-1}) - gt_t) - (Wp(pred_{t-1}) - pred_t)|, Wp bilinear sampling a
 (frames whose mask is empty are skipped). Units: metres.
 
 TEPE_nocc (ours, beside TEPE): the same with occluded pixels removed from the mask.
+The release columns score the depth a method delivers: 0 where it marks a pixel invalid
+(`delivered_depth`), so they only see the pixels a method keeps.
+
+Equal-coverage metrics (ours; `CoveragePool`), which a method cannot improve by dropping
+pixels. Every ground-truth-valid pixel (0.01 < gt < 10) is scored; a method covers the
+ones it marks valid (with a finite depth). Pixels are pooled over all frames of the
+evaluated set (one ranking over the whole set, not a mean of per-frame values):
+- coverage: covered / gt-valid pixels;
+- outliers: covered pixels with |depth - gt| > 0.3 m, over the gt-valid pixels;
+- MAE_valid, RMSE_valid: over the covered pixels;
+- MAE_at_95: MAE over the 95 % of the gt-valid pixels the method ranks most confident.
+  Covered pixels rank by confidence (higher first; a method without one ranks all of them
+  equal), uncovered ones last, so a method covering less than 95 % has no value (None);
+- the sparsification curve: the same MAE at coverage 100 %, 99 %, ..., 80 %.
+Ties (equal confidence; confidences are binned to 1/65535) share the boundary: the pixels
+tied at the cut count with their mean error times the share of them the cut takes, the
+expected value over every order of the tied pixels.
 """
 from __future__ import annotations
 
 import numpy as np
 
 MAX_DEPTH = 10.0
+MIN_GT_DEPTH = 0.01
 FRAME_METRICS = ("MAE", "RMSE", "AbsRel", "delta1")
 TEMPORAL_METRICS = ("TEPE", "TEPE_nocc")
 METRICS = FRAME_METRICS + TEMPORAL_METRICS
+OUTLIER_M = 0.3
+COVERAGE_METRICS = ("coverage", "outliers", "MAE_at_95", "MAE_valid", "RMSE_valid")
+# coverage levels of the sparsification curve, 100 % down to 80 % in steps of 1 %
+SPARSIFICATION_COVERAGES = tuple(round(1.0 - 0.01 * i, 2) for i in range(21))
+CONFIDENCE_BINS = 65536
 
 
 def clamp_prediction(pred):
@@ -25,11 +48,22 @@ def clamp_prediction(pred):
     return np.where((pred >= MAX_DEPTH) | (pred <= 0) | ~np.isfinite(pred), 0.0, pred)
 
 
+def delivered_depth(depth, valid):
+    """The depth a method hands a user: 0 (no prediction) where it marks a pixel invalid."""
+    return np.where(np.asarray(valid, bool), depth, 0).astype(np.float32)
+
+
+def gt_valid(gt):
+    """The ground-truth-valid pixels every metric scores: 0.01 < gt < 10."""
+    g = np.asarray(gt, np.float64)
+    return (g > MIN_GT_DEPTH) & (g < MAX_DEPTH)
+
+
 def frame_metrics(pred, gt) -> dict:
     """MAE, RMSE, AbsRel, delta1 of one frame (NaN for all when the mask is empty)."""
     p = clamp_prediction(pred)
     g = np.asarray(gt, np.float64)
-    mask = (g > 0.01) & (g < MAX_DEPTH) & (p > 0)
+    mask = gt_valid(g) & (p > 0)
     if not mask.any():
         return {k: float("nan") for k in FRAME_METRICS}
     p, g = p[mask], g[mask]
@@ -70,18 +104,28 @@ def tepe(pred_prev, pred, gt_prev, gt, flow, occluded=None) -> float:
     return float(np.abs(diff[mask]).mean())
 
 
+def frame_row(pred, gt, pred_prev=None, gt_prev=None, flow=None, occluded=None) -> dict:
+    """All METRICS of one frame: the frame metrics, and TEPE / TEPE_nocc against the
+    previous frame (NaN without a previous frame or flow; TEPE_nocc NaN without `occluded`)."""
+    row = frame_metrics(pred, gt)
+    row["TEPE"] = row["TEPE_nocc"] = float("nan")
+    if pred_prev is not None and flow is not None:
+        row["TEPE"] = tepe(pred_prev, pred, gt_prev, gt, flow)
+        if occluded is not None:
+            row["TEPE_nocc"] = tepe(pred_prev, pred, gt_prev, gt, flow, occluded)
+    return row
+
+
 def sequence_frame_metrics(preds, gts, flows=None, occluded=None) -> list:
     """Per-frame metric dicts of one sequence: frame metrics for every frame, TEPE and
     TEPE_nocc for frames t >= 1 (NaN for frame 0 and when no flow is given)."""
     rows = []
     for t, (p, g) in enumerate(zip(preds, gts)):
-        row = frame_metrics(p, g)
-        row["TEPE"] = row["TEPE_nocc"] = float("nan")
-        if flows is not None and t >= 1:
-            row["TEPE"] = tepe(preds[t - 1], p, gts[t - 1], g, flows[t])
-            if occluded is not None:
-                row["TEPE_nocc"] = tepe(preds[t - 1], p, gts[t - 1], g, flows[t], occluded[t])
-        rows.append(row)
+        if t == 0 or flows is None:
+            rows.append(frame_row(p, g))
+        else:
+            rows.append(frame_row(p, g, preds[t - 1], gts[t - 1], flows[t],
+                                  None if occluded is None else occluded[t]))
     return rows
 
 
@@ -98,3 +142,89 @@ def average(rows) -> dict:
 def sequence_metrics(preds, gts, flows=None, occluded=None) -> dict:
     """Metrics of one sequence, each averaged over its frames."""
     return average(sequence_frame_metrics(preds, gts, flows, occluded))
+
+
+class CoveragePool:
+    """The equal-coverage metrics (module docstring) pooled over every frame `add`ed.
+
+    Keeps per confidence bin the number of covered pixels and their summed absolute error,
+    so memory does not grow with the number of frames."""
+
+    def __init__(self, bins: int = CONFIDENCE_BINS):
+        self.bins = bins
+        self.count = np.zeros(bins, np.int64)
+        self.error = np.zeros(bins, np.float64)
+        self.gt_pixels = 0
+        self.squared_error = 0.0
+        self.outlier_pixels = 0
+
+    def add(self, depth, valid, gt, confidence=None) -> None:
+        """One frame (or a stack of frames): depth (m), valid (bool) and optional confidence
+        (higher = more trusted, clipped to [0, 1]; None ranks every covered pixel equal),
+        all of gt's shape."""
+        g = np.asarray(gt, np.float64)
+        d = np.asarray(depth, np.float64)
+        valid = np.asarray(valid, bool)
+        if d.shape != g.shape or valid.shape != g.shape:
+            raise ValueError(f"depth {d.shape} and valid {valid.shape} must have the ground "
+                             f"truth's shape {g.shape}")
+        scored = gt_valid(g)
+        with np.errstate(invalid="ignore"):
+            covered = scored & valid & np.isfinite(d)
+        err = np.abs(d[covered] - g[covered])
+        if confidence is None:
+            bin_index = np.full(err.shape, self.bins - 1, np.int64)
+        else:
+            c = np.asarray(confidence, np.float64)
+            if c.shape != g.shape:
+                raise ValueError(f"confidence {c.shape} must have the ground truth's shape "
+                                 f"{g.shape}")
+            c = c[covered]
+            c = np.clip(np.where(np.isfinite(c), c, 0.0), 0.0, 1.0)
+            bin_index = np.rint(c * (self.bins - 1)).astype(np.int64)
+        self.count += np.bincount(bin_index, minlength=self.bins)
+        self.error += np.bincount(bin_index, weights=err, minlength=self.bins)
+        self.gt_pixels += int(np.count_nonzero(scored))
+        self.squared_error += float(np.sum(err ** 2))
+        self.outlier_pixels += int(np.count_nonzero(err > OUTLIER_M))
+
+    @property
+    def covered_pixels(self) -> int:
+        return int(self.count.sum())
+
+    def mae_at(self, coverage: float) -> float | None:
+        """MAE over the `coverage` share of the gt-valid pixels ranked most confident; None
+        when the method covers fewer pixels than that (or there are none)."""
+        wanted = coverage * self.gt_pixels
+        covered = self.covered_pixels
+        if wanted <= 0 or wanted > covered + 1e-9 * self.gt_pixels:
+            return None
+        wanted = min(wanted, covered)
+        count, error = self.count[::-1], self.error[::-1]    # most confident first
+        cum_count, cum_error = np.cumsum(count), np.cumsum(error)
+        k = int(np.searchsorted(cum_count, wanted))            # the bin the cut falls in
+        k = min(k, len(count) - 1)
+        before_count = cum_count[k] - count[k]
+        before_error = cum_error[k] - error[k]
+        share = (wanted - before_count) / count[k] if count[k] else 0.0
+        return float((before_error + share * error[k]) / wanted)
+
+    def result(self) -> dict:
+        """coverage, outliers, MAE_at_95, MAE_valid, RMSE_valid and the sparsification curve
+        {"coverage": [1.0, ..., 0.8], "MAE": [...]} (None where a value does not exist)."""
+        n, covered = self.gt_pixels, self.covered_pixels
+        out = {"coverage": covered / n if n else None,
+               "outliers": self.outlier_pixels / n if n else None,
+               "MAE_at_95": self.mae_at(0.95),
+               "MAE_valid": float(self.error.sum() / covered) if covered else None,
+               "RMSE_valid": float(np.sqrt(self.squared_error / covered)) if covered else None}
+        out["sparsification"] = {"coverage": list(SPARSIFICATION_COVERAGES),
+                                 "MAE": [self.mae_at(c) for c in SPARSIFICATION_COVERAGES]}
+        return out
+
+
+def coverage_metrics(depth, valid, gt, confidence=None) -> dict:
+    """CoveragePool.result() of one array or one stack of frames (T, H, W): pooled."""
+    pool = CoveragePool()
+    pool.add(depth, valid, gt, confidence)
+    return pool.result()

@@ -90,13 +90,24 @@ def main(argv=None):
     sys.exit(rv if isinstance(rv, int) else 0)
 
 
-def require_torch(what: str) -> None:
-    """One clear error where a torch-side feature is asked for without the `train` extra
-    (checked without importing torch: the engine never imports it)."""
+# module -> the name users know it by, for the modules of the `train` extra
+TRAIN_EXTRA = {"torch": "PyTorch", "moderngl": "moderngl", "matplotlib": "matplotlib",
+               "PIL": "Pillow"}
+
+
+def require_training_extra(what: str, *modules: str) -> None:
+    """One clear error where a feature needs modules of the `train` extra that are not
+    installed (checked without importing them: the engine never imports torch)."""
     import importlib.util
 
-    if importlib.util.find_spec("torch") is None:
-        raise GigaTofError(f"{what} needs PyTorch: pip install 'giga-tof-cl[train]'")
+    missing = [TRAIN_EXTRA.get(m, m) for m in modules if importlib.util.find_spec(m) is None]
+    if missing:
+        raise GigaTofError(f"{what} needs {' and '.join(missing)}: "
+                           f"pip install 'giga-tof-cl[train]'")
+
+
+def require_torch(what: str) -> None:
+    require_training_extra(what, "torch")
 
 
 def torch_backend(device) -> None:

@@ -1,8 +1,8 @@
 """Data commands: `synth` (one synthetic sequence), `synth-dataset` (train/test splits) and
-`eval` (Table 1-style metrics of baselines and models on synthetic data).
-
-The generator and the metrics live in giga_tof_train (torch-free); they are imported inside
-the commands so that the engine's CLI starts without moderngl or matplotlib.
+`eval` (Table 1 metrics of baselines and models on synthetic data). They parse and print;
+the work is giga_tof_train.synth.dataset's and giga_tof_train.evaluation's. The generator
+and the figures are imported inside the commands, after checking that the `train` extra
+(moderngl, matplotlib) is installed.
 """
 from __future__ import annotations
 
@@ -11,28 +11,18 @@ import time
 from pathlib import Path
 
 import click
-import numpy as np
+from giga_tof_train.evaluation import BACKENDS, BASELINE_METHODS, METHODS
 
-from giga_tof_cl.cli import torch_backend
-from giga_tof_cl.errors import InputError
-
-BASELINES = ("noisy", "bilateral")
-MODEL_METHODS = ("glrun", "giga-tof", "giga-tof-paper")
-METHODS = BASELINES + MODEL_METHODS
-JSON_KEYS = ("method", "model", "frames", "MAE", "RMSE", "AbsRel", "delta1", "TEPE", "ms_per_frame")
+from giga_tof_cl.cli import is_quiet, require_training_extra, torch_backend
 
 
 def _progress(total, desc, unit="frame"):
     from tqdm import tqdm
 
-    from giga_tof_cl.cli import is_quiet
-
     return tqdm(total=total, desc=desc, unit=unit, disable=is_quiet(), leave=False)
 
 
 def _report(line):
-    from giga_tof_cl.cli import is_quiet
-
     if not is_quiet():
         click.echo(line)
 
@@ -51,6 +41,7 @@ def synth(out, frames, size, preset, seed, scene, edge_noise, overwrite):
 
     Example: giga-tof synth out/seq --frames 100 --size 320x240 --seed 1
     """
+    require_training_extra("synth", "moderngl")
     from giga_tof_train.synth import dataset
 
     width, height = dataset.parse_size(size) if size else (None, None)
@@ -83,6 +74,7 @@ def synth_dataset(out, scenes, paths, frames, test_scenes, size, preset, seed, j
 
     Example: giga-tof synth-dataset data/dvtof --scenes 5 --paths 10 --frames 250
     """
+    require_training_extra("synth-dataset", "moderngl")
     from giga_tof_train.synth import dataset
 
     width, height = dataset.parse_size(size) if size else (None, None)
@@ -99,141 +91,56 @@ def synth_dataset(out, scenes, paths, frames, test_scenes, size, preset, seed, j
 
 # ---------------------------------------------------------------- eval
 
-DEFAULT_MODELS = {"glrun": "glrun-dvtof", "giga-tof": "giga-tof-dvtof",
-                  "giga-tof-paper": "giga-tof-paper-dvtof"}
-
-
-def _predictor(method, model, device, backend):
-    """-> (predict(frame) -> depth, reset(), close(), model name or None)."""
-    from giga_tof_train import baselines
-
-    if method in baselines.BASELINES:
-        fn = baselines.BASELINES[method]
-        return (lambda fr: fn(fr.iq, fr.frequencies_hz)), (lambda: None), (lambda: None), None
-    model = model or DEFAULT_MODELS[method]
-    if backend == "torch":  # the torch reference behind the Engine's interface (CPU)
-        torch_backend(device)
-        from giga_tof_train.torch_engine import TorchEngine
-
-        engine = TorchEngine(model)
-    else:
-        from giga_tof_cl import Engine
-
-        engine = Engine(model, device)
-    arch = engine.architecture
-    if arch != method:
-        raise InputError(f"model {model} is a {arch} model, not {method}")
-    return (lambda fr: engine.denoise(fr)["depth"]), engine.reset, engine.close, str(model)
-
-
 @click.command("eval")
 @click.argument("data", type=click.Path(exists=True, file_okay=False, path_type=Path))
 @click.option("--method", "-m", "methods", multiple=True, type=click.Choice(METHODS),
-              help="Repeatable [noisy and bilateral].")
+              help=f"Repeatable [{' and '.join(BASELINE_METHODS)}].")
 @click.option("--model", default=None, help="Model name or file for the model methods "
               "[glrun-dvtof / giga-tof-dvtof / giga-tof-paper-dvtof].")
 @click.option("--device", default=None, help="OpenCL device (see `giga-tof devices`); not "
               "with --backend torch (the CPU).")
-@click.option("--backend", type=click.Choice(["opencl", "torch"]), default="opencl", show_default=True)
+@click.option("--backend", type=click.Choice(BACKENDS), default="opencl", show_default=True)
 @click.option("--json", "json_path", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="Write the rows as a JSON list.")
 @click.option("--figures", type=click.Path(file_okay=False, path_type=Path), default=None,
-              help="Write depth/error maps and x-t slices (PNG) of the first sequence here.")
-@click.option("--max-frames", type=int, default=None, help="Evaluate at most this many frames per sequence.")
+              help="Write depth/error maps and x-t slices of the first sequence and the "
+                   "sparsification curves (PNG) here.")
+@click.option("--max-frames", type=click.IntRange(min=2), default=None,
+              help="Evaluate at most this many frames per sequence (TEPE needs 2).")
 def evaluate(data, methods, model, device, backend, json_path, figures, max_frames):
-    """Table 1 metrics (MAE, RMSE, AbsRel, delta1, TEPE; DATA.md) of baselines and models on
-    synthetic data. DATA: a sequence folder or a split folder (e.g. DATA/test).
-    ms_per_frame is the median time per frame of the method alone (no file reading).
+    """Table 1 metrics of baselines and models on synthetic data (DATA.md): the release
+    columns (MAE, RMSE, AbsRel, delta1, TEPE) over the pixels each method keeps, and the
+    equal-coverage columns over every ground-truth-valid pixel: coverage, outliers
+    (|error| > 0.3 m), MAE@95 (the 95 % of pixels the method trusts most; '-' when it keeps
+    fewer), MAE_valid / RMSE_valid (the pixels it keeps), pooled over all frames.
+    DATA: a sequence folder or a split folder (e.g. DATA/test). ms/frame is the median
+    time per frame of the method alone (no file reading).
 
     Example: giga-tof eval data/dvtof/test -m noisy -m bilateral -m giga-tof --json t1.json
     """
-    from giga_tof_train import metrics
-    from giga_tof_train.synth.dataset import DATASET_MANIFEST, find_sequences, load_sequence
+    from giga_tof_train import evaluation
 
-    if (data / DATASET_MANIFEST).is_file():
-        raise InputError(f"{data} is a dataset root: pass one split, e.g. {data / 'test'} or "
-                         f"{data / 'test-edge'}")
-    if max_frames is not None and max_frames < 2:
-        raise InputError(f"--max-frames must be at least 2 (TEPE needs a predecessor), got {max_frames}")
-    methods = tuple(dict.fromkeys(methods or BASELINES))
-    model_methods = [m for m in methods if m in MODEL_METHODS]
-    if model and len(model_methods) != 1:
-        raise InputError("--model needs exactly one model method (--method glrun|giga-tof|giga-tof-paper)")
-    seqs = find_sequences(data)
-    predictors = {m: _predictor(m, model, device, backend) for m in methods}
-    rows = {m: [] for m in methods}
-    times = {m: [] for m in methods}
-    first = None  # the first sequence's depths, for the figures
+    if backend == "torch":
+        torch_backend(device)
+    if figures:
+        require_training_extra("eval --figures", "matplotlib")
+    engine_options = {}   # Engine keyword options (unwrap=, min_confidence=, ...) as parsed
+    sequences = evaluation.read_sequences(data, max_frames)
+    chosen = evaluation.open_methods(methods, model, device, backend, engine_options)
     try:
-        with _progress(len(seqs), "eval", unit="sequence") as bar:
-            for s_idx, seq in enumerate(seqs):
-                if max_frames:
-                    frames, _ = _load_prefix(load_sequence, seq, max_frames)
-                else:
-                    frames, _ = load_sequence(seq)
-                gts = [f.channels["gt.depth"] for f in frames]
-                flows = [np.stack([f.channels["gt.flow.u"], f.channels["gt.flow.v"]]) for f in frames]
-                occluded = [f.channels["gt.occluded"] > 0.5 for f in frames]
-                keep = {}
-                for m in methods:
-                    predict, reset, _, _ = predictors[m]
-                    reset()
-                    preds = []
-                    for fr in frames:
-                        t0 = time.perf_counter()
-                        preds.append(predict(fr))
-                        times[m].append(time.perf_counter() - t0)
-                    rows[m] += metrics.sequence_frame_metrics(preds, gts, flows, occluded)
-                    if s_idx == 0:
-                        keep[m] = np.stack(preds)
-                if s_idx == 0:
-                    first = (seq, np.stack(gts), keep)
-                bar.update(1)
+        with _progress(len(sequences), "eval", unit="sequence") as bar:
+            result = evaluation.evaluate(sequences, chosen, keep_first=figures is not None,
+                                         progress=bar.update)
     finally:
-        for _, _, close, _ in predictors.values():
-            close()
-    table = []
-    for m in methods:
-        avg = metrics.average(rows[m])
-        row = {"method": m, "model": predictors[m][3], "frames": len(rows[m]),
-               **{k: avg[k] for k in ("MAE", "RMSE", "AbsRel", "delta1", "TEPE")},
-               "ms_per_frame": float(np.median(times[m]) * 1000)}
-        table.append((row, avg["TEPE_nocc"]))
-    _print_table(table)
+        for method in chosen:
+            method.close()
+    click.echo(evaluation.format_table(result.rows))
     if json_path:
         from giga_tof_cl.io import atomic_write
 
         json_path.parent.mkdir(parents=True, exist_ok=True)
         with atomic_write(json_path) as tmp:
-            tmp.write_text(json.dumps([r for r, _ in table], indent=1) + "\n")
+            tmp.write_text(json.dumps(result.rows, indent=1) + "\n")
     if figures:
-        _write_figures(figures, *first)
-
-
-def _load_prefix(load_sequence, seq, n):
-    from giga_tof_train.synth.dataset import read_manifest
-
-    count = len(read_manifest(seq)["frames"])
-    return load_sequence(seq, range(min(n, count)))
-
-
-def _print_table(table):
-    head = f"{'method':<16}{'frames':>7}{'MAE':>9}{'RMSE':>9}{'AbsRel':>9}{'delta1':>9}{'TEPE':>9}" \
-           f"{'TEPE_nocc':>11}{'ms/frame':>10}  model"
-    click.echo(head)
-    for r, nocc in table:
-        click.echo(f"{r['method']:<16}{r['frames']:>7}{r['MAE']:>9.4f}{r['RMSE']:>9.4f}"
-                   f"{r['AbsRel']:>9.4f}{r['delta1']:>9.4f}{r['TEPE']:>9.4f}{nocc:>11.4f}"
-                   f"{r['ms_per_frame']:>10.1f}  {r['model'] or '-'}")
-
-
-def _write_figures(folder, seq, gt, preds):
-    from giga_tof_train import figures
-
-    t = len(gt) // 2
-    row = gt.shape[1] // 2
-    figures.depth_error_figure(gt[t], {m: p[t] for m, p in preds.items()},
-                               folder / f"{seq.name}_frame{t:05d}.png", title=f"{seq.name} frame {t}")
-    figures.xt_slice_figure(gt, preds, row, folder / f"{seq.name}_xt_row{row}.png",
-                            title=f"{seq.name}: x-t slice at row {row}")
-    click.echo(f"figures in {folder}")
+        evaluation.write_figures(figures, result)
+        _report(f"figures in {figures}")

@@ -1,0 +1,371 @@
+"""Evaluation of depth methods on synthetic sequences: the library behind `giga-tof eval`,
+`giga-tof demo` and docs/RESULTS.md (giga_tof_train.results). numpy, torch-free (the torch
+backend imports torch only when asked for).
+
+A method turns a sensor-space Frame into a dict with "depth" (m), "valid" (bool, (H, W))
+and "confidence" ((H, W), higher = more trusted, or None: its pixels rank by the mask
+alone): the keys of Engine.denoise, of the torch reference (TorchEngine.denoise) and of
+the baselines (giga_tof_train.baselines).
+
+`evaluate` runs every method on every frame of every sequence and reports per method:
+- the release columns (metrics.py: per frame, then averaged over frames) of the depth
+  the method delivers (0 where it marks a pixel invalid): MAE, RMSE, AbsRel, delta1, TEPE
+  and TEPE_nocc beside them;
+- the equal-coverage columns (metrics.CoveragePool: pixels pooled over every evaluated
+  frame): coverage, outliers, MAE_at_95, MAE_valid, RMSE_valid and the sparsification
+  curve;
+- ms_per_frame: the median time per frame of the method alone (no file reading).
+"""
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from giga_tof_train import metrics
+
+from giga_tof_cl.errors import InputError
+
+BASELINE_METHODS = ("noisy", "bilateral")
+MODEL_METHODS = ("glrun", "giga-tof", "giga-tof-paper")
+METHODS = BASELINE_METHODS + MODEL_METHODS
+DEFAULT_MODELS = {"glrun": "glrun-dvtof", "giga-tof": "giga-tof-dvtof",
+                  "giga-tof-paper": "giga-tof-paper-dvtof"}
+BACKENDS = ("opencl", "torch")
+RELEASE_METRICS = ("MAE", "RMSE", "AbsRel", "delta1", "TEPE")
+# The keys of every row, in order (`eval --json`, the demo's metrics.json, the report's cache).
+JSON_KEYS = ("method", "model", "frames", *RELEASE_METRICS, "TEPE_nocc",
+             *metrics.COVERAGE_METRICS, "sparsification", "ms_per_frame")
+
+
+def _nothing() -> None:
+    return None
+
+
+@dataclass
+class Method:
+    """A named depth method: predict(frame) -> dict(depth, valid, confidence); reset()
+    starts a new stream (called before every sequence); close() frees what it holds.
+    `model`: the model file or shipped name it runs (None for a baseline)."""
+    name: str
+    predict: Callable
+    model: str | None = None
+    reset: Callable[[], None] = _nothing
+    close: Callable[[], None] = _nothing
+
+
+def baseline_method(name: str) -> Method:
+    from giga_tof_train import baselines
+
+    method = baselines.BASELINES[name]
+    return Method(name, lambda frame: method(frame.iq, frame.frequencies_hz))
+
+
+def open_engine(model, device=None, backend: str = "opencl", engine_options=None):
+    """The OpenCL Engine of a model, or its torch reference (backend "torch", on the CPU);
+    `engine_options` (a dict) go to the constructor as keyword arguments."""
+    options = dict(engine_options or {})
+    if backend == "torch":
+        if device is not None:
+            raise InputError(f"device {device} selects an OpenCL device, but the torch "
+                             f"backend runs the torch reference on the CPU: drop one of them")
+        from giga_tof_train.torch_engine import TorchEngine
+
+        return TorchEngine(model, **options)
+    if backend != "opencl":
+        raise InputError(f"unknown backend {backend!r}: one of {', '.join(BACKENDS)}")
+    from giga_tof_cl.engine import Engine
+
+    return Engine(model, device, **options)
+
+
+def engine_method(name: str, engine, model=None) -> Method:
+    """A Method running an Engine (or TorchEngine) that the Method then owns."""
+    return Method(name, engine.denoise, None if model is None else str(model), engine.reset,
+                  engine.close)
+
+
+def model_method(method: str, model=None, device=None, backend: str = "opencl",
+                 engine_options=None) -> Method:
+    """A model method (glrun, giga-tof, giga-tof-paper) on `model` (default: the shipped
+    DEFAULT_MODELS[method]); InputError when the file holds another architecture."""
+    model = DEFAULT_MODELS[method] if model is None else model
+    engine = open_engine(model, device, backend, engine_options)
+    if engine.architecture != method:
+        engine.close()
+        raise InputError(f"model {model} is a {engine.architecture} model, not {method}")
+    return engine_method(method, engine, model)
+
+
+def open_method(method: str, model=None, device=None, backend: str = "opencl",
+                engine_options=None) -> Method:
+    if method in BASELINE_METHODS:
+        if model is not None:
+            raise InputError(f"{method} is a baseline and runs no model (got model {model})")
+        return baseline_method(method)
+    if method in MODEL_METHODS:
+        return model_method(method, model, device, backend, engine_options)
+    raise InputError(f"unknown method {method!r}: one of {', '.join(METHODS)}")
+
+
+def open_methods(names, model=None, device=None, backend: str = "opencl",
+                 engine_options=None) -> list[Method]:
+    """Methods by name (duplicates dropped; none: the baselines). `model` replaces the
+    default model of the one model method among them (InputError when there is not
+    exactly one); device, backend and engine_options apply to every model method."""
+    names = tuple(dict.fromkeys(names or BASELINE_METHODS))
+    model_names = [m for m in names if m in MODEL_METHODS]
+    if model is not None and len(model_names) != 1:
+        raise InputError(f"a model ({model}) needs exactly one model method among the "
+                         f"methods ({', '.join(MODEL_METHODS)}); got {len(model_names)}")
+    opened = []
+    try:
+        for name in names:
+            opened.append(open_method(name, model if name in MODEL_METHODS else None, device,
+                                      backend, engine_options))
+    except BaseException:
+        for method in opened:
+            method.close()
+        raise
+    return opened
+
+
+# ----------------------------------------------------------------------------- sequences
+@dataclass
+class Sequence:
+    """A named sequence of frames with ground truth (gt.depth; gt.flow.u/v and gt.occluded
+    for TEPE), e.g. read lazily from a folder or generated in memory."""
+    name: str
+    frames: Iterable
+
+
+def sequence_folders(data) -> list[Path]:
+    """The sequence folders of DATA: one sequence folder or a split folder (not the root
+    of a dataset, whose splits must not be mixed)."""
+    from giga_tof_train.synth.dataset import DATASET_MANIFEST, find_sequences
+
+    data = Path(data)
+    if (data / DATASET_MANIFEST).is_file():
+        raise InputError(f"{data} is a dataset root: pass one split, e.g. {data / 'test'} or "
+                         f"{data / 'test-edge'}")
+    return find_sequences(data)
+
+
+def read_sequence(folder, max_frames: int | None = None) -> Sequence:
+    """A sequence folder's first `max_frames` frames (all by default), read one at a time."""
+    from giga_tof_train.synth.dataset import load_sequence, read_manifest
+
+    folder = Path(folder)
+    count = len(read_manifest(folder)["frames"])
+    if max_frames is not None:
+        count = min(count, max_frames)
+
+    def frames():
+        for t in range(count):
+            yield load_sequence(folder, [t])[0][0]
+
+    return Sequence(folder.name, frames())
+
+
+def read_sequences(data, max_frames: int | None = None) -> list[Sequence]:
+    if max_frames is not None and max_frames < 2:
+        raise InputError(f"at most {max_frames} frames per sequence: at least 2 are needed "
+                         f"(TEPE needs a predecessor)")
+    return [read_sequence(folder, max_frames) for folder in sequence_folders(data)]
+
+
+def ground_truth(frame, where: str):
+    """(gt depth, flow (2, H, W) or None, occluded (H, W) bool or None) of a frame."""
+    channels = frame.channels
+    if "gt.depth" not in channels:
+        raise InputError(f"{where}: no ground truth (channel gt.depth): evaluate synthetic "
+                         f"sequences (giga-tof synth / synth-dataset)")
+    flow = occluded = None
+    if "gt.flow.u" in channels and "gt.flow.v" in channels:
+        flow = np.stack([channels["gt.flow.u"], channels["gt.flow.v"]])
+    if "gt.occluded" in channels:
+        occluded = channels["gt.occluded"] > 0.5
+    return channels["gt.depth"], flow, occluded
+
+
+# ----------------------------------------------------------------------------- evaluate
+@dataclass
+class FirstSequence:
+    """The first sequence's ground truth and each method's delivered depth, (T, H, W)."""
+    name: str
+    gt: np.ndarray
+    depth: dict
+
+
+@dataclass
+class Evaluation:
+    rows: list          # one dict per method, keys JSON_KEYS
+    first: FirstSequence | None = None
+
+
+class _Scores:
+    """What evaluate accumulates for one method."""
+
+    def __init__(self):
+        self.frame_rows = []
+        self.pool = metrics.CoveragePool()
+        self.seconds = []
+        self.previous = None    # the delivered depth of the previous frame
+
+
+def evaluate(data, methods, *, max_frames: int | None = None, keep_first: bool = False,
+             on_frame=None, progress=None) -> Evaluation:
+    """Run `methods` on every frame of `data` and score them (module docstring).
+
+    data: a sequence folder or a split folder (read from disk; at most `max_frames` frames
+      per sequence), or an iterable of Sequence (e.g. generated in memory);
+    methods: Method objects (the caller closes them) or method names (opened with their
+      default models, closed here);
+    keep_first: keep the first sequence's ground truth and delivered depths
+      (Evaluation.first, for `write_figures`);
+    on_frame(sequence_index, t, frame, outputs): called after every frame, `outputs` the
+      method name -> predict() dict of that frame;
+    progress(n): called with 1 after every sequence.
+    """
+    sequences = read_sequences(data, max_frames) if isinstance(data, (str, Path)) else data
+    opened = []
+    try:
+        chosen = []
+        for m in methods:
+            if isinstance(m, str):
+                opened.append(open_method(m))
+                chosen.append(opened[-1])
+            else:
+                chosen.append(m)
+        names = [m.name for m in chosen]
+        if len(set(names)) != len(names):
+            raise InputError(f"method names must differ: {', '.join(names)}")
+        scores = {m.name: _Scores() for m in chosen}
+        first = None
+        for s_index, sequence in enumerate(sequences):
+            keep = keep_first and s_index == 0
+            kept_gt, kept_depth = [], {m.name: [] for m in chosen}
+            for m in chosen:
+                m.reset()
+                scores[m.name].previous = None
+            gt_previous = None
+            for t, frame in enumerate(sequence.frames):
+                gt, flow, occluded = ground_truth(frame, f"{sequence.name} frame {t}")
+                outputs = {}
+                for m in chosen:
+                    s = scores[m.name]
+                    start = time.perf_counter()
+                    out = m.predict(frame)
+                    s.seconds.append(time.perf_counter() - start)
+                    depth = metrics.delivered_depth(out["depth"], out["valid"])
+                    s.frame_rows.append(metrics.frame_row(depth, gt, s.previous, gt_previous,
+                                                          flow, occluded))
+                    s.pool.add(out["depth"], out["valid"], gt, out.get("confidence"))
+                    s.previous = depth
+                    outputs[m.name] = out
+                    if keep:
+                        kept_depth[m.name].append(depth)
+                if keep:
+                    kept_gt.append(np.asarray(gt, np.float32))
+                gt_previous = gt
+                if on_frame is not None:
+                    on_frame(s_index, t, frame, outputs)
+            if keep and kept_gt:
+                first = FirstSequence(sequence.name, np.stack(kept_gt),
+                                      {k: np.stack(v) for k, v in kept_depth.items()})
+            if progress is not None:
+                progress(1)
+    finally:
+        for m in opened:
+            m.close()
+    rows = []
+    for m in chosen:
+        s = scores[m.name]
+        average = metrics.average(s.frame_rows)
+        rows.append({"method": m.name, "model": m.model, "frames": len(s.frame_rows),
+                     **{k: average[k] for k in (*RELEASE_METRICS, "TEPE_nocc")},
+                     **s.pool.result(),
+                     "ms_per_frame": float(np.median(s.seconds) * 1000) if s.seconds else None})
+    return Evaluation(rows, first)
+
+
+# ----------------------------------------------------------------------------- reports
+def _number(value, digits=4) -> str:
+    if value is None or (isinstance(value, float) and math.isnan(value)):
+        return "-"
+    return f"{value:.{digits}f}"
+
+
+def _percent(value, digits=2) -> str:
+    return "-" if value is None else f"{100 * value:.{digits}f}%"
+
+
+# (heading, width, cell) of the terminal table
+_COLUMNS = (
+    ("method", -14, lambda r: r["method"]),
+    ("frames", 7, lambda r: str(r["frames"])),
+    ("MAE", 8, lambda r: _number(r["MAE"])),
+    ("RMSE", 8, lambda r: _number(r["RMSE"])),
+    ("AbsRel", 8, lambda r: _number(r["AbsRel"])),
+    ("delta1", 8, lambda r: _number(r["delta1"])),
+    ("TEPE", 8, lambda r: _number(r["TEPE"])),
+    ("TEPE_nocc", 10, lambda r: _number(r["TEPE_nocc"])),
+    ("coverage", 9, lambda r: _percent(r["coverage"])),
+    ("outliers", 9, lambda r: _percent(r["outliers"], 3)),
+    ("MAE@95", 8, lambda r: _number(r["MAE_at_95"])),
+    ("MAE_valid", 10, lambda r: _number(r["MAE_valid"])),
+    ("RMSE_valid", 11, lambda r: _number(r["RMSE_valid"])),
+    ("ms/frame", 9, lambda r: _number(r["ms_per_frame"], 1)),
+    ("model", -1, lambda r: r["model"] or "-"),
+)
+
+
+def format_table(rows) -> str:
+    """The rows as a fixed-width text table (one line per method); '-': no value."""
+    def line(cells):     # right-aligned numbers; a left-aligned column starts 2 apart
+        return "".join(f"  {c:<{-w}}" if w < 0 else f"{c:>{w}}" for c, (_, w, _) in
+                       zip(cells, _COLUMNS)).strip()
+
+    head = line([h for h, _, _ in _COLUMNS])
+    return "\n".join([head] + [line([cell(r) for _, _, cell in _COLUMNS]) for r in rows])
+
+
+def markdown_table(rows) -> str:
+    """The rows as a Markdown table (release and equal-coverage columns)."""
+    lines = [("| method | MAE (m) | RMSE (m) | AbsRel | delta1 | TEPE (m) | coverage | outliers "
+              "| MAE@95 (m) | MAE valid (m) | RMSE valid (m) | ms/frame |"),
+             "|---|" + "---:|" * 11]
+    for r in rows:
+        lines.append(f"| {r['method']} | " + " | ".join(
+            [_number(r[k]) for k in RELEASE_METRICS] + [_percent(r["coverage"]),
+             _percent(r["outliers"], 3)] + [_number(r[k]) for k in ("MAE_at_95", "MAE_valid",
+                                                                    "RMSE_valid")]
+            + [_number(r["ms_per_frame"], 1)]) + " |")
+    return "\n".join(lines)
+
+
+def write_figures(folder, evaluation: Evaluation) -> list:
+    """PNGs in `folder`: the first sequence's middle frame (depth and error maps of every
+    method, paper Fig. 4 layout), its x-t slice along the middle row (paper Fig. 6) --
+    both need evaluate(keep_first=True) -- and the sparsification curves of every row.
+    Returns the paths written."""
+    from giga_tof_train import figures
+
+    folder = Path(folder)
+    paths = []
+    first = evaluation.first
+    if first is not None:
+        t, row = len(first.gt) // 2, first.gt.shape[1] // 2
+        paths.append(folder / f"{first.name}_frame{t:05d}.png")
+        figures.depth_error_figure(first.gt[t], {m: d[t] for m, d in first.depth.items()},
+                                   paths[-1], title=f"{first.name} frame {t}")
+        paths.append(folder / f"{first.name}_xt_row{row}.png")
+        figures.xt_slice_figure(first.gt, first.depth, row, paths[-1],
+                                title=f"{first.name}: x-t slice at row {row}")
+    paths.append(folder / "sparsification.png")
+    figures.sparsification_figure({"": {r["method"]: r["sparsification"]
+                                        for r in evaluation.rows}}, paths[-1])
+    return paths
