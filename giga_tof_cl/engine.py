@@ -227,6 +227,9 @@ class Engine:
             if self._sensor is not None:
                 self._sensor.release()
                 self._sensor = None
+            # the host copies of one frame here and in frame_result: ~10 floats a pixel
+            # per frequency and 12 more
+            self.rt.check_memory(f"a {w}x{h} frame", host_bytes=4 * h * w * (10 * f + 12))
             self._sensor = SensorBuffers(self.rt, freqs, h, w)
         b, rt, q = self._sensor, self.rt, self.rt.queue
         scale, companding = self.input_space["scale"], self.input_space["companding"]

@@ -72,6 +72,7 @@ class Network:
         self._streams: dict = {}
         try:
             self._build(tensors)
+            rt.check_memory(f"the {architecture} network for a {w}x{h} frame")
         except BaseException:      # e.g. DeviceError for too little memory: free what we got
             self.release()
             raise

@@ -3,17 +3,26 @@ cache, tracked buffers. Everything that touches pyopencl directly outside the ke
 wrappers lives here."""
 from __future__ import annotations
 
+import atexit
+import contextlib
+import functools
 import hashlib
 import logging
 import os
-import threading
+import re
+import resource
+import secrets
+import shutil
+import struct
+import sys
+import tempfile
 from dataclasses import asdict, dataclass
 from importlib import resources
 from pathlib import Path
 
 import numpy as np
 
-from giga_tof_cl.errors import DeviceError
+from giga_tof_cl.errors import DeviceError, InputError
 
 log = logging.getLogger(__name__)
 
@@ -24,6 +33,7 @@ COMMON_HEADER = "common.h"
 
 
 def _cl():
+    _give_caches_a_folder()
     try:
         import pyopencl as cl
     except ImportError as e:  # pragma: no cover - a broken install
@@ -42,6 +52,86 @@ def kernel_source(filename: str) -> str:
     return f"{text}\n#line 1 \"{filename}\"\n{path.read_text()}"
 
 
+def _writable_folder(path: Path) -> bool:
+    """True when `path` exists or can be created, and a file can be created in it."""
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=path, prefix=".probe-"):
+            pass
+        return True
+    except OSError:
+        return False
+
+
+def pocl_cache_dir() -> Path:
+    """Where PoCL keeps its compiled kernels (its own rule: POCL_CACHE_DIR, else
+    $XDG_CACHE_HOME/pocl, else ~/.cache/pocl)."""
+    if os.environ.get("POCL_CACHE_DIR"):
+        return Path(os.environ["POCL_CACHE_DIR"])
+    return _user_cache_base() / "pocl"
+
+
+def _user_cache_base() -> Path:
+    return Path(os.environ.get("XDG_CACHE_HOME") or Path(os.environ.get("HOME", "/")) / ".cache")
+
+
+_caches_checked = False
+
+
+def _give_caches_a_folder() -> None:
+    """With a read-only HOME (a container, a service account), PoCL offers no device at
+    all, because it cannot create its cache folder (which reads as "no OpenCL device"),
+    and pyopencl fails at its first kernel call, because it cannot create its own. Where
+    the user did not choose, before either starts: PoCL gets a fresh temporary folder and
+    pyopencl runs without its cache (PYOPENCL_NO_CACHE), with one note. A POCL_CACHE_DIR
+    the user chose is left alone (and named in the error, see _no_device_message)."""
+    global _caches_checked
+    if _caches_checked:
+        return
+    _caches_checked = True
+    if "PYOPENCL_NO_CACHE" not in os.environ and "pyopencl" not in sys.modules:
+        pytools = _user_cache_base() / "pytools"     # platformdirs' rule on Linux
+        if not _writable_folder(pytools):
+            os.environ["PYOPENCL_NO_CACHE"] = "1"
+            _note_no_cache(f"{_unwritable(pytools)} is not writable")
+    if os.environ.get("POCL_CACHE_DIR") or _writable_folder(pocl_cache_dir()):
+        return
+    unwritable = pocl_cache_dir()
+    tmp = tempfile.mkdtemp(prefix="giga-tof-pocl-")
+    atexit.register(shutil.rmtree, tmp, ignore_errors=True)
+    os.environ["POCL_CACHE_DIR"] = tmp
+    _note_no_cache(f"{_unwritable(unwritable)} is not writable")
+
+
+def _unwritable(path: Path) -> Path:
+    """The user cache folder itself where that is what cannot be written (the usual
+    cause: a read-only HOME), else `path`."""
+    base = _user_cache_base()
+    return base if path.is_relative_to(base) and not _writable_folder(base) else path
+
+
+_cache_noted = False
+
+
+def _note_no_cache(why: str) -> None:
+    """One note a process, whichever cache (PoCL's, ours) turns out unwritable first."""
+    global _cache_noted
+    if not _cache_noted:
+        _cache_noted = True
+        log.warning("note: kernel cache off (%s): compiled kernels are not kept for the next "
+                    "run; set XDG_CACHE_HOME (or GIGA_TOF_CACHE_DIR and POCL_CACHE_DIR) to a "
+                    "writable folder", why)
+
+
+def _no_device_message(what: str) -> str:
+    """INSTALL_HINT, unless the cause is PoCL's unwritable cache folder."""
+    chosen = os.environ.get("POCL_CACHE_DIR")
+    if chosen and not _writable_folder(Path(chosen)):
+        return (f"no OpenCL device: PoCL cannot create its kernel cache in {chosen} "
+                f"(POCL_CACHE_DIR): set POCL_CACHE_DIR to a writable folder")
+    return INSTALL_HINT.replace("no OpenCL platform", what)
+
+
 def platforms():
     cl = _cl()
     try:
@@ -49,7 +139,7 @@ def platforms():
     except cl.Error:
         found = []
     if not found:
-        raise DeviceError(INSTALL_HINT)
+        raise DeviceError(_no_device_message("no OpenCL platform"))
     return found
 
 
@@ -106,7 +196,7 @@ def _all_devices():
             devices = []
         out.extend((pi, di, p, d) for di, d in enumerate(devices))
     if not out:
-        raise DeviceError(INSTALL_HINT.replace("no OpenCL platform", "no OpenCL device"))
+        raise DeviceError(_no_device_message("no OpenCL device"))
     return out
 
 
@@ -118,7 +208,9 @@ def select_device(spec: str | None = None):
     """`spec`: "P:D" indices or a case-insensitive substring of platform or device name;
     None falls back to $GIGA_TOF_DEVICE, then the first GPU, then the first CPU."""
     cl = _cl()
-    spec = spec if spec is not None else os.environ.get("GIGA_TOF_DEVICE") or None
+    source = ""
+    if spec is None and os.environ.get("GIGA_TOF_DEVICE"):
+        spec, source = os.environ["GIGA_TOF_DEVICE"], " (from GIGA_TOF_DEVICE)"
     entries = _all_devices()
     if spec is None:
         for wanted in (cl.device_type.GPU, cl.device_type.CPU):
@@ -138,15 +230,123 @@ def select_device(spec: str | None = None):
             if needle in d.name.lower() or needle in p.name.lower():
                 return d
     known = ", ".join(f"{pi}:{di} {d.name.strip()}" for pi, di, _, d in entries)
-    raise DeviceError(f"no OpenCL device matches '{spec}' (available: {known})")
+    raise DeviceError(f"no OpenCL device matches '{spec}'{source} (available: {known})")
 
 
 def cache_dir() -> Path:
     root = os.environ.get("GIGA_TOF_CACHE_DIR")
     if root:
         return Path(root)
-    base = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
-    return Path(base) / "giga-tof-cl"
+    return _user_cache_base() / "giga-tof-cl"
+
+
+# -- the binary cache -----------------------------------------------------------------------
+# A driver handed a damaged binary may crash the process (PoCL segfaults on a truncated
+# one; rusticl panics on any bad one), and one compiled from another source fails only at
+# kernel creation. So an entry is only ever handed over after its own header proves it
+# whole and ours: magic, format version, the cache key it was written under (an entry
+# copied over another name does not match), the payload length and its SHA-256.
+CACHE_MAGIC = b"GTCLBIN\0"
+CACHE_VERSION = 1
+_HEADER = struct.Struct("<8sI32sQ32s")    # magic, version, key, payload length, sha256
+_CACHE_TEMP = re.compile(r"^\.[0-9a-f]{64}\.tmp-(\d+)-[0-9a-f]{8}$")
+
+
+def pack_cache_entry(key: str, binary: bytes) -> bytes:
+    return _HEADER.pack(CACHE_MAGIC, CACHE_VERSION, bytes.fromhex(key), len(binary),
+                        hashlib.sha256(binary).digest()) + binary
+
+
+def unpack_cache_entry(key: str, raw: bytes) -> bytes | None:
+    """The binary of a whole entry written under `key`, else None (why: debug log)."""
+    if len(raw) < _HEADER.size:
+        problem = f"{len(raw)} bytes, shorter than its header"
+    else:
+        magic, version, entry_key, length, digest = _HEADER.unpack_from(raw)
+        binary = raw[_HEADER.size:]
+        if magic != CACHE_MAGIC or version != CACHE_VERSION:
+            problem = "not an entry of this cache format"
+        elif entry_key != bytes.fromhex(key):
+            problem = "written under another key"
+        elif length != len(binary):
+            problem = f"payload of {len(binary)} bytes, header says {length}"
+        elif hashlib.sha256(binary).digest() != digest:
+            problem = "checksum mismatch"
+        else:
+            return binary
+    log.debug("kernel cache entry %s unusable (%s); rebuilding", key[:12], problem)
+    return None
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:      # someone else's live process
+        return True
+    return True
+
+
+class BinaryCache:
+    """The on-disk program binary cache of one folder. Entries are written atomically (a
+    temporary file in the folder, then os.replace) and validated on read. A folder that
+    cannot be created or written turns the cache off with one note; a write that fails
+    (a full disk) removes its temporary file, and the program goes on without the entry."""
+
+    def __init__(self, folder: Path):
+        self.folder = Path(folder)
+        self.enabled = True
+        self._swept = False
+
+    def _disable(self, why: str) -> None:
+        self.enabled = False
+        _note_no_cache(f"{self.folder}: {why}")
+
+    def path(self, key: str) -> Path:
+        return self.folder / f"{key}.bin"
+
+    def read(self, key: str) -> bytes | None:
+        if not self.enabled:
+            return None
+        try:
+            raw = self.path(key).read_bytes()
+        except OSError:        # missing (the usual miss) or unreadable: rebuild
+            return None
+        return unpack_cache_entry(key, raw)
+
+    def write(self, key: str, binary: bytes) -> None:
+        if not self.enabled:
+            return
+        try:
+            self.folder.mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            self._disable(f"cannot create the folder ({e.strerror or e})")
+            return
+        self._sweep()
+        tmp = self.folder / f".{key}.tmp-{os.getpid()}-{secrets.token_hex(4)}"
+        try:
+            with open(tmp, "wb") as fh:
+                fh.write(pack_cache_entry(key, binary))
+            os.replace(tmp, self.path(key))
+        except BaseException as e:
+            with contextlib.suppress(OSError):
+                tmp.unlink()
+            if not isinstance(e, OSError):
+                raise
+            self._disable(f"cannot write ({e.strerror or e})")
+
+    def _sweep(self) -> None:
+        """Remove temporary files that processes killed mid-write left (once a process)."""
+        if self._swept:
+            return
+        self._swept = True
+        with contextlib.suppress(OSError):
+            for entry in os.scandir(self.folder):
+                m = _CACHE_TEMP.match(entry.name)
+                if m and not _pid_alive(int(m.group(1))):
+                    with contextlib.suppress(OSError):
+                        os.unlink(entry.path)
 
 
 def _options(defines: dict | None) -> list[str]:
@@ -159,6 +359,70 @@ def _options(defines: dict | None) -> list[str]:
             value = f"{value!r}f"
         opts.append(f"-D{key}={value}")
     return opts
+
+
+# -- host memory ----------------------------------------------------------------------------
+
+def _meminfo_available() -> int | None:
+    try:
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemAvailable:"):
+                return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    return None
+
+
+def _vm_size() -> int:
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmSize:"):
+                return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    return 0
+
+
+def _cgroup_available() -> int | None:
+    """memory.max - memory.current of this process's cgroup (v2), where a limit is set."""
+    try:
+        rel = Path("/proc/self/cgroup").read_text().splitlines()[0].split(":", 2)[2]
+        folder = Path("/sys/fs/cgroup") / rel.lstrip("/")
+        limit = (folder / "memory.max").read_text().strip()
+        if limit == "max":
+            return None
+        return int(limit) - int((folder / "memory.current").read_text())
+    except (OSError, ValueError, IndexError):
+        return None
+
+
+def available_host_memory() -> tuple[int, str] | None:
+    """(bytes this process can still allocate, where that figure comes from): the least of
+    MemAvailable, the room under the address-space limit (RLIMIT_AS, `ulimit -v`) and the
+    cgroup's memory limit; None where none of them can be read."""
+    figures = []
+    available = _meminfo_available()
+    if available is not None:
+        figures.append((available, "MemAvailable in /proc/meminfo"))
+    soft, _ = resource.getrlimit(resource.RLIMIT_AS)
+    if soft != resource.RLIM_INFINITY:
+        figures.append((max(soft - _vm_size(), 0), "the address-space limit (ulimit -v)"))
+    cgroup = _cgroup_available()
+    if cgroup is not None:
+        figures.append((max(cgroup, 0), "the cgroup memory limit"))
+    return min(figures) if figures else None
+
+
+def check_host_memory(nbytes: int, what: str, error=InputError) -> None:
+    """Raise `error` naming `what` when `nbytes` more host memory is not available."""
+    room = available_host_memory()
+    if room is not None and nbytes > room[0]:
+        raise error(f"{what}: {_gib(nbytes)} more memory needed, {_gib(room[0])} available "
+                    f"({room[1]})")
+
+
+def _gib(nbytes: int) -> str:
+    return f"{nbytes / 2**30:.2f} GiB" if nbytes >= 2**28 else f"{nbytes / 2**20:.1f} MiB"
 
 
 class Runtime:
@@ -176,6 +440,10 @@ class Runtime:
         self._programs: dict = {}
         self._kernels: dict = {}
         self._buffers: dict[int, object] = {}
+        # Buffers created but never written: drivers (PoCL among them) back a buffer with
+        # memory only at its first use, so a too-large set of them fails only then, as a
+        # crash. check_memory weighs these before anything touches them.
+        self._untouched: dict[int, int] = {}
         self.allocated_bytes = 0
         self.cache_hits = 0
         self.cache_misses = 0
@@ -202,29 +470,33 @@ class Runtime:
     def _build(self, filename: str, options: list[str]):
         cl = self.cl
         source = kernel_source(filename)
-        path = cache_dir() / f"{self._cache_key(source, options)}.bin"
-        if path.is_file():
+        key = self._cache_key(source, options)
+        cache = self._binary_cache()
+        binary = cache.read(key)
+        if binary is not None:
             try:
-                prog = cl.Program(self.ctx, [self.device], [path.read_bytes()])
+                prog = cl.Program(self.ctx, [self.device], [binary])
                 prog.build(options=options)
                 self.cache_hits += 1
                 return prog
-            except cl.Error as e:  # stale or corrupt cache entry: rebuild from source
-                log.debug("binary cache entry %s unusable (%s); rebuilding", path.name, e)
+            except cl.Error as e:  # a whole entry this driver no longer takes: rebuild
+                log.debug("kernel cache entry %s refused by the driver (%s); rebuilding",
+                          key[:12], e)
         try:
             prog = cl.Program(self.ctx, source).build(options=options, cache_dir=False)
         except cl.Error as e:  # pyopencl's message carries the compiler's build log
             raise DeviceError(f"kernel build failed for {filename} on {self.device.name.strip()} "
                               f"(options {' '.join(options)}):\n{str(e).strip()}") from None
         self.cache_misses += 1
-        try:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            tmp = path.with_suffix(f".tmp{os.getpid()}.{threading.get_ident()}")
-            tmp.write_bytes(prog.binaries[0])
-            os.replace(tmp, path)
-        except OSError as e:  # a read-only cache only costs time
-            log.debug("could not write binary cache %s: %s", path, e)
+        cache.write(key, prog.binaries[0])
         return prog
+
+    def _binary_cache(self) -> BinaryCache:
+        folder = cache_dir()
+        cache = _CACHES.get(folder)
+        if cache is None:
+            cache = _CACHES[folder] = BinaryCache(folder)
+        return cache
 
     def kernel(self, filename: str, name: str, defines: dict | None = None) -> Kernel:
         key = (filename, name, tuple(sorted((defines or {}).items())))
@@ -247,9 +519,15 @@ class Runtime:
                 f"not enough device memory on {self.device.name.strip()}: need {nbytes / 2**20:.1f} "
                 f"MiB more, {free / 2**20:.1f} MiB free, max single buffer "
                 f"{self.device.max_mem_alloc_size / 2**20:.1f} MiB")
+        if self.shares_host_memory:   # with the buffers made but not yet backed by memory
+            check_host_memory(sum(self._untouched.values()) + nbytes,
+                              f"not enough memory on {self.device.name.strip()} for its buffers",
+                              DeviceError)
         buf = self.cl.Buffer(self.ctx, self.cl.mem_flags.READ_WRITE, nbytes)
         if zero:
             self.cl.enqueue_fill_buffer(self.queue, buf, np.float32(0), 0, nbytes)
+        else:
+            self._untouched[id(buf)] = nbytes
         self._buffers[id(buf)] = buf
         self.allocated_bytes += nbytes
         return buf
@@ -257,8 +535,31 @@ class Runtime:
     def upload(self, array: np.ndarray):
         array = np.ascontiguousarray(array)
         buf = self.alloc(array.nbytes)
+        self._untouched.pop(id(buf), None)
         self.cl.enqueue_copy(self.queue, buf, array)
         return buf
+
+    @functools.cached_property
+    def shares_host_memory(self) -> bool:
+        """True where device buffers live in host RAM (a CPU device, an integrated GPU)."""
+        cl = self.cl
+        if self.device.type & cl.device_type.CPU:
+            return True
+        try:
+            return bool(self.device.host_unified_memory)
+        except (cl.Error, AttributeError):   # OpenCL 3.0 devices may not report it
+            return False
+
+    def check_memory(self, what: str, host_bytes: int = 0) -> None:
+        """Before the first use of freshly allocated buffers: raise DeviceError naming
+        `what` when they (on a device that shares host memory) plus `host_bytes` of host
+        arrays do not fit in the host memory actually available (available_host_memory).
+        Device memory itself is checked by alloc, buffer by buffer."""
+        fresh = sum(self._untouched.values())
+        self._untouched.clear()     # from here on they are in use (or about to be)
+        need = int(host_bytes) + (fresh if self.shares_host_memory else 0)
+        check_host_memory(need, f"not enough memory on {self.device.name.strip()} for {what}",
+                          DeviceError)
 
     def download(self, buf, shape, dtype=np.float32) -> np.ndarray:
         out = np.empty(shape, dtype)
@@ -266,6 +567,7 @@ class Runtime:
         return out
 
     def free(self, buf) -> None:
+        self._untouched.pop(id(buf), None)
         if self._buffers.pop(id(buf), None) is not None:
             self.allocated_bytes -= buf.size
             buf.release()
@@ -276,6 +578,7 @@ class Runtime:
         for buf in list(self._buffers.values()):
             buf.release()
         self._buffers.clear()
+        self._untouched.clear()
         self.allocated_bytes = 0
 
     def owns(self, buf) -> bool:
@@ -323,6 +626,7 @@ class Kernel:
 
 
 _RUNTIMES: dict = {}
+_CACHES: dict = {}      # folder -> BinaryCache (the folder follows GIGA_TOF_CACHE_DIR)
 
 
 def get_runtime(device=None) -> Runtime:

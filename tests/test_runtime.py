@@ -135,3 +135,230 @@ def test_warm_start_is_faster_than_cold_start(probe_kernel):
     warm = time.perf_counter() - t0
     # Not a timing assertion on absolute values: the cached path must skip compilation.
     assert warm < cold
+
+
+# ---------------------------------------------------------------- a damaged binary cache
+
+def _only_entry(folder):
+    (entry,) = folder.glob("*.bin")
+    return entry
+
+
+@pytest.mark.parametrize("keep", [0.0, 0.01, 0.5, 0.9])
+def test_truncated_cache_entry_is_rebuilt_and_overwritten(probe_kernel, keep):
+    """A driver handed a truncated binary can crash the process (PoCL segfaults): the
+    entry's own header must catch it first, and the rebuild overwrites it."""
+    Runtime().program(PROBE, {"FACTOR": 2.0})
+    entry = _only_entry(probe_kernel / "cache")
+    whole = entry.read_bytes()
+    entry.write_bytes(whole[:int(keep * len(whole))])
+    rt = Runtime()
+    rt.program(PROBE, {"FACTOR": 2.0})
+    assert (rt.cache_misses, rt.cache_hits) == (1, 0)
+    assert entry.read_bytes() == whole
+    assert runtime.unpack_cache_entry(entry.stem, whole) is not None
+
+
+def test_entry_of_another_program_copied_over_is_rebuilt(probe_kernel):
+    """A whole, self-consistent entry under the wrong name (another program's binary)
+    would fail only at kernel creation: the key in its header does not match."""
+    Runtime().program(PROBE, {"FACTOR": 2.0})
+    Runtime().program(PROBE, {"FACTOR": 3.0})
+    a, b = sorted((probe_kernel / "cache").glob("*.bin"))
+    a.write_bytes(b.read_bytes())
+    for _ in range(2):                      # rebuilt once, then a hit again
+        rt = Runtime()
+        for factor in (2.0, 3.0):
+            prog = rt.program(PROBE, {"FACTOR": factor})
+            x = np.ones(4, np.float32)
+            buf = rt.upload(x)
+            prog.scale(rt.queue, (4,), None, buf)
+            np.testing.assert_array_equal(rt.download(buf, 4), factor * x)
+            rt.release()
+    assert (rt.cache_misses, rt.cache_hits) == (0, 2)
+
+
+def test_entry_with_a_flipped_bit_or_an_old_headerless_binary_is_rebuilt(probe_kernel):
+    rt = Runtime()
+    prog = rt.program(PROBE, {"FACTOR": 2.0})
+    entry = _only_entry(probe_kernel / "cache")
+    raw = bytearray(entry.read_bytes())
+    raw[-1] ^= 1
+    entry.write_bytes(bytes(raw))
+    assert Runtime().program(PROBE, {"FACTOR": 2.0}) is not None
+    entry.write_bytes(prog.binaries[0])     # the format before entries had a header
+    again = Runtime()
+    again.program(PROBE, {"FACTOR": 2.0})
+    assert again.cache_misses == 1
+    assert runtime.unpack_cache_entry(entry.stem, entry.read_bytes()) is not None
+
+
+def test_full_disk_leaves_no_temp_file_and_the_program_runs(probe_kernel, monkeypatch, caplog):
+    """ENOSPC while writing an entry: the temporary file is removed, the build goes on,
+    and the cache says so once (not once a program)."""
+    import builtins
+    import errno
+
+    real_open = builtins.open
+
+    class FullDisk:
+        def __init__(self, fh):
+            self.fh = fh
+
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *exc):
+            self.fh.close()
+
+        def write(self, data):
+            raise OSError(errno.ENOSPC, "No space left on device")
+
+    def full_disk_open(path, mode="r", *a, **kw):
+        fh = real_open(path, mode, *a, **kw)
+        if "w" in mode and str(path).startswith(str(probe_kernel / "cache")):
+            return FullDisk(fh)      # the file exists (zero bytes), no write succeeds
+        return fh
+
+    monkeypatch.setattr(runtime, "_cache_noted", False)
+    monkeypatch.setattr(builtins, "open", full_disk_open)
+    rt = Runtime()
+    with caplog.at_level("WARNING", logger="giga_tof_cl.runtime"):
+        rt.program(PROBE, {"FACTOR": 2.0})
+        rt.program(PROBE, {"FACTOR": 4.0})
+    monkeypatch.undo()
+    assert rt.cache_misses == 2
+    assert list((probe_kernel / "cache").iterdir()) == []
+    notes = [r for r in caplog.records if "kernel cache off" in r.getMessage()]
+    assert len(notes) == 1 and "No space left" in notes[0].getMessage()
+
+
+def test_full_tmpfs_leaves_no_zero_byte_file(probe_kernel, monkeypatch):
+    """The same on a real full file system, where one can be mounted (root)."""
+    target = probe_kernel / "full"
+    target.mkdir()
+    mounted = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=4k", "tmpfs", str(target)],
+                             capture_output=True, check=False).returncode == 0
+    if not mounted:
+        pytest.skip("cannot mount a tmpfs here")
+    try:
+        (target / "filler").write_bytes(b"\0" * 4096)
+        monkeypatch.setenv("GIGA_TOF_CACHE_DIR", str(target))
+        monkeypatch.setattr(runtime, "_CACHES", {})
+        Runtime().program(PROBE, {"FACTOR": 2.0})
+        assert sorted(p.name for p in target.iterdir()) == ["filler"]
+    finally:
+        subprocess.run(["umount", str(target)], check=False)
+
+
+def test_unwritable_cache_folder_turns_the_cache_off_with_one_note(probe_kernel, monkeypatch,
+                                                                   caplog):
+    blocker = probe_kernel / "a-file"
+    blocker.write_text("")          # a folder below a file cannot exist, even for root
+    monkeypatch.setenv("GIGA_TOF_CACHE_DIR", str(blocker / "cache"))
+    monkeypatch.setattr(runtime, "_cache_noted", False)
+    with caplog.at_level("WARNING", logger="giga_tof_cl.runtime"):
+        for factor in (2.0, 3.0):
+            rt = Runtime()
+            rt.program(PROBE, {"FACTOR": factor})
+            assert rt.cache_misses == 1
+    assert sum("kernel cache off" in r.getMessage() for r in caplog.records) == 1
+
+
+def test_temp_files_of_killed_writers_are_swept(probe_kernel, monkeypatch):
+    cache = probe_kernel / "cache"
+    cache.mkdir()
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"],
+                          capture_output=True, text=True, check=True).stdout.strip()
+    stale = cache / f".{'0' * 64}.tmp-{dead}-0123abcd"
+    live = cache / f".{'1' * 64}.tmp-{os.getpid()}-0123abcd"    # a writer still running
+    stale.write_bytes(b"")
+    live.write_bytes(b"")
+    monkeypatch.setattr(runtime, "_CACHES", {})
+    Runtime().program(PROBE, {"FACTOR": 2.0})
+    assert not stale.exists() and live.exists()
+
+
+# ---------------------------------------------------------------- read-only HOME
+
+def _run_cli(args, **env):
+    base = {k: v for k, v in os.environ.items()
+            if k not in ("XDG_CACHE_HOME", "POCL_CACHE_DIR", "GIGA_TOF_CACHE_DIR",
+                         "PYOPENCL_NO_CACHE")}
+    return subprocess.run([sys.executable, "-m", "giga_tof_cl", *map(str, args)],
+                          env={**base, **env}, capture_output=True, text=True, check=False,
+                          timeout=600)
+
+
+def test_read_only_home_still_runs_with_one_note(tmp_path):
+    """PoCL offers no device when it cannot create its cache, and pyopencl fails when it
+    cannot create its own: with an unwritable HOME the engine still runs, one note."""
+    blocker = tmp_path / "a-file"
+    blocker.write_text("")
+    np.save(tmp_path / "x.npy", np.zeros((2, 8, 8), np.float32))
+    p = _run_cli(["denoise", tmp_path / "x.npy", "-o", tmp_path / "out", "--model",
+                  "glrun-dvtof"], HOME=str(blocker / "home"))
+    assert p.returncode == 0, p.stderr
+    notes = p.stderr.strip().splitlines()
+    assert len(notes) == 1 and "kernel cache off" in notes[0] and "home" in notes[0], p.stderr
+    assert (tmp_path / "out" / "x.npy").is_file()
+
+
+def test_unwritable_pocl_cache_dir_is_named_not_install_pocl(tmp_path):
+    blocker = tmp_path / "a-file"
+    blocker.write_text("")
+    p = _run_cli(["devices"], POCL_CACHE_DIR=str(blocker / "pocl"))
+    assert p.returncode == 1
+    lines = p.stderr.strip().splitlines()
+    assert len(lines) == 1 and "POCL_CACHE_DIR" in lines[0] and str(blocker) in lines[0]
+    assert "install" not in lines[0]
+
+
+def test_device_error_names_giga_tof_device(monkeypatch):
+    monkeypatch.setenv("GIGA_TOF_DEVICE", "no-such-device")
+    with pytest.raises(DeviceError, match="'no-such-device' \\(from GIGA_TOF_DEVICE\\)"):
+        select_device(None)
+    with pytest.raises(DeviceError) as err:       # an explicit spec is not from there
+        select_device("other-device")
+    assert "GIGA_TOF_DEVICE" not in str(err.value)
+
+
+# ---------------------------------------------------------------- host memory
+
+def test_host_memory_figures_are_plausible():
+    room, source = runtime.available_host_memory()
+    assert 0 < room and source
+
+
+def test_buffers_beyond_available_host_memory_are_refused_before_use(rt, monkeypatch):
+    """On a device that shares host memory, buffers are backed only at first use; a set of
+    them larger than the memory available must be refused at allocation, not crash later."""
+    if not rt.shares_host_memory:
+        pytest.skip("the device has its own memory")
+    monkeypatch.setattr(runtime, "available_host_memory", lambda: (64 << 20, "a test figure"))
+    live = rt.live_buffers
+    a = rt.alloc(40 << 20)          # untouched: counted against the next ones
+    with pytest.raises(DeviceError, match="not enough memory.*a test figure"):
+        rt.alloc(40 << 20)
+    rt.check_memory("a test frame")   # in use from here: MemAvailable reflects it now
+    b = rt.alloc(40 << 20)
+    with pytest.raises(DeviceError, match=r"for a big frame: .*\(a test figure\)"):
+        rt.check_memory("a big frame", host_bytes=30 << 20)
+    rt.free(a)
+    rt.free(b)
+    assert rt.live_buffers == live
+
+
+def test_address_space_limit_refuses_a_huge_frame_in_one_line(tmp_path):
+    """Under `ulimit -v` (RLIMIT_AS) a frame whose buffers do not fit gets one line, not
+    a segfault (the engine's needs are checked against the room under the limit)."""
+    np.save(tmp_path / "big.npy", np.zeros((2, 1500, 1500), np.float32))
+    code = ("import resource, sys\nfrom giga_tof_cl.cli import main\n"
+            "resource.setrlimit(resource.RLIMIT_AS, (1536 << 20, resource.RLIM_INFINITY))\n"
+            "main(sys.argv[1:])\n")
+    p = subprocess.run([sys.executable, "-c", code, "denoise", str(tmp_path / "big.npy"),
+                        "-o", str(tmp_path / "out"), "--model", "giga-tof-dvtof"],
+                       capture_output=True, text=True, check=False, timeout=600)
+    assert p.returncode == 1, p.stderr
+    lines = p.stderr.strip().splitlines()
+    assert len(lines) == 1 and "not enough memory" in lines[0] and "ulimit -v" in lines[0]
