@@ -347,25 +347,31 @@ def markdown_table(rows) -> str:
     return "\n".join(lines)
 
 
-def write_figures(folder, evaluation: Evaluation) -> list:
-    """PNGs in `folder`: the first sequence's middle frame (depth and error maps of every
-    method, paper Fig. 4 layout), its x-t slice along the middle row (paper Fig. 6) --
-    both need evaluate(keep_first=True) -- and the sparsification curves of every row.
-    Returns the paths written."""
+def write_sequence_figures(folder, first: FirstSequence) -> list:
+    """PNGs in `folder` of a kept sequence (evaluate(keep_first=True)): its middle frame's
+    depth and error maps of every method (paper Fig. 4 layout) and its x-t slice along the
+    middle row (paper Fig. 6). Returns the paths written."""
     from giga_tof_train import figures
 
     folder = Path(folder)
-    paths = []
-    first = evaluation.first
-    if first is not None:
-        t, row = len(first.gt) // 2, first.gt.shape[1] // 2
-        paths.append(folder / f"{first.name}_frame{t:05d}.png")
-        figures.depth_error_figure(first.gt[t], {m: d[t] for m, d in first.depth.items()},
-                                   paths[-1], title=f"{first.name} frame {t}")
-        paths.append(folder / f"{first.name}_xt_row{row}.png")
-        figures.xt_slice_figure(first.gt, first.depth, row, paths[-1],
-                                title=f"{first.name}: x-t slice at row {row}")
-    paths.append(folder / "sparsification.png")
+    t, row = len(first.gt) // 2, first.gt.shape[1] // 2
+    frame_png = folder / f"{first.name}_frame{t:05d}.png"
+    figures.depth_error_figure(first.gt[t], {m: d[t] for m, d in first.depth.items()},
+                               frame_png, title=f"{first.name} frame {t}")
+    slice_png = folder / f"{first.name}_xt_row{row}.png"
+    figures.xt_slice_figure(first.gt, first.depth, row, slice_png,
+                            title=f"{first.name}: x-t slice at row {row}")
+    return [frame_png, slice_png]
+
+
+def write_figures(folder, evaluation: Evaluation) -> list:
+    """The figures of `write_sequence_figures` (when the evaluation kept its first
+    sequence) and sparsification.png: MAE against coverage of every row. Returns the
+    paths written."""
+    from giga_tof_train import figures
+
+    paths = [] if evaluation.first is None else write_sequence_figures(folder, evaluation.first)
+    paths.append(Path(folder) / "sparsification.png")
     figures.sparsification_figure({"": {r["method"]: r["sparsification"]
                                         for r in evaluation.rows}}, paths[-1])
     return paths

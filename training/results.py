@@ -1,59 +1,116 @@
-"""docs/RESULTS.md and the shipped models, from the training runs (one command each).
+"""docs/RESULTS.md and the shipped models, from the training logs (one command each). Both
+work on the project checkout: the current folder, or the one `--root` names.
 
-    python -m giga_tof_train.results ship runs/giga-tof-dvtof giga-tof-dvtof \
-        --test data/dvtof-test/test --edge data/dvtof-test/test-edge
-        evaluates a run's best checkpoint (cached) and copies it into
-        giga_tof_cl/models/<name>.safetensors with the test metrics in its provenance.
+    python -m giga_tof_train.results report --test data/dvtof-test/test --edge data/dvtof-test/test-edge --figures docs/figures
+        evaluates every row in this process (giga_tof_train.evaluation) and writes
+        docs/RESULTS.md: accuracy on both test sets (release and equal-coverage metrics),
+        MAE against coverage, the comparisons at equal coverage, the ablations and loss
+        comparison where their models exist, and the training runs from training-logs/.
 
-    python -m giga_tof_train.results report --test data/test/test --edge data/test/test-edge \\
-        [--backend opencl|torch] [--figures docs/figures] [EXTRA_MODEL ...]
-        evaluates every row with `giga-tof eval ... --json` (cached in runs/eval/ per model
-        file hash, backend and data set) and writes docs/RESULTS.md: Table 1 (both test sets),
-        Table 2 (ablations), release vs paper form, l1 vs release loss, the targets of issue 6
-        and a training summary from the runs' logs.
+    python -m giga_tof_train.results ship runs/giga-tof-dvtof giga-tof-dvtof --test data/dvtof-test/test --edge data/dvtof-test/test-edge
+        evaluates a run's best checkpoint and copies it into giga_tof_cl/models/<name>
+        .safetensors with the test metrics in its provenance; the run's log.jsonl and a
+        summary.json go to training-logs/<run folder name>/ (tracked: the shipped models'
+        provenance).
 
-Ablated models exist on the reference side only (the engine ignores ablations), so their
-rows are always evaluated with the torch backend; the table says which backend gave a row.
+Evaluations are cached in training-logs/eval/ (tracked, so that RESULTS.md can be
+regenerated without re-running them), one file per method, backend, engine options, model
+weights, data set (its manifests) and the code that computes depth and metrics; a cache file
+whose code is no longer current can never be used again and `report` removes it.
+
+Ablated models exist on the reference side only (the engine has no ablation switches), so
+their rows are evaluated with the torch backend; the runtime column says which backend
+gave a row.
 """
 from __future__ import annotations
 
 import hashlib
 import json
 import os
-import subprocess
-import sys
+import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
 import click
 
 from giga_tof_cl.errors import InputError
-from giga_tof_cl.modelfile import MODELS_DIR, load_model, save_model
+from giga_tof_cl.modelfile import load_model, save_model
 
-REPO = Path(__file__).resolve().parent.parent
-RUNS = REPO / "runs"
-EVAL_CACHE = RUNS / "eval"
-METRICS = ("MAE", "AbsRel", "delta1", "TEPE")
-# The shipped models and the run folders they come from (docs/TRAINING.md).
-SHIPPED = {"glrun-dvtof": "runs/glrun-dvtof", "giga-tof-dvtof": "runs/giga-tof-dvtof",
-           "giga-tof-paper-dvtof": "runs/giga-tof-paper-dvtof"}
-# Extra runs that the comparisons use (label -> run folder); missing runs are left out.
+LOGS = "training-logs"      # tracked: log.jsonl + summary.json per training run, eval/ cache
+RUNS = "runs"               # ignored: run folders with their checkpoints
+# The shipped models and the log folders of the runs they come from (docs/TRAINING.md).
+SHIPPED = {"glrun-dvtof": "glrun-dvtof", "giga-tof-dvtof": "giga-tof-dvtof",
+           "giga-tof-paper-dvtof": "giga-tof-paper-dvtof"}
+# Runs the comparisons use (label -> run folder name); rows whose model file is missing
+# are left out.
 ABLATION_RUNS = [
-    ("single frame (no fusion)", "runs/paper-no-fusion"),
-    ("graph fusion w/o attention", "runs/paper-no-attention"),
-    ("feature fusion", "runs/paper-feature-fusion"),
+    ("single frame (no fusion)", "paper-no-fusion"),
+    ("graph fusion w/o attention", "paper-no-attention"),
+    ("feature fusion", "paper-feature-fusion"),
 ]
-LOSS_RUNS = {"l1": "runs/giga-tof-l1", "release": "runs/giga-tof-dvtof"}
+LOSS_RUNS = {"l1": "giga-tof-l1", "release": "giga-tof-dvtof"}
+BASELINE_ROWS = ("noisy", "bilateral")
+FIGURE_FRAMES = 20
+# the coverage levels the sparsification table shows
+TABLE_COVERAGES = (1.0, 0.99, 0.98, 0.97, 0.96, 0.95, 0.9, 0.85, 0.8)
+
+
+@dataclass(frozen=True)
+class Project:
+    """The checkout the results belong to."""
+    root: Path
+
+    @property
+    def logs(self) -> Path:
+        return self.root / LOGS
+
+    @property
+    def eval_cache(self) -> Path:
+        return self.logs / "eval"
+
+    @property
+    def models(self) -> Path:
+        return self.root / "giga_tof_cl" / "models"
+
+    @property
+    def runs(self) -> Path:
+        return self.root / RUNS
+
+    def relative(self, path) -> str:
+        """`path` relative to the root when it lies inside it (stable across checkouts)."""
+        path = Path(path).resolve()
+        try:
+            return path.relative_to(self.root).as_posix()
+        except ValueError:
+            return str(path)
+
+
+def find_project(root=None) -> Project:
+    """The checkout at `root` (default: the current folder); InputError when it is not one."""
+    root = Path(root or Path.cwd()).resolve()
+    if not ((root / "pyproject.toml").is_file() and (root / "giga_tof_cl").is_dir()
+            and (root / "training").is_dir()):
+        raise InputError(f"{root} is not a giga-tof-cl checkout (pyproject.toml, giga_tof_cl/, "
+                         f"training/): run from the checkout or pass --root")
+    return Project(root)
 
 
 @dataclass
 class Row:
     label: str
     method: str                 # noisy | bilateral | glrun | giga-tof | giga-tof-paper
-    model: str | None = None    # model file path or shipped name
+    model: Path | None = None   # model file (None for the baselines)
     backend: str | None = None  # opencl | torch (None for the baselines)
 
 
+def model_row(label, model, backend) -> Row:
+    _, meta = load_model(model)
+    if meta.get("ablation"):
+        backend = "torch"       # ablations are reference-side only
+    return Row(label, meta["architecture"], Path(model).resolve(), backend)
+
+
+# ----------------------------------------------------------------------------- cache keys
 def weights_hash(path) -> str:
     """sha256 of a model file's tensors and architecture/ablation (not its provenance), so
     shipping a run's best model with its metrics added keeps its cached evaluations."""
@@ -66,69 +123,124 @@ def weights_hash(path) -> str:
     return h.hexdigest()
 
 
-def model_row(label, model, backend) -> Row:
-    from giga_tof_cl.modelfile import resolve_model
+def _hash_files(files, base) -> str:
+    h = hashlib.sha256()
+    for f in sorted(files, key=lambda p: Path(p).relative_to(base).as_posix()):
+        h.update(Path(f).relative_to(base).as_posix().encode() + b"\0")
+        h.update(Path(f).read_bytes())
+    return h.hexdigest()
 
-    _, meta = load_model(model)
-    if meta.get("ablation"):
-        backend = "torch"       # ablations are reference-side only
-    return Row(label, meta["architecture"], str(resolve_model(model)), backend)
+
+def data_hash(data) -> str:
+    """sha256 of a data set's sequence manifests (generator version, seeds, noise, frames):
+    a regenerated data set in the same folder gets new evaluations."""
+    from giga_tof_train.evaluation import sequence_folders
+    from giga_tof_train.synth.dataset import MANIFEST
+
+    data = Path(data).resolve()
+    return _hash_files([f / MANIFEST for f in sequence_folders(data)], data)
 
 
-def cache_path(key) -> Path:
-    """One cached evaluation per (method, data set, backend, weights), whatever its label."""
+def code_hash() -> str:
+    """sha256 of the code a row's numbers come from: the engine package (its modules and
+    kernels, not its CLI), the torch reference, the baselines and their parameters, and the
+    evaluation and metrics. Located through the imported packages, so it works from any
+    install."""
+    from importlib.resources import files as package_files
+
+    import giga_tof_train
+
+    import giga_tof_cl
+
+    engine = Path(giga_tof_cl.__file__).parent
+    kernels = Path(str(package_files("giga_tof_cl.kernels")))
+    train = Path(giga_tof_train.__file__).parent
+    files = {f"engine/{p.name}": p for p in engine.glob("*.py")}
+    files.update({f"kernels/{p.name}": p for p in kernels.iterdir() if p.suffix in (".cl", ".h")})
+    files.update({f"training/{name}": train / name for name in (
+        "metrics.py", "evaluation.py", "baselines.py", "bilateral_params.json",
+        "torch_engine.py", "models.py") if (train / name).is_file()})
+    h = hashlib.sha256()
+    for name in sorted(files):
+        h.update(name.encode() + b"\0")
+        h.update(files[name].read_bytes())
+    return h.hexdigest()
+
+
+def cache_key(project: Project, row: Row, data, code: str, engine_options=None) -> dict:
+    return {"method": row.method, "data": project.relative(data), "data_sha256": data_hash(data),
+            "backend": row.backend, "engine_options": dict(engine_options or {}),
+            "weights_sha256": weights_hash(row.model) if row.model else None,
+            "code_sha256": code}
+
+
+def cache_path(project: Project, key: dict) -> Path:
+    """One cached evaluation per key, whatever the row's label."""
     slug = hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:16]
-    return EVAL_CACHE / f"{key['method']}-{slug}.json"
+    return project.eval_cache / f"{key['method']}-{slug}.json"
 
 
-def evaluate(row: Row, data, refresh=False) -> dict:
-    """One `giga-tof eval` of a row on a data set -> its JSON object (cached)."""
-    data = Path(data)
-    key = {"method": row.method, "data": str(data.resolve()), "backend": row.backend,
-           "weights_sha256": weights_hash(row.model) if row.model else None}
-    cache = cache_path(key)
+def _write_json(path: Path, obj) -> None:
+    from giga_tof_cl.io import atomic_write
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_write(path) as tmp:
+        tmp.write_text(json.dumps(obj, indent=1) + "\n")
+
+
+def evaluate_row(project: Project, row: Row, data, code: str, refresh=False,
+                 engine_options=None) -> tuple[dict, bool]:
+    """(the evaluation row of `row` on `data`, whether it was computed now rather than read
+    from the cache)."""
+    from giga_tof_train import evaluation
+
+    key = cache_key(project, row, data, code, engine_options)
+    cache = cache_path(project, key)
     if cache.is_file() and not refresh:
-        return json.loads(cache.read_text())["result"]
-    cache.parent.mkdir(parents=True, exist_ok=True)
-    out_json = cache.with_suffix(".eval.json")
-    cmd = [sys.executable, "-m", "giga_tof_cl", "eval", str(data), "--method", row.method,
-           "--json", str(out_json)]
-    if row.model:
-        cmd += ["--model", row.model]
-    if row.backend == "torch":
-        cmd += ["--backend", "torch"]
-    click.echo(f"eval {row.label} on {data.name} ({row.backend or 'numpy'}) ...", err=True)
-    # One torch thread: on this shared 2-core machine two threads ran ~10x slower (TRAINING.md).
-    env = {**os.environ, "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", "1")}
-    proc = subprocess.run(cmd, capture_output=True, text=True, env=env, check=False)
-    if proc.returncode != 0:
-        raise InputError(f"giga-tof eval failed for {row.label} on {data}: "
-                         f"{(proc.stderr or proc.stdout).strip().splitlines()[-1:]}")
-    results = json.loads(out_json.read_text())
-    out_json.unlink()
-    result = results[0] if isinstance(results, list) else results
-    cache.write_text(json.dumps({"key": key, "command": " ".join(cmd[2:]), "result": result},
-                                indent=1))
-    return result
+        return json.loads(cache.read_text())["result"], False
+    click.echo(f"eval {row.label} on {key['data']} ({row.backend or 'numpy'}) ...", err=True)
+    method = evaluation.open_method(row.method, row.model, backend=row.backend or "opencl",
+                                    engine_options=engine_options)
+    try:
+        result = evaluation.evaluate(data, [method]).rows[0]
+    finally:
+        method.close()
+    result["model"] = project.relative(row.model) if row.model else None
+    _write_json(cache, {"key": key, "result": result})
+    return result, True
 
 
-def write_figures(folder, data, backend):
-    """Error maps and the x-t slice (paper Fig. 6) of every Table 1 method, one figure each
-    (eval's figures of the first sequence; the model methods use the shipped models)."""
-    cmd = [sys.executable, "-m", "giga_tof_cl", "eval", str(data), "--backend", backend,
-           "--figures", str(folder), "--max-frames", "20"]
-    for m in ("noisy", "bilateral", "glrun", "giga-tof", "giga-tof-paper"):
-        cmd += ["--method", m]
-    click.echo(f"figures of {Path(data).name} -> {folder} ...", err=True)
-    proc = subprocess.run(cmd, capture_output=True, text=True, check=False)
-    if proc.returncode != 0:
-        raise InputError(f"giga-tof eval --figures failed: {proc.stderr.strip()[-300:]}")
+def prune_cache(project: Project, code: str) -> list[Path]:
+    """Remove the cached evaluations of code that is no longer current -> their paths."""
+    removed = []
+    for f in sorted(project.eval_cache.glob("*.json")):
+        try:
+            current = json.loads(f.read_text())["key"].get("code_sha256") == code
+        except (ValueError, KeyError, TypeError):
+            current = False
+        if not current:
+            f.unlink()
+            removed.append(f)
+    return removed
+
+
+def cached_metrics(project: Project, model_path) -> dict:
+    """{data set: metrics} of every current cached evaluation of these weights."""
+    from giga_tof_train.evaluation import JSON_KEYS
+
+    wanted, code, found = weights_hash(model_path), code_hash(), {}
+    for f in sorted(project.eval_cache.glob("*.json")):
+        entry = json.loads(f.read_text())
+        if entry["key"].get("weights_sha256") == wanted and entry["key"].get("code_sha256") == code:
+            found[entry["key"]["data"]] = {k: entry["result"].get(k) for k in JSON_KEYS
+                                           if k not in ("method", "model", "sparsification")}
+    return found
 
 
 # ----------------------------------------------------------------------------- runs
-def run_summary(run_dir) -> dict | None:
-    """Epochs, steps, time and best validation of a run folder (from its log.jsonl)."""
-    log = Path(run_dir) / "log.jsonl"
+def run_summary(log_dir) -> dict | None:
+    """Epochs, steps, time and best validation of a run (from its log.jsonl)."""
+    log = Path(log_dir) / "log.jsonl"
     if not log.is_file():
         return None
     records = [json.loads(line) for line in log.read_text().splitlines() if line.strip()]
@@ -148,38 +260,35 @@ def run_summary(run_dir) -> dict | None:
             "command": start.get("command")}
 
 
-def cached_metrics(model_path) -> dict:
-    """{data set name: metrics} of every cached evaluation of these weights."""
-    wanted, metrics = weights_hash(model_path), {}
-    for f in sorted(EVAL_CACHE.glob("*.json")):
-        entry = json.loads(f.read_text())
-        if entry["key"].get("weights_sha256") == wanted:
-            metrics[os.path.relpath(entry["key"]["data"], REPO)] = {
-                k: entry["result"].get(k) for k in ("frames", "MAE", "RMSE", "AbsRel", "delta1",
-                                                    "TEPE")}
-    return metrics
-
-
-def write_run_summary(run_dir, metrics, shipped_as=None):
-    """runs/<name>/summary.json: the run's final record beside its log (both committed;
-    checkpoints are not)."""
-    best = Path(run_dir) / "best.safetensors"
-    summary = {"shipped_as": shipped_as, "training": run_summary(run_dir),
+def keep_run_log(project: Project, run_dir, metrics, shipped_as=None) -> Path:
+    """training-logs/<run>/: the run's log.jsonl and a summary.json (its final record, the
+    validation of its best model and its test metrics); checkpoints stay in the run folder."""
+    run_dir = Path(run_dir).resolve()
+    log_dir = project.logs / run_dir.name
+    log_dir.mkdir(parents=True, exist_ok=True)
+    if (run_dir / "log.jsonl").is_file() and run_dir != log_dir.resolve():
+        shutil.copyfile(run_dir / "log.jsonl", log_dir / "log.jsonl")
+    best = run_dir / "best.safetensors"
+    summary = {"shipped_as": shipped_as, "training": run_summary(log_dir),
                "validation": load_model(best)[1]["provenance"].get("validation"),
                "test_metrics": metrics}
-    (Path(run_dir) / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
+    _write_json(log_dir / "summary.json", summary)
+    return log_dir
 
 
-def ship(run_dir, name, metrics: dict | None = None) -> Path:
-    """Copy a run's best model into the package as <name>, metrics added to its provenance."""
-    src = Path(run_dir) / "best.safetensors"
+def ship(project: Project, run_dir, name, metrics: dict | None = None) -> Path:
+    """Copy a run's best model into the checkout's models as <name>, metrics added to its
+    provenance; its log and summary go to training-logs/."""
+    run_dir = Path(run_dir)
+    src = run_dir / "best.safetensors"
     if not src.is_file():
         raise InputError(f"{src}: no best checkpoint (has the run finished an epoch?)")
     tensors, meta = load_model(src)
+    log_dir = keep_run_log(project, run_dir, metrics, shipped_as=name)
     prov = meta["provenance"]
     prov["shipped_as"] = name
-    prov["run"] = str(Path(run_dir))
-    prov["training_summary"] = run_summary(run_dir)
+    prov["run"] = project.relative(log_dir)
+    prov["training_summary"] = run_summary(log_dir)
     # The generator settings of the training data (synth-dataset's dataset.json).
     data_root = Path(prov.get("data", {}).get("path", ""))
     for candidate in (data_root, data_root.parent):
@@ -191,131 +300,229 @@ def ship(run_dir, name, metrics: dict | None = None) -> Path:
             break
     if metrics:
         prov["metrics"] = metrics
-    write_run_summary(run_dir, metrics, shipped_as=name)
-    return save_model(MODELS_DIR / f"{name}.safetensors", tensors, meta)
+    return save_model(project.models / f"{name}.safetensors", tensors, meta)
 
 
 # ----------------------------------------------------------------------------- report
-def _fmt(result, key):
-    v = result.get(key) if result else None
-    if v is None:
-        return "-"
-    return f"{v:.4f}"
+def _fmt(value, digits=4) -> str:
+    return "-" if value is None else f"{value:.{digits}f}"
 
 
-def _runtime(result, backend):
+def _pct(value, digits=2) -> str:
+    return "-" if value is None else f"{100 * value:.{digits}f} %"
+
+
+def _runtime(result, backend) -> str:
     if not result or result.get("ms_per_frame") is None:
         return "-"
     where = {"opencl": "PoCL", "torch": "torch CPU", None: "numpy"}[backend]
     return f"{result['ms_per_frame']:.0f} ms ({where})"
 
 
-def _table(rows, res_normal, res_edge) -> list[str]:
-    head = ("| method | runtime / frame | MAE (m) | AbsRel | δ1 | TEPE (m) "
-            "| MAE (m) | AbsRel | δ1 | TEPE (m) |")
-    lines = [head, "|" + "---|" * 10]
+def _accuracy_table(rows, results) -> list[str]:
+    lines = [("| method | runtime / frame | MAE (m) | RMSE (m) | AbsRel | δ1 | TEPE (m) "
+              "| coverage | outliers | MAE@95 (m) | MAE valid (m) | RMSE valid (m) |"),
+             "|---|---|" + "---:|" * 10]
     for row in rows:
-        a, b = res_normal.get(row.label), res_edge.get(row.label)
-        lines.append(f"| {row.label} | {_runtime(a, row.backend)} | "
-                     + " | ".join(_fmt(a, k) for k in METRICS) + " | "
-                     + " | ".join(_fmt(b, k) for k in METRICS) + " |")
+        r = results[row.label]
+        lines.append(f"| {row.label} | {_runtime(r, row.backend)} | "
+                     + " | ".join([_fmt(r[k]) for k in ("MAE", "RMSE", "AbsRel", "delta1", "TEPE")]
+                                  + [_pct(r["coverage"]), _pct(r["outliers"], 3)]
+                                  + [_fmt(r[k]) for k in ("MAE_at_95", "MAE_valid", "RMSE_valid")])
+                     + " |")
     return lines
 
 
-def _ratio(a, b):
-    return a / b if a is not None and b not in (None, 0) else float("nan")
+def mae_at(result, coverage) -> float | None:
+    curve = result["sparsification"]
+    for c, v in zip(curve["coverage"], curve["MAE"]):
+        if abs(c - coverage) < 1e-9:
+            return v
+    return None
 
 
-def write_report(path, rows, ablation_rows, loss_rows, res_n, res_e, test, edge, backend,
-                 figures, command) -> str:
-    L = ["# Results", "",
-         (f"Generated by `{command}` (training/results.py; evaluations cached in runs/eval/ by "
-         "hash of the model weights). Do not edit by hand."), "",
-         (f"Test sets: `{test}` (normal) and `{edge}` (edge noise): scenes never seen in "
-         "training (docs/TRAINING.md). Metrics as DATA.md (the GIGA-ToF release's "
-         "definitions), metres, averaged over frames. Runtime per frame: the eval command's "
-         "median per frame (method alone, no file reading) on this shared 2-core CPU while "
-         "other jobs ran, so indicative only (bench/ has the controlled timings); models "
-         f"ran on the `{backend}` backend unless the runtime column says otherwise."), "",
-         "## Table 1: denoising accuracy (normal | edge noise)", ""]
-    L += _table(rows, res_n, res_e)
-    L += ["", "## Targets (issue 6), measured on the normal test set", ""]
-    glr = res_n.get("glrun-dvtof")
-    giga_labels = [r.label for r in rows if r.label in ("giga-tof-dvtof", "giga-tof-paper-dvtof")
-                   and res_n.get(r.label)]
-    bil = res_n.get("bilateral")
-    if glr and giga_labels:
-        best = min(giga_labels, key=lambda k: res_n[k]["MAE"])
-        rm = _ratio(res_n[best]["MAE"], glr["MAE"])
-        rt = _ratio(res_n[best]["TEPE"], glr["TEPE"])
-        L.append(f"- better GIGA model: **{best}**. MAE / glrun-dvtof MAE = {rm:.3f} "
-                 f"(target <= 0.6: {'met' if rm <= 0.6 else 'missed'}); TEPE / glrun-dvtof "
-                 f"TEPE = {rt:.3f} (target <= 0.9: {'met' if rt <= 0.9 else 'missed'}).")
-    if bil and res_n.get("giga-tof-dvtof"):
-        f = _ratio(bil["MAE"], res_n["giga-tof-dvtof"]["MAE"])
-        L.append(f"- bilateral MAE / giga-tof-dvtof MAE = {f:.2f} (target >= 3: "
-                 f"{'met' if f >= 3 else 'missed'}).")
-    if bil and res_n.get("noisy"):
-        L += ["", "Reading the numbers:", "",
-              ("- The metric mask keeps only pixels with a prediction > 0 (DATA.md). The "
-              "bilateral baseline's edge-aware stage sets pixels with a large local depth "
-              "spread to 0, so its MAE is taken over the pixels it keeps; the networks "
-              "predict every pixel."),
-              f"- Phase-unwrapping outliers dominate the errors: on the normal test set the "
-              f"noisy input has RMSE {res_n['noisy']['RMSE']:.3f} m against MAE "
-              f"{res_n['noisy']['MAE']:.3f} m"
-              + "".join(f", {k} RMSE {res_n[k]['RMSE']:.3f} m" for k in
-                        ("glrun-dvtof", "giga-tof-dvtof") if res_n.get(k)) + "."]
+def common_coverage(results) -> float | None:
+    """The highest coverage of the sparsification curve at which every result has a value."""
+    levels = results[0]["sparsification"]["coverage"]
+    return next((c for c in levels if all(mae_at(r, c) is not None for r in results)), None)
+
+
+def _sparsification_table(rows, res_n, res_e) -> list[str]:
+    lines = ["| method | test set | " + " | ".join(f"{100 * c:.0f} %" for c in TABLE_COVERAGES)
+             + " |", "|---|---|" + "---:|" * len(TABLE_COVERAGES)]
+    for name, results in (("normal", res_n), ("edge noise", res_e)):
+        for row in rows:
+            lines.append(f"| {row.label} | {name} | "
+                         + " | ".join(_fmt(mae_at(results[row.label], c)) for c in TABLE_COVERAGES)
+                         + " |")
+    return lines
+
+
+def _compare(label, other, results) -> str:
+    """One equal-coverage comparison sentence of two rows' results."""
+    a, b = results[label], results[other]
+    c = common_coverage([a, b])
+    if c is None:
+        return f"{label} and {other} share no coverage level of 80 % or more."
+    va, vb = mae_at(a, c), mae_at(b, c)
+    return (f"at {100 * c:.0f} % coverage {label} has MAE {va:.4f} m against {vb:.4f} m for "
+            f"{other} ({va / vb:.2f}x)")
+
+
+def _comparisons(rows, results, set_name) -> list[str]:
+    models = [r.label for r in rows if r.method not in BASELINE_ROWS]
+    if not models:
+        return []
+    best = min(models, key=lambda k: (results[k]["MAE_at_95"] is None,
+                                      results[k]["MAE_at_95"] or 0.0))
+    lines = [f"On the {set_name} test set:", ""]
+    for other in [r.label for r in rows if r.label != best]:
+        lines.append(f"- {_compare(best, other, results)};")
+    low = [r.label for r in rows if results[r.label]["MAE_at_95"] is None]
+    if low:
+        lines.append("- " + ", ".join(f"{k} keeps {_pct(results[k]['coverage'])} of the "
+                                      f"ground-truth-valid pixels" for k in low)
+                     + " (below 95 %: no MAE@95); the comparison with it is made at the "
+                       "highest coverage both methods reach;")
+    lines.append("- outliers (kept pixels off by more than 0.3 m, share of all ground-truth-"
+                 "valid pixels): " + ", ".join(f"{r.label} {_pct(results[r.label]['outliers'], 3)}"
+                                              for r in rows) + ".")
+    return lines
+
+
+def dataset_info(data) -> dict:
+    """The generator settings of the data set a split belongs to (its dataset.json)."""
+    for folder in (Path(data), Path(data).parent):
+        if (folder / "dataset.json").is_file():
+            return json.loads((folder / "dataset.json").read_text())
+    return {}
+
+
+def report_command(test, edge, figures, backend, extra_models) -> str:
+    parts = ["python -m giga_tof_train.results report", f"--test {test}", f"--edge {edge}"]
+    if figures:
+        parts.append(f"--figures {figures}")
+    if backend != "opencl":
+        parts.append(f"--backend {backend}")
+    return " ".join(parts + [str(m) for m in extra_models])
+
+
+def write_report(path, project, rows, ablation_rows, loss_rows, res_n, res_e, test, edge,
+                 backend, figures, command) -> str:
+    info = dataset_info(test)
+    n_seq = len(info.get("splits", {}).get(Path(test).name, [])) or "?"
+    L = ["# Results", "", "Regenerate (from the checkout):", "", f"    {command}", "",
+         ("Generated by that command (training/results.py); do not edit by hand. "
+          "Evaluations are cached in `training-logs/eval/`, keyed by the data set's "
+          "manifests, the model weights and the code that computes depth and metrics, so a "
+          "rerun evaluates again exactly what changed."), "",
+         (f"Test sets: `{test}` (normal) and `{edge}` (the same sequences with edge noise), "
+          f"generator version {info.get('generator_version', '?')}, {n_seq} sequences of "
+          f"{info.get('frames', '?')} frames, {info.get('width', '?')}x{info.get('height', '?')} "
+          f"{info.get('preset', '')}: scenes never seen in training (docs/TRAINING.md). Models "
+          f"ran on the `{backend}` backend unless the runtime column says otherwise; runtime "
+          "is the median per frame of the method alone on a shared CPU, so indicative only "
+          "(bench/ has the controlled timings)."), "",
+         "## Metrics", "",
+         ("- Release columns (DATA.md, the GIGA-ToF release's definitions): MAE, RMSE, AbsRel, "
+          "δ1, TEPE, per frame over the pixels a method keeps (prediction > 0), averaged over "
+          "frames. A method that drops its hardest pixels scores better here without being "
+          "better, so no comparison below uses them."),
+         ("- Equal-coverage columns, over every ground-truth-valid pixel (0.01 < gt < 10 m), "
+          "pooled over all pixels of all frames of a test set: **coverage** (the share a "
+          "method keeps), **outliers** (the share it keeps with |error| > 0.3 m), **MAE@95** "
+          "(the MAE of the 95 % of pixels the method trusts most: ranked by its confidence, or "
+          "all equal for a method without one; none for a method that keeps fewer than 95 %), "
+          "and the MAE and RMSE over the pixels it keeps (**valid**)."),
+         ("- The sparsification table and curve give the MAE at coverage 100 % down to 80 %: "
+          "every comparison below is made at one coverage for both methods."), "",
+         "## Table 1: accuracy, normal test set", ""]
+    L += _accuracy_table(rows, res_n)
+    L += ["", "## Table 1: accuracy, edge-noise test set", ""]
+    L += _accuracy_table(rows, res_e)
+    L += ["", "## MAE (m) against coverage", "",
+          ("MAE over the given share of ground-truth-valid pixels, most trusted first ('-': "
+           "the method keeps fewer pixels than that)."), ""]
+    L += _sparsification_table(rows, res_n, res_e)
+    L += ["", "## Comparisons at equal coverage", ""]
+    L += _comparisons(rows, res_n, "normal") + [""] + _comparisons(rows, res_e, "edge-noise")
+    L += ["", "## Table 2: ablation (giga-tof-paper, l1 loss)", ""]
     if ablation_rows:
-        L += ["", "## Table 2: ablation (giga-tof-paper, l1 loss)", "",
-              ("Every row trained with the same data, schedule (30 x 60 steps) and seed. "
-              "Ablation switches as giga_tof_train.models documents them; ablated models run on "
-              "the torch reference (the engine has no ablation switches), the others reuse "
-              "their Table 1 evaluation."), ""]
-        L += _table(ablation_rows, res_n, res_e)
+        L += [("Every row trained with the same data, schedule and seed; ablated models run on "
+               "the torch reference (the engine has no ablation switches)."), ""]
+        L += _accuracy_table(ablation_rows, res_n)
+    else:
+        L.append("The ablation models are not shipped (their checkpoints are not in the "
+                 f"checkout, under `{RUNS}/<run>/best.safetensors`), so this table has no rows; "
+                 "their training logs are in `training-logs/` (below).")
     L += ["", "## Release form vs paper form, l1 vs release loss", "",
-          ("giga-tof (MODEL.md §4, the authors' code) against giga-tof-paper (§5, the paper's "
-          "equations), and giga-tof trained with eq. (17) (`l1`) against the authors' composite "
-          "loss (`release`). Same data, schedule and seed; the equal-loss form comparison is "
-          "giga-tof (l1 loss) against giga-tof-paper-dvtof (l1)."), ""]
-    compare, seen = [], set()
-    for row in [r for r in rows if r.label in ("giga-tof-dvtof", "giga-tof-paper-dvtof")] + loss_rows:
-        if weights_hash(row.model) not in seen:
-            seen.add(weights_hash(row.model))
-            compare.append(row)
-    L += _table(compare, res_n, res_e)
+          ("giga-tof (MODEL.md §4, the authors' code, trained with their composite loss) "
+           "against giga-tof-paper (§5, the paper's equations, trained with eq. (17), `l1`).")]
+    form = [r for r in rows if r.label in ("giga-tof-dvtof", "giga-tof-paper-dvtof")]
+    if len(form) == 2:
+        L += ["", f"- normal test set: {_compare(form[0].label, form[1].label, res_n)};",
+              f"- edge-noise test set: {_compare(form[0].label, form[1].label, res_e)}."]
+    if loss_rows:
+        L += ["", "Same architecture, l1 against release loss:", ""]
+        L += _accuracy_table(loss_rows, res_n)
+    else:
+        L += ["", ("The l1-loss giga-tof model (the loss comparison) is not shipped; its "
+                   "training log is in `training-logs/` (below).")]
     L += ["", "## Training runs", "",
-          ("| model | arch | loss | ablation | epochs | steps | crop x batch | hours (steps, shared CPU) "
-          "| best val L1 (epoch) |"),
+          ("| run (`training-logs/`) | arch | loss | ablation | epochs | steps | crop x batch "
+           "| hours (shared CPU) | best val L1 (epoch) |"),
           "|---|---|---|---|---|---|---|---|---|"]
-    run_dirs = {**{k: v for k, v in SHIPPED.items()}, **{lbl: d for lbl, d in ABLATION_RUNS},
-                **{f"giga-tof ({k} loss)": d for k, d in LOSS_RUNS.items()}}
-    for row in rows:   # extra model files that are run checkpoints
-        if row.model and Path(row.model).name == "best.safetensors" and row.label not in run_dirs:
-            run_dirs[row.label] = os.path.relpath(Path(row.model).resolve().parent, REPO)
-    for label, d in run_dirs.items():
-        s = run_summary(REPO / d)
-        if s is None or label == "giga-tof (release loss)":   # = giga-tof-dvtof
-            continue
-        L.append(f"| {label} (`{d}`) | {s['arch']} | {s['loss']} | {s['ablation'] or '-'} | "
+    for log_dir in sorted(p for p in project.logs.iterdir() if (p / "log.jsonl").is_file()):
+        s = run_summary(log_dir)
+        shipped = [k for k, v in SHIPPED.items() if v == log_dir.name]
+        label = log_dir.name + (" (shipped)" if shipped else "")
+        L.append(f"| {label} | {s['arch']} | {s['loss']} | {s['ablation'] or '-'} | "
                  f"{s['epochs_done']}/{s['epochs']} | {s['steps']} | {s['crop']} x {s['batch']} | "
-                 f"{s['hours']:.2f} | {s['best_val_l1']:.5f} ({s['best_epoch']}) |")
+                 f"{s['hours']:.2f} | {_fmt(s['best_val_l1'], 5)} ({s['best_epoch']}) |")
     if figures:
         L += ["", "## Figures", "",
-              ("Depth and error maps (one colormap, shared scale) and an x-t slice along a "
-              "fixed row (paper Fig. 6) of noisy, bilateral and the three shipped models, on "
-              "the first test sequence:"), ""]
+              ("The first test sequence: depth and error maps (one colormap, shared scale) and "
+               "an x-t slice along the middle row (paper Fig. 6) of every Table 1 method; and "
+               "MAE against coverage on both test sets:"), ""]
         for p in sorted(Path(figures).glob("*.png")):
-            rel = os.path.relpath(p, Path(path).parent)
-            L.append(f"![{p.stem}]({rel})")
+            L.append(f"![{p.stem}]({os.path.relpath(p, Path(path).parent)})")
     text = "\n".join(L) + "\n"
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
     Path(path).write_text(text)
     return text
 
 
+def write_figures(folder, rows, test, res_n, res_e) -> None:
+    """The first test sequence's figures (evaluation.write_figures, first FIGURE_FRAMES
+    frames, every Table 1 row) and the sparsification curves of both test sets."""
+    from giga_tof_train import evaluation, figures
+
+    click.echo(f"figures of {Path(test).name} -> {folder} ...", err=True)
+    methods = []
+    try:
+        for r in rows:
+            methods.append(evaluation.baseline_method(r.label) if r.model is None else
+                           evaluation.engine_method(r.label, evaluation.open_engine(
+                               r.model, backend=r.backend or "opencl")))
+        sequence = evaluation.read_sequence(evaluation.sequence_folders(test)[0], FIGURE_FRAMES)
+        first = evaluation.evaluate([sequence], methods, keep_first=True).first
+    finally:
+        for m in methods:
+            m.close()
+    evaluation.write_sequence_figures(folder, first)
+    figures.sparsification_figure(
+        {f"{name} test set": {r.label: results[r.label]["sparsification"] for r in rows}
+         for name, results in (("normal", res_n), ("edge-noise", res_e))},
+        Path(folder) / "sparsification.png")
+
+
 @click.group()
-def cli():
+@click.option("--root", default=None, type=click.Path(exists=True, file_okay=False),
+              help="The project checkout [the current folder].")
+@click.pass_context
+def cli(ctx, root):
     """Shipped models and docs/RESULTS.md from the training runs."""
+    ctx.obj = find_project(root)
 
 
 @cli.command("ship")
@@ -326,13 +533,15 @@ def cli():
 @click.option("--edge", "edge", type=click.Path(exists=True, file_okay=False), default=None)
 @click.option("--backend", default="opencl", type=click.Choice(["opencl", "torch"]),
               show_default=True)
-def ship_cmd(run_dir, name, test, edge, backend):
+@click.pass_obj
+def ship_cmd(project, run_dir, name, test, edge, backend):
     """Copy RUN_DIR/best.safetensors into the package as NAME, with its test metrics."""
     best = Path(run_dir) / "best.safetensors"
+    code = code_hash()
     for data in (test, edge):
         if data:
-            evaluate(model_row(name, best, backend), data)
-    click.echo(ship(run_dir, name, cached_metrics(best) or None))
+            evaluate_row(project, model_row(name, best, backend), data, code)
+    click.echo(ship(project, run_dir, name, cached_metrics(project, best) or None))
 
 
 @cli.command("report")
@@ -340,51 +549,41 @@ def ship_cmd(run_dir, name, test, edge, backend):
 @click.option("--edge", "edge", required=True, type=click.Path(exists=True, file_okay=False))
 @click.option("--backend", default="opencl", type=click.Choice(["opencl", "torch"]),
               show_default=True)
-@click.option("--out", "out", default=str(REPO / "docs" / "RESULTS.md"), show_default=True)
-@click.option("--figures", default=None, help="Write eval figures (normal test set) here.")
-@click.option("--refresh", is_flag=True, help="Re-run every evaluation (ignore runs/eval/).")
+@click.option("--out", "out", default=None, help="[ROOT/docs/RESULTS.md]")
+@click.option("--figures", default=None, help="Write the figures (PNG) into this folder.")
+@click.option("--refresh", is_flag=True, help="Evaluate every row again (ignore the cache).")
 @click.argument("extra_models", nargs=-1)
-def report_cmd(test, edge, backend, out, figures, refresh, extra_models):
+@click.pass_obj
+def report_cmd(project, test, edge, backend, out, figures, refresh, extra_models):
     """Evaluate every row and write docs/RESULTS.md. EXTRA_MODELS: more model files as rows."""
-    rows = [Row("noisy", "noisy"), Row("bilateral", "bilateral")]
+    rows = [Row(name, name) for name in BASELINE_ROWS]
     for name in SHIPPED:
-        if (MODELS_DIR / f"{name}.safetensors").is_file():
-            rows.append(model_row(name, name, backend))
+        if (project.models / f"{name}.safetensors").is_file():
+            rows.append(model_row(name, project.models / f"{name}.safetensors", backend))
     for m in extra_models:
         p = Path(m)    # runs/<name>/best.safetensors is labelled by its run folder
-        label = p.parent.name if p.stem in ("best", "last") else p.stem
-        rows.append(model_row(label, m, backend))
-    ablation_rows = []
-    for label, d in ABLATION_RUNS:
-        if (REPO / d / "best.safetensors").is_file():
-            ablation_rows.append(model_row(label, REPO / d / "best.safetensors", "torch"))
-    has_single = any(r.label.startswith("single frame") for r in ablation_rows)
-    # No single-frame GIGA run: glrun-dvtof (same backbone, release GLR) stands in.
-    if ablation_rows and not has_single and (MODELS_DIR / "glrun-dvtof.safetensors").is_file():
-        ablation_rows.insert(0, model_row("single frame (glrun-dvtof)", "glrun-dvtof", backend))
-    if (MODELS_DIR / "giga-tof-paper-dvtof.safetensors").is_file() and ablation_rows:
-        ablation_rows.append(model_row("full GIGA-ToF (paper form)", "giga-tof-paper-dvtof",
-                                       backend))
-    loss_rows = []
-    for loss, d in LOSS_RUNS.items():
-        if (REPO / d / "best.safetensors").is_file():
-            loss_rows.append(model_row(f"giga-tof ({loss} loss)", REPO / d / "best.safetensors",
-                                       backend))
-    res_n, res_e = {}, {}
+        rows.append(model_row(p.parent.name if p.stem in ("best", "last") else p.stem, m, backend))
+    ablation_rows = [model_row(label, project.runs / d / "best.safetensors", "torch")
+                     for label, d in ABLATION_RUNS
+                     if (project.runs / d / "best.safetensors").is_file()]
+    loss_rows = [model_row(f"giga-tof ({loss} loss)", project.runs / d / "best.safetensors",
+                           backend) for loss, d in LOSS_RUNS.items()
+                 if (project.runs / d / "best.safetensors").is_file()]
+    code = code_hash()
+    res_n, res_e, fresh = {}, {}, False
     for row in rows + ablation_rows + loss_rows:
-        res_n[row.label] = evaluate(row, test, refresh)
-        res_e[row.label] = evaluate(row, edge, refresh)
-    if figures and (refresh or not any(Path(figures).glob("*.png"))):
-        write_figures(figures, test, backend)
-    run_dirs = [REPO / d for _, d in ABLATION_RUNS] + [REPO / d for d in LOSS_RUNS.values()]
-    run_dirs += [Path(m).resolve().parent for m in extra_models if Path(m).name == "best.safetensors"]
-    for d in run_dirs:
-        shipped = any(d == (REPO / s).resolve() for s in SHIPPED.values())
-        if (d / "best.safetensors").is_file() and (d / "log.jsonl").is_file() and not shipped:
-            write_run_summary(d, cached_metrics(d / "best.safetensors"))
-    command = "python -m giga_tof_train.results report " + " ".join(sys.argv[2:])
-    text = write_report(out, rows, ablation_rows, loss_rows, res_n, res_e, test, edge, backend,
-                        figures, command)
+        res_n[row.label], new_n = evaluate_row(project, row, test, code, refresh)
+        res_e[row.label], new_e = evaluate_row(project, row, edge, code, refresh)
+        fresh = fresh or new_n or new_e
+    for f in prune_cache(project, code):
+        click.echo(f"removed {project.relative(f)} (evaluated by code that is no longer current)",
+                   err=True)
+    if figures and (fresh or refresh or not (Path(figures) / "sparsification.png").is_file()):
+        write_figures(figures, rows, test, res_n, res_e)
+    out = Path(out) if out else project.root / "docs" / "RESULTS.md"
+    text = write_report(out, project, rows, ablation_rows, loss_rows, res_n, res_e, test, edge,
+                        backend, figures, report_command(test, edge, figures, backend,
+                                                         extra_models))
     click.echo(text)
 
 
