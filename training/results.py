@@ -363,7 +363,7 @@ def _compare(label, other, results) -> str:
     a, b = results[label], results[other]
     c = common_coverage([a, b])
     if c is None:
-        return f"{label} and {other} share no coverage level of 80 % or more."
+        return f"{label} and {other} share no coverage level of 80 % or more"
     va, vb = mae_at(a, c), mae_at(b, c)
     return (f"at {100 * c:.0f} % coverage {label} has MAE {va:.4f} m against {vb:.4f} m for "
             f"{other} ({va / vb:.2f}x)")
@@ -380,10 +380,10 @@ def _comparisons(rows, results, set_name) -> list[str]:
         lines.append(f"- {_compare(best, other, results)};")
     low = [r.label for r in rows if results[r.label]["MAE_at_95"] is None]
     if low:
-        lines.append("- " + ", ".join(f"{k} keeps {_pct(results[k]['coverage'])} of the "
-                                      f"ground-truth-valid pixels" for k in low)
-                     + " (below 95 %: no MAE@95); the comparison with it is made at the "
-                       "highest coverage both methods reach;")
+        lines.append("- keeping fewer than 95 % of the ground-truth-valid pixels, hence without "
+                     "MAE@95: " + ", ".join(f"{k} ({_pct(results[k]['coverage'])})" for k in low)
+                     + "; a comparison with one of them is made at the highest coverage both "
+                       "methods reach;")
     lines.append("- outliers (kept pixels off by more than 0.3 m, share of all ground-truth-"
                  "valid pixels): " + ", ".join(f"{r.label} {_pct(results[r.label]['outliers'], 3)}"
                                               for r in rows) + ".")

@@ -1,5 +1,7 @@
-"""`giga-tof` command line. Commands live one family per module in this package and are
-imported only when invoked, so `giga-tof --help` and a warm start stay fast.
+"""`giga-tof` command line. Commands live one family per module: the engine's (devices,
+denoise, profile) in this package, the torch-side and data commands in giga_tof_train.cli.
+A module is imported only when its command is invoked (or described by --help), so a warm
+start stays fast and the engine's commands load no training code.
 
 Exit codes: 0 ok, 1 failure (one-line error; traceback with --verbose), 2 usage error.
 """

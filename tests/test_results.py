@@ -1,0 +1,78 @@
+"""giga_tof_train.results: the report runs in-process on a checkout named by --root (or the
+current folder), caches every evaluation and reuses it, and drops cache files of old code."""
+import json
+
+import pytest
+from click.testing import CliRunner
+from giga_tof_train import results
+from giga_tof_train.synth import dataset
+
+from giga_tof_cl.errors import InputError
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    root = tmp_path_factory.mktemp("results-data")
+    dataset.write_dataset(root / "d", 2, 1, 2, width=32, height=24)
+    return root / "d"
+
+
+@pytest.fixture
+def checkout(tmp_path):
+    """A checkout without shipped models: the report has the two baseline rows."""
+    root = tmp_path / "checkout"
+    for folder in ("giga_tof_cl/models", "training", "training-logs/some-run"):
+        (root / folder).mkdir(parents=True)
+    (root / "pyproject.toml").write_text("[project]\nname = 'x'\n")
+    record = {"type": "start", "config": {"arch": "glrun", "loss": "l1", "epochs": 1, "crop": 64,
+                                          "batch": 8}, "command": "giga-tof train ..."}
+    val = {"type": "val", "epoch": 0, "val_l1": 0.02}
+    train = {"type": "train", "global_step": 60, "elapsed_s": 36.0}
+    (root / "training-logs/some-run/log.jsonl").write_text(
+        "\n".join(json.dumps(r) for r in (record, train, val)) + "\n")
+    return root
+
+
+def report(checkout, data, *extra):
+    return CliRunner().invoke(results.cli, ["--root", str(checkout), "report", "--test",
+                                            str(data / "test"), "--edge", str(data / "test-edge"),
+                                            *extra])
+
+
+def test_report_evaluates_once_then_reads_the_cache(checkout, data):
+    first = report(checkout, data)
+    assert first.exit_code == 0, first.output
+    text = (checkout / "docs" / "RESULTS.md").read_text()
+    command = (f"python -m giga_tof_train.results report --test {data / 'test'} "
+               f"--edge {data / 'test-edge'}")
+    assert f"    {command}\n" in text                 # the one-line command at the top
+    assert "generator version 3" in text and "| noisy |" in text and "| bilateral |" in text
+    assert "MAE@95" in text and "coverage" in text and "some-run" in text
+    assert "issue" not in text.lower()
+    cached = sorted((checkout / "training-logs" / "eval").glob("*.json"))
+    assert len(cached) == 4                           # 2 methods x 2 test sets
+    entry = json.loads(cached[0].read_text())
+    assert not entry["key"]["data"].startswith(str(checkout))
+    assert {"coverage", "MAE_at_95", "sparsification"} <= set(entry["result"])
+    assert "eval noisy on" in first.stderr
+    again = report(checkout, data)
+    assert again.exit_code == 0 and "eval " not in again.stderr
+    assert (checkout / "docs" / "RESULTS.md").read_text() == text
+    assert sorted((checkout / "training-logs" / "eval").glob("*.json")) == cached
+
+
+def test_cache_files_of_old_code_are_removed(checkout, data):
+    stale = checkout / "training-logs" / "eval" / "noisy-0000000000000000.json"
+    stale.parent.mkdir(parents=True)
+    stale.write_text(json.dumps({"key": {"method": "noisy", "code_sha256": "old"}, "result": {}}))
+    res = report(checkout, data)
+    assert res.exit_code == 0, res.output
+    assert not stale.exists()
+
+
+def test_the_checkout_comes_from_root_or_the_current_folder(tmp_path, checkout, monkeypatch):
+    assert results.find_project(checkout).root == checkout.resolve()
+    monkeypatch.chdir(checkout)
+    assert results.find_project().logs == checkout.resolve() / "training-logs"
+    with pytest.raises(InputError, match="not a giga-tof-cl checkout"):
+        results.find_project(tmp_path)
