@@ -26,7 +26,7 @@ import numpy as np
 
 from giga_tof_cl import tof, tof_ops
 from giga_tof_cl.errors import InputError
-from giga_tof_cl.modelfile import DEFAULT_MODEL, load_model, resolve_model
+from giga_tof_cl.modelfile import DEFAULT_MODEL, MAX_NETWORK_IQ, load_model, resolve_model
 from giga_tof_cl.network import GIGA_ARCHITECTURES, Network
 from giga_tof_cl.runtime import Runtime, get_runtime
 
@@ -46,6 +46,10 @@ def check_network_iq(iq) -> np.ndarray:
         bad = int(np.count_nonzero(~np.isfinite(a)))
         raise InputError(f"network-space I/Q has {bad} non-finite values (NaN/Inf); "
                          f"replace them or use Engine.denoise, which masks them")
+    peak = float(np.max(np.abs(a)))
+    if peak > MAX_NETWORK_IQ:      # modelfile.MAX_NETWORK_IQ: where float32 overflows
+        raise InputError(f"network-space I/Q reaches {peak:.3g}, beyond the engine's range "
+                         f"of +-{MAX_NETWORK_IQ:g} (the network would overflow float32)")
     return a if a.ndim == 4 else a[None]
 
 

@@ -37,6 +37,30 @@ DEFAULT_CONSTANTS = {
     "inner_iterations": 3,   # giga-tof-paper P
     "lambda_max": 10.0,      # giga-tof-paper: Lambda0 = lambda_max sigmoid(.), Lambda <= lambda_max
 }
+# The range each constant may take in a model file: beyond the release values enough to
+# tune, bounded so a tampered file cannot make a frame run for hours (iteration counts at
+# most ten times the release's) or divide by nothing (weights above 0). `window` must be
+# odd too (a centred window).
+CONSTANT_RANGES = {
+    "glr_iterations": (int, 1, 50),
+    "mu_anchor": (float, 1e-6, 1e6),       # beside mu in (0, 1): outside this, float32
+    "window": (int, 1, 31),                # (7 digits) loses one of the two terms
+    "stages": (int, 1, 20),
+    "inner_iterations": (int, 1, 30),
+    "lambda_max": (float, 1e-6, 1e6),
+}
+# Network-space values the engine takes. The GIGA forms' attention takes dot products of
+# 64 features that grow with the input: the shipped models' pass float32's 3.4e38 at
+# |x| ~ 1e19 and the whole output turns NaN (1e18 still finite). 1e12 leaves a factor of
+# 1e3 for a model whose features grow faster, and is still 1e12 times the unit range
+# network space is meant to have.
+MAX_NETWORK_IQ = 1e12
+# The input scale maps sensor counts into network space. At most MAX_NETWORK_IQ over the
+# largest count the engine passes (engine.MAX_SENSOR_IQ, 2^24, uncompanded), so every
+# admissible frame stays in range; at least 1e-18, so one count still maps to a value
+# whose square (the graph weights square feature differences) is a normal float32.
+MIN_INPUT_SCALE = 1e-18
+MAX_INPUT_SCALE = MAX_NETWORK_IQ / 2**24
 # The GLRUN and GIGA-ToF releases consume FLAT/Kinect counts this way (DATA.md).
 RELEASE_INPUT = {"scale": 1.0 / 500.0, "companding": "sqrt"}
 DEFAULT_MODEL = "giga-tof-dvtof"
@@ -62,8 +86,12 @@ def normalize_ablation(ablation) -> list[str] | None:
     """None / "" / a name / "a+b" / a list of names -> sorted list of names, or None."""
     if ablation is None or ablation == "" or ablation == []:
         return None
+    if not isinstance(ablation, (str, list, tuple)):
+        raise ModelFileError(f"ablation must be a name or a list of names, got {ablation!r}")
     names = ablation.split("+") if isinstance(ablation, str) else list(ablation)
     for name in names:
+        if not isinstance(name, str):
+            raise ModelFileError(f"ablation names must be strings, got {name!r}")
         if name not in ABLATIONS:
             raise ModelFileError(f"unknown ablation {name!r} (known: {', '.join(ABLATIONS)})")
     chosen = set(names)
@@ -74,39 +102,71 @@ def normalize_ablation(ablation) -> list[str] | None:
     return sorted(chosen)
 
 
+def _is_number(value) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+def check_constant(name: str, value) -> None:
+    """Raise ModelFileError unless `value` is of the type and in the range CONSTANT_RANGES
+    gives `name`."""
+    kind, low, high = CONSTANT_RANGES[name]
+    if kind is int:
+        if not isinstance(value, int) or isinstance(value, bool):
+            raise ModelFileError(f"constant {name} must be an integer in [{low}, {high}], "
+                                 f"got {value!r}")
+    elif not _is_number(value) or not np.isfinite(value):
+        raise ModelFileError(f"constant {name} must be a finite number in [{low:g}, {high:g}], "
+                             f"got {value!r}")
+    if not low <= value <= high:
+        raise ModelFileError(f"constant {name} = {value!r} is outside [{low:g}, {high:g}]")
+
+
 def check_metadata(meta: dict) -> None:
-    """Raise ModelFileError naming the first problem in a metadata dict."""
+    """Raise ModelFileError naming the first problem in a metadata dict: every value is
+    checked for its type, finiteness and range."""
     if not isinstance(meta, dict):
         raise ModelFileError("model metadata is not a JSON object")
     version = meta.get("format_version")
-    if version != FORMAT_VERSION:
+    if version != FORMAT_VERSION or not isinstance(version, int) or isinstance(version, bool):
         raise ModelFileError(f"unsupported model format_version {version!r} "
                              f"(this version reads {FORMAT_VERSION})")
     arch = meta.get("architecture")
-    if arch not in ARCHITECTURES:
+    if not isinstance(arch, str) or arch not in ARCHITECTURES:
         raise ModelFileError(f"unknown architecture {arch!r} (known: {', '.join(ARCHITECTURES)})")
     inp = meta.get("input")
     if not isinstance(inp, dict):
         raise ModelFileError("model metadata has no 'input' object (scale, companding)")
     scale = inp.get("scale")
-    if not isinstance(scale, (int, float)) or not scale > 0:
-        raise ModelFileError(f"input scale must be a positive number, got {scale!r}")
-    if inp.get("companding") not in COMPANDINGS:
+    if not _is_number(scale) or not MIN_INPUT_SCALE <= scale <= MAX_INPUT_SCALE:
+        raise ModelFileError(f"input scale must be a number in [{MIN_INPUT_SCALE:g}, "
+                             f"{MAX_INPUT_SCALE:g}], got {scale!r}")
+    companding = inp.get("companding")
+    if not isinstance(companding, str) or companding not in COMPANDINGS:
         raise ModelFileError(f"input companding must be one of {COMPANDINGS}, "
-                             f"got {inp.get('companding')!r}")
+                             f"got {companding!r}")
     consts = meta.get("constants")
     if not isinstance(consts, dict):
         raise ModelFileError("model metadata has no 'constants' object")
     for name in DEFAULT_CONSTANTS:
         if name not in consts:
             raise ModelFileError(f"model metadata lacks constant {name!r}")
-    for name in ("glr_iterations", "window", "stages", "inner_iterations"):
-        value = consts[name]
-        if not isinstance(value, int) or value < 1:
-            raise ModelFileError(f"constant {name} must be a positive integer, got {value!r}")
+        check_constant(name, consts[name])
     if consts["window"] % 2 != 1:
         raise ModelFileError(f"constant window must be odd, got {consts['window']}")
     normalize_ablation(meta.get("ablation"))
+    if not isinstance(meta.get("provenance", {}), dict):
+        raise ModelFileError(f"model provenance must be a JSON object, "
+                             f"got {type(meta['provenance']).__name__}")
+
+
+def check_tensor_values(tensors: dict) -> None:
+    """Raise ModelFileError naming the first tensor that is not float32 or not finite."""
+    for name, arr in tensors.items():
+        if arr.dtype != np.float32:
+            raise ModelFileError(f"tensor {name!r} has dtype {arr.dtype}, expected float32")
+        if not np.all(np.isfinite(arr)):
+            bad = int(np.count_nonzero(~np.isfinite(arr)))
+            raise ModelFileError(f"tensor {name!r} has {bad} non-finite values (NaN/Inf)")
 
 
 def expected_shapes(architecture: str, metadata: dict | None = None) -> dict[str, tuple]:
@@ -167,11 +227,33 @@ def save_model(path, tensors: dict, metadata: dict) -> Path:
     return path
 
 
+def _pickle_checkpoint(path: Path) -> bool:
+    """True for a PyTorch pickle checkpoint (torch.save: a zip archive holding data.pkl,
+    or a bare pickle stream), judged by its first bytes and zip listing only."""
+    import zipfile
+
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(4)
+        if head[:2] in (b"\x80\x02", b"\x80\x03", b"\x80\x04", b"\x80\x05"):
+            return True
+        if head == b"PK\x03\x04":
+            with zipfile.ZipFile(path) as z:
+                return any(n == "data.pkl" or n.endswith("/data.pkl") for n in z.namelist())
+    except (OSError, zipfile.BadZipFile):
+        pass
+    return False
+
+
 def load_model(path) -> tuple[dict[str, np.ndarray], dict]:
-    """Read a model file -> (tensors name -> float32 array, metadata), validated."""
+    """Read a model file -> (tensors name -> float32 array, metadata), validated: the
+    metadata by check_metadata, every tensor by check_tensor_values and check_tensors."""
     from safetensors import safe_open
 
     path = resolve_model(path)
+    if _pickle_checkpoint(path):
+        raise ModelFileError(f"{path} is a PyTorch pickle checkpoint, not a model file; "
+                             f"convert it with `giga-tof import {path} -o MODEL.safetensors`")
     try:
         with safe_open(str(path), framework="np") as f:
             header = f.metadata() or {}
@@ -182,13 +264,11 @@ def load_model(path) -> tuple[dict[str, np.ndarray], dict]:
         raise ModelFileError(f"{path}: no '{METADATA_KEY}' metadata in the safetensors header")
     try:
         metadata = json.loads(header[METADATA_KEY])
-    except json.JSONDecodeError as e:
+    except (json.JSONDecodeError, RecursionError) as e:
         raise ModelFileError(f"{path}: metadata is not valid JSON ({e})") from None
     try:
         check_metadata(metadata)
-        for name, arr in tensors.items():
-            if arr.dtype != np.float32:
-                raise ModelFileError(f"tensor {name!r} has dtype {arr.dtype}, expected float32")
+        check_tensor_values(tensors)
         check_tensors(metadata["architecture"], tensors, metadata)
     except ModelFileError as e:
         raise ModelFileError(f"{path}: {e}") from None

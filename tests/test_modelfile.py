@@ -120,3 +120,118 @@ def test_padding_rule():
     np.testing.assert_array_equal(p[:, 7, 7], a[:, 2, 4])        # bottom-right replicates
     np.testing.assert_array_equal(p[:, 1, 5:], np.repeat(a[:, 1, 4:5], 3, axis=1))
     assert pad_to_multiple_of_8(p) is p
+
+
+# ---------------------------------------------------------------- tampered files
+
+def _tampered(tmp_path, arch="glrun", tensors=None, meta=None, edit=None):
+    """A model file written around save_model's checks (as a tampered file would be)."""
+    from safetensors.numpy import save_file
+
+    meta = json.loads(json.dumps(meta or default_metadata(arch)))
+    if edit:
+        edit(meta)
+    path = tmp_path / "tampered.safetensors"
+    save_file(tensors or random_tensors(arch), str(path),
+              metadata={"giga_tof": json.dumps(meta)})
+    return path
+
+
+@pytest.mark.parametrize("value", [np.nan, np.inf, -np.inf])
+def test_load_rejects_non_finite_weights(tmp_path, value):
+    tensors = random_tensors("giga-tof")
+    tensors["attn.conf.weight"][0, 3] = value
+    path = _tampered(tmp_path, "giga-tof", tensors)
+    with pytest.raises(ModelFileError, match=r"tensor 'attn.conf.weight' has 1 non-finite"):
+        load_model(path)
+
+
+def _set(section, key, value):
+    def edit(meta):
+        (meta[section] if section else meta)[key] = value
+    return edit
+
+
+@pytest.mark.parametrize("section,key,value,message", [
+    ("input", "scale", float("inf"), "input scale"),          # json writes Infinity
+    ("input", "scale", float("nan"), "input scale"),
+    ("input", "scale", 1e-300, "input scale"),
+    ("input", "scale", 1e300, "input scale"),
+    ("input", "scale", 0, "input scale"),
+    ("input", "scale", "0.002", "input scale"),
+    ("input", "scale", True, "input scale"),
+    ("input", "companding", ["sqrt"], "companding"),
+    ("constants", "mu_anchor", float("nan"), "constant mu_anchor"),
+    ("constants", "mu_anchor", 0.0, "constant mu_anchor"),
+    ("constants", "mu_anchor", "0.1", "constant mu_anchor"),
+    ("constants", "lambda_max", float("inf"), "constant lambda_max"),
+    ("constants", "lambda_max", -1.0, "constant lambda_max"),
+    ("constants", "glr_iterations", "5", "constant glr_iterations"),
+    ("constants", "glr_iterations", 5.0, "constant glr_iterations"),
+    ("constants", "glr_iterations", True, "constant glr_iterations"),
+    ("constants", "glr_iterations", 10**9, "constant glr_iterations"),
+    ("constants", "stages", 100000, "constant stages"),
+    ("constants", "inner_iterations", 100000, "constant inner_iterations"),
+    ("constants", "window", 10**6 + 1, "constant window"),
+    ("constants", "window", None, "constant window"),
+    (None, "format_version", True, "format_version"),
+    (None, "format_version", "1", "format_version"),
+    (None, "architecture", ["glrun"], "architecture"),
+    (None, "ablation", 5, "ablation"),
+    (None, "ablation", [{"a": 1}], "ablation"),
+    (None, "provenance", "text", "provenance"),
+])
+def test_load_rejects_every_bad_metadata_value_naming_its_key(tmp_path, section, key, value,
+                                                             message):
+    """Each metadata value is checked for type, finiteness and range: an out-of-range
+    stage count would make a frame run for hours, a string where a number belongs raised
+    a raw error, an input scale of 1e-300 or 1e300 gave an all-invalid frame."""
+    arch = "giga-tof-paper" if key in ("stages", "inner_iterations") else "glrun"
+    path = _tampered(tmp_path, arch, edit=_set(section, key, value))
+    with pytest.raises(ModelFileError, match=message):
+        load_model(path)
+
+
+def test_constant_ranges_hold_the_release_values_and_scale_bounds_the_network_range():
+    from giga_tof_cl.engine import MAX_SENSOR_IQ
+    from giga_tof_cl.modelfile import (
+        CONSTANT_RANGES,
+        DEFAULT_CONSTANTS,
+        MAX_INPUT_SCALE,
+        MAX_NETWORK_IQ,
+        MIN_INPUT_SCALE,
+        RELEASE_INPUT,
+    )
+
+    assert set(CONSTANT_RANGES) == set(DEFAULT_CONSTANTS)
+    for name, value in DEFAULT_CONSTANTS.items():
+        _, low, high = CONSTANT_RANGES[name]
+        assert low <= value <= high, name
+    assert MIN_INPUT_SCALE < RELEASE_INPUT["scale"] < MAX_INPUT_SCALE
+    # the largest count the engine passes stays inside the network's range
+    assert MAX_SENSOR_IQ * MAX_INPUT_SCALE <= MAX_NETWORK_IQ
+    assert np.float32(MIN_INPUT_SCALE) ** 2 >= np.finfo(np.float32).tiny
+
+
+def test_deeply_nested_metadata_is_a_model_file_error(tmp_path):
+    from safetensors.numpy import save_file
+
+    path = tmp_path / "nested.safetensors"
+    save_file(random_tensors("glrun"), str(path), metadata={"giga_tof": "[" * 100000})
+    with pytest.raises(ModelFileError, match="not valid JSON"):
+        load_model(path)
+
+
+def test_pytorch_pickle_checkpoint_is_named_with_the_import_command(tmp_path):
+    import pickle
+    import zipfile
+
+    legacy = tmp_path / "legacy.pth"
+    legacy.write_bytes(pickle.dumps({"model_state_dict": {}}, protocol=2))
+    archive = tmp_path / "zipped.pth"         # torch.save's default since 1.6
+    with zipfile.ZipFile(archive, "w") as z:
+        z.writestr("zipped/data.pkl", pickle.dumps({}, protocol=2))
+        z.writestr("zipped/version", "3\n")
+    for path in (legacy, archive):
+        with pytest.raises(ModelFileError, match=r"PyTorch pickle checkpoint.*giga-tof import"):
+            load_model(path)
