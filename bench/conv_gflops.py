@@ -4,7 +4,7 @@ shapes, interleaved in one process (A B A B ...), torch on 2 threads.
 
     .venv/bin/python bench/conv_gflops.py [--size 320x240] [--reps 15] [--calls 20] [--sweep]
 
-Layers are the networks' (MODEL.md §2) at the padded input size: e0-e3, d0, the fused
+Layers are the networks' (docs/MODEL.md §2) at the padded input size: e0-e3, d0, the fused
 guide+mu heads (96 -> 22, 22 -> 22) and giga-tof's reference graph head. A frame launches
 its layers back to back and waits once, so each sample does the same: `--calls`
 back-to-back launches of one layer, one wait. Reported per layer: the median device time

@@ -1,4 +1,4 @@
-"""Wrappers for the GIGA-ToF kernels at H/8 (`kernels/giga.cl`; MODEL.md §4.1-§4.3, §5).
+"""Wrappers for the GIGA-ToF kernels at H/8 (`kernels/giga.cl`; docs/MODEL.md §4.1-§4.3, §5).
 
 The same convention as giga_tof_cl.ops: every wrapper takes device buffers and returns a
 `Launch` (one kernel) or a list of them (an op of several kernels, in order), kernel
@@ -53,9 +53,9 @@ FORMS = ("giga-tof", "giga-tof-paper")
 
 # Exact grids, x as dimension 0 (kernels/common.h). The reference-graph softmax: one
 # work-item per H/8 pixel. The others: one work-item per giga_vector_width(w) consecutive
-# pixels of a row (pad, attention, graph tables, mapped graph) or PROJECT_XT (project),
+# pixels of a row (pad_x, attention, graph_tables, mapped_graph) or PROJECT_XT (project),
 # in work-groups of VECTOR_LOCAL.
-PROJECT_XT = 2     # pixels per work-item of giga_project (giga.cl PROJECT_XT); 4 spills
+PROJECT_XT = 2     # pixels per work-item of project (giga.cl PROJECT_XT); 4 spills
 VECTOR_LOCAL = (1, 1)   # measured: (1..4, 1..2) all within noise; 1 x 1 wastes nothing
 PE_BORDER, QE_BORDER, K_BORDER = 1, 3, 3   # zero borders of the scratch copies (giga.cl)
 
@@ -129,7 +129,7 @@ def project(rt, e3_blk, weight_t, bias, out, h: int, w: int, vw: int | None = No
     _check_buffer(weight_t, FEATURES * FEATURES * F32, "projection weight")
     _check_buffer(bias, FEATURES * F32, "projection bias")
     _check_buffer(out, FEATURES * h * w * F32, "projection output")
-    return _launch(rt, KERNEL_FILE, "giga_project", (e3_blk, weight_t, bias, out, *_hw(h, w)),
+    return _launch(rt, KERNEL_FILE, "project", (e3_blk, weight_t, bias, out, *_hw(h, w)),
                    *_vector_geometry(h, w, PROJECT_XT), {"VW": _vw(w, vw)},
                    (2 * FEATURES * FEATURES * h * w,
                     F32 * (2 * FEATURES * h * w + FEATURES**2)))
@@ -137,7 +137,7 @@ def project(rt, e3_blk, weight_t, bias, out, h: int, w: int, vw: int | None = No
 
 def attention(rt, q, k, k_padded, conf_weight, conf_bias, attn, conf, h: int, w: int,
               self_loop: bool, vw: int | None = None) -> list[Launch]:
-    """7x7 windowed attention and its confidence: a zero-bordered copy of k (giga_pad_x),
+    """7x7 windowed attention and its confidence: a zero-bordered copy of k (pad_x),
     then the attention kernel."""
     _check_size(h, w)
     for buf, name in ((q, "q"), (k, "k")):
@@ -150,11 +150,11 @@ def attention(rt, q, k, k_padded, conf_weight, conf_bias, attn, conf, h: int, w:
     vw = _vw(w, vw)
     kw = padded_width(w, K_BORDER, vw)
     return [
-        _launch(rt, KERNEL_FILE, "giga_pad_x",
+        _launch(rt, KERNEL_FILE, "pad_x",
                 (k, k_padded, *_hw(h, w), np.int32(kw), np.int32(K_BORDER)),
                 *_vector_geometry(h, w, vw, FEATURES), {"VW": vw},
                 (0, F32 * 2 * FEATURES * h * w)),
-        _launch(rt, KERNEL_FILE, "giga_attention",
+        _launch(rt, KERNEL_FILE, "attention",
                 (q, k_padded, conf_weight, conf_bias, attn, conf, *_hw(h, w)),
                 *_vector_geometry(h, w, vw), {"VW": vw, "SELF_LOOP": int(bool(self_loop))},
                 (2 * WINDOW * (FEATURES + 3) * h * w,
@@ -167,14 +167,14 @@ def reference_graph_softmax(rt, r_blk, wc, h: int, w: int) -> Launch:
     _check_size(h, w)
     _check_buffer(r_blk, blk_nbytes(GRAPH_CHANNELS, h, w), "R")
     _check_buffer(wc, GRAPH_CHANNELS * h * w * F32, "reference graph output")
-    return _launch(rt, KERNEL_FILE, "giga_reference_graph_softmax", (r_blk, wc, *_hw(h, w)),
+    return _launch(rt, KERNEL_FILE, "reference_graph_softmax", (r_blk, wc, *_hw(h, w)),
                    (w, h), local_2d(w, h, 32)[:2], None,
                    (4 * GRAPH_CHANNELS * h * w, F32 * 2 * GRAPH_CHANNELS * h * w))
 
 
 def mapped_graph(rt, attn, wc, pe, qe, mapped, h: int, w: int, form: str,
                  vw: int | None = None) -> list[Launch]:
-    """Sparse P Q_c P^T (MODEL.md §4.3 / §5): the Pe / Qe tables, then the two sums."""
+    """Sparse P Q_c P^T (docs/MODEL.md §4.3 / §5): the Pe / Qe tables, then the two sums."""
     if form not in FORMS:
         raise InputError(f"mapped-graph form must be one of {', '.join(FORMS)}, got {form!r}")
     _check_size(h, w)
@@ -187,11 +187,11 @@ def mapped_graph(rt, attn, wc, pe, qe, mapped, h: int, w: int, form: str,
     vw = _vw(w, vw)
     geometry = _vector_geometry(h, w, vw)
     return [
-        _launch(rt, KERNEL_FILE, "giga_graph_tables", (attn, wc, pe, qe, *_hw(h, w)),
+        _launch(rt, KERNEL_FILE, "graph_tables", (attn, wc, pe, qe, *_hw(h, w)),
                 *geometry, {"VW": vw, "W_PLUS_I": int(form == "giga-tof-paper")},
                 (0, F32 * 2 * (WINDOW + GRAPH_CHANNELS) * h * w)),
         # per pixel and component: 49 x 9 products for (P Q_c)[m, .], 9 x 49 for M_c
-        _launch(rt, KERNEL_FILE, "giga_mapped_graph", (pe, qe, mapped, *_hw(h, w)),
+        _launch(rt, KERNEL_FILE, "mapped_graph", (pe, qe, mapped, *_hw(h, w)),
                 *geometry, {"VW": vw},
                 (2 * 2 * 2 * WINDOW * STENCIL_TAPS * h * w,
                  F32 * (WINDOW + 2 * GRAPH_CHANNELS) * h * w)),

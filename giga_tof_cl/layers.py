@@ -1,4 +1,4 @@
-"""The 3x3 convs of the three architectures (MODEL.md §2, §4.1), in one table.
+"""The 3x3 convs of the three architectures (docs/MODEL.md §2, §4.1), in one table.
 
 `CONVS` lists every conv a model file holds weights for, in network order; the model-file
 shape check (`giga_tof_cl.modelfile.expected_shapes`), the engine's build
@@ -12,7 +12,7 @@ from dataclasses import dataclass, replace
 
 ARCHITECTURES = ("glrun", "giga-tof", "giga-tof-paper")
 GIGA_ARCHITECTURES = ("giga-tof", "giga-tof-paper")
-WITH_MU = ("glrun", "giga-tof")         # giga-tof-paper has no mu head (MODEL.md §5)
+WITH_MU = ("glrun", "giga-tof")         # giga-tof-paper has no mu head (docs/MODEL.md §5)
 
 
 @dataclass(frozen=True)
@@ -43,7 +43,7 @@ CONVS = (
     Conv("guide.0", 64, 32, 20, 1, True), Conv("guide.1", 20, 0, 20, 1, False),
     Conv("mu.0", 64, 32, 2, 1, True, architectures=WITH_MU),
     Conv("mu.1", 2, 0, 2, 1, False, architectures=WITH_MU),
-    # the reference graph R of e3(t-1) (MODEL.md §4.1)
+    # the reference graph R of e3(t-1) (docs/MODEL.md §4.1)
     Conv("ref_graph.0", 64, 0, 18, 3, True, architectures=GIGA_ARCHITECTURES),
     Conv("ref_graph.1", 18, 0, 18, 3, False, architectures=GIGA_ARCHITECTURES),
 )

@@ -1,11 +1,11 @@
-"""The three architectures (MODEL.md §2-§5) as kernel sequences over preallocated buffers.
+"""The three architectures (docs/MODEL.md §2-§5) as kernel sequences over preallocated buffers.
 
 A `Network` is built once per (runtime, model, input size): it uploads the weights,
 allocates every buffer and creates every kernel object with its arguments set. A frame
 is then: upload the input, enqueue the chain, download the output once (no host round
 trip inside a frame, no per-frame allocation).
 
-GIGA forms keep per-stream reference state (MODEL.md §6): what the reference frame
+GIGA forms keep per-stream reference state (docs/MODEL.md §6): what the reference frame
 contributes — k = Lk e3(t-1) and W_c = softmax(R(e3(t-1))) — depends on frame t-1 alone,
 and the step that ran frame t-1 computed exactly these from its own e3. So each frame
 computes k and W_c of its *own* e3, the attention and mapped graph read the stream's
@@ -34,7 +34,7 @@ def conv_label(conv) -> str:
 
 
 def decoder_heads(t: dict, with_mu: bool) -> dict:
-    """The guide head g and the mu head mh read the same s1 (MODEL.md §2), so they run as
+    """The guide head g and the mu head mh read the same s1 (docs/MODEL.md §2), so they run as
     one conv pair: heads.0 = [guide.0; mu.0] (96 -> 22; the guide's 20 channels fill two
     16-channel blocks anyway, mu's 2 ride in the padding), heads.1 block-diagonal
     (22 -> 22: guide.1 on channels 0-19, mu.1 on 20-21). The zero cross terms add exact
@@ -352,10 +352,6 @@ class Network:
     def reset(self):
         for s in self._streams.values():
             s["primed"] = False
-
-    @property
-    def allocated(self) -> list:
-        return list(self._owned)
 
     def release(self):
         self.rt.queue.finish()

@@ -225,15 +225,6 @@ def conv3x3(rt, a, b, weights: ConvWeights, out, cin_a: int, cin_b: int, h: int,
 
 
 # ----------------------------------------------------------------------------- resample.cl
-def avgpool2_blk(rt, src, dst, channels: int, h: int, w: int) -> Launch:
-    """2x2 average pooling, BLK (C, h, w) -> BLK (C, h/2, w/2): one work-item per output
-    pixel and 16-channel block."""
-    oh, ow = h // 2, w // 2
-    return _launch(rt, "resample.cl", "avgpool2_blk", (src, dst, i32(h), i32(w)),
-                   (ow, oh, blocks(channels)), local_2d(ow, oh),
-                   work=(4 * channels * oh * ow, F32 * 5 * channels * oh * ow))
-
-
 def upsample_blk(rt, src, dst, channels: int, h: int, w: int, oh: int, ow: int) -> Launch:
     """Bilinear, align_corners=True, BLK (C, h, w) -> BLK (C, oh, ow); per output pixel
     and block."""
@@ -241,22 +232,6 @@ def upsample_blk(rt, src, dst, channels: int, h: int, w: int, oh: int, ow: int) 
                    (src, dst, i32(h), i32(w), i32(oh), i32(ow)),
                    (ow, oh, blocks(channels)), local_2d(ow, oh),
                    work=(8 * channels * oh * ow, F32 * 5 * channels * oh * ow))
-
-
-def upsample_pl(rt, src, dst, channels: int, h: int, w: int, oh: int, ow: int) -> Launch:
-    """Bilinear, align_corners=True, PL (C, h, w) -> PL (C, oh, ow); up2 and up4 are
-    oh = 2h / 4h. Per output pixel and channel."""
-    return _launch(rt, "resample.cl", "upsample_pl",
-                   (src, dst, i32(h), i32(w), i32(oh), i32(ow)),
-                   (ow, oh, channels), local_2d(ow, oh),
-                   work=(8 * channels * oh * ow, F32 * 5 * channels * oh * ow))
-
-
-def up8_pl(rt, src, tmp2, tmp4, dst, channels: int, h: int, w: int) -> list[Launch]:
-    """up8 = up2 three times (MODEL.md §2), through PL temporaries at 2x and 4x."""
-    return [upsample_pl(rt, src, tmp2, channels, h, w, 2 * h, 2 * w),
-            upsample_pl(rt, tmp2, tmp4, channels, 2 * h, 2 * w, 4 * h, 4 * w),
-            upsample_pl(rt, tmp4, dst, channels, 4 * h, 4 * w, 8 * h, 8 * w)]
 
 
 # Separable resampling by tables (resample.cl): the engine's upsampling of PL outputs.
@@ -279,7 +254,7 @@ def bilinear_matrix(n_in: int, n_out: int) -> np.ndarray:
 
 def up_matrix(n: int, factor: int) -> np.ndarray:
     """1-D form of upsample by `factor`: one bilinear step for 2 and 4, and for 8 the
-    composition of three x2 steps (MODEL.md §2 up8). The 2-D operators are tensor products
+    composition of three x2 steps (docs/MODEL.md §2 up8). The 2-D operators are tensor products
     of these, so up8 along y of up8 along x equals up2 three times up to float32 rounding
     (products of the float32 weights are formed in float64, rounded once)."""
     if factor == 8:
@@ -288,15 +263,15 @@ def up_matrix(n: int, factor: int) -> np.ndarray:
 
 
 class ResampleTable:
-    """A 1-D resampling matrix as (index, weight) [n_out][taps] on the device: each row's
-    nonzero entries (at most 2 for a bilinear step, 3 for up8), padded with weight 0."""
+    """A 1-D resampling matrix as (index, weight) [n_out][interp_taps] on the device: each
+    row's nonzero entries (at most 2 for a bilinear step, 3 for up8), padded with weight 0."""
 
     def __init__(self, rt, matrix: np.ndarray):
         n_out = matrix.shape[0]
         nonzero = [np.flatnonzero(row) for row in matrix]
-        self.taps = max(len(nz) for nz in nonzero)
-        index = np.zeros((n_out, self.taps), np.int32)
-        weight = np.zeros((n_out, self.taps), np.float32)
+        self.interp_taps = max(len(nz) for nz in nonzero)
+        index = np.zeros((n_out, self.interp_taps), np.int32)
+        weight = np.zeros((n_out, self.interp_taps), np.float32)
         for o, nz in enumerate(nonzero):
             index[o, :len(nz)] = nz
             index[o, len(nz):] = nz[-1]
@@ -313,7 +288,7 @@ def resample_x(rt, src, rows, table: ResampleTable, channels: int, h: int, w: in
                src_blk: bool = False) -> Launch:
     """x step: PL (or BLK, src_blk) (C, h, w) -> PL rows (C, h, table.n_out). Per output."""
     ow = table.n_out
-    defines = {"TAPS": table.taps}
+    defines = {"INTERP_TAPS": table.interp_taps}
     if src_blk:     # per 16-channel block (contiguous in BLK), XR outputs per work-item
         xr = vector_width(ow)
         args = (src, rows, table.index, table.weight, i32(channels), i32(h), i32(w), i32(ow))
@@ -324,8 +299,8 @@ def resample_x(rt, src, rows, table: ResampleTable, channels: int, h: int, w: in
         grid = (ow, h, channels)
     return _launch(rt, "resample.cl", "resample_x_blk" if src_blk else "resample_x_pl",
                    args, grid, local_2d(grid[0], h, 64), defines,
-                   work=(2 * table.taps * channels * h * ow,
-                         F32 * (table.taps + 1) * channels * h * ow))
+                   work=(2 * table.interp_taps * channels * h * ow,
+                         F32 * (table.interp_taps + 1) * channels * h * ow))
 
 
 def resample_y(rt, rows, dst, table: ResampleTable, channels: int, h: int, w: int,
@@ -337,26 +312,12 @@ def resample_y(rt, rows, dst, table: ResampleTable, channels: int, h: int, w: in
                    (rows, dst, table.index, table.weight, i32(first), i32(step), i32(h),
                     i32(oh), i32(w)),
                    (w // vw, oh, channels), local_2d(w // vw, oh, 64),
-                   {"TAPS": table.taps, "VW": vw},
-                   work=(2 * table.taps * channels * oh * w, F32 * 2 * channels * oh * w))
-
-
-def _layout(rt, name, src, dst, channels, h, w) -> Launch:
-    return _launch(rt, "resample.cl", name, (src, dst, i32(h), i32(w)),
-                   (w, h, channels), local_2d(w, h),
-                   work=(0, F32 * 2 * channels * h * w))
-
-
-def blk_to_pl(rt, src, dst, channels: int, h: int, w: int) -> Launch:
-    return _layout(rt, "blk_to_pl", src, dst, channels, h, w)
-
-
-def pl_to_blk(rt, src, dst, channels: int, h: int, w: int) -> Launch:
-    return _layout(rt, "pl_to_blk", src, dst, channels, h, w)
+                   {"INTERP_TAPS": table.interp_taps, "VW": vw},
+                   work=(2 * table.interp_taps * channels * oh * w, F32 * 2 * channels * oh * w))
 
 
 def pad_edge_pl_to_blk(rt, src, dst, channels, h, w, oh, ow) -> Launch:
-    """MODEL.md §1 padding of the network input: PL (C, h, w) -> BLK (C, oh, ow) (oh, ow
+    """docs/MODEL.md §1 padding of the network input: PL (C, h, w) -> BLK (C, oh, ow) (oh, ow
     from giga_tof_cl.padding.padded_size), bottom/right edge replication."""
     return _launch(rt, "resample.cl", "pad_edge_pl_to_blk",
                    (src, dst, i32(channels), i32(h), i32(w), i32(oh), i32(ow)),
@@ -410,7 +371,7 @@ def sigmoid_pl(rt, src, dst, n: int, src_offset: int = 0) -> Launch:
 
 def glr_iteration(rt, x, x0, mu, kernel, bias, out, h, w, anchor: float, add_bias: bool,
                   bias_group: int = 10, bias_offset: int = 9) -> Launch:
-    """One GLR iteration of MODEL.md §3 for both components; `bias` is the guide G whose
+    """One GLR iteration of docs/MODEL.md §3 for both components; `bias` is the guide G whose
     channel bias_group c + bias_offset is added when add_bias (the last iteration).
     Per VW pixels and component."""
     return _glr(rt, "glr_iteration",
@@ -447,7 +408,7 @@ def glr_fused(rt, x0, mu, kernel, bias, out, scratch, h, w, anchor: float, itera
                    (bands, 2), (1, 1), {"VW": vector_width(w), "BAND": band}, work)
 
 
-def _up_rows_args(rows, flag="UP_ROWS", taps="YT"):
+def _up_rows_args(rows, flag="UP_ROWS", taps_define="YT"):
     """Kernel arguments and defines for an upsampled input of the glr.cl kernels: rows =
     None (the input at full resolution) or (table, hr): the input is x-resampled rows
     (C, hr, W) and the y table finishes the upsampling inside the kernel. UP_ROWS: the
@@ -455,7 +416,7 @@ def _up_rows_args(rows, flag="UP_ROWS", taps="YT"):
     if rows is None:
         return (None, None, i32(0)), {flag: 0}
     table, hr = rows
-    return (table.index, table.weight, i32(hr)), {flag: 1, taps: table.taps}
+    return (table.index, table.weight, i32(hr)), {flag: 1, taps_define: table.interp_taps}
 
 
 def _g_rows_args(g_rows):
@@ -463,7 +424,7 @@ def _g_rows_args(g_rows):
 
 
 def fuse_release(rt, G, conf, mapped, kernel, h, w, rows=None, g_rows=None) -> Launch:
-    """giga-tof fusion (MODEL.md §4.4) at full resolution: kernel [2][9] from the guide's
+    """giga-tof fusion (docs/MODEL.md §4.4) at full resolution: kernel [2][9] from the guide's
     tap logits, up8(conf) [1] and up8(mapped) [2][9] (or their x-resampled rows, `rows`,
     and G's, `g_rows`, as in _up_rows_args)."""
     table_args, defines = _up_rows_args(rows)
@@ -490,7 +451,7 @@ def softplus(v: float) -> float:
 
 
 def paper_lambda(rt, x, lam_out, component: int, lam_c: float, lambda_max: float, h, w) -> Launch:
-    """Lambda of a later stage for one component (MODEL.md §5) from the GLR state x [2],
+    """Lambda of a later stage for one component (docs/MODEL.md §5) from the GLR state x [2],
     strength 2 softplus(lam_c) precomputed here (a weight, constant per engine)."""
     strength = np.float32(2.0) * np.float32(softplus(lam_c))
     return _glr(rt, "paper_lambda",
@@ -536,7 +497,7 @@ def paper_glr_fused(rt, x, weights, degree, lam, out, scratch, component: int, h
 
 def paper_glr(rt, y, weights, degree, lambda0, lam, out, h, w, inner_iterations: int,
               lambda_max: float, scratch, band_scratch=None, band: int = GLR_BAND) -> list:
-    """giga-tof-paper unrolled GLR, eq. (14)-(15) (MODEL.md §5, schedule as
+    """giga-tof-paper unrolled GLR, eq. (14)-(15) (docs/MODEL.md §5, schedule as
     giga_tof_train.models.glr_paper): R = 1 + len(lam) stages, components I then Q, P inner
     iterations each. `out` [2][h][w] holds the GLR state x (x^0 = y, updated per component);
     scratch = three [2][h][w] buffers (two inner-iteration planes, the later stages' Lambda).

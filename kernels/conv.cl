@@ -1,5 +1,5 @@
 /* 3x3 convolution, stride 1, zero padding 1, with bias and optional LeakyReLU fused
- * (MODEL.md §2). Input and output in the blocked layout BLK [C/16][H+2][W+2][16] whose
+ * (docs/MODEL.md §2). Input and output in the blocked layout BLK [C/16][H+2][W+2][16] whose
  * zero border supplies the padding, so the inner loop has no bounds checks.
  *
  * The input is the channel concatenation cat(a, b) of two BLK tensors of the same size
@@ -16,10 +16,10 @@
  *   NB            16-channel output blocks per work-item
  *   XT            pixels per work-item along x
  *   LRELU         1: LeakyReLU after the bias
- *   POOL          1: also write the 2x2 average pooling of the output (MODEL.md §2: the
+ *   POOL          1: also write the 2x2 average pooling of the output (docs/MODEL.md §2: the
  *                 encoder's pool follows e0.1, e1.1, e2.1) to `pooled` (BLK at H/2 x
  *                 W/2): work-item (tx, y, g) then computes rows 2y and 2y + 1 and sums
- *                 each 2x2 window in the pool kernel's order (row by row, then x 1/4).
+ *                 each 2x2 window in torch's avg_pool2d order (row by row, then x 1/4).
  *                 Needs XT and W even.
  *   STORE_FULL    0: with POOL, do not write the full-resolution output (e0 is read by
  *                 nothing but its pool)

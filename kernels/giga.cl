@@ -1,4 +1,4 @@
-/* GIGA-ToF operators at H/8 (MODEL.md §4.1-§4.3 and §5): the per-pixel projections
+/* GIGA-ToF operators at H/8 (docs/MODEL.md §4.1-§4.3 and §5): the per-pixel projections
  * q = Lq e3(t), k = Lk e3(t-1), the 7x7 windowed attention with its confidence, the
  * reference-graph softmax, and the sparse mapped-graph composition M_c = P Q_c P^T.
  *
@@ -11,14 +11,14 @@
  * copies with a zero border (written by the wrappers), so the inner loops have no bounds
  * checks; out-of-image rows are skipped as a whole. No fma/mad/select/vloadN builtins:
  * plain a * b + c, ternaries, and an under-aligned vector type for unaligned access.
- * Loops over stencil positions and accumulators are `#pragma unroll`ed: PoCL does not
- * unroll them itself, and without it every accumulator array lives in memory (a load and
- * a store around each multiply-add).
+ * Loops over stencil positions and accumulators are unrolled (`_Pragma("unroll")`, the
+ * form kernels/common.h names): PoCL does not unroll them itself, and without it every
+ * accumulator array lives in memory (a load and a store around each multiply-add).
  *
  * Defines:
  *   VW        vector width in pixels (8 or 16; default 8).
- *   SELF_LOOP (giga_attention)  1: a'(m, 24) += 1 (release `giga-tof`); 0: paper form.
- *   W_PLUS_I  (giga_graph_tables) 1: Q_c from W_c with +1 on its centre tap d = 4, the
+ *   SELF_LOOP (attention)  1: a'(m, 24) += 1 (release `giga-tof`); 0: paper form.
+ *   W_PLUS_I  (graph_tables) 1: Q_c from W_c with +1 on its centre tap d = 4, the
  *             paper's A (W + I) A^T, eq. (5); 0: release form (P Q_c P^T from a').
  */
 
@@ -29,7 +29,6 @@
 #define WIN_CENTRE 24
 #define TAP_R 1              /* graph stencil radius (3 x 3) */
 #define TAP_SIDE 3
-#define TAPS 9
 #define TAP_CENTRE 4
 #define BOX_R (WIN_R + TAP_R) /* (P Q)[m, v] is non-zero only for v within 4 of m */
 #define BOX_SIDE (2 * BOX_R + 1)
@@ -85,7 +84,7 @@ inline void store_row(__global float *p, floatv v, int n)
 
 inline int clamp_coord(int v, int n) { return v < 0 ? 0 : (v > n - 1 ? n - 1 : v); }
 
-/* The clamped-assignment rule (MODEL.md §4.3) along one axis. Row-major enumeration
+/* The clamped-assignment rule (docs/MODEL.md §4.3) along one axis. Row-major enumeration
  * makes the rule separable: the LAST window index that maps centre c to the in-image
  * coordinate v (of an axis of n pixels) is the largest offset o in [-r, r] with
  * clamp(c + o) = v. On the last row/column every offset >= v - c clamps there, so the
@@ -101,34 +100,26 @@ inline int last_index(int c, int v, int n, int r)
 }
 
 /* ---------------------------------------------------------------------------------
- * y = W x + b per pixel, 64 -> 64, W stored [out, in] (MODEL.md §4.2: q = Lq e3(t),
+ * y = W x + b per pixel, 64 -> 64, W stored [out, in] (docs/MODEL.md §4.2: q = Lq e3(t),
  * k = Lk e3(t-1)). Input in the blocked layout, output planar [64][h][w].
- * Vectorised over output channels: giga_transpose_weight first makes W^T ([in][out]),
- * so each input value, broadcast, multiplies 4 float16 columns of 16 outputs; each
- * work-item does PROJECT_XT pixels along x to reuse those 4 weight vectors (PoCL splits a
- * float16 into two 256-bit registers: 4 x 2 accumulators fit, 4 x 4 spill). */
+ * Vectorised over output channels: the wrapper uploads W^T ([in][out]) once
+ * (giga_ops.project_weight), so each input value, broadcast, multiplies 4 float16
+ * columns of 16 outputs; each work-item does PROJECT_XT pixels along x to reuse those 4
+ * weight vectors (PoCL splits a float16 into two 256-bit registers: 4 x 2 accumulators
+ * fit, 4 x 4 spill). */
 #define PROJECT_XT 2
 
-__kernel void giga_transpose_weight(__global const float *restrict weight, /* [64][64] */
-                                    __global float *restrict weight_t)     /* [64][64] */
-{
-    const int i = get_global_id(0), o = get_global_id(1);
-    weight_t[i * FEATURES + o] = weight[o * FEATURES + i];
-}
-
-__kernel void giga_project(__global const float *restrict e3,         /* BLK [4][h+2][w+2][16] */
-                           __global const float16 *restrict weight_t, /* [64 in][4 x 16 out] */
-                           __global const float16 *restrict bias,     /* [64] = 4 x 16 */
-                           __global float *restrict out,              /* PL [64][h][w] */
-                           const int h, const int w)
+__kernel void project(__global const float *restrict e3,         /* BLK [4][h+2][w+2][16] */
+                      __global const float16 *restrict weight_t, /* [64 in][4 x 16 out] */
+                      __global const float16 *restrict bias,     /* [64] = 4 x 16 */
+                      __global float *restrict out,              /* PL [64][h][w] */
+                      const int h, const int w)
 {
     const int x0 = get_global_id(0) * PROJECT_XT, y = get_global_id(1);
-    if (x0 >= w || y >= h)
-        return;
     float16 acc[4][PROJECT_XT];
-#pragma unroll
+_Pragma("unroll")
     for (int b = 0; b < 4; b++)
-#pragma unroll
+_Pragma("unroll")
         for (int p = 0; p < PROJECT_XT; p++)
             acc[b][p] = bias[b];
     /* pixels past the row's end read the border and the next row: in bounds, discarded */
@@ -138,7 +129,7 @@ __kernel void giga_project(__global const float *restrict e3,         /* BLK [4]
         for (int ci = 0; ci < 16; ci++) {
             __global const float16 *wt = weight_t + 4 * (16 * cb + ci);
             const float16 w0 = wt[0], w1 = wt[1], w2 = wt[2], w3 = wt[3];
-#pragma unroll
+_Pragma("unroll")
             for (int p = 0; p < PROJECT_XT; p++) {
                 const float v = px[16 * p + ci];
                 acc[0][p] += w0 * v;
@@ -148,11 +139,11 @@ __kernel void giga_project(__global const float *restrict e3,         /* BLK [4]
             }
         }
     }
-#pragma unroll
+_Pragma("unroll")
     for (int p = 0; p < PROJECT_XT; p++) {
         if (x0 + p < w) {
             float s[FEATURES];
-#pragma unroll
+_Pragma("unroll")
             for (int b = 0; b < 4; b++)
                 *(float16_u *)(s + 16 * b) = acc[b][p];
             for (int o = 0; o < FEATURES; o++)
@@ -165,34 +156,30 @@ __kernel void giga_project(__global const float *restrict e3,         /* BLK [4]
  * Zero-bordered copy along x: dst[c][y][border + x] = src[c][y][x] (PL [C][h][w] ->
  * [C][h][dst_w]). dst's border and slack are zero from allocation; only the interior is
  * written. One work-item per VW pixels of a row of a channel. */
-__kernel void giga_pad_x(__global const float *restrict src,
-                         __global float *restrict dst,
-                         const int h, const int w, const int dst_w, const int border)
+__kernel void pad_x(__global const float *restrict src,
+                    __global float *restrict dst,
+                    const int h, const int w, const int dst_w, const int border)
 {
     const int x0 = get_global_id(0) * VW, y = get_global_id(1), c = get_global_id(2);
-    if (x0 >= w || y >= h)
-        return;
     const int n = w - x0;
     store_row(dst + (c * h + y) * dst_w + border + x0, load_row(src + PL(c, y, x0, h, w), n), n);
 }
 
 /* ---------------------------------------------------------------------------------
- * Windowed attention (MODEL.md §4.2). l(m, j) = <q(m), k(m + off_j)> / 8 with k = 0
+ * Windowed attention (docs/MODEL.md §4.2). l(m, j) = <q(m), k(m + off_j)> / 8 with k = 0
  * outside the image (logit 0 there, no bias); conf(m) = sigmoid(La . l(m, :) + ba)
  * over the 49 pre-softmax logits in order j; a(m, :) = softmax over all 49 logits,
  * outside positions included; SELF_LOOP adds 1 at the centre j = 24.
- * k comes zero-bordered along x (giga_pad_x, border 3); rows outside are skipped. */
-__kernel void giga_attention(__global const float *restrict q,       /* PL [64][h][w] */
-                             __global const float *restrict kpad,    /* [64][h][PADDED_W(w, 3)] */
-                             __global const float *restrict la_w,    /* [49] */
-                             __global const float *restrict la_b,    /* [1] */
-                             __global float *restrict attn,          /* PL [49][h][w] */
-                             __global float *restrict conf,          /* PL [1][h][w] */
-                             const int h, const int w)
+ * k comes zero-bordered along x (pad_x, border 3); rows outside are skipped. */
+__kernel void attention(__global const float *restrict q,       /* PL [64][h][w] */
+                        __global const float *restrict kpad,    /* [64][h][PADDED_W(w, 3)] */
+                        __global const float *restrict la_w,    /* [49] */
+                        __global const float *restrict la_b,    /* [1] */
+                        __global float *restrict attn,          /* PL [49][h][w] */
+                        __global float *restrict conf,          /* PL [1][h][w] */
+                        const int h, const int w)
 {
     const int x0 = get_global_id(0) * VW, y = get_global_id(1);
-    if (x0 >= w || y >= h)
-        return;
     const int n = w - x0, plane = h * w;
     const int kw = PADDED_W(w, WIN_R), kplane = h * kw;
     floatv qv[FEATURES];
@@ -202,7 +189,7 @@ __kernel void giga_attention(__global const float *restrict q,       /* PL [64][
     floatv logit[WIN_SIZE];
     for (int dy = -WIN_R; dy <= WIN_R; dy++) {
         floatv acc[WIN_SIDE];
-#pragma unroll
+_Pragma("unroll")
         for (int i = 0; i < WIN_SIDE; i++)
             acc[i] = 0.0f;
         if (y + dy >= 0 && y + dy < h) {
@@ -210,12 +197,12 @@ __kernel void giga_attention(__global const float *restrict q,       /* PL [64][
             __global const float *krow = kpad + (y + dy) * kw + x0;
             for (int c = 0; c < FEATURES; c++, krow += kplane) {
                 const floatv qc = qv[c];
-#pragma unroll
+_Pragma("unroll")
                 for (int i = 0; i < WIN_SIDE; i++)
                     acc[i] += qc * load_v(krow + i);
             }
         }
-#pragma unroll
+_Pragma("unroll")
         for (int i = 0; i < WIN_SIDE; i++)
             logit[WIN_SIDE * (dy + WIN_R) + i] = acc[i] * 0.125f; /* / sqrt(64) */
     }
@@ -243,17 +230,15 @@ __kernel void giga_attention(__global const float *restrict q,       /* PL [64][
 }
 
 /* ---------------------------------------------------------------------------------
- * Reference graph (MODEL.md §4.1): W_c = softmax over taps of R[:, 9c : 9c+9], c = 0, 1.
+ * Reference graph (docs/MODEL.md §4.1): W_c = softmax over taps of R[:, 9c : 9c+9], c = 0, 1.
  * R is the 18-channel conv output in the blocked layout; W is planar [18][h][w].
  * One work-item per pixel; the 18 values are one float16 (taps 0..15) and a float2
  * (16, 17), so the exponentials run as two vector calls. */
-__kernel void giga_reference_graph_softmax(__global const float *restrict r, /* BLK 18 ch */
-                                           __global float *restrict wc,      /* PL [18][h][w] */
-                                           const int h, const int w)
+__kernel void reference_graph_softmax(__global const float *restrict r, /* BLK 18 ch */
+                                      __global float *restrict wc,      /* PL [18][h][w] */
+                                      const int h, const int w)
 {
     const int x = get_global_id(0), y = get_global_id(1);
-    if (x >= w || y >= h)
-        return;
     const float16 lo = *(__global const float16 *)(r + BLK(0, y, x, h, w));
     const float2 hi = *(__global const float2 *)(r + BLK(16, y, x, h, w));
     float top0 = lo.s0, top1 = lo.s9;
@@ -279,13 +264,13 @@ __kernel void giga_reference_graph_softmax(__global const float *restrict r, /* 
     *(float16_u *)e = exp(lo - shift);
     *(float2_u *)(e + 16) = exp(hi - top1);
     float total0 = 0.0f, total1 = 0.0f;
-#pragma unroll
+_Pragma("unroll")
     for (int d = 0; d < TAPS; d++) {
         total0 += e[d];
         total1 += e[TAPS + d];
     }
     const float inv0 = 1.0f / total0, inv1 = 1.0f / total1;
-#pragma unroll
+_Pragma("unroll")
     for (int d = 0; d < TAPS; d++) {
         wc[PL(d, y, x, h, w)] = e[d] * inv0;
         wc[PL(TAPS + d, y, x, h, w)] = e[TAPS + d] * inv1;
@@ -293,7 +278,7 @@ __kernel void giga_reference_graph_softmax(__global const float *restrict r, /* 
 }
 
 /* ---------------------------------------------------------------------------------
- * Mapped graph (MODEL.md §4.3; paper form §5, eq. (5)), without dense matrices.
+ * Mapped graph (docs/MODEL.md §4.3; paper form §5, eq. (5)), without dense matrices.
  *
  * Relative to a node, both sparse matrices become per-offset tables ("effective" P, Q):
  *     Pe[o](m)   = P[m, m + o]     = a(m, jlast(m, m + o)),  o in the 7x7 window,
@@ -304,8 +289,8 @@ __kernel void giga_reference_graph_softmax(__global const float *restrict r, /* 
  *     M_c[m, n]         = sum_b (P Q_c)[m, m + b] Pe[b - (n - m)](n),
  * and for tap d, n = clamp(m + off_d): mapped_c(m, d) = M_c[m, n], or 0 where
  * Q_c[m, n] = Qe_c[n - m](m) = 0 (a softmax weight that underflowed to 0).
- * giga_graph_tables builds Pe and Qe once (zero-bordered, so every read of a neighbour
- * is in bounds and needs no check); giga_mapped_graph does the two sums on VW pixels at
+ * graph_tables builds Pe and Qe once (zero-bordered, so every read of a neighbour
+ * is in bounds and needs no check); mapped_graph does the two sums on VW pixels at
  * once, for all 9 unclamped offsets n - m, and picks the clamped one per lane. */
 
 #define PE_BORDER 1  /* Pe is read at n = m + (-1..1) */
@@ -320,15 +305,13 @@ inline floatv assign_x(floatv plain, floatv last, intv vx, int w)
     return ((vx < 0) | (vx >= w)) ? (floatv)0.0f : v;
 }
 
-__kernel void giga_graph_tables(__global const float *restrict attn,  /* PL [49][h][w]: a' or a */
-                                __global const float *restrict wc,    /* PL [18][h][w] */
-                                __global float *restrict pe,          /* [49][h+2][PADDED_W(w, 1)] */
-                                __global float *restrict qe,          /* [18][h+6][PADDED_W(w, 3)] */
-                                const int h, const int w)
+__kernel void graph_tables(__global const float *restrict attn,  /* PL [49][h][w]: a' or a */
+                           __global const float *restrict wc,    /* PL [18][h][w] */
+                           __global float *restrict pe,          /* [49][h+2][PADDED_W(w, 1)] */
+                           __global float *restrict qe,          /* [18][h+6][PADDED_W(w, 3)] */
+                           const int h, const int w)
 {
     const int x0 = get_global_id(0) * VW, y = get_global_id(1);
-    if (x0 >= w || y >= h)
-        return;
     const int n = w - x0;
     const intv xs = x0 + LANES;
     const int pw = PADDED_W(w, PE_BORDER), qw = PADDED_W(w, QE_BORDER);
@@ -371,14 +354,12 @@ __kernel void giga_graph_tables(__global const float *restrict attn,  /* PL [49]
     }
 }
 
-__kernel void giga_mapped_graph(__global const float *restrict pe,  /* giga_graph_tables' */
-                                __global const float *restrict qe,
-                                __global float *restrict mapped,    /* PL [18][h][w] */
-                                const int h, const int w)
+__kernel void mapped_graph(__global const float *restrict pe,  /* graph_tables' */
+                           __global const float *restrict qe,
+                           __global float *restrict mapped,    /* PL [18][h][w] */
+                           const int h, const int w)
 {
     const int x0 = get_global_id(0) * VW, my = get_global_id(1);
-    if (x0 >= w || my >= h)
-        return;
     const int n = w - x0, plane = h * w;
     const int pw = PADDED_W(w, PE_BORDER), pplane = (h + 2 * PE_BORDER) * pw;
     const int qw = PADDED_W(w, QE_BORDER), qplane = (h + 2 * QE_BORDER) * qw;
@@ -391,25 +372,25 @@ __kernel void giga_mapped_graph(__global const float *restrict pe,  /* giga_grap
         floatv box[BOX_SIDE * BOX_SIDE];
         for (int by = 0; by < BOX_SIDE; by++) {
             floatv row[BOX_SIDE];
-#pragma unroll
+_Pragma("unroll")
             for (int i = 0; i < BOX_SIDE; i++)
                 row[i] = 0.0f;
             for (int ty = 0; ty < TAP_SIDE; ty++) {
                 const int oy = by - ty, uy = my + oy - WIN_R;
                 if (oy < 0 || oy >= WIN_SIDE || uy < 0 || uy >= h)
                     continue; /* Pe[o](m) = 0: u outside the image */
-#pragma unroll
+_Pragma("unroll")
                 for (int ox = 0; ox < WIN_SIDE; ox++) {
                     const floatv p = load_v(pe_at + (WIN_SIDE * oy + ox) * pplane + my * pw);
                     /* Qe_c[t](u) at u = (uy, x0 + ox - 3): padded x0 + ox */
                     __global const float *qu = qc + (uy + QE_BORDER) * qw + x0 + ox
                                                + TAP_SIDE * ty * qplane;
-#pragma unroll
+_Pragma("unroll")
                     for (int tx = 0; tx < TAP_SIDE; tx++)
                         row[ox + tx] += p * load_v(qu + tx * qplane);
                 }
             }
-#pragma unroll
+_Pragma("unroll")
             for (int i = 0; i < BOX_SIDE; i++)
                 box[BOX_SIDE * by + i] = row[i];
         }
@@ -424,7 +405,7 @@ __kernel void giga_mapped_graph(__global const float *restrict pe,  /* giga_grap
                         __global const float *pn = pe_at + (my + dy) * pw + dx
                                                    + WIN_SIDE * oy * pplane;
                         const floatv *b = box + BOX_SIDE * (dy + TAP_R + oy) + dx + TAP_R;
-#pragma unroll
+_Pragma("unroll")
                         for (int ox = 0; ox < WIN_SIDE; ox++)
                             acc += b[ox] * load_v(pn + ox * pplane);
                     }

@@ -1,4 +1,4 @@
-/* Graph construction and the unrolled GLR at full resolution (MODEL.md §3, §4.4, §5).
+/* Graph construction and the unrolled GLR at full resolution (docs/MODEL.md §3, §4.4, §5).
  *
  * All tensors planar PL [C][H][W]; per-pixel 3x3 stencils as [2][9][H][W] (component,
  * tap). Taps are row-major, tap d = 3(dy+1) + (dx+1); a tap reads zero outside the image.
@@ -14,8 +14,6 @@
  * glr_iteration is one GLR iteration per launch; glr_fused runs all of them in one
  * launch over row bands with halos (see there).
  */
-
-#define TAPS 9
 
 #if VW == 8
 typedef float8 floatv;
@@ -36,10 +34,12 @@ typedef float floatv;
 inline floatv sigmoid_v(floatv x) { return 1.0f / (1.0f + exp(-x)); }
 
 /* Upsampled inputs read through their x-resampled rows (C, hr, W) (resample.cl
- * resample_x_*) and a y table (index, weight) [H][taps]: the y step of the separable
+ * resample_x_*) and a y table (index, weight) [H][interp_taps]: the y step of the separable
  * upsampling is done here, so the full-resolution tensor is never written.
- *   UP_ROWS = 1: up8(conf), up8(mapped) of the fusion kernels (MODEL.md §4.4), YT taps;
- *   G_ROWS = 1:  the guide G = up2(heads) (its tap logits and Lambda0 logits), GT taps.
+ *   UP_ROWS = 1: up8(conf), up8(mapped) of the fusion kernels (docs/MODEL.md §4.4),
+ *                YT interpolation taps;
+ *   G_ROWS = 1:  the guide G = up2(heads) (its tap logits and Lambda0 logits), GT
+ *                interpolation taps.
  * With 0 they read full-resolution PL tensors. */
 #ifndef UP_ROWS
 #define UP_ROWS 0
@@ -48,12 +48,12 @@ inline floatv sigmoid_v(floatv x) { return 1.0f / (1.0f + exp(-x)); }
 #define G_ROWS 0
 #endif
 inline floatv up_rows(__global const float *plane, __global const int *index,
-                      __global const float *weight, const int taps, int y, int x, int W)
+                      __global const float *weight, const int interp_taps, int y, int x, int W)
 {
-    floatv s = weight[y * taps] * V(plane + index[y * taps] * W + x);
+    floatv s = weight[y * interp_taps] * V(plane + index[y * interp_taps] * W + x);
     _Pragma("unroll")
-    for (int t = 1; t < taps; ++t)
-        s += weight[y * taps + t] * V(plane + index[y * taps + t] * W + x);
+    for (int t = 1; t < interp_taps; ++t)
+        s += weight[y * interp_taps + t] * V(plane + index[y * interp_taps + t] * W + x);
     return s;
 }
 #if UP_ROWS
@@ -112,7 +112,7 @@ __kernel void stencil_softmax(__global const float *restrict logits,
         V_OUT(stencil + (c * TAPS + d) * hw + p) = k[d];
 }
 
-/* Elementwise logistic over n floats from in + offset: mu = sigmoid(up2(mh)) (MODEL.md §2).
+/* Elementwise logistic over n floats from in + offset: mu = sigmoid(up2(mh)) (docs/MODEL.md §2).
  * Work-item i handles floats VW i .. VW i + VW - 1 (n a multiple of VW). */
 __kernel void sigmoid_pl(__global const float *restrict in, __global float *restrict out,
                          const int offset)
@@ -146,7 +146,7 @@ inline floatv stencil_sum(__global const float *k, __global const float *f_rows,
     return s;
 }
 
-/* One GLR iteration of glrun / giga-tof (MODEL.md §3), both components:
+/* One GLR iteration of glrun / giga-tof (docs/MODEL.md §3), both components:
  *     f(q)   = (mu(q) x(q) + anchor x0(q)) / (mu(q) + anchor)
  *     out(p) = sum_d kernel_d(p) f(p + off_d)          (f = 0 outside the image)
  * and on the last iteration (add_bias) out += bias[bias_group c + bias_offset].
@@ -240,7 +240,7 @@ __kernel void glr_fused(__global const float *restrict x0,      /* [2][H][W] */
 }
 #endif
 
-/* giga-tof fusion at full resolution (MODEL.md §4.4):
+/* giga-tof fusion at full resolution (docs/MODEL.md §4.4):
  *     K = softmax(G taps of c) + conf * mapped_c,  kernel_c = K / max(sum_d K, 1e-10). */
 __kernel void fuse_release(__global const float *restrict G,        /* [20][H][W] */
                            __global const float *restrict conf,     /* [1][H][W] = up8(conf) */
@@ -266,7 +266,7 @@ __kernel void fuse_release(__global const float *restrict G,        /* [20][H][W
         V_OUT(stencil + (c * TAPS + d) * hw + p) = k[d] / s;
 }
 
-/* giga-tof-paper fused graph, eq. (6), and the stage-1 Lambda (MODEL.md §5):
+/* giga-tof-paper fused graph, eq. (6), and the stage-1 Lambda (docs/MODEL.md §5):
  *     Wt_c = up8(conf) up8(mapped_c) + softmax(G taps of c),  Dt_c = sum_d Wt_c[d],
  *     Lambda0_c = lambda_max sigmoid(G[10c + 9]). */
 __kernel void fuse_paper(__global const float *restrict G,
@@ -295,7 +295,7 @@ __kernel void fuse_paper(__global const float *restrict G,
     V_OUT(lambda0 + c * hw + p) = lambda_max * sigmoid_v(G_IN(G, 10 * c + 9));
 }
 
-/* Lambda of a later stage, eq. (15) as MODEL.md §5 writes it, for component c:
+/* Lambda of a later stage, eq. (15) as docs/MODEL.md §5 writes it, for component c:
  *     L = min(lambda_max, strength (xI^2 + xQ^2) / (o^2 + 1e-3)),  strength = 2 softplus(lam_c),
  * o the other component, read from the current GLR state x = (xI, xQ): within a stage I
  * is updated before Q's Lambda is computed (giga_tof_train.models.glr_paper).

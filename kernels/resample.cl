@@ -1,25 +1,12 @@
-/* Resampling and layout changes (MODEL.md §1-§2): 2x2 average pooling, bilinear
- * upsampling with align_corners=True (up2, and up4 as one x4 step; up8 = up2 three
- * times is composed by the wrappers), BLK <-> PL conversion, edge-replication padding
- * to the network size and the crop back.
+/* Resampling and padding (docs/MODEL.md §1-§2): bilinear upsampling with
+ * align_corners=True (up2 of BLK tensors; the separable table form below for PL outputs,
+ * up8 = up2 three times included), edge-replication padding to the network size and the
+ * crop back.
  *
- * One work-item per output pixel (and channel block / channel); x is dimension 0.
- * Sizes are kernel arguments; global sizes are exact (the wrappers choose local sizes
- * that divide them). BLK tensors are handled a 16-channel block at a time as float16.
+ * One work-item per output pixel (and channel block / channel), or per XR / VW outputs
+ * along x; x is dimension 0. Sizes are kernel arguments. BLK tensors are handled a
+ * 16-channel block at a time as float16.
  */
-
-/* ---------------------------------------------------------------------------------
- * pool: 2x2 average, stride 2, BLK (C, H, W) -> BLK (C, H/2, W/2). Work-item (x, y, block).
- * Summed in torch's order (row by row) then scaled by 1/4 (exact). */
-__kernel void avgpool2_blk(__global const float16 *restrict in, __global float16 *restrict out,
-                           const int H, const int W)
-{
-    const int x = get_global_id(0), y = get_global_id(1), cb = get_global_id(2);
-    const int h = H / 2, w = W / 2;
-    __global const float16 *src = in + (cb * (H + 2) + 2 * y + 1) * (W + 2) + 2 * x + 1;
-    const float16 s = ((src[0] + src[1]) + src[W + 2]) + src[W + 3];
-    out[(cb * (h + 2) + y + 1) * (w + 2) + x + 1] = s * 0.25f;
-}
 
 /* Source coordinate of output index o for align_corners=True, as torch computes it:
  * scale = (in - 1) / (out - 1) in float (0 when out == 1), src = scale * o. */
@@ -45,38 +32,7 @@ __kernel void upsample_blk(__global const float16 *restrict in, __global float16
     out[(cb * (H + 2) + Y + 1) * (W + 2) + X + 1] = (1.0f - ly) * top + ly * bot;
 }
 
-/* bilinear, align_corners=True, PL (C, h, w) -> PL (C, H, W). Work-item (X, Y, c). */
-__kernel void upsample_pl(__global const float *restrict in, __global float *restrict out,
-                          const int h, const int w, const int H, const int W)
-{
-    const int X = get_global_id(0), Y = get_global_id(1), c = get_global_id(2);
-    const float sy = ac_scale(h, H) * (float)Y, sx = ac_scale(w, W) * (float)X;
-    const int y0 = (int)sy, x0 = (int)sx;
-    const int y1 = y0 + (y0 < h - 1 ? 1 : 0), x1 = x0 + (x0 < w - 1 ? 1 : 0);
-    const float ly = sy - (float)y0, lx = sx - (float)x0;
-    const float top = (1.0f - lx) * in[PL(c, y0, x0, h, w)] + lx * in[PL(c, y0, x1, h, w)];
-    const float bot = (1.0f - lx) * in[PL(c, y1, x0, h, w)] + lx * in[PL(c, y1, x1, h, w)];
-    out[PL(c, Y, X, H, W)] = (1.0f - ly) * top + ly * bot;
-}
-
-/* ---------------------------------------------------------------------------------
- * Layout changes. Work-item (x, y, c); C is the real channel count (padding channels of
- * a BLK tensor stay the zeros written at allocation). */
-__kernel void blk_to_pl(__global const float *restrict in, __global float *restrict out,
-                        const int H, const int W)
-{
-    const int x = get_global_id(0), y = get_global_id(1), c = get_global_id(2);
-    out[PL(c, y, x, H, W)] = in[BLK(c, y, x, H, W)];
-}
-
-__kernel void pl_to_blk(__global const float *restrict in, __global float *restrict out,
-                        const int H, const int W)
-{
-    const int x = get_global_id(0), y = get_global_id(1), c = get_global_id(2);
-    out[BLK(c, y, x, H, W)] = in[PL(c, y, x, H, W)];
-}
-
-/* MODEL.md §1 padding: PL (C, h, w) -> BLK (C, H, W), H >= h and W >= w the network size
+/* docs/MODEL.md §1 padding: PL (C, h, w) -> BLK (C, H, W), H >= h and W >= w the network size
  * (giga_tof_cl.padding), extended at the bottom and right by edge replication.
  * Work-item (x, y) writes all C channels of its pixel: they share a cache line in BLK
  * (one work-item per channel wrote each line C times, far apart: 5x slower for C = 2). */
@@ -110,29 +66,29 @@ __kernel void crop_pl(__global const float *restrict in, __global float *restric
  * Separable resampling by tables: bilinear align_corners=True is a tensor product of two
  * 1-D interpolations, x first then y as torch evaluates it, and up8 (up2 three times) is
  * the tensor product of the composed 1-D steps (3 taps each). The tables (built once by
- * giga_tof_cl.ops.ResampleTable) give, per output index o, TAPS source indices and
- * weights: v(o) = sum_t weight[o][t] in(index[o][t]).
+ * giga_tof_cl.ops.ResampleTable) give, per output index o, INTERP_TAPS source indices
+ * and weights: v(o) = sum_t weight[o][t] in(index[o][t]).
  *
  * resample_x_*: (C, h, w) -> rows (C, h, W), one work-item per output (X, y, c); the
  * rows tensor is small (h = H/2 or H/8). resample_y: rows (C, h, W) -> PL (C, H, W),
  * VW output pixels along x per work-item (rows are contiguous: vector loads). Consumers
  * that read an up8 tensor once (kernels/glr.cl, UP_ROWS) apply the y step themselves. */
-#ifndef TAPS
-#define TAPS 2
+#ifndef INTERP_TAPS
+#define INTERP_TAPS 2
 #endif
 
 __kernel void resample_x_pl(__global const float *restrict in,      /* PL (C, h, w) */
                             __global float *restrict out,           /* PL (C, h, W) */
-                            __global const int *restrict index,     /* [W][TAPS] */
-                            __global const float *restrict weight,  /* [W][TAPS] */
+                            __global const int *restrict index,     /* [W][INTERP_TAPS] */
+                            __global const float *restrict weight,  /* [W][INTERP_TAPS] */
                             const int h, const int w, const int W)
 {
     const int X = get_global_id(0), y = get_global_id(1), c = get_global_id(2);
     __global const float *row = in + PL(c, y, 0, h, w);
-    float s = weight[X * TAPS] * row[index[X * TAPS]];
+    float s = weight[X * INTERP_TAPS] * row[index[X * INTERP_TAPS]];
     _Pragma("unroll")
-    for (int t = 1; t < TAPS; ++t)
-        s += weight[X * TAPS + t] * row[index[X * TAPS + t]];
+    for (int t = 1; t < INTERP_TAPS; ++t)
+        s += weight[X * INTERP_TAPS + t] * row[index[X * INTERP_TAPS + t]];
     out[PL(c, y, X, h, W)] = s;
 }
 
@@ -157,10 +113,10 @@ __kernel void resample_x_blk(__global const float16 *restrict in,   /* BLK (C, h
     _Pragma("unroll")
     for (int j = 0; j < XR; ++j) {
         const int X = X0 + j;
-        float16 s = weight[X * TAPS] * row[index[X * TAPS]];
+        float16 s = weight[X * INTERP_TAPS] * row[index[X * INTERP_TAPS]];
         _Pragma("unroll")
-        for (int t = 1; t < TAPS; ++t)
-            s += weight[X * TAPS + t] * row[index[X * TAPS + t]];
+        for (int t = 1; t < INTERP_TAPS; ++t)
+            s += weight[X * INTERP_TAPS + t] * row[index[X * INTERP_TAPS + t]];
         v[j] = s;
     }
     const float *f = (const float *)v;          /* f[16 j + lane] */
@@ -188,17 +144,19 @@ typedef float floatv;
  * channels 9 and 19: first 9, step 10). */
 __kernel void resample_y(__global const float *restrict rows,       /* PL (., h, W) */
                          __global float *restrict out,              /* PL (C, H, W) */
-                         __global const int *restrict index,        /* [H][TAPS] */
-                         __global const float *restrict weight,     /* [H][TAPS] */
+                         __global const int *restrict index,        /* [H][INTERP_TAPS] */
+                         __global const float *restrict weight,     /* [H][INTERP_TAPS] */
                          const int first, const int step,
                          const int h, const int H, const int W)
 {
     const int X = get_global_id(0) * VW, Y = get_global_id(1), c = get_global_id(2);
     __global const float *src = rows + (first + step * c) * h * W + X;
-    floatv s = weight[Y * TAPS] * *(__global const floatv *)(src + index[Y * TAPS] * W);
+    __global const int *in_rows = index + Y * INTERP_TAPS;
+    __global const float *in_weights = weight + Y * INTERP_TAPS;
+    floatv s = in_weights[0] * *(__global const floatv *)(src + in_rows[0] * W);
     _Pragma("unroll")
-    for (int t = 1; t < TAPS; ++t)
-        s += weight[Y * TAPS + t] * *(__global const floatv *)(src + index[Y * TAPS + t] * W);
+    for (int t = 1; t < INTERP_TAPS; ++t)
+        s += in_weights[t] * *(__global const floatv *)(src + in_rows[t] * W);
     *(__global floatv *)(out + PL(c, Y, X, H, W)) = s;
 }
 #endif

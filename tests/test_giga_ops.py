@@ -1,5 +1,5 @@
 """GIGA-ToF kernels at H/8 (giga_tof_cl.giga_ops) against numpy references written from
-MODEL.md §4.1-§4.3 and §5. The mapped-graph oracle is the dense N x N construction,
+docs/MODEL.md §4.1-§4.3 and §5. The mapped-graph oracle is the dense N x N construction,
 deliberately naive (independent of the kernel's sparse derivation)."""
 import numpy as np
 import pytest
@@ -50,7 +50,7 @@ def ref_attention(q, k, la_w, la_b, self_loop):
 
 
 def dense_mapped_graph(a, wc, form):
-    """MODEL.md §4.3 literally: `a` is the softmax (no self-loop); the release form adds
+    """docs/MODEL.md §4.3 literally: `a` is the softmax (no self-loop); the release form adds
     it, the paper form puts +1 on W_c's centre tap instead."""
     _, h, w = a.shape
     n_nodes = h * w

@@ -1,4 +1,4 @@
-"""The sparse mapped graph equals the literal dense construction (MODEL.md §4.3, §5 eq. (5))."""
+"""The sparse mapped graph equals the literal dense construction (docs/MODEL.md §4.3, §5 eq. (5))."""
 import pytest
 import torch
 from giga_tof_train.graph import (

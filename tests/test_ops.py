@@ -125,17 +125,6 @@ def test_conv_gpu_tile(rt, cin_a, cin_b, cout, h, w):
 
 
 # ----------------------------------------------------------------------------- resample
-def pool_case(rt, c, h, w):
-    a = rand((c, h, w), 5)
-    got = run_blk(rt, lambda s, d: ops.avgpool2_blk(rt, s, d, c, h, w), a, c, h // 2, w // 2)
-    check(got, F.avg_pool2d(t(a), 2)[0].numpy())
-
-
-def test_pool_16(rt): pool_case(rt, 16, 24, 40)
-def test_pool_32_odd_half(rt): pool_case(rt, 32, 6, 10)
-def test_pool_smallest(rt): pool_case(rt, 64, 2, 2)
-
-
 def up_blk_case(rt, c, h, w):
     a = rand((c, h, w), 6)
     got = run_blk(rt, lambda s, d: ops.upsample_blk(rt, s, d, c, h, w, 2 * h, 2 * w),
@@ -146,27 +135,6 @@ def up_blk_case(rt, c, h, w):
 def test_up2_blk_64(rt): up_blk_case(rt, 64, 3, 5)
 def test_up2_blk_from_1x1(rt): up_blk_case(rt, 64, 1, 1)
 def test_up2_blk_wide(rt): up_blk_case(rt, 64, 12, 20)
-
-
-def up_pl_case(rt, c, h, w, factor):
-    a = rand((c, h, w), 7)
-    got = run_pl(rt, lambda s, d: ops.upsample_pl(rt, s, d, c, h, w, factor * h, factor * w),
-                 [a], (c, factor * h, factor * w))
-    want = F.interpolate(t(a), scale_factor=factor, mode="bilinear", align_corners=True)
-    check(got, want[0].numpy())
-
-
-def test_up2_pl(rt): up_pl_case(rt, 20, 12, 20, 2)
-def test_up2_pl_1x1(rt): up_pl_case(rt, 2, 1, 1, 2)
-def test_up4_pl(rt): up_pl_case(rt, 3, 5, 7, 4)
-
-
-def test_up8_is_up2_three_times(rt):
-    a = rand((18, 3, 5), 8)
-    got = run_pl(rt, lambda s, d: ops.up8_pl(rt, s, rt.alloc(18 * 6 * 10 * 4),
-                                             rt.alloc(18 * 12 * 20 * 4), d, 18, 3, 5),
-                 [a], (18, 24, 40))
-    check(got, ref.up8(t(a))[0].numpy())
 
 
 def table_up_case(rt, c, h, w, factor, src_blk):
@@ -225,18 +193,6 @@ def test_fuse_up8_rows(rt, paper):
                                          rt.alloc(2 * h * w * 4), h, w, 10.0, rows=rows)]
         return seq + [ops.fuse_release(rt, g, c_rows, m_rows, out, h, w, rows=rows)]
     check(run_pl(rt, launches, [G, conf, mapped], (2, 9, h, w)), want)
-
-
-def test_blk_pl_roundtrip(rt):
-    a = rand((20, 5, 7), 9)
-    pl = rt.upload(a)
-    blk = ops.alloc_blk(rt, 20, 5, 7)
-    back = rt.alloc(a.nbytes)
-    ops.pl_to_blk(rt, pl, blk, 20, 5, 7).enqueue(rt.queue)
-    ops.blk_to_pl(rt, blk, back, 20, 5, 7).enqueue(rt.queue)
-    assert np.array_equal(ops.from_blk(rt.download(blk, (ops.blk_nbytes(20, 5, 7) // 4,)),
-                                       20, 5, 7), a)
-    assert np.array_equal(rt.download(back, a.shape), a)
 
 
 @pytest.mark.parametrize("h,w", [(17, 30), (8, 8), (1, 1), (24, 40)])

@@ -25,7 +25,7 @@ def test_profile_json_trace_plot(tmp_path, model_path, capsys):
     assert r["frames"] == 2 and r["architecture"] == "giga-tof" and r["device_memory_mb"] > 0
     assert 0 < r["device_ms"] <= r["frame_ms"]
     kernels = {k["kernel"]: k for k in r["kernels"]}
-    for name in ("conv3x3 heads.0", "conv3x3 e0.1 + pool", "fuse_release", "giga_attention"):
+    for name in ("conv3x3 heads.0", "conv3x3 e0.1 + pool", "fuse_release", "attention"):
         assert name in kernels, name
     for k in r["kernels"]:
         assert k["gflops"] is not None and k["gbytes_s"] is not None, k["kernel"]

@@ -25,15 +25,15 @@ def test_validate_passes_on_small_sizes(tmp_path):
     assert code == 0 and not failed, failed
     checks = {r["check"] for r in report["rows"]}
     # every kernel family and every architecture is in the table
-    for needle in ("conv3x3 d0.0", "conv3x3 e1.1 + pool", "avgpool2_blk", "upsample_blk x2",
-                   "upsample_pl x4", "pad_edge_pl", "crop_pl", "stencil_softmax",
+    for needle in ("conv3x3 d0.0", "conv3x3 e1.1 + pool", "upsample_blk x2",
+                   "pad_edge_pl", "crop_pl", "stencil_softmax",
                    "stencil_softmax (guide rows)", "resample_x_blk up2 (x step)", "resample_y up8",
                    "glr_iteration x5 + bias", "glr_fused (5 iterations + bias)",
                    "fuse_release", "fuse_release (rows)", "fuse_paper (rows) weights",
                    "paper_glr_fused + paper_lambda (3 + 3 iterations)",
-                   "giga_attention + self-loop (after giga_pad_x)",
-                   "giga_mapped_graph giga-tof (after giga_graph_tables)",
-                   "giga_mapped_graph giga-tof-paper (after giga_graph_tables)", "to_network (sqrt)",
+                   "attention + self-loop (after pad_x)",
+                   "mapped_graph giga-tof (after graph_tables)",
+                   "mapped_graph giga-tof-paper (after graph_tables)", "to_network (sqrt)",
                    "phase_unwrap_iq depth (scene)"):
         assert needle in checks, needle
     for arch in ("glrun", "giga-tof", "giga-tof-paper"):
@@ -84,7 +84,7 @@ def engine_kernel_names(rt, path, glr_fused: bool, monkeypatch) -> set:
 
 def names_a_kernel(check: str, kernel: str) -> bool:
     """A check row covers a kernel when it is named by it: the whole name, its first words
-    or one of its words (e.g. 'giga_project (after giga_transpose_weight)')."""
+    or one of its words (e.g. 'attention + self-loop (after pad_x)')."""
     return (check == kernel or check.startswith(kernel + " ")
             or kernel in re.split(r"[\s(),+]+", check))
 

@@ -1,4 +1,4 @@
-"""The mapped graph of GIGA-ToF (MODEL.md §4.3 and §5 eq. (5)), sparse and dense.
+"""The mapped graph of GIGA-ToF (docs/MODEL.md §4.3 and §5 eq. (5)), sparse and dense.
 
 Both forms compose, on the N = h * w nodes of the H/8 grid,
 
@@ -155,7 +155,7 @@ def sparse_mapped_graph(a: torch.Tensor, w: torch.Tensor, form: str = "giga-tof"
 
 
 def dense_mapped_graph(a: torch.Tensor, w: torch.Tensor, form: str = "giga-tof") -> torch.Tensor:
-    """Test oracle: the literal N x N construction of MODEL.md §4.3 (small images only)."""
+    """Test oracle: the literal N x N construction of docs/MODEL.md §4.3 (small images only)."""
     a, w = _apply_form(a, w, form)
     batch, positions, h, width = a.shape
     comps = w.shape[1]

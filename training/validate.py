@@ -161,7 +161,7 @@ def kernel_checks(rt, sizes=DEFAULT_SIZES, seed: int = 0):
         H, W = padded_size(h), padded_size(w)
         levels = [(H >> s, W >> s) for s in range(4)]
 
-        # padding rule and crop back (MODEL.md §1)
+        # padding rule and crop back (docs/MODEL.md §1)
         x = rand(2, h, w)
         want = ref.pad_input(_t(x))[0][0].numpy()
         out = dev.alloc_blk(2, H, W)
@@ -218,14 +218,6 @@ def kernel_checks(rt, sizes=DEFAULT_SIZES, seed: int = 0):
                 yield compare(f"conv3x3 {name} + pool (full)", (c, lh, lw), got_full,
                               full[0].numpy(), KERNEL_TOLERANCE)
 
-        for level, c in ((0, 16), (1, 32), (2, 64)):
-            lh, lw = levels[level]
-            a = rand(c, lh, lw)
-            out = dev.alloc_blk(c, lh // 2, lw // 2)
-            dev.run(ops.avgpool2_blk(rt, dev.blk(a), out, c, lh, lw))
-            yield row("avgpool2_blk", (c, lh, lw), dev.get_blk(out, c, lh // 2, lw // 2),
-                      F.avg_pool2d(_t(a), 2)[0].numpy())
-
         for level in (3, 2):                      # up2(e3), up2(d0)
             lh, lw = levels[level]
             a = rand(64, lh, lw)
@@ -233,29 +225,6 @@ def kernel_checks(rt, sizes=DEFAULT_SIZES, seed: int = 0):
             dev.run(ops.upsample_blk(rt, dev.blk(a), out, 64, lh, lw, 2 * lh, 2 * lw))
             yield row("upsample_blk x2", (64, lh, lw), dev.get_blk(out, 64, 2 * lh, 2 * lw),
                       ref.up2(_t(a))[0].numpy())
-
-        lh, lw = levels[1]
-        for c, factor in ((20, 2), (2, 4)):
-            a = rand(c, lh, lw)
-            out = dev.alloc(c, factor * lh, factor * lw)
-            dev.run(ops.upsample_pl(rt, dev.upload(a), out, c, lh, lw, factor * lh, factor * lw))
-            want = F.interpolate(_t(a), scale_factor=factor, mode="bilinear", align_corners=True)
-            yield row(f"upsample_pl x{factor}", (c, lh, lw),
-                      dev.get(out, c, factor * lh, factor * lw), want[0].numpy())
-
-        h8, w8 = levels[3]
-        a = rand(18, h8, w8)
-        out = dev.alloc(18, H, W)
-        dev.run(ops.up8_pl(rt, dev.upload(a), dev.alloc(18, 2 * h8, 2 * w8),
-                           dev.alloc(18, 4 * h8, 4 * w8), out, 18, h8, w8))
-        yield row("up8 (upsample_pl x2 three times)", (18, h8, w8), dev.get(out, 18, H, W),
-                  ref.up8(_t(a))[0].numpy())
-
-        a = rand(20, lh, lw)
-        blk, back = dev.alloc_blk(20, lh, lw), dev.alloc(20, lh, lw)
-        dev.run([ops.pl_to_blk(rt, dev.upload(a), blk, 20, lh, lw),
-                 ops.blk_to_pl(rt, blk, back, 20, lh, lw)])
-        yield row("pl_to_blk + blk_to_pl", (20, lh, lw), dev.get(back, 20, lh, lw), a)
 
         # separable resampling by tables (ops.resample_x / resample_y), as the engine runs
         # it: up2 of the decoder heads (22 channels, BLK at H/2) and up8 of the H/8 conf and
@@ -486,7 +455,7 @@ def giga_checks(rt, h, w, rand):
         lin.bias.copy_(torch.from_numpy(rand(64)))
     want = ref.linear_per_pixel(lin, _t(e3)).detach()[0].numpy()
     got = giga_project(rt, e3, lin.weight.detach().numpy(), lin.bias.detach().numpy())
-    yield compare("giga_project", (64, h, w), got, want, KERNEL_TOLERANCE)
+    yield compare("project", (64, h, w), got, want, KERNEL_TOLERANCE)
 
     q, k = rand(64, h, w), rand(64, h, w)
     conf_w, conf_b = rand(1, 49, scale=0.2), rand(1)
@@ -499,14 +468,14 @@ def giga_checks(rt, h, w, rand):
         if self_loop:
             a_want[:, 24] += 1
         attn, c = giga_attention(rt, q, k, conf_w, conf_b, self_loop)
-        name = "giga_attention" + (" + self-loop" if self_loop else "")
-        yield compare(f"{name} (after giga_pad_x)", (64, h, w), attn, a_want[0].numpy(),
+        name = "attention" + (" + self-loop" if self_loop else "")
+        yield compare(f"{name} (after pad_x)", (64, h, w), attn, a_want[0].numpy(),
                       KERNEL_TOLERANCE)
         yield compare(f"{name} conf", (64, h, w), c, conf[0].numpy(), KERNEL_TOLERANCE)
 
     r = rand(18, h, w, scale=2.0)
     wc = ref.stack_components(_t(r)).softmax(dim=2)
-    yield compare("giga_reference_graph_softmax", (18, h, w),
+    yield compare("reference_graph_softmax", (18, h, w),
                   giga_reference_graph_softmax(rt, r), wc[0].reshape(18, h, w).numpy(),
                   KERNEL_TOLERANCE)
 
@@ -516,7 +485,7 @@ def giga_checks(rt, h, w, rand):
         if form == "giga-tof":
             attn[:, 24] += 1
         got = giga_mapped_graph(rt, attn[0].numpy(), wc[0].reshape(18, h, w).numpy(), form)
-        yield compare(f"giga_mapped_graph {form} (after giga_graph_tables)", (49, h, w), got,
+        yield compare(f"mapped_graph {form} (after graph_tables)", (49, h, w), got,
                       want, KERNEL_TOLERANCE)
 
 
