@@ -11,10 +11,13 @@ STAMP := $(VENV)/.installed
 venv: $(STAMP)
 
 # Reinstall only when the package metadata changes. torch==2.13.0 is the CPU build on disk.
+# setuptools writes giga_tof_cl.egg-info beside the sources while it installs; the editable
+# install keeps its metadata in .venv, so the leftover goes and the checkout stays as cloned.
 $(STAMP): pyproject.toml
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q -e '.[train,dev]'
+	@rm -rf giga_tof_cl.egg-info
 	@touch $(STAMP)
 
 demo: $(STAMP)
