@@ -1,5 +1,6 @@
 """ToF kernels (kernels/tof.cl) at sensor sizes: device time per launch (profiling events,
-median after warm-up) and the numpy reference's time in the same run.
+median after warm-up) of the depth stage (hypotheses, KDE vote, confidence) against the
+per-pixel unwrapping, and the numpy reference's time in the same run.
 
     .venv/bin/python bench/tof_ops.py [--repeats 20]
 
@@ -14,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from giga_tof_cl import tof, tof_ops
+from giga_tof_cl import depth, tof, tof_ops
 from giga_tof_cl.runtime import Runtime
 
 CASES = [("dvtof", 320, 240, 10.0), ("dvtof", 512, 424, 10.0),
@@ -45,32 +46,39 @@ def host_ms(fn, repeats):
 def bench_case(rt, rng, preset, w, h, max_range, repeats):
     freqs = tof.PRESETS[preset].frequencies_hz
     plan = tof.unwrap_plan(freqs, max_range)
-    depth = rng.uniform(0.3, max_range, (h, w))
-    iq = np.stack([np.stack(tof.depth_amplitude_to_iq(depth, 1000.0, f)) for f in freqs])
+    true_depth = rng.uniform(0.3, max_range, (h, w))
+    iq = np.stack([np.stack(tof.depth_amplitude_to_iq(true_depth, 1000.0, f)) for f in freqs])
     iq += rng.normal(0, 10, iq.shape).astype(np.float32)
     nf = len(freqs)
-    iq_buf = rt.upload(iq)
-    phase, amp, dep = (rt.alloc(iq.nbytes // 2) for _ in range(3))
-    out = [rt.alloc(h * w * 4) for _ in range(3)]
-    tof_ops.enqueue_iq_to_phase_depth_amplitude(rt, iq_buf, phase, dep, amp, freqs, h, w).wait()
+    g = tof_ops.DepthGeometry(h, w)
+    iq_buf = rt.upload(np.concatenate([iq.reshape(-1), np.zeros(g.vw, np.float32)]))
+    hyp_depth, hyp_residual = (rt.alloc(2 * g.padded_floats * 4, zero=True) for _ in range(2))
+    amp, kde_depth, margin, residual = (rt.alloc(g.padded_floats * 4, zero=True) for _ in range(4))
+    dep, conf, valid = (rt.alloc(g.output_floats * 4) for _ in range(3))
+    calib = rt.upload(tof_ops.calibration_array(depth.DEFAULT_CALIBRATION))
     row = {"preset": preset, "width": w, "height": h, "max_range_m": max_range,
            "candidates": plan.num_candidates, "device": rt.device.name.strip()}
     launches = {
-        "unwrap": lambda: tof_ops.enqueue_unwrap(rt, phase, amp, *out, plan, h, w),
-        "unwrap_iq": lambda: tof_ops.enqueue_unwrap_iq(rt, iq_buf, *out, plan, h, w),
-        "iq_to_phase_depth_amplitude": lambda: tof_ops.enqueue_iq_to_phase_depth_amplitude(
-            rt, iq_buf, phase, dep, amp, freqs, h, w),
+        "phase_unwrap_iq": tof_ops.launch_phase_unwrap_iq(rt, iq_buf, dep, conf, valid, plan, g),
+        "unwrap_hypotheses": tof_ops.launch_unwrap_hypotheses(rt, iq_buf, hyp_depth,
+                                                              hyp_residual, amp, plan, g),
+        "unwrap_kde": tof_ops.launch_unwrap_kde(rt, hyp_depth, hyp_residual, amp, kde_depth,
+                                                margin, residual, g),
+        "depth_confidence": tof_ops.launch_depth_confidence(
+            rt, kde_depth, margin, residual, amp, calib, dep, conf, valid, 0.99, g),
         # in place; the last use of iq_buf
-        "to_network": lambda: tof_ops.enqueue_to_network(rt, iq_buf, iq_buf, 0.002, "sqrt", nf,
-                                                         h, w),
+        "to_network": tof_ops.launch_to_network(rt, iq_buf, iq_buf, 0.002, "sqrt", nf, h, w),
     }
     for name, launch in launches.items():
-        row[f"{name}_ms"], row[f"{name}_min_ms"] = device_ms(rt, launch, repeats)
-    ph_np, amp_np = rt.download(phase, (nf, h, w)), rt.download(amp, (nf, h, w))
-    row["numpy_unwrap_ms"] = host_ms(
-        lambda: tof.unwrap(ph_np, amp_np, freqs, max_range=max_range), 3)
-    row["numpy_over_kernel"] = row["numpy_unwrap_ms"] / row["unwrap_ms"]
-    for b in [iq_buf, phase, amp, dep, *out]:
+        row[f"{name}_ms"], row[f"{name}_min_ms"] = device_ms(
+            rt, lambda launch=launch: launch.enqueue(rt.queue), repeats)
+    row["kde_stage_ms"] = sum(row[f"{k}_ms"] for k in
+                              ("unwrap_hypotheses", "unwrap_kde", "depth_confidence"))
+    row["kde_over_pixel"] = row["kde_stage_ms"] / row["phase_unwrap_iq_ms"]
+    row["numpy_kde_stage_ms"] = host_ms(lambda: depth.trusted_depth(iq, freqs, depth.DepthSettings(
+        max_range=max_range)), 2)
+    for b in [iq_buf, hyp_depth, hyp_residual, amp, kde_depth, margin, residual, dep, conf,
+              valid, calib]:
         rt.free(b)
     return row
 
@@ -86,11 +94,13 @@ def main():
         row = bench_case(rt, rng, preset, w, h, max_range, args.repeats)
         results.append(row)
         print(f"{preset:10s} {w}x{h} K={row['candidates']:2d}"
-              f"  unwrap {row['unwrap_ms']:.3f} ms (min {row['unwrap_min_ms']:.3f})"
-              f"  unwrap_iq {row['unwrap_iq_ms']:.3f} (min {row['unwrap_iq_min_ms']:.3f})"
-              f"  iq->phase {row['iq_to_phase_depth_amplitude_ms']:.3f}"
+              f"  kde stage {row['kde_stage_ms']:.3f} ms (hypotheses "
+              f"{row['unwrap_hypotheses_ms']:.3f}, vote {row['unwrap_kde_ms']:.3f}, confidence "
+              f"{row['depth_confidence_ms']:.3f}; min {row['unwrap_hypotheses_min_ms']:.3f} + "
+              f"{row['unwrap_kde_min_ms']:.3f} + {row['depth_confidence_min_ms']:.3f})"
+              f"  pixel {row['phase_unwrap_iq_ms']:.3f} (x{row['kde_over_pixel']:.1f})"
               f"  to_network {row['to_network_ms']:.3f}"
-              f"  numpy unwrap {row['numpy_unwrap_ms']:.1f} (x{row['numpy_over_kernel']:.1f})")
+              f"  numpy kde stage {row['numpy_kde_stage_ms']:.0f}")
     out_dir = Path(__file__).parent / "results"
     out_dir.mkdir(exist_ok=True)
     (out_dir / "tof_ops.json").write_text(json.dumps(results, indent=2))

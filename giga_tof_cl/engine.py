@@ -24,8 +24,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from giga_tof_cl import tof, tof_ops
+from giga_tof_cl import depth, tof, tof_ops
 from giga_tof_cl.errors import InputError
+from giga_tof_cl.io import Frame
 from giga_tof_cl.modelfile import DEFAULT_MODEL, MAX_NETWORK_IQ, load_model, resolve_model
 from giga_tof_cl.network import GIGA_ARCHITECTURES, Network
 from giga_tof_cl.runtime import Runtime, get_runtime
@@ -92,76 +93,130 @@ def sensor_input(frame):
     return np.ascontiguousarray(iq), freqs, bad
 
 
-def frame_result(den, amplitudes, depth, confidence, valid, bad) -> dict:
-    """The denoise() dict from the denoised sensor I/Q (F, 2, H, W), per-frequency
-    amplitudes (F, H, W) and the unwrapping outputs; masked (`bad`) pixels come out
-    invalid with depth, confidence, amplitude and I/Q 0."""
+def frame_result(den, depth, confidence, valid, amplitude, bad) -> dict:
+    """The denoise() dict from the denoised sensor I/Q (F, 2, H, W) and the depth stage's
+    outputs (H, W); masked (`bad`) pixels come out invalid with depth, confidence,
+    amplitude and I/Q 0."""
     den[:, :, bad] = 0.0
     valid = valid & ~bad
-    amplitude = amplitudes.mean(axis=0).astype(np.float32)
-    amplitude[bad] = 0.0
+    amplitude = np.where(bad, np.float32(0), amplitude).astype(np.float32)
     return {"depth": np.where(valid, depth, np.float32(0)).astype(np.float32),
             "amplitude": amplitude,
             "valid": valid,
-            "confidence": np.where(valid, confidence, np.float32(0)).astype(np.float32),
+            "confidence": np.where(bad, np.float32(0), confidence).astype(np.float32),
             "iq": den}
 
 
-def denoise_frame(denoise_iq, frame, input_space: dict) -> dict:
+def denoise_frame(denoise_iq, frame, input_space: dict,
+                  settings: depth.DepthSettings = depth.DepthSettings(),
+                  calibration: depth.Calibration = depth.DEFAULT_CALIBRATION) -> dict:
     """Sensor-space Frame -> dict(depth, amplitude, valid, confidence, iq) through a
     network-space `denoise_iq` ((F, 2, H, W) -> same), on the host (numpy; the torch
     backend's path; Engine.denoise runs the same steps on the device): radial depth (m)
-    by phase unwrapping of the denoised I/Q, the mean amplitude over frequencies,
-    validity, the unwrapping confidence, and the denoised sensor-space I/Q (F, 2, H, W).
+    of the denoised I/Q by `depth.trusted_depth` (unwrapping, confidence, validity), the
+    mean amplitude over frequencies, and the denoised sensor-space I/Q (F, 2, H, W).
     Unusable input pixels (`unusable_pixels`) are zeroed before the network and come out
     invalid with depth 0 and confidence 0 (their denoised I/Q is 0 too)."""
     iq, freqs, bad = sensor_input(frame)
     scale, companding = input_space["scale"], input_space["companding"]
     den = tof.from_network(denoise_iq(tof.to_network(iq, scale, companding)), scale, companding)
     den[:, :, bad] = 0.0
-    phases, amplitudes = [], []
-    for k, f in enumerate(freqs):
-        phase, _, amplitude = tof.iq_to_phase_depth_amplitude(den[k, 0], den[k, 1], f)
-        phases.append(phase)
-        amplitudes.append(amplitude)
-    phases, amplitudes = np.stack(phases), np.stack(amplitudes)
-    depth, confidence, valid = tof.unwrap(phases, amplitudes, freqs)
-    return frame_result(den, amplitudes, depth, confidence, valid, bad)
+    d, conf, valid, amplitude = depth.trusted_depth(den, freqs, settings, calibration)
+    return frame_result(den, d, conf, valid, amplitude, bad)
 
 
-class SensorBuffers:
-    """Device buffers of Engine.denoise for one (frequencies, H, W): the I/Q (converted in
-    place: sensor -> network space -> denoised -> sensor space), per-frequency phase,
-    depth and amplitude, and the unwrapping outputs."""
+def model_calibration(metadata: dict) -> depth.Calibration:
+    """The model file's confidence calibration, else the default one."""
+    meta = metadata.get("confidence")
+    return depth.DEFAULT_CALIBRATION if meta is None else depth.Calibration.from_metadata(meta)
 
-    def __init__(self, rt, freqs, h, w):
+
+class SensorChain:
+    """Engine.denoise's device work for one (frequencies, H, W): the I/Q buffer
+    (converted in place: sensor -> network space -> denoised -> sensor space), the depth
+    stage's buffers (tof_ops.DepthGeometry), and the launches before and after the
+    network, built once."""
+
+    def __init__(self, rt, freqs, h, w, input_space: dict, settings: depth.DepthSettings,
+                 calibration: depth.Calibration):
         f = len(freqs)
         self.key, self.rt = (freqs, h, w), rt
-        self.plan = tof.unwrap_plan(freqs)
-        self.iq = rt.alloc(f * 2 * h * w * 4)
-        self.phase, self.fdepth, self.amplitude = (rt.alloc(f * h * w * 4) for _ in range(3))
-        self.depth, self.confidence, self.valid = (rt.alloc(h * w * 4) for _ in range(3))
+        self.geometry = g = tof_ops.DepthGeometry(h, w)
+        plan = tof.unwrap_plan(freqs, settings.max_range)
+        scale, companding = input_space["scale"], input_space["companding"]
+        self._buffers = []
+        self.iq = self._alloc(f * 2 * h * w + g.vw)       # + the depth stage's read slack
+        self.depth, self.confidence, self.valid = (self._alloc(g.output_floats)
+                                                   for _ in range(3))
+        # padded planes: their zero border is written once, here
+        self.amplitude = self._alloc(g.padded_floats, zero=True)
+        hyp_depth, hyp_residual = (self._alloc(2 * g.padded_floats, zero=True)
+                                   for _ in range(2))
+        self.before = [tof_ops.launch_to_network(rt, self.iq, self.iq, scale, companding, f, h, w)]
+        after = [tof_ops.launch_from_network(rt, self.iq, self.iq, scale, companding, f, h, w),
+                 tof_ops.launch_unwrap_hypotheses(rt, self.iq, hyp_depth, hyp_residual,
+                                                  self.amplitude, plan, g)]
+        threshold = settings.threshold(calibration)
+        if settings.unwrap == "pixel":
+            after.append(tof_ops.launch_phase_unwrap_iq(rt, self.iq, self.depth, self.confidence,
+                                                        self.valid, plan, g, threshold))
+        else:
+            kde_depth, margin, residual = (self._alloc(g.padded_floats, zero=True)
+                                           for _ in range(3))
+            calib = rt.upload(tof_ops.calibration_array(calibration))
+            self._buffers.append(calib)
+            after += [tof_ops.launch_unwrap_kde(rt, hyp_depth, hyp_residual, self.amplitude,
+                                                kde_depth, margin, residual, g),
+                      tof_ops.launch_depth_confidence(rt, kde_depth, margin, residual,
+                                                      self.amplitude, calib, self.depth,
+                                                      self.confidence, self.valid, threshold,
+                                                      g)]
+        self.after = after
+
+    def _alloc(self, floats: int, zero: bool = False):
+        buf = self.rt.alloc(floats * 4, zero=zero)
+        self._buffers.append(buf)
+        return buf
+
+    def download(self, f: int):
+        """Non-blocking copies of the results, one wait -> (den (F, 2, H, W), depth,
+        confidence, valid, amplitude (H, W))."""
+        g, cl, q = self.geometry, self.rt.cl, self.rt.queue
+        den = np.empty((f, 2, g.h, g.w), np.float32)
+        planes = [np.empty((g.h, g.ow), np.float32) for _ in range(3)]
+        amplitude = np.empty((g.ph, g.pw), np.float32)
+        events = [cl.enqueue_copy(q, host, buf, is_blocking=False) for host, buf in
+                  zip([den, *planes, amplitude],
+                      (self.iq, self.depth, self.confidence, self.valid, self.amplitude))]
+        cl.wait_for_events(events)
+        d, conf, valid = (g.crop_output(a) for a in planes)
+        return den, d, conf, valid > 0.5, g.crop_padded(amplitude)
 
     def release(self):
-        for buf in (self.iq, self.phase, self.fdepth, self.amplitude, self.depth,
-                    self.confidence, self.valid):
+        for buf in self._buffers:
             self.rt.free(buf)
+        self._buffers = []
 
 
 class Engine:
     """OpenCL inference for one model (glrun, giga-tof or giga-tof-paper)."""
 
-    def __init__(self, model=None, device=None):
+    def __init__(self, model=None, device=None, unwrap: str = depth.DEFAULT_UNWRAP,
+                 min_confidence: float | None = None):
+        """model: shipped name or file; device: see giga_tof_cl.runtime; unwrap: "kde"
+        (default) or "pixel" (per-pixel, the earlier method); min_confidence: the validity
+        threshold (None: the model's calibrated default; docs/DEPTH.md)."""
+        self.depth_settings = depth.DepthSettings(unwrap, min_confidence)
         model = DEFAULT_MODEL if model is None else model
         self.model_name = str(model)
         self.model_path = resolve_model(model)
         self.tensors, self.metadata = load_model(self.model_path)
         self.architecture = self.metadata["architecture"]
         self.input_space = dict(self.metadata["input"])
+        self.calibration = model_calibration(self.metadata)
         self.rt = device if isinstance(device, Runtime) else get_runtime(device)
         self._net: Network | None = None
-        self._sensor: SensorBuffers | None = None
-        self._stream_frames = 0          # GIGA frames since reset (per stream, all streams)
+        self._sensor: SensorChain | None = None
         self._stream_shape = None        # (F, H, W) of the running stream
 
     @property
@@ -192,7 +247,6 @@ class Engine:
             out[k] = net.run(x[k], stream=k)
         if self.streaming:
             self._stream_shape = (f, h, w)
-            self._stream_frames += 1
         return out[0] if single else out
 
     def denoise_pair(self, iq, iq_ref=None) -> np.ndarray:
@@ -214,14 +268,17 @@ class Engine:
         if self._net is not None:
             self._net.reset()
         self._stream_shape = None
-        self._stream_frames = 0
 
     # -- sensor space ------------------------------------------------------------------
     def denoise(self, frame) -> dict:
         """Sensor-space Frame -> dict(depth, amplitude, valid, confidence, iq); the steps of
         `denoise_frame`, as one chain on the device (giga_tof_cl.tof_ops: to_network, the
-        network per frequency, from_network, amplitude, unwrapping), one upload and one
-        download. Each frequency continues its own stream."""
+        network per frequency, from_network, the depth stage), one upload, non-blocking
+        downloads and one wait. Each frequency continues its own stream."""
+        if not isinstance(frame, Frame):
+            raise InputError(f"Engine.denoise takes a giga_tof_cl.io.Frame (sensor-space I/Q "
+                             f"with its frequencies), got {type(frame).__name__}; for "
+                             f"network-space arrays use Engine.denoise_iq")
         iq, freqs, bad = sensor_input(frame)
         f, _, h, w = iq.shape
         if self.streaming:
@@ -234,27 +291,21 @@ class Engine:
             # the host copies of one frame here and in frame_result: ~10 floats a pixel
             # per frequency and 12 more
             self.rt.check_memory(f"a {w}x{h} frame", host_bytes=4 * h * w * (10 * f + 12))
-            self._sensor = SensorBuffers(self.rt, freqs, h, w)
-        b, rt, q = self._sensor, self.rt, self.rt.queue
-        scale, companding = self.input_space["scale"], self.input_space["companding"]
-        rt.cl.enqueue_copy(q, b.iq, iq)
-        tof_ops.enqueue_to_network(rt, b.iq, b.iq, scale, companding, f, h, w)
+            self._sensor = SensorChain(self.rt, freqs, h, w, self.input_space,
+                                       self.depth_settings, self.calibration)
+        chain, rt, q = self._sensor, self.rt, self.rt.queue
+        rt.cl.enqueue_copy(q, chain.iq, iq, is_blocking=False)
+        for launch in chain.before:
+            launch.enqueue(q)
         for k in range(f):
             offset = k * 2 * h * w * 4
-            net.enqueue_device(b.iq, offset, b.iq, offset, stream=k)
-        tof_ops.enqueue_from_network(rt, b.iq, b.iq, scale, companding, f, h, w)
-        tof_ops.enqueue_iq_to_phase_depth_amplitude(rt, b.iq, b.phase, b.fdepth, b.amplitude,
-                                                    freqs, h, w)
-        tof_ops.enqueue_unwrap_iq(rt, b.iq, b.depth, b.confidence, b.valid, b.plan, h, w)
-        den = rt.download(b.iq, (f, 2, h, w))
-        amplitudes = rt.download(b.amplitude, (f, h, w))
-        depth = rt.download(b.depth, (h, w))
-        confidence = rt.download(b.confidence, (h, w))
-        valid = rt.download(b.valid, (h, w)) > 0.5
+            net.enqueue_device(chain.iq, offset, chain.iq, offset, stream=k)
+        for launch in chain.after:
+            launch.enqueue(q)
+        den, d, conf, valid, amplitude = chain.download(f)
         if self.streaming:
             self._stream_shape = (f, h, w)
-            self._stream_frames += 1
-        return frame_result(den, amplitudes, depth, confidence, valid, bad)
+        return frame_result(den, d, conf, valid, amplitude, bad)
 
     # -- lifetime ----------------------------------------------------------------------
     def close(self) -> None:

@@ -338,23 +338,3 @@ def unwrap(phases, amplitudes, freqs, max_range: float = DEFAULT_MAX_RANGE,
     depth = np.where(valid, np.clip(depth, 0.0, plan.max_range), 0.0)
     confidence = np.where(valid, confidence, 0.0)
     return depth.astype(np.float32), confidence.astype(np.float32), valid
-
-
-def unwrap_brute_force(phases, freqs, max_range: float = DEFAULT_MAX_RANGE, steps: int = 5000,
-                       chunk: int = 4096):
-    """The GIGA-ToF release's decoder, as a test reference: the d on an evenly spaced grid of
-    `steps` points over [0, max_range] minimising sum_f (phi_f - mod(4 pi d f / c, 2 pi))^2.
-    phases (F, H, W) radians -> depth (H, W) float32. Slow: O(steps * F) per pixel."""
-    freqs = _check_frequencies(freqs)
-    phases = np.asarray(phases, dtype=np.float64)
-    if phases.ndim != 3 or phases.shape[0] != freqs.size:
-        raise InputError(f"phases have shape {phases.shape}; expected ({freqs.size}, H, W)")
-    grid = np.linspace(0.0, float(max_range), int(steps))
-    model = np.mod(4.0 * math.pi * grid[:, None] * freqs[None, :] / C_LIGHT, TWO_PI)  # (S, F)
-    flat = phases.reshape(freqs.size, -1).T  # (P, F)
-    out = np.empty(flat.shape[0])
-    for start in range(0, flat.shape[0], chunk):
-        block = flat[start:start + chunk]
-        cost = np.sum((block[:, None, :] - model[None, :, :]) ** 2, axis=2)  # (P, S)
-        out[start:start + chunk] = grid[np.argmin(cost, axis=1)]
-    return out.reshape(phases.shape[1:]).astype(np.float32)

@@ -1,31 +1,88 @@
-"""Wrappers for kernels/tof.cl (ToF physics on OpenCL), launch geometry next to each.
+"""Wrappers for kernels/tof.cl (the sensor-space chain of a frame), launch geometry next
+to each.
 
-Each kernel has two forms:
-- `enqueue_<name>(rt, <cl.Buffers>..., height, width, ...) -> cl.Event`: enqueues on
-  rt.queue and returns without waiting (for chaining inside the Engine's frame);
-- `<name>(rt, <numpy arrays>...) -> numpy arrays`: upload, run, download (tests, tools).
+As in giga_tof_cl.ops, each `launch_<kernel>(rt, <cl.Buffers>..., ...)` returns an
+`ops.Launch` with its arguments set once: `Engine.denoise` builds its chain once per
+(frequencies, size, settings) and enqueues it every frame. The numpy forms below them
+(through ops.run_numpy: tests, validate) carry the kernel's plain name.
 
 Buffer layouts are the planar float32 ones documented at the top of kernels/tof.cl; the
-numpy references and all physics conventions are in giga_tof_cl.tof.
+numpy references are giga_tof_cl.tof (physics) and giga_tof_cl.depth (trusted depth).
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
+from giga_tof_cl import depth as depth_model
 from giga_tof_cl import tof
 from giga_tof_cl.errors import InputError
+from giga_tof_cl import ops
+from giga_tof_cl.ops import Launch, divisor_at_most, f32, i32, run_numpy
 
 SOURCE = "tof.cl"
-# Elementwise and per-pixel kernels: 64 pixels per work-group along dimension 0 (x), one
-# frequency per index of dimension 1; explicit because PoCL's default choice is slower.
-LOCAL_PIXELS = 64
+# The depth stage runs VECTOR_WIDTH consecutive pixels of a row per work-item (tof.cl).
+VECTOR_WIDTH = 8
+# Work-items per work-group: PoCL pays about 1 us per group, so groups span rows.
+GROUP_ITEMS = 256
 
 
-def _pixel_grid(pixels: int, planes: int = 1):
-    padded = -(-pixels // LOCAL_PIXELS) * LOCAL_PIXELS
-    if planes == 1:
-        return (padded,), (LOCAL_PIXELS,)
-    return (padded, planes), (LOCAL_PIXELS, 1)
+@dataclass(frozen=True)
+class DepthGeometry:
+    """The depth stage's buffer shapes at one image size (kernels/tof.cl, top): outputs
+    (h, ow), padded planes (ph, pw) with a zero border of `pad` pixels."""
+    h: int
+    w: int
+    vw: int = VECTOR_WIDTH
+    pad: int = depth_model.KDE_RADIUS
+
+    @property
+    def ow(self) -> int:
+        return -(-self.w // self.vw) * self.vw
+
+    @property
+    def pw(self) -> int:
+        return self.ow + 2 * self.pad
+
+    @property
+    def ph(self) -> int:
+        return self.h + 2 * self.pad
+
+    @property
+    def padded_floats(self) -> int:
+        return self.ph * self.pw
+
+    @property
+    def output_floats(self) -> int:
+        return self.h * self.ow
+
+    @property
+    def grid(self):
+        nx = self.ow // self.vw
+        lx = divisor_at_most(nx, 64)
+        return (nx, self.h), (lx, divisor_at_most(self.h, max(1, GROUP_ITEMS // lx)))
+
+    def crop_output(self, a: np.ndarray) -> np.ndarray:
+        return a[..., :self.w] if self.ow != self.w else a
+
+    def crop_padded(self, a: np.ndarray) -> np.ndarray:
+        return a[..., self.pad:self.pad + self.h, self.pad:self.pad + self.w]
+
+    def padded(self, a) -> np.ndarray:
+        """(..., h, w) -> (..., ph, pw) with the zero border and column padding."""
+        a = np.asarray(a, np.float32)
+        out = np.zeros(a.shape[:-2] + (self.ph, self.pw), np.float32)
+        out[..., self.pad:self.pad + self.h, self.pad:self.pad + self.w] = a
+        return out
+
+
+def _pixel_grid(pixels: int, planes: int):
+    return (pixels, planes), (divisor_at_most(pixels, 64), 1)
+
+
+def _launch(rt, name, defines, args, grid) -> Launch:
+    return ops._launch(rt, SOURCE, name, args, *grid, defines=defines)
 
 
 def _float_list(values) -> str:
@@ -33,28 +90,93 @@ def _float_list(values) -> str:
     return ",".join(f"{float(v)!r}f" for v in values)
 
 
-def frequency_defines(freqs) -> dict:
-    """-D constants of the per-frequency kernels: metres per phase cycle and its inverse."""
-    ranges = np.array([tof.unit_range(f) for f in tof._check_frequencies(freqs)])
-    return {"NUM_FREQS": len(ranges), "UNIT_RANGES": _float_list(ranges),
-            "INV_RANGES": _float_list(1.0 / ranges)}
-
-
-def unwrap_defines(plan: tof.UnwrapPlan) -> dict:
+def unwrap_defines(plan: tof.UnwrapPlan, geometry: DepthGeometry) -> dict:
     """-D constants of the unwrapping kernels, from the plan numpy's `tof.unwrap` uses."""
-    d = frequency_defines(plan.frequencies_hz)
-    d.update({"NUM_CANDIDATES": plan.num_candidates, "FINEST": plan.finest,
-              "LS_WEIGHTS": _float_list(plan.ls_weight), "MAX_RANGE": float(plan.max_range)})
-    return d
+    ranges = np.asarray(plan.unit_range, np.float64)
+    return {"VW": geometry.vw, "PAD": geometry.pad, "NUM_FREQS": len(ranges), "UNIT_RANGES": _float_list(ranges),
+            "INV_RANGES": _float_list(1.0 / ranges), "NUM_CANDIDATES": plan.num_candidates,
+            "FINEST": plan.finest, "LS_WEIGHTS": _float_list(plan.ls_weight),
+            "MAX_RANGE": f"{float(plan.max_range)!r}f",
+            "NO_HYPOTHESIS": f"{depth_model.NO_HYPOTHESIS!r}f"}
 
 
-def _i32(x):
-    return np.int32(x)
+def kde_defines(geometry: DepthGeometry) -> dict:
+    """-D constants of unwrap_kde and depth_confidence: the method's constants (depth.py)."""
+    return {"VW": geometry.vw, "PAD": geometry.pad, "KDE_RADIUS": depth_model.KDE_RADIUS,
+            "KDE_SPATIAL": _float_list(depth_model.spatial_weights()),
+            "INV_2S2": f"{1.0 / (2.0 * depth_model.RESIDUAL_SIGMA ** 2)!r}f",
+            "INV_2H2": f"{1.0 / (2.0 * depth_model.DEPTH_BANDWIDTH ** 2)!r}f",
+            "AMPLITUDE_FLOOR": f"{depth_model.AMPLITUDE_FLOOR!r}f",
+            "RATIO_FLOOR": f"{depth_model.RATIO_FLOOR!r}f",
+            "DEPTH_FLOOR": f"{depth_model.DEPTH_FLOOR!r}f",
+            "RESIDUAL_FLOOR": f"{depth_model.RESIDUAL_FLOOR!r}f"}
 
 
-def _f32(x):
-    return np.float32(x)
+def calibration_array(calibration: depth_model.Calibration) -> np.ndarray:
+    """The depth_confidence kernel's calibration buffer: bias, then one weight a feature."""
+    return np.array([calibration.bias, *calibration.weights], np.float32)
 
+
+# --- network space (MODEL.md §1): I/Q (F, 2, H, W), in place allowed -----------------------
+
+def _network_defines(companding: str) -> dict:
+    if companding not in tof.COMPANDINGS:
+        raise InputError(f"unknown companding '{companding}' "
+                         f"(known: {', '.join(tof.COMPANDINGS)})")
+    return {"COMPANDING": tof.COMPANDINGS.index(companding)}
+
+
+def launch_to_network(rt, iq_buf, out_buf, scale, companding, num_freqs, h, w) -> Launch:
+    """Sensor I/Q -> network space; out_buf may be iq_buf."""
+    return _launch(rt, "to_network", _network_defines(companding),
+                   (iq_buf, out_buf, f32(scale), i32(h * w)), _pixel_grid(h * w, num_freqs))
+
+
+def launch_from_network(rt, iq_buf, out_buf, scale, companding, num_freqs, h, w) -> Launch:
+    """Network-space I/Q -> sensor space; out_buf may be iq_buf."""
+    return _launch(rt, "from_network", _network_defines(companding),
+                   (iq_buf, out_buf, f32(scale), i32(h * w)), _pixel_grid(h * w, num_freqs))
+
+
+# --- depth from I/Q (DepthGeometry buffers; I/Q with VECTOR_WIDTH floats of slack) ---------
+
+def launch_phase_unwrap_iq(rt, iq_buf, depth_buf, confidence_buf, valid_buf,
+                           plan: tof.UnwrapPlan, g: DepthGeometry, min_confidence=0.0) -> Launch:
+    """Per-pixel unwrapping (`tof.unwrap` of the I/Q's eq. (4)): I/Q (F, 2, H, W) ->
+    depth, confidence, valid outputs."""
+    return _launch(rt, "phase_unwrap_iq", unwrap_defines(plan, g),
+                   (iq_buf, depth_buf, confidence_buf, valid_buf, f32(min_confidence),
+                    i32(g.w), i32(g.h)), g.grid)
+
+
+def launch_unwrap_hypotheses(rt, iq_buf, hyp_depth_buf, hyp_residual_buf, amplitude_buf,
+                             plan: tof.UnwrapPlan, g: DepthGeometry) -> Launch:
+    """I/Q (F, 2, H, W) -> hypotheses depth, residual (2 padded planes each), mean
+    amplitude (padded)."""
+    return _launch(rt, "unwrap_hypotheses", unwrap_defines(plan, g),
+                   (iq_buf, hyp_depth_buf, hyp_residual_buf, amplitude_buf, i32(g.w), i32(g.h)),
+                   g.grid)
+
+
+def launch_unwrap_kde(rt, hyp_depth_buf, hyp_residual_buf, amplitude_buf, depth_buf,
+                      margin_buf, residual_buf, g: DepthGeometry) -> Launch:
+    """The 5x5 kernel-density vote -> depth, margin, residual (padded)."""
+    return _launch(rt, "unwrap_kde", kde_defines(g),
+                   (hyp_depth_buf, hyp_residual_buf, amplitude_buf, depth_buf, margin_buf,
+                    residual_buf, i32(g.h)), g.grid)
+
+
+def launch_depth_confidence(rt, kde_depth_buf, margin_buf, residual_buf, amplitude_buf,
+                            calibration_buf, depth_buf, confidence_buf, valid_buf,
+                            min_confidence, g: DepthGeometry) -> Launch:
+    """Flying-pixel features + logistic confidence (padded inputs) -> depth (0 where
+    invalid), confidence, valid (1/0) outputs."""
+    return _launch(rt, "depth_confidence", kde_defines(g),
+                   (kde_depth_buf, margin_buf, residual_buf, amplitude_buf, calibration_buf,
+                    depth_buf, confidence_buf, valid_buf, f32(min_confidence)), g.grid)
+
+
+# --- numpy forms (tests, validate) ----------------------------------------------------------
 
 def _as_f32(a, name, ndim=None):
     a = np.asarray(a)
@@ -65,87 +187,6 @@ def _as_f32(a, name, ndim=None):
     return np.ascontiguousarray(a, dtype=np.float32)
 
 
-def _run(rt, enqueue, inputs, out_shapes):
-    """Upload inputs, call enqueue(in_bufs, out_bufs), download outputs, free everything."""
-    bufs = [rt.upload(a) for a in inputs]
-    outs = [rt.alloc(int(np.prod(s)) * 4) for s in out_shapes]
-    try:
-        enqueue(bufs, outs).wait()
-        return [rt.download(b, s) for b, s in zip(outs, out_shapes)]
-    finally:
-        for b in bufs + outs:
-            rt.free(b)
-
-
-# --- eq. (3) --------------------------------------------------------------------------------
-
-def enqueue_correlation_to_iq(rt, samples_buf, iq_buf, thetas, num_freqs, height, width,
-                              wait_for=None):
-    """samples (F, N, H, W) -> I/Q (F, 2, H, W); the N phase offsets are -D constants."""
-    thetas = np.asarray(thetas, dtype=np.float64).reshape(-1)
-    if thetas.size < 3:
-        raise InputError(f"need at least 3 phase steps, got {thetas.size}")
-    k = rt.kernel(SOURCE, "correlation_to_iq",
-                  {"NUM_STEPS": thetas.size, "STEP_COS": _float_list(np.cos(thetas)),
-                   "STEP_SIN": _float_list(np.sin(thetas))})
-    pixels = height * width
-    gs, ls = _pixel_grid(pixels, num_freqs)
-    return k(rt.queue, gs, ls, samples_buf, iq_buf, _i32(pixels), wait_for=wait_for)
-
-
-def correlation_to_iq(rt, samples, thetas):
-    """numpy form: samples (F, N, H, W) -> iq (F, 2, H, W)."""
-    samples = _as_f32(samples, "correlation samples", 4)
-    nf, n, h, w = samples.shape
-    if n != np.asarray(thetas).size:
-        raise InputError(f"correlation samples have {n} phase steps, thetas {np.size(thetas)}")
-    (iq,) = _run(rt, lambda i, o: enqueue_correlation_to_iq(rt, i[0], o[0], thetas, nf, h, w),
-                 [samples], [(nf, 2, h, w)])
-    return iq
-
-
-# --- eq. (4) and synthesis ------------------------------------------------------------------
-
-def enqueue_iq_to_phase_depth_amplitude(rt, iq_buf, phase_buf, depth_buf, amplitude_buf, freqs,
-                                        height, width, wait_for=None):
-    """I/Q (F, 2, H, W) -> phase, depth, amplitude, each (F, H, W)."""
-    k = rt.kernel(SOURCE, "iq_to_phase_depth_amplitude", frequency_defines(freqs))
-    pixels = height * width
-    gs, ls = _pixel_grid(pixels, len(freqs))
-    return k(rt.queue, gs, ls, iq_buf, phase_buf, depth_buf, amplitude_buf, _i32(pixels),
-             wait_for=wait_for)
-
-
-def iq_to_phase_depth_amplitude(rt, iq, freqs):
-    iq = _as_f32(iq, "I/Q", 4)
-    nf, _, h, w = _check_iq(iq, freqs)
-    return tuple(_run(
-        rt, lambda i, o: enqueue_iq_to_phase_depth_amplitude(rt, i[0], *o, freqs, h, w),
-        [iq], [(nf, h, w)] * 3))
-
-
-def enqueue_depth_amplitude_to_iq(rt, depth_buf, amplitude_buf, iq_buf, freqs, height, width,
-                                  wait_for=None):
-    """depth (H, W) and amplitude (F, H, W) -> I/Q (F, 2, H, W)."""
-    k = rt.kernel(SOURCE, "depth_amplitude_to_iq", frequency_defines(freqs))
-    pixels = height * width
-    gs, ls = _pixel_grid(pixels, len(freqs))
-    return k(rt.queue, gs, ls, depth_buf, amplitude_buf, iq_buf, _i32(pixels),
-             wait_for=wait_for)
-
-
-def depth_amplitude_to_iq(rt, depth, amplitude, freqs):
-    """numpy form; amplitude (H, W) is used for every frequency."""
-    depth = _as_f32(depth, "depth", 2)
-    h, w = depth.shape
-    nf = len(freqs)
-    amplitude = np.ascontiguousarray(
-        np.broadcast_to(_as_f32(amplitude, "amplitude"), (nf, h, w)), dtype=np.float32)
-    (iq,) = _run(rt, lambda i, o: enqueue_depth_amplitude_to_iq(rt, i[0], i[1], o[0], freqs, h, w),
-                 [depth, amplitude], [(nf, 2, h, w)])
-    return iq
-
-
 def _check_iq(iq, freqs):
     if iq.ndim != 4 or iq.shape[1] != 2:
         raise InputError(f"I/Q array has shape {iq.shape}; expected (F, 2, H, W)")
@@ -154,106 +195,71 @@ def _check_iq(iq, freqs):
     return iq.shape
 
 
-# --- network space (MODEL.md §1) ------------------------------------------------------------
-
-def _network_kernel(rt, name, companding):
-    if companding not in tof.COMPANDINGS:
-        raise InputError(f"unknown companding '{companding}' "
-                         f"(known: {', '.join(tof.COMPANDINGS)})")
-    return rt.kernel(SOURCE, name, {"COMPANDING": tof.COMPANDINGS.index(companding)})
-
-
-def _enqueue_network(name, rt, iq_buf, out_buf, scale, companding, num_freqs, height, width,
-                     wait_for):
-    k = _network_kernel(rt, name, companding)
-    pixels = height * width
-    gs, ls = _pixel_grid(pixels, num_freqs)
-    return k(rt.queue, gs, ls, iq_buf, out_buf, _f32(scale), _i32(pixels), wait_for=wait_for)
-
-
-def enqueue_to_network(rt, iq_buf, out_buf, scale, companding, num_freqs, height, width,
-                       wait_for=None):
-    """Sensor I/Q (F, 2, H, W) -> network space; out_buf may be iq_buf (in place)."""
-    return _enqueue_network("to_network", rt, iq_buf, out_buf, scale, companding, num_freqs,
-                            height, width, wait_for)
-
-
-def enqueue_from_network(rt, iq_buf, out_buf, scale, companding, num_freqs, height, width,
-                         wait_for=None):
-    """Network-space I/Q (F, 2, H, W) -> sensor space; out_buf may be iq_buf (in place)."""
-    return _enqueue_network("from_network", rt, iq_buf, out_buf, scale, companding, num_freqs,
-                            height, width, wait_for)
-
-
-def _network(rt, enqueue, iq, scale, companding):
+def _network(rt, launch, iq, scale, companding):
     iq = _as_f32(iq, "I/Q")
     if iq.ndim == 3:
-        return _network(rt, enqueue, iq[None], scale, companding)[0]
+        return _network(rt, launch, iq[None], scale, companding)[0]
     if iq.ndim != 4 or iq.shape[1] != 2:
         raise InputError(f"I/Q array has shape {iq.shape}; expected (F, 2, H, W) or (2, H, W)")
     nf, _, h, w = iq.shape
-    (out,) = _run(rt, lambda i, o: enqueue(rt, i[0], o[0], scale, companding, nf, h, w),
-                  [iq], [iq.shape])
+    (out,) = run_numpy(rt, lambda i, o: launch(rt, i, o, scale, companding, nf, h, w),
+                        [iq], [iq.shape])
     return out
 
 
 def to_network(rt, iq, scale, companding):
-    return _network(rt, enqueue_to_network, iq, scale, companding)
+    return _network(rt, launch_to_network, iq, scale, companding)
 
 
 def from_network(rt, iq, scale, companding):
-    return _network(rt, enqueue_from_network, iq, scale, companding)
+    return _network(rt, launch_from_network, iq, scale, companding)
 
 
-# --- multi-frequency phase unwrapping ------------------------------------------------------
-
-def enqueue_unwrap(rt, phases_buf, amplitudes_buf, depth_buf, confidence_buf, valid_buf,
-                   plan: tof.UnwrapPlan, height, width, min_amplitude=0.0,
-                   min_amplitude_sum=0.0, min_confidence=0.0, wait_for=None):
-    """phases, amplitudes (F, H, W) -> depth, confidence, valid (H, W) float32 (valid 1/0).
-    `plan` = tof.unwrap_plan(freqs, max_range): the same candidates numpy enumerates."""
-    k = rt.kernel(SOURCE, "phase_unwrap", unwrap_defines(plan))
-    pixels = height * width
-    gs, ls = _pixel_grid(pixels)
-    return k(rt.queue, gs, ls, phases_buf, amplitudes_buf, depth_buf, confidence_buf, valid_buf,
-             _f32(min_amplitude), _f32(min_amplitude_sum), _f32(min_confidence), _i32(pixels),
-             wait_for=wait_for)
+def _iq_with_slack(iq):
+    return np.concatenate([iq.reshape(-1), np.zeros(VECTOR_WIDTH, np.float32)])
 
 
-def enqueue_unwrap_iq(rt, iq_buf, depth_buf, confidence_buf, valid_buf, plan: tof.UnwrapPlan,
-                      height, width, min_amplitude=0.0, min_amplitude_sum=0.0,
-                      min_confidence=0.0, wait_for=None):
-    """Sensor I/Q (F, 2, H, W) -> depth, confidence, valid (H, W): eq. (4) fused with
-    unwrapping (one pass; what the Engine uses after from_network)."""
-    k = rt.kernel(SOURCE, "phase_unwrap_iq", unwrap_defines(plan))
-    pixels = height * width
-    gs, ls = _pixel_grid(pixels)
-    return k(rt.queue, gs, ls, iq_buf, depth_buf, confidence_buf, valid_buf,
-             _f32(min_amplitude), _f32(min_amplitude_sum), _f32(min_confidence), _i32(pixels),
-             wait_for=wait_for)
-
-
-def unwrap(rt, phases, amplitudes, freqs, max_range=tof.DEFAULT_MAX_RANGE, **thresholds):
-    """numpy form of enqueue_unwrap, same signature and outputs as tof.unwrap."""
-    plan = tof.unwrap_plan(freqs, max_range)
-    phases = _as_f32(phases, "phases", 3)
-    amplitudes = _as_f32(amplitudes, "amplitudes", 3)
-    if phases.shape[0] != len(freqs) or amplitudes.shape != phases.shape:
-        raise InputError(f"phases {phases.shape} / amplitudes {amplitudes.shape}: expected "
-                         f"({len(freqs)}, H, W) each")
-    _, h, w = phases.shape
-    depth, conf, valid = _run(
-        rt, lambda i, o: enqueue_unwrap(rt, i[0], i[1], *o, plan, h, w, **thresholds),
-        [phases, amplitudes], [(h, w)] * 3)
-    return depth, conf, valid > 0.5
-
-
-def unwrap_iq(rt, iq, freqs, max_range=tof.DEFAULT_MAX_RANGE, **thresholds):
-    """numpy form of enqueue_unwrap_iq: iq (F, 2, H, W) -> (depth, confidence, valid)."""
+def unwrap_iq(rt, iq, freqs, max_range=tof.DEFAULT_MAX_RANGE, min_confidence=0.0):
+    """iq (F, 2, H, W) -> (depth, confidence, valid) as `tof.unwrap` of its eq. (4)."""
     plan = tof.unwrap_plan(freqs, max_range)
     iq = _as_f32(iq, "I/Q", 4)
     _, _, h, w = _check_iq(iq, freqs)
-    depth, conf, valid = _run(
-        rt, lambda i, o: enqueue_unwrap_iq(rt, i[0], *o, plan, h, w, **thresholds),
-        [iq], [(h, w)] * 3)
-    return depth, conf, valid > 0.5
+    g = DepthGeometry(h, w)
+    d, c, v = run_numpy(
+        rt, lambda i, *o: launch_phase_unwrap_iq(rt, i, *o, plan, g, min_confidence),
+        [_iq_with_slack(iq)], [(h, g.ow)] * 3)
+    return g.crop_output(d), g.crop_output(c), g.crop_output(v) > 0.5
+
+
+def unwrap_hypotheses(rt, iq, freqs, max_range=tof.DEFAULT_MAX_RANGE):
+    """numpy form of `depth.hypotheses`."""
+    plan = tof.unwrap_plan(freqs, max_range)
+    iq = _as_f32(iq, "I/Q", 4)
+    _, _, h, w = _check_iq(iq, freqs)
+    g = DepthGeometry(h, w)
+    outs = run_numpy(rt, lambda i, *o: launch_unwrap_hypotheses(rt, i, *o, plan, g),
+                      [_iq_with_slack(iq)], [(2, g.ph, g.pw), (2, g.ph, g.pw), (g.ph, g.pw)])
+    return tuple(g.crop_padded(a) for a in outs)
+
+
+def unwrap_kde(rt, hyp_depth, hyp_residual, amplitude):
+    """numpy form of `depth.kde_vote`."""
+    amplitude = _as_f32(amplitude, "amplitude", 2)
+    g = DepthGeometry(*amplitude.shape)
+    outs = run_numpy(rt, lambda *b: launch_unwrap_kde(rt, *b, g),
+                      [g.padded(_as_f32(hyp_depth, "hypothesis depth", 3)),
+                       g.padded(_as_f32(hyp_residual, "hypothesis residual", 3)),
+                       g.padded(amplitude)], [(g.ph, g.pw)] * 3)
+    return tuple(g.crop_padded(a) for a in outs)
+
+
+def depth_confidence(rt, kde_depth, margin, residual, amplitude, calibration, min_confidence):
+    """numpy form of `depth.confidence` and the threshold: -> (depth, confidence, valid)."""
+    amplitude = _as_f32(amplitude, "amplitude", 2)
+    g = DepthGeometry(*amplitude.shape)
+    d, c, v = run_numpy(
+        rt, lambda *b: launch_depth_confidence(rt, *b, min_confidence, g),
+        [g.padded(_as_f32(kde_depth, "depth", 2)), g.padded(_as_f32(margin, "margin", 2)),
+         g.padded(_as_f32(residual, "residual", 2)), g.padded(amplitude),
+         calibration_array(calibration)], [(g.h, g.ow)] * 3)
+    return g.crop_output(d), g.crop_output(c), g.crop_output(v) > 0.5

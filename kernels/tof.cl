@@ -1,39 +1,71 @@
-/* ToF physics (paper §3, DATA.md): the OpenCL twins of giga_tof_cl/tof.py.
+/* The sensor-space chain of a frame: network-space conversion (docs/MODEL.md §1) and
+ * depth from denoised I/Q (paper §3; the trusted-depth method of giga_tof_cl/depth.py).
+ * numpy twins: giga_tof_cl/tof.py and giga_tof_cl/depth.py; wrappers: giga_tof_cl/tof_ops.py.
  *
- * Buffers are planar float32. With P = H * W pixels a frame plane:
- *   I/Q          (F, 2, P)  I of frequency f at [f][0][p], Q at [f][1][p]
- *   samples      (F, N, P)  correlation sample of phase step k at [f][k][p]
- *   per-freq     (F, P)     phase, depth, amplitude
- *   per-pixel    (P)        unwrapped depth, confidence, valid (1.0 / 0.0)
- * Elementwise kernels run on a (P rounded up, F) grid; dimension 0 is the pixel, so x is
- * the vectorised axis on PoCL. Constants arrive as -D (giga_tof_cl/tof_ops.py builds them);
- * each section below exists only when its constants are defined.
+ * Buffers are float32. With P = H * W pixels a frame plane:
+ *   I/Q        (F, 2, P)  I of frequency f at [f][0][p], Q at [f][1][p] (+ VW floats slack)
+ *   padded     (PH, PW)   per-pixel planes of the depth stage with a zero border of
+ *                         PAD = KDE_RADIUS pixels: PW = ceil(W / VW) VW + 2 PAD,
+ *                         PH = H + 2 PAD; pixel (y, x) at (y + PAD) PW + x + PAD.
+ *                         The border (and the columns from W to ceil(W / VW) VW) stay 0:
+ *                         neighbours outside the image take no part in a stencil.
+ *   output     (H, OW)    OW = ceil(W / VW) VW; the host reads the W x H rectangle.
+ * Depth-stage kernels are vectorised along x (each work-item VW consecutive pixels of a
+ * row as a floatv; VW -D, 8 or 1): PoCL does not vectorise across work-items here, and
+ * its vector sqrt/log/exp cost about what one scalar call costs. Work-item (x / VW, y),
+ * x is dimension 0; global sizes are exact.
  *
- * A pixel whose I or Q is not finite, or whose amplitude is zero, gets phase, depth and
- * amplitude 0 and is invalid after unwrapping: no output is ever NaN. */
+ * A pixel whose I or Q is not finite, or whose amplitude is zero at some frequency, is
+ * unusable: amplitude 0, depth 0, confidence 0, invalid. No output is ever NaN. */
 
 #define TWO_PI_F 6.283185307179586f
 
-/* On PoCL (CPU) floor, fmin, fmax, fabs, isfinite are out-of-line library calls
- * (POCL_VECTORIZER_REMARKS=1 shows them); these plain-arithmetic forms compile inline.
- * sqrt (and native_sqrt) remain calls: the cost left in the unwrapping kernels. */
+#ifndef VW
+#define VW 1
+#endif
+#if VW == 8
+typedef float8 floatv;
+typedef int8 intv;
+#define LANES ((intv)(0, 1, 2, 3, 4, 5, 6, 7))
+#define convert_intv convert_int8
+#define convert_floatv convert_float8
+#elif VW == 1
+typedef float floatv;
+typedef int intv;
+#define LANES 0
+#define convert_intv convert_int
+#define convert_floatv convert_float
+#else
+#error "VW must be 8 or 1"
+#endif
+typedef floatv floatv_u __attribute__((aligned(4)));  /* unaligned vector access */
 #define INLINE inline __attribute__((always_inline))
-INLINE float floor_f(float x) { const float t = (float)(int)x; return t > x ? t - 1.0f : t; }
-INLINE float abs_f(float x) { return x < 0.0f ? -x : x; }
-INLINE float min_f(float a, float b) { return a < b ? a : b; }
-INLINE float max_f(float a, float b) { return a > b ? a : b; }
-INLINE int finite_f(float x) { return (x - x) == 0.0f; }  /* NaN and +-Inf give NaN */
+INLINE floatv load_v(__global const float *p) { return *(__global const floatv_u *)p; }
+INLINE void store_v(__global float *p, const floatv v) { *(__global floatv_u *)p = v; }
+
+/* On PoCL (CPU) floor, fmin, fmax, fabs, isfinite are out-of-line library calls; these
+ * plain-arithmetic forms compile inline. (Comparisons give 1 for scalars, -1 per lane for
+ * vectors: results are combined with & and used only as conditions.) */
+INLINE floatv floor_f(const floatv x)
+{
+    const floatv t = convert_floatv(convert_intv(x));
+    return t > x ? t - 1.0f : t;
+}
+INLINE floatv abs_f(const floatv x) { return x < 0.0f ? -x : x; }
+INLINE floatv min_f(const floatv a, const floatv b) { return a < b ? a : b; }
+INLINE floatv max_f(const floatv a, const floatv b) { return a > b ? a : b; }
+INLINE intv finite_f(const floatv x) { return (x - x) == 0.0f; }  /* NaN and +-Inf fail */
 
 /* atan2(y, x) in radians, (-pi, pi]. The builtin is an out-of-line library call on PoCL
  * (about 15x the cost of the rest of these kernels); this is a polynomial on [0, 1] with
  * octant folding: Abramowitz & Stegun 4.4.49, |error| <= 2e-8 rad before float32 rounding. */
-INLINE float atan2_poly(float y, float x)
+INLINE floatv atan2_poly(const floatv y, const floatv x)
 {
-    const float ax = abs_f(x), ay = abs_f(y);
-    const float hi = max_f(ax, ay), lo = min_f(ax, ay);
-    const float a = hi > 0.0f ? lo / hi : 0.0f;
-    const float s = a * a;
-    float r = 0.0028662257f;
+    const floatv ax = abs_f(x), ay = abs_f(y);
+    const floatv hi = max_f(ax, ay), lo = min_f(ax, ay);
+    const floatv a = hi > 0.0f ? lo / hi : 0.0f;
+    const floatv s = a * a;
+    floatv r = 0.0028662257f;
     r = r * s - 0.0161657367f;
     r = r * s + 0.0429096138f;
     r = r * s - 0.0752896400f;
@@ -47,191 +79,28 @@ INLINE float atan2_poly(float y, float x)
     return y < 0.0f ? -r : r;
 }
 
-/* Phase of (i, q) in cycles, [0, 1). (Amplitudes use sqrt(i*i + q*q), not hypot(): hypot is
- * also an out-of-line call, and sensor counts are far from float32 overflow.) */
-INLINE float phase_cycles(float i, float q)
+/* Phase of (i, q) in cycles, [0, 1). */
+INLINE floatv phase_cycles(const floatv i, const floatv q)
 {
-    float t = atan2_poly(q, i) * (1.0f / TWO_PI_F);
+    floatv t = atan2_poly(q, i) * (1.0f / TWO_PI_F);
     t = t < 0.0f ? t + 1.0f : t;
     return t >= 1.0f ? 0.0f : t;  /* -tiny + 1 rounds to 1 */
 }
 
-/* ---- eq. (3): N-step correlation samples -> I/Q ------------------------------------- */
-#ifdef NUM_STEPS
-__constant float step_cos[NUM_STEPS] = {STEP_COS};
-__constant float step_sin[NUM_STEPS] = {STEP_SIN};
-
-__kernel void correlation_to_iq(__global const float *samples, __global float *iq, const int P)
-{
-    const int p = get_global_id(0);
-    const int f = get_global_id(1);
-    if (p >= P) return;
-    __global const float *c = samples + (size_t)f * NUM_STEPS * P + p;
-    float i = 0.0f, q = 0.0f;
-    for (int k = 0; k < NUM_STEPS; ++k) {
-        const float ck = c[(size_t)k * P];
-        i += step_cos[k] * ck;
-        q -= step_sin[k] * ck;
-    }
-    iq[(size_t)(2 * f) * P + p] = i;
-    iq[(size_t)(2 * f + 1) * P + p] = q;
-}
-#endif
-
-/* ---- eq. (4) and its inverse, per frequency ------------------------------------------ */
-#ifdef NUM_FREQS
-/* metres per phase cycle, c / (2 f_k), and its inverse */
-__constant float unit_range[NUM_FREQS] = {UNIT_RANGES};
-__constant float inv_range[NUM_FREQS] = {INV_RANGES};
-
-__kernel void iq_to_phase_depth_amplitude(__global const float *iq, __global float *phase,
-                                          __global float *depth, __global float *amplitude,
-                                          const int P)
-{
-    const int p = get_global_id(0);
-    const int f = get_global_id(1);
-    if (p >= P) return;
-    float i = iq[(size_t)(2 * f) * P + p];
-    float q = iq[(size_t)(2 * f + 1) * P + p];
-    if (!(finite_f(i) && finite_f(q))) { i = 0.0f; q = 0.0f; }
-    const float t = phase_cycles(i, q);
-    const size_t o = (size_t)f * P + p;
-    phase[o] = t * TWO_PI_F;
-    depth[o] = t * unit_range[f];
-    amplitude[o] = sqrt(i * i + q * q);
-}
-
-/* Synthesis: depth (P) and amplitude (F, P) -> I/Q (F, 2, P); phase from the fractional
- * cycle count so long ranges keep precision. */
-__kernel void depth_amplitude_to_iq(__global const float *depth, __global const float *amplitude,
-                                    __global float *iq, const int P)
-{
-    const int p = get_global_id(0);
-    const int f = get_global_id(1);
-    if (p >= P) return;
-    const float cycles = depth[p] * inv_range[f];
-    const float phi = (cycles - floor_f(cycles)) * TWO_PI_F;
-    const float a = amplitude[(size_t)f * P + p];
-    iq[(size_t)(2 * f) * P + p] = a * cos(phi);
-    iq[(size_t)(2 * f + 1) * P + p] = a * sin(phi);
-}
-#endif
-
-/* ---- multi-frequency phase unwrapping (method: docstring of tof.unwrap) --------------- */
-#ifdef NUM_CANDIDATES
-/* d = sum_k ls_weight[k] * (t_k + n_k) is the least-squares depth of the unwrapped phases */
-__constant float ls_weight[NUM_FREQS] = {LS_WEIGHTS};
-
-/* t: phase in cycles per frequency; amp: amplitude per frequency; finite: all inputs finite */
-INLINE void unwrap_pixel(const float *t, const float *amp, const int finite,
-                         const float min_amplitude, const float min_amplitude_sum,
-                         const float min_confidence, __global float *depth_out,
-                         __global float *confidence_out, __global float *valid_out)
-{
-    float best = INFINITY, second = INFINITY, depth = 0.0f;
-    /* fully unrolled (trip counts are -D constants) so t, u and amp stay in registers */
-#pragma unroll
-    for (int n = 0; n < NUM_CANDIDATES; ++n) {
-        /* hypothesis from the finest frequency's n-th wrap; the others take the nearest wrap */
-        const float hypothesis = (t[FINEST] + (float)n) * unit_range[FINEST];
-        float u[NUM_FREQS];
-        float d = 0.0f;
-#pragma unroll
-        for (int k = 0; k < NUM_FREQS; ++k) {
-            const float wraps = k == FINEST ? (float)n
-                                            : floor_f(hypothesis * inv_range[k] - t[k] + 0.5f);
-            u[k] = t[k] + wraps;
-            d += ls_weight[k] * u[k];
-        }
-        float res = 0.0f;
-#pragma unroll
-        for (int k = 0; k < NUM_FREQS; ++k) {
-            const float e = u[k] - d * inv_range[k];
-            res += e * e;
-        }
-        if (res < best) { second = best; best = res; depth = d; }
-        else if (res < second) { second = res; }
-    }
-    float confidence = 1.0f;
-    if (NUM_CANDIDATES > 1)
-        confidence = second > 0.0f ? 1.0f - sqrt(min_f(best / second, 1.0f)) : 0.0f;
-
-    int valid = finite && confidence >= min_confidence;
-    float amp_sum = 0.0f;
-    for (int k = 0; k < NUM_FREQS; ++k) {
-        valid = valid && amp[k] > min_amplitude;
-        amp_sum += amp[k];
-    }
-    valid = valid && amp_sum >= min_amplitude_sum;
-    depth = min_f(max_f(depth, 0.0f), MAX_RANGE);
-    *depth_out = valid ? depth : 0.0f;
-    *confidence_out = valid ? confidence : 0.0f;
-    *valid_out = valid ? 1.0f : 0.0f;
-}
-
-/* phases (F, P) radians, amplitudes (F, P) -> depth, confidence, valid (P) */
-__kernel void phase_unwrap(__global const float *phases, __global const float *amplitudes,
-                           __global float *depth, __global float *confidence,
-                           __global float *valid, const float min_amplitude,
-                           const float min_amplitude_sum, const float min_confidence,
-                           const int P)
-{
-    const int p = get_global_id(0);
-    if (p >= P) return;
-    float t[NUM_FREQS], amp[NUM_FREQS];
-    int finite = 1;
-    for (int k = 0; k < NUM_FREQS; ++k) {
-        const float phi = phases[(size_t)k * P + p];
-        const float a = amplitudes[(size_t)k * P + p];
-        const int ok = finite_f(phi) && finite_f(a);
-        finite = finite && ok;
-        const float c = ok ? phi * (1.0f / TWO_PI_F) : 0.0f;
-        const float frac = c - floor_f(c);
-        t[k] = frac >= 1.0f ? 0.0f : frac;
-        amp[k] = ok ? a : 0.0f;
-    }
-    unwrap_pixel(t, amp, finite, min_amplitude, min_amplitude_sum, min_confidence,
-                 depth + p, confidence + p, valid + p);
-}
-
-/* Fused eq. (4) + unwrapping: I/Q (F, 2, P) -> depth, confidence, valid (P). */
-__kernel void phase_unwrap_iq(__global const float *iq, __global float *depth,
-                              __global float *confidence, __global float *valid,
-                              const float min_amplitude, const float min_amplitude_sum,
-                              const float min_confidence, const int P)
-{
-    const int p = get_global_id(0);
-    if (p >= P) return;
-    float t[NUM_FREQS], amp[NUM_FREQS];
-    int finite = 1;
-    for (int k = 0; k < NUM_FREQS; ++k) {
-        const float i = iq[(size_t)(2 * k) * P + p];
-        const float q = iq[(size_t)(2 * k + 1) * P + p];
-        const int ok = finite_f(i) && finite_f(q);
-        finite = finite && ok;
-        t[k] = ok ? phase_cycles(i, q) : 0.0f;
-        amp[k] = ok ? sqrt(i * i + q * q) : 0.0f;
-    }
-    unwrap_pixel(t, amp, finite, min_amplitude, min_amplitude_sum, min_confidence,
-                 depth + p, confidence + p, valid + p);
-}
-#endif
-
-/* ---- network space (MODEL.md §1), I/Q (F, 2, P), in place allowed ---------------------
+/* ---- network space (docs/MODEL.md §1), I/Q (F, 2, P), in place allowed ---------------
  * m = |i| + |q|; compress factor 16 / (sqrt(m + 36) + 6), expand factor m / 256 + 3/4:
- * the algebraic forms of MODEL.md's (16 sqrt(m + 36) - 96) / m and ((m/16 + 6)^2 - 36) / m
- * without the cancellation at small m (see tof.py). COMPANDING: 0 none, 1 sqrt. */
+ * the algebraic forms of (16 sqrt(m + 36) - 96) / m and ((m/16 + 6)^2 - 36) / m without
+ * the cancellation at small m (see tof.py). COMPANDING: 0 none, 1 sqrt. One work-item a
+ * pixel of one frequency, grid (P, F): I and Q of a pixel are P apart. */
 #ifdef COMPANDING
 __kernel void to_network(__global const float *iq, __global float *out, const float scale,
                          const int P)
 {
-    const int p = get_global_id(0);
-    const int f = get_global_id(1);
-    if (p >= P) return;
+    const int p = get_global_id(0), f = get_global_id(1);
     const size_t oi = (size_t)(2 * f) * P + p, oq = oi + P;
     float i = iq[oi], q = iq[oq];
 #if COMPANDING == 1
-    const float g = 16.0f / (sqrt(abs_f(i) + abs_f(q) + 36.0f) + 6.0f);
+    const float g = 16.0f / (sqrt((i < 0.0f ? -i : i) + (q < 0.0f ? -q : q) + 36.0f) + 6.0f);
     i *= g;
     q *= g;
 #endif
@@ -242,18 +111,210 @@ __kernel void to_network(__global const float *iq, __global float *out, const fl
 __kernel void from_network(__global const float *iq, __global float *out, const float scale,
                            const int P)
 {
-    const int p = get_global_id(0);
-    const int f = get_global_id(1);
-    if (p >= P) return;
+    const int p = get_global_id(0), f = get_global_id(1);
     const size_t oi = (size_t)(2 * f) * P + p, oq = oi + P;
     const float inv_scale = 1.0f / scale;
     float i = iq[oi] * inv_scale, q = iq[oq] * inv_scale;
 #if COMPANDING == 1
-    const float g = (abs_f(i) + abs_f(q)) * (1.0f / 256.0f) + 0.75f;
+    const float g = ((i < 0.0f ? -i : i) + (q < 0.0f ? -q : q)) * (1.0f / 256.0f) + 0.75f;
     i *= g;
     q *= g;
 #endif
     out[oi] = i;
     out[oq] = q;
+}
+#endif
+
+/* ---- wrap-count hypotheses (method: docstrings of tof.unwrap and depth.hypotheses) -----
+ * Per pixel: with t_k the phase in cycles, enumerate the finest frequency's wrap count n;
+ * every other frequency takes the nearest wrap; d = sum_k ls_weight[k] (t_k + n_k) is the
+ * least-squares depth, sum_k (t_k + n_k - d / R_k)^2 its residual (cycles^2). */
+#ifdef NUM_CANDIDATES
+__constant float unit_range[NUM_FREQS] = {UNIT_RANGES};  /* c / (2 f_k), m per cycle */
+__constant float inv_range[NUM_FREQS] = {INV_RANGES};
+__constant float ls_weight[NUM_FREQS] = {LS_WEIGHTS};
+
+/* The VW pixels at row y, columns x.. of I/Q: phases t (cycles), amplitudes (0 unusable),
+ * usable mask (non-zero where every frequency is finite with non-zero amplitude and the
+ * column is inside the image). */
+INLINE intv read_pixels(__global const float *iq, const int P, const int W, const int x,
+                        const int y, floatv *t, floatv *amp)
+{
+    intv usable = (x + LANES) < W;
+    for (int k = 0; k < NUM_FREQS; ++k) {
+        const floatv i = load_v(iq + (size_t)(2 * k) * P + y * W + x);
+        const floatv q = load_v(iq + (size_t)(2 * k + 1) * P + y * W + x);
+        const intv ok = finite_f(i) & finite_f(q);
+        const floatv i0 = ok ? i : 0.0f, q0 = ok ? q : 0.0f;
+        amp[k] = sqrt(i0 * i0 + q0 * q0);
+        t[k] = phase_cycles(i0, q0);
+        usable = usable & ok & (amp[k] > 0.0f);
+    }
+    return usable;
+}
+
+/* The two hypotheses of smallest residual (ties keep the smaller wrap count first). */
+INLINE void best_two(const floatv *t, floatv *d0, floatv *r0, floatv *d1, floatv *r1)
+{
+    *r0 = INFINITY; *r1 = INFINITY; *d0 = 0.0f; *d1 = 0.0f;
+    _Pragma("unroll")
+    for (int n = 0; n < NUM_CANDIDATES; ++n) {
+        const floatv hypothesis = (t[FINEST] + (float)n) * unit_range[FINEST];
+        floatv u[NUM_FREQS];
+        floatv d = 0.0f;
+        _Pragma("unroll")
+        for (int k = 0; k < NUM_FREQS; ++k) {
+            u[k] = t[k] + (k == FINEST ? (floatv)(float)n
+                                       : floor_f(hypothesis * inv_range[k] - t[k] + 0.5f));
+            d += ls_weight[k] * u[k];
+        }
+        floatv res = 0.0f;
+        _Pragma("unroll")
+        for (int k = 0; k < NUM_FREQS; ++k) {
+            const floatv e = u[k] - d * inv_range[k];
+            res += e * e;
+        }
+        const intv first = res < *r0, second = (res < *r1) & !first;
+        *r1 = first ? *r0 : (second ? res : *r1);
+        *d1 = first ? *d0 : (second ? d : *d1);
+        *r0 = first ? res : *r0;
+        *d0 = first ? d : *d0;
+    }
+}
+
+/* Per-pixel unwrapping (unwrap="pixel", tof.unwrap): depth of the best hypothesis,
+ * confidence 1 - sqrt(r0 / r1), valid = usable and confidence >= min_confidence.
+ * Outputs (H, OW). */
+__kernel void phase_unwrap_iq(__global const float *iq, __global float *depth,
+                              __global float *confidence, __global float *valid,
+                              const float min_confidence, const int W, const int H)
+{
+    const int x = get_global_id(0) * VW, y = get_global_id(1);
+    const int P = W * H, OW = get_global_size(0) * VW;
+    floatv t[NUM_FREQS], amp[NUM_FREQS];
+    const intv usable = read_pixels(iq, P, W, x, y, t, amp);
+    floatv d0, r0, d1, r1;
+    best_two(t, &d0, &r0, &d1, &r1);
+    floatv conf = 1.0f;
+    if (NUM_CANDIDATES > 1)
+        conf = r1 > 0.0f ? 1.0f - sqrt(min_f(r0 / r1, 1.0f)) : 0.0f;
+    const intv ok = usable & (conf >= min_confidence);
+    store_v(depth + y * OW + x, ok ? min_f(max_f(d0, 0.0f), MAX_RANGE) : 0.0f);
+    store_v(confidence + y * OW + x, ok ? conf : 0.0f);
+    store_v(valid + y * OW + x, ok ? (floatv)1.0f : (floatv)0.0f);
+}
+
+/* unwrap="kde", step 1: the two hypotheses (hyp_depth, hyp_residual: 2 padded planes
+ * each) and the mean amplitude (padded) of every pixel. */
+__kernel void unwrap_hypotheses(__global const float *iq, __global float *hyp_depth,
+                                __global float *hyp_residual, __global float *amplitude,
+                                const int W, const int H)
+{
+    const int x = get_global_id(0) * VW, y = get_global_id(1);
+    const int P = W * H, PW = get_global_size(0) * VW + 2 * PAD;
+    const int plane = (H + 2 * PAD) * PW, o = (y + PAD) * PW + x + PAD;
+    floatv t[NUM_FREQS], amp[NUM_FREQS];
+    const intv usable = read_pixels(iq, P, W, x, y, t, amp);
+    floatv d0, r0, d1, r1;
+    best_two(t, &d0, &r0, &d1, &r1);
+    if (NUM_CANDIDATES == 1) { d1 = d0; r1 = NO_HYPOTHESIS; }
+    floatv amp_sum = 0.0f;
+    for (int k = 0; k < NUM_FREQS; ++k)
+        amp_sum += amp[k];
+    store_v(hyp_depth + o, usable ? min_f(max_f(d0, 0.0f), MAX_RANGE) : 0.0f);
+    store_v(hyp_depth + plane + o, usable ? min_f(max_f(d1, 0.0f), MAX_RANGE) : 0.0f);
+    store_v(hyp_residual + o, usable ? r0 : 0.0f);
+    store_v(hyp_residual + plane + o, usable ? r1 : 0.0f);
+    store_v(amplitude + o, usable ? amp_sum * (1.0f / NUM_FREQS) : 0.0f);
+}
+#endif
+
+/* ---- unwrap="kde", steps 2 and 3 ------------------------------------------------------- */
+#ifdef KDE_RADIUS
+/* k(u) = max(0, 1 - u/4)^4, the compact stand-in for exp(-u) */
+INLINE floatv kde_k(const floatv u)
+{
+    floatv v = max_f(1.0f - 0.25f * u, 0.0f);
+    v = v * v;
+    return v * v;
+}
+
+/* Spatial weights g over the (2 KDE_RADIUS + 1)^2 window, row-major from (-R, -R). */
+__constant float kde_spatial[(2 * KDE_RADIUS + 1) * (2 * KDE_RADIUS + 1)] = {KDE_SPATIAL};
+
+/* Step 2, the kernel-density vote (depth.kde_vote): padded inputs -> padded depth,
+ * margin, residual of the chosen hypothesis. */
+__kernel void unwrap_kde(__global const float *hyp_depth, __global const float *hyp_residual,
+                         __global const float *amplitude, __global float *depth,
+                         __global float *margin, __global float *residual, const int H)
+{
+    const int x = get_global_id(0) * VW, y = get_global_id(1);
+    const int PW = get_global_size(0) * VW + 2 * PAD;
+    const int plane = (H + 2 * PAD) * PW, o = (y + PAD) * PW + x + PAD;
+    const floatv d0 = load_v(hyp_depth + o), d1 = load_v(hyp_depth + plane + o);
+    floatv s0 = 0.0f, s1 = 0.0f;
+    for (int dy = -KDE_RADIUS; dy <= KDE_RADIUS; ++dy) {
+        _Pragma("unroll")
+        for (int dx = -KDE_RADIUS; dx <= KDE_RADIUS; ++dx) {
+            const int q = o + dy * PW + dx;
+            const float g = kde_spatial[(dy + KDE_RADIUS) * (2 * KDE_RADIUS + 1) + dx + KDE_RADIUS];
+            const floatv a = g * load_v(amplitude + q);
+            const floatv v0 = a * kde_k(load_v(hyp_residual + q) * INV_2S2);
+            const floatv v1 = a * kde_k(load_v(hyp_residual + plane + q) * INV_2S2);
+            const floatv q0 = load_v(hyp_depth + q), q1 = load_v(hyp_depth + plane + q);
+            floatv e;
+            e = d0 - q0; s0 += v0 * kde_k(e * e * INV_2H2);
+            e = d0 - q1; s0 += v1 * kde_k(e * e * INV_2H2);
+            e = d1 - q0; s1 += v0 * kde_k(e * e * INV_2H2);
+            e = d1 - q1; s1 += v1 * kde_k(e * e * INV_2H2);
+        }
+    }
+    const intv usable = load_v(amplitude + o) > 0.0f;
+    const intv second = s1 > s0;
+    const floatv hi = max_f(s0, s1), lo = min_f(s0, s1);
+    const floatv r = second ? load_v(hyp_residual + plane + o) : load_v(hyp_residual + o);
+    store_v(depth + o, usable ? (second ? d1 : d0) : 0.0f);
+    store_v(margin + o, (usable & (hi + lo > 0.0f)) ? (hi - lo) / (hi + lo) : 0.0f);
+    store_v(residual + o, usable ? r : 0.0f);
+}
+
+/* Step 3, the confidence (depth.confidence_features, depth.confidence): padded inputs ->
+ * outputs (H, OW): depth (0 where invalid), confidence, valid (1/0).
+ * calibration = bias, then one weight per feature in depth.FEATURES order (a buffer, so
+ * that models share the program). */
+__kernel void depth_confidence(__global const float *kde_depth, __global const float *margin,
+                               __global const float *residual, __global const float *amplitude,
+                               __constant float *calibration, __global float *depth,
+                               __global float *confidence, __global float *valid,
+                               const float min_confidence)
+{
+    const int x = get_global_id(0) * VW, y = get_global_id(1);
+    const int OW = get_global_size(0) * VW, PW = OW + 2 * PAD;
+    const int o = (y + PAD) * PW + x + PAD;
+    const floatv d = load_v(kde_depth + o), a = load_v(amplitude + o);
+    floatv brightest = 0.0f, spread = 0.0f;
+    for (int dy = -1; dy <= 1; ++dy) {
+        _Pragma("unroll")
+        for (int dx = -1; dx <= 1; ++dx) {
+            const int q = o + dy * PW + dx;
+            const floatv aq = load_v(amplitude + q);
+            brightest = max_f(brightest, aq);
+            spread = max_f(spread, aq > 0.0f ? abs_f(load_v(kde_depth + q) - d) : 0.0f);
+        }
+    }
+    const floatv ratio = a / max_f(brightest, RATIO_FLOOR);
+    spread = spread / max_f(d, DEPTH_FLOOR);
+    __constant const float *w = calibration + 1;
+    const floatv z = calibration[0] + w[0] * log(a + AMPLITUDE_FLOOR) + w[1] * ratio
+                     + w[2] * spread + w[3] * (1.0f - ratio) * spread
+                     + w[4] * load_v(margin + o)
+                     + w[5] * log(load_v(residual + o) + RESIDUAL_FLOOR);
+    const intv usable = a > 0.0f;
+    const floatv c = usable ? 1.0f / (1.0f + exp(-z)) : 0.0f;
+    const intv ok = usable & (c >= min_confidence);
+    const int out = y * OW + x;
+    store_v(depth + out, ok ? d : 0.0f);
+    store_v(confidence + out, c);
+    store_v(valid + out, ok ? (floatv)1.0f : (floatv)0.0f);
 }
 #endif

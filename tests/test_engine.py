@@ -9,7 +9,8 @@ import torch
 from giga_tof_train.models import to_tensors
 from giga_tof_train.validate import random_model
 
-from giga_tof_cl.engine import Engine
+from giga_tof_cl import depth, tof
+from giga_tof_cl.engine import Engine, denoise_frame
 from giga_tof_cl.errors import DeviceError, InputError, ModelFileError
 from giga_tof_cl.io import Frame
 from giga_tof_cl.modelfile import METADATA_KEY, default_metadata
@@ -159,6 +160,43 @@ def test_denoise_frame_masks_non_finite_pixels(rt, models):
     assert not out["valid"][4, 5] and not out["valid"][10, 20]
     assert out["depth"][4, 5] == 0 and out["confidence"][10, 20] == 0
     assert out["valid"].sum() > 0.5 * out["valid"].size
+
+
+@pytest.mark.parametrize("unwrap", depth.UNWRAP_METHODS)
+def test_device_depth_stage_equals_host_path(rt, models, unwrap):
+    """Engine.denoise (one chain on the device) and denoise_frame (numpy after the same
+    network) agree on depth, confidence, validity and amplitude, in both unwrap modes."""
+    rng = np.random.default_rng(6)
+    freqs = tof.PRESETS["dvtof"].frequencies_hz
+    y, x = np.mgrid[0:17, 0:30]
+    true_depth = 1.0 + 0.1 * x + np.where(x > 15, 2.0, 0.0)
+    iq = np.stack([np.stack(tof.depth_amplitude_to_iq(true_depth, 600.0, f)) for f in freqs])
+    iq = (iq + 60 * rng.standard_normal(iq.shape)).astype(np.float32)
+    iq[:, :, 3, 4] = 0.0                    # no signal: masked before the network
+    with Engine(models["giga-tof"][1], device=rt, unwrap=unwrap) as engine:
+        frames = [Frame(iq, freqs), Frame(iq[:, :, ::-1].copy(), freqs)]
+        got = [engine.denoise(fr) for fr in frames]
+        engine.reset()
+        want = [denoise_frame(engine.denoise_iq, fr, engine.input_space, engine.depth_settings,
+                              engine.calibration) for fr in frames]
+    for g, h in zip(got, want):
+        sure = np.abs(h["confidence"] - engine.depth_settings.threshold(engine.calibration)) > 1e-4
+        np.testing.assert_array_equal(g["valid"][sure], h["valid"][sure])
+        both = g["valid"] & h["valid"]
+        np.testing.assert_allclose(g["depth"][both], h["depth"][both], atol=1e-4)
+        np.testing.assert_allclose(g["confidence"], h["confidence"], atol=1e-4)
+        np.testing.assert_allclose(g["amplitude"], h["amplitude"], rtol=1e-4, atol=1e-3)
+    assert not got[0]["valid"][3, 4] and got[0]["confidence"][3, 4] == 0
+
+
+def test_denoise_takes_a_frame_and_depth_options_are_checked(rt, models):
+    with Engine(models["glrun"][1], device=rt) as engine:
+        with pytest.raises(InputError, match="Frame"):
+            engine.denoise(np.zeros((3, 2, 8, 8), np.float32))
+    with pytest.raises(InputError, match="unwrapping method"):
+        Engine(models["glrun"][1], device=rt, unwrap="nearest")
+    with pytest.raises(InputError, match="min_confidence"):
+        Engine(models["glrun"][1], device=rt, min_confidence=-0.1)
 
 
 def test_model_for_other_architecture_or_missing_tensor(rt, models, tmp_path):

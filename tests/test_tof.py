@@ -37,6 +37,26 @@ def circular_diff(a, b, period):
     return np.minimum(d, period - d)
 
 
+def unwrap_brute_force(phases, freqs, max_range: float = tof.DEFAULT_MAX_RANGE, steps: int = 5000,
+                       chunk: int = 4096):
+    """The GIGA-ToF release's decoder, as a test reference: the d on an evenly spaced grid of
+    `steps` points over [0, max_range] minimising sum_f (phi_f - mod(4 pi d f / c, 2 pi))^2.
+    phases (F, H, W) radians -> depth (H, W) float32. Slow: O(steps * F) per pixel."""
+    freqs = np.asarray(freqs, dtype=np.float64)
+    phases = np.asarray(phases, dtype=np.float64)
+    if phases.ndim != 3 or phases.shape[0] != freqs.size:
+        raise ValueError(f"phases have shape {phases.shape}; expected ({freqs.size}, H, W)")
+    grid = np.linspace(0.0, float(max_range), int(steps))
+    model = np.mod(4.0 * np.pi * grid[:, None] * freqs[None, :] / tof.C_LIGHT, tof.TWO_PI)  # (S, F)
+    flat = phases.reshape(freqs.size, -1).T  # (P, F)
+    out = np.empty(flat.shape[0])
+    for start in range(0, flat.shape[0], chunk):
+        block = flat[start:start + chunk]
+        cost = np.sum((block[:, None, :] - model[None, :, :]) ** 2, axis=2)  # (P, S)
+        out[start:start + chunk] = grid[np.argmin(cost, axis=1)]
+    return out.reshape(phases.shape[1:]).astype(np.float32)
+
+
 # --- numpy reference ------------------------------------------------------------------------
 
 def test_presets_match_data_md():
@@ -163,7 +183,7 @@ def test_unwrap_equals_brute_force_on_clean_data():
     depth = rng.uniform(0, 10, (8, 50))
     phases, amps = synth_phases(depth, DVTOF)
     d, _, _ = tof.unwrap(phases, amps, DVTOF)
-    brute = tof.unwrap_brute_force(phases, DVTOF)
+    brute = unwrap_brute_force(phases, DVTOF)
     # the brute force is exact up to half its grid step
     assert np.abs(brute - depth).max() <= BRUTE_FORCE_STEP / 2 + 1e-5
     assert np.abs(d - brute).max() <= BRUTE_FORCE_STEP / 2 + 1e-5
@@ -175,7 +195,7 @@ def test_unwrap_on_noisy_data_is_no_worse_than_brute_force_and_reports_confidenc
     phases, amps = synth_phases(depth, DVTOF)
     noisy = np.mod(phases + rng.normal(0, 0.08, phases.shape), 2 * np.pi)
     d, conf, _ = tof.unwrap(noisy, amps, DVTOF)
-    brute = tof.unwrap_brute_force(noisy, DVTOF)
+    brute = unwrap_brute_force(noisy, DVTOF)
     wrong = np.abs(d - depth) > 0.5
     assert wrong.mean() <= (np.abs(brute - depth) > 0.5).mean()
     assert conf.min() >= 0 and conf.max() <= 1
@@ -226,46 +246,10 @@ def test_unwrap_rejects_bad_arguments():
 
 # --- kernels vs numpy -----------------------------------------------------------------------
 
-@pytest.mark.parametrize("steps", [3, 4])
-def test_kernel_correlation_to_iq_matches_numpy(rt, steps):
-    rng = np.random.default_rng(10 + steps)
-    thetas = np.arange(steps) * 2 * np.pi / steps
-    samples = rng.uniform(0, 3000, (3, steps, 9, 13)).astype(np.float32)
-    got = tof_ops.correlation_to_iq(rt, samples, thetas)
-    want = np.stack([np.stack(tof.correlation_to_iq(samples[k], thetas)) for k in range(3)])
-    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5 * np.abs(want).max())
-
-
-def test_kernel_iq_to_phase_depth_amplitude_matches_numpy(rt):
-    rng = np.random.default_rng(11)
-    iq = rng.normal(0, 1000, (3, 2, 11, 17)).astype(np.float32)
-    iq[0, :, 0, 0] = 0
-    iq[1, 0, 0, 1] = np.nan
-    iq[2, 1, 0, 2] = np.inf
-    phase, depth, amp = tof_ops.iq_to_phase_depth_amplitude(rt, iq, DVTOF)
-    for k, f in enumerate(DVTOF):
-        p, d, a = tof.iq_to_phase_depth_amplitude(iq[k, 0], iq[k, 1], f)
-        assert circular_diff(phase[k], p, 2 * np.pi).max() < 2e-6
-        assert circular_diff(depth[k], d, tof.unit_range(f)).max() < 2e-6 * tof.unit_range(f)
-        np.testing.assert_allclose(amp[k], a, rtol=1e-6)
-    assert np.all(np.isfinite(phase)) and np.all(np.isfinite(depth)) and np.all(np.isfinite(amp))
-    assert amp[0, 0, 0] == 0 and amp[1, 0, 1] == 0 and amp[2, 0, 2] == 0
-
-
-def test_kernel_depth_amplitude_to_iq_matches_numpy(rt):
-    rng = np.random.default_rng(12)
-    depth = rng.uniform(0, 18, (10, 14)).astype(np.float32)
-    amplitude = rng.uniform(1, 3000, (10, 14)).astype(np.float32)
-    got = tof_ops.depth_amplitude_to_iq(rt, depth, amplitude, KINECT)
-    want = synth_iq(depth, KINECT, amplitude)
-    # float32 cycles of up to 15 wraps: ~1e-6 cycle phase error -> ~1e-5 relative
-    np.testing.assert_allclose(got, want, atol=2e-5 * amplitude.max())
-
-
 @pytest.mark.parametrize("companding", tof.COMPANDINGS)
 def test_kernel_network_conversion_matches_numpy(rt, companding):
     rng = np.random.default_rng(13)
-    iq = rng.normal(0, 2000, (3, 2, 8, 12)).astype(np.float32)
+    iq = rng.normal(0, 2000, (3, 2, 8, 13)).astype(np.float32)
     iq[1, :, 2, 3] = 0
     net = tof_ops.to_network(rt, iq, 1 / 500, companding)
     np.testing.assert_allclose(net, tof.to_network(iq, 1 / 500, companding), rtol=2e-6,
@@ -278,20 +262,27 @@ def test_kernel_network_conversion_matches_numpy(rt, companding):
     np.testing.assert_array_equal(single, net[0])
 
 
+def numpy_unwrap_iq(iq, freqs, max_range, **kw):
+    pa = [tof.iq_to_phase_depth_amplitude(iq[k, 0], iq[k, 1], f) for k, f in enumerate(freqs)]
+    return tof.unwrap(np.stack([p for p, _, _ in pa]), np.stack([a for _, _, a in pa]), freqs,
+                      max_range=max_range, **kw)
+
+
+# widths that are not a multiple of the kernels' vector width on purpose
 @pytest.mark.parametrize("freqs,max_range", [(DVTOF, 10.0), (KINECT, KINECT_RANGE),
                                              (GENERIC, GENERIC_RANGE)])
-def test_kernel_unwrap_matches_numpy_on_clean_and_noisy_data(rt, freqs, max_range):
+def test_kernel_unwrap_iq_matches_numpy_on_clean_and_noisy_data(rt, freqs, max_range):
     rng = np.random.default_rng(14)
-    depth = rng.uniform(0, max_range, (24, 40))
-    phases, amps = synth_phases(depth, freqs)
-    d, conf, valid = tof_ops.unwrap(rt, phases, amps, freqs, max_range=max_range)
+    depth = rng.uniform(0, max_range, (24, 37))
+    iq = synth_iq(depth, freqs)
+    d, conf, valid = tof_ops.unwrap_iq(rt, iq, freqs, max_range=max_range)
     assert valid.all()
     np.testing.assert_allclose(d, depth, atol=2e-5 * max_range)
     assert conf.min() > 0.99
 
-    noisy = (phases + rng.normal(0, 0.1, phases.shape)).astype(np.float32)
-    d_cl, c_cl, v_cl = tof_ops.unwrap(rt, noisy, amps, freqs, max_range=max_range)
-    d_np, c_np, v_np = tof.unwrap(noisy, amps, freqs, max_range=max_range)
+    noisy = (iq + rng.normal(0, 60, iq.shape)).astype(np.float32)
+    d_cl, c_cl, v_cl = tof_ops.unwrap_iq(rt, noisy, freqs, max_range=max_range)
+    d_np, c_np, v_np = numpy_unwrap_iq(noisy, freqs, max_range)
     np.testing.assert_array_equal(v_cl, v_np)
     # the candidate choice may differ only where two candidates nearly tie
     decided = c_np > 1e-3
@@ -299,58 +290,47 @@ def test_kernel_unwrap_matches_numpy_on_clean_and_noisy_data(rt, freqs, max_rang
     np.testing.assert_allclose(c_cl[decided], c_np[decided], atol=1e-3)
 
 
-def test_kernel_unwrap_iq_matches_phase_path(rt):
+def test_kernel_unwrap_iq_min_confidence_marks_ambiguous_pixels_invalid(rt):
     rng = np.random.default_rng(15)
-    depth = rng.uniform(0, 10, (16, 24))
-    iq = synth_iq(depth, DVTOF) + rng.normal(0, 5, (3, 2, 16, 24)).astype(np.float32)
-    d, _, valid = tof_ops.unwrap_iq(rt, iq, DVTOF)
-    phase, _, amp = tof_ops.iq_to_phase_depth_amplitude(rt, iq, DVTOF)
-    d2, _, valid2 = tof_ops.unwrap(rt, phase, amp, DVTOF)
-    np.testing.assert_array_equal(valid, valid2)
-    np.testing.assert_allclose(d, d2, atol=1e-4)
-    np.testing.assert_allclose(np.abs(d - depth).max(), 0, atol=0.05)
+    iq = synth_iq(rng.uniform(0, 10, (16, 21)), DVTOF) + rng.normal(0, 500, (3, 2, 16, 21))
+    _, conf, valid = tof_ops.unwrap_iq(rt, iq.astype(np.float32), DVTOF, min_confidence=0.5)
+    _, _, valid_np = numpy_unwrap_iq(iq.astype(np.float32), DVTOF, 10.0, min_confidence=0.5)
+    assert 0 < valid.sum() < valid.size
+    np.testing.assert_array_equal(valid, valid_np)
+    assert np.all(conf[valid] >= 0.5) and np.all(conf[~valid] == 0)
 
 
 def test_kernel_unwrap_invalid_pixels_never_nan(rt):
-    phases, amps = synth_phases(np.full((2, 4), 6.5), DVTOF)
-    phases[0, 0, 0] = np.nan
-    phases[1, 0, 1] = -np.inf
-    amps[2, 0, 2] = np.inf
-    amps[:, 0, 3] = 0.0
-    amps[0, 1, 0] = 0.0
-    d, conf, valid = tof_ops.unwrap(rt, phases, amps, DVTOF, min_amplitude=0.0)
-    want = np.ones((2, 4), bool)
-    want[0, :] = False
-    want[1, 0] = False
+    iq = synth_iq(np.full((2, 5), 6.5), DVTOF)
+    iq[0, 0, 0, 0] = np.nan
+    iq[1, 1, 0, 1] = -np.inf
+    iq[2, :, 0, 2] = 0.0           # zero amplitude at one frequency
+    iq[:, :, 1, 3] = 0.0           # no signal at all
+    d, conf, valid = tof_ops.unwrap_iq(rt, iq, DVTOF)
+    want = np.ones((2, 5), bool)
+    want[0, :3] = False
+    want[1, 3] = False
     np.testing.assert_array_equal(valid, want)
     assert np.all(np.isfinite(d)) and np.all(np.isfinite(conf))
     assert np.all(d[~valid] == 0) and np.all(conf[~valid] == 0)
     np.testing.assert_allclose(d[valid], 6.5, atol=1e-4)
 
-    iq = synth_iq(np.full((1, 3), 6.5), DVTOF)
-    iq[0, 0, 0, 0] = np.nan
-    iq[1, :, 0, 1] = 0.0
-    d, conf, valid = tof_ops.unwrap_iq(rt, iq, DVTOF)
-    assert valid.tolist() == [[False, False, True]]
-    assert np.all(np.isfinite(d)) and d[0, 0] == 0 and d[0, 1] == 0
-
 
 def test_kernel_wrappers_reject_bad_shapes(rt):
     with pytest.raises(InputError):
-        tof_ops.unwrap(rt, np.zeros((2, 4, 4)), np.zeros((2, 4, 4)), DVTOF)
+        tof_ops.unwrap_iq(rt, np.zeros((2, 2, 4, 4)), DVTOF)
     with pytest.raises(InputError):
-        tof_ops.iq_to_phase_depth_amplitude(rt, np.zeros((3, 3, 4, 4)), DVTOF)
+        tof_ops.unwrap_iq(rt, np.zeros((3, 3, 4, 4)), DVTOF)
     with pytest.raises(InputError):
         tof_ops.to_network(rt, np.zeros((3, 4, 4)), 1.0, "sqrt")
-    with pytest.raises(InputError):
-        tof_ops.correlation_to_iq(rt, np.zeros((1, 4, 4, 4)), [0, 1, 2])
 
 
 def test_kernel_wrappers_release_their_buffers(rt):
     before = rt.live_buffers
-    phases, amps = synth_phases(np.full((4, 4), 3.0), DVTOF)
+    iq = synth_iq(np.full((4, 4), 3.0), DVTOF)
     for _ in range(3):
-        tof_ops.unwrap(rt, phases, amps, DVTOF)
+        tof_ops.unwrap_iq(rt, iq, DVTOF)
+        tof_ops.unwrap_hypotheses(rt, iq, DVTOF)
     assert rt.live_buffers == before
 
 

@@ -1,0 +1,152 @@
+"""Trusted depth (giga_tof_cl.depth): hypotheses, KDE vote, confidence, and the kernels of
+kernels/tof.cl against them."""
+import numpy as np
+import pytest
+
+from giga_tof_cl import depth, tof, tof_ops
+from giga_tof_cl.errors import InputError, ModelFileError
+
+DVTOF = tof.PRESETS["dvtof"].frequencies_hz
+KINECT = tof.PRESETS["kinect-v2"].frequencies_hz
+KINECT_RANGE = tof.unambiguous_range(KINECT)
+SINGLE = (20e6,)
+SINGLE_RANGE = tof.unit_range(20e6)
+
+
+def synth_iq(true_depth, freqs, amplitude=1000.0):
+    return np.stack([np.stack(tof.depth_amplitude_to_iq(true_depth, amplitude, f))
+                     for f in freqs]).astype(np.float32)
+
+
+def noisy_scene(freqs, max_range, h=20, w=29, sigma=40.0, seed=0):
+    """A tilted plane with a step (a depth edge) and I/Q noise; odd width on purpose."""
+    rng = np.random.default_rng(seed)
+    y, x = np.mgrid[0:h, 0:w]
+    true_depth = 0.2 * max_range + 0.4 * max_range * x / w + 0.02 * y
+    true_depth[:, w // 2:] += 0.2 * max_range
+    amplitude = np.where(x < w // 2, 800.0, 300.0)
+    iq = synth_iq(true_depth, freqs, amplitude) + rng.normal(0, sigma, (len(freqs), 2, h, w))
+    return iq.astype(np.float32), true_depth
+
+
+# --- numpy reference ------------------------------------------------------------------------
+
+@pytest.mark.parametrize("freqs,max_range", [(DVTOF, 10.0), (KINECT, KINECT_RANGE),
+                                             (SINGLE, SINGLE_RANGE)])
+def test_hypotheses_rank_the_true_depth_first_on_clean_data(freqs, max_range):
+    true_depth = np.linspace(0.05, 0.98 * max_range, 6 * 11).reshape(6, 11)
+    hd, hr, amplitude = depth.hypotheses(synth_iq(true_depth, freqs), freqs, max_range)
+    np.testing.assert_allclose(hd[0], true_depth, atol=1e-6 * max_range)
+    assert hr[0].max() < 1e-10
+    assert np.all(hr[1] > hr[0])
+    np.testing.assert_allclose(amplitude, 1000.0, rtol=1e-6)  # float32 I/Q
+
+
+def test_kde_vote_corrects_isolated_wrap_errors():
+    """Pixels whose best hypothesis is a wrong wrap (swapped on purpose) take the one their
+    neighbours support."""
+    rng = np.random.default_rng(1)
+    h, w = 16, 16
+    truth = 3.0 + 0.01 * np.arange(w)[None, :] + np.zeros((h, 1))
+    hd = np.stack([truth, truth + 2.548])           # second: one wrap of the finest frequency
+    hr = np.stack([np.full((h, w), 1e-4), np.full((h, w), 5e-4)])
+    wrong = rng.random((h, w)) < 0.08
+    hd[:, wrong] = hd[::-1, wrong]
+    hr[:, wrong] = np.stack([np.full(wrong.sum(), 4e-5), np.full(wrong.sum(), 6e-5)])
+    d, margin, residual = depth.kde_vote(hd, hr, np.full((h, w), 500.0))
+    np.testing.assert_allclose(d, truth, atol=1e-12)
+    assert np.all(margin > 0)
+    np.testing.assert_array_equal(residual[wrong], 6e-5)
+
+
+def test_flying_pixels_at_a_depth_edge_get_low_confidence_and_are_rejected():
+    """A dark mixed pixel (30 % of each surface's return) between a near bright surface and a
+    far darker one: its depth lies between them; the default calibration rejects it."""
+    h, w = 12, 12
+    x = np.arange(w)[None, :] * np.ones((h, 1))
+    near = synth_iq(np.full((h, w), 2.0), DVTOF, 900.0)
+    far = synth_iq(np.full((h, w), 3.5), DVTOF, 400.0)
+    iq = np.where(x < 6, near, far)
+    iq[:, :, :, 6] = (0.3 * near + 0.3 * far)[:, :, :, 6]
+    d, conf, valid, _ = depth.trusted_depth(iq, DVTOF)
+    assert not valid[:, 6].any() and np.all(d[:, 6] == 0)
+    assert valid[:, np.arange(w) != 6].all()
+    assert conf[:, 6].max() < conf[:, np.arange(w) != 6].min()
+
+
+def test_trusted_depth_on_noisy_scene_beats_per_pixel_unwrapping():
+    iq, truth = noisy_scene(DVTOF, 10.0, sigma=120.0, seed=3)
+    d_kde, conf, valid, _ = depth.trusted_depth(iq, DVTOF, depth.DepthSettings(min_confidence=0.0))
+    d_px, _, valid_px, _ = depth.trusted_depth(iq, DVTOF, depth.DepthSettings(unwrap="pixel"))
+    assert valid.all() and valid_px.all()
+    wrap_errors = lambda d: int(np.sum(np.abs(d - truth) > 0.5))  # noqa: E731
+    assert wrap_errors(d_px) > 0
+    assert wrap_errors(d_kde) < wrap_errors(d_px)
+    assert np.all((conf >= 0) & (conf <= 1))
+
+
+def test_trusted_depth_unusable_pixels_are_invalid_zero_never_nan():
+    iq = synth_iq(np.full((3, 10), 4.0), DVTOF)
+    iq[0, 0, 0, 0] = np.nan
+    iq[1, 1, 0, 1] = np.inf
+    iq[2, :, 0, 2] = 0.0
+    for unwrap in depth.UNWRAP_METHODS:
+        d, conf, valid, amplitude = depth.trusted_depth(iq, DVTOF, depth.DepthSettings(unwrap))
+        for a in (d, conf, amplitude):
+            assert np.all(np.isfinite(a))
+        assert not valid[0, :3].any() and valid[1:].all()
+        assert np.all(d[0, :3] == 0) and np.all(conf[0, :3] == 0) and np.all(amplitude[0, :3] == 0)
+
+
+def test_min_confidence_one_marks_everything_below_it_invalid():
+    iq, _ = noisy_scene(DVTOF, 10.0)
+    _, conf, valid, _ = depth.trusted_depth(iq, DVTOF, depth.DepthSettings(min_confidence=1.0))
+    np.testing.assert_array_equal(valid, conf >= 1.0)
+
+
+def test_settings_and_calibration_reject_bad_values():
+    with pytest.raises(InputError, match="unwrapping method"):
+        depth.DepthSettings(unwrap="median")
+    with pytest.raises(InputError, match="min_confidence"):
+        depth.DepthSettings(min_confidence=1.5)
+    good = depth.DEFAULT_CALIBRATION.to_metadata()
+    assert depth.Calibration.from_metadata(good) == depth.DEFAULT_CALIBRATION
+    for bad in ({**good, "features": ["x"]}, {**good, "weights": [1.0]},
+                {**good, "bias": float("nan")}, {**good, "min_confidence": 2.0},
+                {**good, "weights": ["1"] * 6}, "not a dict"):
+        with pytest.raises(ModelFileError):
+            depth.Calibration.from_metadata(bad)
+
+
+# --- kernels vs numpy -----------------------------------------------------------------------
+
+@pytest.mark.parametrize("freqs,max_range", [(DVTOF, 10.0), (KINECT, KINECT_RANGE),
+                                             (SINGLE, SINGLE_RANGE)])
+def test_kernel_depth_stage_matches_numpy(rt, freqs, max_range):
+    iq, _ = noisy_scene(freqs, max_range, seed=5)
+    iq[0, 0, 2, 3] = np.nan
+    hd, hr, amplitude = depth.hypotheses(iq, freqs, max_range)
+    k_hd, k_hr, k_amplitude = tof_ops.unwrap_hypotheses(rt, iq, freqs, max_range)
+    np.testing.assert_allclose(k_amplitude, amplitude, rtol=1e-6)
+    decided = hr[1] - hr[0] > 1e-6 * np.maximum(hr[1], 1e-30)    # no near-tie of the two
+    np.testing.assert_allclose(k_hd[:, decided], hd[:, decided], atol=2e-6 * max_range)
+    np.testing.assert_allclose(k_hr[0], hr[0], atol=1e-6)
+
+    d, margin, residual = depth.kde_vote(hd, hr, amplitude)
+    k_d, k_margin, k_residual = tof_ops.unwrap_kde(rt, hd, hr, amplitude)
+    clear = margin > 1e-4
+    np.testing.assert_allclose(k_d[clear], d[clear], atol=1e-6 * max_range)
+    np.testing.assert_allclose(k_margin, margin, atol=1e-5)
+    np.testing.assert_allclose(k_residual[clear], residual[clear], atol=1e-7)
+
+    cal = depth.DEFAULT_CALIBRATION
+    conf = depth.confidence(depth.confidence_features(d, margin, residual, amplitude), cal)
+    conf = np.where(amplitude > 0, conf, 0.0)
+    k_depth, k_conf, k_valid = tof_ops.depth_confidence(rt, d, margin, residual, amplitude, cal,
+                                                        cal.min_confidence)
+    np.testing.assert_allclose(k_conf, conf, atol=2e-6)
+    sure = np.abs(conf - cal.min_confidence) > 1e-5
+    np.testing.assert_array_equal(k_valid[sure], ((conf >= cal.min_confidence)
+                                                  & (amplitude > 0))[sure])
+    np.testing.assert_array_equal(k_depth[k_valid], d[k_valid].astype(np.float32))
+    assert np.all(k_depth[~k_valid] == 0)

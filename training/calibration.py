@@ -1,0 +1,87 @@
+"""Fitting the depth confidence of a model (giga_tof_cl.depth) on its training data.
+
+The confidence is a logistic model of P(|depth error| <= depth.OUTLIER_M) from the
+features `depth.confidence_features`; it is fitted by Newton's method (IRLS) on
+standardised features with a small ridge, then written back in raw-feature form. The
+default threshold min_confidence is the confidence below which the given fraction of
+ground-truth-valid training pixels lies (default 1.5 %: coverage 98.5 % on the training
+data). numpy only: the engine computes the features, nothing here needs torch.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from giga_tof_cl import depth
+from giga_tof_cl.errors import InputError
+
+GT_MIN, GT_MAX = 0.01, 10.0   # ground-truth-valid depths, as the metrics' mask
+DEFAULT_REJECT = 0.015
+
+
+def frame_samples(den_iq, freqs, gt_depth, max_range=depth.tof.DEFAULT_MAX_RANGE):
+    """(features (len(FEATURES), N), |error| (N)) of one frame's gt-valid usable pixels,
+    from its denoised sensor-space I/Q (F, 2, H, W), through the KDE unwrapping."""
+    hd, hr, amplitude = depth.hypotheses(den_iq, freqs, max_range)
+    d, margin, residual = depth.kde_vote(hd, hr, amplitude)
+    feats = depth.confidence_features(d, margin, residual, amplitude)
+    gt = np.asarray(gt_depth, np.float64)
+    keep = (gt > GT_MIN) & (gt < GT_MAX) & (amplitude > 0)
+    return feats[:, keep], np.abs(d - gt)[keep]
+
+
+def collect(engine, sequences, load_sequence, every: int = 4):
+    """Features and errors of every `every`-th frame of each sequence, each sequence
+    streamed through `engine` (an Engine or TorchEngine) from a reset."""
+    feats, errs = [], []
+    for seq in sequences:
+        frames, _ = load_sequence(seq)
+        engine.reset()
+        for t, frame in enumerate(frames):
+            out = engine.denoise(frame)
+            if t % every == every - 1:
+                f, e = frame_samples(out["iq"], frame.frequencies_hz, frame.channels["gt.depth"])
+                feats.append(f)
+                errs.append(e)
+    if not errs:
+        raise InputError("no frames to calibrate on (sequences shorter than --every?)")
+    return np.concatenate(feats, axis=1), np.concatenate(errs)
+
+
+def fit(features, errors, reject: float = DEFAULT_REJECT, ridge: float = 1e-3,
+        iterations: int = 25) -> depth.Calibration:
+    """Logistic regression of (error <= OUTLIER_M) on the features -> Calibration."""
+    x = np.asarray(features, np.float64).T
+    y = (np.asarray(errors) <= depth.OUTLIER_M).astype(np.float64)
+    if x.shape[0] != y.size or x.shape[1] != len(depth.FEATURES):
+        raise InputError(f"features {x.shape} and errors {y.shape} do not match")
+    if not 0.0 < reject < 0.5:
+        raise InputError(f"reject fraction must be in (0, 0.5), got {reject}")
+    mu, sd = x.mean(axis=0), x.std(axis=0) + 1e-12
+    z = np.c_[np.ones(len(x)), (x - mu) / sd]
+    w = np.zeros(z.shape[1])
+    for _ in range(iterations):
+        p = 1.0 / (1.0 + np.exp(-z @ w))
+        grad = z.T @ (p - y) + ridge * w
+        hess = (z * (p * (1.0 - p))[:, None]).T @ z + ridge * np.eye(len(w))
+        step = np.linalg.solve(hess, grad)
+        w -= step
+        if np.abs(step).max() < 1e-8:
+            break
+    weights = w[1:] / sd
+    bias = w[0] - float(np.sum(weights * mu))
+    provisional = depth.Calibration(tuple(weights.tolist()), float(bias), 0.0)
+    conf = depth.confidence(np.asarray(features, np.float64), provisional)
+    threshold = float(np.quantile(conf, reject))
+    return depth.Calibration(provisional.weights, provisional.bias, threshold)
+
+
+def coverage_report(features, errors, calibration: depth.Calibration) -> dict:
+    """Coverage, outlier fraction, MAE and RMSE at the calibration's threshold."""
+    conf = depth.confidence(np.asarray(features, np.float64), calibration)
+    keep = conf >= calibration.min_confidence
+    e = np.asarray(errors, np.float64)
+    kept = e[keep]
+    return {"pixels": int(e.size), "coverage": float(keep.mean()),
+            "outliers": float(np.sum(kept > depth.OUTLIER_M) / e.size),
+            "MAE_valid": float(kept.mean()), "RMSE_valid": float(np.sqrt(np.mean(kept ** 2))),
+            "outliers_all": float(np.mean(e > depth.OUTLIER_M)), "MAE_all": float(e.mean())}
