@@ -11,13 +11,18 @@ import numpy as np
 import torch
 from giga_tof_train import load_model
 
-from giga_tof_cl.engine import check_network_iq, check_stream_shape, denoise_frame
+from giga_tof_cl import depth
+from giga_tof_cl.engine import (check_network_iq, check_stream_shape, denoise_frame,
+                                model_calibration)
 from giga_tof_cl.modelfile import DEFAULT_MODEL, resolve_model
 
 
 class TorchEngine:
-    def __init__(self, model=None, module: torch.nn.Module | None = None, metadata=None):
-        """A model file / shipped name, or an already built `module` with its metadata."""
+    def __init__(self, model=None, module: torch.nn.Module | None = None, metadata=None,
+                 unwrap: str = depth.DEFAULT_UNWRAP, min_confidence: float | None = None):
+        """A model file / shipped name, or an already built `module` with its metadata;
+        unwrap and min_confidence as giga_tof_cl.Engine's."""
+        self.depth_settings = depth.DepthSettings(unwrap, min_confidence)
         if module is None:
             model = DEFAULT_MODEL if model is None else model
             self.model_name = str(model)
@@ -29,6 +34,7 @@ class TorchEngine:
         self.metadata = metadata
         self.architecture = module.architecture
         self.input_space = dict(metadata["input"])
+        self.calibration = model_calibration(metadata)
         self._prev: dict[int, np.ndarray] = {}
         self._stream_shape = None
 
@@ -57,7 +63,8 @@ class TorchEngine:
         return out[0] if single else out
 
     def denoise(self, frame) -> dict:
-        return denoise_frame(self.denoise_iq, frame, self.input_space)
+        return denoise_frame(self.denoise_iq, frame, self.input_space, self.depth_settings,
+                             self.calibration)
 
     def reset(self) -> None:
         self._prev.clear()
