@@ -69,19 +69,19 @@ def f32(v):
     return np.float32(v)
 
 
-def run_numpy(rt, build, inputs, outputs, scratch=()) -> list[np.ndarray]:
+def run_numpy(rt, build, inputs, outputs, scratch=(), zero_outputs=False) -> list[np.ndarray]:
     """Numpy in, numpy out around a Launch builder (tests and validate; a frame never
     comes here): upload `inputs` as given (BLK ones already through to_blk), allocate
-    `outputs` (a shape: PL; Blk(c, h, w): a zeroed BLK tensor) and zeroed `scratch`
-    buffers (byte counts), call build(*inputs, *outputs, *scratch) for a Launch or a list
-    of them, enqueue those, download the outputs ((C, h, w) interiors for Blk) and free
-    every buffer."""
+    `outputs` (a shape: PL, zeroed if zero_outputs; Blk(c, h, w): a zeroed BLK tensor) and
+    zeroed `scratch` buffers (byte counts), call build(*inputs, *outputs, *scratch) for a
+    Launch or a list of them, enqueue those, download the outputs ((C, h, w) interiors
+    for Blk) and free every buffer."""
     bufs = []
     try:
         ins = [rt.upload(np.ascontiguousarray(a, np.float32)) for a in inputs]
         bufs += ins
         outs = [alloc_blk(rt, o.channels, o.h, o.w) if isinstance(o, Blk)
-                else rt.alloc(int(np.prod(o)) * F32) for o in outputs]
+                else rt.alloc(int(np.prod(o)) * F32, zero=zero_outputs) for o in outputs]
         bufs += outs
         extra = [rt.alloc(n, zero=True) for n in scratch]
         bufs += extra

@@ -1,6 +1,9 @@
-"""GIGA-ToF kernels at H/8 (giga_tof_cl.giga_ops) against numpy references written from
-docs/MODEL.md §4.1-§4.3 and §5. The mapped-graph oracle is the dense N x N construction,
-deliberately naive (independent of the kernel's sparse derivation)."""
+"""GIGA-ToF kernels at H/8 (giga_tof_cl.giga_ops): every GIGA row of validate's kernel
+table (giga_tof_train.validate: torch references) at small sizes, then the same engine
+forms against numpy references written from docs/MODEL.md §4.1-§4.3 and §5 at more sizes.
+The mapped-graph oracle is the dense N x N construction, deliberately naive (independent
+of the kernel's sparse derivation). Compared by validate.compare: float32, 1e-5 of
+max|ref|."""
 import numpy as np
 import pytest
 from giga_tof_train import validate as validation
@@ -8,15 +11,18 @@ from giga_tof_train import validate as validation
 from giga_tof_cl import giga_ops, ops
 from giga_tof_cl.errors import InputError
 
-RTOL = 1e-5  # float32, relative to max |reference|
+
+def assert_close(got, ref):
+    row = validation.compare("giga op", np.shape(ref), got, ref)
+    assert row.passed, row
 
 
-def assert_close(got, ref, rtol=RTOL):
-    assert got.shape == ref.shape
-    assert np.all(np.isfinite(got))
-    scale = max(float(np.abs(ref).max()), 1e-30)
-    err = float(np.abs(got.astype(np.float64) - ref).max())
-    assert err <= rtol * scale, f"max abs error {err:.3g} > {rtol} * {scale:.3g}"
+@pytest.mark.parametrize("size", [validation.Size(1, 1), validation.Size(17, 30),
+                                  validation.Size(240, 320)], ids=lambda s: f"{s.w}x{s.h}")
+@pytest.mark.parametrize("check", validation.GIGA_CHECKS, ids=lambda c: c.name)
+def test_kernel_matches_reference(rt, check, size):
+    rows = check.at(rt, size)
+    assert rows and all(r.passed for r in rows), rows
 
 
 def stencil(radius):
@@ -116,7 +122,7 @@ def test_project_is_per_pixel_linear_map(rt, h, w):
     weight = rng.standard_normal((64, 64)).astype(np.float32) / 8
     bias = rng.standard_normal(64).astype(np.float32)
     ref = np.einsum("oi,ihw->ohw", weight.astype(np.float64), e3) + bias[:, None, None]
-    assert_close(validation.giga_project(rt, e3, weight, bias), ref)
+    assert_close(validation.project(rt, e3, weight, bias), ref)
 
 
 def test_project_reads_only_the_blocked_interior(rt):
@@ -144,7 +150,7 @@ def test_attention_matches_reference(rt, h, w, self_loop):
     k = (2 * rng.standard_normal((64, h, w))).astype(np.float32)
     la_w = rng.standard_normal((1, 49)).astype(np.float32) / 7
     la_b = rng.standard_normal(1).astype(np.float32)
-    a, conf = validation.giga_attention(rt, q, k, la_w, la_b, self_loop)
+    a, conf = validation.attention(rt, q, k, la_w, la_b, self_loop)
     ref_a, ref_conf = ref_attention(q, k, la_w, la_b, self_loop)
     assert_close(a, ref_a)
     assert_close(conf, ref_conf)
@@ -160,7 +166,7 @@ def test_attention_confidence_sees_pre_softmax_logits(rt):
     q = rng.standard_normal((64, h, w)).astype(np.float32) / 4
     la_w = np.zeros((1, 49), np.float32)
     la_w[0, 24] = 1.0
-    _, conf = validation.giga_attention(rt, q, q, la_w, [0.25], True)
+    _, conf = validation.attention(rt, q, q, la_w, [0.25], True)
     expected = sigmoid((q.astype(np.float64) ** 2).sum(0) / 8 + 0.25)
     assert_close(conf[0], expected)
 
@@ -172,13 +178,13 @@ def test_reference_graph_softmax_per_component(rt, h, w):
     rng = np.random.default_rng(h + w)
     r = (3 * rng.standard_normal((18, h, w))).astype(np.float32)
     ref = np.concatenate([softmax(r[:9].astype(np.float64)), softmax(r[9:].astype(np.float64))])
-    assert_close(validation.giga_reference_graph_softmax(rt, r), ref)
+    assert_close(validation.reference_graph_softmax(rt, r), ref)
 
 
 def test_reference_graph_softmax_underflows_to_exact_zero(rt):
     r = np.zeros((18, 2, 3), np.float32)
     r[0] = 200.0  # every other I tap underflows: exp(-200) = 0 in float32
-    wc = validation.giga_reference_graph_softmax(rt, r)
+    wc = validation.reference_graph_softmax(rt, r)
     assert np.all(wc[0] == 1.0) and np.all(wc[1:9] == 0.0)
     np.testing.assert_allclose(wc[9:], 1 / 9, rtol=1e-6)
 
@@ -190,7 +196,7 @@ def test_reference_graph_softmax_underflows_to_exact_zero(rt):
 def test_mapped_graph_matches_dense_construction(rt, h, w, form):
     rng = np.random.default_rng(1000 * h + w)
     a, wc = random_attention(rng, h, w), random_graph(rng, h, w)
-    got = validation.giga_mapped_graph(rt, with_self_loop(a, form), wc, form)
+    got = validation.mapped_graph(rt, with_self_loop(a, form), wc, form)
     assert_close(got, dense_mapped_graph(a, wc, form))
 
 
@@ -199,7 +205,7 @@ def test_mapped_graph_matches_dense_at_engine_size(rt, form):
     h, w = 30, 40  # 240x320 input
     rng = np.random.default_rng(3040)
     a, wc = random_attention(rng, h, w, spread=4.0), random_graph(rng, h, w, spread=3.0)
-    got = validation.giga_mapped_graph(rt, with_self_loop(a, form), wc, form)
+    got = validation.mapped_graph(rt, with_self_loop(a, form), wc, form)
     assert_close(got, dense_mapped_graph(a, wc, form))
 
 
@@ -210,7 +216,7 @@ def test_mapped_graph_is_zero_where_graph_weight_underflowed(rt, h, w, form):
     a, wc = random_attention(rng, h, w), random_graph(rng, h, w)
     wc[rng.random(wc.shape) < 0.3] = 0.0  # softmax weights that underflowed to exactly 0
     a[rng.random(a.shape) < 0.2] = 0.0
-    got = validation.giga_mapped_graph(rt, with_self_loop(a, form), wc, form)
+    got = validation.mapped_graph(rt, with_self_loop(a, form), wc, form)
     ref = dense_mapped_graph(a, wc, form)
     assert_close(got, ref)
     assert np.all(got[ref == 0.0] == 0.0)
@@ -221,8 +227,8 @@ def test_mapped_graph_forms_differ_in_the_interior(rt):
     # P Q P^T with a' = a + I vs A (W + I) A^T: different graphs away from the border
     rng = np.random.default_rng(5)
     a, wc = random_attention(rng, 9, 9), random_graph(rng, 9, 9)
-    release = validation.giga_mapped_graph(rt, with_self_loop(a, "giga-tof"), wc, "giga-tof")
-    paper = validation.giga_mapped_graph(rt, a, wc, "giga-tof-paper")
+    release = validation.mapped_graph(rt, with_self_loop(a, "giga-tof"), wc, "giga-tof")
+    paper = validation.mapped_graph(rt, a, wc, "giga-tof-paper")
     assert np.abs(release[:, 4, 4] - paper[:, 4, 4]).max() > 1e-3
 
 
@@ -264,7 +270,7 @@ def test_kernels_chain_from_features_to_mapped_graph(rt):
 
 def test_bad_inputs_raise_input_error(rt):
     with pytest.raises(InputError, match="form"):
-        validation.giga_mapped_graph(rt, np.zeros((49, 3, 3), np.float32),
+        validation.mapped_graph(rt, np.zeros((49, 3, 3), np.float32),
                                      np.zeros((18, 3, 3), np.float32), "dense")
     with pytest.raises(InputError, match="projection weight"):
         giga_ops.project_weight(np.zeros((64, 32)))
@@ -293,7 +299,7 @@ def test_mapped_graph_matches_torch_reference(rt, h, w, form):
     rng = np.random.default_rng(500 + 10 * h + w)
     a, wc = random_attention(rng, h, w), random_graph(rng, h, w)
     wc[rng.random(wc.shape) < 0.1] = 0.0
-    got = validation.giga_mapped_graph(rt, with_self_loop(a, form), wc, form)
+    got = validation.mapped_graph(rt, with_self_loop(a, form), wc, form)
     ta = torch.from_numpy(a.astype(np.float64))[None]
     tw = torch.from_numpy(wc.astype(np.float64)).reshape(1, 2, 9, h, w)
     for oracle in (graph.dense_mapped_graph, graph.sparse_mapped_graph):
@@ -310,18 +316,18 @@ def test_vector_row_tails_match_references(rt, h, w):
     q = rng.standard_normal((64, h, w)).astype(np.float32)
     k = rng.standard_normal((64, h, w)).astype(np.float32)
     la_w = rng.standard_normal((1, 49)).astype(np.float32) / 7
-    a, conf = validation.giga_attention(rt, q, k, la_w, [0.5], True)
+    a, conf = validation.attention(rt, q, k, la_w, [0.5], True)
     ref_a, ref_conf = ref_attention(q, k, la_w, np.array([0.5]), True)
     assert_close(a, ref_a)
     assert_close(conf, ref_conf)
     a, wc = random_attention(rng, h, w), random_graph(rng, h, w)
     for form in giga_ops.FORMS:
-        got = validation.giga_mapped_graph(rt, with_self_loop(a, form), wc, form)
+        got = validation.mapped_graph(rt, with_self_loop(a, form), wc, form)
         assert_close(got, dense_mapped_graph(a, wc, form))
     e3 = rng.standard_normal((64, h, w)).astype(np.float32)
     weight = rng.standard_normal((64, 64)).astype(np.float32) / 8
     bias = rng.standard_normal(64).astype(np.float32)
-    assert_close(validation.giga_project(rt, e3, weight, bias),
+    assert_close(validation.project(rt, e3, weight, bias),
                  np.einsum("oi,ihw->ohw", weight.astype(np.float64), e3) + bias[:, None, None])
 
 
@@ -334,8 +340,8 @@ def test_vector_width_16_gives_the_same_results(rt):
     a, wc = random_attention(rng, h, w), random_graph(rng, h, w)
     results = []
     for width in (8, 16):
-        results.append((validation.giga_attention(rt, q, k, la_w, [0.0], False, vw=width),
-                        validation.giga_mapped_graph(rt, a, wc, "giga-tof-paper", vw=width)))
+        results.append((validation.attention(rt, q, k, la_w, [0.0], False, vw=width),
+                        validation.mapped_graph(rt, a, wc, "giga-tof-paper", vw=width)))
     (a8, c8), m8 = results[0]
     (a16, c16), m16 = results[1]
     assert_close(a16, a8.astype(np.float64))

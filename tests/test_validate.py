@@ -9,6 +9,7 @@ from cli_runner import run_main
 from giga_tof_train import validate as validation
 
 from giga_tof_cl import ops, tof
+from giga_tof_cl.depth import UNWRAP_METHODS
 from giga_tof_cl.engine import Engine
 from giga_tof_cl.io import Frame
 from giga_tof_cl.modelfile import (
@@ -63,13 +64,13 @@ def test_a_failing_check_exits_1(monkeypatch, tmp_path):
     assert json.loads((tmp_path / "f.json").read_text())["failed"] == 1
 
 
-def engine_kernel_names(rt, path, glr_fused: bool, monkeypatch) -> set:
+def engine_kernel_names(rt, path, glr_fused: bool, unwrap: str, monkeypatch) -> set:
     """Names of every kernel one Engine launches: two frames of a stream (the first is its
     own reference) and one sensor-space frame (Engine.denoise's ToF kernels)."""
     monkeypatch.setattr(ops, "glr_fused_pays", lambda rt: glr_fused)
     freqs = tof.PRESETS["dvtof"].frequencies_hz
     rng = np.random.default_rng(0)
-    with Engine(path, device=rt) as engine:
+    with Engine(path, device=rt, unwrap=unwrap) as engine:
         rt.trace = []
         try:
             for _ in range(2):
@@ -92,7 +93,7 @@ def names_a_kernel(check: str, kernel: str) -> bool:
 def test_every_kernel_the_engine_launches_is_checked(rt, models, monkeypatch):
     rt.trace = []
     try:
-        rows = list(validation.kernel_checks(rt, sizes=((1, 1), (17, 30))))
+        rows = list(validation.kernel_rows(rt, sizes=((1, 1), (17, 30))))
         validated = {name for name, _, _ in rt.trace}
     finally:
         rt.trace = None
@@ -102,8 +103,10 @@ def test_every_kernel_the_engine_launches_is_checked(rt, models, monkeypatch):
     launched = {}
     for arch in ARCHITECTURES:
         path = models[arch].path
-        for glr_fused in (True, False):            # CPU and GPU paths (ops.glr_fused_pays)
-            for name in engine_kernel_names(rt, path, glr_fused, monkeypatch):
+        # the CPU and GPU GLR paths (ops.glr_fused_pays), each with one of the unwrapping
+        # methods of Engine.denoise
+        for glr_fused, unwrap in zip((True, False), UNWRAP_METHODS, strict=True):
+            for name in engine_kernel_names(rt, path, glr_fused, unwrap, monkeypatch):
                 launched.setdefault(name, set()).add(arch)
     assert {"glr_fused", "glr_iteration", "paper_glr_fused", "paper_glr_iteration",
             "resample_y", "phase_unwrap_iq"} <= set(launched)

@@ -1,23 +1,37 @@
 """`giga-tof validate`: every engine kernel against its torch (or numpy) counterpart on the
 same seeded inputs, then every architecture end to end, as a table of rows.
 
-Kernels run at the sizes the network runs them at, for each given input size (its padded
-size and the three lower levels), so a list of sizes that holds a non-multiple of 8 and
-the smallest legal input (1 x 1, padded to 8 x 8, H/8 = 1 x 1) covers both. End to end:
-each architecture with random (seeded) weights, then each shipped or given model file;
-the GIGA forms over a 3-frame stream (the engine's cached reference state against the
-reference's recomputation).
+The kernel checks are one table, `KERNEL_CHECKS`: a `KernelCheck` per row, naming the
+kernel(s) it launches, with its inputs (built for an input size: the network runs each
+kernel at the padded size or one of the three lower levels), the engine's numpy form and
+the reference's. `compare` is the one comparison (also what the tests assert with); the
+tests of ops, giga_ops and tof_ops parametrize over this same table. A list of input sizes
+that holds a non-multiple of 8 and the smallest legal input (1 x 1, padded to 8 x 8, H/8
+= 1 x 1) covers both. End to end: each architecture with random (seeded) weights, then
+each shipped or given model file; the GIGA forms over a 3-frame stream (the engine's
+cached reference state against the reference's recomputation).
 
 Every kernel a frame launches (giga_tof_cl.network for the three architectures, the CPU and
 GPU GLR paths of ops.glr_fused_pays, and Engine.denoise's ToF kernels) has a row whose check
-names it — the engine's inputs as it gives them (guide and up8 inputs as x-resampled rows
-read through y tables) and at full resolution; tests/test_validate.py compares the names
-against Runtime.trace of real frames, so the list cannot drift from the engine.
+names it, with the engine's inputs as it gives them (guide and up8 inputs as x-resampled
+rows read through y tables) and at full resolution; tests/test_validate.py compares the
+names against Runtime.trace of real frames, so the table cannot drift from the engine.
+
+Adding a row: append a KernelCheck to the section's list, e.g.
+
+    TOF_CHECKS.append(KernelCheck(
+        "to_network (sqrt)",
+        inputs=lambda rng, size: (300 * normal(rng, 3, 2, size.h, size.w),),
+        engine=lambda rt, iq: tof_ops.to_network(rt, iq, 0.002, "sqrt"),
+        reference=lambda iq: tof.to_network(iq, 0.002, "sqrt")))
 
 Tolerances (float32): per kernel max|ours - ref| <= 1e-5 max|ref|; end to end <= 1e-4.
 """
 from __future__ import annotations
 
+import zlib
+from collections.abc import Callable
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -28,13 +42,500 @@ from giga_tof_train import models as ref
 
 from giga_tof_cl import giga_ops, layers, ops, tof, tof_ops
 from giga_tof_cl.modelfile import ARCHITECTURES, default_metadata, save_model, shipped_models
+from giga_tof_cl.network import conv_label
 from giga_tof_cl.padding import padded_size
 
 KERNEL_TOLERANCE = 1e-5
 END_TO_END_TOLERANCE = 1e-4
-DEFAULT_SIZES = ((1, 1), (17, 30), (24, 40), (240, 320))    # (H, W)
+DEFAULT_SIZES = ((1, 1), (17, 30), (24, 40), (240, 320))    # input (h, w)
 STREAM_FRAMES = 3
+GLR_ITERATIONS, MU_ANCHOR = 5, 0.1           # the release constants (modelfile defaults)
+INNER_ITERATIONS, LAMBDA_MAX = 3, 10.0
+PAPER_LAM = np.array([[0.3, -0.7]], np.float32)   # one later stage's learned lam (I, Q)
+SCALE = 0.002                                # network-space scale of the ToF rows
 
+
+# ----------------------------------------------------------------------------- rows
+@dataclass
+class Row:
+    check: str
+    shape: str
+    max_abs_err: float
+    rel_err: float
+    tolerance: float
+    passed: bool
+
+    def as_dict(self):
+        return asdict(self)
+
+
+def compare(check: str, shape, ours, want, tolerance: float = KERNEL_TOLERANCE,
+            period: float | None = None) -> Row:
+    """One row: max|ours - want| relative to max|want| (to the period for values on a
+    circle, phase or wrapped depth: 2 pi - tiny and tiny are neighbours). Fails on a
+    shape mismatch or a non-finite value."""
+    ours, want = np.asarray(ours, np.float64), np.asarray(want, np.float64)
+    if ours.shape != want.shape:
+        return Row(check, _shape(shape), float("inf"), float("inf"), tolerance, False)
+    diff = np.abs(ours - want)
+    if period is not None:
+        diff = np.minimum(diff % period, period - diff % period)
+    err = float(diff.max()) if ours.size else 0.0
+    scale = period if period is not None else (float(np.abs(want).max()) if want.size else 0.0)
+    rel = err / scale if scale > 0 else (0.0 if err == 0 else float("inf"))
+    passed = bool(np.all(np.isfinite(ours)) and rel <= tolerance)
+    return Row(check, _shape(shape), err, rel, tolerance, passed)
+
+
+def _shape(shape) -> str:
+    return "x".join(str(int(s)) for s in shape) if not isinstance(shape, str) else shape
+
+
+@dataclass(frozen=True)
+class Size:
+    """An input size h x w and the sizes the network runs its kernels at."""
+    h: int
+    w: int
+
+    @property
+    def H(self) -> int:                 # the padded size, as docs/MODEL.md writes it
+        return padded_size(self.h)
+
+    @property
+    def W(self) -> int:
+        return padded_size(self.w)
+
+    def level(self, s: int) -> tuple[int, int]:
+        """(H >> s, W >> s): full resolution, H/2, H/4, H/8 for s = 0..3."""
+        return self.H >> s, self.W >> s
+
+
+@dataclass(frozen=True)
+class KernelCheck:
+    """One row of the kernel table (several when `parts` names several outputs).
+
+    inputs(rng, size) -> args; engine(rt, *args) and reference(*args) -> an array, or a
+    tuple of arrays named by `parts` (row names "<name> <part>"). The row's shape is that
+    of the first array among args. period: compare values on a circle of that period."""
+    name: str
+    inputs: Callable
+    engine: Callable
+    reference: Callable
+    parts: tuple = ()
+    tolerance: float = KERNEL_TOLERANCE
+    period: float | None = None
+
+    def run(self, rt, args) -> list[Row]:
+        """Rows of this check on given inputs (the table's, or a test's own)."""
+        ours, want = self.engine(rt, *args), self.reference(*args)
+        names = [f"{self.name} {p}" if p else self.name for p in self.parts] or [self.name]
+        if not self.parts:
+            ours, want = (ours,), (want,)
+        shape = next((np.shape(a) for a in args if isinstance(a, np.ndarray)), "")
+        return [compare(n, shape, _numpy(o), _numpy(r), self.tolerance, self.period)
+                for n, o, r in zip(names, ours, want, strict=True)]
+
+    def at(self, rt, size: Size, seed: int = 0) -> list[Row]:
+        """Rows of this check at one input size, inputs seeded by (seed, name, size)."""
+        return self.run(rt, self.inputs(check_rng(self, size, seed), size))
+
+
+def check_rng(check: KernelCheck, size: Size, seed: int = 0) -> np.random.Generator:
+    key = check.name + "".join(check.parts)
+    return np.random.default_rng([seed, zlib.crc32(key.encode()), size.h, size.w])
+
+
+def _numpy(a):
+    return a.detach().numpy() if isinstance(a, torch.Tensor) else np.asarray(a)
+
+
+def normal(rng, *shape, scale=1.0) -> np.ndarray:
+    return (rng.standard_normal(shape) * scale).astype(np.float32)
+
+
+def _t(a):
+    return torch.from_numpy(np.ascontiguousarray(a, np.float32))[None]
+
+
+def _interpolate(x, h, w):
+    """Bilinear align_corners=True to (h, w) (an unchanged axis is the identity)."""
+    return F.interpolate(x, size=(h, w), mode="bilinear", align_corners=True)
+
+
+def _up_along(a, factor: int, axis: str) -> np.ndarray:
+    """The up`factor` of (C, h, w) along one axis ("x": the x-resampled rows the engine
+    reads, "y": finishing such rows), as torch's up2 steps (up8 = up2 three times)."""
+    x = _t(a)
+    for _ in range({2: 1, 8: 3}[factor]):
+        h, w = x.shape[2:]
+        x = _interpolate(x, h, 2 * w) if axis == "x" else _interpolate(x, 2 * h, w)
+    return x[0].numpy()
+
+
+def _softmax(x, axis):
+    e = np.exp(x - x.max(axis=axis, keepdims=True))
+    return (e / e.sum(axis=axis, keepdims=True)).astype(np.float32)
+
+
+@contextmanager
+def _tables(rt, *specs):
+    """ResampleTables of ops.up_matrix(n, factor) for each (n, factor) spec (None: no
+    table), released afterwards."""
+    tables = [None if spec is None else ops.ResampleTable(rt, ops.up_matrix(*spec))
+              for spec in specs]
+    try:
+        yield tables
+    finally:
+        rt.queue.finish()
+        for table in tables:
+            if table is not None:
+                table.release(rt)
+
+
+def _rows(table, hr):
+    """The rows= / g_rows= argument of the glr.cl wrappers for a table (or None)."""
+    return None if table is None else (table, hr)
+
+
+# ----------------------------------------------------------------------------- engine forms
+# Numpy in, numpy out through the engine's launches (ops.run_numpy): what the table and
+# the tests run. Sizes come from the arrays.
+def pad_edge_pl_to_blk(rt, x, H, W):
+    c, h, w = x.shape
+    return ops.run_numpy(rt, lambda s, d: ops.pad_edge_pl_to_blk(rt, s, d, c, h, w, H, W),
+                         [x], [ops.Blk(c, H, W)])[0]
+
+
+def pad_edge_pl(rt, x, H, W):
+    c, h, w = x.shape
+    return ops.run_numpy(rt, lambda s, d: ops.pad_edge_pl(rt, s, d, c, h, w, H, W),
+                         [x], [(c, H, W)])[0]
+
+
+def crop_pl(rt, x, h, w):
+    c, H, W = x.shape
+    return ops.run_numpy(rt, lambda s, d: ops.crop_pl(rt, s, d, c, H, W, h, w),
+                         [x], [(c, h, w)])[0]
+
+
+def conv3x3_blk(rt, a, b, weight, bias, lrelu, pool=False, store_full=True, label=None,
+                tile=None):
+    """The conv's BLK outputs as flat arrays, border, padding channels and slack included:
+    [out] or [out, its 2x2 average pool]."""
+    cin_a, h, w = a.shape
+    cin_b = 0 if b is None else b.shape[0]
+    cout = weight.shape[0]
+    cw = ops.ConvWeights(rt, weight, bias, w, tile=tile, even=pool)
+    outs = [(ops.blk_nbytes(cout, h, w) // ops.F32,)] + (
+        [(ops.blk_nbytes(cout, h // 2, w // 2) // ops.F32,)] if pool else [])
+    inputs = [ops.to_blk(a)] + ([] if b is None else [ops.to_blk(b)])
+    try:
+        return ops.run_numpy(
+            rt, lambda *bufs: ops.conv3x3(
+                rt, bufs[0], bufs[1] if b is not None else None, cw, bufs[len(inputs)],
+                cin_a, cin_b, h, w, lrelu, label=label,
+                pooled=bufs[len(inputs) + 1] if pool else None, store_full=store_full),
+            inputs, outs, zero_outputs=True)
+    finally:
+        rt.free(cw.weight)
+        rt.free(cw.bias)
+
+
+def conv3x3(rt, a, b, weight, bias, lrelu, pool=False, store_full=True, label=None,
+            tile=None):
+    """out = [lrelu](conv3x3(cat(a, b)) + bias) (b may be None) as (C, h, w); with pool:
+    (its 2x2 average pool, out), (pool,) without store_full."""
+    flats = conv3x3_blk(rt, a, b, weight, bias, lrelu, pool, store_full, label, tile)
+    cout, (h, w) = weight.shape[0], a.shape[1:]
+    out = ops.from_blk(flats[0], cout, h, w)
+    if not pool:
+        return out
+    pooled = ops.from_blk(flats[1], cout, h // 2, w // 2)
+    return (pooled, out) if store_full else (pooled,)
+
+
+def upsample_blk(rt, a, oh, ow):
+    c, h, w = a.shape
+    return ops.run_numpy(rt, lambda s, d: ops.upsample_blk(rt, s, d, c, h, w, oh, ow),
+                         [ops.to_blk(a)], [ops.Blk(c, oh, ow)])[0]
+
+
+def resample_x(rt, a, factor, src_blk=False):
+    """The x step of up`factor` of (C, h, w) (PL, or BLK with src_blk) -> (C, h, factor w)."""
+    c, h, w = a.shape
+    with _tables(rt, (w, factor)) as (table,):
+        return ops.run_numpy(
+            rt, lambda s, d: ops.resample_x(rt, s, d, table, c, h, w, src_blk=src_blk),
+            [ops.to_blk(a) if src_blk else a], [(c, h, factor * w)])[0]
+
+
+def resample_y(rt, rows, factor, channels=None, first=0, step=1):
+    """The y step of up`factor` of rows (., h, W): output channel c from rows channel
+    first + step c -> (channels, factor h, W)."""
+    _, h, w = rows.shape
+    c = rows.shape[0] if channels is None else channels
+    with _tables(rt, (h, factor)) as (table,):
+        return ops.run_numpy(
+            rt, lambda s, d: ops.resample_y(rt, s, d, table, c, h, w, first=first, step=step),
+            [rows], [(c, factor * h, w)])[0]
+
+
+def stencil_softmax(rt, logits, group, up=None):
+    """(2, 9, H, W) softmax over the taps of logits (C, H, W); up: logits are x-resampled
+    rows (C, H / up, W) finished inside the kernel (the guide, G_ROWS)."""
+    _, hr, w = logits.shape
+    h = hr * (up or 1)
+    with _tables(rt, (hr, up) if up else None) as (table,):
+        return ops.run_numpy(
+            rt, lambda s, d: ops.stencil_softmax(rt, s, d, group, h, w, g_rows=_rows(table, hr)),
+            [logits], [(2, 9, h, w)])[0]
+
+
+def sigmoid_pl(rt, x):
+    return ops.run_numpy(rt, lambda s, d: ops.sigmoid_pl(rt, s, d, x.size), [x], [x.shape])[0]
+
+
+def glr_release(rt, x0, mu, kernel, bias, fused, iterations=GLR_ITERATIONS, anchor=MU_ANCHOR,
+                band=ops.GLR_BAND):
+    """The glrun / giga-tof GLR (bias: 2 planes, as the engine gives it): one launch per
+    iteration (GPU path) or glr_fused (CPU path)."""
+    _, h, w = x0.shape
+
+    def build(x0b, mub, kb, bb, out, *scratch):
+        if fused:
+            return ops.glr_fused(rt, x0b, mub, kb, bb, out, scratch[0], h, w, anchor,
+                                 iterations, bias_group=1, bias_offset=0, band=band)
+        seq, src = [], x0b
+        for i in range(iterations):
+            dst = out if i == iterations - 1 else scratch[i % 2]
+            seq.append(ops.glr_iteration(rt, src, x0b, mub, kb, bb, dst, h, w, anchor,
+                                         i == iterations - 1, bias_group=1, bias_offset=0))
+            src = dst
+        return seq
+    scratch = ([ops.glr_fused_scratch_nbytes(h, w, iterations, band)] if fused
+               else [x0.nbytes, x0.nbytes])
+    return ops.run_numpy(rt, build, [x0, mu, kernel, bias], [(2, h, w)], scratch)[0]
+
+
+def _fusion_tables(rt, G, conf, g_up, up):
+    """The y tables of the fusion kernels' inputs: conf and mapped as x-resampled rows for
+    up, G for g_up (None: at full resolution)."""
+    return _tables(rt, (conf.shape[1], up) if up else None, (G.shape[1], g_up) if g_up else None)
+
+
+def fuse_release(rt, G, conf, mapped, g_up=None, up=None):
+    """giga-tof fused stencil (2, 9, H, W); g_up / up: G / conf and mapped are x-resampled
+    rows finished inside the kernel."""
+    h, w = G.shape[1] * (g_up or 1), G.shape[2]
+    with _fusion_tables(rt, G, conf, g_up, up) as (table, g_table):
+        return ops.run_numpy(
+            rt, lambda g, c, m, out: ops.fuse_release(
+                rt, g, c, m, out, h, w, rows=_rows(table, conf.shape[1]),
+                g_rows=_rows(g_table, G.shape[1])),
+            [G, conf, mapped], [(2, 9, h, w)])[0]
+
+
+def fuse_paper(rt, G, conf, mapped, g_up=None, up=None, lambda_max=LAMBDA_MAX):
+    """giga-tof-paper eq. (6): (weights (2, 9, H, W), degree (2, H, W), Lambda0 (2, H, W))."""
+    h, w = G.shape[1] * (g_up or 1), G.shape[2]
+    with _fusion_tables(rt, G, conf, g_up, up) as (table, g_table):
+        return tuple(ops.run_numpy(
+            rt, lambda g, c, m, wt, d, l0: ops.fuse_paper(
+                rt, g, c, m, wt, d, l0, h, w, lambda_max, rows=_rows(table, conf.shape[1]),
+                g_rows=_rows(g_table, G.shape[1])),
+            [G, conf, mapped], [(2, 9, h, w), (2, h, w), (2, h, w)]))
+
+
+def paper_glr(rt, y, weights, lambda0, lam, fused, inner=INNER_ITERATIONS,
+              lambda_max=LAMBDA_MAX, band=ops.GLR_BAND):
+    """The giga-tof-paper GLR stages: per-iteration launches + paper_lambda (GPU path) or
+    the banded paper_glr_fused (CPU path)."""
+    _, h, w = y.shape
+    scratch = [y.nbytes] * 3 + ([ops.paper_glr_fused_scratch_nbytes(h, w, inner, band)]
+                                if fused else [])
+    return ops.run_numpy(
+        rt, lambda yb, wb, db, lb, out, *s: ops.paper_glr(
+            rt, yb, wb, db, lb, lam, out, h, w, inner, lambda_max, list(s[:3]),
+            s[3] if fused else None, band),
+        [y, weights, weights.sum(axis=1), lambda0], [(2, h, w)], scratch)[0]
+
+
+def project(rt, e3, weight, bias, vw=None):
+    """e3 (64, h, w), W [64, 64] ([out, in]), b [64] -> (64, h, w)."""
+    _, h, w = e3.shape
+    return ops.run_numpy(
+        rt, lambda e, wt, b, out: giga_ops.project(rt, e, wt, b, out, h, w, vw),
+        [ops.to_blk(e3), giga_ops.project_weight(weight), bias], [(64, h, w)])[0]
+
+
+def attention(rt, q, k, conf_weight, conf_bias, self_loop, vw=None):
+    """q, k (64, h, w), La [1, 49], ba [1] -> (attn (49, h, w), conf (1, h, w))."""
+    _, h, w = q.shape
+    return tuple(ops.run_numpy(
+        rt, lambda qb, kb, lw, lb, attn, conf, kpad: giga_ops.attention(
+            rt, qb, kb, kpad, lw, lb, attn, conf, h, w, self_loop, vw),
+        [q, k, conf_weight, conf_bias], [(49, h, w), (1, h, w)],
+        [giga_ops.attention_scratch_nbytes(h, w, vw)]))
+
+
+def reference_graph_softmax(rt, r):
+    """R (18, h, w) -> W (18, h, w), softmax over each component's 9 taps."""
+    _, h, w = r.shape
+    return ops.run_numpy(rt, lambda rb, wc: giga_ops.reference_graph_softmax(rt, rb, wc, h, w),
+                         [ops.to_blk(r)], [(18, h, w)])[0]
+
+
+def mapped_graph(rt, attn, wc, form, vw=None):
+    """attn (49, h, w) (a' for giga-tof, a for giga-tof-paper), W (18, h, w) -> mapped
+    (18, h, w)."""
+    _, h, w = attn.shape
+    return ops.run_numpy(
+        rt, lambda ab, wb, out, pe, qe: giga_ops.mapped_graph(rt, ab, wb, pe, qe, out, h, w,
+                                                              form, vw),
+        [attn, wc], [(18, h, w)], giga_ops.mapped_graph_scratch_nbytes(h, w, vw))[0]
+
+
+# ----------------------------------------------------------------------------- references
+def torch_conv3x3(a, b, weight, bias, lrelu, pool=False, store_full=True, label=None,
+                  tile=None):
+    x = _t(a) if b is None else torch.cat([_t(a), _t(b)], dim=1)
+    out = F.conv2d(x, torch.from_numpy(weight), torch.from_numpy(bias), padding=1)
+    out = ref.lrelu(out) if lrelu else out
+    if not pool:
+        return out[0]
+    pooled = F.avg_pool2d(out, 2)[0]
+    return (pooled, out[0]) if store_full else (pooled,)
+
+
+def torch_glr_release(x0, mu, kernel, bias, fused, iterations=GLR_ITERATIONS,
+                      anchor=MU_ANCHOR, band=None):
+    return ref.glr_release(_t(x0), _t(kernel), _t(mu), _t(bias), iterations, anchor)[0]
+
+
+def _taps(G):
+    return ref.split_guide(_t(G[:20]))
+
+
+def torch_fuse_release(G, conf, mapped, g_up=None, up=None):
+    """From the tensors at the resolution the kernel reads (x-resampled rows: finished
+    here by torch along y)."""
+    G, conf, mapped = _full(G, g_up), _full(conf, up), _full(mapped, up)
+    taps, _ = _taps(G)
+    return ref.fuse_release(taps, _t(conf), _t(mapped).unflatten(1, (2, 9)))[0]
+
+
+def torch_fuse_paper(G, conf, mapped, g_up=None, up=None, lambda_max=LAMBDA_MAX):
+    G, conf, mapped = _full(G, g_up), _full(conf, up), _full(mapped, up)
+    taps, bias = _taps(G)
+    weights = ref.fuse_paper(taps, _t(conf), _t(mapped).unflatten(1, (2, 9)))
+    return weights[0], weights.sum(dim=2)[0], (lambda_max * torch.sigmoid(bias))[0]
+
+
+def _full(rows, factor):
+    """x-resampled rows (C, h, W) -> (C, factor h, W) (None: already at full resolution)."""
+    return rows if not factor else _up_along(rows, factor, "y")
+
+
+def torch_paper_glr(y, weights, lambda0, lam, fused, inner=INNER_ITERATIONS,
+                    lambda_max=LAMBDA_MAX, band=None):
+    return ref.glr_paper(_t(y), _t(weights), _t(lambda0), torch.from_numpy(lam), inner,
+                         lambda_max)[0]
+
+
+def torch_project(e3, weight, bias, vw=None):
+    lin = torch.nn.Linear(64, 64)
+    with torch.no_grad():
+        lin.weight.copy_(torch.from_numpy(weight))
+        lin.bias.copy_(torch.from_numpy(bias))
+        return ref.linear_per_pixel(lin, _t(e3))[0]
+
+
+def torch_attention(q, k, conf_weight, conf_bias, self_loop, vw=None):
+    logits = ref.attention_logits(_t(q), _t(k), 7)
+    a = logits.softmax(dim=1)
+    if self_loop:
+        a[:, 24] += 1
+    conf = torch.sigmoid(torch.einsum("oj,bjhw->bohw", torch.from_numpy(conf_weight), logits)
+                         + torch.from_numpy(conf_bias).view(1, 1, 1, 1))
+    return a[0], conf[0]
+
+
+def torch_mapped_graph(attn, wc, form, vw=None):
+    """From a' (giga-tof: the softmax + 1 at the centre) as the kernel takes it."""
+    a = _t(attn).double()
+    if form == "giga-tof":
+        a[:, 24] -= 1
+    h, w = attn.shape[1:]
+    return graph.sparse_mapped_graph(a, _t(wc).double().reshape(1, 2, 9, h, w),
+                                     form)[0].reshape(18, h, w)
+
+
+# ----------------------------------------------------------------------------- the table
+def _pad_inputs(rng, s):
+    return normal(rng, 2, s.h, s.w), s.H, s.W
+
+
+def _heads_and_rows(rng, s):
+    """The decoder heads at H/2 and their x-resampled rows (the up2 x step)."""
+    heads = normal(rng, 22, *s.level(1), scale=2.0)
+    return heads, _up_along(heads, 2, "x")
+
+
+def _mapped_and_rows(rng, s):
+    """A mapped graph at H/8 and its x-resampled rows (the up8 x step)."""
+    mapped = np.abs(normal(rng, 18, *s.level(3), scale=0.5))
+    return mapped, _up_along(mapped, 8, "x")
+
+
+RESAMPLE_CHECKS = [
+    # padding rule and crop back (docs/MODEL.md §1)
+    KernelCheck("pad_edge_pl_to_blk", _pad_inputs, pad_edge_pl_to_blk,
+                lambda x, H, W: ref.pad_input(_t(x))[0][0]),
+    KernelCheck("pad_edge_pl", _pad_inputs, pad_edge_pl,
+                lambda x, H, W: ref.pad_input(_t(x))[0][0]),
+    KernelCheck("crop_pl",
+                lambda rng, s: (ref.pad_input(_t(normal(rng, 2, s.h, s.w)))[0][0].numpy(),
+                                s.h, s.w),
+                crop_pl, lambda x, h, w: x[:, :h, :w]),
+    # up2(e3), up2(d0)
+    *[KernelCheck("upsample_blk x2",
+                  lambda rng, s, level=level: (normal(rng, 64, *s.level(level)),
+                                               *s.level(level - 1)),
+                  upsample_blk, lambda a, oh, ow: ref.up2(_t(a))[0])
+      for level in (3, 2)],
+    # separable resampling by tables, as the engine runs it: up2 of the decoder heads (22
+    # channels: guide G 0..19, mu logits 20, 21; BLK at H/2) and up8 of the H/8 conf and
+    # mapped graph (PL)
+    KernelCheck("resample_x_blk up2 (x step)",
+                lambda rng, s: (normal(rng, 22, *s.level(1), scale=2.0),),
+                lambda rt, heads: resample_x(rt, heads, 2, src_blk=True),
+                lambda heads: _up_along(heads, 2, "x")),
+    *[KernelCheck(f"resample_y up2 (channels {first}, {first + step})",
+                  _heads_and_rows,
+                  lambda rt, heads, rows, first=first, step=step: resample_y(
+                      rt, rows, 2, channels=2, first=first, step=step),
+                  lambda heads, rows, first=first, step=step:
+                      ref.up2(_t(heads))[0, [first, first + step]])
+      for first, step in ((20, 1), (9, 10))],           # mu logits; the GLR bias (9, 19)
+    KernelCheck("resample_y up8",
+                _mapped_and_rows,
+                lambda rt, mapped, rows: resample_y(rt, rows, 8),
+                lambda mapped, rows: ref.up8(_t(mapped))[0]),
+    KernelCheck("resample_x_pl up8 (x step)",
+                lambda rng, s: (np.abs(normal(rng, 18, *s.level(3), scale=0.5)),),
+                lambda rt, mapped: resample_x(rt, mapped, 8),
+                lambda mapped: _up_along(mapped, 8, "x")),
+]
+
+
+def _conv_inputs(conv):
+    def inputs(rng, s):
+        h, w = s.level(conv.level)
+        b = normal(rng, conv.cin_b, h, w) if conv.cin_b else None
+        return (normal(rng, conv.cin_a, h, w), b, normal(rng, conv.cout, conv.cin, 3, 3,
+                                                         scale=0.2),
+                normal(rng, conv.cout), conv.lrelu)
+    return inputs
 
 
 def _engine_conv_layers() -> list:
@@ -51,442 +552,223 @@ def _engine_conv_layers() -> list:
 CONV_LAYERS = _engine_conv_layers()
 
 
-@dataclass
-class Row:
-    check: str
-    shape: str
-    max_abs_err: float
-    rel_err: float
-    tolerance: float
-    passed: bool
-
-    def as_dict(self):
-        return asdict(self)
-
-
-def compare(check: str, shape, ours, want, tolerance: float) -> Row:
-    ours, want = np.asarray(ours, np.float64), np.asarray(want, np.float64)
-    if ours.shape != want.shape:
-        return Row(check, _shape(shape), float("inf"), float("inf"), tolerance, False)
-    err = float(np.abs(ours - want).max()) if ours.size else 0.0
-    scale = float(np.abs(want).max()) if want.size else 0.0
-    rel = err / scale if scale > 0 else (0.0 if err == 0 else float("inf"))
-    passed = bool(np.all(np.isfinite(ours)) and rel <= tolerance)
-    return Row(check, _shape(shape), err, rel, tolerance, passed)
-
-
-def _shape(shape) -> str:
-    return "x".join(str(int(s)) for s in shape) if not isinstance(shape, str) else shape
+def _conv_checks() -> list:
+    """Each conv as the engine launches it: the pooled ones with the pool (and their full
+    output when the engine stores it), every one also without."""
+    names = [conv.name for conv in CONV_LAYERS]
+    checks = []
+    for conv in CONV_LAYERS:
+        # a name the architectures run at two shapes (heads.*) says which
+        label = f"conv3x3 {conv.name}" + (
+            f" ({conv.cout} channels)" if names.count(conv.name) > 1 else "")
+        checks.append(KernelCheck(
+            label, _conv_inputs(conv),
+            lambda rt, *a, name=f"conv3x3 {conv.name}": conv3x3(rt, *a, label=name),
+            torch_conv3x3))
+        if conv.pool:
+            flags = {"pool": True, "store_full": conv.store_full, "label": conv_label(conv)}
+            checks.append(KernelCheck(
+                conv_label(conv), _conv_inputs(conv),
+                lambda rt, *a, flags=flags: conv3x3(rt, *a, **flags),
+                lambda *a, flags=flags: torch_conv3x3(*a, **flags),
+                parts=("", "(full)") if conv.store_full else ("",)))
+    return checks
 
 
-def _t(a):
-    return torch.from_numpy(np.ascontiguousarray(a, np.float32))[None]
+CONV_CHECKS = _conv_checks()
 
 
-def _interpolate(x, h, w):
-    """Bilinear align_corners=True to (h, w) (an unchanged axis is the identity)."""
-    return F.interpolate(x, size=(h, w), mode="bilinear", align_corners=True)
+def glr_release_inputs(rng, H, W):
+    """x0, mu, the stencil (2, 9, H, W) and the bias (2 planes) of the glrun GLR."""
+    x0, bias = normal(rng, 2, H, W), normal(rng, 2, H, W, scale=2.0)
+    mu = torch.sigmoid(_t(normal(rng, 2, H, W, scale=2.0)))[0].numpy()
+    return x0, mu, _softmax(normal(rng, 2, 9, H, W, scale=2.0), axis=1), bias
 
 
-class Device:
-    """Numpy in, numpy out around the op wrappers; frees its buffers after each check."""
-
-    def __init__(self, rt):
-        self.rt = rt
-        self._bufs: list = []
-        self._tables: list = []
-
-    def upload(self, a):
-        buf = self.rt.upload(np.ascontiguousarray(a, np.float32))
-        self._bufs.append(buf)
-        return buf
-
-    def blk(self, a):
-        return self.upload(ops.to_blk(np.ascontiguousarray(a, np.float32)))
-
-    def alloc_blk(self, c, h, w):
-        buf = ops.alloc_blk(self.rt, c, h, w)
-        self._bufs.append(buf)
-        return buf
-
-    def alloc(self, *shape):
-        buf = self.rt.alloc(int(np.prod(shape)) * 4)
-        self._bufs.append(buf)
-        return buf
-
-    def table(self, matrix):
-        """A resampling table kept across checks until `release_tables`."""
-        table = ops.ResampleTable(self.rt, matrix)
-        self._tables.append(table)
-        return table
-
-    def release_tables(self):
-        self.rt.queue.finish()
-        for table in self._tables:
-            table.release(self.rt)
-        self._tables.clear()
-
-    def run(self, launches):
-        for launch in (launches if isinstance(launches, list) else [launches]):
-            launch.enqueue(self.rt.queue)
-
-    def get(self, buf, *shape):
-        return self.rt.download(buf, shape)
-
-    def get_blk(self, buf, c, h, w):
-        return ops.from_blk(self.rt.download(buf, (ops.blk_nbytes(c, h, w) // 4,)), c, h, w)
-
-    def done(self):
-        self.rt.queue.finish()
-        for buf in self._bufs:
-            self.rt.free(buf)
-        self._bufs.clear()
+def _fusion_rows(rng, s):
+    """Inputs as the engine gives them: the guide as x-resampled rows of the H/2 heads
+    (y step: up2), conf and mapped as x-resampled rows at H/8 (y step: up8)."""
+    heads = normal(rng, 22, *s.level(1), scale=2.0)
+    conf = torch.sigmoid(_t(normal(rng, 1, *s.level(3))))[0].numpy()
+    mapped = np.abs(normal(rng, 18, *s.level(3), scale=0.5))
+    return _up_along(heads, 2, "x"), _up_along(conf, 8, "x"), _up_along(mapped, 8, "x"), 2, 8
 
 
-# ----------------------------------------------------------------------------- kernels
-def kernel_checks(rt, sizes=DEFAULT_SIZES, seed: int = 0):
-    """Yield one Row per kernel and size."""
-    dev = Device(rt)
-    rng = np.random.default_rng(seed)
-
-    def rand(*shape, scale=1.0):
-        return (rng.standard_normal(shape) * scale).astype(np.float32)
-
-    def row(check, shape, ours, want):
-        dev.done()
-        return compare(check, shape, ours, want, KERNEL_TOLERANCE)
-
-    seen_levels = set()
-    for h, w in sizes:
-        H, W = padded_size(h), padded_size(w)
-        levels = [(H >> s, W >> s) for s in range(4)]
-
-        # padding rule and crop back (docs/MODEL.md §1)
-        x = rand(2, h, w)
-        want = ref.pad_input(_t(x))[0][0].numpy()
-        out = dev.alloc_blk(2, H, W)
-        dev.run(ops.pad_edge_pl_to_blk(rt, dev.upload(x), out, 2, h, w, H, W))
-        yield row("pad_edge_pl_to_blk", (2, h, w), dev.get_blk(out, 2, H, W), want)
-        out = dev.alloc(2, H, W)
-        dev.run(ops.pad_edge_pl(rt, dev.upload(x), out, 2, h, w, H, W))
-        yield row("pad_edge_pl", (2, h, w), dev.get(out, 2, H, W), want)
-        out = dev.alloc(2, h, w)
-        dev.run(ops.crop_pl(rt, dev.upload(want), out, 2, H, W, h, w))
-        yield row("crop_pl", (2, H, W), dev.get(out, 2, h, w), x)
-
-        names = [conv.name for conv in CONV_LAYERS]
-        for conv in CONV_LAYERS:
-            lh, lw = levels[conv.level]
-            cin_a, cin_b, cout = conv.cin_a, conv.cin_b, conv.cout
-            # a name the architectures run at two shapes (heads.*) says which
-            label = f"conv3x3 {conv.name}" + (
-                f" ({cout} channels)" if names.count(conv.name) > 1 else "")
-            if (label, lh, lw) in seen_levels:
-                continue
-            seen_levels.add((label, lh, lw))
-            a, b = rand(cin_a, lh, lw), (rand(cin_b, lh, lw) if cin_b else None)
-            weight, bias = rand(cout, cin_a + cin_b, 3, 3, scale=0.2), rand(cout)
-            xin = _t(a) if b is None else torch.cat([_t(a), _t(b)], dim=1)
-            want = F.conv2d(xin, torch.from_numpy(weight), torch.from_numpy(bias), padding=1)
-            want = (ref.lrelu(want) if conv.lrelu else want)[0].numpy()
-            cw = ops.ConvWeights(rt, weight, bias, lw)
-            dev._bufs += [cw.weight, cw.bias]
-            out = dev.alloc_blk(cout, lh, lw)
-            dev.run(ops.conv3x3(rt, dev.blk(a), None if b is None else dev.blk(b), cw, out,
-                                cin_a, cin_b, lh, lw, conv.lrelu, label=f"conv3x3 {conv.name}"))
-            yield row(label, (cin_a + cin_b, lh, lw), dev.get_blk(out, cout, lh, lw), want)
-
-        # the encoder's 2x2 pool fused into e0.1 (pool only), e1.1, e2.1 (ops.conv3x3 pooled=)
-        for conv in CONV_LAYERS:
-            if not conv.pool:
-                continue
-            name, c, store_full = conv.name, conv.cout, conv.store_full
-            lh, lw = levels[conv.level]
-            a, weight, bias = rand(c, lh, lw), rand(c, c, 3, 3, scale=0.2), rand(c)
-            full = ref.lrelu(F.conv2d(_t(a), torch.from_numpy(weight), torch.from_numpy(bias),
-                                      padding=1))
-            cw = ops.ConvWeights(rt, weight, bias, lw, even=True)
-            dev._bufs += [cw.weight, cw.bias]
-            out, pooled = dev.alloc_blk(c, lh, lw), dev.alloc_blk(c, lh // 2, lw // 2)
-            dev.run(ops.conv3x3(rt, dev.blk(a), None, cw, out, c, 0, lh, lw, True,
-                                pooled=pooled, store_full=store_full,
-                                label=f"conv3x3 {name} + pool"))
-            got_full = dev.get_blk(out, c, lh, lw)
-            yield row(f"conv3x3 {name} + pool", (c, lh, lw),
-                      dev.get_blk(pooled, c, lh // 2, lw // 2), F.avg_pool2d(full, 2)[0].numpy())
-            if store_full:
-                yield compare(f"conv3x3 {name} + pool (full)", (c, lh, lw), got_full,
-                              full[0].numpy(), KERNEL_TOLERANCE)
-
-        for level in (3, 2):                      # up2(e3), up2(d0)
-            lh, lw = levels[level]
-            a = rand(64, lh, lw)
-            out = dev.alloc_blk(64, 2 * lh, 2 * lw)
-            dev.run(ops.upsample_blk(rt, dev.blk(a), out, 64, lh, lw, 2 * lh, 2 * lw))
-            yield row("upsample_blk x2", (64, lh, lw), dev.get_blk(out, 64, 2 * lh, 2 * lw),
-                      ref.up2(_t(a))[0].numpy())
-
-        # separable resampling by tables (ops.resample_x / resample_y), as the engine runs
-        # it: up2 of the decoder heads (22 channels, BLK at H/2) and up8 of the H/8 conf and
-        # mapped graph (PL), each against F.interpolate (up8: three times)
-        h1, w1 = levels[1]
-        h8, w8 = levels[3]
-        up2_x, up2_y = dev.table(ops.up_matrix(w1, 2)), dev.table(ops.up_matrix(h1, 2))
-        up8_x, up8_y = dev.table(ops.up_matrix(w8, 8)), dev.table(ops.up_matrix(h8, 8))
-        heads = rand(22, h1, w1, scale=2.0)            # guide G (0..19) and mu logits (20, 21)
-        heads_up = ref.up2(_t(heads))
-        rows = dev.alloc(22, h1, W)
-        dev.run(ops.resample_x(rt, dev.blk(heads), rows, up2_x, 22, h1, w1, src_blk=True))
-        g_rows = dev.get(rows, 22, h1, W)
-        got = {}
-        for first, step in ((20, 1), (9, 10)):         # mu logits; the GLR bias (9, 19)
-            out = dev.alloc(2, H, W)
-            dev.run(ops.resample_y(rt, rows, out, up2_y, 2, h1, W, first=first, step=step))
-            got[first, step] = dev.get(out, 2, H, W)
-        yield row("resample_x_blk up2 (x step)", (22, h1, w1), g_rows,
-                  _interpolate(_t(heads), h1, W)[0].numpy())
-        for (first, step), out in got.items():
-            channels = [first, first + step]
-            yield compare(f"resample_y up2 (channels {channels[0]}, {channels[1]})",
-                          (22, h1, w1), out, heads_up[0, channels].numpy(), KERNEL_TOLERANCE)
-
-        conf = torch.sigmoid(_t(rand(1, h8, w8)))
-        mapped = np.abs(rand(18, h8, w8, scale=0.5))
-        rows_of = {}
-        for name, a in (("conf", conf[0].numpy()), ("mapped", mapped)):
-            c = a.shape[0]
-            rows = dev.alloc(c, h8, W)
-            dev.run(ops.resample_x(rt, dev.upload(a), rows, up8_x, c, h8, w8))
-            rows_of[name] = dev.get(rows, c, h8, W)
-        out = dev.alloc(18, H, W)
-        dev.run(ops.resample_y(rt, dev.upload(rows_of["mapped"]), out, up8_y, 18, h8, W))
-        mapped_up = ref.up8(_t(mapped))
-        yield row("resample_y up8", (18, h8, w8), dev.get(out, 18, H, W), mapped_up[0].numpy())
-        # the x step alone against up8 along x (torch: three x2 steps along x only)
-        want = _interpolate(_interpolate(_interpolate(_t(mapped), h8, 2 * w8), h8, 4 * w8), h8, W)
-        yield compare("resample_x_pl up8 (x step)", (18, h8, w8), rows_of["mapped"],
-                      want[0].numpy(), KERNEL_TOLERANCE)
-        conf_up = ref.up8(conf)
-        mapped_up = mapped_up.reshape(1, 2, 9, H, W)
-
-        # full-resolution graph and GLR kernels; the guide read as x-resampled rows through
-        # the up2 y table (g_rows=), conf and mapped through the up8 y table (rows=)
-        taps, bias = ref.split_guide(heads_up[:, :20])
-        kernel = taps.softmax(dim=2)
-        out = dev.alloc(2, 9, H, W)
-        dev.run(ops.stencil_softmax(rt, dev.upload(g_rows), out, 10, H, W, g_rows=(up2_y, h1)))
-        yield row("stencil_softmax (guide rows)", (20, H, W), dev.get(out, 2, 9, H, W),
-                  kernel[0].numpy())
-        G = heads_up[0, :20].numpy()
-        out = dev.alloc(2, 9, H, W)
-        dev.run(ops.stencil_softmax(rt, dev.upload(G), out, 10, H, W))
-        yield row("stencil_softmax", (20, H, W), dev.get(out, 2, 9, H, W), kernel[0].numpy())
-
-        m = heads_up[0, 20:].numpy()
-        out = dev.alloc(2, H, W)
-        dev.run(ops.sigmoid_pl(rt, dev.upload(m), out, m.size))
-        mu = torch.sigmoid(heads_up[:, 20:])
-        yield row("sigmoid_pl", (2, H, W), dev.get(out, 2, H, W), mu[0].numpy())
-
-        # GLRUN / giga-tof GLR: 5 launches (GPU path) and glr_fused (CPU path), the bias
-        # from 2 planes as the engine gives it (bias_group 1, offset 0)
-        x0 = rand(2, H, W)
-        want = ref.glr_release(_t(x0), kernel, mu, bias, 5, 0.1)[0].numpy()
-        bufs = [dev.upload(a) for a in (x0, mu[0].numpy(), kernel[0].numpy(), bias[0].numpy())]
-        ping, out = [dev.alloc(2, H, W), dev.alloc(2, H, W)], dev.alloc(2, H, W)
-        seq, src = [], bufs[0]
-        for i in range(5):
-            dst = out if i == 4 else ping[i % 2]
-            seq.append(ops.glr_iteration(rt, src, *bufs, dst, H, W, 0.1, i == 4,
-                                         bias_group=1, bias_offset=0))
-            src = dst
-        dev.run(seq)
-        yield row("glr_iteration x5 + bias", (2, H, W), dev.get(out, 2, H, W), want)
-        bufs = [dev.upload(a) for a in (x0, mu[0].numpy(), kernel[0].numpy(), bias[0].numpy())]
-        out, scratch = dev.alloc(2, H, W), dev.alloc(ops.glr_fused_scratch_nbytes(H, W, 5) // 4)
-        dev.run(ops.glr_fused(rt, *bufs, out, scratch, H, W, 0.1, 5, bias_group=1,
-                              bias_offset=0))
-        yield row("glr_fused (5 iterations + bias)", (2, H, W), dev.get(out, 2, H, W), want)
-
-        # giga-tof / giga-tof-paper fusion, inputs as the engine gives them (rows) and at
-        # full resolution
-        full_in = (G, conf_up[0].numpy(), mapped_up[0].reshape(18, H, W).numpy())
-        rows_in = (g_rows, rows_of["conf"], rows_of["mapped"])
-        want = ref.fuse_release(taps, conf_up, mapped_up)[0].numpy()
-        for label, inputs, tables in (("fuse_release (rows)", rows_in, ((up8_y, h8), (up2_y, h1))),
-                                      ("fuse_release", full_in, (None, None))):
-            out = dev.alloc(2, 9, H, W)
-            dev.run(ops.fuse_release(rt, *[dev.upload(a) for a in inputs], out, H, W,
-                                     rows=tables[0], g_rows=tables[1]))
-            yield row(label, (2, 9, H, W), dev.get(out, 2, 9, H, W), want)
-
-        w_ref = ref.fuse_paper(taps, conf_up, mapped_up)
-        l0_ref = 10.0 * torch.sigmoid(bias)
-        for label, inputs, tables in (("fuse_paper (rows)", rows_in, ((up8_y, h8), (up2_y, h1))),
-                                      ("fuse_paper", full_in, (None, None))):
-            weights, degree, lambda0 = dev.alloc(2, 9, H, W), dev.alloc(2, H, W), dev.alloc(2, H, W)
-            dev.run(ops.fuse_paper(rt, *[dev.upload(a) for a in inputs], weights, degree, lambda0,
-                                   H, W, 10.0, rows=tables[0], g_rows=tables[1]))
-            w_got, d_got, l0_got = (dev.get(weights, 2, 9, H, W), dev.get(degree, 2, H, W),
-                                    dev.get(lambda0, 2, H, W))
-            dev.done()
-            yield compare(f"{label} weights", (2, 9, H, W), w_got, w_ref[0].numpy(),
-                          KERNEL_TOLERANCE)
-            yield compare(f"{label} degree", (2, H, W), d_got, w_ref.sum(dim=2)[0].numpy(),
-                          KERNEL_TOLERANCE)
-            yield compare(f"{label} lambda0", (2, H, W), l0_got, l0_ref[0].numpy(),
-                          KERNEL_TOLERANCE)
-
-        # the paper's GLR stages: per-iteration launches + paper_lambda (GPU path) and the
-        # banded paper_glr_fused (CPU path)
-        y = rand(2, H, W)
-        wt = np.abs(rand(2, 9, H, W, scale=0.3))
-        l0 = (10 * torch.sigmoid(_t(rand(2, H, W)))).numpy()[0]
-        lam = np.array([[0.3, -0.7]], np.float32)
-        want = ref.glr_paper(_t(y), _t(wt), _t(l0), torch.from_numpy(lam), 3, 10.0)[0].numpy()
-        for label, banded in (("paper_glr_iteration + paper_lambda (3 + 3 iterations)", False),
-                              ("paper_glr_fused + paper_lambda (3 + 3 iterations)", True)):
-            band = (dev.alloc(ops.paper_glr_fused_scratch_nbytes(H, W, 3) // 4) if banded
-                    else None)
-            out = dev.alloc(2, H, W)
-            dev.run(ops.paper_glr(rt, dev.upload(y), dev.upload(wt), dev.upload(wt.sum(axis=1)),
-                                  dev.upload(l0), lam, out, H, W, 3, 10.0,
-                                  [dev.alloc(2, H, W) for _ in range(3)], band))
-            yield row(label, (2, H, W), dev.get(out, 2, H, W), want)
-        dev.release_tables()
-
-        # GIGA kernels at H/8 (kernels/giga.cl, wrappers giga_tof_cl.giga_ops)
-        yield from giga_checks(rt, h8, w8, rand)
-
-        # ToF kernels of Engine.denoise (kernels/tof.cl) against giga_tof_cl.tof (numpy)
-        yield from tof_checks(rt, h, w, rand, rng)
+def _fusion_full(rng, s):
+    H, W = s.level(0)
+    conf = torch.sigmoid(_t(normal(rng, 1, H, W)))[0].numpy()
+    return (normal(rng, 20, H, W, scale=2.0), conf, np.abs(normal(rng, 18, H, W, scale=0.5)),
+            None, None)
 
 
-def _circular(check, shape, ours, want, period) -> Row:
-    """Values on a circle of `period` (phase, wrapped depth): 2 pi - tiny and tiny are
-    neighbours. Error relative to the period."""
-    d = np.abs(np.asarray(ours, np.float64) - np.asarray(want, np.float64)) % period
-    err = float(np.minimum(d, period - d).max())
-    rel = err / period
-    return Row(check, _shape(shape), err, rel, KERNEL_TOLERANCE, rel <= KERNEL_TOLERANCE)
+def paper_glr_inputs(rng, H, W):
+    """y, the fused graph Wt (2, 9, H, W), Lambda0 and lam of the giga-tof-paper GLR."""
+    lambda0 = (LAMBDA_MAX * torch.sigmoid(_t(normal(rng, 2, H, W))))[0].numpy()
+    return (normal(rng, 2, H, W), np.abs(normal(rng, 2, 9, H, W, scale=0.3)), lambda0,
+            PAPER_LAM)
 
 
-def tof_checks(rt, h, w, rand, rng):
-    iq = (300 * rand(3, 2, h, w)).astype(np.float32)
-    for companding in ("sqrt", "none"):
-        net = tof_ops.to_network(rt, iq, 0.002, companding)
-        yield compare(f"to_network ({companding})", iq.shape, net,
-                      tof.to_network(iq, 0.002, companding), KERNEL_TOLERANCE)
-        yield compare(f"from_network ({companding})", iq.shape,
-                      tof_ops.from_network(rt, net, 0.002, companding),
-                      tof.from_network(net, 0.002, companding), KERNEL_TOLERANCE)
-    freqs = tof.PRESETS["dvtof"].frequencies_hz
-    phase, depth, amplitude = tof_ops.iq_to_phase_depth_amplitude(rt, iq, freqs)
-    want = [tof.iq_to_phase_depth_amplitude(iq[k, 0], iq[k, 1], f) for k, f in enumerate(freqs)]
-    yield _circular("iq_to_phase_depth_amplitude phase", iq.shape, phase,
-                    np.stack([p for p, _, _ in want]), 2 * np.pi)
-    for k, f in enumerate(freqs):
-        yield _circular(f"iq_to_phase_depth_amplitude depth f{k}", iq.shape[1:], depth[k],
-                        want[k][1], tof.C_LIGHT / (2 * f))
-    yield compare("iq_to_phase_depth_amplitude amplitude", iq.shape, amplitude,
-                  np.stack([a for _, _, a in want]), KERNEL_TOLERANCE)
-
-    # unwrapping: I/Q of depths across the whole range (well inside a candidate's basin,
-    # so both sides pick the same wrap counts) and of random I/Q (confidence, validity)
-    true_depth = rng.uniform(0.2, 9.8, (h, w))
-    amp = rng.uniform(20, 500, (h, w))
-    scene = np.stack([np.stack(tof.depth_amplitude_to_iq(true_depth, amp, f)) for f in freqs])
-    for label, x in (("scene", scene.astype(np.float32)), ("random", iq)):
-        d_got, c_got, v_got = tof_ops.unwrap_iq(rt, x, freqs)
-        pa = [tof.iq_to_phase_depth_amplitude(x[k, 0], x[k, 1], f) for k, f in enumerate(freqs)]
-        d_want, c_want, v_want = tof.unwrap(np.stack([p for p, _, _ in pa]),
-                                            np.stack([a for _, _, a in pa]), freqs)
-        if label == "scene":
-            yield compare("phase_unwrap_iq depth (scene)", x.shape, d_got, d_want,
-                          KERNEL_TOLERANCE)
-        yield compare(f"phase_unwrap_iq confidence ({label})", x.shape, c_got, c_want,
-                      KERNEL_TOLERANCE)
-        yield compare(f"phase_unwrap_iq valid ({label})", x.shape, v_got, v_want,
-                      KERNEL_TOLERANCE)
+def _glr_inputs_at(rng, s):
+    return glr_release_inputs(rng, *s.level(0))
 
 
-# Numpy forms of the GIGA ops through their engine launches (ops.run_numpy); the tests
-# of giga_tof_cl.giga_ops call these too. vw forces giga.cl's vector width.
-def giga_project(rt, e3, weight, bias, vw=None):
-    """e3 (64, h, w), W [64, 64] ([out, in]), b [64] -> (64, h, w)."""
-    _, h, w = e3.shape
-    return ops.run_numpy(
-        rt, lambda e, wt, b, out: giga_ops.project(rt, e, wt, b, out, h, w, vw),
-        [ops.to_blk(e3), giga_ops.project_weight(weight), bias], [(64, h, w)])[0]
+def _paper_inputs_at(rng, s):
+    return paper_glr_inputs(rng, *s.level(0))
 
 
-def giga_attention(rt, q, k, conf_weight, conf_bias, self_loop, vw=None):
-    """q, k (64, h, w), La [1, 49], ba [1] -> (attn (49, h, w), conf (1, h, w))."""
-    _, h, w = q.shape
-    return tuple(ops.run_numpy(
-        rt, lambda qb, kb, lw, lb, attn, conf, kpad: giga_ops.attention(
-            rt, qb, kb, kpad, lw, lb, attn, conf, h, w, self_loop, vw),
-        [q, k, conf_weight, conf_bias], [(49, h, w), (1, h, w)],
-        [giga_ops.attention_scratch_nbytes(h, w, vw)]))
+GLR_CHECKS = [
+    # full-resolution graph and GLR kernels (docs/MODEL.md §3-§5); the guide read as
+    # x-resampled rows through the up2 y table, conf and mapped through the up8 y table
+    KernelCheck("stencil_softmax (guide rows)",
+                lambda rng, s: (_up_along(normal(rng, 22, *s.level(1), scale=2.0), 2, "x"),),
+                lambda rt, g_rows: stencil_softmax(rt, g_rows, 10, up=2),
+                lambda g_rows: _taps(_full(g_rows, 2))[0].softmax(dim=2)[0]),
+    KernelCheck("stencil_softmax",
+                lambda rng, s: (normal(rng, 20, *s.level(0), scale=2.0),),
+                lambda rt, G: stencil_softmax(rt, G, 10),
+                lambda G: _taps(G)[0].softmax(dim=2)[0]),
+    KernelCheck("sigmoid_pl", lambda rng, s: (normal(rng, 2, *s.level(0), scale=2.0),),
+                sigmoid_pl, lambda x: torch.sigmoid(_t(x))[0]),
+    # glrun / giga-tof GLR: 5 launches (GPU path) and glr_fused (CPU path)
+    KernelCheck("glr_iteration x5 + bias", _glr_inputs_at,
+                lambda rt, *a: glr_release(rt, *a, fused=False),
+                lambda *a: torch_glr_release(*a, fused=False)),
+    KernelCheck("glr_fused (5 iterations + bias)", _glr_inputs_at,
+                lambda rt, *a: glr_release(rt, *a, fused=True),
+                lambda *a: torch_glr_release(*a, fused=True)),
+    # giga-tof / giga-tof-paper fusion, inputs as the engine gives them (rows) and at
+    # full resolution
+    KernelCheck("fuse_release (rows)", _fusion_rows, fuse_release, torch_fuse_release),
+    KernelCheck("fuse_release", _fusion_full, fuse_release, torch_fuse_release),
+    KernelCheck("fuse_paper (rows)", _fusion_rows, fuse_paper, torch_fuse_paper,
+                parts=("weights", "degree", "lambda0")),
+    KernelCheck("fuse_paper", _fusion_full, fuse_paper, torch_fuse_paper,
+                parts=("weights", "degree", "lambda0")),
+    # the paper's GLR stages: per-iteration launches + paper_lambda (GPU path) and the
+    # banded paper_glr_fused (CPU path)
+    KernelCheck("paper_glr_iteration + paper_lambda (3 + 3 iterations)", _paper_inputs_at,
+                lambda rt, *a: paper_glr(rt, *a, fused=False),
+                lambda *a: torch_paper_glr(*a, fused=False)),
+    KernelCheck("paper_glr_fused + paper_lambda (3 + 3 iterations)", _paper_inputs_at,
+                lambda rt, *a: paper_glr(rt, *a, fused=True),
+                lambda *a: torch_paper_glr(*a, fused=True)),
+]
 
 
-def giga_reference_graph_softmax(rt, r):
-    """R (18, h, w) -> W (18, h, w), softmax over each component's 9 taps."""
-    _, h, w = r.shape
-    return ops.run_numpy(rt, lambda rb, wc: giga_ops.reference_graph_softmax(rt, rb, wc, h, w),
-                         [ops.to_blk(r)], [(18, h, w)])[0]
+def _attention_inputs(self_loop):
+    def inputs(rng, s):
+        h, w = s.level(3)
+        return (normal(rng, 64, h, w), normal(rng, 64, h, w), normal(rng, 1, 49, scale=0.2),
+                normal(rng, 1), self_loop)
+    return inputs
 
 
-def giga_mapped_graph(rt, attn, wc, form, vw=None):
-    """attn (49, h, w) (a' for giga-tof, a for giga-tof-paper), W (18, h, w) -> mapped
-    (18, h, w)."""
-    _, h, w = attn.shape
-    return ops.run_numpy(
-        rt, lambda ab, wb, out, pe, qe: giga_ops.mapped_graph(rt, ab, wb, pe, qe, out, h, w,
-                                                              form, vw),
-        [attn, wc], [(18, h, w)], giga_ops.mapped_graph_scratch_nbytes(h, w, vw))[0]
-
-
-def giga_checks(rt, h, w, rand):
-    e3 = rand(64, h, w)
-    lin = torch.nn.Linear(64, 64)
-    with torch.no_grad():
-        lin.weight.copy_(torch.from_numpy(rand(64, 64, scale=0.125)))
-        lin.bias.copy_(torch.from_numpy(rand(64)))
-    want = ref.linear_per_pixel(lin, _t(e3)).detach()[0].numpy()
-    got = giga_project(rt, e3, lin.weight.detach().numpy(), lin.bias.detach().numpy())
-    yield compare("project", (64, h, w), got, want, KERNEL_TOLERANCE)
-
-    q, k = rand(64, h, w), rand(64, h, w)
-    conf_w, conf_b = rand(1, 49, scale=0.2), rand(1)
-    logits = ref.attention_logits(_t(q), _t(k), 7)
-    a = logits.softmax(dim=1)
-    conf = torch.sigmoid(torch.einsum("oj,bjhw->bohw", torch.from_numpy(conf_w), logits)
-                         + torch.from_numpy(conf_b).view(1, 1, 1, 1))
-    for self_loop in (True, False):
-        a_want = a.clone()
-        if self_loop:
-            a_want[:, 24] += 1
-        attn, c = giga_attention(rt, q, k, conf_w, conf_b, self_loop)
-        name = "attention" + (" + self-loop" if self_loop else "")
-        yield compare(f"{name} (after pad_x)", (64, h, w), attn, a_want[0].numpy(),
-                      KERNEL_TOLERANCE)
-        yield compare(f"{name} conf", (64, h, w), c, conf[0].numpy(), KERNEL_TOLERANCE)
-
-    r = rand(18, h, w, scale=2.0)
-    wc = ref.stack_components(_t(r)).softmax(dim=2)
-    yield compare("reference_graph_softmax", (18, h, w),
-                  giga_reference_graph_softmax(rt, r), wc[0].reshape(18, h, w).numpy(),
-                  KERNEL_TOLERANCE)
-
-    for form in giga_ops.FORMS:
-        want = graph.sparse_mapped_graph(a, wc, form)[0].reshape(18, h, w).numpy()
-        attn = a.clone()
+def _mapped_graph_inputs(form):
+    def inputs(rng, s):
+        h, w = s.level(3)
+        a = _softmax(normal(rng, 49, h, w, scale=2.0), axis=0)
         if form == "giga-tof":
-            attn[:, 24] += 1
-        got = giga_mapped_graph(rt, attn[0].numpy(), wc[0].reshape(18, h, w).numpy(), form)
-        yield compare(f"mapped_graph {form} (after graph_tables)", (49, h, w), got,
-                      want, KERNEL_TOLERANCE)
+            a[24] += 1
+        wc = np.concatenate([_softmax(normal(rng, 9, h, w, scale=2.0), axis=0)
+                             for _ in range(2)])
+        return a, wc, form
+    return inputs
+
+
+# GIGA kernels at H/8 (kernels/giga.cl, wrappers giga_tof_cl.giga_ops)
+GIGA_CHECKS = [
+    KernelCheck("project",
+                lambda rng, s: (normal(rng, 64, *s.level(3)), normal(rng, 64, 64, scale=0.125),
+                                normal(rng, 64)),
+                project, torch_project),
+    *[KernelCheck("attention" + (" + self-loop" if self_loop else ""),
+                  _attention_inputs(self_loop), attention, torch_attention,
+                  parts=("(after pad_x)", "conf"))
+      for self_loop in (True, False)],
+    KernelCheck("reference_graph_softmax",
+                lambda rng, s: (normal(rng, 18, *s.level(3), scale=2.0),),
+                reference_graph_softmax,
+                lambda r: ref.stack_components(_t(r)).softmax(dim=2)[0].flatten(0, 1)),
+    *[KernelCheck(f"mapped_graph {form} (after graph_tables)", _mapped_graph_inputs(form),
+                  mapped_graph, torch_mapped_graph)
+      for form in giga_ops.FORMS],
+]
+
+
+FREQUENCIES = tof.PRESETS["dvtof"].frequencies_hz
+
+
+def _iq_inputs(rng, s):
+    return (300 * normal(rng, len(FREQUENCIES), 2, s.h, s.w),)
+
+
+def _scene_iq(rng, s):
+    """I/Q of depths across the whole range (well inside a candidate's basin, so both sides
+    pick the same wrap counts)."""
+    depth = rng.uniform(0.2, 9.8, (s.h, s.w))
+    amplitude = rng.uniform(20, 500, (s.h, s.w))
+    return (np.stack([np.stack(tof.depth_amplitude_to_iq(depth, amplitude, f))
+                      for f in FREQUENCIES]).astype(np.float32),)
+
+
+def _numpy_phase_depth_amplitude(iq):
+    return [tof.iq_to_phase_depth_amplitude(iq[k, 0], iq[k, 1], f)
+            for k, f in enumerate(FREQUENCIES)]
+
+
+def _numpy_unwrap(iq):
+    pa = _numpy_phase_depth_amplitude(iq)
+    return tof.unwrap(np.stack([p for p, _, _ in pa]), np.stack([a for _, _, a in pa]),
+                      FREQUENCIES)
+
+
+# ToF kernels of Engine.denoise (kernels/tof.cl) against giga_tof_cl.tof (numpy), at the
+# input size
+TOF_CHECKS = [
+    *[check for companding in ("sqrt", "none") for check in (
+        KernelCheck(f"to_network ({companding})", _iq_inputs,
+                    lambda rt, iq, c=companding: tof_ops.to_network(rt, iq, SCALE, c),
+                    lambda iq, c=companding: tof.to_network(iq, SCALE, c)),
+        KernelCheck(f"from_network ({companding})",
+                    lambda rng, s, c=companding: (tof.to_network(_iq_inputs(rng, s)[0],
+                                                                 SCALE, c),),
+                    lambda rt, net, c=companding: tof_ops.from_network(rt, net, SCALE, c),
+                    lambda net, c=companding: tof.from_network(net, SCALE, c)))],
+    KernelCheck("phase_unwrap_iq", _scene_iq,
+                lambda rt, iq: tof_ops.unwrap_iq(rt, iq, FREQUENCIES), _numpy_unwrap,
+                parts=("depth (scene)", "confidence (scene)", "valid (scene)")),
+    # random I/Q: its depths are ambiguous, confidence and validity are not
+    KernelCheck("phase_unwrap_iq", _iq_inputs,
+                lambda rt, iq: tof_ops.unwrap_iq(rt, iq, FREQUENCIES)[1:],
+                lambda iq: _numpy_unwrap(iq)[1:],
+                parts=("confidence (random)", "valid (random)")),
+]
+
+KERNEL_CHECKS = [*RESAMPLE_CHECKS, *CONV_CHECKS, *GLR_CHECKS, *GIGA_CHECKS, *TOF_CHECKS]
+
+
+def named(name: str) -> KernelCheck:
+    """The (first) check of the table called `name`."""
+    for check in KERNEL_CHECKS:
+        if check.name == name:
+            return check
+    raise KeyError(name)
+
+
+def kernel_rows(rt, sizes=DEFAULT_SIZES, seed: int = 0, checks=None):
+    """Yield the rows of every check at every input size; a check whose inputs at a size
+    have the shapes it already ran at (small sizes share levels) runs once."""
+    seen = set()
+    for h, w in sizes:
+        size = Size(h, w)
+        for index, check in enumerate(KERNEL_CHECKS if checks is None else checks):
+            args = check.inputs(check_rng(check, size, seed), size)
+            key = (index, tuple(np.shape(a) if isinstance(a, np.ndarray) else repr(a)
+                                for a in args))
+            if key in seen:
+                continue
+            seen.add(key)
+            yield from check.run(rt, args)
 
 
 # ----------------------------------------------------------------------------- end to end
@@ -527,7 +809,7 @@ def validate(rt, models=(), sizes=DEFAULT_SIZES, workdir=None, seed: int = 0, ke
     from giga_tof_cl.modelfile import resolve_model
 
     if kernels:
-        yield from kernel_checks(rt, sizes, seed)
+        yield from kernel_rows(rt, sizes, seed)
     with tempfile.TemporaryDirectory(dir=workdir) as tmp:
         for arch in ARCHITECTURES:
             model = random_model(arch, seed)
