@@ -1,23 +1,31 @@
-"""File formats: OpenEXR, .npy/.npz, FLAT raw; sequences; atomic writes.
+"""File formats: OpenEXR, .npy/.npz, FLAT raw; sequences; atomic writes; result EXRs.
 
 Layouts and channel names are listed in docs/FORMATS.md. Every reader turns a missing,
-truncated, corrupt or wrong-typed file into one InputError naming the file and the problem;
-readers pass NaN/Inf through (value checks belong to the engine). Every writer writes a
-temporary file in the destination folder and renames it into place (`atomic_write`).
+truncated, corrupt, wrong-typed or oversized file into one InputError naming the file and
+the problem, checking the sizes a file declares before allocating them; readers pass
+NaN/Inf through (value checks belong to the engine). Every writer writes a temporary file
+in the destination folder and renames it into place (`atomic_write`); a write that fails
+(a full or read-only file system) is one OutputError naming the file, and leaves nothing.
+What OpenEXR prints itself is collected and folded into that one error.
 """
 from __future__ import annotations
 
 import contextlib
+import errno
 import functools
 import os
 import re
 import secrets
+import shutil
+import sys
+import tempfile
+import threading
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from giga_tof_cl.errors import InputError
+from giga_tof_cl.errors import GigaTofError, InputError, OutputError
 from giga_tof_cl.tof import PRESETS
 
 FRAME_EXTENSIONS = (".exr", ".npz", ".npy")
@@ -27,6 +35,11 @@ FREQUENCIES_ATTR = "frequencies_hz"
 _EXR_STANDARD_ATTRS = {"channels", "compression", "dataWindow", "displayWindow", "lineOrder",
                        "pixelAspectRatio", "screenWindowCenter", "screenWindowWidth", "type"}
 _IQ_NAME = re.compile(r"^f(\d+)\.([IQ])$")
+# The largest frame (H x W) a reader accepts. The largest ToF sensors have about 1 MP; at
+# 2^26 pixels (8192 x 8192) the engine's buffers alone take about 50 GiB. A file declaring
+# more is refused from its header, before anything is allocated or decompressed (a 1.5 MB
+# .npz of zeros can declare gigabytes).
+MAX_FRAME_PIXELS = 2 ** 26
 
 
 @dataclass
@@ -76,20 +89,139 @@ os.umask(_UMASK)
 @contextlib.contextmanager
 def atomic_write(path):
     """Yield a temporary path in the destination folder; on success rename it to `path`,
-    on any exception delete it. The temporary name keeps the suffix (some writers look at it)."""
+    on any exception delete it. The temporary name keeps the suffix (some writers look at it).
+    A file-system failure (full, read-only, no permission) becomes one OutputError naming
+    `path`."""
     path = Path(path)
     if not path.parent.is_dir():
-        raise InputError(f"cannot write {path}: folder {path.parent} does not exist")
-    tmp = path.with_name(f".{path.stem}.tmp-{os.getpid()}-{secrets.token_hex(4)}{path.suffix}")
+        raise OutputError(f"cannot write {path}: folder {path.parent} does not exist")
+    tmp = temp_path(path)
     try:
         yield tmp
         # Some writers (safetensors) create 0600 files: give the result the usual mode.
         os.chmod(tmp, 0o666 & ~_UMASK)
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as e:
         with contextlib.suppress(OSError):
             tmp.unlink()
+        if isinstance(e, OSError) or (isinstance(e, RuntimeError) and str(tmp) in str(e)
+                                      and not isinstance(e, GigaTofError)):
+            raise OutputError(f"cannot write {path}: {_write_failure(e, tmp, path)}") from None
         raise
+
+
+#: Our temporary files: `.{stem}.tmp-{pid}-{8 hex}{suffix}` (atomic_write).
+TEMP_NAME = re.compile(r"^\..*\.tmp-(\d+)-[0-9a-f]{8}(\.[^.]*)?$")
+
+
+def temp_path(path: Path) -> Path:
+    return path.with_name(f".{path.stem}.tmp-{os.getpid()}-{secrets.token_hex(4)}{path.suffix}")
+
+
+def _write_failure(e: BaseException, tmp: Path, path: Path) -> str:
+    """The cause of a failed write in words, with the temporary name replaced by the real one
+    (numpy's short write says only 'N requested and M written')."""
+    code = getattr(e, "errno", None)
+    text = str(e)
+    if code == errno.ENOSPC or "No space left" in text or (
+            "requested and" in text and _free_bytes(path.parent) < 2**20):
+        return "no space left on device"
+    if code == errno.EROFS or "Read-only file system" in text:
+        return "read-only file system"
+    if code in (errno.EACCES, errno.EPERM) or "Permission denied" in text:
+        return "permission denied"
+    if isinstance(e, OSError) and e.strerror:
+        return e.strerror.lower()
+    return text.replace(str(tmp), str(path))
+
+
+def _free_bytes(folder: Path) -> int:
+    try:
+        return shutil.disk_usage(folder).free
+    except OSError:
+        return 0
+
+
+# What C libraries (OpenEXR's core and its Python binding) print on the process's stdout
+# and stderr while a file is read or written: collected, so a bad file gives one line.
+_LIBRARY_MESSAGE = re.compile(r"EXR_ERR_|Exception raised|has \d+ parts?\b|^Warning: ")
+_FD_LOCK = threading.Lock()
+
+
+def _flush_c_stdio() -> None:
+    """Flush the C library's stdout buffer (std::cout writes through it), so what a
+    library printed lands while its output is still collected."""
+    import ctypes
+
+    with contextlib.suppress(Exception):
+        ctypes.CDLL(None).fflush(None)
+
+
+@contextlib.contextmanager
+def library_output():
+    """Collect what is printed on file descriptors 1 and 2 while the block runs; yields a
+    list that afterwards holds the lines that look like a library's messages. Other lines
+    (another thread's progress bar) are passed on to where they were going."""
+    messages: list[str] = []
+    with _FD_LOCK, tempfile.TemporaryFile() as out, tempfile.TemporaryFile() as err:
+        for stream in (sys.stdout, sys.stderr):
+            with contextlib.suppress(Exception):
+                stream.flush()
+        try:
+            saved = [os.dup(1), os.dup(2)]
+        except OSError:          # no such descriptors (a daemon): nothing to collect
+            yield messages
+            return
+        try:
+            os.dup2(out.fileno(), 1)
+            os.dup2(err.fileno(), 2)
+            yield messages
+        finally:
+            for stream in (sys.stdout, sys.stderr):
+                with contextlib.suppress(Exception):
+                    stream.flush()
+            _flush_c_stdio()
+            for fd, sink in zip(saved, (out, err)):
+                os.dup2(fd, 1 if sink is out else 2)
+                os.close(fd)
+                _sort_lines(sink, 1 if sink is out else 2, messages)
+
+
+def _sort_lines(sink, fd: int, messages: list[str]) -> None:
+    """Library messages from `sink` into `messages`; the rest written on to `fd`."""
+    sink.seek(0)
+    other = []
+    for line in sink.read().decode(errors="replace").splitlines(keepends=True):
+        if _LIBRARY_MESSAGE.search(line):
+            messages.append(line.strip())
+        else:
+            other.append(line)
+    if other:
+        with contextlib.suppress(OSError):
+            os.write(fd, "".join(other).encode())
+
+
+def _library_detail(messages: list[str], path) -> str:
+    """The most specific library message (OpenEXR core's own error code first), without
+    the file name it starts with."""
+    first = next((m for m in messages if "EXR_ERR_" in m), messages[0])
+    for prefix in (f"{path}: ", f"{Path(path).name}: ", "Warning: "):
+        first = first.removeprefix(prefix)
+    return re.sub(r"^\(EXR_ERR_\w+\)\s*", "", first)
+
+
+def check_frame_size(path, shape, itemsize: int, what: str = "array") -> None:
+    """InputError when a declared array (shape, itemsize) is larger than a frame may be
+    (MAX_FRAME_PIXELS over its last two dimensions) or than the memory available."""
+    from giga_tof_cl.runtime import check_host_memory
+
+    shape = tuple(int(n) for n in shape)
+    pixels = int(np.prod(shape[-2:], dtype=np.int64)) if len(shape) >= 2 else 0
+    if pixels > MAX_FRAME_PIXELS:
+        raise InputError(f"{path}: {what} of shape {shape} declares {pixels:,} pixels a frame, "
+                         f"more than the {MAX_FRAME_PIXELS:,} a frame may have")
+    nbytes = int(np.prod(shape, dtype=np.float64)) * max(itemsize, 4)
+    check_host_memory(nbytes, f"{path}: {what} of shape {shape}")
 
 
 def _check_readable(path) -> Path:
@@ -175,21 +307,39 @@ def write_exr(path, channels: dict, half=(), attrs: dict | None = None,
             raise InputError(f"{path}: header attribute '{key}' = {value} does not fit in "
                              f"a 32-bit integer")
         header[key] = value
-    with atomic_write(path) as tmp:
+    with atomic_write(path) as tmp, library_output():
         OpenEXR.File(header, pixels).write(str(tmp))
 
 
 def read_exr(path):
-    """-> (channels: name -> float32 (H, W), attrs: custom header attributes)."""
+    """-> (channels: name -> float32 (H, W), attrs: custom header attributes). The header is
+    read first: a size beyond MAX_FRAME_PIXELS or the memory available is refused before
+    any pixel is."""
     import OpenEXR
 
     path = _check_readable(path)
+    chatter: list[str] = []
     try:
-        exr = OpenEXR.File(str(path), separate_channels=True)
-        header = exr.header()
-        raw = {name: ch.pixels for name, ch in exr.channels().items()}
+        with library_output() as chatter:
+            header = OpenEXR.File(str(path), header_only=True).header()
+        (x0, y0), (x1, y1) = (np.asarray(corner).tolist() for corner in header["dataWindow"])
+        shape = (len(header["channels"]), int(y1) - int(y0) + 1, int(x1) - int(x0) + 1)
     except Exception as e:  # noqa: BLE001 -- the binding raises RuntimeError, others vary
-        raise InputError(f"{path}: not a readable OpenEXR file ({e})") from None
+        detail = _library_detail(chatter, path) if chatter else e
+        raise InputError(f"{path}: not a readable OpenEXR file ({detail})") from None
+    if min(shape) < 1:
+        raise InputError(f"{path}: OpenEXR file with an empty data window or no channels")
+    check_frame_size(path, shape, 4, "image")
+    try:
+        with library_output() as chatter:
+            exr = OpenEXR.File(str(path), separate_channels=True)
+            raw = {name: ch.pixels for name, ch in exr.channels().items()}
+    except Exception as e:  # noqa: BLE001
+        detail = _library_detail(chatter, path) if chatter else e
+        raise InputError(f"{path}: not a readable OpenEXR file ({detail})") from None
+    if chatter:       # the binding reports damaged pixel data and returns what it has
+        raise InputError(f"{path}: not a readable OpenEXR file "
+                         f"({_library_detail(chatter, path)})")
     channels = {}
     for name, a in raw.items():
         a = np.asarray(a)
@@ -306,8 +456,40 @@ def write_flat(path, frame: Frame, dtype="float32") -> None:
 
 # --- numpy -----------------------------------------------------------------------------------
 
+def _npy_header(fh):
+    """(shape, dtype) from the header of a .npy stream, which is left at the data."""
+    version = np.lib.format.read_magic(fh)
+    if version == (1, 0):
+        shape, _, dtype = np.lib.format.read_array_header_1_0(fh)
+    else:
+        shape, _, dtype = np.lib.format.read_array_header_2_0(fh)
+    return shape, dtype
+
+
+def _declared_npy(path, fh, what, size=None) -> None:
+    """Check the array a .npy stream declares (frame size, memory, and, where the stream's
+    size is known, that it holds all of the data)."""
+    try:
+        shape, dtype = _npy_header(fh)
+    except Exception as e:  # noqa: BLE001 -- ValueError/EOFError/... by damage
+        raise InputError(f"{path}: not a readable {what} ({e or 'no data'})") from None
+    if dtype.hasobject:
+        raise InputError(f"{path}: not a readable {what} (object arrays are not read)")
+    check_frame_size(path, shape, dtype.itemsize)
+    if size is not None:
+        need = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
+        have = size - fh.tell()
+        if have < need:
+            raise InputError(f"{path}: truncated {what}: its {tuple(shape)} {dtype} array "
+                             f"needs {need} bytes of data, the file has {have}")
+
+
 def read_npy(path) -> np.ndarray:
     path = _check_readable(path)
+    with open(path, "rb") as fh:
+        if fh.read(2) != b"PK":      # an .npz archive is told apart below
+            fh.seek(0)
+            _declared_npy(path, fh, ".npy file", path.stat().st_size)
     try:
         array = np.load(path, allow_pickle=False)
     except Exception as e:  # noqa: BLE001 -- ValueError/EOFError/OSError/... by damage
@@ -324,7 +506,26 @@ def write_npy(path, array) -> None:
 
 
 def read_npz(path) -> dict:
+    """Every array of an .npz archive; what each member declares is checked from its
+    header before any member is decompressed in full."""
+    import zipfile
+
     path = _check_readable(path)
+    try:
+        with zipfile.ZipFile(path) as z:
+            members = [m for m in z.infolist() if m.filename.endswith(".npy")]
+            total = 0
+            for member in members:
+                with z.open(member) as fh:
+                    _declared_npy(path, fh, f".npz member {member.filename}")
+                total += member.file_size
+    except GigaTofError:
+        raise
+    except Exception as e:  # noqa: BLE001 -- BadZipFile, ValueError, EOFError, zlib.error
+        raise InputError(f"{path}: not a readable .npz file ({e or 'not a zip archive'})") \
+            from None
+    from giga_tof_cl.runtime import check_host_memory
+    check_host_memory(total, f"{path}: the arrays of the .npz file", InputError)
     try:
         with np.load(path, allow_pickle=False) as z:
             return {k: z[k] for k in z.files}
@@ -420,6 +621,29 @@ def write_frame(path, frame: Frame, half=(), compression: str = "zip") -> None:
                          **frame.channels})
     else:
         raise InputError(f"{path}: frames are written as .exr or .npz, not '{suffix}'")
+
+
+# --- result EXRs -----------------------------------------------------------------------------
+
+def result_channels(result: dict) -> dict:
+    """Engine.denoise's result -> the result EXR's channels (docs/FORMATS.md): depth,
+    amplitude, valid (0/1), confidence, den.f{k}.I / den.f{k}.Q."""
+    channels = {"depth": result["depth"], "amplitude": result["amplitude"],
+                "valid": np.asarray(result["valid"]).astype(np.float32),
+                "confidence": result["confidence"]}
+    for k in range(result["iq"].shape[0]):
+        channels[f"den.f{k}.I"] = result["iq"][k, 0]
+        channels[f"den.f{k}.Q"] = result["iq"][k, 1]
+    return channels
+
+
+def write_result_exr(path, result: dict, frequencies_hz, extra: dict | None = None,
+                     attrs: dict | None = None) -> None:
+    """Write Engine.denoise's result as a result EXR (result_channels, plus `extra`
+    channels) with the frequencies and `attrs` in its header."""
+    channels = {**result_channels(result), **(extra or {})}
+    write_exr(path, channels, attrs={**(attrs or {}),
+                                     FREQUENCIES_ATTR: format_frequencies(frequencies_hz)})
 
 
 def _natural_key(path: Path):

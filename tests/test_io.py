@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from giga_tof_cl import io
-from giga_tof_cl.errors import InputError
+from giga_tof_cl.errors import InputError, OutputError
 from giga_tof_cl.tof import PRESETS
 
 DVTOF = PRESETS["dvtof"].frequencies_hz
@@ -313,13 +313,13 @@ def test_failed_frame_write_leaves_nothing(tmp_path, monkeypatch):
         raise OSError("disk full")
 
     monkeypatch.setattr(np, "savez_compressed", broken_savez)
-    with pytest.raises(OSError):
+    with pytest.raises(OutputError, match=r"cannot write .*frame\.npz: disk full"):
         io.write_frame(tmp_path / "frame.npz", make_frame())
     assert list(tmp_path.iterdir()) == []
 
 
 def test_atomic_write_into_missing_folder(tmp_path):
-    with pytest.raises(InputError, match="does not exist"):
+    with pytest.raises(OutputError, match="does not exist"):
         io.write_frame(tmp_path / "nope" / "f.exr", make_frame())
 
 
@@ -338,3 +338,79 @@ def test_atomic_write_gives_the_usual_file_mode_whatever_the_writer_used(tmp_pat
         fd = os.open(tmp, os.O_CREAT | os.O_WRONLY, 0o600)  # like safetensors' writer
         os.close(fd)
     assert target.stat().st_mode & 0o777 == 0o666 & ~io._UMASK
+
+
+# ---------------------------------------------------------------- declared sizes
+
+def _npy_header(shape, dtype="<f4") -> bytes:
+    import io as pyio
+    buf = pyio.BytesIO()
+    np.lib.format.write_array_header_1_0(buf, {"descr": dtype, "fortran_order": False,
+                                              "shape": shape})
+    return buf.getvalue()
+
+
+def test_npz_declaring_a_huge_frame_is_refused_from_its_header(tmp_path):
+    """About 1.5 MB of zeros declaring 9000 x 9000 x 3 frequencies: refused before the
+    member is decompressed (it grew past 10 GB and crashed the engine)."""
+    import time
+    import zipfile
+
+    path = tmp_path / "bomb.npz"
+    with zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED) as z, \
+            z.open("iq.npy", "w", force_zip64=True) as fh:
+        fh.write(_npy_header((3, 2, 9000, 9000)))
+        for _ in range(64):
+            fh.write(bytes(1 << 20))              # the start of a 1.9 GB body of zeros
+    t0 = time.perf_counter()
+    with pytest.raises(InputError, match=r"bomb\.npz: .*\(3, 2, 9000, 9000\).*81,000,000 pixels"):
+        io.read_frame(path)
+    assert time.perf_counter() - t0 < 1.0
+
+
+def test_npy_declaring_more_than_it_holds_or_a_huge_frame_is_refused(tmp_path):
+    (tmp_path / "huge.npy").write_bytes(_npy_header((2, 20000, 20000)) + bytes(64))
+    with pytest.raises(InputError, match="400,000,000 pixels"):
+        io.read_npy(tmp_path / "huge.npy")
+    (tmp_path / "short.npy").write_bytes(_npy_header((2, 100, 100)) + bytes(1000))
+    with pytest.raises(InputError, match="truncated .npy file.*80000 bytes of data, the file "
+                                         "has 1000"):
+        io.read_npy(tmp_path / "short.npy")
+
+
+def test_arrays_beyond_the_available_memory_are_refused_before_reading(tmp_path, monkeypatch):
+    from giga_tof_cl import runtime
+    np.save(tmp_path / "x.npy", np.zeros((2, 64, 64), np.float32))
+    io.write_frame(tmp_path / "x.exr", make_frame())
+    io.write_frame(tmp_path / "x.npz", make_frame())
+    monkeypatch.setattr(runtime, "available_host_memory", lambda: (1024, "a test figure"))
+    for name in ("x.npy", "x.exr", "x.npz"):
+        with pytest.raises(InputError, match=r"more memory needed.*\(a test figure\)"):
+            io.read_frame(tmp_path / name)
+
+
+def test_exr_declaring_a_huge_data_window_is_refused_from_its_header(tmp_path):
+    import struct
+
+    io.write_frame(tmp_path / "f.exr", make_frame())
+    raw = bytearray((tmp_path / "f.exr").read_bytes())
+    at = raw.index(b"dataWindow\0box2i\0") + len(b"dataWindow\0box2i\0") + 4
+    raw[at:at + 16] = struct.pack("<4i", 0, 0, 9999, 9999)
+    (tmp_path / "f.exr").write_bytes(bytes(raw))
+    with pytest.raises(InputError, match="100,000,000 pixels"):
+        io.read_exr(tmp_path / "f.exr")
+
+
+def test_result_exr_holds_the_result_channels_and_frequencies(tmp_path):
+    rng = np.random.default_rng(0)
+    result = {"depth": rng.random((4, 5), np.float32), "amplitude": rng.random((4, 5), np.float32),
+              "valid": rng.random((4, 5)) > 0.5, "confidence": rng.random((4, 5), np.float32),
+              "iq": rng.random((2, 2, 4, 5), np.float32)}
+    io.write_result_exr(tmp_path / "r.exr", result, (40e6, 60e6),
+                        extra={"gt.depth": result["depth"]}, attrs={"note": "x"})
+    channels, attrs = io.read_exr(tmp_path / "r.exr")
+    assert set(channels) == {"depth", "amplitude", "valid", "confidence", "gt.depth",
+                             "den.f0.I", "den.f0.Q", "den.f1.I", "den.f1.Q"}
+    np.testing.assert_array_equal(channels["valid"], result["valid"].astype(np.float32))
+    np.testing.assert_array_equal(channels["den.f1.Q"], result["iq"][1, 1])
+    assert attrs == {"frequencies_hz": "40000000.0,60000000.0", "note": "x"}

@@ -99,7 +99,6 @@ def run_demo(out: Path, frames: int, width: int, height: int, seed: int | None =
     from giga_tof_train.synth import dataset
 
     from giga_tof_cl import io
-    from giga_tof_cl.cli.denoise import result_channels
 
     start = time.perf_counter()
     out = Path(out)
@@ -122,7 +121,7 @@ def run_demo(out: Path, frames: int, width: int, height: int, seed: int | None =
         (out / "previews").mkdir(exist_ok=True)
 
         def write_frame(_, t, frame, outputs):
-            channels = result_channels(outputs[best])
+            channels = io.result_channels(outputs[best])
             channels.update({"gt.depth": frame.channels["gt.depth"],
                              "gt.valid": frame.channels["gt.valid"]})
             io.write_exr(out / "exr" / dataset.frame_name(t), channels,
