@@ -10,7 +10,18 @@ import time
 from collections import defaultdict
 from dataclasses import asdict, dataclass
 
+from giga_tof_cl.errors import GigaTofError
 from giga_tof_cl.io import atomic_write
+
+
+def require_matplotlib() -> None:
+    """One clear error where a plot is asked for and matplotlib is not installed (it is
+    not among the engine's dependencies)."""
+    try:
+        import matplotlib  # noqa: F401
+    except ImportError:
+        raise GigaTofError("plotting needs matplotlib, which is not installed: "
+                           "pip install matplotlib") from None
 
 
 @dataclass
@@ -105,6 +116,7 @@ class Profiler:
             json.dump({"traceEvents": events, "displayTimeUnit": "ms"}, f)
 
     def plot(self, path) -> None:
+        require_matplotlib()
         import matplotlib
 
         matplotlib.use("Agg")

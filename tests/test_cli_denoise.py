@@ -6,6 +6,7 @@ from click.testing import CliRunner
 
 from giga_tof_cl import io
 from giga_tof_cl.cli import cli
+from giga_tof_cl.cli.denoise import RECORD_NAME
 from giga_tof_cl.engine import Engine
 from giga_tof_cl.errors import InputError
 
@@ -107,7 +108,9 @@ def test_refusals(tmp_path, model_path):
     sizes.mkdir()
     np.save(sizes / "a1.npy", network_frames(1, 16, 16)[0])
     np.save(sizes / "a2.npy", network_frames(1, 8, 16)[0])
-    with pytest.raises(InputError, match="a2.npy.*middle of a stream"):
+    with pytest.raises(InputError, match="a2.npy: frames of different sizes in one sequence: "
+                                         "16x8 with 1 frequency here, 16x16 with 1 frequency "
+                                         "in a1.npy before it"):
         run(sizes, "-o", tmp_path / "out3", "--model", model_path)
     np.save(tmp_path / "bad.npy", np.zeros((3, 8, 8), np.float32))
     with pytest.raises(InputError):
@@ -131,7 +134,8 @@ def test_corrupt_frame_mid_sequence_keeps_earlier_results(tmp_path, model_path, 
         for k in (0, 1):
             assert np.array_equal(np.load(tmp_path / "out" / f"f{k}.npy"),
                                   engine.denoise_iq(xs[k]))
-    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["f0.npy", "f1.npy"]
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == [RECORD_NAME, "f0.npy",
+                                                                    "f1.npy"]
 
 
 def test_torch_backend_refuses_a_device(tmp_path, model_path):
@@ -140,3 +144,131 @@ def test_torch_backend_refuses_a_device(tmp_path, model_path):
         run(tmp_path / "x.npy", "-o", tmp_path / "out", "--model", model_path,
             "--backend", "torch", "--device", "0:0")
     assert not (tmp_path / "out" / "x.npy").exists()
+
+
+# ---------------------------------------------------------------- the output folder
+
+def sensor_frames(n, h=17, w=30, seed=0):
+    rng = np.random.default_rng(seed)
+    return [io.Frame((300 * rng.standard_normal((3, 2, h, w)) + 400).astype(np.float32), FREQS)
+            for _ in range(n)]
+
+
+def _sequence(folder, frames):
+    folder.mkdir()
+    for k, frame in enumerate(frames):
+        if isinstance(frame, np.ndarray):
+            np.save(folder / f"f{k}.npy", frame)
+        else:
+            io.write_frame(folder / f"f{k}.exr", frame)
+    return folder
+
+
+def _cli_subprocess(*args):
+    import subprocess
+    import sys
+    return subprocess.Popen([sys.executable, "-m", "giga_tof_cl", "-q", "denoise",
+                             *map(str, args)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+
+
+def test_second_run_into_a_locked_folder_refuses_and_a_stale_lock_is_taken_over(tmp_path,
+                                                                              model_path,
+                                                                              models):
+    """Two runs into one folder mixed the models' frames silently: the second refuses
+    with one line while the first holds the lock; a lock left by a killed run is taken."""
+    import signal
+    import time
+
+    from cli_runner import run_main
+
+    from giga_tof_cl.cli.denoise import LOCK_NAME
+
+    seq = _sequence(tmp_path / "seq", network_frames(400, 64, 96, seed=5))
+    out = tmp_path / "out"
+    first = _cli_subprocess(seq, "-o", out, "--model", model_path)
+    try:
+        while not list(out.glob("f*.npy")):          # the lock is held from before this
+            assert first.poll() is None, first.communicate()[1]
+            time.sleep(0.01)
+        code, _, err = run_main("denoise", seq, "-o", out, "--model", models["glrun"].path,
+                                "--resume")
+        assert code == 1 and len(err.strip().splitlines()) == 1, err
+        assert f"being written by another giga-tof denoise (pid {first.pid})" in err
+        first.send_signal(signal.SIGKILL)            # no cleanup at all: the lock file stays
+        first.wait(timeout=60)
+    finally:
+        if first.poll() is None:
+            first.kill()
+    assert (out / LOCK_NAME).exists()
+    code, _, err = run_main("-q", "denoise", seq, "-o", out, "--model", model_path, "--resume")
+    assert code == 0, err
+    assert not (out / LOCK_NAME).exists()
+    assert len(list(out.glob("f*.npy"))) == 400
+
+
+@pytest.mark.parametrize("kind", ["npy", "exr"])
+def test_resume_writes_damaged_outputs_again(tmp_path, model_path, rt, kind):
+    """--resume trusted an output truncated to 1000 bytes: each existing output is checked
+    against its record (size, SHA-256, model, settings) before it is skipped."""
+    frames = network_frames(4, seed=6) if kind == "npy" else sensor_frames(4, seed=6)
+    seq = _sequence(tmp_path / "seq", frames)
+    out = tmp_path / "out"
+    run(seq, "-o", out, "--model", model_path)
+    whole = {p.name: p.read_bytes() for p in out.glob(f"f*.{kind}")}
+    damaged = out / f"f2.{kind}"
+    damaged.write_bytes(whole[damaged.name][:1000])
+    flipped = bytearray(whole[f"f1.{kind}"])
+    flipped[-5] ^= 1                                # same size, other bytes
+    (out / f"f1.{kind}").write_bytes(bytes(flipped))
+    before = (out / f"f0.{kind}").stat().st_mtime_ns
+    result = CliRunner().invoke(cli, ["denoise", str(seq), "-o", str(out), "--model",
+                                      str(model_path), "--resume"])
+    assert result.exit_code == 0, result.output
+    assert "writing again 2 existing output(s)" in result.output
+    assert {p.name: p.read_bytes() for p in out.glob(f"f*.{kind}")} == whole
+    assert (out / f"f0.{kind}").stat().st_mtime_ns == before     # the whole one was kept
+
+
+def test_resume_with_another_model_writes_everything_again(tmp_path, model_path, models):
+    seq = _sequence(tmp_path / "seq", sensor_frames(3, seed=7))
+    out = tmp_path / "out"
+    run(seq, "-o", out, "--model", models["glrun"].path)
+    run(seq, "-o", out, "--model", model_path, "--resume")
+    run(seq, "-o", tmp_path / "clean", "--model", model_path)
+    for k in range(3):
+        a, _ = io.read_exr(out / f"f{k}.exr")
+        b, attrs = io.read_exr(tmp_path / "clean" / f"f{k}.exr")
+        assert all(np.array_equal(a[c], b[c]) for c in b), k
+    assert "model_sha256" in attrs["giga_tof_denoise"]   # the EXR names what made it
+
+
+def test_stale_temp_files_of_a_killed_run_are_removed(tmp_path, model_path):
+    import subprocess
+    import sys
+
+    seq = _sequence(tmp_path / "seq", network_frames(2, seed=8))
+    out = tmp_path / "out"
+    run(seq, "-o", out, "--model", model_path)
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"],
+                          capture_output=True, text=True, check=True).stdout.strip()
+    stale = [out / f".f1.tmp-{dead}-0badc0de.npy", out / f".f7.tmp-{dead}-12345678.exr"]
+    for p in stale:
+        p.write_bytes(b"")
+    foreign = out / ".notes.txt"                    # not our naming: left alone
+    foreign.write_text("mine")
+    run(seq, "-o", out, "--model", model_path, "--resume")
+    assert not any(p.exists() for p in stale) and foreign.exists()
+
+
+def test_failed_run_removes_the_output_folders_it_created(tmp_path, model_path):
+    np.save(tmp_path / "bad.npy", np.zeros((3, 8, 8), np.float32))     # not (2, H, W)
+    out = tmp_path / "a" / "b" / "out"
+    with pytest.raises(InputError):
+        run(tmp_path / "bad.npy", "-o", out, "--model", model_path)
+    assert not (tmp_path / "a").exists()
+    existing = tmp_path / "existing"
+    existing.mkdir()
+    with pytest.raises(InputError):
+        run(tmp_path / "bad.npy", "-o", existing, "--model", model_path)
+    assert existing.is_dir() and list(existing.iterdir()) == []   # not ours to remove

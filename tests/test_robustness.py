@@ -4,6 +4,7 @@ memory over a long stream, and the no-unpickling rules."""
 import ast
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -22,6 +23,7 @@ from hypothesis.extra import numpy as hnp
 
 from giga_tof_cl import io, runtime
 from giga_tof_cl.cli import main
+from giga_tof_cl.cli.denoise import RECORD_NAME
 from giga_tof_cl.engine import MAX_SENSOR_IQ, Engine
 from giga_tof_cl.errors import GigaTofError, InputError, ModelFileError
 from giga_tof_cl.modelfile import METADATA_KEY, default_metadata
@@ -218,8 +220,8 @@ def test_outputs_stay_in_the_output_folder(tmp_path, models, name):
     out = tmp_path / "deep" / "out"
     code, _, err = cli("-q", "denoise", src, "-o", out, "--model", models["glrun"].path)
     assert code == 0, err
-    written = [p for p in tmp_path.rglob("*") if p.is_file() and src not in p.parents]
-    assert written == [out / "frame.exr"]
+    written = sorted(p for p in tmp_path.rglob("*") if p.is_file() and src not in p.parents)
+    assert written == [out / RECORD_NAME, out / "frame.exr"]
     from giga_tof_cl.cli.denoise import output_path
     assert output_path(out, Path(name)).parent == out
 
@@ -345,8 +347,11 @@ def test_size_change_in_a_sequence(rt, models, tmp_path):
     io.write_frame(seq / "f1.exr", a)
     io.write_frame(seq / "f2.exr", b)
     code, _, err = cli("denoise", seq, "-o", tmp_path / "out", "--model", models["giga-tof"].path)
-    assert_one_line_error(code, err, "f2.exr")
-    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["f1.exr"]
+    assert_one_line_error(code, err, "f2.exr: frames of different sizes in one sequence: 24x16 "
+                                     "with 3 frequencies here, 20x12 with 3 frequencies in "
+                                     "f1.exr before it")
+    assert "reset()" not in err                    # API words stay out of the CLI
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == [RECORD_NAME, "f1.exr"]
     code, _, err = cli("-q", "denoise", seq, "-o", tmp_path / "out2",
                        "--model", models["glrun"].path)
     assert code == 0, err
@@ -465,42 +470,329 @@ def test_bad_model_files_at_the_cli(tmp_path, models):
     assert_one_line_error(code, err, "not a readable safetensors")
 
 
-# ---------------------------------------------------------------- SIGINT and --resume
+def _tamper(tmp_path, name, edit_tensors=None, edit_meta=None, arch="giga-tof"):
+    from safetensors.numpy import save_file
+    tensors = to_tensors(build_model(arch))
+    meta = default_metadata(arch)
+    if edit_tensors:
+        edit_tensors(tensors)
+    if edit_meta:
+        edit_meta(meta)
+    path = tmp_path / f"{name}.safetensors"
+    save_file(tensors, str(path), metadata={METADATA_KEY: json.dumps(meta)})
+    return path
 
-def test_sigint_leaves_no_partial_file_and_resume_completes(tmp_path, models):
+
+@pytest.mark.parametrize("name,edit_tensors,edit_meta,message", [
+    ("nan-weight", lambda t: t["e2.1.weight"].__setitem__((0, 0, 1, 1), np.nan), None,
+     "non-finite"),
+    ("nan-mu-anchor", None, lambda m: m["constants"].__setitem__("mu_anchor", float("nan")),
+     "mu_anchor"),
+    ("inf-scale", None, lambda m: m["input"].__setitem__("scale", float("inf")), "scale"),
+    ("tiny-scale", None, lambda m: m["input"].__setitem__("scale", 1e-300), "scale"),
+    ("huge-scale", None, lambda m: m["input"].__setitem__("scale", 1e300), "scale"),
+    ("string-constant", None, lambda m: m["constants"].__setitem__("window", "7"), "window"),
+])
+def test_tampered_models_are_refused_not_an_all_invalid_frame(tmp_path, name, edit_tensors,
+                                                              edit_meta, message):
+    """These loaded and gave exit 0 with an all-invalid frame."""
+    path = _tamper(tmp_path, name, edit_tensors, edit_meta)
+    io.write_frame(tmp_path / "f.exr", sensor_frame())
+    code, _, err = cli("denoise", tmp_path / "f.exr", "-o", tmp_path / "out", "--model", path)
+    assert_one_line_error(code, err, message)
+    assert not (tmp_path / "out").exists()
+
+
+def test_paper_model_with_absurd_stage_counts_is_refused_at_once(tmp_path):
+    path = _tamper(tmp_path, "stages", arch="giga-tof-paper",
+                   edit_tensors=lambda t: t.__setitem__("glr.lam", np.zeros((99999, 2),
+                                                                             np.float32)),
+                   edit_meta=lambda m: m["constants"].update(stages=100000,
+                                                             inner_iterations=100000))
+    np.save(tmp_path / "x.npy", np.zeros((2, 8, 8), np.float32))
+    t0 = time.perf_counter()
+    code, _, err = cli("denoise", tmp_path / "x.npy", "-o", tmp_path / "out", "--model", path)
+    assert_one_line_error(code, err, "constant stages")
+    assert time.perf_counter() - t0 < 30
+
+
+def test_pickle_checkpoint_as_model_says_import_it(tmp_path):
+    import torch
+    ckpt = tmp_path / "glrun.pth"
+    torch.save({"model_state_dict": {"w": torch.zeros(2)}}, ckpt)
+    np.save(tmp_path / "x.npy", np.zeros((2, 8, 8), np.float32))
+    code, _, err = cli("denoise", tmp_path / "x.npy", "-o", tmp_path / "out", "--model", ckpt)
+    assert_one_line_error(code, err, "PyTorch pickle checkpoint")
+    assert "giga-tof import" in err
+
+
+@pytest.mark.parametrize("magnitude", [1e19, 1e30, 1e37])
+def test_huge_finite_network_space_values_are_refused(tmp_path, models, rt, magnitude):
+    """They gave an all-NaN output with exit 0 (the attention's products overflow)."""
+    x = (np.random.default_rng(0).standard_normal((2, 16, 16)) * magnitude).astype(np.float32)
+    assert np.all(np.isfinite(x))
+    with Engine(models["giga-tof"].path, device=rt) as engine, \
+            pytest.raises(InputError, match="range"):
+        engine.denoise_iq(x)
+    np.save(tmp_path / "x.npy", x)
+    code, _, err = cli("denoise", tmp_path / "x.npy", "-o", tmp_path / "out", "--model",
+                       models["giga-tof"].path)
+    assert_one_line_error(code, err, "x.npy")
+    assert not list(tmp_path.glob("out/*.npy"))
+
+
+def test_largest_accepted_network_values_give_finite_output(rt):
+    from giga_tof_cl.modelfile import MAX_NETWORK_IQ
+    x = np.random.default_rng(1).uniform(-1, 1, (2, 16, 24)).astype(np.float32)
+    x *= np.float32(MAX_NETWORK_IQ) / np.abs(x).max()
+    for model in ("glrun-dvtof", "giga-tof-dvtof", "giga-tof-paper-dvtof"):
+        with Engine(model, device=rt) as engine:
+            assert np.all(np.isfinite(engine.denoise_iq(x))), model
+
+
+# ---------------------------------------------------------------- messages
+
+TYPE_NAME = re.compile(r"\b[A-Z]\w*(Error|Exception)\b|Errno")
+
+
+def assert_plain_line(code, err, *patterns):
+    """One line, no Python type names (the form docs/CLI.md calls a bug)."""
+    assert_one_line_error(code, err)
+    assert not TYPE_NAME.search(err), err
+    for pattern in patterns:
+        assert pattern in err, err
+
+
+@pytest.fixture
+def mounted(tmp_path):
+    """mount(size_kb, read_only) -> a fresh tmpfs (skips where mounting is not allowed)."""
+    points = []
+
+    def mount(size_kb, read_only=False):
+        point = tmp_path / f"fs{len(points)}"
+        point.mkdir()
+        opts = f"size={size_kb}k" + (",ro" if read_only else "")
+        if subprocess.run(["mount", "-t", "tmpfs", "-o", opts, "tmpfs", str(point)],
+                          capture_output=True, check=False).returncode != 0:
+            pytest.skip("cannot mount a tmpfs here")
+        points.append(point)
+        return point
+
+    yield mount
+    for point in points:
+        subprocess.run(["umount", str(point)], check=False)
+
+
+def test_messages_of_bad_paths_name_no_python_types(tmp_path, models):
+    glrun = models["glrun"].path
+    (tmp_path / "zero.npz").write_bytes(b"")
+    code, _, err = cli("denoise", tmp_path / "zero.npz", "-o", tmp_path / "o1", "--model", glrun)
+    assert_plain_line(code, err, "zero.npz")
+    io.write_frame(tmp_path / "f.exr", sensor_frame())
+    (tmp_path / "a-file").write_text("")
+    code, _, err = cli("denoise", tmp_path / "f.exr", "-o", tmp_path / "a-file", "--model", glrun)
+    assert_plain_line(code, err, "a-file is a file")
+    code, _, err = cli("denoise", tmp_path / "f.exr", "-o", "/proc/giga-tof-x", "--model", glrun)
+    assert_plain_line(code, err, "/proc/giga-tof-x")
+
+
+@pytest.mark.parametrize("suffix", [".exr", ".npy"])
+def test_full_disk_names_the_file_and_leaves_nothing(tmp_path, models, mounted, suffix):
+    out = mounted(16)
+    (out / "filler").write_bytes(b"\0" * 8192)
+    src = tmp_path / f"big{suffix}"
+    if suffix == ".npy":
+        np.save(src, np.random.default_rng(0).standard_normal((2, 64, 96)).astype(np.float32))
+    else:
+        io.write_frame(src, sensor_frame(64, 96))
+    code, _, err = cli("denoise", src, "-o", out, "--model", models["glrun"].path)
+    assert_plain_line(code, err, f"cannot write {out / 'big'}", "no space left on device")
+    assert sorted(p.name for p in out.iterdir()) == ["filler"]
+
+
+@pytest.mark.parametrize("suffix", [".exr", ".npy"])
+def test_write_failure_without_errno_names_the_file(tmp_path, models, monkeypatch, suffix):
+    """numpy's short write ('N requested and M written') and OpenEXR's RuntimeError carry
+    no errno; the message still names the file and the cause."""
+    import OpenEXR
+
+    def short_write(self, *a, **kw):
+        raise RuntimeError(f"Failed to write pixel data to image file \"{a[0]}\". "
+                           f"No space left on device.")
+
+    def short_save(fh, *a, **kw):
+        fh.write(b"\x93NUMPY")
+        raise OSError("115200 requested and 89056 written")
+
+    src = tmp_path / f"in{suffix}"
+    if suffix == ".npy":
+        np.save(src, np.zeros((2, 8, 8), np.float32))
+    else:
+        io.write_frame(src, sensor_frame())
+    monkeypatch.setattr(OpenEXR.File, "write", short_write)
+    monkeypatch.setattr(np, "save", short_save)
+    monkeypatch.setattr(io, "_free_bytes", lambda folder: 0)
+    out = tmp_path / "out"
+    out.mkdir()
+    code, _, err = cli("denoise", src, "-o", out, "--model", models["glrun"].path)
+    assert_plain_line(code, err, f"cannot write {out / 'in'}", "no space left on device")
+    assert [p.name for p in out.iterdir()] == []
+
+
+def test_read_only_output_file_system(tmp_path, models, mounted):
+    out = mounted(64, read_only=True)
+    io.write_frame(tmp_path / "f.exr", sensor_frame())
+    for target in (out, out / "sub"):
+        code, _, err = cli("denoise", tmp_path / "f.exr", "-o", target, "--model",
+                           models["glrun"].path)
+        assert_plain_line(code, err, str(target), "read-only file system")
+
+
+def test_profile_plot_without_matplotlib_is_one_line(monkeypatch):
+    monkeypatch.setitem(sys.modules, "matplotlib", None)     # import fails as if absent
+    t0 = time.perf_counter()
+    code, _, err = cli("profile", "--plot", "/nonexistent/p.png", "--size", "16x16",
+                       "--frames", "1")
+    assert_plain_line(code, err, "matplotlib")
+    assert time.perf_counter() - t0 < 20                  # refused before profiling
+
+
+def _cli_process(*args):
+    return subprocess.run([sys.executable, "-m", "giga_tof_cl", *map(str, args)],
+                          capture_output=True, text=True, check=False, timeout=600)
+
+
+def _library_lines(err):
+    return [ln for ln in err.replace("\r", "\n").splitlines() if ln.strip() and "%|" not in ln]
+
+
+def _damaged_chunk_table(raw) -> bytes:
+    """An EXR whose chunk offset table (right after the header) is zeroed."""
+    raw = bytearray(raw)
+    at = raw.index(b"scanlineimage") + len(b"scanlineimage") + 1
+    raw[at:at + 16] = bytes(16)
+    return bytes(raw)
+
+
+def test_corrupt_and_truncated_exr_print_one_line_naming_the_file(tmp_path):
+    """OpenEXR prints its own messages (on stdout and stderr, from C): a corrupt EXR gave
+    3 lines ending in a misleading 'file has 0 parts', a truncated one 2."""
+    raw = bytearray(_valid_bytes(".exr"))
+    (tmp_path / "truncated.exr").write_bytes(bytes(raw[:len(raw) // 2]))
+    at = raw.index(b"frequencies_hz")
+    corrupt = bytes(raw[:at + 40]) + b"\x7f" * 64 + bytes(raw[at + 104:])
+    (tmp_path / "corrupt.exr").write_bytes(corrupt)
+    (tmp_path / "chunk.exr").write_bytes(_damaged_chunk_table(raw))
+    for name in ("truncated.exr", "corrupt.exr", "chunk.exr"):
+        p = _cli_process("denoise", tmp_path / name, "-o", tmp_path / f"out-{name}",
+                         "--model", "glrun-dvtof")
+        assert p.returncode == 1 and p.stdout == "", (p.stdout, p.stderr)
+        lines = _library_lines(p.stderr)
+        assert len(lines) == 1 and name in lines[0] and "parts" not in lines[0], p.stderr
+
+
+def test_bad_frame_mid_folder_prints_one_line(tmp_path):
+    seq = tmp_path / "seq"
+    seq.mkdir()
+    for k in range(6):
+        io.write_frame(seq / f"f{k}.exr", sensor_frame(seed=k))
+    (seq / "f3.exr").write_bytes(_damaged_chunk_table((seq / "f3.exr").read_bytes()))
+    p = _cli_process("denoise", seq, "-o", tmp_path / "out", "--model", "glrun-dvtof")
+    assert p.returncode == 1
+    lines = _library_lines(p.stderr)
+    assert len(lines) == 1 and "f3.exr" in lines[0], p.stderr
+    assert sorted(q.name for q in (tmp_path / "out").glob("*.exr")) == [f"f{k}.exr"
+                                                                       for k in range(3)]
+
+
+# ---------------------------------------------------------------- signals and --resume
+
+def _stream_folder(tmp_path, kind, n):
     rng = np.random.default_rng(0)
     seq = tmp_path / "seq"
     seq.mkdir()
-    xs = [(0.5 * rng.standard_normal((2, 96, 128))).astype(np.float32) for _ in range(100)]
-    for i, x in enumerate(xs):
-        np.save(seq / f"f{i}.npy", x)
-    out = tmp_path / "out"
-    cmd = [sys.executable, "-m", "giga_tof_cl", "-q", "denoise", str(seq), "-o", str(out),
-           "--model", str(models["giga-tof"].path)]
+    frames = []
+    for i in range(n):
+        if kind == "npy":
+            frames.append((0.5 * rng.standard_normal((2, 96, 128))).astype(np.float32))
+            np.save(seq / f"f{i}.npy", frames[-1])
+        else:
+            frames.append(sensor_frame(96, 128, seed=i))
+            io.write_frame(seq / f"f{i}.exr", frames[-1])
+    return seq, frames
+
+
+def _interrupt_after_first_output(cmd, out, sig, n):
+    """Start cmd, wait for its first output file (however long the machine takes to get
+    there: a concrete event, not a sleep), then send `sig`."""
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    deadline = time.time() + 120
-    while time.time() < deadline and len(list(out.glob("f*.npy"))) < 3:
-        time.sleep(0.05)
-    proc.send_signal(signal.SIGINT)
-    _, err = proc.communicate(timeout=60)
-    assert proc.returncode == 130, err
-    assert err.strip().splitlines()[-1] == "error: interrupted"
-    done = sorted(out.iterdir())
-    assert 3 <= len(done) < len(xs), "interrupted too late to test anything"
-    assert not [p for p in done if p.name.startswith(".")], "a temporary file was left"
-    for p in done:
-        assert np.load(p).shape == (2, 96, 128)        # every file there is complete
-    code, _, err = cli("-q", "denoise", seq, "-o", out, "--model", models["giga-tof"].path,
-                       "--resume")
-    assert code == 0, err
-    with Engine(models["giga-tof"].path) as engine:
-        for i, x in enumerate(xs):
-            assert np.array_equal(np.load(out / f"f{i}.npy"), engine.denoise_iq(x)), i
+    try:
+        while not [p for p in out.glob("f*") if not p.name.startswith(".")]:
+            assert proc.poll() is None, proc.communicate()[1]
+            time.sleep(0.01)
+        proc.send_signal(sig)
+        _, err = proc.communicate(timeout=600)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    done = sorted(p for p in out.iterdir() if not p.name.startswith("."))
+    assert len(done) < n, "the run ended before the signal arrived"
+    return proc.returncode, err, done
+
+
+@pytest.mark.parametrize("sig,code,kind", [(signal.SIGINT, 130, "npy"),
+                                           (signal.SIGTERM, 143, "exr"),
+                                           (signal.SIGHUP, 129, "exr")])
+def test_signal_leaves_no_partial_file_and_resume_completes(tmp_path, models, sig, code, kind):
+    """SIGTERM and SIGHUP end a run like Ctrl-C: finished outputs stay, whole; no
+    temporary file, no lock; --resume then completes, equal to an uninterrupted run."""
+    n = 60
+    seq, frames = _stream_folder(tmp_path, kind, n)
+    out = tmp_path / "out"
+    model = models["giga-tof"].path
+    cmd = [sys.executable, "-m", "giga_tof_cl", "-q", "denoise", str(seq), "-o", str(out),
+           "--model", str(model)]
+    rc, err, done = _interrupt_after_first_output(cmd, out, sig, n)
+    assert rc == code, err
+    assert err.strip().splitlines()[-1].startswith("error: interrupted"), err
+    hidden = [p.name for p in out.iterdir() if p.name.startswith(".")]
+    assert hidden in ([], [RECORD_NAME]), f"left behind: {hidden}"
+    for p in done:                                     # every file there is complete
+        if kind == "npy":
+            assert np.load(p).shape == (2, 96, 128)
+        else:
+            assert io.read_exr(p)[0]["depth"].shape == (96, 128)
+    rc, _, err = cli("-q", "denoise", seq, "-o", out, "--model", model, "--resume")
+    assert rc == 0, err
+    with Engine(model) as engine:
+        for i, x in enumerate(frames):
+            if kind == "npy":
+                assert np.array_equal(np.load(out / f"f{i}.npy"), engine.denoise_iq(x)), i
+            else:
+                want = engine.denoise(x)["depth"]
+                assert np.array_equal(io.read_exr(out / f"f{i}.exr")[0]["depth"], want), i
     before = {p: p.stat().st_mtime_ns for p in out.iterdir()}
-    code, out_text, _ = cli("denoise", seq, "-o", out, "--model", models["giga-tof"].path,
-                            "--resume")
-    assert code == 0 and "nothing to do" in out_text
+    rc, out_text, _ = cli("denoise", seq, "-o", out, "--model", model, "--resume")
+    assert rc == 0 and "nothing to do" in out_text
     assert {p: p.stat().st_mtime_ns for p in out.iterdir()} == before
+
+
+def test_synth_dataset_sigterm_leaves_no_partial_folder(tmp_path):
+    out = tmp_path / "data"
+    cmd = [sys.executable, "-m", "giga_tof_cl", "-q", "synth-dataset", str(out), "--scenes", "2",
+           "--test-scenes", "1", "--paths", "1", "--frames", "40", "--size", "64x48"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        while not list(tmp_path.glob(".*partial*/**/*.exr")):   # a frame is being written
+            assert proc.poll() is None, proc.communicate()[1]
+            time.sleep(0.01)
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=600)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 143, err
+    assert list(tmp_path.iterdir()) == [], "a partial folder was left"
 
 
 # ---------------------------------------------------------------- long streams

@@ -13,7 +13,7 @@ import sys
 
 import click
 
-from giga_tof_cl.errors import GigaTofError, InputError
+from giga_tof_cl.errors import GigaTofError, InputError, Terminated
 
 # command name -> "module:attribute" (a click.Command)
 # The torch-side and data commands live in the training package (giga_tof_train.cli): the
@@ -82,6 +82,9 @@ def main(argv=None):
     except KeyboardInterrupt:
         click.echo("error: interrupted", err=True)
         sys.exit(130)
+    except Terminated as e:      # SIGTERM / SIGHUP, where a command turned them into this
+        click.echo(f"error: interrupted ({e.name})", err=True)
+        sys.exit(128 + e.signum)
     except Exception as e:  # an unexpected failure still gets one line unless --verbose
         if verbose:
             raise

@@ -6,16 +6,31 @@ Inputs and outputs:
   goes to OUTDIR/<same name>.npy (for exact comparisons between backends).
 - `.exr`, `.npz`, FLAT raw (no suffix, .raw, .bin): a sensor-space frame; the result is
   OUTDIR/<stem>.exr with channels depth (radial m), amplitude, valid (0/1), confidence and
-  den.f{k}.I / den.f{k}.Q (denoised sensor-space I/Q), header attribute frequencies_hz.
+  den.f{k}.I / den.f{k}.Q (denoised sensor-space I/Q), header attribute frequencies_hz
+  (giga_tof_cl.io.write_result_exr), and the model and settings that made it.
 - a folder: one stream of frames in natural order (all .npy, or all sensor-space frames).
 
 Outputs are written atomically (temp file + rename). An existing output is an error unless
 --overwrite (write again) or --resume (keep it and skip the frame; the stream is primed
 with the frame before the first one processed, so the results equal an uninterrupted run).
+
+The output folder holds two files of its own: `.giga-tof-denoise.lock`, while a run writes
+there (a second run into the same folder refuses; a lock left by a killed run is taken
+over), and `.giga-tof-denoise.jsonl`, one line per output written: its name, size,
+SHA-256, the model's SHA-256 and the settings. --resume skips only an output that matches
+its line and this run's model and settings, and writes the others again. SIGTERM and
+SIGHUP end a run like Ctrl-C (exit 143 and 129; 130 for SIGINT): finished outputs stay,
+no temporary file does. Temporary files that a killed run left are removed at the start,
+and a run that fails before writing anything removes the output folder it created.
 """
 from __future__ import annotations
 
 import contextlib
+import errno
+import fcntl
+import hashlib
+import json
+import os
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
@@ -23,9 +38,12 @@ import click
 import numpy as np
 
 from giga_tof_cl.cli import torch_backend
-from giga_tof_cl.errors import InputError
+from giga_tof_cl.errors import InputError, OutputError, signals_as_exceptions
 
 NETWORK_SUFFIX = ".npy"
+LOCK_NAME = ".giga-tof-denoise.lock"
+RECORD_NAME = ".giga-tof-denoise.jsonl"
+RECORD_ATTR = "giga_tof_denoise"       # result EXR header: the model and settings
 
 
 def make_engine(backend: str, model, device):
@@ -69,20 +87,42 @@ def read_input(path: Path, flat_dtype: str):
     return io.read_frame(path, flat_dtype=flat_dtype)
 
 
+def frame_shape(data) -> tuple:
+    """(frequencies, H, W) of a network-space array or a sensor-space Frame."""
+    if isinstance(data, np.ndarray):
+        return (1 if data.ndim == 3 else data.shape[0],) + tuple(data.shape[-2:])
+    return (data.iq.shape[0],) + tuple(data.iq.shape[2:])
+
+
+def describe_shape(shape: tuple) -> str:
+    f, h, w = shape
+    return f"{w}x{h} with {f} frequenc{'y' if f == 1 else 'ies'}"
+
+
 def run_engine(engine, data):
     """A network-space array -> its denoised array; a sensor-space Frame -> Engine.denoise's
     result dict."""
     return engine.denoise_iq(data) if isinstance(data, np.ndarray) else engine.denoise(data)
 
 
-def write_result(result, data, dst: Path) -> None:
+def check_finite(result) -> None:
+    """Never write silent garbage: a non-finite value in a result is an error."""
+    arrays = [result] if isinstance(result, np.ndarray) else list(result.values())
+    bad = sum(int(np.count_nonzero(~np.isfinite(a))) for a in arrays
+              if np.asarray(a).dtype.kind == "f")
+    if bad:
+        raise InputError(f"the result has {bad} non-finite values (NaN/Inf), nothing written; "
+                         f"the model's weights or constants are out of range for this input")
+
+
+def write_result(result, data, dst: Path, identity: dict) -> None:
     from giga_tof_cl import io
 
     if isinstance(data, np.ndarray):
         io.write_npy(dst, result)
-        return
-    io.write_exr(dst, result_channels(result), attrs={io.FREQUENCIES_ATTR: ",".join(
-        repr(float(f)) for f in data.frequencies_hz)})
+    else:
+        io.write_result_exr(dst, result, data.frequencies_hz,
+                            attrs={RECORD_ATTR: json.dumps(identity, sort_keys=True)})
 
 
 @contextlib.contextmanager
@@ -97,16 +137,164 @@ def naming(path: Path):
         raise InputError(message) from None
 
 
-def result_channels(result: dict) -> dict:
-    """Engine.denoise's result -> the output EXR's channels (docs/FORMATS.md): depth,
-    amplitude, valid (0/1), confidence, den.f{k}.I / den.f{k}.Q."""
-    channels = {"depth": result["depth"], "amplitude": result["amplitude"],
-                "valid": result["valid"].astype(np.float32), "confidence": result["confidence"]}
-    for k in range(result["iq"].shape[0]):
-        channels[f"den.f{k}.I"] = result["iq"][k, 0]
-        channels[f"den.f{k}.Q"] = result["iq"][k, 1]
-    return channels
+# --- the output folder: lock, record, leftovers ------------------------------------------
 
+def _reason(e: OSError) -> str:
+    return (e.strerror or str(e)).lower()
+
+
+def make_output_folder(outdir: Path) -> list[Path]:
+    """Create OUTDIR (and missing parents) -> the folders created, outermost first."""
+    if outdir.exists() and not outdir.is_dir():
+        raise OutputError(f"-o {outdir} is a file; the output must be a folder")
+    missing = []
+    for folder in (outdir, *outdir.parents):
+        if folder.is_dir():
+            break
+        missing.append(folder)
+    created = []
+    try:
+        for folder in reversed(missing):
+            folder.mkdir()
+            created.append(folder)
+    except OSError as e:
+        remove_if_empty(created)
+        raise OutputError(f"cannot create the output folder {outdir}: {_reason(e)}") from None
+    return created
+
+
+def remove_if_empty(folders: list[Path]) -> None:
+    """Remove the folders this run created (innermost first) where nothing is in them but
+    this command's own files."""
+    for folder in reversed(folders):
+        with contextlib.suppress(OSError):
+            for name in (RECORD_NAME, LOCK_NAME):
+                (folder / name).unlink(missing_ok=True)
+            folder.rmdir()
+
+
+class OutputLock:
+    """An exclusive lock on an output folder (flock on LOCK_NAME, which holds the owner's
+    pid). The kernel drops a flock when its process dies, so the file a killed run left
+    behind is simply locked again: a stale lock is taken over."""
+
+    def __init__(self, folder: Path):
+        self.folder, self.path, self.fd = folder, folder / LOCK_NAME, None
+
+    def __enter__(self):
+        while True:
+            try:
+                fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+            except OSError as e:
+                raise OutputError(f"cannot write in {self.folder}: {_reason(e)}") from None
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError as e:
+                holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "?"
+                os.close(fd)
+                if e.errno in (errno.EAGAIN, errno.EACCES):
+                    raise OutputError(f"{self.folder} is being written by another giga-tof "
+                                      f"denoise (pid {holder}); wait for it to finish or "
+                                      f"choose another -o") from None
+                raise OutputError(f"cannot lock {self.path}: {_reason(e)}") from None
+            try:   # the holder before us may have removed the file between open and flock
+                same = os.stat(self.path).st_ino == os.fstat(fd).st_ino
+            except FileNotFoundError:
+                same = False
+            if same:
+                break
+            os.close(fd)
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+        self.fd = fd
+        return self
+
+    def __exit__(self, *exc):
+        with contextlib.suppress(OSError):
+            self.path.unlink()
+        os.close(self.fd)
+
+
+def remove_stale_temp_files(outdir: Path) -> None:
+    """Remove our own temporary files (giga_tof_cl.io.TEMP_NAME) that a run killed
+    mid-write left; a temporary file of a process still running is left alone."""
+    from giga_tof_cl.io import TEMP_NAME
+
+    for entry in os.scandir(outdir):
+        m = TEMP_NAME.match(entry.name)
+        if m and entry.is_file() and not _pid_alive(int(m.group(1))):
+            with contextlib.suppress(OSError):
+                os.unlink(entry.path)
+
+
+def _pid_alive(pid: int) -> bool:
+    if pid == os.getpid():
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def file_sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def run_identity(model, backend: str, flat_dtype: str) -> dict:
+    """What makes an output this run's: the model file's SHA-256 and the settings."""
+    from giga_tof_cl.modelfile import DEFAULT_MODEL, resolve_model
+
+    path = resolve_model(DEFAULT_MODEL if model is None else model)
+    return {"model_sha256": file_sha256(path),
+            "settings": {"backend": backend, "flat_dtype": flat_dtype}}
+
+
+class Record:
+    """OUTDIR/RECORD_NAME: one JSON line per output written (name, bytes, SHA-256 and the
+    run identity). Appended after each output is in place, so an output without its line
+    (a run killed between the two) is written again, never trusted."""
+
+    def __init__(self, outdir: Path):
+        self.path = outdir / RECORD_NAME
+        self.entries: dict[str, dict] = {}
+        with contextlib.suppress(FileNotFoundError):
+            for line in self.path.read_text(errors="replace").splitlines():
+                try:
+                    entry = json.loads(line)
+                    self.entries[str(entry["output"])] = entry
+                except (ValueError, KeyError, TypeError):  # a line cut by a killed run
+                    continue
+
+    def matches(self, dst: Path, identity: dict) -> bool:
+        """True when dst is whole (size and SHA-256 as recorded) and made like this run."""
+        entry = self.entries.get(dst.name)
+        if entry is None or {k: entry.get(k) for k in identity} != identity:
+            return False
+        try:
+            return dst.stat().st_size == entry.get("bytes") and \
+                file_sha256(dst) == entry.get("sha256")
+        except OSError:
+            return False
+
+    def add(self, dst: Path, identity: dict) -> None:
+        entry = {"output": dst.name, "bytes": dst.stat().st_size, "sha256": file_sha256(dst),
+                 **identity}
+        try:
+            with open(self.path, "a") as fh:
+                fh.write(json.dumps(entry, sort_keys=True) + "\n")
+        except OSError as e:
+            raise OutputError(f"cannot write {self.path}: {_reason(e)}") from None
+        self.entries[dst.name] = entry
+
+
+# --- the command ---------------------------------------------------------------------------
 
 @click.command()
 @click.argument("input_path", metavar="INPUT", type=click.Path(path_type=Path))
@@ -116,7 +304,9 @@ def result_channels(result: dict) -> dict:
 @click.option("--device", "-d", default=None, help="OpenCL device: 'P:D' or a name substring.")
 @click.option("--backend", type=click.Choice(["opencl", "torch"]), default="opencl",
               show_default=True, help="The engine, or the torch reference on the same model.")
-@click.option("--resume", is_flag=True, help="Skip frames whose output exists.")
+@click.option("--resume", is_flag=True,
+              help="Skip frames whose output exists, is whole and was made with this model "
+                   "and these settings.")
 @click.option("--overwrite", is_flag=True, help="Replace existing outputs.")
 @click.option("--flat-dtype", type=click.Choice(["float32", "int32"]), default="float32",
               show_default=True, help="Sample type of FLAT raw files.")
@@ -125,10 +315,6 @@ def denoise(input_path, outdir, model, device, backend, resume, overwrite, flat_
 
     Example: giga-tof denoise scans/ -o denoised/ --model giga-tof-dvtof
     """
-    from tqdm import tqdm
-
-    from giga_tof_cl.cli import is_quiet
-
     if resume and overwrite:
         raise InputError("--resume and --overwrite exclude each other")
     files = input_files(input_path)
@@ -142,23 +328,67 @@ def denoise(input_path, outdir, model, device, backend, resume, overwrite, flat_
             raise InputError(f"{seen[dst].name} and {src.name} would both be written to "
                              f"{dst}; rename one")
         seen[dst] = src
+    identity = run_identity(model, backend, flat_dtype)
+    created = make_output_folder(outdir)
+    wrote = []
+    try:
+        with signals_as_exceptions(), OutputLock(outdir):
+            remove_stale_temp_files(outdir)
+            _denoise_locked(files, outputs, outdir, model, device, backend, resume, overwrite,
+                            flat_dtype, identity, wrote)
+    finally:
+        if not wrote:
+            remove_if_empty(created)
+
+
+def _denoise_locked(files, outputs, outdir, model, device, backend, resume, overwrite,
+                    flat_dtype, identity, wrote):
+    from tqdm import tqdm
+
+    from giga_tof_cl.cli import is_quiet
+
     exists = [o.exists() for o in outputs]
     if any(exists) and not (resume or overwrite):
         first = outputs[exists.index(True)]
         raise InputError(f"{first} exists (and {sum(exists) - 1} more); pass --resume to skip "
                          f"done frames or --overwrite to replace them")
-    todo = [i for i, e in enumerate(exists) if overwrite or not e]
+    record = Record(outdir)
+    done = [e and resume and record.matches(o, identity) for e, o in zip(exists, outputs)]
+    todo = [i for i, d in enumerate(done) if not d]
+    redo = sum(e and not d for e, d in zip(exists, done))
+    if resume and redo and not is_quiet():
+        click.echo(f"writing again {redo} existing output(s) that are damaged or were made "
+                   f"with another model or other settings")
     if not todo:
         if not is_quiet():
             click.echo(f"nothing to do: all {len(files)} outputs exist in {outdir}")
+        wrote.append(None)             # the folder holds results: keep it
         return
-    outdir.mkdir(parents=True, exist_ok=True)
     engine = make_engine(backend, model, device)
     # One I/O thread reads frame n + 1 and writes frame n - 1's result while the device
     # denoises frame n (the main thread then waits in OpenCL, GIL released; a second I/O
     # thread measured no faster on 2 cores). Every result is written, in order, before an
     # error of a later frame is raised.
     io_thread = ThreadPoolExecutor(max_workers=1)
+    stream = {"shape": None, "file": None}
+
+    def run(i, data):
+        shape = frame_shape(data)
+        if engine.streaming and stream["shape"] not in (None, shape):
+            raise InputError(f"frames of different sizes in one sequence: "
+                             f"{describe_shape(shape)} here, {describe_shape(stream['shape'])} "
+                             f"in {stream['file'].name} before it; a {engine.architecture} "
+                             f"stream takes one size (split the folder)")
+        stream.update(shape=shape, file=files[i])
+        result = run_engine(engine, data)
+        check_finite(result)
+        return result
+
+    def write(result, data, i):
+        write_result(result, data, outputs[i], identity)
+        wrote.append(i)
+        record.add(outputs[i], identity)
+
     try:
         previous, writing = None, None
         reading = io_thread.submit(read_input, files[todo[0]], flat_dtype)
@@ -167,18 +397,19 @@ def denoise(input_path, outdir, model, device, backend, resume, overwrite, flat_
             if engine.streaming and i > 0 and previous != i - 1:
                 # resuming mid-stream: the reference of frame i is frame i - 1's input
                 engine.reset()
+                stream["shape"] = None
                 with naming(files[i - 1]):
-                    run_engine(engine, read_input(files[i - 1], flat_dtype))
+                    run(i - 1, read_input(files[i - 1], flat_dtype))
             bar.set_postfix_str(files[i].name)
             with naming(files[i]):
                 data = reading.result()
             if n + 1 < len(todo):
                 reading = io_thread.submit(read_input, files[todo[n + 1]], flat_dtype)
             with naming(files[i]):
-                result = run_engine(engine, data)
+                result = run(i, data)
             if writing is not None:
                 writing.result()
-            writing = io_thread.submit(write_result, result, data, outputs[i])
+            writing = io_thread.submit(write, result, data, i)
             previous = i
         writing.result()
     finally:
@@ -186,3 +417,4 @@ def denoise(input_path, outdir, model, device, backend, resume, overwrite, flat_
         engine.close()
     if not is_quiet():
         click.echo(f"wrote {len(todo)} frame(s) to {outdir}")
+

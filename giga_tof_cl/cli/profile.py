@@ -33,9 +33,11 @@ def profile(model, device, size, frames, json_path, trace, plot):
     """
     from giga_tof_cl.engine import Engine
     from giga_tof_cl.io import atomic_write
-    from giga_tof_cl.profiler import Profiler
+    from giga_tof_cl.profiler import Profiler, require_matplotlib
 
     w, h = parse_size(size)
+    if plot:
+        require_matplotlib()      # before the run, not after it
     engine = Engine(model, device=device)
     rng = np.random.default_rng(0)
     base = rng.uniform(-0.5, 0.5, (2, h, w)).astype(np.float32)

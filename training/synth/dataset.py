@@ -44,7 +44,7 @@ from pathlib import Path
 import numpy as np
 
 from giga_tof_cl import io, tof
-from giga_tof_cl.errors import InputError
+from giga_tof_cl.errors import InputError, signals_as_exceptions
 
 from . import camera
 from . import scene as scenes
@@ -311,13 +311,16 @@ def _commit_output(tmp: Path, out: Path):
 
 @contextlib.contextmanager
 def _output_folder(out, overwrite):
-    tmp = _prepare_output(out, overwrite)
-    try:
-        yield tmp
-        _commit_output(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+    """The temporary folder to write into, renamed onto `out` at the end; removed on any
+    exception, SIGTERM and SIGHUP included (they are raised like Ctrl-C in here)."""
+    with signals_as_exceptions():
+        tmp = _prepare_output(out, overwrite)
+        try:
+            yield tmp
+            _commit_output(tmp, out)
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
 
 
 def _write_json(path: Path, obj):
