@@ -184,3 +184,17 @@ def test_engine_options_reach_the_engine(monkeypatch):
                                     engine_options={"min_confidence": 0.5})
     assert got == {"model": "m.safetensors", "device": "cpu", "options": {"min_confidence": 0.5}}
     assert method.model == "m.safetensors" and method.name == "giga-tof"
+
+
+def test_eval_passes_unwrap_and_min_confidence_to_the_engine(data, tmp_path, models):
+    coverage = {}
+    for unwrap, threshold in (("pixel", "0"), ("kde", "0"), ("kde", "1")):
+        path = tmp_path / f"{unwrap}-{threshold}.json"
+        res = run(data / "test" / "scene01_path00", "-m", "glrun", "--model", models["glrun"].path,
+                  "--unwrap", unwrap, "--min-confidence", threshold, "--json", path)
+        assert res.exit_code == 0, res.output
+        coverage[unwrap, threshold] = json.loads(path.read_text())[0]["coverage"]
+    assert coverage["kde", "1"] < coverage["kde", "0"]     # a stricter threshold keeps fewer
+    assert coverage["pixel", "0"] > 0
+    res = run(data / "test", "--min-confidence", "2")
+    assert res.exit_code == 2 and "--min-confidence" in res.output

@@ -121,11 +121,9 @@ def run_demo(out: Path, frames: int, width: int, height: int, seed: int | None =
         (out / "previews").mkdir(exist_ok=True)
 
         def write_frame(_, t, frame, outputs):
-            channels = io.result_channels(outputs[best])
-            channels.update({"gt.depth": frame.channels["gt.depth"],
-                             "gt.valid": frame.channels["gt.valid"]})
-            io.write_exr(out / "exr" / dataset.frame_name(t), channels,
-                         attrs={io.FREQUENCIES_ATTR: io.format_frequencies(frame.frequencies_hz)})
+            io.write_result_exr(out / "exr" / dataset.frame_name(t), outputs[best],
+                                frame.frequencies_hz,
+                                extra={k: frame.channels[k] for k in ("gt.depth", "gt.valid")})
             if on_frame is not None:
                 on_frame()
 

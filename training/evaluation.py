@@ -64,6 +64,11 @@ def baseline_method(name: str) -> Method:
     return Method(name, lambda frame: method(frame.iq, frame.frequencies_hz))
 
 
+def engine_options(**options) -> dict:
+    """The Engine keyword options that were given (None: leave the engine's default)."""
+    return {k: v for k, v in options.items() if v is not None}
+
+
 def open_engine(model, device=None, backend: str = "opencl", engine_options=None):
     """The OpenCL Engine of a model, or its torch reference (backend "torch", on the CPU);
     `engine_options` (a dict) go to the constructor as keyword arguments."""

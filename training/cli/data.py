@@ -14,6 +14,7 @@ import click
 from giga_tof_train.evaluation import BACKENDS, BASELINE_METHODS, METHODS
 
 from giga_tof_cl.cli import is_quiet, require_training_extra, torch_backend
+from giga_tof_cl.depth import UNWRAP_METHODS
 
 
 def _progress(total, desc, unit="frame"):
@@ -107,7 +108,12 @@ def synth_dataset(out, scenes, paths, frames, test_scenes, size, preset, seed, j
                    "sparsification curves (PNG) here.")
 @click.option("--max-frames", type=click.IntRange(min=2), default=None,
               help="Evaluate at most this many frames per sequence (TEPE needs 2).")
-def evaluate(data, methods, model, device, backend, json_path, figures, max_frames):
+@click.option("--unwrap", type=click.Choice(UNWRAP_METHODS), default=None,
+              help="Phase unwrapping of the model methods [the engine's: kde].")
+@click.option("--min-confidence", type=click.FloatRange(0, 1), default=None,
+              help="Validity threshold of the models' depth confidence [the model's calibrated one].")
+def evaluate(data, methods, model, device, backend, json_path, figures, max_frames, unwrap,
+             min_confidence):
     """Table 1 metrics of baselines and models on synthetic data (DATA.md): the release
     columns (MAE, RMSE, AbsRel, delta1, TEPE) over the pixels each method keeps, and the
     equal-coverage columns over every ground-truth-valid pixel: coverage, outliers
@@ -124,9 +130,9 @@ def evaluate(data, methods, model, device, backend, json_path, figures, max_fram
         torch_backend(device)
     if figures:
         require_training_extra("eval --figures", "matplotlib")
-    engine_options = {}   # Engine keyword options (unwrap=, min_confidence=, ...) as parsed
     sequences = evaluation.read_sequences(data, max_frames)
-    chosen = evaluation.open_methods(methods, model, device, backend, engine_options)
+    options = evaluation.engine_options(unwrap=unwrap, min_confidence=min_confidence)
+    chosen = evaluation.open_methods(methods, model, device, backend, options)
     try:
         with _progress(len(sequences), "eval", unit="sequence") as bar:
             result = evaluation.evaluate(sequences, chosen, keep_first=figures is not None,

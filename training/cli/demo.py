@@ -8,6 +8,7 @@ from pathlib import Path
 import click
 
 from giga_tof_cl.cli import is_quiet, require_training_extra
+from giga_tof_cl.depth import UNWRAP_METHODS
 
 
 @click.command("demo")
@@ -24,20 +25,23 @@ from giga_tof_cl.cli import is_quiet, require_training_extra
 @click.option("--model-dir", hidden=True, type=click.Path(file_okay=False, path_type=Path),
               envvar="GIGA_TOF_DEMO_MODEL_DIR",
               help="Folder with glrun-dvtof / giga-tof-dvtof .safetensors (tests).")
-def demo(out, frames, device, size, seed, as_json, overwrite, model_dir):
+@click.option("--unwrap", type=click.Choice(UNWRAP_METHODS), default=None,
+              help="Phase unwrapping of the models [the engine's: kde].")
+@click.option("--min-confidence", type=click.FloatRange(0, 1), default=None,
+              help="Validity threshold of the depth confidence [the model's calibrated one].")
+def demo(out, frames, device, size, seed, as_json, overwrite, model_dir, unwrap, min_confidence):
     """Render a short held-out synthetic sequence, denoise it with the shipped models, and
     write depth EXRs, PNG previews, an x-t slice and a metrics table.
 
     Example: giga-tof demo --out demo-out --frames 30
     """
     require_training_extra("demo", "moderngl", "matplotlib", "PIL")
+    from giga_tof_train import evaluation
     from giga_tof_train.demo import MARKER, run_demo
-    from giga_tof_train.evaluation import format_table
     from giga_tof_train.synth.dataset import parse_size
     from tqdm import tqdm
 
     width, height = parse_size(size)
-    engine_options = {}   # Engine keyword options (unwrap=, min_confidence=, ...) as parsed
     bars = []    # the bar starts with the first frame: a refusal before it prints one line
 
     def frame_done():
@@ -46,10 +50,11 @@ def demo(out, frames, device, size, seed, as_json, overwrite, model_dir):
                              disable=is_quiet() or as_json))
         bars[0].update(1)
 
+    options = evaluation.engine_options(unwrap=unwrap, min_confidence=min_confidence)
     try:
         summary = run_demo(out, frames, width, height, seed=seed, device=device,
-                           model_dir=model_dir, overwrite=overwrite,
-                           engine_options=engine_options, on_frame=frame_done)
+                           model_dir=model_dir, overwrite=overwrite, engine_options=options,
+                           on_frame=frame_done)
     finally:
         for bar in bars:
             bar.close()
@@ -61,7 +66,7 @@ def demo(out, frames, device, size, seed, as_json, overwrite, model_dir):
     seq, best = summary["sequence"], summary["methods"][-1]["method"]
     click.echo(f"{frames} frames {seq['width']}x{seq['height']} (dvtof, held-out scene "
                f"{seq['scene_seed']}) on {summary['device']}:")
-    click.echo(format_table(summary["methods"]))
+    click.echo(evaluation.format_table(summary["methods"]))
     click.echo(f"\ndepth EXRs      {out / 'exr'}/frame_*.exr\n"
                f"previews        {out / 'previews'}/frame_*.png (noisy | {best} | "
                f"ground truth | error)\n"
