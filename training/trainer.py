@@ -39,7 +39,8 @@ from pathlib import Path
 import numpy as np
 import torch
 import torch.distributed as dist
-from giga_tof_train.losses import LOSSES, compute_loss, l1_loss
+from giga_tof_train.losses import (EDGE_WEIGHT, LOSSES, PHASE_DEPTH_WEIGHT, compute_loss,
+                                   l1_loss, metres_per_radian, phase_chord)
 from giga_tof_train.models import build_model, model_metadata
 from torch import nn
 
@@ -50,8 +51,10 @@ STATE_FORMAT = 1
 # Config fields that must match for --resume (the rest, e.g. threads, may change).
 RESUME_KEYS = ("arch", "loss", "ablation", "epochs", "steps_per_epoch", "crop", "batch",
                "time_step", "seed", "lr", "lr_decay", "weight_decay", "val_frames",
-               "val_crop", "val_samples")
+               "val_crop", "val_samples", "phase_weight", "edge_weight", "init", "select")
 MAX_DEPTH_M = 10.0         # gt depth range of a valid training pixel (MODEL.md §4)
+OUTLIER_M = 0.3            # a pixel whose depth is off by more than this is an outlier
+SELECT_METRICS = ("val_l1", "val_loss", "val_depth")
 
 
 @dataclass
@@ -71,6 +74,10 @@ class TrainConfig:
     val_frames: int = 4                  # frames held out at the end of each sequence
     val_crop: int = 128
     val_samples: int = 24
+    phase_weight: float = PHASE_DEPTH_WEIGHT   # lambda_phase of the +phase losses
+    edge_weight: float = EDGE_WEIGHT     # beta of the +phase losses (0: no edge weighting)
+    init: str | None = None              # model file to start from (fine-tuning)
+    select: str = "val_l1"               # validation figure that picks best.safetensors
     log_every: int = 10                  # steps per train record (checkpoints fall on these)
     checkpoint_every_s: float = 120.0
     threads: int | None = None
@@ -94,6 +101,20 @@ class TrainConfig:
                              f"got --crop {self.crop}, val crop {self.val_crop}")
         if self.val_frames < 0:
             raise InputError(f"val_frames must be >= 0, got {self.val_frames}")
+        for name in ("phase_weight", "edge_weight"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0):
+                raise InputError(f"--{name.replace('_', '-')} must be a finite number >= 0, got {value}")
+        if self.select not in SELECT_METRICS:
+            raise InputError(f"unknown selection figure {self.select!r} "
+                             f"(known: {', '.join(SELECT_METRICS)})")
+        if self.init is not None:
+            self.init = str(Path(self.init).resolve())
+
+    @property
+    def needs_depth(self) -> bool:
+        """Whether the loss needs each sample's gt depth and frequency (the +phase losses)."""
+        return self.loss.endswith("+phase")
 
     def milestones(self) -> list[int]:
         """Epochs at which the learning rate is multiplied by lr_decay (paper: 15/30/45 of 60)."""
@@ -106,14 +127,21 @@ class TrainConfig:
 # ----------------------------------------------------------------------------- data
 @dataclass
 class Sequence:
-    """One camera path in network space. noisy, gt (T, F, 2, H, W) float32; mask (T, H, W)."""
+    """One camera path in network space. noisy, gt (T, F, 2, H, W) float32; mask (T, H, W).
+
+    depth (T, H, W): ground-truth radial depth in metres (0 where invalid), and
+    frequencies_hz (F,): the modulation frequency of each frequency index. The depth-space
+    losses need both; the eq. (17) and release losses need neither."""
     name: str
     noisy: np.ndarray
     gt: np.ndarray
     mask: np.ndarray
+    depth: np.ndarray | None = None
+    frequencies_hz: tuple | None = None
 
 
-def sequence_from_sensor(name, noisy_iq, gt_iq, gt_depth, gt_valid, input_space=RELEASE_INPUT):
+def sequence_from_sensor(name, noisy_iq, gt_iq, gt_depth, gt_valid, input_space=RELEASE_INPUT,
+                         frequencies_hz=None):
     """Sensor-space arrays (T, F, 2, H, W), (T, H, W) -> a network-space Sequence.
 
     Valid training pixels: gt valid and 0 < gt depth < 10 m (the release's rule)."""
@@ -124,7 +152,9 @@ def sequence_from_sensor(name, noisy_iq, gt_iq, gt_depth, gt_valid, input_space=
     return Sequence(name,
                     np.ascontiguousarray(to_network(noisy_iq, scale, companding), np.float32),
                     np.ascontiguousarray(to_network(gt_iq, scale, companding), np.float32),
-                    mask.astype(np.float32))
+                    mask.astype(np.float32),
+                    np.ascontiguousarray(np.where(mask, gt_depth, 0.0), np.float32),
+                    None if frequencies_hz is None else tuple(float(f) for f in frequencies_hz))
 
 
 def sequence_dirs(data_dir) -> list[Path]:
@@ -145,6 +175,7 @@ def sequence_dirs(data_dir) -> list[Path]:
 
 
 CACHE_DIR = ".train-cache"     # inside a sequence folder: its network-space arrays as .npy
+CACHE_ARRAYS = ("noisy", "gt", "mask", "depth")
 
 
 def load_sequence(seq_dir, input_space=RELEASE_INPUT, cache=True) -> Sequence:
@@ -154,15 +185,16 @@ def load_sequence(seq_dir, input_space=RELEASE_INPUT, cache=True) -> Sequence:
     memory-mapped on later loads: concurrent runs then share one copy in the page cache
     and start in seconds instead of decoding every EXR again."""
     seq_dir = Path(seq_dir)
-    key = {"input": dict(input_space),
+    # The key names the arrays: a cache written without one of them is rebuilt.
+    key = {"input": dict(input_space), "arrays": list(CACHE_ARRAYS),
            "manifest_mtime_ns": (seq_dir / "manifest.json").stat().st_mtime_ns}
     cdir = seq_dir / CACHE_DIR
     if cache and (cdir / "key.json").is_file() and json.loads((cdir / "key.json").read_text()) == key:
-        arrays = {n: np.load(cdir / f"{n}.npy", mmap_mode="r", allow_pickle=False) for n in ("noisy", "gt", "mask")}
-        return Sequence(seq_dir.name, **arrays)
+        arrays = {n: np.load(cdir / f"{n}.npy", mmap_mode="r", allow_pickle=False) for n in CACHE_ARRAYS}
+        return Sequence(seq_dir.name, **arrays, frequencies_hz=_manifest_frequencies(seq_dir))
     from giga_tof_train.synth.dataset import load_sequence as load_frames
 
-    frames, _ = load_frames(seq_dir)
+    frames, manifest = load_frames(seq_dir)
     if not frames:
         raise InputError(f"{seq_dir}: sequence has no frames")
     n_freq = frames[0].iq.shape[0]
@@ -175,11 +207,12 @@ def load_sequence(seq_dir, input_space=RELEASE_INPUT, cache=True) -> Sequence:
         raise InputError(f"{seq_dir}: frames have no ground-truth channel {e.args[0]!r}; "
                          f"training needs synthetic data with ground truth") from None
     noisy = np.stack([fr.iq for fr in frames])
-    seq = sequence_from_sensor(seq_dir.name, noisy, gt, depth, valid, input_space)
+    seq = sequence_from_sensor(seq_dir.name, noisy, gt, depth, valid, input_space,
+                               manifest.get("frequencies_hz"))
     if cache:
         try:
             cdir.mkdir(exist_ok=True)
-            for name in ("noisy", "gt", "mask"):
+            for name in CACHE_ARRAYS:
                 tmp = cdir / f".{name}.{os.getpid()}.npy"
                 np.save(tmp, getattr(seq, name))
                 os.replace(tmp, cdir / f"{name}.npy")
@@ -187,6 +220,11 @@ def load_sequence(seq_dir, input_space=RELEASE_INPUT, cache=True) -> Sequence:
         except OSError:
             pass       # a read-only data folder: no cache, nothing else changes
     return seq
+
+
+def _manifest_frequencies(seq_dir):
+    freqs = json.loads((Path(seq_dir) / "manifest.json").read_text()).get("frequencies_hz")
+    return None if freqs is None else tuple(float(f) for f in freqs)
 
 
 def data_spec(data_dir, sequences) -> dict:
@@ -222,6 +260,17 @@ class PairSampler:
             if s.noisy.shape[1:] != sequences[0].noisy.shape[1:]:
                 raise InputError(f"sequence {s.name} has frames of shape {s.noisy.shape[1:]}, "
                                  f"expected {sequences[0].noisy.shape[1:]} like the others")
+        # gt depth and frequencies ride along with every batch where all sequences have them
+        self.with_depth = all(s.depth is not None and s.frequencies_hz is not None
+                              for s in sequences)
+        if cfg.needs_depth and not self.with_depth:
+            missing = next(s.name for s in sequences if s.depth is None or s.frequencies_hz is None)
+            raise InputError(f"--loss {cfg.loss} needs gt depth and the modulation frequencies; "
+                             f"sequence {missing} has none")
+        for s in sequences:
+            if s.frequencies_hz is not None and len(s.frequencies_hz) != s.noisy.shape[1]:
+                raise InputError(f"sequence {s.name}: {len(s.frequencies_hz)} frequencies listed "
+                                 f"for {s.noisy.shape[1]} frequency channels")
         if cfg.crop > min(h, w):
             raise InputError(f"--crop {cfg.crop} is larger than the frames ({w}x{h})")
         self.val_crop = min(cfg.val_crop, (min(h, w) // 8) * 8)
@@ -255,7 +304,8 @@ class PairSampler:
         return self._order
 
     def train_batch(self, epoch, step, rank=0, world=1):
-        """This process's slice of global batch `step` of `epoch`: (x_t, x_ref, gt, mask)."""
+        """This process's slice of global batch `step` of `epoch`: (x_t, x_ref, gt, mask,
+        depth, freq_hz); depth (B, 1, c, c) and freq_hz (B,) are None without them."""
         gb = self.cfg.batch
         idx = self._epoch_order(epoch)[step * gb:(step + 1) * gb]
         rng = np.random.default_rng([self.cfg.seed, epoch, step])
@@ -277,7 +327,7 @@ class PairSampler:
             yield self._gather(chunk, np.full(n, (h - c) // 2), np.full(n, (w - c) // 2), c)
 
     def _gather(self, samples, ys, xs, c):
-        cur, ref, gt, mask = [], [], [], []
+        cur, ref, gt, mask, depth, freq = [], [], [], [], [], []
         dt = self.cfg.time_step
         for (si, t, f), y, x in zip(samples, ys, xs):
             s = self.sequences[si]
@@ -286,8 +336,14 @@ class PairSampler:
             ref.append(s.noisy[t - dt, f][(slice(None),) + win])
             gt.append(s.gt[t, f][(slice(None),) + win])
             mask.append(s.mask[t][win][None])
+            if self.with_depth:
+                depth.append(s.depth[t][win][None])
+                freq.append(s.frequencies_hz[f])
         as_tensor = lambda arrs: torch.from_numpy(np.ascontiguousarray(np.stack(arrs)))
-        return as_tensor(cur), as_tensor(ref), as_tensor(gt), as_tensor(mask)
+        if not self.with_depth:
+            return as_tensor(cur), as_tensor(ref), as_tensor(gt), as_tensor(mask), None, None
+        return (as_tensor(cur), as_tensor(ref), as_tensor(gt), as_tensor(mask), as_tensor(depth),
+                torch.tensor(freq, dtype=torch.float64))
 
 
 # ----------------------------------------------------------------------------- model + loss
@@ -295,21 +351,38 @@ class LossModel(nn.Module):
     """The network and its loss in one module, so DDP wraps the whole training forward
     (forward_aux gives the loss its auxiliary maps). Returns per-sample losses (B,)."""
 
-    def __init__(self, model, loss):
+    def __init__(self, model, loss, phase_weight=PHASE_DEPTH_WEIGHT, edge_weight=EDGE_WEIGHT):
         super().__init__()
         self.model = model
         self.loss = loss
+        self.phase_weight, self.edge_weight = phase_weight, edge_weight
 
-    def forward(self, x_t, x_ref, gt, mask):
-        return self.losses(x_t, x_ref, gt, mask)[0]
+    def forward(self, x_t, x_ref, gt, mask, depth=None, freq_hz=None):
+        return self.losses(x_t, x_ref, gt, mask, depth, freq_hz)[0]
 
-    def losses(self, x_t, x_ref, gt, mask):
-        """-> (training loss per sample, L1 of eq. (17) per sample)."""
+    def losses(self, x_t, x_ref, gt, mask, depth=None, freq_hz=None):
+        """-> (training loss per sample, L1 of eq. (17) per sample, network output)."""
         if self.model.architecture == "glrun":
             aux = self.model.forward_aux(x_t)
         else:
             aux = self.model.forward_aux(x_t, x_ref)
-        return compute_loss(self.loss, aux["out"], gt, mask, aux), l1_loss(aux["out"], gt, mask)
+        out = aux["out"]
+        loss = compute_loss(self.loss, out, gt, mask, aux, depth=depth, freq_hz=freq_hz,
+                            phase_weight=self.phase_weight, edge_weight=self.edge_weight)
+        return loss, l1_loss(out, gt, mask), out
+
+
+def depth_figures(out, gt, mask, freq_hz):
+    """Per sample (B,) x 2: the mean depth-space phase error r_f * chord (m) over the valid
+    pixels, and the fraction of valid pixels whose wrapped phase error is a depth error
+    above OUTLIER_M at the sample's frequency (r_f * |dphi|, dphi from atan2: exact)."""
+    count = mask.sum(dim=(1, 2, 3)).clamp_min(1)
+    r = metres_per_radian(freq_hz.to(out.dtype)).view(-1, 1, 1, 1)
+    depth_err = (r * phase_chord(out, gt) * mask).sum(dim=(1, 2, 3)) / count
+    cross = out[:, 0:1] * gt[:, 1:2] - out[:, 1:2] * gt[:, 0:1]
+    dot = (out * gt).sum(dim=1, keepdim=True)
+    outlier = (r * torch.atan2(cross, dot).abs() > OUTLIER_M).to(out.dtype)
+    return depth_err, (outlier * mask).sum(dim=(1, 2, 3)) / count
 
 
 # ----------------------------------------------------------------------------- files
@@ -365,8 +438,10 @@ class Trainer:
             raise InputError(f"--resume: {self.state_path} does not exist")
 
         torch.manual_seed(cfg.seed)
-        self.model = build_model(cfg.arch, ablation=cfg.ablation).to(self.device)
-        self.loss_model = LossModel(self.model, cfg.loss)
+        self.model = build_model(cfg.arch, ablation=cfg.ablation)
+        self.init_info = _load_init(self.model, cfg) if cfg.init else None
+        self.model = self.model.to(self.device)
+        self.loss_model = LossModel(self.model, cfg.loss, cfg.phase_weight, cfg.edge_weight)
         if self.world > 1:
             self.step_model = nn.parallel.DistributedDataParallel(
                 self.loss_model, device_ids=[self.device.index] if self.device.type == "cuda" else None,
@@ -379,13 +454,19 @@ class Trainer:
         self.best_epoch = None
         if resume:
             self._load_state()
-        elif self.rank == 0:
-            self.out.mkdir(parents=True, exist_ok=True)
-            self.log_path.unlink(missing_ok=True)
-            self._log({"type": "start", "config": dataclasses.asdict(cfg), "data": self.data_info,
-                       "command": self.command, "world_size": self.world,
-                       "train_samples": len(self.sampler.train), "val_samples": len(self.sampler.val),
-                       "steps_per_epoch": self.sampler.steps_per_epoch})
+        else:
+            if self.rank == 0:
+                self.out.mkdir(parents=True, exist_ok=True)
+                self.log_path.unlink(missing_ok=True)
+                self._log({"type": "start", "config": dataclasses.asdict(cfg),
+                           "data": self.data_info, "command": self.command,
+                           "world_size": self.world, "init": self.init_info,
+                           "train_samples": len(self.sampler.train),
+                           "val_samples": len(self.sampler.val),
+                           "steps_per_epoch": self.sampler.steps_per_epoch})
+            if self.init_info is not None:
+                # The starting point's validation figures: what the fine-tune must beat.
+                self._log({"type": "init_val", **self.validate()})
 
     # --- state
     def _state(self) -> dict:
@@ -401,8 +482,10 @@ class Trainer:
             raise InputError(f"{self.state_path}: unsupported state format {state.get('format')!r}")
         saved = state["config"]
         now = dataclasses.asdict(self.cfg)
+        defaults = {f.name: f.default for f in dataclasses.fields(TrainConfig)}
         for key in RESUME_KEYS:
-            if saved.get(key) != now[key]:
+            # a run saved before a setting existed ran with its default
+            if saved.get(key, defaults[key]) != now[key]:
                 raise InputError(f"--resume: {key} was {saved.get(key)!r} in the run, "
                                  f"now {now[key]!r}; resume with the run's settings")
         self.model.load_state_dict(state["model"])
@@ -424,9 +507,12 @@ class Trainer:
             self._save_model(self.out / "last.safetensors")
 
     def _save_model(self, path, val=None):
-        provenance = {"source": "trained", "command": self.command, "data": self.data_info,
+        provenance = {"source": "fine-tuned" if self.cfg.init else "trained",
+                      "command": self.command, "data": self.data_info,
                       "config": dataclasses.asdict(self.cfg), "epoch": self.epoch,
                       "step": self.step}
+        if self.init_info is not None:
+            provenance["init"] = self.init_info
         if val is not None:
             provenance["validation"] = val
         model = self.model
@@ -447,20 +533,31 @@ class Trainer:
         return float(value.detach())
 
     def validate(self) -> dict:
-        """L1 (eq. 17) and the training loss on the fixed held-out samples."""
-        sums = torch.zeros(3, dtype=torch.float64)
+        """On the fixed held-out samples: L1 (eq. 17), the training loss and, where the data
+        has gt depth and frequencies, the depth-space figures of `depth_figures`
+        (val_depth in metres, val_outliers a fraction of the valid pixels)."""
+        sums = torch.zeros(5, dtype=torch.float64)
         self.model.eval()
         with torch.no_grad():
-            for x_t, x_ref, gt, mask in self.sampler.val_batches(self.cfg.batch, self.rank, self.world):
-                x_t, x_ref, gt, mask = (v.to(self.device) for v in (x_t, x_ref, gt, mask))
-                loss, l1 = self.loss_model.losses(x_t, x_ref, gt, mask)
+            for batch in self.sampler.val_batches(self.cfg.batch, self.rank, self.world):
+                x_t, x_ref, gt, mask, depth, freq = (None if v is None else v.to(self.device)
+                                                     for v in batch)
+                loss, l1, out = self.loss_model.losses(x_t, x_ref, gt, mask, depth, freq)
+                if freq is not None:
+                    depth_err, outliers = (v.sum() for v in depth_figures(out, gt, mask, freq))
+                else:
+                    depth_err = outliers = torch.tensor(math.nan)
                 sums += torch.stack([l1.sum().double().cpu(), loss.sum().double().cpu(),
+                                     depth_err.double().cpu(), outliers.double().cpu(),
                                      torch.tensor(float(len(x_t)), dtype=torch.float64)])
         self.model.train()
         if self.world > 1:
             dist.all_reduce(sums)
-        n = max(float(sums[2]), 1.0)
-        return {"val_l1": float(sums[0]) / n, "val_loss": float(sums[1]) / n, "val_samples": int(sums[2])}
+        n = max(float(sums[4]), 1.0)
+        val = {"val_l1": float(sums[0]) / n, "val_loss": float(sums[1]) / n}
+        if self.sampler.with_depth:
+            val.update(val_depth=float(sums[2]) / n, val_outliers=float(sums[3]) / n)
+        return {**val, "val_samples": int(sums[4])}
 
     def fit(self, stop_after_steps: int | None = None, progress: bool = True) -> list[dict]:
         """Train until cfg.epochs (or `stop_after_steps` more steps: a simulated kill).
@@ -483,11 +580,11 @@ class Trainer:
                 group["lr"] = lr
             while self.step < spe:
                 t0 = time.monotonic()
-                x_t, x_ref, gt, mask = (v.to(self.device) for v in
-                                        self.sampler.train_batch(self.epoch, self.step,
-                                                                 self.rank, self.world))
+                batch = self.sampler.train_batch(self.epoch, self.step, self.rank, self.world)
+                x_t, x_ref, gt, mask, depth, freq = (None if v is None else v.to(self.device)
+                                                     for v in batch)
                 self.optimizer.zero_grad(set_to_none=True)
-                loss = self.step_model(x_t, x_ref, gt, mask).mean()
+                loss = self.step_model(x_t, x_ref, gt, mask, depth, freq).mean()
                 loss.backward()
                 self.optimizer.step()
                 window.append(self._global_mean(loss))
@@ -516,9 +613,11 @@ class Trainer:
                     return read_log(self.log_path) if self.rank == 0 else []
             val = self.validate()
             self.epoch, self.step = self.epoch + 1, 0
-            improved = val["val_l1"] < self.best_val
+            if cfg.select not in val:
+                raise InputError(f"--select {cfg.select}: the validation data gives no such figure")
+            improved = val[cfg.select] < self.best_val
             if improved:
-                self.best_val, self.best_epoch = val["val_l1"], self.epoch
+                self.best_val, self.best_epoch = val[cfg.select], self.epoch
                 if self.rank == 0:
                     self._save_model(self.out / "best.safetensors", val)
             self._log({"type": "val", "epoch": self.epoch - 1, **val, "best": improved,
@@ -531,6 +630,54 @@ class Trainer:
         if bar is not None:
             bar.close()
         return read_log(self.log_path) if self.rank == 0 else []
+
+
+def _file_sha256(path) -> str:
+    import hashlib
+
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _load_init(model, cfg: TrainConfig) -> dict:
+    """Load the weights of model file cfg.init into `model` (the fine-tuning start) after
+    checking that it is the same network: architecture, ablation, constants, input space.
+    -> its provenance record: path, sha256, architecture and the file's own provenance."""
+    from giga_tof_train.models import from_tensors
+
+    from giga_tof_cl.errors import GigaTofError
+    from giga_tof_cl.modelfile import load_model as read_model_file
+
+    path = Path(cfg.init)
+    if not path.is_file():
+        raise InputError(f"--init {cfg.init}: no such model file")
+    try:
+        tensors, metadata = read_model_file(path)
+    except GigaTofError as e:
+        raise InputError(f"--init {cfg.init}: {e}") from None
+    arch = metadata.get("architecture")
+    if arch != cfg.arch:
+        raise InputError(f"--init {cfg.init} holds a {arch} model, not --arch {cfg.arch}")
+    if (metadata.get("ablation") or None) != (model.ablation or None):
+        raise InputError(f"--init {cfg.init} has ablation {metadata.get('ablation')!r}, "
+                         f"the run {model.ablation!r}")
+    if dict(metadata.get("input", {})) != dict(RELEASE_INPUT):
+        raise InputError(f"--init {cfg.init} expects input space {metadata.get('input')}, "
+                         f"the trainer feeds {RELEASE_INPUT}")
+    from giga_tof_cl.modelfile import DEFAULT_CONSTANTS
+
+    constants = {**DEFAULT_CONSTANTS, **(metadata.get("constants") or {})}
+    if constants != dict(model.constants):
+        raise InputError(f"--init {cfg.init} has constants {constants}, "
+                         f"the trainer builds {model.constants}")
+    from_tensors(model, tensors)
+    prov = metadata.get("provenance") or {}
+    return {"path": str(path), "sha256": _file_sha256(path), "architecture": arch,
+            "provenance": {k: prov[k] for k in ("source", "command", "config", "epoch", "step",
+                                                "validation") if k in prov}}
 
 
 def _distributed_setup():

@@ -20,8 +20,19 @@ from giga_tof_cl.cli import require_torch
 @click.option("--ablation", default=None,
               help="Table 2 switch of the GIGA forms: no-glr, no-fusion, feature-fusion, "
                    "no-attention (combine with '+').")
-@click.option("--loss", default="l1", show_default=True, type=click.Choice(["l1", "release"]),
-              help="l1 = paper eq. (17); release = the authors' composite loss (MODEL.md §4).")
+@click.option("--loss", default="l1", show_default=True,
+              type=click.Choice(["l1", "release", "l1+phase", "release+phase"]),
+              help="l1 = paper eq. (17); release = the authors' composite loss (MODEL.md §4); "
+                   "+phase adds the amplitude-independent depth-space phase term (docs/TRAINING.md).")
+@click.option("--phase-weight", default=0.5, show_default=True, type=float,
+              help="Weight of the +phase term (metres of depth error per unit of loss).")
+@click.option("--edge-weight", default=2.0, show_default=True, type=float,
+              help="Extra weight of dark pixels at gt depth edges in the +phase term (0: none).")
+@click.option("--init", "init", default=None, type=click.Path(dir_okay=False),
+              help="Model file to start from (fine-tuning) instead of a fresh initialisation.")
+@click.option("--select", default="val_l1", show_default=True,
+              type=click.Choice(["val_l1", "val_loss", "val_depth"]),
+              help="Validation figure whose lowest value picks best.safetensors.")
 @click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False),
               help="Run folder: log.jsonl, best/last .safetensors, state.pt.")
 @click.option("--epochs", default=60, show_default=True, type=int)
@@ -43,8 +54,9 @@ from giga_tof_cl.cli import require_torch
 @click.option("--no-progress", is_flag=True, help="No progress bar.")
 @click.option("--no-cache", is_flag=True,
               help="Do not keep network-space arrays in SEQ/.train-cache/ (decode EXRs each time).")
-def train(data, arch, ablation, loss, out_dir, epochs, steps_per_epoch, resume, crop, batch,
-          time_step, seed, lr, val_frames, threads, checkpoint_every, no_progress, no_cache):
+def train(data, arch, ablation, loss, phase_weight, edge_weight, init, select, out_dir, epochs,
+          steps_per_epoch, resume, crop, batch, time_step, seed, lr, val_frames, threads,
+          checkpoint_every, no_progress, no_cache):
     """Train a model on DATA (a split folder of `giga-tof synth-dataset`, or its root).
 
     Example: giga-tof train data/dvtof --arch giga-tof --out runs/giga-tof-dvtof --epochs 20
@@ -55,7 +67,8 @@ def train(data, arch, ablation, loss, out_dir, epochs, steps_per_epoch, resume, 
 
     from giga_tof_cl.cli import is_quiet
 
-    cfg = TrainConfig(arch=arch, loss=loss, ablation=ablation, epochs=epochs,
+    cfg = TrainConfig(arch=arch, loss=loss, phase_weight=phase_weight, edge_weight=edge_weight,
+                      init=init, select=select, ablation=ablation, epochs=epochs,
                       steps_per_epoch=steps_per_epoch, crop=crop, batch=batch,
                       time_step=time_step, seed=seed, lr=lr, val_frames=val_frames,
                       checkpoint_every_s=checkpoint_every, threads=threads)
@@ -64,6 +77,6 @@ def train(data, arch, ablation, loss, out_dir, epochs, steps_per_epoch, resume, 
                            progress=not (no_progress or is_quiet()), cache=not no_cache)
     vals = [r for r in records if r["type"] == "val"]
     if vals:
-        best = min(vals, key=lambda r: r["val_l1"])
-        click.echo(f"done: {len(vals)} epochs, best val L1 {best['val_l1']:.5f} "
-                   f"(epoch {best['epoch'] + 1}) -> {out_dir}/best.safetensors")
+        best = min(vals, key=lambda r: r[select])
+        click.echo(f"done: {len(vals)} epochs, best {select.replace('_', ' ').replace('l1', 'L1')} "
+                   f"{best[select]:.5f} (epoch {best['epoch'] + 1}) -> {out_dir}/best.safetensors")
