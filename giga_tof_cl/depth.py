@@ -18,7 +18,10 @@ Three steps, each a kernel on the device:
    (s_best - s_other) / (s_best + s_other).
 3. `confidence`: a logistic model P(|depth error| <= 0.3 m) of six features (FEATURES),
    fitted per model on its training data (giga_tof_train.calibration), stored in the
-   model file; valid = usable input and confidence >= min_confidence.
+   model file; valid = usable input and confidence >= min_confidence. The delivered depth
+   is `refine`d: the mean of the 5x5 neighbours' voted depths weighted by
+   g(q - p) a(q) k((d(p) - d(q))^2 / 2 h_r^2), an edge-preserving filter in depth (a step
+   of more than 2.8 h_r is not blended) that averages out the noise the network leaves.
 
 Unusable pixels (non-finite input or zero amplitude at some frequency) get amplitude 0,
 take no part in the vote, and come out with depth 0, confidence 0, invalid.
@@ -39,6 +42,7 @@ HYPOTHESES = 2           # hypotheses kept per pixel (libfreenect2 keeps 2 as we
 KDE_RADIUS = 2           # 5x5 neighbourhood
 SPATIAL_SIGMA = 1.5      # px
 DEPTH_BANDWIDTH = 0.1    # m, h
+REFINE_BANDWIDTH = 0.08  # m, h_r
 RESIDUAL_SIGMA = 0.007   # cycles, s
 NO_HYPOTHESIS = 1e30     # residual of a missing second hypothesis (one candidate only)
 OUTLIER_M = 0.3          # the error a confidence is the probability of staying within
@@ -199,6 +203,22 @@ def kde_vote(hyp_depth, hyp_residual, amplitude):
             np.where(usable, residual, 0.0))
 
 
+def refine(depth, amplitude) -> np.ndarray:
+    """The delivered depth: the weighted mean of the 5x5 neighbours' voted depths (module
+    docstring); unusable pixels keep 0."""
+    d = np.asarray(depth, np.float64)
+    a = np.asarray(amplitude, np.float64)
+    num, den = np.zeros_like(d), np.zeros_like(d)
+    inv_2h2 = 1.0 / (2.0 * REFINE_BANDWIDTH ** 2)
+    for g, (dy, dx) in zip(spatial_weights(), _window(KDE_RADIUS)):
+        qd = _shifted(d, dy, dx)
+        weight = g * _shifted(a, dy, dx) * kernel_k((d - qd) ** 2 * inv_2h2)
+        num += weight * qd
+        den += weight
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(den > 0, num / den, 0.0)
+
+
 def confidence_features(depth, margin, residual, amplitude) -> np.ndarray:
     """(len(FEATURES), H, W): log amplitude, amplitude ratio to the brightest 3x3
     neighbour, relative 3x3 depth spread (over usable neighbours), their product (1 - ratio) * spread (a dark
@@ -242,5 +262,5 @@ def trusted_depth(iq, freqs, settings: DepthSettings = DepthSettings(),
     usable = amplitude > 0
     conf = np.where(usable, conf, 0.0)
     valid = usable & (conf >= threshold)
-    return (np.where(valid, depth, 0.0).astype(np.float32), conf.astype(np.float32), valid,
-            amplitude.astype(np.float32))
+    return (np.where(valid, refine(depth, amplitude), 0.0).astype(np.float32),
+            conf.astype(np.float32), valid, amplitude.astype(np.float32))

@@ -57,9 +57,10 @@ CONSTANT_RANGES = {
 MAX_NETWORK_IQ = 1e12
 # The input scale maps sensor counts into network space. At most MAX_NETWORK_IQ over the
 # largest count the engine passes (engine.MAX_SENSOR_IQ, 2^24, uncompanded), so every
-# admissible frame stays in range; at least 1e-18, so one count still maps to a value
-# whose square (the graph weights square feature differences) is a normal float32.
-MIN_INPUT_SCALE = 1e-18
+# admissible frame stays in range. At least 1e-9: the device computes in float32 with
+# denormals flushed to zero, and with sqrt companding a scale of 1e-15 already turns the
+# depth stage's amplitudes NaN (1e-12 still finite, measured on the shipped models).
+MIN_INPUT_SCALE = 1e-9
 MAX_INPUT_SCALE = MAX_NETWORK_IQ / 2**24
 # The GLRUN and GIGA-ToF releases consume FLAT/Kinect counts this way (DATA.md).
 RELEASE_INPUT = {"scale": 1.0 / 500.0, "companding": "sqrt"}
@@ -154,6 +155,10 @@ def check_metadata(meta: dict) -> None:
     if consts["window"] % 2 != 1:
         raise ModelFileError(f"constant window must be odd, got {consts['window']}")
     normalize_ablation(meta.get("ablation"))
+    if meta.get("confidence") is not None:
+        from giga_tof_cl.depth import Calibration  # raises ModelFileError naming the problem
+
+        Calibration.from_metadata(meta["confidence"])
     if not isinstance(meta.get("provenance", {}), dict):
         raise ModelFileError(f"model provenance must be a JSON object, "
                              f"got {type(meta['provenance']).__name__}")

@@ -106,6 +106,7 @@ def kde_defines(geometry: DepthGeometry) -> dict:
             "KDE_SPATIAL": _float_list(depth_model.spatial_weights()),
             "INV_2S2": f"{1.0 / (2.0 * depth_model.RESIDUAL_SIGMA ** 2)!r}f",
             "INV_2H2": f"{1.0 / (2.0 * depth_model.DEPTH_BANDWIDTH ** 2)!r}f",
+            "INV_2R2": f"{1.0 / (2.0 * depth_model.REFINE_BANDWIDTH ** 2)!r}f",
             "AMPLITUDE_FLOOR": f"{depth_model.AMPLITUDE_FLOOR!r}f",
             "RATIO_FLOOR": f"{depth_model.RATIO_FLOOR!r}f",
             "DEPTH_FLOOR": f"{depth_model.DEPTH_FLOOR!r}f",
@@ -169,8 +170,8 @@ def launch_unwrap_kde(rt, hyp_depth_buf, hyp_residual_buf, amplitude_buf, depth_
 def launch_depth_confidence(rt, kde_depth_buf, margin_buf, residual_buf, amplitude_buf,
                             calibration_buf, depth_buf, confidence_buf, valid_buf,
                             min_confidence, g: DepthGeometry) -> Launch:
-    """Flying-pixel features + logistic confidence (padded inputs) -> depth (0 where
-    invalid), confidence, valid (1/0) outputs."""
+    """Flying-pixel features + logistic confidence + the refined depth (padded inputs) ->
+    depth (0 where invalid), confidence, valid (1/0) outputs."""
     return _launch(rt, "depth_confidence", kde_defines(g),
                    (kde_depth_buf, margin_buf, residual_buf, amplitude_buf, calibration_buf,
                     depth_buf, confidence_buf, valid_buf, f32(min_confidence)), g.grid)
@@ -254,7 +255,8 @@ def unwrap_kde(rt, hyp_depth, hyp_residual, amplitude):
 
 
 def depth_confidence(rt, kde_depth, margin, residual, amplitude, calibration, min_confidence):
-    """numpy form of `depth.confidence` and the threshold: -> (depth, confidence, valid)."""
+    """numpy form of `depth.confidence`, the threshold and `depth.refine`: -> (depth,
+    confidence, valid)."""
     amplitude = _as_f32(amplitude, "amplitude", 2)
     g = DepthGeometry(*amplitude.shape)
     d, c, v = run_numpy(

@@ -278,10 +278,10 @@ __kernel void unwrap_kde(__global const float *hyp_depth, __global const float *
     store_v(residual + o, usable ? r : 0.0f);
 }
 
-/* Step 3, the confidence (depth.confidence_features, depth.confidence): padded inputs ->
- * outputs (H, OW): depth (0 where invalid), confidence, valid (1/0).
- * calibration = bias, then one weight per feature in depth.FEATURES order (a buffer, so
- * that models share the program). */
+/* Step 3, the confidence (depth.confidence_features, depth.confidence) and the delivered
+ * depth (depth.refine): padded inputs -> outputs (H, OW): depth (0 where invalid),
+ * confidence, valid (1/0). calibration = bias, then one weight per feature in
+ * depth.FEATURES order (a buffer, so that models share the program). */
 __kernel void depth_confidence(__global const float *kde_depth, __global const float *margin,
                                __global const float *residual, __global const float *amplitude,
                                __constant float *calibration, __global float *depth,
@@ -292,14 +292,21 @@ __kernel void depth_confidence(__global const float *kde_depth, __global const f
     const int OW = get_global_size(0) * VW, PW = OW + 2 * PAD;
     const int o = (y + PAD) * PW + x + PAD;
     const floatv d = load_v(kde_depth + o), a = load_v(amplitude + o);
-    floatv brightest = 0.0f, spread = 0.0f;
-    for (int dy = -1; dy <= 1; ++dy) {
+    floatv brightest = 0.0f, spread = 0.0f, num = 0.0f, den = 0.0f;
+    for (int dy = -KDE_RADIUS; dy <= KDE_RADIUS; ++dy) {
         _Pragma("unroll")
-        for (int dx = -1; dx <= 1; ++dx) {
+        for (int dx = -KDE_RADIUS; dx <= KDE_RADIUS; ++dx) {
             const int q = o + dy * PW + dx;
-            const floatv aq = load_v(amplitude + q);
-            brightest = max_f(brightest, aq);
-            spread = max_f(spread, aq > 0.0f ? abs_f(load_v(kde_depth + q) - d) : 0.0f);
+            const floatv aq = load_v(amplitude + q), dq = load_v(kde_depth + q);
+            const floatv e = d - dq;
+            const floatv wq = kde_spatial[(dy + KDE_RADIUS) * (2 * KDE_RADIUS + 1) + dx + KDE_RADIUS]
+                              * aq * kde_k(e * e * INV_2R2);
+            num += wq * dq;
+            den += wq;
+            if (dy >= -1 && dy <= 1 && dx >= -1 && dx <= 1) {   /* the 3x3 features */
+                brightest = max_f(brightest, aq);
+                spread = max_f(spread, aq > 0.0f ? abs_f(e) : 0.0f);
+            }
         }
     }
     const floatv ratio = a / max_f(brightest, RATIO_FLOOR);
@@ -313,7 +320,7 @@ __kernel void depth_confidence(__global const float *kde_depth, __global const f
     const floatv c = usable ? 1.0f / (1.0f + exp(-z)) : 0.0f;
     const intv ok = usable & (c >= min_confidence);
     const int out = y * OW + x;
-    store_v(depth + out, ok ? d : 0.0f);
+    store_v(depth + out, ok ? num / den : 0.0f);   /* den >= the pixel's own a > 0 */
     store_v(confidence + out, c);
     store_v(valid + out, ok ? (floatv)1.0f : (floatv)0.0f);
 }

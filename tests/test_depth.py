@@ -85,6 +85,17 @@ def test_trusted_depth_on_noisy_scene_beats_per_pixel_unwrapping():
     assert np.all((conf >= 0) & (conf <= 1))
 
 
+def test_refine_averages_noise_and_keeps_a_depth_step():
+    rng = np.random.default_rng(4)
+    h, w = 20, 20
+    truth = np.where(np.arange(w)[None, :] < 10, 2.0, 2.5) * np.ones((h, 1))
+    noisy = truth + rng.normal(0, 0.01, (h, w))
+    refined = depth.refine(noisy, np.full((h, w), 300.0))
+    inner = np.abs(np.arange(w) - 9.5) > 3
+    assert np.abs(refined - truth)[:, inner].mean() < 0.6 * np.abs(noisy - truth)[:, inner].mean()
+    assert np.abs(refined - truth).max() < 0.05          # the 0.5 m step is not blended
+
+
 def test_trusted_depth_unusable_pixels_are_invalid_zero_never_nan():
     iq = synth_iq(np.full((3, 10), 4.0), DVTOF)
     iq[0, 0, 0, 0] = np.nan
@@ -148,5 +159,6 @@ def test_kernel_depth_stage_matches_numpy(rt, freqs, max_range):
     sure = np.abs(conf - cal.min_confidence) > 1e-5
     np.testing.assert_array_equal(k_valid[sure], ((conf >= cal.min_confidence)
                                                   & (amplitude > 0))[sure])
-    np.testing.assert_array_equal(k_depth[k_valid], d[k_valid].astype(np.float32))
+    refined = depth.refine(d, amplitude)
+    np.testing.assert_allclose(k_depth[k_valid], refined[k_valid], atol=2e-6 * max_range)
     assert np.all(k_depth[~k_valid] == 0)

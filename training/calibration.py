@@ -20,13 +20,14 @@ DEFAULT_REJECT = 0.015
 
 def frame_samples(den_iq, freqs, gt_depth, max_range=depth.tof.DEFAULT_MAX_RANGE):
     """(features (len(FEATURES), N), |error| (N)) of one frame's gt-valid usable pixels,
-    from its denoised sensor-space I/Q (F, 2, H, W), through the KDE unwrapping."""
+    from its denoised sensor-space I/Q (F, 2, H, W), through the KDE unwrapping; the error
+    is the delivered (refined) depth's."""
     hd, hr, amplitude = depth.hypotheses(den_iq, freqs, max_range)
     d, margin, residual = depth.kde_vote(hd, hr, amplitude)
     feats = depth.confidence_features(d, margin, residual, amplitude)
     gt = np.asarray(gt_depth, np.float64)
     keep = (gt > GT_MIN) & (gt < GT_MAX) & (amplitude > 0)
-    return feats[:, keep], np.abs(d - gt)[keep]
+    return feats[:, keep], np.abs(depth.refine(d, amplitude) - gt)[keep]
 
 
 def collect(engine, sequences, load_sequence, every: int = 4):

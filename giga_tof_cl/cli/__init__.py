@@ -19,6 +19,7 @@ from giga_tof_cl.errors import GigaTofError, InputError, Terminated
 # The torch-side and data commands live in the training package (giga_tof_train.cli): the
 # engine's own commands import no training code.
 COMMANDS = {
+    "calibrate": "giga_tof_train.cli.calibrate:calibrate",
     "import": "giga_tof_train.cli.importer:import_checkpoint",
     "devices": "giga_tof_cl.cli.devices:devices",
     "denoise": "giga_tof_cl.cli.denoise:denoise",
