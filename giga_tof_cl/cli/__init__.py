@@ -25,7 +25,7 @@ COMMANDS = {
     "denoise": "giga_tof_cl.cli.denoise:denoise",
     "validate": "giga_tof_train.cli.validate:validate",
     "profile": "giga_tof_cl.cli.profile:profile",
-    "train": "giga_tof_cl.cli.train:train",
+    "train": "giga_tof_train.cli.train:train",
     "synth": "giga_tof_train.cli.data:synth",
     "synth-dataset": "giga_tof_train.cli.data:synth_dataset",
     "eval": "giga_tof_train.cli.data:evaluate",
