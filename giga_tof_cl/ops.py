@@ -2,9 +2,10 @@
 
 Every wrapper takes device buffers (already allocated, see `alloc_blk` / `alloc_pl`) and
 returns a `Launch`: a kernel object of its own with its arguments set once, its global
-and local size, and its analytic (FLOP, byte) counts for the profiler. A network builds
-its launches once per size and enqueues them every frame; a test builds one and
-enqueues it once.
+and local size, and its analytic (FLOP, byte) counts for the profiler; an op of several
+kernels (paper_glr) returns a list of them (and `Copy`s), in order. giga_tof_cl.giga_ops
+and tof_ops follow the same convention. A network is a flat list of these, built once
+per size and enqueued every frame; tests and validate run one through `run_numpy`.
 
 Layouts (one for the convs, one for everything else; kernels/common.h):
   BLK  [ceil(C/16)][H+2][W+2][16], zero border and zero padding channels, written at
