@@ -55,12 +55,13 @@ def bench_case(rt, rng, preset, w, h, max_range, repeats):
     hyp_depth, hyp_residual = (rt.alloc(2 * g.padded_floats * 4, zero=True) for _ in range(2))
     amp, kde_depth, margin, residual = (rt.alloc(g.padded_floats * 4, zero=True) for _ in range(4))
     dep, conf, valid = (rt.alloc(g.output_floats * 4) for _ in range(3))
+    usable = rt.upload(np.ones(h * w + g.vw, np.float32))
     calib = rt.upload(tof_ops.calibration_array(depth.DEFAULT_CALIBRATION))
     row = {"preset": preset, "width": w, "height": h, "max_range_m": max_range,
            "candidates": plan.num_candidates, "device": rt.device.name.strip()}
     launches = {
-        "phase_unwrap_iq": tof_ops.launch_phase_unwrap_iq(rt, iq_buf, dep, conf, valid, plan, g),
-        "unwrap_hypotheses": tof_ops.launch_unwrap_hypotheses(rt, iq_buf, hyp_depth,
+        "phase_unwrap_iq": tof_ops.launch_phase_unwrap_iq(rt, iq_buf, usable, dep, conf, valid, plan, g),
+        "unwrap_hypotheses": tof_ops.launch_unwrap_hypotheses(rt, iq_buf, usable, hyp_depth,
                                                               hyp_residual, amp, plan, g),
         "unwrap_kde": tof_ops.launch_unwrap_kde(rt, hyp_depth, hyp_residual, amp, kde_depth,
                                                 margin, residual, g),
@@ -77,7 +78,7 @@ def bench_case(rt, rng, preset, w, h, max_range, repeats):
     row["kde_over_pixel"] = row["kde_stage_ms"] / row["phase_unwrap_iq_ms"]
     row["numpy_kde_stage_ms"] = host_ms(lambda: depth.trusted_depth(iq, freqs, depth.DepthSettings(
         max_range=max_range)), 2)
-    for b in [iq_buf, hyp_depth, hyp_residual, amp, kde_depth, margin, residual, dep, conf,
+    for b in [iq_buf, usable, hyp_depth, hyp_residual, amp, kde_depth, margin, residual, dep, conf,
               valid, calib]:
         rt.free(b)
     return row

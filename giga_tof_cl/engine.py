@@ -146,20 +146,23 @@ class SensorChain:
         scale, companding = input_space["scale"], input_space["companding"]
         self._buffers = []
         self.iq = self._alloc(f * 2 * h * w + g.vw)       # + the depth stage's read slack
+        usable = self._alloc(h * w + g.vw)
         self.depth, self.confidence, self.valid = (self._alloc(g.output_floats)
                                                    for _ in range(3))
         # padded planes: their zero border is written once, here
         self.amplitude = self._alloc(g.padded_floats, zero=True)
         hyp_depth, hyp_residual = (self._alloc(2 * g.padded_floats, zero=True)
                                    for _ in range(2))
-        self.before = [tof_ops.launch_to_network(rt, self.iq, self.iq, scale, companding, f, h, w)]
+        self.before = [tof_ops.launch_input_usable(rt, self.iq, usable, plan, g),
+                       tof_ops.launch_to_network(rt, self.iq, self.iq, scale, companding, f, h, w)]
         after = [tof_ops.launch_from_network(rt, self.iq, self.iq, scale, companding, f, h, w),
-                 tof_ops.launch_unwrap_hypotheses(rt, self.iq, hyp_depth, hyp_residual,
+                 tof_ops.launch_unwrap_hypotheses(rt, self.iq, usable, hyp_depth, hyp_residual,
                                                   self.amplitude, plan, g)]
         threshold = settings.threshold(calibration)
         if settings.unwrap == "pixel":
-            after.append(tof_ops.launch_phase_unwrap_iq(rt, self.iq, self.depth, self.confidence,
-                                                        self.valid, plan, g, threshold))
+            after.append(tof_ops.launch_phase_unwrap_iq(rt, self.iq, usable, self.depth,
+                                                        self.confidence, self.valid, plan, g,
+                                                        threshold))
         else:
             kde_depth, margin, residual = (self._alloc(g.padded_floats, zero=True)
                                            for _ in range(3))

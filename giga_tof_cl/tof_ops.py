@@ -139,24 +139,32 @@ def launch_from_network(rt, iq_buf, out_buf, scale, companding, num_freqs, h, w)
                    (iq_buf, out_buf, f32(scale), i32(h * w)), _pixel_grid(h * w, num_freqs))
 
 
-# --- depth from I/Q (DepthGeometry buffers; I/Q with VECTOR_WIDTH floats of slack) ---------
+# --- depth from I/Q (DepthGeometry buffers; I/Q and the usable plane with VECTOR_WIDTH ----
+# --- floats of slack) --------------------------------------------------------------------
 
-def launch_phase_unwrap_iq(rt, iq_buf, depth_buf, confidence_buf, valid_buf,
+def launch_input_usable(rt, iq_buf, usable_buf, plan: tof.UnwrapPlan, g: DepthGeometry) -> Launch:
+    """Sensor I/Q before the network -> usable (H, W): 1 where some I or Q is non-zero."""
+    p = g.h * g.w
+    return _launch(rt, "input_usable", unwrap_defines(plan, g), (iq_buf, usable_buf, i32(p)),
+                   ((p,), (divisor_at_most(p, 64),)))
+
+
+def launch_phase_unwrap_iq(rt, iq_buf, usable_buf, depth_buf, confidence_buf, valid_buf,
                            plan: tof.UnwrapPlan, g: DepthGeometry, min_confidence=0.0) -> Launch:
-    """Per-pixel unwrapping (`tof.unwrap` of the I/Q's eq. (4)): I/Q (F, 2, H, W) ->
-    depth, confidence, valid outputs."""
+    """Per-pixel unwrapping (`tof.unwrap` of the I/Q's eq. (4)): I/Q (F, 2, H, W) and the
+    usable plane -> depth, confidence, valid outputs."""
     return _launch(rt, "phase_unwrap_iq", unwrap_defines(plan, g),
-                   (iq_buf, depth_buf, confidence_buf, valid_buf, f32(min_confidence),
-                    i32(g.w), i32(g.h)), g.grid)
+                   (iq_buf, usable_buf, depth_buf, confidence_buf, valid_buf,
+                    f32(min_confidence), i32(g.w), i32(g.h)), g.grid)
 
 
-def launch_unwrap_hypotheses(rt, iq_buf, hyp_depth_buf, hyp_residual_buf, amplitude_buf,
-                             plan: tof.UnwrapPlan, g: DepthGeometry) -> Launch:
-    """I/Q (F, 2, H, W) -> hypotheses depth, residual (2 padded planes each), mean
-    amplitude (padded)."""
+def launch_unwrap_hypotheses(rt, iq_buf, usable_buf, hyp_depth_buf, hyp_residual_buf,
+                             amplitude_buf, plan: tof.UnwrapPlan, g: DepthGeometry) -> Launch:
+    """I/Q (F, 2, H, W) and the usable plane -> hypotheses depth, residual (2 padded planes
+    each), mean amplitude (padded)."""
     return _launch(rt, "unwrap_hypotheses", unwrap_defines(plan, g),
-                   (iq_buf, hyp_depth_buf, hyp_residual_buf, amplitude_buf, i32(g.w), i32(g.h)),
-                   g.grid)
+                   (iq_buf, usable_buf, hyp_depth_buf, hyp_residual_buf, amplitude_buf,
+                    i32(g.w), i32(g.h)), g.grid)
 
 
 def launch_unwrap_kde(rt, hyp_depth_buf, hyp_residual_buf, amplitude_buf, depth_buf,
@@ -216,30 +224,47 @@ def from_network(rt, iq, scale, companding):
     return _network(rt, launch_from_network, iq, scale, companding)
 
 
-def _iq_with_slack(iq):
-    return np.concatenate([iq.reshape(-1), np.zeros(VECTOR_WIDTH, np.float32)])
+def _with_slack(a):
+    return np.concatenate([np.asarray(a, np.float32).reshape(-1), np.zeros(VECTOR_WIDTH, np.float32)])
 
 
-def unwrap_iq(rt, iq, freqs, max_range=tof.DEFAULT_MAX_RANGE, min_confidence=0.0):
-    """iq (F, 2, H, W) -> (depth, confidence, valid) as `tof.unwrap` of its eq. (4)."""
+def _usable_plane(usable, h, w):
+    """The usable plane of the numpy forms: given (bool (H, W)) or all usable."""
+    return _with_slack(np.ones((h, w)) if usable is None else np.asarray(usable, bool))
+
+
+def input_usable(rt, iq, freqs):
+    """numpy form: sensor I/Q (F, 2, H, W) -> bool (H, W), some I or Q non-zero."""
+    plan = tof.unwrap_plan(freqs)
+    iq = _as_f32(iq, "I/Q", 4)
+    _, _, h, w = _check_iq(iq, freqs)
+    (u,) = run_numpy(rt, lambda i, o: launch_input_usable(rt, i, o, plan, DepthGeometry(h, w)),
+                     [iq], [(h, w)])
+    return u > 0.5
+
+
+def unwrap_iq(rt, iq, freqs, max_range=tof.DEFAULT_MAX_RANGE, min_confidence=0.0, usable=None):
+    """iq (F, 2, H, W) -> (depth, confidence, valid) as `tof.unwrap` of its eq. (4);
+    usable: bool (H, W) of the pixels to decode (default all)."""
     plan = tof.unwrap_plan(freqs, max_range)
     iq = _as_f32(iq, "I/Q", 4)
     _, _, h, w = _check_iq(iq, freqs)
     g = DepthGeometry(h, w)
     d, c, v = run_numpy(
-        rt, lambda i, *o: launch_phase_unwrap_iq(rt, i, *o, plan, g, min_confidence),
-        [_iq_with_slack(iq)], [(h, g.ow)] * 3)
+        rt, lambda i, u, *o: launch_phase_unwrap_iq(rt, i, u, *o, plan, g, min_confidence),
+        [_with_slack(iq), _usable_plane(usable, h, w)], [(h, g.ow)] * 3)
     return g.crop_output(d), g.crop_output(c), g.crop_output(v) > 0.5
 
 
-def unwrap_hypotheses(rt, iq, freqs, max_range=tof.DEFAULT_MAX_RANGE):
+def unwrap_hypotheses(rt, iq, freqs, max_range=tof.DEFAULT_MAX_RANGE, usable=None):
     """numpy form of `depth.hypotheses`."""
     plan = tof.unwrap_plan(freqs, max_range)
     iq = _as_f32(iq, "I/Q", 4)
     _, _, h, w = _check_iq(iq, freqs)
     g = DepthGeometry(h, w)
-    outs = run_numpy(rt, lambda i, *o: launch_unwrap_hypotheses(rt, i, *o, plan, g),
-                      [_iq_with_slack(iq)], [(2, g.ph, g.pw), (2, g.ph, g.pw), (g.ph, g.pw)])
+    outs = run_numpy(rt, lambda i, u, *o: launch_unwrap_hypotheses(rt, i, u, *o, plan, g),
+                     [_with_slack(iq), _usable_plane(usable, h, w)],
+                     [(2, g.ph, g.pw), (2, g.ph, g.pw), (g.ph, g.pw)])
     return tuple(g.crop_padded(a) for a in outs)
 
 

@@ -134,13 +134,26 @@ __constant float unit_range[NUM_FREQS] = {UNIT_RANGES};  /* c / (2 f_k), m per c
 __constant float inv_range[NUM_FREQS] = {INV_RANGES};
 __constant float ls_weight[NUM_FREQS] = {LS_WEIGHTS};
 
-/* The VW pixels at row y, columns x.. of I/Q: phases t (cycles), amplitudes (0 unusable),
- * usable mask (non-zero where every frequency is finite with non-zero amplitude and the
- * column is inside the image). */
-INLINE intv read_pixels(__global const float *iq, const int P, const int W, const int x,
-                        const int y, floatv *t, floatv *amp)
+/* Sensor I/Q (F, 2, P) before the network -> usable (P + VW slack): 1 where some I or Q
+ * is non-zero. Engine.denoise zeroes the input pixels it cannot use (engine.unusable_pixels)
+ * before the upload, so this marks exactly the pixels the depth stage may use: the
+ * network's output at a zeroed pixel is an interpolation and must not vote. */
+__kernel void input_usable(__global const float *iq, __global float *usable, const int P)
 {
-    intv usable = (x + LANES) < W;
+    const int p = get_global_id(0);
+    int any = 0;
+    for (int k = 0; k < 2 * NUM_FREQS; ++k)
+        any = any | (iq[(size_t)k * P + p] != 0.0f);
+    usable[p] = any ? 1.0f : 0.0f;
+}
+
+/* The VW pixels at row y, columns x.. of I/Q: phases t (cycles), amplitudes (0 unusable),
+ * usable mask (non-zero where the input was usable, every frequency is finite with
+ * non-zero amplitude and the column is inside the image). */
+INLINE intv read_pixels(__global const float *iq, __global const float *input, const int P,
+                        const int W, const int x, const int y, floatv *t, floatv *amp)
+{
+    intv usable = ((x + LANES) < W) & (load_v(input + y * W + x) > 0.0f);
     for (int k = 0; k < NUM_FREQS; ++k) {
         const floatv i = load_v(iq + (size_t)(2 * k) * P + y * W + x);
         const floatv q = load_v(iq + (size_t)(2 * k + 1) * P + y * W + x);
@@ -185,14 +198,15 @@ INLINE void best_two(const floatv *t, floatv *d0, floatv *r0, floatv *d1, floatv
 /* Per-pixel unwrapping (unwrap="pixel", tof.unwrap): depth of the best hypothesis,
  * confidence 1 - sqrt(r0 / r1), valid = usable and confidence >= min_confidence.
  * Outputs (H, OW). */
-__kernel void phase_unwrap_iq(__global const float *iq, __global float *depth,
-                              __global float *confidence, __global float *valid,
-                              const float min_confidence, const int W, const int H)
+__kernel void phase_unwrap_iq(__global const float *iq, __global const float *input,
+                              __global float *depth, __global float *confidence,
+                              __global float *valid, const float min_confidence, const int W,
+                              const int H)
 {
     const int x = get_global_id(0) * VW, y = get_global_id(1);
     const int P = W * H, OW = get_global_size(0) * VW;
     floatv t[NUM_FREQS], amp[NUM_FREQS];
-    const intv usable = read_pixels(iq, P, W, x, y, t, amp);
+    const intv usable = read_pixels(iq, input, P, W, x, y, t, amp);
     floatv d0, r0, d1, r1;
     best_two(t, &d0, &r0, &d1, &r1);
     floatv conf = 1.0f;
@@ -206,15 +220,15 @@ __kernel void phase_unwrap_iq(__global const float *iq, __global float *depth,
 
 /* unwrap="kde", step 1: the two hypotheses (hyp_depth, hyp_residual: 2 padded planes
  * each) and the mean amplitude (padded) of every pixel. */
-__kernel void unwrap_hypotheses(__global const float *iq, __global float *hyp_depth,
-                                __global float *hyp_residual, __global float *amplitude,
-                                const int W, const int H)
+__kernel void unwrap_hypotheses(__global const float *iq, __global const float *input,
+                                __global float *hyp_depth, __global float *hyp_residual,
+                                __global float *amplitude, const int W, const int H)
 {
     const int x = get_global_id(0) * VW, y = get_global_id(1);
     const int P = W * H, PW = get_global_size(0) * VW + 2 * PAD;
     const int plane = (H + 2 * PAD) * PW, o = (y + PAD) * PW + x + PAD;
     floatv t[NUM_FREQS], amp[NUM_FREQS];
-    const intv usable = read_pixels(iq, P, W, x, y, t, amp);
+    const intv usable = read_pixels(iq, input, P, W, x, y, t, amp);
     floatv d0, r0, d1, r1;
     best_two(t, &d0, &r0, &d1, &r1);
     if (NUM_CANDIDATES == 1) { d1 = d0; r1 = NO_HYPOTHESIS; }

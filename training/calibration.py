@@ -86,3 +86,22 @@ def coverage_report(features, errors, calibration: depth.Calibration) -> dict:
             "outliers": float(np.sum(kept > depth.OUTLIER_M) / e.size),
             "MAE_valid": float(kept.mean()), "RMSE_valid": float(np.sqrt(np.mean(kept ** 2))),
             "outliers_all": float(np.mean(e > depth.OUTLIER_M)), "MAE_all": float(e.mean())}
+
+
+def reliability(confidence, errors, bins: int = 10) -> list[dict]:
+    """Per confidence decile (lowest first; equal pixel counts, ties kept together by a
+    stable order): mean predicted confidence, observed inlier rate (|error| <= OUTLIER_M),
+    outlier rate and MAE. The reliability check: predicted ~ observed, and the outlier rate
+    does not rise from one decile to the next."""
+    c = np.asarray(confidence, np.float64)
+    e = np.asarray(errors, np.float64)
+    if c.shape != e.shape or c.size < bins:
+        raise InputError(f"need at least {bins} pixels with a confidence and an error each")
+    order = np.argsort(c, kind="stable")
+    rows = []
+    for part in np.array_split(order, bins):
+        outlier = e[part] > depth.OUTLIER_M
+        rows.append({"confidence": float(c[part].mean()), "inliers": float(1 - outlier.mean()),
+                     "outliers": float(outlier.mean()), "MAE": float(e[part].mean()),
+                     "pixels": int(part.size)})
+    return rows

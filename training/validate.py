@@ -40,6 +40,7 @@ import torch.nn.functional as F
 from giga_tof_train import graph
 from giga_tof_train import models as ref
 
+from giga_tof_cl import depth as depth_stage
 from giga_tof_cl import giga_ops, layers, ops, tof, tof_ops
 from giga_tof_cl.modelfile import ARCHITECTURES, default_metadata, save_model, shipped_models
 from giga_tof_cl.network import conv_label
@@ -70,10 +71,11 @@ class Row:
 
 
 def compare(check: str, shape, ours, want, tolerance: float = KERNEL_TOLERANCE,
-            period: float | None = None) -> Row:
+            period: float | None = None, scale: float | None = None) -> Row:
     """One row: max|ours - want| relative to max|want| (to the period for values on a
-    circle, phase or wrapped depth: 2 pi - tiny and tiny are neighbours). Fails on a
-    shape mismatch or a non-finite value."""
+    circle, phase or wrapped depth: 2 pi - tiny and tiny are neighbours; to `scale` where
+    given: a residual whose reference may be all but 0). Fails on a shape mismatch or a
+    non-finite value."""
     ours, want = np.asarray(ours, np.float64), np.asarray(want, np.float64)
     if ours.shape != want.shape:
         return Row(check, _shape(shape), float("inf"), float("inf"), tolerance, False)
@@ -81,7 +83,8 @@ def compare(check: str, shape, ours, want, tolerance: float = KERNEL_TOLERANCE,
     if period is not None:
         diff = np.minimum(diff % period, period - diff % period)
     err = float(diff.max()) if ours.size else 0.0
-    scale = period if period is not None else (float(np.abs(want).max()) if want.size else 0.0)
+    if scale is None:
+        scale = period if period is not None else (float(np.abs(want).max()) if want.size else 0.0)
     rel = err / scale if scale > 0 else (0.0 if err == 0 else float("inf"))
     passed = bool(np.all(np.isfinite(ours)) and rel <= tolerance)
     return Row(check, _shape(shape), err, rel, tolerance, passed)
@@ -124,6 +127,7 @@ class KernelCheck:
     parts: tuple = ()
     tolerance: float = KERNEL_TOLERANCE
     period: float | None = None
+    scale: float | None = None
 
     def run(self, rt, args) -> list[Row]:
         """Rows of this check on given inputs (the table's, or a test's own)."""
@@ -132,7 +136,7 @@ class KernelCheck:
         if not self.parts:
             ours, want = (ours,), (want,)
         shape = next((np.shape(a) for a in args if isinstance(a, np.ndarray)), "")
-        return [compare(n, shape, _numpy(o), _numpy(r), self.tolerance, self.period)
+        return [compare(n, shape, _numpy(o), _numpy(r), self.tolerance, self.period, self.scale)
                 for n, o, r in zip(names, ours, want, strict=True)]
 
     def at(self, rt, size: Size, seed: int = 0) -> list[Row]:
@@ -722,8 +726,56 @@ def _numpy_unwrap(iq):
                       FREQUENCIES)
 
 
-# ToF kernels of Engine.denoise (kernels/tof.cl) against giga_tof_cl.tof (numpy), at the
-# input size
+def _depth_scene(rng, s):
+    """Noisy I/Q of a tilted plane with a 2 m step (a depth edge), amplitude 60-600."""
+    y, x = np.mgrid[0:s.h, 0:s.w]
+    depth = 1.0 + 6.0 * x / max(s.w, 1) + 0.01 * y + np.where(x >= s.w // 2, 2.0, 0.0)
+    amplitude = rng.uniform(60, 600, (s.h, s.w))
+    iq = np.stack([np.stack(tof.depth_amplitude_to_iq(depth, amplitude, f)) for f in FREQUENCIES])
+    return ((iq + normal(rng, *iq.shape, scale=15.0)).astype(np.float32),)
+
+
+def _hypotheses_inputs(rng, s):
+    return depth_stage.hypotheses(_depth_scene(rng, s)[0], FREQUENCIES)
+
+
+def _vote_inputs(rng, s):
+    hd, hr, a = _hypotheses_inputs(rng, s)
+    return (*depth_stage.kde_vote(hd, hr, a), a)
+
+
+def _apart(hd, hr):
+    """Pixels whose two hypotheses do not nearly tie (elsewhere float32 may swap them)."""
+    return (hr[1] - hr[0] > 1e-6 * hr[1])[None]
+
+
+def _clear(d, margin):
+    """Pixels whose vote is not a near tie."""
+    return margin > 1e-4
+
+
+def _kde_parts(d, margin, residual, keep):
+    return np.where(keep, d, 0.0), margin, np.where(keep, residual, 0.0)
+
+
+def _confidence_parts(kde_depth, margin, residual, amplitude, depth_out, conf, valid):
+    """depth (the refined one where valid), confidence, valid away from the threshold."""
+    cal = depth_stage.DEFAULT_CALIBRATION
+    sure = np.abs(np.asarray(conf, np.float64) - cal.min_confidence) > 1e-5
+    return np.where(sure & valid, depth_out, 0.0), conf, np.where(sure, valid, False)
+
+
+def _numpy_confidence(kde_depth, margin, residual, amplitude):
+    cal = depth_stage.DEFAULT_CALIBRATION
+    conf = depth_stage.confidence(depth_stage.confidence_features(kde_depth, margin, residual,
+                                                                  amplitude), cal)
+    conf = np.where(amplitude > 0, conf, 0.0)
+    valid = (amplitude > 0) & (conf >= cal.min_confidence)
+    return np.where(valid, depth_stage.refine(kde_depth, amplitude), 0.0), conf, valid
+
+
+# ToF kernels of Engine.denoise (kernels/tof.cl) against giga_tof_cl.tof and
+# giga_tof_cl.depth (numpy), at the input size
 TOF_CHECKS = [
     *[check for companding in ("sqrt", "none") for check in (
         KernelCheck(f"to_network ({companding})", _iq_inputs,
@@ -742,6 +794,35 @@ TOF_CHECKS = [
                 lambda rt, iq: tof_ops.unwrap_iq(rt, iq, FREQUENCIES)[1:],
                 lambda iq: _numpy_unwrap(iq)[1:],
                 parts=("confidence (random)", "valid (random)")),
+    KernelCheck("input_usable",
+                lambda rng, s: (np.where(rng.random((1, 1, s.h, s.w)) < 0.2, 0.0,
+                                         _iq_inputs(rng, s)[0]).astype(np.float32),),
+                lambda rt, iq: tof_ops.input_usable(rt, iq, FREQUENCIES),
+                lambda iq: np.any(iq != 0, axis=(0, 1))),
+    # the depth stage (unwrap="kde") on a noisy scene with a depth edge
+    KernelCheck("unwrap_hypotheses", lambda rng, s: _depth_scene(rng, s),
+                lambda rt, iq: (lambda hd, hr, a: (np.where(_apart(*depth_stage.hypotheses(
+                    iq, FREQUENCIES)[:2]), hd, 0.0), a))(
+                    *tof_ops.unwrap_hypotheses(rt, iq, FREQUENCIES)),
+                lambda iq: (lambda hd, hr, a: (np.where(_apart(hd, hr), hd, 0.0), a))(
+                    *depth_stage.hypotheses(iq, FREQUENCIES)),
+                parts=("depth", "amplitude")),
+    KernelCheck("unwrap_hypotheses", lambda rng, s: _depth_scene(rng, s),
+                lambda rt, iq: (tof_ops.unwrap_hypotheses(rt, iq, FREQUENCIES)[1][0],),
+                lambda iq: (depth_stage.hypotheses(iq, FREQUENCIES)[1][0],),
+                parts=("residual (1 cycle^2)",), scale=1.0),
+    KernelCheck("unwrap_kde", _hypotheses_inputs,
+                lambda rt, hd, hr, a: _kde_parts(*tof_ops.unwrap_kde(rt, hd, hr, a), _clear(
+                    *depth_stage.kde_vote(hd, hr, a)[:2])),
+                lambda hd, hr, a: (lambda d, m, r: _kde_parts(d, m, r, _clear(d, m)))(
+                    *depth_stage.kde_vote(hd, hr, a)),
+                parts=("depth", "margin", "residual")),
+    KernelCheck("depth_confidence", _vote_inputs,
+                lambda rt, d, m, r, a: _confidence_parts(d, m, r, a, *tof_ops.depth_confidence(
+                    rt, d, m, r, a, depth_stage.DEFAULT_CALIBRATION,
+                    depth_stage.DEFAULT_CALIBRATION.min_confidence)),
+                lambda d, m, r, a: _confidence_parts(d, m, r, a, *_numpy_confidence(d, m, r, a)),
+                parts=("depth (refined)", "confidence", "valid")),
 ]
 
 KERNEL_CHECKS = [*RESAMPLE_CHECKS, *CONV_CHECKS, *GLR_CHECKS, *GIGA_CHECKS, *TOF_CHECKS]
