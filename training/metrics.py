@@ -22,7 +22,8 @@ evaluated set (one ranking over the whole set, not a mean of per-frame values):
   Covered pixels rank by confidence (higher first; a method without one ranks all of them
   equal), uncovered ones last, so a method covering less than 95 % has no value (None);
 - the sparsification curve: the same MAE at coverage 100 %, 99 %, ..., 80 %.
-Ties (equal confidence; confidences are binned to 1/65535) share the boundary: the pixels
+Ties (equal confidence; confidences are binned in 65536 steps uniform in log-odds over
+[1e-7, 1 - 1e-7], so that confidences close to 1 keep their order) share the boundary: the pixels
 tied at the cut count with their mean error times the share of them the cut takes, the
 expected value over every order of the tied pixels.
 """
@@ -40,6 +41,7 @@ COVERAGE_METRICS = ("coverage", "outliers", "MAE_at_95", "MAE_valid", "RMSE_vali
 # coverage levels of the sparsification curve, 100 % down to 80 % in steps of 1 %
 SPARSIFICATION_COVERAGES = tuple(round(1.0 - 0.01 * i, 2) for i in range(21))
 CONFIDENCE_BINS = 65536
+CONFIDENCE_LOGIT_RANGE = float(np.log((1 - 1e-7) / 1e-7))   # +-16.1
 
 
 def clamp_prediction(pred):
@@ -180,8 +182,10 @@ class CoveragePool:
                 raise ValueError(f"confidence {c.shape} must have the ground truth's shape "
                                  f"{g.shape}")
             c = c[covered]
-            c = np.clip(np.where(np.isfinite(c), c, 0.0), 0.0, 1.0)
-            bin_index = np.rint(c * (self.bins - 1)).astype(np.int64)
+            c = np.clip(np.where(np.isfinite(c), c, 0.0), 1e-7, 1.0 - 1e-7)
+            z = np.log(c / (1.0 - c)) / CONFIDENCE_LOGIT_RANGE       # [-1, 1]
+            bin_index = np.clip(np.rint((z + 1.0) * 0.5 * (self.bins - 1)), 0,
+                                self.bins - 1).astype(np.int64)
         self.count += np.bincount(bin_index, minlength=self.bins)
         self.error += np.bincount(bin_index, weights=err, minlength=self.bins)
         self.gt_pixels += int(np.count_nonzero(scored))
