@@ -182,3 +182,38 @@ def sparsification_figure(panels: dict, path, title=None):
         fig.suptitle(title)
     _save(fig, path)
     plt.close(fig)
+
+
+def reliability_figure(rows_by_model: dict, path, title=None):
+    """Per model, the confidence deciles of calibration.reliability: left, the observed
+    outlier rate (|error| > 0.3 m) of each decile against its mean predicted outlier
+    probability 1 - confidence (a calibrated model lies on the diagonal); right, the outlier
+    rate and MAE per decile (lowest confidence first)."""
+    plt = _pyplot()
+    fig, (left, right) = plt.subplots(1, 2, figsize=(10.0, 3.8))
+    floor = 1e-6   # log axes: a decile without outliers is drawn at the floor
+    for model, rows in rows_by_model.items():
+        predicted = [max(1.0 - r["confidence"], floor) for r in rows]
+        observed = [max(r["outliers"], floor) for r in rows]
+        (line,) = left.plot(predicted, observed, marker="o", markersize=4, label=model)
+        right.plot(range(1, len(rows) + 1), observed, marker="o", markersize=4,
+                   color=line.get_color(), label=f"{model} outliers")
+        right.plot(range(1, len(rows) + 1), [r["MAE"] for r in rows], marker="s",
+                   markersize=3, linestyle="--", color=line.get_color(),
+                   label=f"{model} MAE (m)")
+    lo = floor
+    left.plot([lo, 1], [lo, 1], color="grey", linewidth=0.8)
+    left.set_xscale("log")
+    left.set_yscale("log")
+    left.set_xlabel("predicted outlier probability (1 - mean confidence)")
+    left.set_ylabel("observed outlier rate")
+    right.set_yscale("log")
+    right.set_xlabel("confidence decile (1 = least confident)")
+    right.set_ylabel(f"outlier rate / MAE (floor {floor:g})")
+    for ax in (left, right):
+        ax.grid(True, alpha=0.3)
+        ax.legend(fontsize=7)
+    if title:
+        fig.suptitle(title)
+    _save(fig, path)
+    plt.close(fig)

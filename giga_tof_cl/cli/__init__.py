@@ -20,6 +20,7 @@ from giga_tof_cl.errors import GigaTofError, InputError, Terminated
 # engine's own commands import no training code.
 COMMANDS = {
     "calibrate": "giga_tof_train.cli.calibrate:calibrate",
+    "reliability": "giga_tof_train.cli.calibrate:reliability",
     "import": "giga_tof_train.cli.importer:import_checkpoint",
     "devices": "giga_tof_cl.cli.devices:devices",
     "denoise": "giga_tof_cl.cli.denoise:denoise",

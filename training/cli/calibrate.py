@@ -59,3 +59,67 @@ def calibrate(model, data, out, every, reject, device, json_path):
                f"outliers {100 * report['outliers']:.4f} % (all pixels "
                f"{100 * report['outliers_all']:.4f} %), MAE {report['MAE_valid']:.4f} m, "
                f"RMSE {report['RMSE_valid']:.4f} m -> {out}")
+
+
+@click.command("reliability")
+@click.argument("data", type=click.Path(exists=True, file_okay=False, path_type=Path))
+@click.option("--model", "-m", "models", multiple=True,
+              help="Model name or file (repeatable) [the three shipped models].")
+@click.option("--every", type=int, default=1, show_default=True, help="Use every N-th frame.")
+@click.option("--device", default=None, help="OpenCL device (see `giga-tof devices`).")
+@click.option("--figure", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="Write the reliability plot (PNG) here.")
+@click.option("--json", "json_path", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="Write the decile rows as JSON.")
+def reliability(data, models, every, device, figure, json_path):
+    """Check the confidence calibration on held-out DATA: per confidence decile, the mean
+    confidence, the observed inlier and outlier (|error| > 0.3 m) rates and the MAE of the
+    delivered depth (every usable ground-truth-valid pixel, the threshold aside).
+    Calibrated: predicted ~ observed, and the outlier rate does not rise with confidence.
+
+    Example: giga-tof reliability data/dvtof-test/test --figure reliability.png
+    """
+    from giga_tof_train import calibration
+    from giga_tof_train.synth.dataset import find_sequences, load_sequence
+
+    from giga_tof_cl import Engine
+    from giga_tof_cl.errors import InputError
+    from giga_tof_cl.io import atomic_write
+    from giga_tof_cl.modelfile import shipped_models
+
+    if every < 1:
+        raise InputError(f"--every must be at least 1, got {every}")
+    models = models or tuple(shipped_models())
+    sequences = find_sequences(data)
+    table = {}
+    for model in models:
+        confs, errs = [], []
+        with Engine(model, device, min_confidence=0.0) as engine:
+            for seq in sequences:
+                frames, _ = load_sequence(seq)
+                engine.reset()
+                for t, frame in enumerate(frames):
+                    out = engine.denoise(frame)
+                    if t % every:
+                        continue
+                    gt = frame.channels["gt.depth"]
+                    keep = (gt > calibration.GT_MIN) & (gt < calibration.GT_MAX) & out["valid"]
+                    confs.append(out["confidence"][keep])
+                    errs.append(abs(out["depth"][keep] - gt[keep]))
+        import numpy as np
+
+        rows = calibration.reliability(np.concatenate(confs), np.concatenate(errs))
+        table[str(model)] = rows
+        click.echo(f"{model}: decile  confidence  outliers  MAE (m)")
+        for i, r in enumerate(rows, 1):
+            click.echo(f"  {i:2d}  {r['confidence']:.6f}  {100 * r['outliers']:.4f} %  "
+                       f"{r['MAE']:.4f}")
+    if figure:
+        from giga_tof_train import figures
+
+        figures.reliability_figure(table, figure, title=f"confidence reliability on {data}")
+    if json_path:
+        import json
+
+        with atomic_write(json_path) as tmp:
+            tmp.write_text(json.dumps(table, indent=1))
