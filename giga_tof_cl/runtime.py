@@ -157,6 +157,8 @@ class DeviceInfo:
     fp64: bool
     opencl_c_version: str
     driver_version: str
+    vendor: str = ""
+    kind: str = ""      # device_kind: GPU, CPU, accelerator, other or software
 
     def as_dict(self):
         return asdict(self)
@@ -184,6 +186,8 @@ def _describe(pi: int, di: int, platform, device) -> DeviceInfo:
         fp64="cl_khr_fp64" in ext,
         opencl_c_version=device.opencl_c_version.strip(),
         driver_version=device.driver_version.strip(),
+        vendor=device.vendor.strip(),
+        kind=device_kind(platform, device),
     )
 
 
@@ -204,33 +208,73 @@ def list_devices() -> list[DeviceInfo]:
     return [_describe(*entry) for entry in _all_devices()]
 
 
-def select_device(spec: str | None = None):
-    """`spec`: "P:D" indices or a case-insensitive substring of platform or device name;
-    None falls back to $GIGA_TOF_DEVICE, then the first GPU, then the first CPU."""
+# -- the default device -----------------------------------------------------------------------
+# Simulators, emulators and software renderers present themselves as ordinary devices
+# (Oclgrind as a GPU, CPU and accelerator at once, Mesa's llvmpipe through rusticl as a CPU,
+# Intel's FPGA emulator as an accelerator) and run the engine 100-1000x slower than the
+# hardware beside them: they are the default only where nothing else exists, or by name.
+SOFTWARE_NAMES = ("oclgrind", "llvmpipe", "softpipe", "lavapipe", "swiftshader", "emulat",
+                  "simulat")
+KIND_ORDER = ("GPU", "CPU", "accelerator", "other", "software")
+_DEFAULT_REASONS = {
+    "GPU": "the first hardware GPU",
+    "CPU": "no hardware GPU: the first CPU",
+    "accelerator": "no GPU or CPU: the first accelerator",
+    "other": "no GPU, CPU or accelerator: the first device",
+    "software": "only simulators or software renderers are installed: the first of them",
+}
+
+
+def device_kind(platform, device) -> str:
+    """GPU, CPU, accelerator or other (CL_DEVICE_TYPE) for hardware; software for a simulator,
+    emulator or software renderer (by platform, device or vendor name, or a device that
+    claims more than one of the GPU, CPU and accelerator types, as no hardware does)."""
     cl = _cl()
+    names = " ".join((platform.name, platform.vendor, device.name, device.vendor)).lower()
+    bits = device.type
+    types = [flag for flag in (cl.device_type.GPU, cl.device_type.CPU,
+                               cl.device_type.ACCELERATOR) if bits & flag]
+    if any(word in names for word in SOFTWARE_NAMES) or len(types) > 1:
+        return "software"
+    if bits & cl.device_type.GPU:
+        return "GPU"
+    if bits & cl.device_type.CPU:
+        return "CPU"
+    return "accelerator" if bits & cl.device_type.ACCELERATOR else "other"
+
+
+def choose_device(spec: str | None = None):
+    """((platform index, device index, platform, device), why) for `spec`: "P:D" indices or
+    a case-insensitive substring of platform or device name (the first match); None falls
+    back to $GIGA_TOF_DEVICE, then the first device of the best kind in KIND_ORDER (hardware
+    GPUs, then CPUs, accelerators, others; simulators and software renderers last)."""
     source = ""
     if spec is None and os.environ.get("GIGA_TOF_DEVICE"):
         spec, source = os.environ["GIGA_TOF_DEVICE"], " (from GIGA_TOF_DEVICE)"
     entries = _all_devices()
     if spec is None:
-        for wanted in (cl.device_type.GPU, cl.device_type.CPU):
-            for _, _, _, d in entries:
-                if d.type & wanted:
-                    return d
-        return entries[0][3]
+        kinds = [device_kind(p, d) for _, _, p, d in entries]
+        best = min(range(len(entries)), key=lambda i: (KIND_ORDER.index(kinds[i]), i))
+        return entries[best], _DEFAULT_REASONS[kinds[best]]
     spec = spec.strip()
+    why = f"named by GIGA_TOF_DEVICE={spec}" if source else f"named by '{spec}'"
     if ":" in spec and all(part.isdigit() for part in spec.split(":", 1)):
         pi, di = (int(x) for x in spec.split(":", 1))
-        for p_i, d_i, _, d in entries:
-            if (p_i, d_i) == (pi, di):
-                return d
+        for entry in entries:
+            if entry[:2] == (pi, di):
+                return entry, why
     else:
         needle = spec.lower()
-        for _, _, p, d in entries:
-            if needle in d.name.lower() or needle in p.name.lower():
-                return d
+        for entry in entries:
+            if needle in entry[3].name.lower() or needle in entry[2].name.lower():
+                return entry, why
     known = ", ".join(f"{pi}:{di} {d.name.strip()}" for pi, di, _, d in entries)
     raise DeviceError(f"no OpenCL device matches '{spec}'{source} (available: {known})")
+
+
+def select_device(spec: str | None = None):
+    """The device choose_device picks for `spec`."""
+    return choose_device(spec)[0][3]
 
 
 def cache_dir() -> Path:
