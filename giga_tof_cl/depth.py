@@ -68,7 +68,7 @@ class Calibration:
                 "bias": float(self.bias), "min_confidence": float(self.min_confidence)}
 
     @classmethod
-    def from_metadata(cls, meta) -> "Calibration":
+    def from_metadata(cls, meta) -> Calibration:
         if not isinstance(meta, dict):
             raise ModelFileError("model metadata 'confidence' must be a JSON object")
         if meta.get("features") != list(FEATURES):

@@ -107,8 +107,11 @@ def frame_result(den, depth, confidence, valid, amplitude, bad) -> dict:
             "iq": den}
 
 
+DEFAULT_DEPTH_SETTINGS = depth.DepthSettings()
+
+
 def denoise_frame(denoise_iq, frame, input_space: dict,
-                  settings: depth.DepthSettings = depth.DepthSettings(),
+                  settings: depth.DepthSettings = DEFAULT_DEPTH_SETTINGS,
                   calibration: depth.Calibration = depth.DEFAULT_CALIBRATION) -> dict:
     """Sensor-space Frame -> dict(depth, amplitude, valid, confidence, iq) through a
     network-space `denoise_iq` ((F, 2, H, W) -> same), on the host (numpy; the torch

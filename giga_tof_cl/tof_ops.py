@@ -16,9 +16,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from giga_tof_cl import depth as depth_model
-from giga_tof_cl import tof
+from giga_tof_cl import ops, tof
 from giga_tof_cl.errors import InputError
-from giga_tof_cl import ops
 from giga_tof_cl.ops import Launch, divisor_at_most, f32, i32, run_numpy
 
 SOURCE = "tof.cl"

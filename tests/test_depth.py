@@ -79,9 +79,9 @@ def test_trusted_depth_on_noisy_scene_beats_per_pixel_unwrapping():
     d_kde, conf, valid, _ = depth.trusted_depth(iq, DVTOF, depth.DepthSettings(min_confidence=0.0))
     d_px, _, valid_px, _ = depth.trusted_depth(iq, DVTOF, depth.DepthSettings(unwrap="pixel"))
     assert valid.all() and valid_px.all()
-    wrap_errors = lambda d: int(np.sum(np.abs(d - truth) > 0.5))  # noqa: E731
-    assert wrap_errors(d_px) > 0
-    assert wrap_errors(d_kde) < wrap_errors(d_px)
+    px_errors = int(np.sum(np.abs(d_px - truth) > 0.5))
+    assert px_errors > 0
+    assert int(np.sum(np.abs(d_kde - truth) > 0.5)) < px_errors
     assert np.all((conf >= 0) & (conf <= 1))
 
 

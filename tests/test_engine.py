@@ -168,7 +168,7 @@ def test_device_depth_stage_equals_host_path(rt, models, unwrap):
     network) agree on depth, confidence, validity and amplitude, in both unwrap modes."""
     rng = np.random.default_rng(6)
     freqs = tof.PRESETS["dvtof"].frequencies_hz
-    y, x = np.mgrid[0:17, 0:30]
+    x = np.arange(30)[None, :] * np.ones((17, 1))
     true_depth = 1.0 + 0.1 * x + np.where(x > 15, 2.0, 0.0)
     iq = np.stack([np.stack(tof.depth_amplitude_to_iq(true_depth, 600.0, f)) for f in freqs])
     iq = (iq + 60 * rng.standard_normal(iq.shape)).astype(np.float32)
@@ -190,9 +190,8 @@ def test_device_depth_stage_equals_host_path(rt, models, unwrap):
 
 
 def test_denoise_takes_a_frame_and_depth_options_are_checked(rt, models):
-    with Engine(models["glrun"][1], device=rt) as engine:
-        with pytest.raises(InputError, match="Frame"):
-            engine.denoise(np.zeros((3, 2, 8, 8), np.float32))
+    with Engine(models["glrun"][1], device=rt) as engine, pytest.raises(InputError, match="Frame"):
+        engine.denoise(np.zeros((3, 2, 8, 8), np.float32))
     with pytest.raises(InputError, match="unwrapping method"):
         Engine(models["glrun"][1], device=rt, unwrap="nearest")
     with pytest.raises(InputError, match="min_confidence"):

@@ -12,8 +12,12 @@ import torch
 from giga_tof_train import load_model
 
 from giga_tof_cl import depth
-from giga_tof_cl.engine import (check_network_iq, check_stream_shape, denoise_frame,
-                                model_calibration)
+from giga_tof_cl.engine import (
+    check_network_iq,
+    check_stream_shape,
+    denoise_frame,
+    model_calibration,
+)
 from giga_tof_cl.modelfile import DEFAULT_MODEL, resolve_model
 
 

@@ -754,8 +754,30 @@ def _clear(d, margin):
     return margin > 1e-4
 
 
+def _numpy_hypotheses(iq):
+    """depth where the two hypotheses are apart, amplitude."""
+    hd, hr, a = depth_stage.hypotheses(iq, FREQUENCIES)
+    return np.where(_apart(hd, hr), hd, 0.0), a
+
+
+def _engine_hypotheses(rt, iq):
+    hd, _, a = tof_ops.unwrap_hypotheses(rt, iq, FREQUENCIES)
+    return np.where(_apart(*depth_stage.hypotheses(iq, FREQUENCIES)[:2]), hd, 0.0), a
+
+
 def _kde_parts(d, margin, residual, keep):
     return np.where(keep, d, 0.0), margin, np.where(keep, residual, 0.0)
+
+
+def _numpy_vote(hd, hr, a):
+    """depth, margin, residual where the vote is clear."""
+    d, margin, residual = depth_stage.kde_vote(hd, hr, a)
+    return _kde_parts(d, margin, residual, _clear(d, margin))
+
+
+def _engine_vote(rt, hd, hr, a):
+    return _kde_parts(*tof_ops.unwrap_kde(rt, hd, hr, a),
+                      _clear(*depth_stage.kde_vote(hd, hr, a)[:2]))
 
 
 def _confidence_parts(kde_depth, margin, residual, amplitude, depth_out, conf, valid):
@@ -800,22 +822,13 @@ TOF_CHECKS = [
                 lambda rt, iq: tof_ops.input_usable(rt, iq, FREQUENCIES),
                 lambda iq: np.any(iq != 0, axis=(0, 1))),
     # the depth stage (unwrap="kde") on a noisy scene with a depth edge
-    KernelCheck("unwrap_hypotheses", lambda rng, s: _depth_scene(rng, s),
-                lambda rt, iq: (lambda hd, hr, a: (np.where(_apart(*depth_stage.hypotheses(
-                    iq, FREQUENCIES)[:2]), hd, 0.0), a))(
-                    *tof_ops.unwrap_hypotheses(rt, iq, FREQUENCIES)),
-                lambda iq: (lambda hd, hr, a: (np.where(_apart(hd, hr), hd, 0.0), a))(
-                    *depth_stage.hypotheses(iq, FREQUENCIES)),
+    KernelCheck("unwrap_hypotheses", _depth_scene, _engine_hypotheses, _numpy_hypotheses,
                 parts=("depth", "amplitude")),
-    KernelCheck("unwrap_hypotheses", lambda rng, s: _depth_scene(rng, s),
+    KernelCheck("unwrap_hypotheses", _depth_scene,
                 lambda rt, iq: (tof_ops.unwrap_hypotheses(rt, iq, FREQUENCIES)[1][0],),
                 lambda iq: (depth_stage.hypotheses(iq, FREQUENCIES)[1][0],),
                 parts=("residual (1 cycle^2)",), scale=1.0),
-    KernelCheck("unwrap_kde", _hypotheses_inputs,
-                lambda rt, hd, hr, a: _kde_parts(*tof_ops.unwrap_kde(rt, hd, hr, a), _clear(
-                    *depth_stage.kde_vote(hd, hr, a)[:2])),
-                lambda hd, hr, a: (lambda d, m, r: _kde_parts(d, m, r, _clear(d, m)))(
-                    *depth_stage.kde_vote(hd, hr, a)),
+    KernelCheck("unwrap_kde", _hypotheses_inputs, _engine_vote, _numpy_vote,
                 parts=("depth", "margin", "residual")),
     KernelCheck("depth_confidence", _vote_inputs,
                 lambda rt, d, m, r, a: _confidence_parts(d, m, r, a, *tof_ops.depth_confidence(
