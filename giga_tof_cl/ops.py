@@ -14,9 +14,13 @@ Layouts (one for the convs, one for everything else; kernels/common.h):
 """
 from __future__ import annotations
 
+import os
+import weakref
 from dataclasses import dataclass
 
 import numpy as np
+
+from giga_tof_cl.errors import InputError
 
 # The conv's last x tile may read up to XT - 1 pixels past the last row of a BLK tensor
 # (kernels/conv.cl); every BLK buffer carries this many pixels of zero slack at its end.
@@ -42,8 +46,11 @@ def _launch(rt, filename, name, args, global_size, local_size, defines=None, wor
     if label:
         k.name = label
     k.set_args(*args)
-    return Launch(k, tuple(int(g) for g in global_size),
-                  None if local_size is None else tuple(int(v) for v in local_size), work)
+    global_size = tuple(int(g) for g in global_size)
+    if local_size is not None:
+        local_size = fit_local_size(global_size, tuple(int(v) for v in local_size),
+                                    *work_group_limits(rt, k, (filename, name, defines)))
+    return Launch(k, global_size, local_size, work)
 
 
 def divisor_at_most(n: int, cap: int) -> int:
@@ -52,6 +59,51 @@ def divisor_at_most(n: int, cap: int) -> int:
         if n % d == 0:
             return d
     return 1
+
+
+# GIGA_TOF_MAX_WORK_GROUP caps every kernel's work-group size below what the driver
+# reports (a driver that reports more than it runs; tests of the fitting below).
+MAX_WORK_GROUP_ENV = "GIGA_TOF_MAX_WORK_GROUP"
+_WORK_GROUP_LIMITS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()   # rt -> {key: limits}
+
+
+def work_group_limits(rt, kernel, key) -> tuple[int, tuple[int, ...]]:
+    """(most work-items in one group, most along each dimension) for `kernel` on rt's
+    device: the kernel's CL_KERNEL_WORK_GROUP_SIZE (drivers lower it for kernels that use
+    many registers: rusticl reports 32 for every kernel here), the device's
+    max_work_group_size and max_work_item_sizes, and GIGA_TOF_MAX_WORK_GROUP. The driver's
+    figures are queried once per `key` (filename, kernel name, defines: one program)."""
+    cache = _WORK_GROUP_LIMITS.setdefault(rt, {})
+    key = (key[0], key[1], tuple(sorted((key[2] or {}).items())))
+    if key not in cache:
+        cl, device = rt.cl, rt.device
+        cache[key] = (min(int(kernel.get_work_group_info(
+                          cl.kernel_work_group_info.WORK_GROUP_SIZE, device)),
+                          int(device.max_work_group_size)),
+                      tuple(int(v) for v in device.max_work_item_sizes))
+    limit, item_sizes = cache[key]
+    cap = os.environ.get(MAX_WORK_GROUP_ENV, "").strip()
+    if cap:
+        if not cap.isdigit() or int(cap) < 1:
+            raise InputError(f"{MAX_WORK_GROUP_ENV}={cap!r} is not a positive integer")
+        limit = min(limit, int(cap))
+    return max(limit, 1), item_sizes
+
+
+def fit_local_size(global_size: tuple, local_size: tuple, limit: int,
+                   item_sizes: tuple = ()) -> tuple:
+    """`local_size` made legal for a kernel: each dimension a divisor of the global size
+    within the device's item size, the product at most `limit`, the highest dimensions
+    given up first (x, dimension 0, is the one PoCL vectorises and the rows are read
+    along)."""
+    local = [divisor_at_most(g, min(v, item_sizes[d] if d < len(item_sizes) else v))
+             for d, (g, v) in enumerate(zip(global_size, local_size))]
+    for d in reversed(range(len(local))):
+        others = int(np.prod(local[:d] + local[d + 1:]))
+        if others * local[d] <= limit:
+            break
+        local[d] = divisor_at_most(global_size[d], max(1, limit // others))
+    return tuple(local)
 
 
 def local_2d(width: int, height: int, items: int = 256) -> tuple[int, int, int]:
