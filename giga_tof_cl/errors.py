@@ -42,24 +42,54 @@ class Terminated(BaseException):
         return signal.Signals(self.signum).name
 
 
+_deferring = 0          # > 0 inside signals_deferred()
+_pending: list = []     # the exception a signal raised while deferred
+
+
 @contextlib.contextmanager
 def signals_as_exceptions():
-    """While the block runs, SIGTERM and SIGHUP raise Terminated in the main thread (only
-    the first: a second signal during the cleanup is ignored). Outside the main thread
-    (where Python cannot set handlers) it changes nothing."""
+    """While the block runs, SIGTERM and SIGHUP raise Terminated and SIGINT raises
+    KeyboardInterrupt in the main thread, at once or, inside `signals_deferred`, when
+    that section ends. Only the first signal counts: once one has fired, later ones are
+    ignored, during the cleanup and after it (the process is on its way out). Outside the
+    main thread (where Python cannot set handlers) it changes nothing."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
     fired = []
 
     def handler(signum, _frame):
-        if not fired:
-            fired.append(signum)
-            raise Terminated(signum)
+        if fired:
+            return
+        fired.append(signum)
+        for s in watched:     # SIG_IGN, not a Python handler: it holds during interpreter exit
+            signal.signal(s, signal.SIG_IGN)
+        error = KeyboardInterrupt() if signum == signal.SIGINT else Terminated(signum)
+        if _deferring:
+            _pending.append(error)
+        else:
+            raise error
 
-    previous = {s: signal.signal(s, handler) for s in (signal.SIGTERM, signal.SIGHUP)}
+    watched = (signal.SIGTERM, signal.SIGHUP, signal.SIGINT)
+    previous = {s: signal.signal(s, handler) for s in watched}
     try:
         yield
     finally:
-        for s, h in previous.items():
-            signal.signal(s, h)
+        if not fired:
+            for s, h in previous.items():
+                signal.signal(s, h)
+
+
+@contextlib.contextmanager
+def signals_deferred():
+    """A section that a signal must not cut in two (third-party code half-way through
+    creating an object, a kernel build): a signal that arrives inside it (under
+    `signals_as_exceptions`) raises its exception when the section ends."""
+    global _deferring
+    _deferring += 1
+    try:
+        yield
+    finally:
+        _deferring -= 1
+        if not _deferring and _pending:
+            raise _pending.pop()

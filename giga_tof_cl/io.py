@@ -585,6 +585,8 @@ def _frame_iq(iq, where) -> np.ndarray:
         raise InputError(f"{where}: I/Q array has shape {iq.shape}; expected (F, 2, H, W)")
     if iq.dtype.kind not in "fiu":
         raise InputError(f"{where}: I/Q array must be numeric, got dtype {iq.dtype}")
+    if 0 in iq.shape:
+        raise InputError(f"{where}: I/Q array has an empty dimension: shape {iq.shape}")
     return iq
 
 

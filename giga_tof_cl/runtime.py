@@ -13,16 +13,18 @@ import re
 import resource
 import secrets
 import shutil
+import stat
 import struct
 import sys
 import tempfile
+import warnings
 from dataclasses import asdict, dataclass
 from importlib import resources
 from pathlib import Path
 
 import numpy as np
 
-from giga_tof_cl.errors import DeviceError, InputError
+from giga_tof_cl.errors import DeviceError, InputError, signals_deferred
 
 log = logging.getLogger(__name__)
 
@@ -291,6 +293,7 @@ def cache_dir() -> Path:
 # whole and ours: magic, format version, the cache key it was written under (an entry
 # copied over another name does not match), the payload length and its SHA-256.
 CACHE_MAGIC = b"GTCLBIN\0"
+MAX_CACHE_ENTRY = 1 << 30      # program binaries are a few MB
 CACHE_VERSION = 1
 _HEADER = struct.Struct("<8sI32sQ32s")    # magic, version, key, payload length, sha256
 _CACHE_TEMP = re.compile(r"^\.[0-9a-f]{64}\.tmp-(\d+)-[0-9a-f]{8}$")
@@ -332,6 +335,20 @@ def _pid_alive(pid: int) -> bool:
     return True
 
 
+@contextlib.contextmanager
+def _compiler_output(filename: str):
+    """pyopencl warns (on stderr) whenever a build log is not empty, which compilers fill
+    with remarks on a successful build too: those go to the debug log, not the user."""
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        yield
+    for w in caught:
+        if type(w.message).__name__ == "CompilerWarning":
+            log.debug("compiler output for %s: %s", filename, w.message)
+        else:
+            warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
+
+
 class BinaryCache:
     """The on-disk program binary cache of one folder. Entries are written atomically (a
     temporary file in the folder, then os.replace) and validated on read. A folder that
@@ -354,7 +371,13 @@ class BinaryCache:
         if not self.enabled:
             return None
         try:
-            raw = self.path(key).read_bytes()
+            with open(self.path(key), "rb") as fh:
+                info = os.fstat(fh.fileno())
+                # a regular file of a plausible size only (a link to /dev/zero never ends)
+                if not stat.S_ISREG(info.st_mode) or info.st_size > MAX_CACHE_ENTRY:
+                    log.debug("kernel cache entry %s is not a plausible file", key[:12])
+                    return None
+                raw = fh.read(info.st_size)
         except OSError:        # missing (the usual miss) or unreadable: rebuild
             return None
         return unpack_cache_entry(key, raw)
@@ -507,7 +530,8 @@ class Runtime:
         key = (filename, tuple(sorted((defines or {}).items())))
         prog = self._programs.get(key)
         if prog is None:
-            prog = self._build(filename, _options(defines))
+            with signals_deferred():    # a signal waits for the build (and cache write)
+                prog = self._build(filename, _options(defines))
             self._programs[key] = prog
         return prog
 
@@ -520,14 +544,16 @@ class Runtime:
         if binary is not None:
             try:
                 prog = cl.Program(self.ctx, [self.device], [binary])
-                prog.build(options=options)
+                with _compiler_output(filename):
+                    prog.build(options=options)
                 self.cache_hits += 1
                 return prog
             except cl.Error as e:  # a whole entry this driver no longer takes: rebuild
                 log.debug("kernel cache entry %s refused by the driver (%s); rebuilding",
                           key[:12], e)
         try:
-            prog = cl.Program(self.ctx, source).build(options=options, cache_dir=False)
+            with _compiler_output(filename):
+                prog = cl.Program(self.ctx, source).build(options=options, cache_dir=False)
         except cl.Error as e:  # pyopencl's message carries the compiler's build log
             raise DeviceError(f"kernel build failed for {filename} on {self.device.name.strip()} "
                               f"(options {' '.join(options)}):\n{str(e).strip()}") from None
@@ -546,13 +572,15 @@ class Runtime:
         key = (filename, name, tuple(sorted((defines or {}).items())))
         k = self._kernels.get(key)
         if k is None:
-            k = Kernel(self, getattr(self.program(filename, defines), name), name)
+            with signals_deferred():    # pyopencl builds its own objects and caches here
+                k = Kernel(self, getattr(self.program(filename, defines), name), name)
             self._kernels[key] = k
         return k
 
     def new_kernel(self, filename: str, name: str, defines: dict | None = None):
         """A Kernel object of one's own (for callers that set arguments once and reuse)."""
-        return Kernel(self, self.cl.Kernel(self.program(filename, defines), name), name)
+        with signals_deferred():
+            return Kernel(self, self.cl.Kernel(self.program(filename, defines), name), name)
 
     # -- buffers ---------------------------------------------------------------------
     def alloc(self, nbytes: int, zero: bool = False):

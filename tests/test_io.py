@@ -414,3 +414,11 @@ def test_result_exr_holds_the_result_channels_and_frequencies(tmp_path):
     np.testing.assert_array_equal(channels["valid"], result["valid"].astype(np.float32))
     np.testing.assert_array_equal(channels["den.f1.Q"], result["iq"][1, 1])
     assert attrs == {"frequencies_hz": "40000000.0,60000000.0", "note": "x"}
+
+
+@pytest.mark.parametrize("shape", [(3, 2, 0, 4), (3, 2, 4, 0), (0, 2, 4, 4)])
+def test_frame_with_an_empty_dimension_is_an_input_error(tmp_path, shape):
+    np.savez(tmp_path / "e.npz", iq=np.ones(shape, np.float32),
+             frequencies_hz=np.arange(1, shape[0] + 1) * 1e7)
+    with pytest.raises(InputError, match="empty dimension"):
+        io.read_frame(tmp_path / "e.npz")

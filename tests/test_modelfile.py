@@ -210,7 +210,28 @@ def test_constant_ranges_hold_the_release_values_and_scale_bounds_the_network_ra
     assert MIN_INPUT_SCALE < RELEASE_INPUT["scale"] < MAX_INPUT_SCALE
     # the largest count the engine passes stays inside the network's range
     assert MAX_SENSOR_IQ * MAX_INPUT_SCALE <= MAX_NETWORK_IQ
-    assert np.float32(MIN_INPUT_SCALE) ** 2 >= np.finfo(np.float32).tiny
+
+
+@pytest.mark.parametrize("companding", ["sqrt", "none"])
+def test_input_scales_at_the_bounds_give_finite_results(tmp_path, rt, companding):
+    """A scale that passes the check gives finite results; 1e-15 (refused) gave NaN
+    amplitudes and an all-invalid frame."""
+    from giga_tof_cl import io
+    from giga_tof_cl.engine import Engine
+    from giga_tof_cl.modelfile import MAX_INPUT_SCALE, MIN_INPUT_SCALE
+
+    tensors, meta = load_model("giga-tof-dvtof")
+    rng = np.random.default_rng(0)
+    frame = io.Frame((300 * rng.standard_normal((3, 2, 16, 24)) + 500).astype(np.float32),
+                     (40e6, 100e6 / 3.3, 100e6 / 1.7))
+    for scale in (MIN_INPUT_SCALE, MAX_INPUT_SCALE):
+        meta["input"] = {"scale": scale, "companding": companding}
+        path = save_model(tmp_path / "m.safetensors", tensors, meta)
+        with Engine(path, device=rt) as engine:
+            result = engine.denoise(frame)
+        for name, a in result.items():
+            assert np.all(np.isfinite(a)), (scale, name)
+        assert result["valid"].mean() > 0.5, scale
 
 
 def test_deeply_nested_metadata_is_a_model_file_error(tmp_path):

@@ -594,6 +594,17 @@ def test_messages_of_bad_paths_name_no_python_types(tmp_path, models):
     assert_plain_line(code, err, "a-file is a file")
     code, _, err = cli("denoise", tmp_path / "f.exr", "-o", "/proc/giga-tof-x", "--model", glrun)
     assert_plain_line(code, err, "/proc/giga-tof-x")
+    code, _, err = cli("denoise", tmp_path / "f.exr", "-o", tmp_path / "a-file" / "sub",
+                       "--model", glrun)
+    assert_plain_line(code, err, "a-file is a file")
+    (tmp_path / "dangling").symlink_to(tmp_path / "nowhere")
+    code, _, err = cli("denoise", tmp_path / "f.exr", "-o", tmp_path / "dangling", "--model", glrun)
+    assert_plain_line(code, err, "dangling is a broken symbolic link")
+    np.save(tmp_path / "scalar.npy", np.float32(1))
+    code, _, err = cli("denoise", tmp_path / "scalar.npy", "-o", tmp_path / "o2", "--model",
+                       models["giga-tof"].path)
+    assert_plain_line(code, err, "scalar.npy", "has shape ()")
+    assert not (tmp_path / "o1").exists() and not (tmp_path / "o2").exists()
 
 
 @pytest.mark.parametrize("suffix", [".exr", ".npy"])
@@ -775,6 +786,57 @@ def test_signal_leaves_no_partial_file_and_resume_completes(tmp_path, models, si
     rc, out_text, _ = cli("denoise", seq, "-o", out, "--model", model, "--resume")
     assert rc == 0 and "nothing to do" in out_text
     assert {p: p.stat().st_mtime_ns for p in out.iterdir()} == before
+
+
+def test_repeated_sigterm_still_ends_cleanly(tmp_path, models):
+    """A second and third SIGTERM during the cleanup (or the interpreter's exit) killed
+    the process: after the first, they are ignored."""
+    seq, _ = _stream_folder(tmp_path, "exr", 40)
+    out = tmp_path / "out"
+    proc = subprocess.Popen([sys.executable, "-m", "giga_tof_cl", "-q", "denoise", str(seq),
+                             "-o", str(out), "--model", str(models["giga-tof"].path)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        while not list(out.glob("f*.exr")):
+            assert proc.poll() is None, proc.communicate()[1]
+            time.sleep(0.01)
+        for pause in (0.02, 0.05, 0.2):
+            proc.send_signal(signal.SIGTERM)
+            time.sleep(pause)
+        _, err = proc.communicate(timeout=600)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 143, err
+    assert err.strip().splitlines() == ["error: interrupted (SIGTERM)"]
+    assert [p.name for p in out.iterdir() if p.name.startswith(".")] in ([], [RECORD_NAME])
+
+
+def test_sigterm_during_a_cold_kernel_build_is_one_line_and_removes_the_folder(tmp_path):
+    """The signal waits for the build in progress (third-party code cut in two printed
+    'Exception ignored ...' tracebacks); nothing was written, so the folder goes too."""
+    np.save(tmp_path / "x.npy", np.zeros((2, 16, 16), np.float32))
+    cache = tmp_path / "cache"
+    env = {**os.environ, "GIGA_TOF_CACHE_DIR": str(cache),
+           "POCL_CACHE_DIR": str(tmp_path / "pocl"), "XDG_CACHE_HOME": str(tmp_path / "xdg")}
+    out = tmp_path / "out"
+    proc = subprocess.Popen([sys.executable, "-m", "giga_tof_cl", "-q", "denoise",
+                             str(tmp_path / "x.npy"), "-o", str(out), "--model",
+                             "giga-tof-dvtof"], env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        while not list(cache.glob("*.bin")):          # the first program is built
+            assert proc.poll() is None, proc.communicate()[1]
+            time.sleep(0.01)
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=600)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 143, err
+    assert err.strip().splitlines() == ["error: interrupted (SIGTERM)"], err
+    assert not out.exists()
+    assert not [p for p in cache.iterdir() if p.name.startswith(".")]
 
 
 def test_synth_dataset_sigterm_leaves_no_partial_folder(tmp_path):

@@ -362,3 +362,26 @@ def test_address_space_limit_refuses_a_huge_frame_in_one_line(tmp_path):
     assert p.returncode == 1, p.stderr
     lines = p.stderr.strip().splitlines()
     assert len(lines) == 1 and "not enough memory" in lines[0] and "ulimit -v" in lines[0]
+
+
+def test_cache_entry_that_is_not_a_regular_file_is_rebuilt(probe_kernel):
+    """A link to /dev/zero would be read forever (the adversarial pass was killed for
+    memory); a folder in an entry's place cannot be read at all."""
+    Runtime().program(PROBE, {"FACTOR": 2.0})
+    entry = _only_entry(probe_kernel / "cache")
+    entry.unlink()
+    entry.symlink_to("/dev/zero")
+    t0 = time.perf_counter()
+    rt = Runtime()
+    rt.program(PROBE, {"FACTOR": 2.0})
+    assert rt.cache_misses == 1 and time.perf_counter() - t0 < 60
+
+
+def test_compiler_remarks_on_a_successful_build_do_not_reach_the_user(probe_kernel):
+    """pyopencl warns whenever a build log is not empty; an out-of-range float define makes
+    the compiler remark on it, and the program still builds."""
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        Runtime().program(PROBE, {"FACTOR": 1e-300})

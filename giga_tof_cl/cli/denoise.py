@@ -87,9 +87,12 @@ def read_input(path: Path, flat_dtype: str):
     return io.read_frame(path, flat_dtype=flat_dtype)
 
 
-def frame_shape(data) -> tuple:
-    """(frequencies, H, W) of a network-space array or a sensor-space Frame."""
+def frame_shape(data) -> tuple | None:
+    """(frequencies, H, W) of a network-space array or a sensor-space Frame; None for an
+    array of another rank (the engine says what is wrong with it)."""
     if isinstance(data, np.ndarray):
+        if data.ndim not in (3, 4):
+            return None
         return (1 if data.ndim == 3 else data.shape[0],) + tuple(data.shape[-2:])
     return (data.iq.shape[0],) + tuple(data.iq.shape[2:])
 
@@ -151,6 +154,9 @@ def make_output_folder(outdir: Path) -> list[Path]:
     for folder in (outdir, *outdir.parents):
         if folder.is_dir():
             break
+        if os.path.lexists(folder):
+            what = "a broken symbolic link" if folder.is_symlink() else "a file"
+            raise OutputError(f"cannot create the output folder {outdir}: {folder} is {what}")
         missing.append(folder)
     created = []
     try:
@@ -186,7 +192,8 @@ class OutputLock:
             try:
                 fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
             except OSError as e:
-                raise OutputError(f"cannot write in {self.folder}: {_reason(e)}") from None
+                where = self.folder if e.errno in (errno.EROFS, errno.EACCES) else self.path
+                raise OutputError(f"cannot write in {where}: {_reason(e)}") from None
             try:
                 fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
             except OSError as e:
@@ -374,7 +381,8 @@ def _denoise_locked(files, outputs, outdir, model, device, backend, resume, over
 
     def run(i, data):
         shape = frame_shape(data)
-        if engine.streaming and stream["shape"] not in (None, shape):
+        if engine.streaming and None not in (shape, stream["shape"]) and \
+                shape != stream["shape"]:
             raise InputError(f"frames of different sizes in one sequence: "
                              f"{describe_shape(shape)} here, {describe_shape(stream['shape'])} "
                              f"in {stream['file'].name} before it; a {engine.architecture} "
