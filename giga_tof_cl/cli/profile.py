@@ -17,6 +17,11 @@ def parse_size(text: str) -> tuple[int, int]:
     return w, h
 
 
+def _ms(value: float) -> str:
+    """Milliseconds with 2 decimals, or 3 significant digits below 0.1 ms (never "0.00")."""
+    return f"{value:.2f}" if value >= 0.1 else f"{value:.3g}"
+
+
 @click.command()
 @click.option("--model", "-m", default=None, help="Model file or shipped name (default: the default model).")
 @click.option("--device", "-d", default=None, help="OpenCL device: 'P:D' or a name substring.")
@@ -45,9 +50,11 @@ def profile(model, device, size, frames, json_path, trace, plot):
     for i in range(3):  # warm-up: kernels built, buffers allocated, stream state primed
         engine.denoise_iq(stream[i % 4])
     with Profiler(engine.rt) as prof:
-        for i in range(frames):
+        i = 0
+        while len(prof.frame_wall_s) < frames:   # a frame with unusable timestamps is redone
             engine.denoise_iq(stream[i % 4])
             prof.frame_done()
+            i += 1
     report = prof.report()
     report.update(model=str(engine.model_name), architecture=engine.architecture, size=size,
                   device=engine.rt.device.name.strip(),
@@ -59,8 +66,16 @@ def profile(model, device, size, frames, json_path, trace, plot):
         prof.write_chrome_trace(trace)
     if plot:
         prof.plot(plot)
+    if report["note"]:
+        click.echo(f"note: {report['note']}", err=True)
+    if report["device_ms"] is None:
+        click.echo(f"{report['architecture']} {size} on {report['device']}: "
+                   f"{report['frame_ms']:.2f} ms/frame wall, no kernel times "
+                   f"({report['device_memory_mb']:.1f} MiB device memory)")
+        return
+    timed = "device" if report["timing"] == "events" else "in kernels (host-timed)"
     click.echo(f"{report['architecture']} {size} on {report['device']}: "
-               f"{report['frame_ms']:.2f} ms/frame wall, {report['device_ms']:.2f} ms device, "
+               f"{report['frame_ms']:.2f} ms/frame wall, {_ms(report['device_ms'])} ms {timed}, "
                f"{report['host_overhead_ms']:.2f} ms host overhead, "
                f"{report['device_memory_mb']:.1f} MiB device memory")
     click.echo(f"{'kernel':32s} {'launches':>8s} {'ms/frame':>9s} {'mean us':>9s} "
