@@ -198,3 +198,73 @@ def test_eval_passes_unwrap_and_min_confidence_to_the_engine(data, tmp_path, mod
     assert coverage["pixel", "0"] > 0
     res = run(data / "test", "--min-confidence", "2")
     assert res.exit_code == 2 and "--min-confidence" in res.output
+
+
+# ---------------------------------------------------------------- the reference frame
+
+@pytest.mark.parametrize("arch", evaluation.GIGA_METHODS)
+def test_reference_self_is_a_stream_restarted_before_every_frame(data, models, rt, arch):
+    """reference "self" = an Engine reset before every frame; "previous" streams, so from
+    frame 1 on its output differs. The difference is the reference's: streaming a repeated
+    frame gives exactly the restarted output."""
+    from giga_tof_cl.engine import Engine
+
+    frames, _ = dataset.load_sequence(data / "test" / "scene01_path00")
+    path = models[arch].path
+    outputs, rows = {}, {}
+    for reference in evaluation.REFERENCES:
+        method = evaluation.open_method(arch, path, rt, reference=reference)
+        outputs[reference] = seen = []
+        try:
+            rows[reference] = evaluation.evaluate(
+                [evaluation.Sequence("s", iter(frames))], [method],
+                on_frame=lambda s, t, frame, out, seen=seen: seen.append(out[arch])).rows[0]
+        finally:
+            method.close()
+    with Engine(path, rt) as engine:
+        restarted = []
+        for frame in frames:
+            engine.reset()
+            restarted.append(engine.denoise(frame))
+        engine.reset()
+        repeated = [engine.denoise(frames[1]) for _ in range(2)]
+    np.testing.assert_array_equal(repeated[1]["iq"], restarted[1]["iq"])
+    assert [r["reference"] for r in rows.values()] == list(evaluation.REFERENCES)
+    for ours, expected in zip(outputs["self"], restarted):
+        for key in ("iq", "depth", "valid", "confidence"):
+            np.testing.assert_array_equal(ours[key], expected[key])
+    np.testing.assert_array_equal(outputs["previous"][0]["iq"], outputs["self"][0]["iq"])
+    for t in range(1, len(frames)):
+        assert not np.array_equal(outputs["previous"][t]["iq"], outputs["self"][t]["iq"])
+    assert rows["previous"]["MAE"] != rows["self"]["MAE"]
+
+
+def test_eval_reference_reaches_the_giga_methods_only(data, tmp_path, models):
+    rows = {}
+    for reference in evaluation.REFERENCES:
+        path = tmp_path / f"{reference}.json"
+        res = run(data / "test" / "scene01_path00", "-m", "noisy", "-m", "giga-tof",
+                  "--model", models["giga-tof"].path, "--reference", reference, "--json", path)
+        assert res.exit_code == 0, res.output
+        rows[reference] = {r["method"]: r for r in json.loads(path.read_text())}
+    assert rows["self"]["giga-tof"]["reference"] == "self"
+    assert rows["previous"]["giga-tof"]["reference"] == "previous"
+    assert rows["self"]["noisy"]["reference"] is None
+    assert rows["self"]["noisy"]["MAE"] == rows["previous"]["noisy"]["MAE"]
+    assert rows["self"]["giga-tof"]["TEPE"] != rows["previous"]["giga-tof"]["TEPE"]
+    method = evaluation.open_method("glrun", models["glrun"].path, reference="self")
+    try:
+        assert method.reference is None                   # glrun has no stream to restart
+    finally:
+        method.close()
+    res = run(data / "test", "--reference", "next")
+    assert res.exit_code == 2 and "--reference" in res.output
+    with pytest.raises(InputError, match="unknown reference"):
+        evaluation.open_method("noisy", reference="next")
+
+
+def test_tepe_by_flow_splits_the_scored_pixels_into_thirds_by_motion(data):
+    row = evaluation.evaluate(data / "test" / "scene01_path00", ["noisy"]).rows[0]
+    by_flow = row["TEPE_by_flow"]
+    assert len(by_flow["flow_px"]) == 2 and by_flow["flow_px"][0] < by_flow["flow_px"][1]
+    assert len(by_flow["TEPE"]) == 3 and all(v > 0 for v in by_flow["TEPE"])

@@ -59,6 +59,41 @@ def test_tepe_hand_computed_with_shift_flow_and_mask():
     assert metrics.tepe(pred_prev, pred_far, gt_prev, gt, flow) == pytest.approx(0.4)
 
 
+
+def test_flow_pool_splits_the_scored_pixels_into_thirds_by_motion():
+    """Three equal groups of pixels moving 0.5, 2 and 8 px with temporal errors 0.01, 0.02
+    and 0.04 (the previous prediction exact, so the error is |pred_t - gt_t|), shuffled."""
+    rng = np.random.default_rng(0)
+    order = rng.permutation(30)
+    speed = np.repeat([0.5, 2.0, 8.0], 10)[order].reshape(5, 6)
+    error = np.repeat([0.01, 0.02, 0.04], 10)[order].reshape(5, 6)
+    gt = np.full((5, 6), 2.0)
+    flow = np.stack([speed * 0.6, speed * 0.8])           # |flow| = speed
+    pool = metrics.FlowPool()
+    pool.add(gt, gt + error, gt, gt, flow)
+    out = pool.result()
+    assert out["TEPE"] == pytest.approx([0.01, 0.02, 0.04])
+    assert 0.5 <= out["flow_px"][0] < 0.51 and 2.0 <= out["flow_px"][1] < 2.01
+    # the shares are of the scored pixels: a method keeping none of the fast third has no
+    # value there, and the shares stay the same
+    pred = np.where(speed == 8.0, 0.0, gt + error)
+    pool = metrics.FlowPool()
+    pool.add(gt, pred, gt, gt, flow)
+    assert pool.result()["TEPE"][:2] == pytest.approx([0.01, 0.02])
+    assert pool.result()["TEPE"][2] is None
+
+
+def test_flow_pool_shares_a_bin_the_boundary_cuts():
+    """All pixels at one |flow|: each third takes a third of every pixel, so each has the
+    overall mean; no scored pixel, no result."""
+    gt = np.full((2, 3), 2.0)
+    err = np.array([[0.0, 0.1, 0.2], [0.3, 0.4, 0.5]])
+    flow = np.stack([np.ones((2, 3)), np.zeros((2, 3))])
+    pool = metrics.FlowPool()
+    pool.add(gt, gt + err, gt, gt, flow)
+    assert pool.result()["TEPE"] == pytest.approx([0.25] * 3)
+    assert metrics.FlowPool().result() is None
+
 def test_sequence_metrics_average_frames_and_skip_tepe_of_the_first():
     gts = [np.full((2, 2), 2.0), np.full((2, 2), 2.0)]
     preds = [np.full((2, 2), 2.2), np.full((2, 2), 1.9)]

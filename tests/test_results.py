@@ -76,3 +76,44 @@ def test_the_checkout_comes_from_root_or_the_current_folder(tmp_path, checkout, 
     assert results.find_project().logs == checkout.resolve() / "training-logs"
     with pytest.raises(InputError, match="not a giga-tof-cl checkout"):
         results.find_project(tmp_path)
+
+
+def test_report_gives_every_giga_model_streamed_and_restarted(checkout, data, models):
+    """A GIGA model in the checkout is evaluated twice (reference previous and self, cached
+    apart), and the report's reference section shows both, the TEPE ratio and TEPE by
+    motion; bench rows of other weights are left out."""
+    import shutil
+
+    shutil.copyfile(models["giga-tof"].path,
+                    checkout / "giga_tof_cl" / "models" / "giga-tof-dvtof.safetensors")
+    stale = {"rows": [{"model": "giga-tof-dvtof", "weights_sha256": "other"}]}
+    (checkout / "bench" / "results").mkdir(parents=True)
+    (checkout / results.STREAM_BENCH).write_text(json.dumps(stale))
+    res = report(checkout, data)
+    assert res.exit_code == 0, res.output
+    entries = [json.loads(f.read_text())
+               for f in (checkout / "training-logs" / "eval").glob("giga-tof-*.json")]
+    assert sorted(e["key"]["reference"] for e in entries) == ["previous", "previous", "self",
+                                                              "self"]
+    tepe = {e["key"]["reference"]: e["result"]["TEPE"] for e in entries
+            if e["key"]["data"].endswith("test")}
+    text = (checkout / "docs" / "RESULTS.md").read_text()
+    section = text[text.index("## What the reference frame contributes"):
+                   text.index("## Training runs")]
+    table = [ln for ln in section.splitlines() if ln.startswith("| giga-tof-dvtof |")]
+    assert len(table) == 2 + 2 * 2              # 2 test sets; then previous and self by motion
+    assert f"**{tepe['previous'] / tepe['self']:.2f}**" in table[0]
+    assert "### TEPE by motion" in section and "| giga-tof-dvtof | self | normal |" in section
+    assert "has no row of the current weights" in section
+    bench = {"model": "giga-tof-dvtof", "data": "d/test/scene01_path00", "lag": 10,
+             "device": "cpu ", "weights_sha256": results.weights_hash(models["giga-tof"].path),
+             "change_denoising": 0.02, "change_previous_vs_self": 0.0001,
+             "change_previous_vs_self_over_denoising": 0.005, "change_lag_vs_self": 0.0003,
+             "change_lag_vs_self_over_denoising": 0.015, "ms_streaming": 100.0,
+             "ms_restarted": 101.0, "restarted_over_streaming": 1.01, "streaming_over_glrun": 1.1}
+    (checkout / results.STREAM_BENCH).write_text(json.dumps({"rows": [bench]}))
+    again = report(checkout, data)
+    assert again.exit_code == 0 and "eval " not in again.stderr
+    text = (checkout / "docs" / "RESULTS.md").read_text()
+    assert ("| giga-tof-dvtof | scene01_path00 | 0.02000 | 0.000100 | 0.0050 | 0.000300 (lag 10) "
+            "| 0.0150 | 100 | 101 | 1.01 | 1.10 | cpu |") in text

@@ -14,7 +14,14 @@ the baselines (giga_tof_train.baselines).
 - the equal-coverage columns (metrics.CoveragePool: pixels pooled over every evaluated
   frame): coverage, outliers, MAE_at_95, MAE_valid, RMSE_valid and the sparsification
   curve;
+- TEPE_by_flow (metrics.FlowPool): TEPE pooled over the pixels of every evaluated frame,
+  in thirds of the scored pixels by ground-truth motion |flow| (slow, medium, fast);
 - ms_per_frame: the median time per frame of the method alone (no file reading).
+
+The reference frame of the GIGA methods (`reference`): "previous" streams, each frame
+against the previous one (the Engine's streams, MODEL.md §6); "self" restarts the stream
+before every frame, so that every frame is its own reference: the ablation that measures
+what the previous frame contributes. glrun and the baselines have no reference (None).
 """
 from __future__ import annotations
 
@@ -30,15 +37,18 @@ from giga_tof_train import metrics
 from giga_tof_cl.errors import InputError
 
 BASELINE_METHODS = ("noisy", "bilateral")
-MODEL_METHODS = ("glrun", "giga-tof", "giga-tof-paper")
+GIGA_METHODS = ("giga-tof", "giga-tof-paper")
+MODEL_METHODS = ("glrun", *GIGA_METHODS)
 METHODS = BASELINE_METHODS + MODEL_METHODS
 DEFAULT_MODELS = {"glrun": "glrun-dvtof", "giga-tof": "giga-tof-dvtof",
                   "giga-tof-paper": "giga-tof-paper-dvtof"}
 BACKENDS = ("opencl", "torch")
+REFERENCES = ("previous", "self")
+DEFAULT_REFERENCE = "previous"
 RELEASE_METRICS = ("MAE", "RMSE", "AbsRel", "delta1", "TEPE")
 # The keys of every row, in order (`eval --json`, the demo's metrics.json, the report's cache).
-JSON_KEYS = ("method", "model", "frames", *RELEASE_METRICS, "TEPE_nocc",
-             *metrics.COVERAGE_METRICS, "sparsification", "ms_per_frame")
+JSON_KEYS = ("method", "model", "reference", "frames", *RELEASE_METRICS, "TEPE_nocc",
+             *metrics.COVERAGE_METRICS, "sparsification", "TEPE_by_flow", "ms_per_frame")
 
 
 def _nothing() -> None:
@@ -49,12 +59,14 @@ def _nothing() -> None:
 class Method:
     """A named depth method: predict(frame) -> dict(depth, valid, confidence); reset()
     starts a new stream (called before every sequence); close() frees what it holds.
-    `model`: the model file or shipped name it runs (None for a baseline)."""
+    `model`: the model file or shipped name it runs (None for a baseline); `reference`:
+    a GIGA method's reference frame (REFERENCES), None for a method without one."""
     name: str
     predict: Callable
     model: str | None = None
     reset: Callable[[], None] = _nothing
     close: Callable[[], None] = _nothing
+    reference: str | None = None
 
 
 def baseline_method(name: str) -> Method:
@@ -87,40 +99,64 @@ def open_engine(model, device=None, backend: str = "opencl", engine_options=None
     return Engine(model, device, **options)
 
 
-def engine_method(name: str, engine, model=None) -> Method:
-    """A Method running an Engine (or TorchEngine) that the Method then owns."""
-    return Method(name, engine.denoise, None if model is None else str(model), engine.reset,
-                  engine.close)
+def check_reference(reference: str) -> str:
+    if reference not in REFERENCES:
+        raise InputError(f"unknown reference {reference!r}: one of {', '.join(REFERENCES)}")
+    return reference
+
+
+def restarted(engine) -> Callable:
+    """predict(frame) of an engine whose stream restarts before every frame: each frame is
+    its own reference."""
+    def predict(frame):
+        engine.reset()
+        return engine.denoise(frame)
+    return predict
+
+
+def engine_method(name: str, engine, model=None, reference: str = DEFAULT_REFERENCE) -> Method:
+    """A Method running an Engine (or TorchEngine) that the Method then owns; `reference`
+    (REFERENCES) applies to a GIGA engine and is None for any other."""
+    check_reference(reference)
+    model = None if model is None else str(model)
+    if engine.architecture not in GIGA_METHODS:
+        return Method(name, engine.denoise, model, engine.reset, engine.close)
+    predict = restarted(engine) if reference == "self" else engine.denoise
+    return Method(name, predict, model, engine.reset, engine.close, reference)
 
 
 def model_method(method: str, model=None, device=None, backend: str = "opencl",
-                 engine_options=None) -> Method:
+                 engine_options=None, reference: str = DEFAULT_REFERENCE) -> Method:
     """A model method (glrun, giga-tof, giga-tof-paper) on `model` (default: the shipped
-    DEFAULT_MODELS[method]); InputError when the file holds another architecture."""
+    DEFAULT_MODELS[method]); InputError when the file holds another architecture.
+    `reference`: the GIGA methods' reference frame (module docstring; glrun has none)."""
+    check_reference(reference)
     model = DEFAULT_MODELS[method] if model is None else model
     engine = open_engine(model, device, backend, engine_options)
     if engine.architecture != method:
         engine.close()
         raise InputError(f"model {model} is a {engine.architecture} model, not {method}")
-    return engine_method(method, engine, model)
+    return engine_method(method, engine, model, reference)
 
 
 def open_method(method: str, model=None, device=None, backend: str = "opencl",
-                engine_options=None) -> Method:
+                engine_options=None, reference: str = DEFAULT_REFERENCE) -> Method:
+    check_reference(reference)
     if method in BASELINE_METHODS:
         if model is not None:
             raise InputError(f"{method} is a baseline and runs no model (got model {model})")
         return baseline_method(method)
     if method in MODEL_METHODS:
-        return model_method(method, model, device, backend, engine_options)
+        return model_method(method, model, device, backend, engine_options, reference)
     raise InputError(f"unknown method {method!r}: one of {', '.join(METHODS)}")
 
 
 def open_methods(names, model=None, device=None, backend: str = "opencl",
-                 engine_options=None) -> list[Method]:
+                 engine_options=None, reference: str = DEFAULT_REFERENCE) -> list[Method]:
     """Methods by name (duplicates dropped; none: the baselines). `model` replaces the
     default model of the one model method among them (InputError when there is not
-    exactly one); device, backend and engine_options apply to every model method."""
+    exactly one); device, backend and engine_options apply to every model method,
+    `reference` to every GIGA method."""
     names = tuple(dict.fromkeys(names or BASELINE_METHODS))
     model_names = [m for m in names if m in MODEL_METHODS]
     if model is not None and len(model_names) != 1:
@@ -130,7 +166,7 @@ def open_methods(names, model=None, device=None, backend: str = "opencl",
     try:
         for name in names:
             opened.append(open_method(name, model if name in MODEL_METHODS else None, device,
-                                      backend, engine_options))
+                                      backend, engine_options, reference))
     except BaseException:
         for method in opened:
             method.close()
@@ -217,6 +253,7 @@ class _Scores:
     def __init__(self):
         self.frame_rows = []
         self.pool = metrics.CoveragePool()
+        self.flow_pool = metrics.FlowPool()
         self.seconds = []
         self.previous = None    # the delivered depth of the previous frame
 
@@ -269,6 +306,8 @@ def evaluate(data, methods, *, max_frames: int | None = None, keep_first: bool =
                     s.frame_rows.append(metrics.frame_row(depth, gt, s.previous, gt_previous,
                                                           flow, occluded))
                     s.pool.add(out["depth"], out["valid"], gt, out.get("confidence"))
+                    if s.previous is not None and flow is not None:
+                        s.flow_pool.add(s.previous, depth, gt_previous, gt, flow)
                     s.previous = depth
                     outputs[m.name] = out
                     if keep:
@@ -290,9 +329,10 @@ def evaluate(data, methods, *, max_frames: int | None = None, keep_first: bool =
     for m in chosen:
         s = scores[m.name]
         average = metrics.average(s.frame_rows)
-        rows.append({"method": m.name, "model": m.model, "frames": len(s.frame_rows),
+        rows.append({"method": m.name, "model": m.model, "reference": m.reference,
+                     "frames": len(s.frame_rows),
                      **{k: average[k] for k in (*RELEASE_METRICS, "TEPE_nocc")},
-                     **s.pool.result(),
+                     **s.pool.result(), "TEPE_by_flow": s.flow_pool.result(),
                      "ms_per_frame": float(np.median(s.seconds) * 1000) if s.seconds else None})
     return Evaluation(rows, first)
 

@@ -8,6 +8,8 @@ mean |(Wp(gt_{t-1}) - gt_t) - (Wp(pred_{t-1}) - pred_t)|, Wp bilinear sampling a
 (frames whose mask is empty are skipped). Units: metres.
 
 TEPE_nocc (ours, beside TEPE): the same with occluded pixels removed from the mask.
+TEPE by motion (ours; `FlowPool`): the TEPE-scored pixels of every frame, pooled, split
+into equal thirds by their ground-truth motion |flow_t| (px per frame).
 The release columns score the depth a method delivers: 0 where it marks a pixel invalid
 (`delivered_depth`), so they only see the pixels a method keeps.
 
@@ -92,18 +94,30 @@ def warp_bilinear(image, flow):
             + (1 - wx) * wy * image[yb, xa] + wx * wy * image[yb, xb])
 
 
+def tepe_scored(gt):
+    """The pixels TEPE scores whatever the method delivers: 0.001 < gt_t < 10."""
+    g = np.asarray(gt, np.float64)
+    return (g > 0.001) & (g < MAX_DEPTH)
+
+
+def temporal_error(pred_prev, pred, gt_prev, gt, flow):
+    """(|(Wp(gt_{t-1}) - gt_t) - (Wp(pred_{t-1}) - pred_t)| per pixel (H, W), the TEPE mask
+    (H, W): `tepe_scored` and pred_t > 0)."""
+    p_prev, p = clamp_prediction(pred_prev), clamp_prediction(pred)
+    g_prev, g = np.asarray(gt_prev, np.float64), np.asarray(gt, np.float64)
+    diff = (warp_bilinear(g_prev, flow) - g) - (warp_bilinear(p_prev, flow) - p)
+    return np.abs(diff), tepe_scored(g) & (p > 0)
+
+
 def tepe(pred_prev, pred, gt_prev, gt, flow, occluded=None) -> float:
     """Temporal end-point error of frame t (NaN when the mask is empty); with `occluded`
     given, those pixels are left out too (TEPE_nocc)."""
-    p_prev, p = clamp_prediction(pred_prev), clamp_prediction(pred)
-    g_prev, g = np.asarray(gt_prev, np.float64), np.asarray(gt, np.float64)
-    mask = (g > 0.001) & (g < MAX_DEPTH) & (p > 0)
+    err, mask = temporal_error(pred_prev, pred, gt_prev, gt, flow)
     if occluded is not None:
         mask &= ~np.asarray(occluded, bool)
     if not mask.any():
         return float("nan")
-    diff = (warp_bilinear(g_prev, flow) - g) - (warp_bilinear(p_prev, flow) - p)
-    return float(np.abs(diff[mask]).mean())
+    return float(err[mask].mean())
 
 
 def frame_row(pred, gt, pred_prev=None, gt_prev=None, flow=None, occluded=None) -> dict:
@@ -225,6 +239,71 @@ class CoveragePool:
         out["sparsification"] = {"coverage": list(SPARSIFICATION_COVERAGES),
                                  "MAE": [self.mae_at(c) for c in SPARSIFICATION_COVERAGES]}
         return out
+
+
+FLOW_PARTS = 3
+FLOW_BINS = 4096
+FLOW_LOG10_RANGE = (-3.0, 3.0)      # |flow| binned log-uniformly over 0.001-1000 px
+
+
+class FlowPool:
+    """TEPE by motion, pooled over every frame `add`ed: the TEPE-scored pixels
+    (`tepe_scored`: ground truth only, so the same pixels for every method) are split into
+    FLOW_PARTS equal shares by their ground-truth |flow_t|, slowest first; a share's TEPE
+    is the mean temporal error over the pixels of it the method keeps (pred_t > 0).
+
+    Keeps per |flow| bin the scored pixels, the kept ones and their summed error, so memory
+    does not grow with the number of frames; a bin that a share boundary cuts counts with
+    the share of its pixels on each side (the expected value over their order, as
+    CoveragePool's ties)."""
+
+    def __init__(self, parts: int = FLOW_PARTS, bins: int = FLOW_BINS):
+        self.parts, self.bins = parts, bins
+        self.scored = np.zeros(bins, np.int64)
+        self.kept = np.zeros(bins, np.int64)
+        self.error = np.zeros(bins, np.float64)
+
+    def _bin(self, magnitude):
+        lo, hi = FLOW_LOG10_RANGE
+        z = (np.log10(np.maximum(magnitude, 1e-30)) - lo) / (hi - lo)
+        return np.clip(np.floor(z * self.bins), 0, self.bins - 1).astype(np.int64)
+
+    def _bin_edge(self, position: float) -> float:
+        """|flow| (px) at a fractional bin position (log-uniform within a bin)."""
+        lo, hi = FLOW_LOG10_RANGE
+        return float(10 ** (lo + (hi - lo) * position / self.bins))
+
+    def add(self, pred_prev, pred, gt_prev, gt, flow) -> None:
+        """Frame t (the arguments of `tepe`)."""
+        err, kept = temporal_error(pred_prev, pred, gt_prev, gt, flow)
+        scored = tepe_scored(gt)
+        index = self._bin(np.hypot(flow[0], flow[1]))
+        self.scored += np.bincount(index[scored], minlength=self.bins)
+        self.kept += np.bincount(index[kept], minlength=self.bins)
+        self.error += np.bincount(index[kept], weights=err[kept], minlength=self.bins)
+
+    def result(self) -> dict | None:
+        """{"flow_px": the FLOW_PARTS - 1 |flow| boundaries between the shares (px per
+        frame), "TEPE": per share (None where the method keeps none of it)}; None when no
+        pixel was scored."""
+        total = int(self.scored.sum())
+        if total == 0:
+            return None
+        end = np.cumsum(self.scored).astype(np.float64)
+        start = end - self.scored
+        tepes, edges = [], []
+        for k in range(self.parts):
+            lo, hi = total * k / self.parts, total * (k + 1) / self.parts
+            overlap = np.clip(np.minimum(end, hi) - np.maximum(start, lo), 0, None)
+            share = np.divide(overlap, self.scored, out=np.zeros(self.bins),
+                              where=self.scored > 0)
+            kept = float(np.sum(share * self.kept))
+            tepes.append(float(np.sum(share * self.error) / kept) if kept > 0 else None)
+            if k < self.parts - 1:
+                b = min(int(np.searchsorted(end, hi)), self.bins - 1)
+                within = (hi - start[b]) / self.scored[b] if self.scored[b] else 0.0
+                edges.append(self._bin_edge(b + within))
+        return {"flow_px": edges, "TEPE": tepes}
 
 
 def coverage_metrics(depth, valid, gt, confidence=None) -> dict:

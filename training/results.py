@@ -5,7 +5,10 @@ work on the project checkout: the current folder, or the one `--root` names.
         evaluates every row in this process (giga_tof_train.evaluation) and writes
         docs/RESULTS.md: accuracy on both test sets (release and equal-coverage metrics),
         MAE against coverage, the comparisons at equal coverage, the ablations and loss
-        comparison where their models exist, and the training runs from training-logs/.
+        comparison where their models exist, what the reference frame contributes (every
+        GIGA model streamed and restarted before every frame, TEPE by motion, and the
+        rows of bench/results/stream_reference.json of the current weights), and the
+        training runs from training-logs/.
 
     python -m giga_tof_train.results ship runs/giga-tof-dvtof giga-tof-dvtof --test data/dvtof-test/test --edge data/dvtof-test/test-edge
         evaluates a run's best checkpoint and copies it into giga_tof_cl/models/<name>
@@ -14,8 +17,8 @@ work on the project checkout: the current folder, or the one `--root` names.
         provenance).
 
 Evaluations are cached in training-logs/eval/ (tracked, so that RESULTS.md can be
-regenerated without re-running them), one file per method, backend, engine options, model
-weights, data set (its manifests) and the code that computes depth and metrics; a cache file
+regenerated without re-running them), one file per method, backend, engine options, reference
+frame, model weights, data set (its manifests) and the code that computes depth and metrics; a cache file
 whose code is no longer current can never be used again and `report` removes it.
 
 Ablated models exist on the reference side only (the engine has no ablation switches), so
@@ -51,6 +54,7 @@ ABLATION_RUNS = [
 LOSS_RUNS = {"l1": "giga-tof-l1", "release": "giga-tof-dvtof"}
 BASELINE_ROWS = ("noisy", "bilateral")
 FIGURE_FRAMES = 20
+STREAM_BENCH = "bench/results/stream_reference.json"   # bench/stream_reference.py
 # the coverage levels the sparsification table shows
 TABLE_COVERAGES = (1.0, 0.99, 0.98, 0.97, 0.96, 0.95, 0.9, 0.85, 0.8)
 
@@ -101,13 +105,23 @@ class Row:
     method: str                 # noisy | bilateral | glrun | giga-tof | giga-tof-paper
     model: Path | None = None   # model file (None for the baselines)
     backend: str | None = None  # opencl | torch (None for the baselines)
+    reference: str | None = None  # a GIGA model's reference frame (evaluation.REFERENCES)
 
 
-def model_row(label, model, backend) -> Row:
+def model_row(label, model, backend, reference: str = "previous") -> Row:
+    from giga_tof_train.evaluation import GIGA_METHODS
+
     _, meta = load_model(model)
     if meta.get("ablation"):
         backend = "torch"       # ablations are reference-side only
-    return Row(label, meta["architecture"], Path(model).resolve(), backend)
+    arch = meta["architecture"]
+    return Row(label, arch, Path(model).resolve(), backend,
+               reference if arch in GIGA_METHODS else None)
+
+
+def restarted_row(row: Row) -> Row:
+    """The GIGA row `row` with every frame its own reference."""
+    return Row(f"{row.label} (reference self)", row.method, row.model, row.backend, "self")
 
 
 # ----------------------------------------------------------------------------- cache keys
@@ -170,6 +184,7 @@ def code_hash() -> str:
 def cache_key(project: Project, row: Row, data, code: str, engine_options=None) -> dict:
     return {"method": row.method, "data": project.relative(data), "data_sha256": data_hash(data),
             "backend": row.backend, "engine_options": dict(engine_options or {}),
+            "reference": row.reference,
             "weights_sha256": weights_hash(row.model) if row.model else None,
             "code_sha256": code}
 
@@ -200,7 +215,8 @@ def evaluate_row(project: Project, row: Row, data, code: str, refresh=False,
         return json.loads(cache.read_text())["result"], False
     click.echo(f"eval {row.label} on {key['data']} ({row.backend or 'numpy'}) ...", err=True)
     method = evaluation.open_method(row.method, row.model, backend=row.backend or "opencl",
-                                    engine_options=engine_options)
+                                    engine_options=engine_options,
+                                    reference=row.reference or evaluation.DEFAULT_REFERENCE)
     try:
         result = evaluation.evaluate(data, [method]).rows[0]
     finally:
@@ -225,15 +241,19 @@ def prune_cache(project: Project, code: str) -> list[Path]:
 
 
 def cached_metrics(project: Project, model_path) -> dict:
-    """{data set: metrics} of every current cached evaluation of these weights."""
+    """{data set: metrics} of every current cached evaluation of these weights (streamed
+    with the engine's defaults)."""
     from giga_tof_train.evaluation import JSON_KEYS
 
     wanted, code, found = weights_hash(model_path), code_hash(), {}
     for f in sorted(project.eval_cache.glob("*.json")):
         entry = json.loads(f.read_text())
-        if entry["key"].get("weights_sha256") == wanted and entry["key"].get("code_sha256") == code:
-            found[entry["key"]["data"]] = {k: entry["result"].get(k) for k in JSON_KEYS
-                                           if k not in ("method", "model", "sparsification")}
+        key = entry["key"]
+        if (key.get("weights_sha256") == wanted and key.get("code_sha256") == code
+                and key.get("reference") in (None, "previous") and not key.get("engine_options")):
+            found[key["data"]] = {k: entry["result"].get(k) for k in JSON_KEYS
+                                  if k not in ("method", "model", "reference",
+                                               "sparsification", "TEPE_by_flow")}
     return found
 
 
@@ -390,6 +410,120 @@ def _comparisons(rows, results, set_name) -> list[str]:
     return lines
 
 
+def _ratio(a, b) -> str:
+    return "-" if a is None or b is None or not b else f"{a / b:.2f}"
+
+
+def stream_bench_rows(project: Project, giga_rows) -> list[tuple[str, dict]]:
+    """(label, bench row) of the STREAM_BENCH rows whose weights are a GIGA row's here (rows
+    of other weights are stale and left out)."""
+    path = project.root / STREAM_BENCH
+    if not path.is_file():
+        return []
+    try:
+        bench = json.loads(path.read_text())["rows"]
+    except (ValueError, KeyError, TypeError):
+        return []
+    labels = {weights_hash(r.model): r.label for r in giga_rows}
+    return [(labels[b["weights_sha256"]], b) for b in bench
+            if isinstance(b, dict) and b.get("weights_sha256") in labels]
+
+
+def _flow_cells(result) -> list:
+    by_flow = (result or {}).get("TEPE_by_flow") or {}
+    return list(by_flow.get("TEPE") or [None] * 3)
+
+
+def _motion_table(glrun, pairs, res_n, res_e) -> list[str]:
+    lines = [("| model | reference | test set | TEPE slow (m) | medium (m) | fast (m) "
+              "| x glrun: slow | medium | fast |"), "|---|---|---|---:|---:|---:|---:|---:|---:|"]
+    # (model label, row): a restarted row under its streaming row's label
+    models = ([(glrun.label, glrun)] if glrun else []) + [(stream.label, r) for stream, restart
+                                                          in pairs for r in (stream, restart)]
+    for name, results in (("normal", res_n), ("edge noise", res_e)):
+        base = _flow_cells(results[glrun.label]) if glrun else [None] * 3
+        for label, row in models:
+            cells = _flow_cells(results[row.label])
+            ratios = ["-"] * 3 if row is glrun else [_ratio(c, b) for c, b in zip(cells, base)]
+            lines.append(f"| {label} | {row.reference or '-'} | {name} | "
+                         + " | ".join([_fmt(c) for c in cells] + ratios) + " |")
+    return lines
+
+
+def _flow_boundaries(results, labels) -> str:
+    for label in labels:
+        edges = ((results[label] or {}).get("TEPE_by_flow") or {}).get("flow_px")
+        if edges:
+            return " and ".join(f"{e:.2f}" for e in edges) + " px"
+    return "-"
+
+
+def reference_section(project: Project, pairs, glrun, res_n, res_e) -> list[str]:
+    """docs/RESULTS.md's "What the reference frame contributes": pairs are (streaming row,
+    restarted row) of every GIGA model; glrun the glrun row the motion table divides by."""
+    L = ["## What the reference frame contributes", "",
+         ("Every GIGA model run twice: streaming, each frame against the previous one "
+          "(reference `previous`, the engine's streams and Table 1's rows), and restarted "
+          "before every frame, so that each frame is its own reference (reference `self`, "
+          "`giga-tof eval --reference self`). What the previous frame contributes is the "
+          "difference between the two; glrun and the baselines have no reference. A ratio "
+          "streaming / restarted below 1 means the previous frame helps; the target for the "
+          "default model is a TEPE ratio of at most 0.90."), ""]
+    if not pairs:
+        return L + ["No GIGA model is in the checkout, so this section has no rows."]
+    L += [("| model | test set | TEPE previous (m) | TEPE self (m) | TEPE previous / self "
+           "| MAE previous (m) | MAE self (m) | coverage previous | coverage self "
+           "| MAE@95 previous (m) | MAE@95 self (m) | MAE@95 previous / self |"),
+          "|---|---|" + "---:|" * 10]
+    for stream, restart in pairs:
+        for name, results in (("normal", res_n), ("edge noise", res_e)):
+            a, b = results[stream.label], results[restart.label]
+            L.append(f"| {stream.label} | {name} | {_fmt(a['TEPE'])} | {_fmt(b['TEPE'])} | "
+                     f"**{_ratio(a['TEPE'], b['TEPE'])}** | {_fmt(a['MAE'])} | {_fmt(b['MAE'])} | "
+                     f"{_pct(a['coverage'])} | {_pct(b['coverage'])} | {_fmt(a['MAE_at_95'])} | "
+                     f"{_fmt(b['MAE_at_95'])} | {_ratio(a['MAE_at_95'], b['MAE_at_95'])} |")
+    L += ["", "At equal coverage, streaming against restarted:", ""]
+    for stream, restart in pairs:
+        for name, results in (("normal", res_n), ("edge-noise", res_e)):
+            L.append(f"- {name} test set: {_compare(stream.label, restart.label, results)};")
+    L[-1] = L[-1][:-1] + "."
+    labels = [r.label for r in ([glrun] if glrun else []) + [p[0] for p in pairs]]
+    L += ["", "### TEPE by motion", "",
+          ("The pixels TEPE scores (0.001 < gt < 10 m, every frame with a predecessor), "
+           "pooled over a test set and split into equal thirds by their ground-truth motion "
+           f"|flow| (boundaries: normal {_flow_boundaries(res_n, labels)}, edge noise "
+           f"{_flow_boundaries(res_e, labels)} per frame). A third's TEPE is the mean temporal "
+           "error over the pixels of it a method keeps, pooled over pixels (not Table 1's "
+           "mean over frames). The ratios to glrun say whether a GIGA model's temporal gain "
+           "over glrun grows with motion."), ""]
+    L += _motion_table(glrun, pairs, res_n, res_e)
+    bench = stream_bench_rows(project, [p[0] for p in pairs])
+    L += ["", "### Network-space output change (`bench/stream_reference.py`)", ""]
+    if not bench:
+        return L + [(f"`{STREAM_BENCH}` has no row of the current weights: run "
+                     "`python bench/stream_reference.py` to add them.")]
+    lag = bench[0][1]["lag"]
+    L += [(f"From `{STREAM_BENCH}`: one held-out sequence, frames t >= {lag}, mean |a - b| "
+           "over every network-space value (each frequency its own stream) of the output "
+           "with the previous frame, frame t-lag or the frame itself as the reference, "
+           "against the denoising change |out - in|; and the median time per frame of "
+           "Engine.denoise streaming, restarted before every frame, and glrun, interleaved."),
+          "",
+          ("| model | sequence | \\|out - in\\| | ref t-1 vs ref t | x \\|out - in\\| "
+           "| ref t-lag vs ref t | x \\|out - in\\| | ms streaming | ms restarted "
+           "| restarted / streaming | streaming / glrun | device |"),
+          "|---|---|" + "---:|" * 9 + "---|"]
+    for label, b in bench:
+        L.append(f"| {label} | {Path(b['data']).name} | {b['change_denoising']:.5f} | "
+                 f"{b['change_previous_vs_self']:.6f} | "
+                 f"{b['change_previous_vs_self_over_denoising']:.4f} | "
+                 f"{b['change_lag_vs_self']:.6f} (lag {b['lag']}) | "
+                 f"{b['change_lag_vs_self_over_denoising']:.4f} | {b['ms_streaming']:.0f} | "
+                 f"{b['ms_restarted']:.0f} | {b['restarted_over_streaming']:.2f} | "
+                 f"{b['streaming_over_glrun']:.2f} | {b['device'].strip()} |")
+    return L
+
+
 def dataset_info(data) -> dict:
     """The generator settings of the data set a split belongs to (its dataset.json)."""
     for folder in (Path(data), Path(data).parent):
@@ -408,7 +542,7 @@ def report_command(test, edge, figures, backend, extra_models) -> str:
 
 
 def write_report(path, project, rows, ablation_rows, loss_rows, res_n, res_e, test, edge,
-                 backend, figures, command) -> str:
+                 backend, figures, command, reference_pairs=()) -> str:
     info = dataset_info(test)
     n_seq = len(info.get("splits", {}).get(Path(test).name, [])) or "?"
     L = ["# Results", "", "Regenerate (from the checkout):", "", f"    {command}", "",
@@ -468,6 +602,8 @@ def write_report(path, project, rows, ablation_rows, loss_rows, res_n, res_e, te
     else:
         L += ["", ("The l1-loss giga-tof model (the loss comparison) is not shipped; its "
                    "training log is in `training-logs/` (below).")]
+    glrun = next((r for r in rows if r.method == "glrun"), None)
+    L += [""] + reference_section(project, list(reference_pairs), glrun, res_n, res_e)
     L += ["", "## Training runs", "",
           ("| run (`training-logs/`) | arch | loss | ablation | epochs | steps | crop x batch "
            "| hours (shared CPU) | best val L1 (epoch) |"),
@@ -569,9 +705,10 @@ def report_cmd(project, test, edge, backend, out, figures, refresh, extra_models
     loss_rows = [model_row(f"giga-tof ({loss} loss)", project.runs / d / "best.safetensors",
                            backend) for loss, d in LOSS_RUNS.items()
                  if (project.runs / d / "best.safetensors").is_file()]
+    reference_pairs = [(r, restarted_row(r)) for r in rows if r.reference is not None]
     code = code_hash()
     res_n, res_e, fresh = {}, {}, False
-    for row in rows + ablation_rows + loss_rows:
+    for row in rows + [p[1] for p in reference_pairs] + ablation_rows + loss_rows:
         res_n[row.label], new_n = evaluate_row(project, row, test, code, refresh)
         res_e[row.label], new_e = evaluate_row(project, row, edge, code, refresh)
         fresh = fresh or new_n or new_e
@@ -583,7 +720,7 @@ def report_cmd(project, test, edge, backend, out, figures, refresh, extra_models
     out = Path(out) if out else project.root / "docs" / "RESULTS.md"
     text = write_report(out, project, rows, ablation_rows, loss_rows, res_n, res_e, test, edge,
                         backend, figures, report_command(test, edge, figures, backend,
-                                                         extra_models))
+                                                         extra_models), reference_pairs)
     click.echo(text)
 
 

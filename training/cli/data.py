@@ -11,7 +11,13 @@ import time
 from pathlib import Path
 
 import click
-from giga_tof_train.evaluation import BACKENDS, BASELINE_METHODS, METHODS
+from giga_tof_train.evaluation import (
+    BACKENDS,
+    BASELINE_METHODS,
+    DEFAULT_REFERENCE,
+    METHODS,
+    REFERENCES,
+)
 
 from giga_tof_cl.cli import is_quiet, require_training_extra, torch_backend
 from giga_tof_cl.depth import UNWRAP_METHODS
@@ -112,15 +118,23 @@ def synth_dataset(out, scenes, paths, frames, test_scenes, size, preset, seed, j
               help="Phase unwrapping of the model methods [the engine's: kde].")
 @click.option("--min-confidence", type=click.FloatRange(0, 1), default=None,
               help="Validity threshold of the models' depth confidence [the model's calibrated one].")
+@click.option("--reference", type=click.Choice(REFERENCES), default=DEFAULT_REFERENCE,
+              show_default=True,
+              help="The reference frame of the GIGA methods (giga-tof, giga-tof-paper): the "
+                   "previous frame (streaming), or the frame itself (the stream restarted "
+                   "before every frame). glrun and the baselines use no reference and are "
+                   "unaffected.")
 def evaluate(data, methods, model, device, backend, json_path, figures, max_frames, unwrap,
-             min_confidence):
+             min_confidence, reference):
     """Table 1 metrics of baselines and models on synthetic data (DATA.md): the release
     columns (MAE, RMSE, AbsRel, delta1, TEPE) over the pixels each method keeps, and the
     equal-coverage columns over every ground-truth-valid pixel: coverage, outliers
     (|error| > 0.3 m), MAE@95 (the 95 % of pixels the method trusts most; '-' when it keeps
-    fewer), MAE_valid / RMSE_valid (the pixels it keeps), pooled over all frames.
+    fewer), MAE_valid / RMSE_valid (the pixels it keeps), pooled over all frames; the JSON
+    rows add TEPE by ground-truth motion (thirds of the pixels by |flow|).
     DATA: a sequence folder or a split folder (e.g. DATA/test). ms/frame is the median
-    time per frame of the method alone (no file reading).
+    time per frame of the method alone (no file reading). `--reference self` against the
+    default `previous` measures what the previous frame contributes to the GIGA methods.
 
     Example: giga-tof eval data/dvtof/test -m noisy -m bilateral -m giga-tof --json t1.json
     """
@@ -132,7 +146,7 @@ def evaluate(data, methods, model, device, backend, json_path, figures, max_fram
         require_training_extra("eval --figures", "matplotlib")
     sequences = evaluation.read_sequences(data, max_frames)
     options = evaluation.engine_options(unwrap=unwrap, min_confidence=min_confidence)
-    chosen = evaluation.open_methods(methods, model, device, backend, options)
+    chosen = evaluation.open_methods(methods, model, device, backend, options, reference)
     try:
         with _progress(len(sequences), "eval", unit="sequence") as bar:
             result = evaluation.evaluate(sequences, chosen, keep_first=figures is not None,
