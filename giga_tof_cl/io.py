@@ -118,6 +118,30 @@ def temp_path(path: Path) -> Path:
     return path.with_name(f".{path.stem}.tmp-{os.getpid()}-{secrets.token_hex(4)}{path.suffix}")
 
 
+def pid_alive(pid: int) -> bool:
+    """Whether process `pid` exists (the writer of a temporary file may still be at work)."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except (PermissionError, OverflowError):   # someone else's process; a nonsense pid
+        return True
+    return True
+
+
+def remove_stale_temp_files(folder) -> None:
+    """Remove the temporary files (TEMP_NAME) in `folder` whose writing process is gone,
+    left by a run killed mid-write. This process's own count as stale: call it before
+    writing there."""
+    for entry in os.scandir(folder):
+        m = TEMP_NAME.match(entry.name)
+        if m and entry.is_file(follow_symlinks=False):
+            pid = int(m.group(1))
+            if pid == os.getpid() or not pid_alive(pid):
+                with contextlib.suppress(OSError):
+                    os.unlink(entry.path)
+
+
 def _write_failure(e: BaseException, tmp: Path, path: Path) -> str:
     """The cause of a failed write in words, with the temporary name replaced by the real one
     (numpy's short write says only 'N requested and M written')."""

@@ -325,16 +325,6 @@ def unpack_cache_entry(key: str, raw: bytes) -> bytes | None:
     return None
 
 
-def _pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:      # someone else's live process
-        return True
-    return True
-
-
 @contextlib.contextmanager
 def _compiler_output(filename: str):
     """pyopencl warns (on stderr) whenever a build log is not empty, which compilers fill
@@ -405,13 +395,15 @@ class BinaryCache:
 
     def _sweep(self) -> None:
         """Remove temporary files that processes killed mid-write left (once a process)."""
+        from giga_tof_cl.io import pid_alive
+
         if self._swept:
             return
         self._swept = True
         with contextlib.suppress(OSError):
             for entry in os.scandir(self.folder):
                 m = _CACHE_TEMP.match(entry.name)
-                if m and not _pid_alive(int(m.group(1))):
+                if m and not pid_alive(int(m.group(1))):
                     with contextlib.suppress(OSError):
                         os.unlink(entry.path)
 

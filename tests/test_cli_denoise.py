@@ -272,3 +272,24 @@ def test_failed_run_removes_the_output_folders_it_created(tmp_path, model_path):
     with pytest.raises(InputError):
         run(tmp_path / "bad.npy", "-o", existing, "--model", model_path)
     assert existing.is_dir() and list(existing.iterdir()) == []   # not ours to remove
+
+
+def test_lock_and_record_never_write_through_a_link(tmp_path, model_path):
+    """As root, opening the lock through a planted link truncated the file it pointed at."""
+    from cli_runner import run_main
+
+    from giga_tof_cl.cli.denoise import LOCK_NAME
+
+    victim = tmp_path / "victim.txt"
+    victim.write_text("precious\n")
+    out = tmp_path / "out"
+    out.mkdir()
+    np.save(tmp_path / "x.npy", network_frames(1)[0])
+    (out / LOCK_NAME).symlink_to(victim)
+    code, _, err = run_main("denoise", tmp_path / "x.npy", "-o", out, "--model", model_path)
+    assert code == 1 and len(err.strip().splitlines()) == 1, err
+    (out / LOCK_NAME).unlink()
+    (out / RECORD_NAME).symlink_to(victim)
+    code, _, err = run_main("denoise", tmp_path / "x.npy", "-o", out, "--model", model_path)
+    assert code == 1 and len(err.strip().splitlines()) == 1, err
+    assert victim.read_text() == "precious\n"

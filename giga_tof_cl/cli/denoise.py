@@ -37,6 +37,7 @@ from pathlib import Path
 import click
 import numpy as np
 
+from giga_tof_cl import io
 from giga_tof_cl.cli import torch_backend
 from giga_tof_cl.errors import InputError, OutputError, signals_as_exceptions
 
@@ -57,12 +58,10 @@ def make_engine(backend: str, model, device):
 
 
 def input_files(path: Path) -> list[Path]:
-    from giga_tof_cl.io import FLAT_EXTENSIONS, FRAME_EXTENSIONS, list_sequence
-
     if not path.exists():
         raise InputError(f"{path}: no such file or folder")
     if path.is_dir():
-        files = list_sequence(path, tuple(FRAME_EXTENSIONS) + tuple(FLAT_EXTENSIONS))
+        files = io.list_sequence(path, tuple(io.FRAME_EXTENSIONS) + tuple(io.FLAT_EXTENSIONS))
     else:
         files = [path]
     kinds = {f.suffix.lower() == NETWORK_SUFFIX for f in files}
@@ -80,8 +79,6 @@ def output_path(outdir: Path, src: Path) -> Path:
 
 def read_input(path: Path, flat_dtype: str):
     """-> network-space array (F, 2, H, W) / (2, H, W), or a sensor-space Frame."""
-    from giga_tof_cl import io
-
     if path.suffix.lower() == NETWORK_SUFFIX:
         return io.read_npy(path)
     return io.read_frame(path, flat_dtype=flat_dtype)
@@ -119,8 +116,6 @@ def check_finite(result) -> None:
 
 
 def write_result(result, data, dst: Path, identity: dict) -> None:
-    from giga_tof_cl import io
-
     if isinstance(data, np.ndarray):
         io.write_npy(dst, result)
     else:
@@ -143,6 +138,8 @@ def naming(path: Path):
 # --- the output folder: lock, record, leftovers ------------------------------------------
 
 def _reason(e: OSError) -> str:
+    if e.errno == errno.ELOOP:        # O_NOFOLLOW met a link
+        return "it is a symbolic link, not this command's file (remove it)"
     return (e.strerror or str(e)).lower()
 
 
@@ -190,7 +187,8 @@ class OutputLock:
     def __enter__(self):
         while True:
             try:
-                fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+                # never through a link: it would truncate whatever file it points at
+                fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW, 0o644)
             except OSError as e:
                 where = self.folder if e.errno in (errno.EROFS, errno.EACCES) else self.path
                 raise OutputError(f"cannot write in {where}: {_reason(e)}") from None
@@ -222,30 +220,6 @@ class OutputLock:
         os.close(self.fd)
 
 
-def remove_stale_temp_files(outdir: Path) -> None:
-    """Remove our own temporary files (giga_tof_cl.io.TEMP_NAME) that a run killed
-    mid-write left; a temporary file of a process still running is left alone."""
-    from giga_tof_cl.io import TEMP_NAME
-
-    for entry in os.scandir(outdir):
-        m = TEMP_NAME.match(entry.name)
-        if m and entry.is_file() and not _pid_alive(int(m.group(1))):
-            with contextlib.suppress(OSError):
-                os.unlink(entry.path)
-
-
-def _pid_alive(pid: int) -> bool:
-    if pid == os.getpid():
-        return False
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
-
-
 def file_sha256(path: Path) -> str:
     h = hashlib.sha256()
     with open(path, "rb") as fh:
@@ -271,6 +245,8 @@ class Record:
     def __init__(self, outdir: Path):
         self.path = outdir / RECORD_NAME
         self.entries: dict[str, dict] = {}
+        if self.path.is_symlink():      # not ours: nothing in it is trusted
+            return
         with contextlib.suppress(FileNotFoundError):
             for line in self.path.read_text(errors="replace").splitlines():
                 try:
@@ -293,9 +269,14 @@ class Record:
     def add(self, dst: Path, identity: dict) -> None:
         entry = {"output": dst.name, "bytes": dst.stat().st_size, "sha256": file_sha256(dst),
                  **identity}
+        line = (json.dumps(entry, sort_keys=True) + "\n").encode()
         try:
-            with open(self.path, "a") as fh:
-                fh.write(json.dumps(entry, sort_keys=True) + "\n")
+            fd = os.open(self.path, os.O_WRONLY | os.O_APPEND | os.O_CREAT | os.O_NOFOLLOW,
+                         0o644)
+            try:
+                os.write(fd, line)
+            finally:
+                os.close(fd)
         except OSError as e:
             raise OutputError(f"cannot write {self.path}: {_reason(e)}") from None
         self.entries[dst.name] = entry
@@ -340,7 +321,7 @@ def denoise(input_path, outdir, model, device, backend, resume, overwrite, flat_
     wrote = []
     try:
         with signals_as_exceptions(), OutputLock(outdir):
-            remove_stale_temp_files(outdir)
+            io.remove_stale_temp_files(outdir)
             _denoise_locked(files, outputs, outdir, model, device, backend, resume, overwrite,
                             flat_dtype, identity, wrote)
     finally:
