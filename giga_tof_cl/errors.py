@@ -59,11 +59,11 @@ def signals_as_exceptions():
     fired = []
 
     def handler(signum, _frame):
+        # After the first, a no-op. Not SIG_IGN here: for a signal already on its way
+        # Python would raise "signal ignored due to race condition".
         if fired:
             return
         fired.append(signum)
-        for s in watched:     # SIG_IGN, not a Python handler: it holds during interpreter exit
-            signal.signal(s, signal.SIG_IGN)
         error = KeyboardInterrupt() if signum == signal.SIGINT else Terminated(signum)
         if _deferring:
             _pending.append(error)
@@ -75,9 +75,12 @@ def signals_as_exceptions():
     try:
         yield
     finally:
-        if not fired:
-            for s, h in previous.items():
-                signal.signal(s, h)
+        # Restored if none fired; else ignored from here on, at the C level, which holds
+        # while the interpreter exits (Python puts its own handlers back to the default
+        # then, and a late signal would kill the process). signal.signal runs the pending
+        # handlers before it changes one.
+        for s, h in previous.items():
+            signal.signal(s, signal.SIG_IGN if fired else h)
 
 
 @contextlib.contextmanager

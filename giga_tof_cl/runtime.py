@@ -232,7 +232,7 @@ def device_kind(platform, device) -> str:
     emulator or software renderer (by platform, device or vendor name, or a device that
     claims more than one of the GPU, CPU and accelerator types, as no hardware does)."""
     cl = _cl()
-    names = " ".join((platform.name, platform.vendor, device.name, device.vendor)).lower()
+    names = f"{platform.name} {platform.vendor} {device.name} {device.vendor}".lower()
     bits = device.type
     types = [flag for flag in (cl.device_type.GPU, cl.device_type.CPU,
                                cl.device_type.ACCELERATOR) if bits & flag]
@@ -360,6 +360,7 @@ class BinaryCache:
     def read(self, key: str) -> bytes | None:
         if not self.enabled:
             return None
+        self._sweep()
         try:
             with open(self.path(key), "rb") as fh:
                 info = os.fstat(fh.fileno())

@@ -788,9 +788,19 @@ def test_signal_leaves_no_partial_file_and_resume_completes(tmp_path, models, si
     assert {p: p.stat().st_mtime_ns for p in out.iterdir()} == before
 
 
-def test_repeated_sigterm_still_ends_cleanly(tmp_path, models):
+TERM = (143, "error: interrupted (SIGTERM)")
+INT = (130, "error: interrupted")
+
+
+@pytest.mark.parametrize("signals,endings", [
+    ([(signal.SIGTERM, 0.02), (signal.SIGTERM, 0.05), (signal.SIGTERM, 0.2)], [TERM]),
+    # both may be pending at once, and Python takes the lower number first
+    ([(signal.SIGTERM, 0.001), (signal.SIGINT, 0.05)], [TERM, INT]),
+])
+def test_repeated_signals_still_end_cleanly(tmp_path, models, signals, endings):
     """A second and third SIGTERM during the cleanup (or the interpreter's exit) killed
-    the process: after the first, they are ignored."""
+    the process; SIGINT right after SIGTERM printed Python's 'Signal 15 ignored due to
+    race condition' traceback. After the first signal, the others are ignored."""
     seq, _ = _stream_folder(tmp_path, "exr", 40)
     out = tmp_path / "out"
     proc = subprocess.Popen([sys.executable, "-m", "giga_tof_cl", "-q", "denoise", str(seq),
@@ -800,15 +810,14 @@ def test_repeated_sigterm_still_ends_cleanly(tmp_path, models):
         while not list(out.glob("f*.exr")):
             assert proc.poll() is None, proc.communicate()[1]
             time.sleep(0.01)
-        for pause in (0.02, 0.05, 0.2):
-            proc.send_signal(signal.SIGTERM)
+        for sig, pause in signals:
+            proc.send_signal(sig)
             time.sleep(pause)
         _, err = proc.communicate(timeout=600)
     finally:
         if proc.poll() is None:
             proc.kill()
-    assert proc.returncode == 143, err
-    assert err.strip().splitlines() == ["error: interrupted (SIGTERM)"]
+    assert (proc.returncode, err.strip()) in endings, err
     assert [p.name for p in out.iterdir() if p.name.startswith(".")] in ([], [RECORD_NAME])
 
 

@@ -277,6 +277,11 @@ def test_temp_files_of_killed_writers_are_swept(probe_kernel, monkeypatch):
     monkeypatch.setattr(runtime, "_CACHES", {})
     Runtime().program(PROBE, {"FACTOR": 2.0})
     assert not stale.exists() and live.exists()
+    stale.write_bytes(b"")              # a warm start (nothing written) sweeps too
+    monkeypatch.setattr(runtime, "_CACHES", {})
+    rt = Runtime()
+    rt.program(PROBE, {"FACTOR": 2.0})
+    assert rt.cache_hits == 1 and not stale.exists()
 
 
 # ---------------------------------------------------------------- read-only HOME
