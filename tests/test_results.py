@@ -102,7 +102,7 @@ def test_report_gives_every_giga_model_streamed_and_restarted(checkout, data, mo
                    text.index("## Training runs")]
     table = [ln for ln in section.splitlines() if ln.startswith("| giga-tof-dvtof |")]
     assert len(table) == 2 + 2 * 2              # 2 test sets; then previous and self by motion
-    assert f"**{tepe['previous'] / tepe['self']:.2f}**" in table[0]
+    assert f"**{tepe['previous'] / tepe['self']:.3f}**" in table[0]
     assert "### TEPE by motion" in section and "| giga-tof-dvtof | self | normal |" in section
     assert "has no row of the current weights" in section
     bench = {"model": "giga-tof-dvtof", "data": "d/test/scene01_path00", "lag": 10,

@@ -410,8 +410,8 @@ def _comparisons(rows, results, set_name) -> list[str]:
     return lines
 
 
-def _ratio(a, b) -> str:
-    return "-" if a is None or b is None or not b else f"{a / b:.2f}"
+def _ratio(a, b, digits=2) -> str:
+    return "-" if a is None or b is None or not b else f"{a / b:.{digits}f}"
 
 
 def stream_bench_rows(project: Project, giga_rows) -> list[tuple[str, dict]]:
@@ -479,9 +479,9 @@ def reference_section(project: Project, pairs, glrun, res_n, res_e) -> list[str]
         for name, results in (("normal", res_n), ("edge noise", res_e)):
             a, b = results[stream.label], results[restart.label]
             L.append(f"| {stream.label} | {name} | {_fmt(a['TEPE'])} | {_fmt(b['TEPE'])} | "
-                     f"**{_ratio(a['TEPE'], b['TEPE'])}** | {_fmt(a['MAE'])} | {_fmt(b['MAE'])} | "
+                     f"**{_ratio(a['TEPE'], b['TEPE'], 3)}** | {_fmt(a['MAE'])} | {_fmt(b['MAE'])} | "
                      f"{_pct(a['coverage'])} | {_pct(b['coverage'])} | {_fmt(a['MAE_at_95'])} | "
-                     f"{_fmt(b['MAE_at_95'])} | {_ratio(a['MAE_at_95'], b['MAE_at_95'])} |")
+                     f"{_fmt(b['MAE_at_95'])} | {_ratio(a['MAE_at_95'], b['MAE_at_95'], 3)} |")
     L += ["", "At equal coverage, streaming against restarted:", ""]
     for stream, restart in pairs:
         for name, results in (("normal", res_n), ("edge-noise", res_e)):
@@ -494,8 +494,9 @@ def reference_section(project: Project, pairs, glrun, res_n, res_e) -> list[str]
            f"|flow| (boundaries: normal {_flow_boundaries(res_n, labels)}, edge noise "
            f"{_flow_boundaries(res_e, labels)} per frame). A third's TEPE is the mean temporal "
            "error over the pixels of it a method keeps, pooled over pixels (not Table 1's "
-           "mean over frames). The ratios to glrun say whether a GIGA model's temporal gain "
-           "over glrun grows with motion."), ""]
+           "mean over frames). The thirds pool every sequence, so a third's level also says "
+           "which scenes move fast; the ratios to glrun, within a third, say whether a GIGA "
+           "model's temporal gain over glrun grows with motion."), ""]
     L += _motion_table(glrun, pairs, res_n, res_e)
     bench = stream_bench_rows(project, [p[0] for p in pairs])
     L += ["", "### Network-space output change (`bench/stream_reference.py`)", ""]
