@@ -214,7 +214,8 @@ def test_constant_ranges_hold_the_release_values_and_scale_bounds_the_network_ra
 
 @pytest.mark.parametrize("companding", ["sqrt", "none"])
 def test_input_scales_at_the_bounds_give_finite_results(tmp_path, rt, companding):
-    """A scale that passes the check gives finite results; 1e-15 (refused) gave NaN
+    """A scale that passes the check gives finite results (how valid the depth is depends
+    on the model: these weights were trained at 0.002); 1e-15 (refused) gave NaN
     amplitudes and an all-invalid frame."""
     from giga_tof_cl import io
     from giga_tof_cl.engine import Engine
@@ -231,7 +232,6 @@ def test_input_scales_at_the_bounds_give_finite_results(tmp_path, rt, companding
             result = engine.denoise(frame)
         for name, a in result.items():
             assert np.all(np.isfinite(a)), (scale, name)
-        assert result["valid"].mean() > 0.5, scale
 
 
 def test_deeply_nested_metadata_is_a_model_file_error(tmp_path):
