@@ -293,3 +293,32 @@ def test_lock_and_record_never_write_through_a_link(tmp_path, model_path):
     code, _, err = run_main("denoise", tmp_path / "x.npy", "-o", out, "--model", model_path)
     assert code == 1 and len(err.strip().splitlines()) == 1, err
     assert victim.read_text() == "precious\n"
+
+
+def test_unwrap_and_min_confidence_options_change_validity_and_resume_redoes(tmp_path):
+    """--min-confidence 1 keeps (almost) nothing valid; a resumed run with other depth
+    settings writes its outputs again."""
+    import numpy as np
+    from cli_runner import run_main
+
+    from giga_tof_cl import tof
+    freqs = tof.PRESETS["dvtof"].frequencies_hz
+    rng = np.random.default_rng(0)
+    d = rng.uniform(1, 5, (16, 24))
+    iq = np.stack([np.stack(tof.depth_amplitude_to_iq(d, 500.0, f)) for f in freqs])
+    inp = tmp_path / "in"
+    inp.mkdir()
+    np.savez(inp / "frame0.npz", iq=iq.astype(np.float32), frequencies_hz=np.array(freqs))
+    out = tmp_path / "out"
+    rc, _, err = run_main("denoise", inp, "-o", out, "-m", "glrun-dvtof", "--unwrap", "pixel")
+    assert rc == 0, err
+    from giga_tof_cl.io import read_exr
+    first, _ = read_exr(next(out.glob("*.exr")))
+    assert first["valid"].mean() > 0.9
+    rc, _, err = run_main("denoise", inp, "-o", out, "-m", "glrun-dvtof", "--resume",
+                          "--min-confidence", "1")
+    assert rc == 0, err
+    second, _ = read_exr(next(out.glob("*.exr")))
+    assert second["valid"].mean() < 0.05
+    rc, _, err = run_main("denoise", inp, "-o", out, "--unwrap", "median")
+    assert rc == 2 and "median" in err

@@ -47,14 +47,14 @@ RECORD_NAME = ".giga-tof-denoise.jsonl"
 RECORD_ATTR = "giga_tof_denoise"       # result EXR header: the model and settings
 
 
-def make_engine(backend: str, model, device):
+def make_engine(backend: str, model, device, unwrap: str = "kde", min_confidence=None):
     if backend == "torch":
         torch_backend(device)
         from giga_tof_train.torch_engine import TorchEngine
 
-        return TorchEngine(model)
+        return TorchEngine(model, unwrap=unwrap, min_confidence=min_confidence)
     from giga_tof_cl.engine import Engine
-    return Engine(model, device=device)
+    return Engine(model, device=device, unwrap=unwrap, min_confidence=min_confidence)
 
 
 def input_files(path: Path) -> list[Path]:
@@ -228,13 +228,15 @@ def file_sha256(path: Path) -> str:
     return h.hexdigest()
 
 
-def run_identity(model, backend: str, flat_dtype: str) -> dict:
+def run_identity(model, backend: str, flat_dtype: str, unwrap: str = "kde",
+                 min_confidence=None) -> dict:
     """What makes an output this run's: the model file's SHA-256 and the settings."""
     from giga_tof_cl.modelfile import DEFAULT_MODEL, resolve_model
 
     path = resolve_model(DEFAULT_MODEL if model is None else model)
     return {"model_sha256": file_sha256(path),
-            "settings": {"backend": backend, "flat_dtype": flat_dtype}}
+            "settings": {"backend": backend, "flat_dtype": flat_dtype, "unwrap": unwrap,
+                         "min_confidence": min_confidence}}
 
 
 class Record:
@@ -298,7 +300,14 @@ class Record:
 @click.option("--overwrite", is_flag=True, help="Replace existing outputs.")
 @click.option("--flat-dtype", type=click.Choice(["float32", "int32"]), default="float32",
               show_default=True, help="Sample type of FLAT raw files.")
-def denoise(input_path, outdir, model, device, backend, resume, overwrite, flat_dtype):
+@click.option("--unwrap", type=click.Choice(["kde", "pixel"]), default="kde", show_default=True,
+              help="Phase unwrapping: the neighbourhood vote with a calibrated confidence, or "
+                   "per pixel (the earlier method; docs/DEPTH.md).")
+@click.option("--min-confidence", type=click.FloatRange(0, 1), default=None,
+              help="Pixels below this confidence are invalid (depth 0) [the model's "
+                   "calibrated threshold].")
+def denoise(input_path, outdir, model, device, backend, resume, overwrite, flat_dtype, unwrap,
+            min_confidence):
     """Denoise a ToF frame or a folder sequence (one stream, natural order).
 
     Example: giga-tof denoise scans/ -o denoised/ --model giga-tof-dvtof
@@ -316,7 +325,7 @@ def denoise(input_path, outdir, model, device, backend, resume, overwrite, flat_
             raise InputError(f"{seen[dst].name} and {src.name} would both be written to "
                              f"{dst}; rename one")
         seen[dst] = src
-    identity = run_identity(model, backend, flat_dtype)
+    identity = run_identity(model, backend, flat_dtype, unwrap, min_confidence)
     created = make_output_folder(outdir)
     wrote = []
     try:
@@ -352,7 +361,8 @@ def _denoise_locked(files, outputs, outdir, model, device, backend, resume, over
             click.echo(f"nothing to do: all {len(files)} outputs exist in {outdir}")
         wrote.append(None)             # the folder holds results: keep it
         return
-    engine = make_engine(backend, model, device)
+    settings = identity["settings"]
+    engine = make_engine(backend, model, device, settings["unwrap"], settings["min_confidence"])
     # One I/O thread reads frame n + 1 and writes frame n - 1's result while the device
     # denoises frame n (the main thread then waits in OpenCL, GIL released; a second I/O
     # thread measured no faster on 2 cores). Every result is written, in order, before an
