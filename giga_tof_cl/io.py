@@ -1,4 +1,4 @@
-"""File formats: OpenEXR, .npy/.npz, FLAT raw; sequences; atomic writes; result EXRs.
+"""File formats: OpenEXR, .npy/.npz, FLAT raw, giga9; sequences; atomic writes; result EXRs.
 
 Layouts and channel names are listed in docs/FORMATS.md. Every reader turns a missing,
 truncated, corrupt, wrong-typed or oversized file into one InputError naming the file and
@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from giga_tof_cl.errors import GigaTofError, InputError, OutputError
-from giga_tof_cl.tof import PRESETS
+from giga_tof_cl.sensors import frame_frequencies
 
 FRAME_EXTENSIONS = (".exr", ".npz", ".npy")
 FLAT_EXTENSIONS = ("", ".raw", ".bin")  # FLAT files are named by timestamp, no suffix
@@ -395,18 +395,9 @@ def _parse_frequencies(text, path) -> tuple:
 
 
 def _default_frequencies(num_freqs, path, given) -> tuple:
-    """Frequencies for a file that does not store them: the caller's, else dvtof's."""
-    if given is not None:
-        given = tuple(float(f) for f in given)
-        if len(given) != num_freqs:
-            raise InputError(f"{path}: {num_freqs} frequencies of I/Q but {len(given)} "
-                             f"frequencies_hz given")
-        return given
-    dvtof = PRESETS["dvtof"].frequencies_hz
-    if num_freqs != len(dvtof):
-        raise InputError(f"{path}: stores {num_freqs} frequencies of I/Q and no "
-                         f"{FREQUENCIES_ATTR}; pass the frequencies explicitly")
-    return dvtof
+    """Frequencies for a file that does not store them: the caller's, else an InputError
+    naming the options (sensors.frame_frequencies; frequencies are never guessed)."""
+    return frame_frequencies(None, num_freqs, given, path)
 
 
 def _frame_from_channels(channels, freqs, path, given_freqs) -> Frame:
@@ -424,12 +415,7 @@ def _frame_from_channels(channels, freqs, path, given_freqs) -> Frame:
             raise InputError(f"{path}: missing channel f{k}.I or f{k}.Q of {count} frequencies")
     iq = np.stack([np.stack([channels[f"f{k}.I"], channels[f"f{k}.Q"]]) for k in range(count)])
     others = {n: a for n, a in channels.items() if not _IQ_NAME.match(n)}
-    if freqs is None:
-        freqs = _default_frequencies(count, path, given_freqs)
-    elif len(freqs) != count:
-        raise InputError(f"{path}: {count} frequencies of I/Q but {FREQUENCIES_ATTR} lists "
-                         f"{len(freqs)}")
-    return Frame(iq, freqs, others)
+    return Frame(iq, frame_frequencies(freqs, count, given_freqs, path), others)
 
 
 # --- FLAT raw --------------------------------------------------------------------------------
@@ -564,38 +550,102 @@ def write_npz(path, arrays: dict) -> None:
 
 # --- frames and sequences --------------------------------------------------------------------
 
-def read_frame(path, frequencies_hz=None, flat_dtype="float32") -> Frame:
-    """Read one frame (.exr, .npz, .npy, or FLAT raw for no suffix / .raw / .bin).
+#: read_frame's named formats (`fmt`); None reads by suffix.
+FRAME_FORMATS = ("exr", "npz", "npy", "flat", "giga9")
+GIGA9_CHANNELS = 9
 
-    Files that carry no frequencies (.npy, FLAT, an .npz or EXR without them) take
-    `frequencies_hz`, else the dvtof preset's when they hold 3 frequencies."""
+
+def frame_format(path, fmt=None) -> str | None:
+    """The format read_frame reads `path` in: `fmt`, else by suffix (None: not a frame
+    suffix; suffix-less files are FLAT raw only when the format is named)."""
+    if fmt is not None:
+        if fmt not in FRAME_FORMATS:
+            raise InputError(f"unknown frame format '{fmt}' (known: {', '.join(FRAME_FORMATS)})")
+        return fmt
+    suffix = Path(path).suffix.lower()
+    if suffix in (".raw", ".bin"):
+        return "flat"
+    return suffix[1:] if suffix in FRAME_EXTENSIONS else None
+
+
+def read_giga9(path, frequencies_hz=None) -> Frame:
+    """The GIGA-ToF authors' frame layout: a .npy array (9, H, W) holding, for each of three
+    frequencies g, channels 3g, 3g + 1, 3g + 2 = Q, I, amplitude (the channel order of their
+    DVToF loader, and of FLAT raw). The amplitude is kept as channel 'f{g}.amplitude'. The
+    file stores no frequencies: `frequencies_hz` gives them."""
+    raw = read_npy(path)
+    if raw.ndim != 3 or raw.shape[0] != GIGA9_CHANNELS:
+        raise InputError(f"{path}: a giga9 frame is a (9, H, W) array (Q, I, amplitude of "
+                         f"3 frequencies); found shape {raw.shape}")
+    if raw.dtype.kind not in "fiu":
+        raise InputError(f"{path}: a giga9 frame must be numeric, got dtype {raw.dtype}")
+    if 0 in raw.shape:
+        raise InputError(f"{path}: a giga9 frame has an empty dimension: shape {raw.shape}")
+    raw = raw.astype(np.float32, copy=False)
+    groups = GIGA9_CHANNELS // 3
+    iq = np.stack([np.stack([raw[3 * g + 1], raw[3 * g]]) for g in range(groups)])
+    amplitude = {f"f{g}.amplitude": np.ascontiguousarray(raw[3 * g + 2]) for g in range(groups)}
+    return _checked_frame(iq, _default_frequencies(groups, path, frequencies_hz), amplitude,
+                          path)
+
+
+def write_giga9(path, frame: Frame) -> None:
+    """The inverse of read_giga9 for 3-frequency frames (amplitude channels if present, else
+    |I + jQ|), float32. For test files and tools."""
+    if frame.iq.shape[0] != 3:
+        raise InputError(f"a giga9 frame holds 3 frequencies, frame has {frame.iq.shape[0]}")
+    raw = np.empty((GIGA9_CHANNELS, frame.height, frame.width), np.float32)
+    for g in range(3):
+        i, q = frame.iq[g, 0], frame.iq[g, 1]
+        raw[3 * g], raw[3 * g + 1] = q, i
+        raw[3 * g + 2] = frame.channels.get(f"f{g}.amplitude", np.hypot(i, q))
+    write_npy(path, raw)
+
+
+def read_frame(path, frequencies_hz=None, flat_dtype="float32", fmt=None) -> Frame:
+    """Read one frame: by suffix (.exr, .npz, .npy I/Q, .raw/.bin FLAT raw, and FLAT raw for
+    a file without a suffix), or in the named format `fmt` (FRAME_FORMATS).
+
+    Files that carry no frequencies (.npy, FLAT, giga9, an .npz or EXR without them) take
+    `frequencies_hz`; without it they are an InputError naming the options. A file that
+    stores frequencies other than the given ones is an InputError too."""
     path = Path(path)
     suffix = path.suffix.lower()
-    if suffix == ".exr":
+    kind = frame_format(path, fmt)
+    if kind is None and suffix == "":
+        kind = "flat"                  # FLAT files are named by timestamp, no suffix
+    if kind == "giga9":
+        return read_giga9(path, frequencies_hz)
+    if kind == "flat":
+        return read_flat(path, dtype=flat_dtype, frequencies_hz=frequencies_hz)
+    if kind == "exr":
         channels, attrs = read_exr(path)
         freqs = attrs.get(FREQUENCIES_ATTR)
         freqs = _parse_frequencies(freqs, path) if freqs is not None else None
         return _frame_from_channels(channels, freqs, path, frequencies_hz)
-    if suffix == ".npz":
+    if kind == "npz":
         arrays = read_npz(path)
         if "iq" not in arrays:
             raise InputError(f"{path}: no 'iq' array (keys: {sorted(arrays)})")
         iq = arrays.pop("iq")
         freqs = arrays.pop(FREQUENCIES_ATTR, None)
         iq = _frame_iq(iq, path)
-        if freqs is None:
-            freqs = _default_frequencies(iq.shape[0], path, frequencies_hz)
-        else:
+        if freqs is not None:
             freqs = np.asarray(freqs).reshape(-1)
             if freqs.dtype.kind not in "fiu":
                 raise InputError(f"{path}: '{FREQUENCIES_ATTR}' must be numeric")
-        return _checked_frame(iq, freqs, arrays, path)
-    if suffix == ".npy":
+            if freqs.size != iq.shape[0]:
+                raise InputError(f"{path}: {iq.shape[0]} frequencies of I/Q but "
+                                 f"{FREQUENCIES_ATTR} lists {freqs.size}")
+            if not np.all(np.isfinite(freqs) & (freqs > 0)):
+                raise InputError(f"{path}: {FREQUENCIES_ATTR} {freqs.tolist()} must be "
+                                 f"positive and finite")
+        return _checked_frame(iq, frame_frequencies(freqs, iq.shape[0], frequencies_hz, path),
+                              arrays, path)
+    if kind == "npy":
         iq = _frame_iq(read_npy(path), path)
         return _checked_frame(iq, _default_frequencies(iq.shape[0], path, frequencies_hz), {},
                               path)
-    if suffix in FLAT_EXTENSIONS:
-        return read_flat(path, dtype=flat_dtype, frequencies_hz=frequencies_hz)
     raise InputError(f"{path}: unsupported frame format '{suffix}' "
                      f"(supported: {', '.join(FRAME_EXTENSIONS)}, FLAT raw)")
 
@@ -674,6 +724,25 @@ def write_result_exr(path, result: dict, frequencies_hz, extra: dict | None = No
 
 def _natural_key(path: Path):
     return [int(tok) if tok.isdigit() else tok.lower() for tok in re.split(r"(\d+)", path.name)]
+
+
+def list_frames(directory, fmt=None) -> tuple[list, list]:
+    """(frame files, skipped files) of a frames folder, each in natural order. With a named
+    format `fmt` every file that is not hidden is a frame of that format; without one, files
+    without a frame suffix (FRAME_EXTENSIONS, .raw, .bin: a README, a LICENSE) are skipped.
+    Hidden files (our temporary files among them) are never frames."""
+    directory = Path(directory)
+    if not directory.is_dir():
+        raise InputError(f"{directory}: not a folder")
+    files, skipped = [], []
+    for p in directory.iterdir():
+        if p.name.startswith(".") or not p.is_file():
+            continue
+        (files if fmt is not None or frame_format(p) is not None else skipped).append(p)
+    if not files:
+        named = f"{fmt} frames" if fmt else f"frames ({', '.join(FRAME_EXTENSIONS)}, .raw, .bin)"
+        raise InputError(f"{directory}: no {named}")
+    return sorted(files, key=_natural_key), sorted(skipped, key=_natural_key)
 
 
 def list_sequence(directory, extensions=FRAME_EXTENSIONS) -> list:

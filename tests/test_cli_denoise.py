@@ -322,3 +322,100 @@ def test_unwrap_and_min_confidence_options_change_validity_and_resume_redoes(tmp
     assert second["valid"].mean() < 0.05
     rc, _, err = run_main("denoise", inp, "-o", out, "--unwrap", "median")
     assert rc == 2 and "median" in err
+
+
+# --- sensors, input formats, writers --------------------------------------------------------
+
+def _kinect_scene(h=12, w=16):
+    """A kinect-v2 frame of a plane at 2.5 m (clean I/Q), without stored frequencies."""
+    from giga_tof_cl import tof
+
+    freqs = tof.PRESETS["kinect-v2"].frequencies_hz
+    iq = np.stack([np.stack(tof.depth_amplitude_to_iq(np.full((h, w), 2.5), 800.0, f))
+                   for f in freqs]).astype(np.float32)
+    return iq, freqs
+
+
+def test_frequencies_are_never_guessed_and_sensor_is_recorded(tmp_path, model_path):
+    from cli_runner import run_main
+
+    iq, freqs = _kinect_scene()
+    np.savez_compressed(tmp_path / "k.npz", iq=iq)      # no frequencies_hz stored
+    code, _, err = run_main("denoise", tmp_path / "k.npz", "-o", tmp_path / "out",
+                            "--model", model_path)
+    assert code == 1 and len(err.strip().splitlines()) == 1
+    assert "--sensor NAME|FILE or --frequencies" in err
+    assert not (tmp_path / "out").exists()                 # nothing half-written
+    run(tmp_path / "k.npz", "-o", tmp_path / "out", "--model", model_path, "--sensor", "kinect-v2")
+    _, attrs = io.read_exr(tmp_path / "out" / "k.exr")
+    assert io._parse_frequencies(attrs["frequencies_hz"], "k") == freqs
+    provenance = __import__("json").loads(attrs["provenance"])
+    assert provenance["sensor"] == "kinect-v2" and provenance["package"].startswith("giga-tof-cl")
+    run(tmp_path / "k.npz", "-o", tmp_path / "out2", "--model", model_path,
+        "--frequencies", "80MHz,16MHz,120MHz")
+    code, _, err = run_main("denoise", tmp_path / "k.npz", "-o", tmp_path / "out3",
+                            "--model", model_path, "--sensor", "dvtof", "--frequencies", "20MHz")
+    assert code == 1 and "exclude each other" in err
+
+
+def test_single_frequency_sensor_decodes_within_its_unambiguous_range(tmp_path, model_path):
+    from giga_tof_cl import tof
+
+    f = 20e6
+    depth = np.linspace(0.5, 7.0, 12 * 16).reshape(12, 16)
+    iq = np.stack(tof.depth_amplitude_to_iq(depth, 2000.0, f))[None].astype(np.float32)
+    np.save(tmp_path / "one.npy", iq)
+    run(tmp_path / "one.npy", "-o", tmp_path / "out", "--model", model_path, "--format", "npy",
+        "--sensor", "generic-1f", "--min-confidence", "0")
+    channels, _ = io.read_exr(tmp_path / "out" / "one.exr")
+    assert channels["depth"].max() <= tof.unit_range(f) + 1e-6
+
+
+def test_giga9_layout_and_a_readme_in_the_frames_folder(tmp_path, model_path):
+    from cli_runner import run_main
+
+    frame = sensor_frames(1, 12, 16)[0]
+    folder = tmp_path / "seq"
+    folder.mkdir()
+    io.write_giga9(folder / "a.npy", frame)
+    raw = np.load(folder / "a.npy")
+    np.testing.assert_array_equal(raw[1], frame.iq[0, 0])     # channel 1: I of frequency 0
+    np.testing.assert_array_equal(raw[3], frame.iq[1, 1])     # channel 3: Q of frequency 1
+    assert io.read_frame(folder / "a.npy", FREQS, fmt="giga9").iq.tobytes() == frame.iq.tobytes()
+    io.write_frame(folder / "b.exr", frame)
+    (folder / "README").write_text("captured on a Tuesday\n")
+    code, _, err = run_main("denoise", folder / "b.exr", "-o", tmp_path / "o0", "--model",
+                            model_path)
+    assert code == 0
+    seq = tmp_path / "exrs"
+    seq.mkdir()
+    io.write_frame(seq / "b.exr", frame)
+    (seq / "LICENSE").write_text("MIT\n")
+    code, _, err = run_main("denoise", seq, "-o", tmp_path / "o1", "--model", model_path)
+    assert code == 0 and "skipped 1 file(s)" in err and "LICENSE" in err
+    g9 = tmp_path / "g9"
+    g9.mkdir()
+    io.write_giga9(g9 / "a.npy", frame)
+    run(g9, "-o", tmp_path / "o2", "--model", model_path, "--format", "giga9", "--sensor", "dvtof")
+    assert (tmp_path / "o2" / "a.exr").is_file()
+
+
+def test_write_png16_ply_preview_with_the_sensor_intrinsics(tmp_path, model_path):
+    from PIL import Image
+    from plyfile import PlyData
+
+    iq, freqs = _kinect_scene()
+    np.savez_compressed(tmp_path / "k.npz", iq=iq, frequencies_hz=np.array(freqs))
+    profile = tmp_path / "cam.toml"
+    profile.write_text('name = "cam"\nfrequencies_hz = [80e6, 16e6, 120e6]\nmax_range_m = 18.0\n'
+                       'width = 16\nheight = 12\n[intrinsics]\nfx = 20.0\nfy = 20.0\n'
+                       'cx = 7.5\ncy = 5.5\n')
+    run(tmp_path / "k.npz", "-o", tmp_path / "out", "--model", model_path, "--sensor", profile,
+        "--write", "exr,png16,ply,preview", "--min-confidence", "0")
+    out = tmp_path / "out"
+    assert sorted(p.name for p in out.iterdir() if not p.name.startswith(".")) == \
+        ["k.depth.png", "k.exr", "k.ply", "k.preview.png"]
+    png = Image.open(out / "k.depth.png")
+    assert png.text["depth_convention"] == "planar" and '"cam"' in png.text["provenance"]
+    assert "confidence" in PlyData.read(str(out / "k.ply"))["vertex"].data.dtype.names
+    assert Image.open(out / "k.preview.png").mode == "RGB"

@@ -174,17 +174,19 @@ def test_npz_frame_round_trip(tmp_path):
     assert_frames_equal(io.read_frame(path), frame)
 
 
-def test_npy_frame_takes_given_or_dvtof_frequencies(tmp_path):
+def test_npy_frame_takes_given_frequencies_and_never_guesses(tmp_path):
     frame = make_frame()
     path = tmp_path / "iq.npy"
     io.write_npy(path, frame.iq)
-    back = io.read_frame(path)
+    with pytest.raises(InputError, match="--sensor NAME|FILE or --frequencies"):
+        io.read_frame(path)                    # 3 frequencies are not taken to be dvtof's
+    back = io.read_frame(path, frequencies_hz=DVTOF)
     np.testing.assert_array_equal(back.iq, frame.iq)
     assert back.frequencies_hz == DVTOF
     one = tmp_path / "one.npy"
     io.write_npy(one, frame.iq[0])  # (2, H, W)
     assert io.read_frame(one, frequencies_hz=(20e6,)).iq.shape == (1, 2, 12, 20)
-    with pytest.raises(InputError, match="pass the frequencies"):
+    with pytest.raises(InputError, match="--frequencies"):
         io.read_frame(one)
 
 
@@ -213,7 +215,8 @@ def test_wrong_typed_and_shaped_numpy_frames_are_rejected(tmp_path):
     io.write_npz(npz, {"depth": np.zeros((4, 4))})
     with pytest.raises(InputError, match="no 'iq'"):
         io.read_frame(npz)
-    io.write_npz(npz, {"iq": np.zeros((3, 2, 4, 4)), "depth": np.zeros((5, 4))})
+    io.write_npz(npz, {"iq": np.zeros((3, 2, 4, 4)), "frequencies_hz": np.array(DVTOF),
+                       "depth": np.zeros((5, 4))})
     with pytest.raises(InputError, match="depth"):
         io.read_frame(npz)
     pickled = tmp_path / "obj.npy"
@@ -242,7 +245,9 @@ def test_flat_reader_layout_on_a_file_the_test_writes(tmp_path, dtype):
     raw = rng.integers(-3000, 3000, (h, w, 9)).astype(dtype)  # (424, 512, 9), C order
     path = tmp_path / "1520215621736999"  # FLAT names files by timestamp, no suffix
     raw.astype("<" + np.dtype(dtype).str[1:]).tofile(path)
-    frame = io.read_flat(path, dtype=dtype)
+    with pytest.raises(InputError, match="--frequencies"):
+        io.read_flat(path, dtype=dtype)        # FLAT stores no frequencies: never guessed
+    frame = io.read_flat(path, dtype=dtype, frequencies_hz=DVTOF)
     assert frame.iq.shape == (3, 2, h, w) and frame.iq.dtype == np.float32
     for g in range(3):
         np.testing.assert_array_equal(frame.iq[g, 0], raw[:, :, 3 * g + 1])  # I
@@ -250,7 +255,7 @@ def test_flat_reader_layout_on_a_file_the_test_writes(tmp_path, dtype):
         np.testing.assert_array_equal(frame.channels[f"f{g}.amplitude"], raw[:, :, 3 * g + 2])
     assert frame.frequencies_hz == DVTOF
     # read_frame dispatches suffix-less files to the FLAT reader
-    np.testing.assert_array_equal(io.read_frame(path, flat_dtype=dtype).iq, frame.iq)
+    np.testing.assert_array_equal(io.read_frame(path, DVTOF, flat_dtype=dtype).iq, frame.iq)
 
 
 @pytest.mark.parametrize("dtype", ["float32", "int32"])
@@ -259,7 +264,7 @@ def test_flat_writer_inverts_reader(tmp_path, dtype):
     frame.iq[0, 0, 0, 0] = 5.0
     path = tmp_path / "x.raw"
     io.write_flat(path, frame, dtype=dtype)
-    back = io.read_flat(path, dtype=dtype, width=10, height=8)
+    back = io.read_flat(path, dtype=dtype, width=10, height=8, frequencies_hz=DVTOF)
     want = np.rint(frame.iq) if dtype == "int32" else frame.iq
     np.testing.assert_array_equal(back.iq, want)
 

@@ -26,6 +26,7 @@ and a run that fails before writing anything removes the output folder it create
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import errno
 import fcntl
 import hashlib
@@ -37,8 +38,8 @@ from pathlib import Path
 import click
 import numpy as np
 
-from giga_tof_cl import io
-from giga_tof_cl.cli import torch_backend
+from giga_tof_cl import io, sensors, writers
+from giga_tof_cl.cli import is_quiet, torch_backend
 from giga_tof_cl.errors import InputError, OutputError, signals_as_exceptions
 
 NETWORK_SUFFIX = ".npy"
@@ -57,31 +58,65 @@ def make_engine(backend: str, model, device, unwrap: str = "kde", min_confidence
     return Engine(model, device=device, unwrap=unwrap, min_confidence=min_confidence)
 
 
-def input_files(path: Path) -> list[Path]:
+def is_network(path: Path, fmt=None) -> bool:
+    """A .npy file is network-space I/Q unless a frame format is named (--format)."""
+    return fmt is None and path.suffix.lower() == NETWORK_SUFFIX
+
+
+def input_files(path: Path, fmt=None) -> list[Path]:
+    """The frames of INPUT: the file, or a folder's frame files in natural order. Without
+    --format, files of a folder without a frame suffix (a README) are skipped, with a note."""
     if not path.exists():
         raise InputError(f"{path}: no such file or folder")
     if path.is_dir():
-        files = io.list_sequence(path, tuple(io.FRAME_EXTENSIONS) + tuple(io.FLAT_EXTENSIONS))
+        files, skipped = io.list_frames(path, fmt)
+        if skipped and not is_quiet():
+            names = ", ".join(p.name for p in skipped[:3]) + (", ..." if len(skipped) > 3 else "")
+            click.echo(f"note: skipped {len(skipped)} file(s) of {path} without a frame suffix "
+                       f"({names}); name the format with --format to read every file",
+                       err=True)
     else:
         files = [path]
-    kinds = {f.suffix.lower() == NETWORK_SUFFIX for f in files}
+    kinds = {is_network(f, fmt) for f in files}
     if len(kinds) > 1:
         raise InputError(f"{path}: mixes network-space .npy frames with sensor-space frames; "
                          f"one stream must be one kind")
     return files
 
 
-def output_path(outdir: Path, src: Path) -> Path:
-    if src.suffix.lower() == NETWORK_SUFFIX:
+def output_path(outdir: Path, src: Path, fmt=None, formats=("exr",)) -> Path:
+    """The output the run record trusts: network space .npy, else the frame's last output
+    in writers.WRITE_ORDER (the EXR where one is written)."""
+    if is_network(src, fmt):
         return outdir / src.name
-    return outdir / f"{src.stem if src.suffix else src.name}.exr"
+    return outdir / f"{src.stem if src.suffix else src.name}{writers.SUFFIXES[formats[-1]]}"
 
 
-def read_input(path: Path, flat_dtype: str):
-    """-> network-space array (F, 2, H, W) / (2, H, W), or a sensor-space Frame."""
-    if path.suffix.lower() == NETWORK_SUFFIX:
+def frame_output_paths(dst: Path, formats) -> dict:
+    """{format: path} of a frame's outputs, from its recorded output `dst`."""
+    stem = dst.name[:-len(writers.SUFFIXES[formats[-1]])]
+    return {f: dst.with_name(stem + writers.SUFFIXES[f]) for f in formats}
+
+
+def read_input(path: Path, settings: dict):
+    """-> network-space array (F, 2, H, W) / (2, H, W), or a sensor-space Frame (with the
+    frequencies of --sensor/--frequencies where the file stores none)."""
+    fmt = settings.get("format")
+    if is_network(path, fmt):
         return io.read_npy(path)
-    return io.read_frame(path, flat_dtype=flat_dtype)
+    return io.read_frame(path, settings.get("frequencies_hz"), flat_dtype=settings["flat_dtype"],
+                         fmt=fmt)
+
+
+def resolve_sensor(sensor, frequencies) -> sensors.SensorProfile | None:
+    if sensor and frequencies:
+        raise InputError("--sensor and --frequencies exclude each other (a profile holds its "
+                         "frequencies: copy the profile file to change them)")
+    if sensor:
+        return sensors.load_profile(sensor)
+    if frequencies:
+        return sensors.profile_from_frequencies(sensors.parse_frequencies(frequencies))
+    return None
 
 
 def frame_shape(data) -> tuple | None:
@@ -99,10 +134,16 @@ def describe_shape(shape: tuple) -> str:
     return f"{w}x{h} with {f} frequenc{'y' if f == 1 else 'ies'}"
 
 
-def run_engine(engine, data):
+def run_engine(engine, data, max_range=None):
     """A network-space array -> its denoised array; a sensor-space Frame -> Engine.denoise's
-    result dict."""
-    return engine.denoise_iq(data) if isinstance(data, np.ndarray) else engine.denoise(data)
+    result dict, decoded within `max_range` metres (the sensor's; None: the frame's
+    frequencies' default, sensors.default_max_range: c / (2 f) for one frequency)."""
+    if isinstance(data, np.ndarray):
+        return engine.denoise_iq(data)
+    wanted = max_range or sensors.default_max_range(data.frequencies_hz)
+    if engine.depth_settings.max_range != wanted:   # read when the depth stage is built
+        engine.depth_settings = dataclasses.replace(engine.depth_settings, max_range=wanted)
+    return engine.denoise(data)
 
 
 def check_finite(result) -> None:
@@ -115,12 +156,18 @@ def check_finite(result) -> None:
                          f"the model's weights or constants are out of range for this input")
 
 
-def write_result(result, data, dst: Path, identity: dict) -> None:
+def write_result(result, data, dst: Path, identity: dict, sensor=None,
+                 provenance: dict | None = None) -> None:
+    """A network-space result as .npy; a frame's outputs (--write) with the provenance."""
     if isinstance(data, np.ndarray):
         io.write_npy(dst, result)
-    else:
-        io.write_result_exr(dst, result, data.frequencies_hz,
-                            attrs={RECORD_ATTR: json.dumps(identity, sort_keys=True)})
+        return
+    formats = tuple(identity["settings"].get("write", ("exr",)))
+    provenance = {**(provenance or {}), "frequencies_hz": list(data.frequencies_hz)}
+    attrs = {RECORD_ATTR: json.dumps(identity, sort_keys=True),
+             "provenance": json.dumps(provenance, sort_keys=True)}
+    writers.write_outputs(frame_output_paths(dst, formats), result, data, sensor, provenance,
+                          attrs)
 
 
 @contextlib.contextmanager
@@ -306,16 +353,34 @@ class Record:
 @click.option("--min-confidence", type=click.FloatRange(0, 1), default=None,
               help="Pixels below this confidence are invalid (depth 0) [the model's "
                    "calibrated threshold].")
+@click.option("--sensor", "-s", default=None,
+              help=f"Sensor profile: built-in ({', '.join(sensors.BUILTIN)}) or a .toml file "
+                   f"(docs/FORMATS.md): frequencies, range, intrinsics.")
+@click.option("--frequencies", default=None,
+              help="Modulation frequencies of frames that store none, e.g. 80MHz,16MHz,120MHz "
+                   "(Hz without a unit).")
+@click.option("--format", "fmt", type=click.Choice(io.FRAME_FORMATS), default=None,
+              help="Read every input file in this format (giga9: the authors' (9, H, W) .npy; "
+                   "npy: sensor-space I/Q) [by suffix; .npy is network space].")
+@click.option("--write", "write", default="exr", show_default=True,
+              help=f"Outputs per frame, comma-separated: {', '.join(writers.FORMATS)}.")
 def denoise(input_path, outdir, model, device, backend, resume, overwrite, flat_dtype, unwrap,
-            min_confidence):
+            min_confidence, sensor, frequencies, fmt, write):
     """Denoise a ToF frame or a folder sequence (one stream, natural order).
 
-    Example: giga-tof denoise scans/ -o denoised/ --model giga-tof-dvtof
+    Example: giga-tof denoise scans/ -o denoised/ --sensor kinect-v2 --write exr,png16,ply
     """
     if resume and overwrite:
         raise InputError("--resume and --overwrite exclude each other")
-    files = input_files(input_path)
-    outputs = [output_path(outdir, f) for f in files]
+    profile = resolve_sensor(sensor, frequencies)
+    formats = writers.parse_formats(write)
+    files = input_files(input_path, fmt)
+    if is_network(files[0], fmt):
+        if profile is not None or formats != ("exr",):
+            raise InputError(f"{files[0].name}: a .npy input is network-space I/Q (written "
+                             f"back as .npy): --sensor, --frequencies and --write apply to "
+                             f"sensor-space frames (--format npy reads .npy as sensor-space I/Q)")
+    outputs = [output_path(outdir, f, fmt, formats) for f in files]
     seen = {}
     inputs = {f.resolve() for f in files}
     for src, dst in zip(files, outputs):   # a.exr and a.npz would both write a.exr
@@ -326,20 +391,31 @@ def denoise(input_path, outdir, model, device, backend, resume, overwrite, flat_
                              f"{dst}; rename one")
         seen[dst] = src
     identity = run_identity(model, backend, flat_dtype, unwrap, min_confidence)
+    identity["settings"].update(
+        format=fmt, write=list(formats),
+        sensor=None if profile is None else profile.record(),
+        frequencies_hz=None if profile is None else list(profile.frequencies_hz),
+        max_range_m=None if profile is None else profile.max_range_m)
+    from giga_tof_cl.modelfile import DEFAULT_MODEL
+
+    provenance = {"model": str(DEFAULT_MODEL if model is None else model),
+                  "model_sha256": identity["model_sha256"],
+                  "sensor": "the frames' own frequencies" if profile is None else profile.name,
+                  "package": f"giga-tof-cl {writers.package_version()}"}
     created = make_output_folder(outdir)
     wrote = []
     try:
         with signals_as_exceptions(), OutputLock(outdir):
             io.remove_stale_temp_files(outdir)
             _denoise_locked(files, outputs, outdir, model, device, backend, resume, overwrite,
-                            flat_dtype, identity, wrote)
+                            flat_dtype, identity, wrote, profile, provenance)
     finally:
         if not wrote:
             remove_if_empty(created)
 
 
 def _denoise_locked(files, outputs, outdir, model, device, backend, resume, overwrite,
-                    flat_dtype, identity, wrote):
+                    flat_dtype, identity, wrote, profile=None, provenance=None):
     from tqdm import tqdm
 
     from giga_tof_cl.cli import is_quiet
@@ -378,19 +454,21 @@ def _denoise_locked(files, outputs, outdir, model, device, backend, resume, over
                              f"{describe_shape(shape)} here, {describe_shape(stream['shape'])} "
                              f"in {stream['file'].name} before it; a {engine.architecture} "
                              f"stream takes one size (split the folder)")
+        if shape != stream["shape"] and not isinstance(data, np.ndarray):
+            writers.check_writable(settings["write"], profile, *shape[1:])
         stream.update(shape=shape, file=files[i])
-        result = run_engine(engine, data)
+        result = run_engine(engine, data, settings.get("max_range_m"))
         check_finite(result)
         return result
 
     def write(result, data, i):
-        write_result(result, data, outputs[i], identity)
+        write_result(result, data, outputs[i], identity, profile, provenance)
         wrote.append(i)
         record.add(outputs[i], identity)
 
     try:
         previous, writing = None, None
-        reading = io_thread.submit(read_input, files[todo[0]], flat_dtype)
+        reading = io_thread.submit(read_input, files[todo[0]], settings)
         bar = tqdm(todo, unit="frame", disable=is_quiet() or len(todo) < 2)
         for n, i in enumerate(bar):
             if engine.streaming and i > 0 and previous != i - 1:
@@ -398,12 +476,12 @@ def _denoise_locked(files, outputs, outdir, model, device, backend, resume, over
                 engine.reset()
                 stream["shape"] = None
                 with naming(files[i - 1]):
-                    run(i - 1, read_input(files[i - 1], flat_dtype))
+                    run(i - 1, read_input(files[i - 1], settings))
             bar.set_postfix_str(files[i].name)
             with naming(files[i]):
                 data = reading.result()
             if n + 1 < len(todo):
-                reading = io_thread.submit(read_input, files[todo[n + 1]], flat_dtype)
+                reading = io_thread.submit(read_input, files[todo[n + 1]], settings)
             with naming(files[i]):
                 result = run(i, data)
             if writing is not None:

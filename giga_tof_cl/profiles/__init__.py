@@ -1,0 +1,1 @@
+"""Built-in sensor profiles (TOML; giga_tof_cl.sensors reads them)."""
