@@ -375,11 +375,10 @@ def denoise(input_path, outdir, model, device, backend, resume, overwrite, flat_
     profile = resolve_sensor(sensor, frequencies)
     formats = writers.parse_formats(write)
     files = input_files(input_path, fmt)
-    if is_network(files[0], fmt):
-        if profile is not None or formats != ("exr",):
-            raise InputError(f"{files[0].name}: a .npy input is network-space I/Q (written "
-                             f"back as .npy): --sensor, --frequencies and --write apply to "
-                             f"sensor-space frames (--format npy reads .npy as sensor-space I/Q)")
+    if is_network(files[0], fmt) and (profile is not None or formats != ("exr",)):
+        raise InputError(f"{files[0].name}: a .npy input is network-space I/Q (written back "
+                         f"as .npy): --sensor, --frequencies and --write apply to sensor-space "
+                         f"frames (--format npy reads .npy as sensor-space I/Q)")
     outputs = [output_path(outdir, f, fmt, formats) for f in files]
     seen = {}
     inputs = {f.resolve() for f in files}

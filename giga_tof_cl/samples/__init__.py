@@ -1,0 +1,1 @@
+"""A small synthetic sample sequence (giga-tof sample OUT copies it)."""
