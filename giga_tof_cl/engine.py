@@ -208,11 +208,12 @@ class Engine:
     """OpenCL inference for one model (glrun, giga-tof or giga-tof-paper)."""
 
     def __init__(self, model=None, device=None, unwrap: str = depth.DEFAULT_UNWRAP,
-                 min_confidence: float | None = None):
+                 min_confidence: float | None = None, max_range: float = tof.DEFAULT_MAX_RANGE):
         """model: shipped name or file; device: see giga_tof_cl.runtime; unwrap: "kde"
         (default) or "pixel" (per-pixel, the earlier method); min_confidence: the validity
-        threshold (None: the model's calibrated default; docs/DEPTH.md)."""
-        self.depth_settings = depth.DepthSettings(unwrap, min_confidence)
+        threshold (None: the model's calibrated default; docs/DEPTH.md); max_range: the
+        decode range in metres (a sensor's unambiguous range at most)."""
+        self.depth_settings = depth.DepthSettings(unwrap, min_confidence, max_range)
         model = DEFAULT_MODEL if model is None else model
         self.model_name = str(model)
         self.model_path = resolve_model(model)

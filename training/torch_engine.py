@@ -23,10 +23,11 @@ from giga_tof_cl.modelfile import DEFAULT_MODEL, resolve_model
 
 class TorchEngine:
     def __init__(self, model=None, module: torch.nn.Module | None = None, metadata=None,
-                 unwrap: str = depth.DEFAULT_UNWRAP, min_confidence: float | None = None):
+                 unwrap: str = depth.DEFAULT_UNWRAP, min_confidence: float | None = None,
+                 max_range: float = depth.tof.DEFAULT_MAX_RANGE):
         """A model file / shipped name, or an already built `module` with its metadata;
-        unwrap and min_confidence as giga_tof_cl.Engine's."""
-        self.depth_settings = depth.DepthSettings(unwrap, min_confidence)
+        unwrap, min_confidence and max_range as giga_tof_cl.Engine's."""
+        self.depth_settings = depth.DepthSettings(unwrap, min_confidence, max_range)
         if module is None:
             model = DEFAULT_MODEL if model is None else model
             self.model_name = str(model)
