@@ -10,7 +10,8 @@ import click
 
 @click.command("calibrate")
 @click.argument("model")
-@click.argument("data", type=click.Path(exists=True, file_okay=False, path_type=Path))
+@click.argument("data", nargs=-1, required=True,
+                type=click.Path(exists=True, file_okay=False, path_type=Path))
 @click.option("-o", "--out", "out", required=True, type=click.Path(dir_okay=False, path_type=Path),
               help="The calibrated model file to write (.safetensors).")
 @click.option("--every", type=int, default=4, show_default=True,
@@ -21,8 +22,9 @@ import click
 @click.option("--json", "json_path", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="Write the calibration and its training-data report as JSON.")
 def calibrate(model, data, out, every, reject, device, json_path):
-    """Fit the confidence of MODEL (name or file) on the synthetic sequences in DATA (a
-    training split: never the test data) and write OUT: the same weights with the fitted
+    """Fit the confidence of MODEL (name or file) on the synthetic sequences in the DATA
+    folders (training splits: never the test data; include sequences with edge noise so
+    that the confidence sees mixed pixels) and write OUT: the same weights with the fitted
     confidence in its metadata. The report gives coverage, valid-marked outliers, MAE and
     RMSE on DATA at the fitted threshold.
 
@@ -40,14 +42,15 @@ def calibrate(model, data, out, every, reject, device, json_path):
         raise InputError(f"--every must be at least 1, got {every}")
     path = resolve_model(model)
     tensors, metadata = load_model(path)
-    sequences = find_sequences(data)
+    sequences = [seq for folder in data for seq in find_sequences(folder)]
     with Engine(path, device) as engine:
         features, errors = calibration.collect(engine, sequences, load_sequence, every)
     fitted = calibration.fit(features, errors, reject)
     report = calibration.coverage_report(features, errors, fitted)
     metadata = {**metadata, "confidence": fitted.to_metadata()}
     provenance = dict(metadata.get("provenance") or {})
-    provenance["confidence_calibration"] = {"data": str(data), "sequences": len(sequences),
+    provenance["confidence_calibration"] = {"data": [str(d) for d in data],
+                                            "sequences": len(sequences),
                                             "every": every, "reject": reject, **report}
     metadata["provenance"] = provenance
     save_model(out, tensors, metadata)
