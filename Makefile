@@ -6,7 +6,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test test-all venv bench device-wheels clean
+.PHONY: demo test test-all test-opencl venv bench device-wheels clean
 
 venv: $(STAMP)
 
@@ -33,6 +33,14 @@ test: $(STAMP)
 test-all: $(STAMP)
 	@$(PYCACHE) $(PY) -m pytest -q; rc=$$?; \
 	if [ $$rc -eq 5 ]; then echo "pytest collected no tests: failing"; exit 1; fi; exit $$rc
+
+# The other OpenCL implementations this machine can reach (Intel's CPU runtime from pip, PoCL 3.1
+# and Oclgrind from Debian where apt has them), installed into .opencl/ (the ICD loader is
+# pointed there with OCL_ICD_VENDORS, never at the system's vendor folder), then on each and on
+# the pip PoCL: validate, the opencl_portable tests and a short profile. NAMES=... runs a few.
+test-opencl: $(STAMP)
+	@bash opencl/install.sh
+	@$(PY) opencl/check.py $(NAMES)
 
 bench: $(STAMP)
 	$(PY) bench/engine_vs_torch.py

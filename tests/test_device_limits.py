@@ -81,6 +81,7 @@ def test_every_kernel_runs_and_matches_under_a_32_item_limit(monkeypatch, tmp_pa
     assert max(int(np.prod(local)) for _, local in sized) == 32
 
 
+@pytest.mark.opencl_portable
 def test_environment_cap_and_its_refusal(rt, monkeypatch):
     monkeypatch.setenv(ops.MAX_WORK_GROUP_ENV, "4")
     src, dst = rt.alloc(64 * 4), rt.alloc(64 * 4)
@@ -95,6 +96,7 @@ def test_environment_cap_and_its_refusal(rt, monkeypatch):
         rt.free(dst)
 
 
+@pytest.mark.opencl_portable
 def test_the_driver_limit_is_the_kernels_own(rt):
     src, dst = rt.alloc(64 * 4), rt.alloc(64 * 4)
     try:

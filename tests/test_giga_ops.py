@@ -181,6 +181,7 @@ def test_reference_graph_softmax_per_component(rt, h, w):
     assert_close(validation.reference_graph_softmax(rt, r), ref)
 
 
+@pytest.mark.opencl_portable
 def test_reference_graph_softmax_underflows_to_exact_zero(rt):
     r = np.zeros((18, 2, 3), np.float32)
     r[0] = 200.0  # every other I tap underflows: exp(-200) = 0 in float32
@@ -209,6 +210,7 @@ def test_mapped_graph_matches_dense_at_engine_size(rt, form):
     assert_close(got, dense_mapped_graph(a, wc, form))
 
 
+@pytest.mark.opencl_portable
 @pytest.mark.parametrize("form", giga_ops.FORMS)
 @pytest.mark.parametrize("h, w", [(1, 1), (2, 3), (5, 5), (7, 9)])
 def test_mapped_graph_is_zero_where_graph_weight_underflowed(rt, h, w, form):
@@ -309,6 +311,7 @@ def test_mapped_graph_matches_torch_reference(rt, h, w, form):
 
 # -- vector kernels: row tails, vector width, scratch ------------------------------------
 
+@pytest.mark.opencl_portable
 @pytest.mark.parametrize("h, w", [(4, 19), (3, 8), (2, 17)])
 def test_vector_row_tails_match_references(rt, h, w):
     """Rows of whole vectors plus a tail (w = 19: 2 x 8 + 3), and exactly one vector."""

@@ -54,7 +54,9 @@ def test_conv_cat_96_to_20_no_act(rt): conv_case(rt, 64, 32, 20, 12, 20, lrelu=F
 def test_conv_96_to_2(rt): conv_case(rt, 64, 32, 2, 5, 7, lrelu=False)
 def test_conv_heads_22_to_22(rt): conv_case(rt, 22, 0, 22, 6, 10, lrelu=False)
 def test_conv_64_to_18_tiny(rt): conv_case(rt, 64, 0, 18, 1, 1, lrelu=False)
+@pytest.mark.opencl_portable
 def test_conv_20_to_20_prime_width(rt): conv_case(rt, 20, 0, 20, 3, 53, lrelu=False)
+@pytest.mark.opencl_portable
 def test_conv_partial_tile(rt): conv_case(rt, 16, 0, 16, 4, 37)
 
 
@@ -88,6 +90,7 @@ def test_conv_tile_divides_blocks():
             assert ops.conv_tile(cout, width + width % 2, even=True, gpu=True)[1] % 2 == 0
 
 
+@pytest.mark.opencl_portable
 @pytest.mark.parametrize("cin_a,cin_b,cout,h,w", [(16, 0, 32, 12, 21), (64, 32, 22, 6, 10),
                                                   (2, 0, 16, 1, 1)])
 def test_conv_gpu_tile(rt, cin_a, cin_b, cout, h, w):
@@ -103,6 +106,7 @@ def test_up2_blk(rt, h, w):
     assert_passes(check.run(rt, (normal(np.random.default_rng(6), 64, h, w), 2 * h, 2 * w)))
 
 
+@pytest.mark.opencl_portable
 @pytest.mark.parametrize("c,h,w,factor,src_blk", [(22, 12, 20, 2, True), (2, 1, 1, 2, True),
                                                   (3, 5, 7, 4, False), (18, 3, 5, 8, False),
                                                   (1, 4, 40, 8, False)])
@@ -125,6 +129,7 @@ def test_up8_table_has_three_taps():
         np.testing.assert_allclose(m.sum(axis=1), 1.0, rtol=1e-6)
 
 
+@pytest.mark.opencl_portable
 @pytest.mark.parametrize("h,w", [(17, 30), (8, 8), (1, 1), (24, 40)])
 def test_pad_edge_is_exact(rt, h, w):
     """The padding rule and the crop back move values: bitwise equal to the reference."""
@@ -147,6 +152,7 @@ def test_stencil_softmax_reference_graph(rt):
     assert_passes(softmax.run(rt, (R,)))
 
 
+@pytest.mark.opencl_portable
 def test_sigmoid_scalar_width(rt):
     """70 floats: not a multiple of 8, the scalar (VW = 1) form."""
     assert_passes(validation.named("sigmoid_pl").run(
@@ -162,6 +168,7 @@ def test_glr_release_iterations(rt, h, w):
     assert_passes(validation.named("glr_iteration x5 + bias").run(rt, glr_inputs(h, w, 14)))
 
 
+@pytest.mark.opencl_portable
 @pytest.mark.parametrize("h,w,band,n", [(8, 8, 16, 5), (40, 24, 16, 5), (37, 16, 4, 5),
                                          (3, 5, 2, 1), (24, 40, 8, 3)])
 def test_glr_fused(rt, h, w, band, n):
@@ -178,6 +185,7 @@ def paper_inputs(h, w, seed):
     return validation.paper_glr_inputs(np.random.default_rng(seed), h, w)
 
 
+@pytest.mark.opencl_portable
 @pytest.mark.parametrize("h,w,band", [(8, 8, 16), (37, 16, 4), (24, 40, 16)])
 def test_glr_paper_fused(rt, h, w, band):
     """The paper's GLR with each component's inner iterations in one banded launch."""
@@ -193,6 +201,7 @@ def test_glr_paper_two_stages(rt, h, w):
                   .run(rt, paper_inputs(h, w, 23)))
 
 
+@pytest.mark.opencl_portable
 def test_fuse_release_kernel_sums_to_one(rt):
     rng = np.random.default_rng(26)
     G, conf = normal(rng, 20, 3, 5, scale=2.0), np.ones((1, 3, 5), np.float32)

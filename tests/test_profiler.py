@@ -20,6 +20,7 @@ def model_path(models):
     return models["giga-tof"].path
 
 
+@pytest.mark.opencl_portable
 def test_profile_json_trace_plot(tmp_path, model_path, capsys):
     report, trace, plot = tmp_path / "p.json", tmp_path / "p.trace.json", tmp_path / "p.png"
     with pytest.raises(SystemExit) as e:
