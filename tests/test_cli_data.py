@@ -53,10 +53,10 @@ def test_eval_prints_one_line_per_method_with_no_value_as_a_dash(data):
     assert res.exit_code == 0, res.output
     lines = res.output.strip().splitlines()
     assert lines[0].split() == ["method", "frames", "MAE", "RMSE", "AbsRel", "delta1", "TEPE",
-                                "TEPE_nocc", "coverage", "outliers", "MAE@95", "MAE_valid",
-                                "RMSE_valid", "ms/frame", "model"]
+                                "TEPE_nocc", "TEPE_valid", "coverage", "outliers", "MAE@95",
+                                "MAE_valid", "RMSE_valid", "ms/frame", "model"]
     assert [ln.split()[0] for ln in lines[1:]] == ["noisy", "bilateral"]
-    assert all(len(ln.split()) == 15 for ln in lines[1:])
+    assert all(len(ln.split()) == 16 for ln in lines[1:])
     assert lines[2].split()[-1] == "-"                    # a baseline runs no model
 
 

@@ -203,3 +203,15 @@ def test_coverage_metrics_of_nothing_to_score_are_none_and_shapes_are_checked():
     # a pixel marked valid with a non-finite depth is not covered
     m = metrics.coverage_metrics(np.array([np.nan, 2.0]), np.ones(2, bool), np.full(2, 2.0))
     assert m["coverage"] == 0.5 and m["MAE_valid"] == 0.0
+
+
+def test_tepe_valid_leaves_out_pixels_next_to_an_invalid_one_in_the_previous_frame():
+    """An invalid (0) pixel at t-1 costs TEPE at every pixel whose warp reads it; TEPE_valid
+    scores only the depths delivered in both frames."""
+    gt = np.full((6, 6), 2.0)
+    pred_prev = gt.copy()
+    pred_prev[2, 2] = 0.0                          # invalid at t-1
+    flow = np.full((2, 6, 6), 0.5)                 # half a pixel: the warp mixes 4 pixels
+    row = metrics.frame_row(gt, gt, pred_prev, gt, flow)
+    assert row["TEPE"] > 0
+    assert row["TEPE_valid"] == 0.0

@@ -10,7 +10,8 @@ the baselines (giga_tof_train.baselines).
 `evaluate` runs every method on every frame of every sequence and reports per method:
 - the release columns (metrics.py: per frame, then averaged over frames) of the depth
   the method delivers (0 where it marks a pixel invalid): MAE, RMSE, AbsRel, delta1, TEPE
-  and TEPE_nocc beside them;
+  and TEPE_nocc beside them, and TEPE_valid (TEPE where the method delivers depth in both
+  frames: metrics.py);
 - the equal-coverage columns (metrics.CoveragePool: pixels pooled over every evaluated
   frame): coverage, outliers, MAE_at_95, MAE_valid, RMSE_valid and the sparsification
   curve;
@@ -47,7 +48,7 @@ REFERENCES = ("previous", "self")
 DEFAULT_REFERENCE = "previous"
 RELEASE_METRICS = ("MAE", "RMSE", "AbsRel", "delta1", "TEPE")
 # The keys of every row, in order (`eval --json`, the demo's metrics.json, the report's cache).
-JSON_KEYS = ("method", "model", "reference", "frames", *RELEASE_METRICS, "TEPE_nocc",
+JSON_KEYS = ("method", "model", "reference", "frames", *RELEASE_METRICS, "TEPE_nocc", "TEPE_valid",
              *metrics.COVERAGE_METRICS, "sparsification", "TEPE_by_flow", "ms_per_frame")
 
 
@@ -331,7 +332,7 @@ def evaluate(data, methods, *, max_frames: int | None = None, keep_first: bool =
         average = metrics.average(s.frame_rows)
         rows.append({"method": m.name, "model": m.model, "reference": m.reference,
                      "frames": len(s.frame_rows),
-                     **{k: average[k] for k in (*RELEASE_METRICS, "TEPE_nocc")},
+                     **{k: average[k] for k in (*RELEASE_METRICS, "TEPE_nocc", "TEPE_valid")},
                      **s.pool.result(), "TEPE_by_flow": s.flow_pool.result(),
                      "ms_per_frame": float(np.median(s.seconds) * 1000) if s.seconds else None})
     return Evaluation(rows, first)
@@ -358,6 +359,7 @@ _COLUMNS = (
     ("delta1", 8, lambda r: _number(r["delta1"])),
     ("TEPE", 8, lambda r: _number(r["TEPE"])),
     ("TEPE_nocc", 10, lambda r: _number(r["TEPE_nocc"])),
+    ("TEPE_valid", 11, lambda r: _number(r.get("TEPE_valid"))),
     ("coverage", 9, lambda r: _percent(r["coverage"])),
     ("outliers", 9, lambda r: _percent(r["outliers"], 3)),
     ("MAE@95", 8, lambda r: _number(r["MAE_at_95"])),
@@ -380,12 +382,13 @@ def format_table(rows) -> str:
 
 def markdown_table(rows) -> str:
     """The rows as a Markdown table (release and equal-coverage columns)."""
-    lines = [("| method | MAE (m) | RMSE (m) | AbsRel | delta1 | TEPE (m) | coverage | outliers "
-              "| MAE@95 (m) | MAE valid (m) | RMSE valid (m) | ms/frame |"),
-             "|---|" + "---:|" * 11]
+    lines = [("| method | MAE (m) | RMSE (m) | AbsRel | delta1 | TEPE (m) | TEPE valid (m) "
+              "| coverage | outliers | MAE@95 (m) | MAE valid (m) | RMSE valid (m) | ms/frame |"),
+             "|---|" + "---:|" * 12]
     for r in rows:
         lines.append(f"| {r['method']} | " + " | ".join(
-            [_number(r[k]) for k in RELEASE_METRICS] + [_percent(r["coverage"]),
+            [_number(r[k]) for k in RELEASE_METRICS] + [_number(r.get("TEPE_valid")),
+                                                        _percent(r["coverage"]),
              _percent(r["outliers"], 3)] + [_number(r[k]) for k in ("MAE_at_95", "MAE_valid",
                                                                     "RMSE_valid")]
             + [_number(r["ms_per_frame"], 1)]) + " |")

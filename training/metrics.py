@@ -8,6 +8,10 @@ mean |(Wp(gt_{t-1}) - gt_t) - (Wp(pred_{t-1}) - pred_t)|, Wp bilinear sampling a
 (frames whose mask is empty are skipped). Units: metres.
 
 TEPE_nocc (ours, beside TEPE): the same with occluded pixels removed from the mask.
+TEPE_valid (ours): the same over the pixels a method delivers in both frames: pred_t > 0
+and every pixel of pred_{t-1} the bilinear warp reads > 0. A method that marks pixels
+invalid (depth 0) otherwise pays TEPE for the jump to 0 around each of them in the
+previous frame; TEPE_valid compares temporal consistency of the depths it delivers.
 TEPE by motion (ours; `FlowPool`): the TEPE-scored pixels of every frame, pooled, split
 into equal thirds by their ground-truth motion |flow_t| (px per frame).
 The release columns score the depth a method delivers: 0 where it marks a pixel invalid
@@ -36,7 +40,7 @@ import numpy as np
 MAX_DEPTH = 10.0
 MIN_GT_DEPTH = 0.01
 FRAME_METRICS = ("MAE", "RMSE", "AbsRel", "delta1")
-TEMPORAL_METRICS = ("TEPE", "TEPE_nocc")
+TEMPORAL_METRICS = ("TEPE", "TEPE_nocc", "TEPE_valid")
 METRICS = FRAME_METRICS + TEMPORAL_METRICS
 OUTLIER_M = 0.3
 COVERAGE_METRICS = ("coverage", "outliers", "MAE_at_95", "MAE_valid", "RMSE_valid")
@@ -109,12 +113,15 @@ def temporal_error(pred_prev, pred, gt_prev, gt, flow):
     return np.abs(diff), tepe_scored(g) & (p > 0)
 
 
-def tepe(pred_prev, pred, gt_prev, gt, flow, occluded=None) -> float:
+def tepe(pred_prev, pred, gt_prev, gt, flow, occluded=None, delivered_only=False) -> float:
     """Temporal end-point error of frame t (NaN when the mask is empty); with `occluded`
-    given, those pixels are left out too (TEPE_nocc)."""
+    given, those pixels are left out too (TEPE_nocc); delivered_only: only where the
+    warp reads delivered pixels of frame t-1 (TEPE_valid)."""
     err, mask = temporal_error(pred_prev, pred, gt_prev, gt, flow)
     if occluded is not None:
         mask &= ~np.asarray(occluded, bool)
+    if delivered_only:   # the bilinear warp of the delivered mask is 1 only if all 4 are
+        mask &= warp_bilinear(clamp_prediction(pred_prev) > 0, flow) > 1.0 - 1e-9
     if not mask.any():
         return float("nan")
     return float(err[mask].mean())
@@ -124,9 +131,10 @@ def frame_row(pred, gt, pred_prev=None, gt_prev=None, flow=None, occluded=None) 
     """All METRICS of one frame: the frame metrics, and TEPE / TEPE_nocc against the
     previous frame (NaN without a previous frame or flow; TEPE_nocc NaN without `occluded`)."""
     row = frame_metrics(pred, gt)
-    row["TEPE"] = row["TEPE_nocc"] = float("nan")
+    row["TEPE"] = row["TEPE_nocc"] = row["TEPE_valid"] = float("nan")
     if pred_prev is not None and flow is not None:
         row["TEPE"] = tepe(pred_prev, pred, gt_prev, gt, flow)
+        row["TEPE_valid"] = tepe(pred_prev, pred, gt_prev, gt, flow, delivered_only=True)
         if occluded is not None:
             row["TEPE_nocc"] = tepe(pred_prev, pred, gt_prev, gt, flow, occluded)
     return row
