@@ -468,18 +468,20 @@ def reference_section(project: Project, pairs, glrun, res_n, res_e) -> list[str]
           "`giga-tof eval --reference self`). What the previous frame contributes is the "
           "difference between the two; glrun and the baselines have no reference. A ratio "
           "streaming / restarted below 1 means the previous frame helps; the target for the "
-          "default model is a TEPE ratio of at most 0.90."), ""]
+          "default model is a TEPE ratio of at most 0.90. TEPE valid: TEPE over the pixels a "
+          "method delivers in both frames (training/metrics.py)."), ""]
     if not pairs:
         return L + ["No GIGA model is in the checkout, so this section has no rows."]
     L += [("| model | test set | TEPE previous (m) | TEPE self (m) | TEPE previous / self "
-           "| MAE previous (m) | MAE self (m) | coverage previous | coverage self "
-           "| MAE@95 previous (m) | MAE@95 self (m) | MAE@95 previous / self |"),
-          "|---|---|" + "---:|" * 10]
+           "| TEPE valid previous / self | MAE previous (m) | MAE self (m) | coverage previous "
+           "| coverage self | MAE@95 previous (m) | MAE@95 self (m) | MAE@95 previous / self |"),
+          "|---|---|" + "---:|" * 11]
     for stream, restart in pairs:
         for name, results in (("normal", res_n), ("edge noise", res_e)):
             a, b = results[stream.label], results[restart.label]
             L.append(f"| {stream.label} | {name} | {_fmt(a['TEPE'])} | {_fmt(b['TEPE'])} | "
-                     f"**{_ratio(a['TEPE'], b['TEPE'], 3)}** | {_fmt(a['MAE'])} | {_fmt(b['MAE'])} | "
+                     f"**{_ratio(a['TEPE'], b['TEPE'], 3)}** | "
+                     f"{_ratio(a.get('TEPE_valid'), b.get('TEPE_valid'), 3)} | {_fmt(a['MAE'])} | {_fmt(b['MAE'])} | "
                      f"{_pct(a['coverage'])} | {_pct(b['coverage'])} | {_fmt(a['MAE_at_95'])} | "
                      f"{_fmt(b['MAE_at_95'])} | {_ratio(a['MAE_at_95'], b['MAE_at_95'], 3)} |")
     L += ["", "At equal coverage, streaming against restarted:", ""]
