@@ -40,8 +40,24 @@ class Launch:
                                    wait_for=wait_for, work=self.work)
 
 
+# The kernel files whose exponentials go through kernels/common.h's EXP.
+EXP_SOURCES = ("glr.cl", "giga.cl")
+
+
+def own_exp_pays(rt) -> bool:
+    """common.h's own exp (OWN_EXP) on PoCL's CPU devices, the builtin elsewhere. Measured
+    (interleaved, 320x240 streams): the exp kernels' device time 0.94-0.96x with it on the
+    pip PoCL (whose library exp is called out of line: 3-4x slower per float8 call), 0.89x
+    on Debian's PoCL 3.1; on Intel's CPU runtime 0.75-1.17x (no clear gain over its SVML
+    exp); GPUs evaluate exp in hardware."""
+    return bool(rt.device.type & rt.cl.device_type.CPU) and \
+        "portable computing language" in rt.device.platform.name.lower()
+
+
 def _launch(rt, filename, name, args, global_size, local_size, defines=None, work=None,
             label=None):
+    if filename in EXP_SOURCES:
+        defines = {**(defines or {}), "OWN_EXP": int(own_exp_pays(rt))}
     k = rt.new_kernel(filename, name, defines)
     if label:
         k.name = label

@@ -13,6 +13,39 @@
  * - TAPS is the 9 taps of the 3x3 graph stencil (below); a resampling table's taps per
  *   output are INTERP_TAPS (resample.cl), YT and GT (glr.cl).
  */
+/* EXP(x): exp of a float or a float2/8/16, the builtin or (OWN_EXP = 1, -D from the wrappers
+ * on PoCL CPU devices: giga_tof_cl.ops.own_exp_pays) the one below, written out so that it is
+ * inlined and vectorised with the kernel. The pip PoCL calls its library's exp out of line
+ * (27 calls for a float8 in stencil_softmax: the library is built for another CPU than the
+ * kernels), 3-4x slower per call than this one (the exp kernels as a whole: 0.95x the time
+ * with this one). Cephes' expf: x = n ln2 + r (ln2 in two parts), a
+ * degree-6 polynomial in r, 2^n as two exponent-field factors (so n = 128 does not
+ * overflow); <= 1.01 ulp against 0.97 for the builtin; 0 below ln(FLT_MIN) (what the
+ * builtin gives under -cl-denorms-are-zero), inf above ln(FLT_MAX), NaN stays NaN. The
+ * rounding of n adds and subtracts 1.5 * 2^23, which holds without -cl-fast-relaxed-math. */
+#if OWN_EXP
+#define OWN_EXP_BODY(T, IT)                                                           \
+    const T n = (x * 1.44269504088896341f + 12582912.0f) - 12582912.0f;               \
+    const T r = (x - n * 0.693359375f) - n * -2.12194440e-4f;                         \
+    T p = 1.9875691500e-4f;                                                           \
+    p = p * r + 1.3981999507e-3f;                                                     \
+    p = p * r + 8.3334519073e-3f;                                                     \
+    p = p * r + 4.1665795894e-2f;                                                     \
+    p = p * r + 1.6666665459e-1f;                                                     \
+    p = p * r + 5.0000001201e-1f;                                                     \
+    p = p * (r * r) + r + 1.0f;                                                       \
+    const IT n1 = convert_##IT(n) >> 1, n2 = convert_##IT(n) - n1;                    \
+    const T y = p * as_##T((n1 + 127) << 23) * as_##T((n2 + 127) << 23);              \
+    return x < -87.33654f ? (T)0.0f : x > 88.72283f ? (T)INFINITY : y;
+__attribute__((overloadable)) inline float own_exp(float x) { OWN_EXP_BODY(float, int) }
+__attribute__((overloadable)) inline float2 own_exp(float2 x) { OWN_EXP_BODY(float2, int2) }
+__attribute__((overloadable)) inline float8 own_exp(float8 x) { OWN_EXP_BODY(float8, int8) }
+__attribute__((overloadable)) inline float16 own_exp(float16 x) { OWN_EXP_BODY(float16, int16) }
+#define EXP own_exp
+#else
+#define EXP exp
+#endif
+
 #define LRELU_SLOPE 0.01f
 inline float lrelu(float x) { return x > 0.0f ? x : LRELU_SLOPE * x; }
 

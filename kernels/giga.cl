@@ -212,10 +212,10 @@ _Pragma("unroll")
         conf_logit += la_w[j] * logit[j];
         top = logit[j] > top ? logit[j] : top;
     }
-    store_row(conf + PL(0, y, x0, h, w), 1.0f / (1.0f + exp(-conf_logit)), n);
+    store_row(conf + PL(0, y, x0, h, w), 1.0f / (1.0f + EXP(-conf_logit)), n);
     floatv total = 0.0f;
     for (int j = 0; j < WIN_SIZE; j++) {
-        logit[j] = exp(logit[j] - top);
+        logit[j] = EXP(logit[j] - top);
         total += logit[j];
     }
     const floatv inv_total = 1.0f / total;
@@ -261,8 +261,8 @@ __kernel void reference_graph_softmax(__global const float *restrict r, /* BLK 1
     const float16 shift = (float16)(top0, top0, top0, top0, top0, top0, top0, top0, top0,
                                     top1, top1, top1, top1, top1, top1, top1);
     float e[16 + 2];
-    *(float16_u *)e = exp(lo - shift);
-    *(float2_u *)(e + 16) = exp(hi - top1);
+    *(float16_u *)e = EXP(lo - shift);
+    *(float2_u *)(e + 16) = EXP(hi - top1);
     float total0 = 0.0f, total1 = 0.0f;
 _Pragma("unroll")
     for (int d = 0; d < TAPS; d++) {

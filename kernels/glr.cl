@@ -31,7 +31,7 @@ typedef float floatv;
 #define V(p) (*(__global const floatv *)(p))
 #define V_OUT(p) (*(__global floatv *)(p))
 
-inline floatv sigmoid_v(floatv x) { return 1.0f / (1.0f + exp(-x)); }
+inline floatv sigmoid_v(floatv x) { return 1.0f / (1.0f + EXP(-x)); }
 
 /* Upsampled inputs read through their x-resampled rows (C, hr, W) (resample.cl
  * resample_x_*) and a y table (index, weight) [H][interp_taps]: the y step of the separable
@@ -81,7 +81,7 @@ inline void tap_softmax(const floatv l[TAPS], floatv k[TAPS])
     floatv s = 0.0f;
     _Pragma("unroll")
     for (int d = 0; d < TAPS; ++d) {
-        k[d] = exp(l[d] - m);
+        k[d] = EXP(l[d] - m);
         s += k[d];
     }
     _Pragma("unroll")
