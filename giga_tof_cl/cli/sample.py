@@ -24,7 +24,9 @@ def sample_files() -> list:
 def sample(out):
     """Write the shipped sample sequence (frames + sensor.toml) into OUT.
 
-    Example: giga-tof sample scans && giga-tof denoise scans -o den --sensor scans/sensor.toml
+    Example: giga-tof sample scans
+
+    Then: giga-tof denoise scans -o den --sensor scans/sensor.toml
     """
     from giga_tof_cl.cli import is_quiet
 
