@@ -246,14 +246,22 @@ def conv_weights(weight: np.ndarray, bias: np.ndarray, nb: int):
 
 class ConvWeights:
     """A conv layer's weights on the device, in the layout its tile wants, and the tile's
-    work-group size in tiles (CPU: ~16 tiles, PoCL pays per work-item; GPU: 128)."""
+    work-group size in tiles (CPU: ~16 tiles, PoCL pays per work-item; GPU: 128). Without
+    a `tile`: the one `giga-tof tune` measured best for this conv on this device
+    (giga_tof_cl.tuning), else conv_tile's."""
 
     def __init__(self, rt, weight: np.ndarray, bias: np.ndarray, width: int, tile=None,
                  even: bool = False):
+        from giga_tof_cl.tuning import tuned_tile
+
         self.cout, self.cin = weight.shape[:2]
         gpu = not rt.device.type & rt.cl.device_type.CPU
-        self.nb, self.xt = conv_tile(self.cout, width, even, gpu) if tile is None else tile
         self.group_tiles = 128 if gpu else 16
+        tuned = tuned_tile(rt, self.cin, self.cout, width, even) if tile is None else None
+        if tuned is not None:
+            self.nb, self.xt, self.group_tiles = tuned
+        else:
+            self.nb, self.xt = conv_tile(self.cout, width, even, gpu) if tile is None else tile
         w, b = conv_weights(weight, bias, self.nb)
         self.weight = rt.upload(w)
         self.bias = rt.upload(b)

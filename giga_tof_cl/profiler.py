@@ -10,6 +10,7 @@ the host instead (each launch waited for), with one note (Profiler.note); a rate
 what the device can do (device_flops_bound) is never reported."""
 from __future__ import annotations
 
+import itertools
 import json
 import statistics
 import time
@@ -56,7 +57,7 @@ def device_flops_bound(device) -> float | None:
     """FLOP/s no launch on `device` can exceed (None where the device reports no clock)."""
     try:
         units, mhz = int(device.max_compute_units), int(device.max_clock_frequency)
-    except Exception:        # a driver that does not answer, a stand-in device
+    except Exception:  # noqa: BLE001 - pyopencl's Error from a driver that does not answer
         return None
     return units * mhz * 1e6 * MAX_FLOP_PER_CYCLE_PER_UNIT if units > 0 and mhz > 0 else None
 
@@ -73,7 +74,7 @@ def timestamp_problem(records, frame_wall_s, flops_bound=None) -> str | None:
         return "a launch ends before it starts"
     if not any(durations):
         return "every launch took 0 ns"
-    if any(b[1] < a[1] for a, b in zip(records, records[1:]) if a[4] == b[4]):
+    if any(b[1] < a[1] for a, b in itertools.pairwise(records) if a[4] == b[4]):
         return "launch start times go backwards"
     per_frame: dict[int, int] = defaultdict(int)
     for (_, _, _, _, frame), d in zip(records, durations):

@@ -61,7 +61,8 @@ def implementation_env(name: str) -> dict:
 def run(cmd, env, timeout):
     start = time.perf_counter()
     try:
-        p = subprocess.run(cmd, env=env, cwd=ROOT, capture_output=True, text=True, timeout=timeout)
+        p = subprocess.run(cmd, env=env, cwd=ROOT, capture_output=True, text=True,
+                           timeout=timeout, check=False)
         return p.returncode, p.stdout, p.stderr, time.perf_counter() - start
     except subprocess.TimeoutExpired as e:
         return None, e.stdout or "", e.stderr or "", time.perf_counter() - start

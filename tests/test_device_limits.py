@@ -70,10 +70,10 @@ def _low_kernel_limit(monkeypatch, limit):
 
 def test_every_kernel_runs_and_matches_under_a_32_item_limit(monkeypatch, tmp_path):
     seen = _low_kernel_limit(monkeypatch, 32)
-    code, out, _ = run_main("validate", "--sizes", "1x1,30x17", "--json", tmp_path / "v.json")
+    code, _, err = run_main("validate", "--sizes", "1x1,30x17", "--json", tmp_path / "v.json")
     rows = json.loads((tmp_path / "v.json").read_text())["rows"]
     failed = [r for r in rows if not r["passed"]]
-    assert code == 0 and not failed and len(rows) > 100, failed
+    assert code == 0 and not failed and len(rows) > 100, failed or err
     sized = [(name, local) for name, local in seen if local is not None]
     assert sized and all(int(np.prod(local)) <= 32 for _, local in sized), \
         [s for s in sized if int(np.prod(s[1])) > 32]

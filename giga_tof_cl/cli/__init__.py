@@ -26,6 +26,7 @@ COMMANDS = {
     "denoise": "giga_tof_cl.cli.denoise:denoise",
     "validate": "giga_tof_train.cli.validate:validate",
     "profile": "giga_tof_cl.cli.profile:profile",
+    "tune": "giga_tof_cl.cli.tune:tune",
     "sample": "giga_tof_cl.cli.sample:sample",
     "train": "giga_tof_train.cli.train:train",
     "synth": "giga_tof_train.cli.data:synth",

@@ -1,0 +1,188 @@
+"""Conv register tiles chosen by measurement on the device at hand (`giga-tof tune`), as ARM
+Compute Library and MNN autotune: for each conv layer of an architecture at a frame size, the
+tile variants (NB output blocks x XT pixels, work-group width in tiles) are timed against the
+default (ops.conv_tile), interleaved, and the fastest is kept where it beats the default by
+more than MARGIN. Every variant's output must match the default's first.
+
+The tiles live in one JSON file per device, driver and conv kernel source
+(`tile_file(rt)`, under the kernel cache folder); `ops.ConvWeights` reads it through
+`tuned_tile` and takes the default tile where it has no entry. A damaged or foreign file is
+ignored (debug log), never an error: the default tile is always correct.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import time
+import weakref
+from pathlib import Path
+
+import numpy as np
+
+from giga_tof_cl import ops
+from giga_tof_cl.io import atomic_write
+from giga_tof_cl.runtime import cache_dir, kernel_source
+
+log = logging.getLogger(__name__)
+
+FORMAT = 1
+MARGIN = 0.05          # a variant must be this much faster than the default to be kept
+GROUPS = (4, 16, 64)   # work-group widths in tiles besides the device default
+_LOADED: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()   # rt -> (path, tiles)
+
+
+def layer_key(cin: int, cout: int, width: int, even: bool) -> str:
+    return f"{cin}->{cout} w{width}{' pool' if even else ''}"
+
+
+def tile_file(rt) -> Path:
+    """The tile file of rt's device: named by device, platform, driver, OpenCL version and
+    the conv kernel's source (a changed kernel is tuned again)."""
+    d = rt.device
+    h = hashlib.sha256()
+    for part in (d.name, d.platform.name, d.driver_version, d.version, kernel_source("conv.cl")):
+        h.update(part.encode())
+        h.update(b"\0")
+    return cache_dir() / "tiles" / f"{h.hexdigest()[:24]}.json"
+
+
+def _valid(tile, cout: int, width: int, even: bool) -> bool:
+    nb, xt, group = tile
+    return (nb >= 1 and ops.blocks(cout) % nb == 0 and 1 <= xt <= max(width, 1) and group >= 1
+            and not (even and xt % 2))
+
+
+def load_tiles(rt) -> dict:
+    """{layer_key: (nb, xt, group_tiles)} of rt's tile file ({} when there is none)."""
+    path = tile_file(rt)
+    cached = _LOADED.get(rt)
+    if cached is not None and cached[0] == path:
+        return cached[1]
+    tiles = {}
+    try:
+        data = json.loads(path.read_text())
+        if data.get("format") != FORMAT or data.get("device") != rt.device.name.strip():
+            raise ValueError("another format or device")
+        tiles = {k: tuple(int(v) for v in t) for k, t in data["tiles"].items() if len(t) == 3}
+    except FileNotFoundError:
+        pass
+    except (OSError, ValueError, KeyError, TypeError, AttributeError) as e:
+        log.debug("tile file %s ignored (%s)", path, e)
+    _LOADED[rt] = (path, tiles)
+    return tiles
+
+
+def tuned_tile(rt, cin: int, cout: int, width: int, even: bool):
+    """(nb, xt, group_tiles) tuned for this conv on rt's device, or None."""
+    tile = load_tiles(rt).get(layer_key(cin, cout, width, even))
+    return tile if tile is not None and _valid(tile, cout, width, even) else None
+
+
+def variants(rt, cout: int, width: int, even: bool) -> list[tuple[int, int, int]]:
+    """The default tile first, then the others worth timing for this conv."""
+    gpu = not rt.device.type & rt.cl.device_type.CPU
+    nb0, xt0 = ops.conv_tile(cout, width, even, gpu)
+    group0 = 128 if gpu else 16
+    found = [(nb0, xt0, group0)]
+    nblk = ops.blocks(cout)
+    for nb in sorted({1, 2 if nblk % 2 == 0 else 1, 4 if nblk % 4 == 0 else 1}):
+        xts = (1, 2, 4) if gpu else (8, 10, 12, 16) if nb == 1 else (4, 5, 6, 8, 10) \
+            if nb == 2 else (3, 4, 5)
+        found += [(nb, xt, group0) for xt in xts]
+    found += [(nb0, xt0, g) for g in GROUPS]
+    out = []
+    for v in found:
+        if v not in out and _valid(v, cout, width, even):
+            out.append(v)
+    return out
+
+
+class _Layer:
+    """One conv layer's buffers and one launch per variant; sample() times each once."""
+
+    def __init__(self, rt, conv, h: int, w: int, calls: int):
+        self.rt, self.conv, self.calls, self.h, self.w = rt, conv, calls, h, w
+        rng = np.random.default_rng(0)
+        a = rng.standard_normal((conv.cin_a, h, w)).astype(np.float32)
+        b = rng.standard_normal((conv.cin_b, h, w)).astype(np.float32) if conv.cin_b else None
+        weight = (rng.standard_normal((conv.cout, conv.cin, 3, 3)) * 0.1).astype(np.float32)
+        bias = rng.standard_normal(conv.cout).astype(np.float32)
+        self.bufs = [rt.upload(ops.to_blk(a))]
+        b_buf = rt.upload(ops.to_blk(b)) if b is not None else None
+        self.out = ops.alloc_blk(rt, conv.cout, h, w)
+        pooled = ops.alloc_blk(rt, conv.cout, h // 2, w // 2) if conv.pool else None
+        self.bufs += [x for x in (b_buf, self.out, pooled) if x is not None]
+        self.launches = {}
+        want = None
+        for v in variants(rt, conv.cout, w, conv.pool):
+            cw = ops.ConvWeights(rt, weight, bias, w, tile=v[:2], even=conv.pool)
+            self.bufs += [cw.weight, cw.bias]
+            launch = ops.conv3x3(rt, self.bufs[0], b_buf, cw, self.out, conv.cin_a, conv.cin_b,
+                                 h, w, conv.lrelu, group_tiles=v[2], pooled=pooled,
+                                 store_full=True)
+            launch.enqueue(rt.queue)
+            got = rt.download(self.out, (ops.blk_nbytes(conv.cout, h, w) // 4,))
+            if want is None:
+                want = got          # the default tile's output
+            elif np.abs(got - want).max() > 1e-5 * max(np.abs(want).max(), 1e-30):
+                log.warning("tile %s of %s gives other values: not timed", v, conv.name)
+                continue
+            self.launches[v] = launch
+        self.times = {v: [] for v in self.launches}
+
+    def sample(self) -> None:
+        for v, launch in self.launches.items():
+            t0 = time.perf_counter()
+            for _ in range(self.calls):
+                launch.enqueue(self.rt.queue)
+            self.rt.queue.finish()
+            self.times[v].append((time.perf_counter() - t0) / self.calls)
+
+    def result(self) -> dict:
+        # on a shared machine the least disturbed sample of each variant picks the tile
+        # (medians moved with the load by more than the tiles differ)
+        low = {v: min(t) for v, t in self.times.items()}
+        default = next(iter(self.launches))
+        best = min(low, key=low.get)
+        if low[best] > (1 - MARGIN) * low[default]:
+            best = default
+        for buf in self.bufs:
+            self.rt.free(buf)
+        return {"layer": self.conv.name, "key": layer_key(self.conv.cin, self.conv.cout, self.w,
+                                                         self.conv.pool),
+                "default": default, "default_ms": 1e3 * low[default], "best": best,
+                "best_ms": 1e3 * low[best], "variants": len(low)}
+
+
+def tune(rt, architecture: str, h: int, w: int, reps: int = 9, calls: int = 10) -> list[dict]:
+    """Time the tile variants of every conv of `architecture` for an h x w input (the padded
+    sizes of each level), write the winners into rt's tile file (merged with what it holds)
+    and return one row per layer."""
+    from giga_tof_cl.layers import engine_convs
+    from giga_tof_cl.padding import padded_size
+
+    H, W = padded_size(h), padded_size(w)
+    layers = [_Layer(rt, conv, H >> conv.level, W >> conv.level, calls)
+              for conv in engine_convs(architecture)]
+    # round robin: a disturbance of a shared machine spreads over every layer
+    for _ in range(reps):
+        for layer in layers:
+            layer.sample()
+    rows = [layer.result() for layer in layers]
+    tiles = dict(load_tiles(rt))
+    for r in rows:
+        if r["best"] != r["default"]:
+            tiles[r["key"]] = r["best"]
+        else:
+            tiles.pop(r["key"], None)
+    path = tile_file(rt)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_write(path) as tmp:
+        Path(tmp).write_text(json.dumps({
+            "format": FORMAT, "device": rt.device.name.strip(),
+            "platform": rt.device.platform.name.strip(),
+            "driver": rt.device.driver_version.strip(),
+            "tiles": {k: list(v) for k, v in sorted(tiles.items())}}, indent=1))
+    _LOADED.pop(rt, None)
+    return rows
