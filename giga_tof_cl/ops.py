@@ -45,13 +45,13 @@ EXP_SOURCES = ("glr.cl", "giga.cl")
 
 
 def own_exp_pays(rt) -> bool:
-    """common.h's own exp (OWN_EXP) on PoCL's CPU devices, the builtin elsewhere. Measured
-    (interleaved, 320x240 streams): the exp kernels' device time 0.94-0.96x with it on the
-    pip PoCL (whose library exp is called out of line: 3-4x slower per float8 call), 0.89x
-    on Debian's PoCL 3.1; on Intel's CPU runtime 0.75-1.17x (no clear gain over its SVML
-    exp); GPUs evaluate exp in hardware."""
-    return bool(rt.device.type & rt.cl.device_type.CPU) and \
-        "portable computing language" in rt.device.platform.name.lower()
+    """common.h's own exp (OWN_EXP) on CPU devices, the builtin on GPUs (exp in hardware).
+    Measured (interleaved 320x240 streams, quiet machine), the exp kernels' device time with
+    it: 0.85-0.88x on Intel's CPU runtime, 0.97x on Debian's PoCL 3.1, 0.99-1.03x on the pip
+    PoCL (its library exp is called out of line, 3-4x slower per float8 call than this one,
+    but the kernels around it hide that); it also keeps them independent of how a PoCL
+    build's library was compiled."""
+    return bool(rt.device.type & rt.cl.device_type.CPU)
 
 
 def _launch(rt, filename, name, args, global_size, local_size, defines=None, work=None,

@@ -14,11 +14,10 @@
  *   output are INTERP_TAPS (resample.cl), YT and GT (glr.cl).
  */
 /* EXP(x): exp of a float or a float2/8/16, the builtin or (OWN_EXP = 1, -D from the wrappers
- * on PoCL CPU devices: giga_tof_cl.ops.own_exp_pays) the one below, written out so that it is
- * inlined and vectorised with the kernel. The pip PoCL calls its library's exp out of line
- * (27 calls for a float8 in stencil_softmax: the library is built for another CPU than the
- * kernels), 3-4x slower per call than this one (the exp kernels as a whole: 0.95x the time
- * with this one). Cephes' expf: x = n ln2 + r (ln2 in two parts), a
+ * on CPU devices: giga_tof_cl.ops.own_exp_pays, which has the measurements) the one below,
+ * written out so that it is inlined and vectorised with the kernel whatever the driver's
+ * library does (the pip PoCL calls its exp out of line: 27 calls for a float8 in
+ * stencil_softmax, its library being built for another CPU than the kernels). Cephes' expf: x = n ln2 + r (ln2 in two parts), a
  * degree-6 polynomial in r, 2^n as two exponent-field factors (so n = 128 does not
  * overflow); <= 1.01 ulp against 0.97 for the builtin; 0 below ln(FLT_MIN) (what the
  * builtin gives under -cl-denorms-are-zero), inf above ln(FLT_MAX), NaN stays NaN. The

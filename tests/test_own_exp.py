@@ -1,4 +1,4 @@
-"""kernels/common.h's own exp (OWN_EXP, PoCL's CPU devices) against the builtin: within
+"""kernels/common.h's own exp (OWN_EXP, CPU devices) against the builtin: within
 1.5 ulp of the float64 exp over the whole float range, the same zeros (below FLT_MIN, as the
 builtin under -cl-denorms-are-zero), infinities and NaNs; and every kernel that takes an
 exponential matches its reference with either exp, whatever the device would choose."""
@@ -38,6 +38,7 @@ def _exps(rt, x):
             rt.free(b)
 
 
+@pytest.mark.filterwarnings("ignore:Non-empty compiler output")     # the probe's build log
 def test_own_exp_is_within_1_5_ulp_and_agrees_at_the_edges(rt):
     edges = np.array([-np.inf, np.inf, np.nan, 0.0, -0.0, -200.0, -87.34, -87.33, 88.37, 88.38,
                       88.72, 88.73, 1e-8, -1e-8, 0.5, -0.5], np.float32)
@@ -65,7 +66,5 @@ def test_exp_kernels_match_with_either_exp(rt, monkeypatch, own, size):
     assert rows and not failed, failed
 
 
-def test_own_exp_is_pocl_cpu_only(rt):
-    pocl_cpu = bool(rt.device.type & rt.cl.device_type.CPU) and \
-        "Portable Computing Language" in rt.device.platform.name
-    assert ops.own_exp_pays(rt) == pocl_cpu
+def test_own_exp_is_for_cpu_devices(rt):
+    assert ops.own_exp_pays(rt) == bool(rt.device.type & rt.cl.device_type.CPU)
