@@ -833,8 +833,17 @@ def test_sigterm_during_a_cold_kernel_build_is_one_line_and_removes_the_folder(t
                              str(tmp_path / "x.npy"), "-o", str(out), "--model",
                              "giga-tof-dvtof"], env=env, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
+    err = _sigterm_once(proc, lambda: list(cache.glob("*.bin")))   # the first program is built
+    assert proc.returncode == 143, err
+    assert err.strip().splitlines() == ["error: interrupted (SIGTERM)"], err
+    assert not out.exists()
+    assert not [p for p in cache.iterdir() if p.name.startswith(".")]
+
+
+def _sigterm_once(proc, ready) -> str:
+    """SIGTERM `proc` as soon as ready() is true (it must still run then); -> its stderr."""
     try:
-        while not list(cache.glob("*.bin")):          # the first program is built
+        while not ready():
             assert proc.poll() is None, proc.communicate()[1]
             time.sleep(0.01)
         proc.send_signal(signal.SIGTERM)
@@ -842,10 +851,7 @@ def test_sigterm_during_a_cold_kernel_build_is_one_line_and_removes_the_folder(t
     finally:
         if proc.poll() is None:
             proc.kill()
-    assert proc.returncode == 143, err
-    assert err.strip().splitlines() == ["error: interrupted (SIGTERM)"], err
-    assert not out.exists()
-    assert not [p for p in cache.iterdir() if p.name.startswith(".")]
+    return err
 
 
 def test_synth_dataset_sigterm_leaves_no_partial_folder(tmp_path):
@@ -853,15 +859,7 @@ def test_synth_dataset_sigterm_leaves_no_partial_folder(tmp_path):
     cmd = [sys.executable, "-m", "giga_tof_cl", "-q", "synth-dataset", str(out), "--scenes", "2",
            "--test-scenes", "1", "--paths", "1", "--frames", "40", "--size", "64x48"]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        while not list(tmp_path.glob(".*partial*/**/*.exr")):   # a frame is being written
-            assert proc.poll() is None, proc.communicate()[1]
-            time.sleep(0.01)
-        proc.send_signal(signal.SIGTERM)
-        _, err = proc.communicate(timeout=600)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
+    err = _sigterm_once(proc, lambda: list(tmp_path.glob(".*partial*/**/*.exr")))  # a frame
     assert proc.returncode == 143, err
     assert list(tmp_path.iterdir()) == [], "a partial folder was left"
 

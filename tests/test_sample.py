@@ -19,7 +19,7 @@ main(sys.argv[1:])
 
 def giga_tof(*args):
     return subprocess.run([sys.executable, "-c", ENGINE_ONLY, *map(str, args)],
-                          capture_output=True, text=True, timeout=600)
+                          capture_output=True, text=True, timeout=600, check=False)
 
 
 def test_sample_is_small_and_holds_its_sensor():

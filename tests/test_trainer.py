@@ -17,8 +17,16 @@ import pytest
 
 torch = pytest.importorskip("torch") if __name__ != "__main__" else __import__("torch")
 
-from giga_tof_train.losses import (compute_loss, edge_pixel_weight, l1_loss, metres_per_radian,
-                                   phase_chord, phase_depth_loss, phase_fraction, release_loss)
+from giga_tof_train.losses import (
+    compute_loss,
+    edge_pixel_weight,
+    l1_loss,
+    metres_per_radian,
+    phase_chord,
+    phase_depth_loss,
+    phase_fraction,
+    release_loss,
+)
 from giga_tof_train.trainer import PairSampler, Sequence, TrainConfig, Trainer
 
 TINY_FREQS = (40e6, 58.8e6, 30.3e6)

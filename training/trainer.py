@@ -39,8 +39,15 @@ from pathlib import Path
 import numpy as np
 import torch
 import torch.distributed as dist
-from giga_tof_train.losses import (EDGE_WEIGHT, LOSSES, PHASE_DEPTH_WEIGHT, compute_loss,
-                                   l1_loss, metres_per_radian, phase_chord)
+from giga_tof_train.losses import (
+    EDGE_WEIGHT,
+    LOSSES,
+    PHASE_DEPTH_WEIGHT,
+    compute_loss,
+    l1_loss,
+    metres_per_radian,
+    phase_chord,
+)
 from giga_tof_train.models import build_model, model_metadata
 from torch import nn
 
