@@ -544,6 +544,11 @@ class Runtime:
             except cl.Error as e:  # a whole entry this driver no longer takes: rebuild
                 log.debug("kernel cache entry %s refused by the driver (%s); rebuilding",
                           key[:12], e)
+        if not self.cache_misses and cache.enabled and not _cache_noted:
+            # the first cold build of this runtime: say why it waits (with the cache off,
+            # its note has said it already)
+            log.info("compiling kernels for %s (first run only: they are cached afterwards)",
+                     self.device.name.strip())
         try:
             with _compiler_output(filename):
                 prog = cl.Program(self.ctx, source).build(options=options, cache_dir=False)

@@ -1,3 +1,4 @@
+import logging
 import os
 import subprocess
 import sys
@@ -90,6 +91,19 @@ def test_second_start_loads_cached_binary_instead_of_compiling(probe_kernel):
     assert (warm.cache_misses, warm.cache_hits) == (0, 1)
     warm.program(PROBE, {"FACTOR": 5.0})  # other options: another cache key
     assert warm.cache_misses == 1
+
+
+def test_a_cold_build_says_once_that_it_compiles_and_a_warm_start_says_nothing(probe_kernel,
+                                                                             caplog):
+    caplog.set_level(logging.INFO, logger="giga_tof_cl.runtime")
+    cold = Runtime()
+    cold.program(PROBE, {"FACTOR": 2.0})
+    cold.program(PROBE, {"FACTOR": 3.0})               # a second cold build: no second line
+    notes = [r.getMessage() for r in caplog.records if "compiling kernels" in r.getMessage()]
+    assert len(notes) == 1 and "first run only" in notes[0]
+    caplog.clear()
+    Runtime().program(PROBE, {"FACTOR": 2.0})
+    assert not [r for r in caplog.records if "compiling kernels" in r.getMessage()]
 
 
 def test_corrupt_cache_entry_is_rebuilt(probe_kernel):
