@@ -241,6 +241,13 @@ def confidence(features, calibration: Calibration) -> np.ndarray:
     return 1.0 / (1.0 + np.exp(-z))
 
 
+def voted_depth(iq, freqs, max_range: float = tof.DEFAULT_MAX_RANGE):
+    """Steps 1 and 2: sensor I/Q (F, 2, H, W) -> (voted depth, margin, residual,
+    amplitude), each (H, W)."""
+    hd, hr, amplitude = hypotheses(iq, freqs, max_range)
+    return (*kde_vote(hd, hr, amplitude), amplitude)
+
+
 def trusted_depth(iq, freqs, settings: DepthSettings = DepthSettings(),
                   calibration: Calibration = DEFAULT_CALIBRATION):
     """Sensor I/Q (F, 2, H, W) -> (depth, confidence, valid, amplitude), each (H, W):
@@ -256,8 +263,7 @@ def trusted_depth(iq, freqs, settings: DepthSettings = DepthSettings(),
                                         min_confidence=threshold)
         amplitude = np.where(np.all(amplitudes > 0, axis=0), amplitudes.mean(axis=0), 0.0)
         return depth, conf, valid, amplitude.astype(np.float32)
-    hd, hr, amplitude = hypotheses(iq, freqs, settings.max_range)
-    depth, margin, residual = kde_vote(hd, hr, amplitude)
+    depth, margin, residual, amplitude = voted_depth(iq, freqs, settings.max_range)
     conf = confidence(confidence_features(depth, margin, residual, amplitude), calibration)
     usable = amplitude > 0
     conf = np.where(usable, conf, 0.0)

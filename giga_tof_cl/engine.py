@@ -135,7 +135,7 @@ def model_calibration(metadata: dict) -> depth.Calibration:
 
 
 class SensorChain:
-    """Engine.denoise's device work for one (frequencies, H, W): the I/Q buffer
+    """Engine.denoise's device work for one (frequencies, H, W, depth settings): the I/Q buffer
     (converted in place: sensor -> network space -> denoised -> sensor space), the depth
     stage's buffers (tof_ops.DepthGeometry), and the launches before and after the
     network, built once."""
@@ -143,7 +143,7 @@ class SensorChain:
     def __init__(self, rt, freqs, h, w, input_space: dict, settings: depth.DepthSettings,
                  calibration: depth.Calibration):
         f = len(freqs)
-        self.key, self.rt = (freqs, h, w), rt
+        self.key, self.rt = (freqs, h, w, settings), rt
         self.geometry = g = tof_ops.DepthGeometry(h, w)
         plan = tof.unwrap_plan(freqs, settings.max_range)
         scale, companding = input_space["scale"], input_space["companding"]
@@ -291,7 +291,8 @@ class Engine:
         if self.streaming:
             check_stream_shape(self._stream_shape, iq)
         net = self._network(h, w)
-        if self._sensor is None or self._sensor.key != (freqs, h, w):
+        # the settings are part of the key: changing engine.depth_settings rebuilds
+        if self._sensor is None or self._sensor.key != (freqs, h, w, self.depth_settings):
             if self._sensor is not None:
                 self._sensor.release()
                 self._sensor = None

@@ -189,6 +189,19 @@ def test_device_depth_stage_equals_host_path(rt, models, unwrap):
     assert not got[0]["valid"][3, 4] and got[0]["confidence"][3, 4] == 0
 
 
+def test_new_depth_settings_rebuild_the_depth_stage(rt, models):
+    import dataclasses
+
+    freqs = tof.PRESETS["dvtof"].frequencies_hz
+    iq = np.stack([np.stack(tof.depth_amplitude_to_iq(np.full((8, 16), 3.0), 500.0, f))
+                   for f in freqs]).astype(np.float32)
+    with Engine(models["glrun"][1], device=rt) as engine:
+        assert engine.denoise(Frame(iq, freqs))["valid"].mean() > 0.9
+        engine.depth_settings = dataclasses.replace(engine.depth_settings, min_confidence=1.0)
+        out = engine.denoise(Frame(iq, freqs))
+    np.testing.assert_array_equal(out["valid"], out["confidence"] >= 1.0)
+
+
 def test_denoise_takes_a_frame_and_depth_options_are_checked(rt, models):
     with Engine(models["glrun"][1], device=rt) as engine, pytest.raises(InputError, match="Frame"):
         engine.denoise(np.zeros((3, 2, 8, 8), np.float32))

@@ -22,8 +22,7 @@ def frame_samples(den_iq, freqs, gt_depth, max_range=depth.tof.DEFAULT_MAX_RANGE
     """(features (len(FEATURES), N), |error| (N)) of one frame's gt-valid usable pixels,
     from its denoised sensor-space I/Q (F, 2, H, W), through the KDE unwrapping; the error
     is the delivered (refined) depth's."""
-    hd, hr, amplitude = depth.hypotheses(den_iq, freqs, max_range)
-    d, margin, residual = depth.kde_vote(hd, hr, amplitude)
+    d, margin, residual, amplitude = depth.voted_depth(den_iq, freqs, max_range)
     feats = depth.confidence_features(d, margin, residual, amplitude)
     gt = np.asarray(gt_depth, np.float64)
     keep = (gt > GT_MIN) & (gt < GT_MAX) & (amplitude > 0)

@@ -141,7 +141,7 @@ def run_engine(engine, data, max_range=None):
     if isinstance(data, np.ndarray):
         return engine.denoise_iq(data)
     wanted = max_range or sensors.default_max_range(data.frequencies_hz)
-    if engine.depth_settings.max_range != wanted:   # read when the depth stage is built
+    if engine.depth_settings.max_range != wanted:   # a new setting rebuilds the depth stage
         engine.depth_settings = dataclasses.replace(engine.depth_settings, max_range=wanted)
     return engine.denoise(data)
 
