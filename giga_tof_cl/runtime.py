@@ -40,7 +40,24 @@ def _cl():
         import pyopencl as cl
     except ImportError as e:  # pragma: no cover - a broken install
         raise DeviceError(f"pyopencl is not importable ({e}); reinstall giga-tof-cl") from e
+    _demote_pyopencl_log()
     return cl
+
+
+class _DebugOnly(logging.Filter):
+    """pyopencl logs at INFO what is compiler chatter to a user ("build program: kernel
+    ... was part of a lengthy uncached source build"): those records become DEBUG
+    records of ours, shown with --verbose only (never spliced into a progress bar)."""
+
+    def filter(self, record):
+        record.levelno, record.levelname = logging.DEBUG, "DEBUG"
+        return log.isEnabledFor(logging.DEBUG)
+
+
+def _demote_pyopencl_log() -> None:
+    pyopencl_log = logging.getLogger("pyopencl")
+    if not any(isinstance(f, _DebugOnly) for f in pyopencl_log.filters):
+        pyopencl_log.addFilter(_DebugOnly())
 
 
 def kernel_source(filename: str) -> str:

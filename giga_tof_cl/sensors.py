@@ -11,7 +11,7 @@ never guessed.
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from importlib import resources
 from pathlib import Path
 
@@ -78,6 +78,22 @@ def default_max_range(freqs) -> float:
     if len(freqs) == 1:
         return tof.unit_range(freqs[0])
     return min(tof.DEFAULT_MAX_RANGE, tof.unambiguous_range(freqs))
+
+
+def decode_range(freqs, max_range=None) -> float:
+    """The range a frame of frequencies `freqs` is decoded within: `max_range` (a
+    sensor's), else default_max_range."""
+    return float(max_range) if max_range else default_max_range(freqs)
+
+
+def denoise_within_range(engine, frame, max_range=None):
+    """engine.denoise(frame) (an Engine or the torch reference) decoded within
+    decode_range(frame.frequencies_hz, max_range); a range other than the engine's last
+    one rebuilds its depth stage (the depth settings are part of its key)."""
+    wanted = decode_range(frame.frequencies_hz, max_range)
+    if engine.depth_settings.max_range != wanted:
+        engine.depth_settings = replace(engine.depth_settings, max_range=wanted)
+    return engine.denoise(frame)
 
 
 def profile_from_frequencies(freqs) -> SensorProfile:

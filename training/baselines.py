@@ -3,7 +3,8 @@
 Each baseline is a method like Engine.denoise: sensor I/Q -> dict(depth, valid, confidence).
 Neither has a confidence (None): the equal-coverage metrics rank their pixels by the mask.
 
-- `noisy`: the raw input's I/Q unwrapped (giga_tof_cl.tof.unwrap, 0-10 m).
+- `noisy`: the raw input's I/Q unwrapped (giga_tof_cl.tof.unwrap, 0-10 m; a sensor's range
+  where one is given, and c / (2 f) for one frequency: giga_tof_cl.sensors.decode_range).
 - `bilateral`: the libfreenect2 recipe in two stages:
   1. a 3x3 joint bilateral filter on every frequency's I/Q before unwrapping: neighbour q of
      pixel p gets the weight g(|q - p|; sigma_spatial) * exp(-D^2 / (2 sigma_range^2)) with
@@ -24,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from giga_tof_cl import tof
+from giga_tof_cl import sensors, tof
 from giga_tof_cl.errors import InputError
 
 PARAMS_FILE = Path(__file__).with_name("bilateral_params.json")
@@ -34,23 +35,25 @@ DEFAULT_PARAMS = {"sigma_spatial": 1.0, "sigma_range": 0.5, "max_spread_rel": 0.
 MIN_KEPT_SHARE = 0.97
 
 
-def unwrap_iq(iq, freqs):
-    """(depth, confidence, valid) of sensor I/Q (F, 2, H, W)."""
+def unwrap_iq(iq, freqs, max_range=None):
+    """(depth, confidence, valid) of sensor I/Q (F, 2, H, W), decoded within
+    sensors.decode_range(freqs, max_range)."""
     phases, amplitudes = [], []
     for k, f in enumerate(freqs):
         phase, _, amp = tof.iq_to_phase_depth_amplitude(iq[k, 0], iq[k, 1], f)
         phases.append(phase)
         amplitudes.append(amp)
-    return tof.unwrap(np.stack(phases), np.stack(amplitudes), freqs)
+    return tof.unwrap(np.stack(phases), np.stack(amplitudes), freqs,
+                      sensors.decode_range(freqs, max_range))
 
 
 def noisy_depth(iq, freqs):
     return unwrap_iq(iq, freqs)[0]
 
 
-def noisy(iq, freqs) -> dict:
+def noisy(iq, freqs, max_range=None) -> dict:
     """The `noisy` method: the unwrapped input and its validity."""
-    depth, _, valid = unwrap_iq(iq, freqs)
+    depth, _, valid = unwrap_iq(iq, freqs, max_range)
     return {"depth": depth, "valid": valid, "confidence": None}
 
 
@@ -97,12 +100,12 @@ def edge_aware_drop(depth, valid, max_spread_rel):
     return np.where(edge_aware_keep(depth, valid, max_spread_rel), depth, 0).astype(np.float32)
 
 
-def bilateral(iq, freqs, params=None) -> dict:
+def bilateral(iq, freqs, params=None, max_range=None) -> dict:
     """The `bilateral` method: the filtered, unwrapped depth of every pixel, valid where
     unwrapping succeeded and the edge-aware stage keeps the pixel."""
     params = params or load_params()
     filtered = joint_bilateral_iq(iq, params["sigma_spatial"], params["sigma_range"])
-    depth, _, valid = unwrap_iq(filtered, freqs)
+    depth, _, valid = unwrap_iq(filtered, freqs, max_range)
     return {"depth": depth, "valid": edge_aware_keep(depth, valid, params["max_spread_rel"]),
             "confidence": None}
 

@@ -48,7 +48,7 @@ REFERENCES = ("previous", "self")
 DEFAULT_REFERENCE = "previous"
 RELEASE_METRICS = ("MAE", "RMSE", "AbsRel", "delta1", "TEPE")
 # The keys of every row, in order (`eval --json`, the demo's metrics.json, the report's cache).
-JSON_KEYS = ("method", "model", "reference", "frames", *RELEASE_METRICS, "TEPE_nocc", "TEPE_valid",
+JSON_KEYS = ("method", "model", "reference", "sensor", "frames", *RELEASE_METRICS, "TEPE_nocc", "TEPE_valid",
              *metrics.COVERAGE_METRICS, "sparsification", "TEPE_by_flow", "ms_per_frame")
 
 
@@ -70,11 +70,13 @@ class Method:
     reference: str | None = None
 
 
-def baseline_method(name: str) -> Method:
+def baseline_method(name: str, max_range=None) -> Method:
+    """A baseline decoding within sensors.decode_range(frame frequencies, max_range)."""
     from giga_tof_train import baselines
 
     method = baselines.BASELINES[name]
-    return Method(name, lambda frame: method(frame.iq, frame.frequencies_hz))
+    return Method(name, lambda frame: method(frame.iq, frame.frequencies_hz,
+                                             max_range=max_range))
 
 
 def engine_options(**options) -> dict:
@@ -106,28 +108,37 @@ def check_reference(reference: str) -> str:
     return reference
 
 
-def restarted(engine) -> Callable:
+def restarted(engine, denoise) -> Callable:
     """predict(frame) of an engine whose stream restarts before every frame: each frame is
     its own reference."""
     def predict(frame):
         engine.reset()
-        return engine.denoise(frame)
+        return denoise(frame)
     return predict
 
 
-def engine_method(name: str, engine, model=None, reference: str = DEFAULT_REFERENCE) -> Method:
-    """A Method running an Engine (or TorchEngine) that the Method then owns; `reference`
-    (REFERENCES) applies to a GIGA engine and is None for any other."""
+def engine_method(name: str, engine, model=None, reference: str = DEFAULT_REFERENCE,
+                  max_range=None) -> Method:
+    """A Method running an Engine (or TorchEngine) that the Method then owns, decoding
+    within sensors.decode_range(frame frequencies, max_range); `reference` (REFERENCES)
+    applies to a GIGA engine and is None for any other."""
+    from giga_tof_cl.sensors import denoise_within_range
+
     check_reference(reference)
     model = None if model is None else str(model)
+
+    def denoise(frame):
+        return denoise_within_range(engine, frame, max_range)
+
     if engine.architecture not in GIGA_METHODS:
-        return Method(name, engine.denoise, model, engine.reset, engine.close)
-    predict = restarted(engine) if reference == "self" else engine.denoise
+        return Method(name, denoise, model, engine.reset, engine.close)
+    predict = restarted(engine, denoise) if reference == "self" else denoise
     return Method(name, predict, model, engine.reset, engine.close, reference)
 
 
 def model_method(method: str, model=None, device=None, backend: str = "opencl",
-                 engine_options=None, reference: str = DEFAULT_REFERENCE) -> Method:
+                 engine_options=None, reference: str = DEFAULT_REFERENCE,
+                 max_range=None) -> Method:
     """A model method (glrun, giga-tof, giga-tof-paper) on `model` (default: the shipped
     DEFAULT_MODELS[method]); InputError when the file holds another architecture.
     `reference`: the GIGA methods' reference frame (module docstring; glrun has none)."""
@@ -137,27 +148,32 @@ def model_method(method: str, model=None, device=None, backend: str = "opencl",
     if engine.architecture != method:
         engine.close()
         raise InputError(f"model {model} is a {engine.architecture} model, not {method}")
-    return engine_method(method, engine, model, reference)
+    return engine_method(method, engine, model, reference, max_range)
 
 
 def open_method(method: str, model=None, device=None, backend: str = "opencl",
-                engine_options=None, reference: str = DEFAULT_REFERENCE) -> Method:
+                engine_options=None, reference: str = DEFAULT_REFERENCE,
+                max_range=None) -> Method:
+    """A method by name; `max_range`: the sensor's decode range (None: the frames'
+    frequencies' default, giga_tof_cl.sensors.decode_range)."""
     check_reference(reference)
     if method in BASELINE_METHODS:
         if model is not None:
             raise InputError(f"{method} is a baseline and runs no model (got model {model})")
-        return baseline_method(method)
+        return baseline_method(method, max_range)
     if method in MODEL_METHODS:
-        return model_method(method, model, device, backend, engine_options, reference)
+        return model_method(method, model, device, backend, engine_options, reference,
+                            max_range)
     raise InputError(f"unknown method {method!r}: one of {', '.join(METHODS)}")
 
 
 def open_methods(names, model=None, device=None, backend: str = "opencl",
-                 engine_options=None, reference: str = DEFAULT_REFERENCE) -> list[Method]:
+                 engine_options=None, reference: str = DEFAULT_REFERENCE,
+                 max_range=None) -> list[Method]:
     """Methods by name (duplicates dropped; none: the baselines). `model` replaces the
     default model of the one model method among them (InputError when there is not
     exactly one); device, backend and engine_options apply to every model method,
-    `reference` to every GIGA method."""
+    `reference` to every GIGA method, `max_range` (open_method) to every method."""
     names = tuple(dict.fromkeys(names or BASELINE_METHODS))
     model_names = [m for m in names if m in MODEL_METHODS]
     if model is not None and len(model_names) != 1:
@@ -167,7 +183,7 @@ def open_methods(names, model=None, device=None, backend: str = "opencl",
     try:
         for name in names:
             opened.append(open_method(name, model if name in MODEL_METHODS else None, device,
-                                      backend, engine_options, reference))
+                                      backend, engine_options, reference, max_range))
     except BaseException:
         for method in opened:
             method.close()
@@ -196,27 +212,47 @@ def sequence_folders(data) -> list[Path]:
     return find_sequences(data)
 
 
-def read_sequence(folder, max_frames: int | None = None) -> Sequence:
-    """A sequence folder's first `max_frames` frames (all by default), read one at a time."""
+def read_sequence(folder, max_frames: int | None = None, frequencies_hz=None) -> Sequence:
+    """A sequence folder's first `max_frames` frames (all by default), read one at a time;
+    `frequencies_hz` (a sensor's) for frames that store none, checked against those that
+    do (giga_tof_cl.sensors.frame_frequencies)."""
     from giga_tof_train.synth.dataset import load_sequence, read_manifest
 
     folder = Path(folder)
     count = len(read_manifest(folder)["frames"])
     if max_frames is not None:
         count = min(count, max_frames)
-
-    def frames():
-        for t in range(count):
-            yield load_sequence(folder, [t])[0][0]
-
-    return Sequence(folder.name, frames())
+    return Sequence(folder.name, _Reread(lambda t: load_sequence(folder, [t], frequencies_hz)[0][0],
+                                         count))
 
 
-def read_sequences(data, max_frames: int | None = None) -> list[Sequence]:
+class _Reread:
+    """Frames read one at a time, afresh on every iteration (warm_up reads the first)."""
+
+    def __init__(self, read, count: int):
+        self.read, self.count = read, count
+
+    def __iter__(self):
+        return (self.read(t) for t in range(self.count))
+
+
+def warm_up(methods, sequences) -> None:
+    """Run every method once on the first frame of the first sequence (of re-readable
+    frames, as read_sequences gives), then reset it: its kernels are built before a
+    progress bar starts, and the first frame's time is the steady one."""
+    first = next(iter(sequences[0].frames), None) if sequences else None
+    if first is None:
+        return
+    for m in methods:
+        m.predict(first)
+        m.reset()
+
+
+def read_sequences(data, max_frames: int | None = None, frequencies_hz=None) -> list[Sequence]:
     if max_frames is not None and max_frames < 2:
         raise InputError(f"at most {max_frames} frames per sequence: at least 2 are needed "
                          f"(TEPE needs a predecessor)")
-    return [read_sequence(folder, max_frames) for folder in sequence_folders(data)]
+    return [read_sequence(folder, max_frames, frequencies_hz) for folder in sequence_folders(data)]
 
 
 def ground_truth(frame, where: str):
@@ -260,7 +296,7 @@ class _Scores:
 
 
 def evaluate(data, methods, *, max_frames: int | None = None, keep_first: bool = False,
-             on_frame=None, progress=None) -> Evaluation:
+             on_frame=None, progress=None, sensor: str | None = None) -> Evaluation:
     """Run `methods` on every frame of `data` and score them (module docstring).
 
     data: a sequence folder or a split folder (read from disk; at most `max_frames` frames
@@ -271,7 +307,9 @@ def evaluate(data, methods, *, max_frames: int | None = None, keep_first: bool =
       (Evaluation.first, for `write_figures`);
     on_frame(sequence_index, t, frame, outputs): called after every frame, `outputs` the
       method name -> predict() dict of that frame;
-    progress(n): called with 1 after every sequence.
+    progress(n): called with 1 after every sequence;
+    sensor: the name of the sensor profile the frames were read with, recorded in every
+      row (None: the frames' own frequencies).
     """
     sequences = read_sequences(data, max_frames) if isinstance(data, (str, Path)) else data
     opened = []
@@ -331,7 +369,7 @@ def evaluate(data, methods, *, max_frames: int | None = None, keep_first: bool =
         s = scores[m.name]
         average = metrics.average(s.frame_rows)
         rows.append({"method": m.name, "model": m.model, "reference": m.reference,
-                     "frames": len(s.frame_rows),
+                     "sensor": sensor, "frames": len(s.frame_rows),
                      **{k: average[k] for k in (*RELEASE_METRICS, "TEPE_nocc", "TEPE_valid")},
                      **s.pool.result(), "TEPE_by_flow": s.flow_pool.result(),
                      "ms_per_frame": float(np.median(s.seconds) * 1000) if s.seconds else None})

@@ -7,6 +7,7 @@ Exit codes: 0 ok, 1 failure (one-line error; traceback with --verbose), 2 usage 
 """
 from __future__ import annotations
 
+import contextlib
 import importlib
 import logging
 import sys
@@ -131,3 +132,18 @@ def torch_backend(device) -> None:
 def is_quiet() -> bool:
     ctx = click.get_current_context(silent=True)
     return bool(ctx and ctx.find_root().obj and ctx.find_root().obj.get("quiet"))
+
+
+@contextlib.contextmanager
+def progress_bar(total: int, desc: str | None = None, unit: str = "frame", leave: bool = False,
+                 disable: bool = False):
+    """A tqdm bar on stderr (none with --quiet) while log messages (a later kernel build's
+    note) go through it, on lines of their own, never spliced into the bar. Start it only
+    after the first unit of work has built what it needs (the first frame's kernels), so
+    the bar's rate is the steady one."""
+    from tqdm import tqdm
+    from tqdm.contrib.logging import logging_redirect_tqdm
+
+    with logging_redirect_tqdm(), tqdm(total=total, desc=desc, unit=unit, leave=leave,
+                                       disable=disable or is_quiet()) as bar:
+        yield bar

@@ -26,7 +26,6 @@ and a run that fails before writing anything removes the output folder it create
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import errno
 import fcntl
 import hashlib
@@ -40,6 +39,7 @@ import numpy as np
 
 from giga_tof_cl import io, sensors, writers
 from giga_tof_cl.cli import is_quiet, torch_backend
+from giga_tof_cl.cli.options import resolve_sensor, sensor_options
 from giga_tof_cl.errors import InputError, OutputError, signals_as_exceptions
 
 NETWORK_SUFFIX = ".npy"
@@ -108,17 +108,6 @@ def read_input(path: Path, settings: dict):
                          fmt=fmt)
 
 
-def resolve_sensor(sensor, frequencies) -> sensors.SensorProfile | None:
-    if sensor and frequencies:
-        raise InputError("--sensor and --frequencies exclude each other (a profile holds its "
-                         "frequencies: copy the profile file to change them)")
-    if sensor:
-        return sensors.load_profile(sensor)
-    if frequencies:
-        return sensors.profile_from_frequencies(sensors.parse_frequencies(frequencies))
-    return None
-
-
 def frame_shape(data) -> tuple | None:
     """(frequencies, H, W) of a network-space array or a sensor-space Frame; None for an
     array of another rank (the engine says what is wrong with it)."""
@@ -140,10 +129,7 @@ def run_engine(engine, data, max_range=None):
     frequencies' default, sensors.default_max_range: c / (2 f) for one frequency)."""
     if isinstance(data, np.ndarray):
         return engine.denoise_iq(data)
-    wanted = max_range or sensors.default_max_range(data.frequencies_hz)
-    if engine.depth_settings.max_range != wanted:   # a new setting rebuilds the depth stage
-        engine.depth_settings = dataclasses.replace(engine.depth_settings, max_range=wanted)
-    return engine.denoise(data)
+    return sensors.denoise_within_range(engine, data, max_range)
 
 
 def check_finite(result) -> None:
@@ -353,12 +339,7 @@ class Record:
 @click.option("--min-confidence", type=click.FloatRange(0, 1), default=None,
               help="Pixels below this confidence are invalid (depth 0) [the model's "
                    "calibrated threshold].")
-@click.option("--sensor", "-s", default=None,
-              help=f"Sensor profile: built-in ({', '.join(sensors.BUILTIN)}) or a .toml file "
-                   f"(docs/FORMATS.md): frequencies, range, intrinsics.")
-@click.option("--frequencies", default=None,
-              help="Modulation frequencies of frames that store none, e.g. 80MHz,16MHz,120MHz "
-                   "(Hz without a unit).")
+@sensor_options("for frames that store none")
 @click.option("--format", "fmt", type=click.Choice(io.FRAME_FORMATS), default=None,
               help="Read every input file in this format (giga9: the authors' (9, H, W) .npy; "
                    "npy: sensor-space I/Q) [by suffix; .npy is network space].")
@@ -415,9 +396,7 @@ def denoise(input_path, outdir, model, device, backend, resume, overwrite, flat_
 
 def _denoise_locked(files, outputs, outdir, model, device, backend, resume, overwrite,
                     flat_dtype, identity, wrote, profile=None, provenance=None):
-    from tqdm import tqdm
-
-    from giga_tof_cl.cli import is_quiet
+    from giga_tof_cl.cli import progress_bar
 
     exists = [o.exists() for o in outputs]
     if any(exists) and not (resume or overwrite):
@@ -465,31 +444,38 @@ def _denoise_locked(files, outputs, outdir, model, device, backend, resume, over
         wrote.append(i)
         record.add(outputs[i], identity)
 
+    bars = contextlib.ExitStack()      # the progress bar, once it starts
     try:
-        previous, writing = None, None
+        previous, writing, bar = None, None, None
         reading = io_thread.submit(read_input, files[todo[0]], settings)
-        bar = tqdm(todo, unit="frame", disable=is_quiet() or len(todo) < 2)
-        for n, i in enumerate(bar):
+        for n, i in enumerate(todo):
             if engine.streaming and i > 0 and previous != i - 1:
                 # resuming mid-stream: the reference of frame i is frame i - 1's input
                 engine.reset()
                 stream["shape"] = None
                 with naming(files[i - 1]):
                     run(i - 1, read_input(files[i - 1], settings))
-            bar.set_postfix_str(files[i].name)
+            if bar is not None:
+                bar.set_postfix_str(files[i].name)
             with naming(files[i]):
                 data = reading.result()
             if n + 1 < len(todo):
                 reading = io_thread.submit(read_input, files[todo[n + 1]], settings)
             with naming(files[i]):
                 result = run(i, data)
+            if bar is None:   # the first frame has built the kernels: the bar starts now
+                bar = bars.enter_context(progress_bar(len(todo), leave=True,
+                                                      disable=len(todo) < 2))
+                bar.set_postfix_str(files[i].name)
             if writing is not None:
                 writing.result()
             writing = io_thread.submit(write, result, data, i)
+            bar.update(1)
             previous = i
         writing.result()
     finally:
         io_thread.shutdown(wait=True)    # queued writes finish (a queued read is harmless)
+        bars.close()
         engine.close()
     if not is_quiet():
         click.echo(f"wrote {len(todo)} frame(s) to {outdir}")

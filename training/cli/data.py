@@ -6,6 +6,7 @@ and the figures are imported inside the commands, after checking that the `train
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 from pathlib import Path
@@ -19,14 +20,10 @@ from giga_tof_train.evaluation import (
     REFERENCES,
 )
 
-from giga_tof_cl.cli import is_quiet, require_training_extra, torch_backend
+from giga_tof_cl.cli import is_quiet, progress_bar, require_training_extra, torch_backend
+from giga_tof_cl.cli.options import resolve_sensor, sensor_options
 from giga_tof_cl.depth import UNWRAP_METHODS
-
-
-def _progress(total, desc, unit="frame"):
-    from tqdm import tqdm
-
-    return tqdm(total=total, desc=desc, unit=unit, disable=is_quiet(), leave=False)
+from giga_tof_cl.errors import InputError
 
 
 def _report(line):
@@ -37,30 +34,49 @@ def _report(line):
 @click.command("synth")
 @click.argument("out", type=click.Path(file_okay=False, path_type=Path))
 @click.option("--frames", "-n", type=int, default=250, show_default=True, help="Frames in the sequence.")
-@click.option("--size", default=None, help="WxH (default: the preset's, dvtof 320x240).")
-@click.option("--preset", type=click.Choice(["dvtof", "kinect-v2"]), default="dvtof", show_default=True)
+@click.option("--size", default=None,
+              help="WxH (default: the sensor's or preset's, dvtof 320x240).")
+@click.option("--preset", type=click.Choice(["dvtof", "kinect-v2"]), default=None,
+              help="Frequencies, phase steps and size of a preset [dvtof]; not with --sensor.")
+@sensor_options("to render with (the preset's phase steps, size and noise)")
 @click.option("--seed", type=int, default=0, show_default=True, help="Scene, path and noise seed.")
 @click.option("--scene", type=click.Choice(["room", "plane", "sphere"]), default="room", show_default=True)
 @click.option("--edge-noise", is_flag=True, help="Add mixed and flying pixels at depth edges.")
 @click.option("--overwrite", is_flag=True, help="Replace OUT if it exists and is not empty.")
-def synth(out, frames, size, preset, seed, scene, edge_noise, overwrite):
-    """Write one synthetic DVToF-like ToF sequence: OUT/frame_*.exr + OUT/manifest.json.
+def synth(out, frames, size, preset, sensor, frequencies, seed, scene, edge_noise, overwrite):
+    """Write one synthetic ToF sequence: OUT/frame_*.exr + OUT/manifest.json. With --sensor
+    it renders that sensor: its frequencies, phase steps, size, intrinsics, noise and range
+    (ground truth beyond the range is invalid).
 
     Example: giga-tof synth out/seq --frames 100 --size 320x240 --seed 1
     """
     require_training_extra("synth", "moderngl")
     from giga_tof_train.synth import dataset
 
+    from giga_tof_cl import tof
+
+    if sensor and preset:
+        raise InputError("--sensor and --preset exclude each other (a sensor profile holds "
+                         "what a preset gives)")
+    preset = preset or "dvtof"
+    profile = resolve_sensor(sensor, frequencies)
+    noise = dataset.NoiseModel()
+    if frequencies:          # the frequencies alone: everything else is the preset's
+        profile = dataclasses.replace(profile, phase_steps=tof.get_preset(preset).phase_steps)
+    elif profile is not None:
+        noise = dataset.noise_for_sensor(profile)
     width, height = dataset.parse_size(size) if size else (None, None)
     spec = dataset.SequenceSpec(preset=preset, width=width, height=height, frames=frames,
-                                seed=seed, scene=scene, edge_noise=edge_noise).resolved()
+                                seed=seed, scene=scene, edge_noise=edge_noise, noise=noise,
+                                sensor=profile).resolved()
     dataset.check_output_folder(out, overwrite)
     start = time.perf_counter()
-    with _progress(frames, "synth") as bar:
+    with progress_bar(frames, "synth") as bar:
         dataset.write_sequence(out, spec, overwrite=overwrite, progress=bar.update)
     elapsed = time.perf_counter() - start
-    _report(f"wrote {frames} frames {spec.width}x{spec.height} ({preset}) to {out} "
-               f"in {elapsed:.1f} s ({frames / elapsed:.1f} frames/s)")
+    _report(f"wrote {frames} frames {spec.width}x{spec.height} "
+            f"({preset if profile is None else profile.name}) to {out} "
+            f"in {elapsed:.1f} s ({frames / elapsed:.1f} frames/s)")
 
 
 @click.command("synth-dataset")
@@ -89,7 +105,7 @@ def synth_dataset(out, scenes, paths, frames, test_scenes, size, preset, seed, j
     dataset.check_output_folder(out, overwrite)
     total = dataset.dataset_frame_count(scenes, paths, frames, test_scenes)
     start = time.perf_counter()
-    with _progress(total, "synth-dataset") as bar:
+    with progress_bar(total, "synth-dataset") as bar:
         dataset.write_dataset(out, scenes, paths, frames, seed, test_scenes, preset, width, height,
                               overwrite=overwrite, progress=bar.update, jobs=jobs)
     elapsed = time.perf_counter() - start
@@ -124,8 +140,9 @@ def synth_dataset(out, scenes, paths, frames, test_scenes, size, preset, seed, j
                    "previous frame (streaming), or the frame itself (the stream restarted "
                    "before every frame). glrun and the baselines use no reference and are "
                    "unaffected.")
+@sensor_options("for frames that store none (checked against those that do)")
 def evaluate(data, methods, model, device, backend, json_path, figures, max_frames, unwrap,
-             min_confidence, reference):
+             min_confidence, reference, sensor, frequencies):
     """Table 1 metrics of baselines and models on synthetic data (DATA.md): the release
     columns (MAE, RMSE, AbsRel, delta1, TEPE) over the pixels each method keeps, and the
     equal-coverage columns over every ground-truth-valid pixel: coverage, outliers
@@ -144,13 +161,18 @@ def evaluate(data, methods, model, device, backend, json_path, figures, max_fram
         torch_backend(device)
     if figures:
         require_training_extra("eval --figures", "matplotlib")
-    sequences = evaluation.read_sequences(data, max_frames)
+    profile = resolve_sensor(sensor, frequencies)
+    sequences = evaluation.read_sequences(
+        data, max_frames, None if profile is None else profile.frequencies_hz)
     options = evaluation.engine_options(unwrap=unwrap, min_confidence=min_confidence)
-    chosen = evaluation.open_methods(methods, model, device, backend, options, reference)
+    chosen = evaluation.open_methods(methods, model, device, backend, options, reference,
+                                     None if profile is None else profile.max_range_m)
     try:
-        with _progress(len(sequences), "eval", unit="sequence") as bar:
+        evaluation.warm_up(chosen, sequences)     # the kernels are built before the bar
+        with progress_bar(len(sequences), "eval", unit="sequence") as bar:
             result = evaluation.evaluate(sequences, chosen, keep_first=figures is not None,
-                                         progress=bar.update)
+                                         progress=bar.update,
+                                         sensor=None if profile is None else profile.name)
     finally:
         for method in chosen:
             method.close()

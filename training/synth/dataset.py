@@ -79,9 +79,12 @@ class SequenceSpec:
     edge_noise: bool = False
     noise: NoiseModel = field(default_factory=NoiseModel)
     edge: EdgeNoise = field(default_factory=EdgeNoise)
+    # a giga_tof_cl.sensors.SensorProfile rendered instead of the preset: its frequencies,
+    # phase steps, size (unless given), intrinsics (scaled to the size) and range
+    sensor: object = None
 
     def resolved(self) -> SequenceSpec:
-        p = tof.get_preset(self.preset)
+        p = self.sensor_preset()
         spec = replace(self, width=self.width or p.width, height=self.height or p.height,
                        scene_seed=self.seed if self.scene_seed is None else self.scene_seed,
                        path_seed=self.seed if self.path_seed is None else self.path_seed)
@@ -90,6 +93,34 @@ class SequenceSpec:
         if spec.scene not in scenes.SCENE_NAMES:
             raise InputError(f"unknown scene {spec.scene!r}; choose one of {', '.join(scenes.SCENE_NAMES)}")
         return spec
+
+    def sensor_preset(self) -> tof.SensorPreset:
+        """Frequencies, phase steps and default size: the sensor's, else the preset's."""
+        p = tof.get_preset(self.preset)
+        if self.sensor is None:
+            return p
+        s = self.sensor
+        return tof.SensorPreset(s.name, tuple(s.frequencies_hz), s.phase_steps,
+                                s.width or p.width, s.height or p.height)
+
+    def intrinsics(self) -> camera.Intrinsics:
+        """The render's pinhole camera (of a resolved spec): the sensor's intrinsics scaled
+        to the size (its distortion is not rendered), else the preset optics."""
+        k = None if self.sensor is None else self.sensor.intrinsics
+        if k is None:
+            return camera.intrinsics_for(self.width, self.height)
+        sx, sy = self.width / k.width, self.height / k.height
+        # pixel centres at integers: scaling maps the image edge (-0.5) to itself
+        return camera.Intrinsics(self.width, self.height, k.fx * sx, k.fy * sy,
+                                 (k.cx + 0.5) * sx - 0.5, (k.cy + 0.5) * sy - 0.5)
+
+
+def noise_for_sensor(profile, base: NoiseModel | None = None) -> NoiseModel:
+    """The simulator's noise with a sensor profile's read noise, shot-noise gain and
+    saturation (the signal and ambient levels stay `base`'s)."""
+    n = profile.noise
+    return replace(base or NoiseModel(), sigma_read=n.read_noise_counts,
+                   kappa=n.shot_noise_gain, saturation=n.saturation_counts)
 
 
 def check_size(width, height):
@@ -132,10 +163,11 @@ def camera_path(spec: SequenceSpec, scene) -> np.ndarray:
 
 
 def manifest_for(spec: SequenceSpec, intrinsics, poses, edge_noise: bool) -> dict:
-    p = tof.get_preset(spec.preset)
+    p = spec.sensor_preset()
     return {
         "generator": "giga_tof_train.synth", "generator_version": GENERATOR_VERSION,
-        "preset": spec.preset, "frequencies_hz": list(p.frequencies_hz),
+        "preset": spec.preset, "sensor": None if spec.sensor is None else spec.sensor.record(),
+        "frequencies_hz": list(p.frequencies_hz),
         "phase_steps": p.phase_steps, "width": spec.width, "height": spec.height,
         "intrinsics": intrinsics.as_dict(), "fps": camera.FPS,
         "noise": spec.noise.as_dict(), "edge_noise": spec.edge.as_dict() if edge_noise else None,
@@ -153,7 +185,7 @@ def frame_name(t: int) -> str:
 def plan_sequence(spec: SequenceSpec):
     """(scene, poses (T, 4, 4), intrinsics) of a resolved spec."""
     scene = scenes.make_scene(spec.scene, spec.scene_seed)
-    return scene, camera_path(spec, scene), camera.intrinsics_for(spec.width, spec.height)
+    return scene, camera_path(spec, scene), spec.intrinsics()
 
 
 def generate(spec: SequenceSpec, variants=None, renderer: Renderer | None = None, plan=None,
@@ -178,6 +210,8 @@ def _geometry(spec: SequenceSpec, renderer, plan, frames):
     renderer = renderer or Renderer(intrinsics)
     if renderer.intrinsics != intrinsics:
         raise ValueError("renderer intrinsics differ from the sequence's")
+    # a sensor's range bounds its ground truth: beyond it the camera sees a wrapped depth
+    far = np.inf if spec.sensor is None else spec.sensor.max_range_m
     try:
         renderer.set_scene(scene)
         previous, previous_t = None, None
@@ -190,7 +224,8 @@ def _geometry(spec: SequenceSpec, renderer, plan, frames):
             # gt.depth > 0 exactly where valid (valid distances are >= 0.3 m): gt.valid is
             # derived from it when reading (with_derived)
             gt = {
-                "gt.depth": round_significand(np.where(geom.valid, geom.radial, 0), DEPTH_SIGNIFICANT_BITS),
+                "gt.depth": round_significand(np.where(geom.valid & (geom.radial <= far),
+                                                       geom.radial, 0), DEPTH_SIGNIFICANT_BITS),
                 "gt.flow.u": geom.flow[0], "gt.flow.v": geom.flow[1],
                 "gt.occluded": geom.occluded.astype(np.float32),
             }
@@ -222,7 +257,7 @@ def simulate_frame(spec: SequenceSpec, t: int, geom, gt: dict, variants) -> dict
     """{edge_noise: Frame} of frame t of a resolved spec from its render and ground truth.
     Depends on nothing but its arguments (the noise is seeded by (seed, t)), so frames can be
     simulated in any order or thread."""
-    preset = tof.get_preset(spec.preset)
+    preset = spec.sensor_preset()
     out = {}
     for edge in variants:
         rng = _seed_rng(spec.seed, t, 0x70F)
@@ -360,7 +395,7 @@ def write_sequence(out, spec: SequenceSpec, overwrite=False, progress=None, rend
     """Write one sequence folder (frames + manifest.json)."""
     spec = spec.resolved()
     own = renderer is None
-    renderer = renderer or Renderer(camera.intrinsics_for(spec.width, spec.height))
+    renderer = renderer or Renderer(spec.intrinsics())
     try:
         with _output_folder(out, overwrite) as tmp:
             _write_sequences({spec.edge_noise: tmp}, spec, renderer, progress)
@@ -422,7 +457,7 @@ def write_dataset(out, scenes_n: int, paths: int, frames: int, seed: int = 0, te
                 splits["test-edge"].append(f"test-edge/{name}")
             work.append((folders, spec))
         if jobs == 1:
-            renderer = Renderer(camera.intrinsics_for(first.width, first.height))
+            renderer = Renderer(first.intrinsics())
             try:
                 for folders, spec in work:
                     _write_sequences(folders, spec, renderer, progress)
@@ -454,9 +489,9 @@ _WORKER_RENDERERS = {}
 def _write_sequences_in_worker(folders, spec):
     """Process-pool entry: one renderer per worker process and size, reused."""
     spec = spec.resolved()
-    key = (spec.width, spec.height)
+    key = spec.intrinsics()
     if key not in _WORKER_RENDERERS:
-        _WORKER_RENDERERS[key] = Renderer(camera.intrinsics_for(*key))
+        _WORKER_RENDERERS[key] = Renderer(key)
     _write_sequences(folders, spec, _WORKER_RENDERERS[key])
     return spec.frames * len(folders)
 
@@ -490,9 +525,10 @@ def read_manifest(directory) -> dict:
     return manifest
 
 
-def load_sequence(directory, frames=None):
+def load_sequence(directory, frames=None, frequencies_hz=None):
     """(list of Frame, manifest) of a sequence folder, gt.valid and gt.f{k}.I/Q added
-    (`with_derived`); `frames`: optional indices to load (default all)."""
+    (`with_derived`); `frames`: optional indices to load (default all); `frequencies_hz`:
+    a sensor's, checked against the frames' own (io.read_frame)."""
     directory = Path(directory)
     manifest = read_manifest(directory)
     entries = manifest["frames"]
@@ -502,7 +538,7 @@ def load_sequence(directory, frames=None):
         if not 0 <= t < len(entries):
             raise InputError(f"{directory}: frame {t} is not in a sequence of {len(entries)} frames")
         path = directory / entries[t]["file"]
-        frame = io.read_frame(path)
+        frame = io.read_frame(path, frequencies_hz)
         if "gt.depth" in frame.channels and "gt.amplitude" in frame.channels:
             frame = with_derived(frame)
         out.append(frame)

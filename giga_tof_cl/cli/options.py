@@ -1,0 +1,37 @@
+"""Options that several commands share, defined once: --sensor and --frequencies (denoise,
+eval, synth). `sensor_options(purpose)` adds both to a command; `resolve_sensor` turns
+their values into the one SensorProfile the command uses (or None: the frames' own)."""
+from __future__ import annotations
+
+import click
+
+from giga_tof_cl import sensors
+from giga_tof_cl.errors import InputError
+
+
+def sensor_options(frequencies_purpose: str):
+    """Decorator adding --sensor/-s and --frequencies; `frequencies_purpose` ends the
+    --frequencies help (what the frequencies are for in this command)."""
+    def decorate(command):
+        command = click.option(
+            "--frequencies", default=None,
+            help=f"Modulation frequencies, e.g. 80MHz,16MHz,120MHz (Hz without a unit): "
+                 f"{frequencies_purpose}.")(command)
+        return click.option(
+            "--sensor", "-s", default=None,
+            help=f"Sensor profile: built-in ({', '.join(sensors.BUILTIN)}) or a .toml file "
+                 f"(docs/FORMATS.md): frequencies, range, intrinsics, noise.")(command)
+    return decorate
+
+
+def resolve_sensor(sensor, frequencies) -> sensors.SensorProfile | None:
+    """The profile of --sensor NAME|FILE, or the one --frequencies alone describes; None
+    when neither is given."""
+    if sensor and frequencies:
+        raise InputError("--sensor and --frequencies exclude each other (a profile holds its "
+                         "frequencies: copy the profile file to change them)")
+    if sensor:
+        return sensors.load_profile(sensor)
+    if frequencies:
+        return sensors.profile_from_frequencies(sensors.parse_frequencies(frequencies))
+    return None
