@@ -1,4 +1,4 @@
-"""The 3x3 convs of the three architectures (docs/MODEL.md §2, §4.1), in one table.
+"""The 3x3 convs of the four architectures (docs/MODEL.md §2, §4.1, §8), in one table.
 
 `CONVS` lists every conv a model file holds weights for, in network order; the model-file
 shape check (`giga_tof_cl.modelfile.expected_shapes`), the engine's build
@@ -10,9 +10,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass, replace
 
-ARCHITECTURES = ("glrun", "giga-tof", "giga-tof-paper")
-GIGA_ARCHITECTURES = ("giga-tof", "giga-tof-paper")
-WITH_MU = ("glrun", "giga-tof")         # giga-tof-paper has no mu head (docs/MODEL.md §5)
+ARCHITECTURES = ("glrun", "giga-tof", "giga-tof-paper", "giga-tof-st")
+GIGA_ARCHITECTURES = ("giga-tof", "giga-tof-paper", "giga-tof-st")
+WITH_MU = ("glrun", "giga-tof", "giga-tof-st")   # giga-tof-paper has no mu head (docs/MODEL.md §5)
+TEMPORAL_ARCHITECTURES = ("giga-tof-st",)        # the temporal GLR term (docs/MODEL.md §8)
 
 
 @dataclass(frozen=True)
@@ -46,6 +47,9 @@ CONVS = (
     # the reference graph R of e3(t-1) (docs/MODEL.md §4.1)
     Conv("ref_graph.0", 64, 0, 18, 3, True, architectures=GIGA_ARCHITECTURES),
     Conv("ref_graph.1", 18, 0, 18, 3, False, architectures=GIGA_ARCHITECTURES),
+    # the temporal head tg, which reads s1 like mu (docs/MODEL.md §8)
+    Conv("temporal.0", 64, 32, 2, 1, True, architectures=TEMPORAL_ARCHITECTURES),
+    Conv("temporal.1", 2, 0, 2, 1, False, architectures=TEMPORAL_ARCHITECTURES),
 )
 
 
@@ -54,23 +58,35 @@ def model_convs(architecture: str) -> list[Conv]:
     return [c for c in CONVS if architecture in c.architectures]
 
 
+# The convs that read s1 (docs/MODEL.md §2, §8), in the channel order of the engine's merged
+# heads: the guide g, then mh, then tg.
+HEAD_PARTS = ("guide", "mu", "temporal")
+
+
+def head_parts(architecture: str) -> tuple[str, ...]:
+    """The heads of HEAD_PARTS that `architecture` has, in that order."""
+    names = {c.name.split(".")[0] for c in model_convs(architecture)}
+    return tuple(p for p in HEAD_PARTS if p in names)
+
+
 def engine_convs(architecture: str) -> list[Conv]:
     """The convs the engine launches for `architecture`, in network order: the model's,
-    with guide.i and mu.i (same input) run as one conv heads.i whose output channels are
-    the guide's then mu's (giga_tof_cl.network.decoder_heads builds its weights)."""
+    with guide.i, mu.i and temporal.i (same input) run as one conv heads.i whose output
+    channels are the guide's, then mu's, then temporal's (giga_tof_cl.network.decoder_heads
+    builds its weights)."""
     convs = model_convs(architecture)
     by_name = {c.name: c for c in convs}
+    parts = head_parts(architecture)
     out = []
     for c in convs:
-        if c.name.startswith("mu."):
+        part, index = c.name.split(".")[0], c.name.split(".")[-1]
+        if part in HEAD_PARTS[1:]:
             continue
-        if c.name.startswith("guide."):
-            index = c.name.split(".")[1]
-            mu = by_name.get(f"mu.{index}")
-            cout = c.cout + (mu.cout if mu else 0)
+        if part == "guide":
+            cout = sum(by_name[f"{p}.{index}"].cout for p in parts)
             # heads.1 reads heads.0's output: all of its channels
             cin_a = c.cin_a if index == "0" else cout
-            runs = WITH_MU if mu else tuple(a for a in c.architectures if a not in WITH_MU)
+            runs = tuple(a for a in ARCHITECTURES if head_parts(a) == parts)
             c = replace(c, name=f"heads.{index}", cin_a=cin_a, cout=cout, architectures=runs)
         out.append(c)
     return out

@@ -2,7 +2,8 @@
 
 The metadata lives in the safetensors header under the key "giga_tof":
 
-    {"format_version": 1, "architecture": "glrun" | "giga-tof" | "giga-tof-paper",
+    {"format_version": 1,
+     "architecture": "glrun" | "giga-tof" | "giga-tof-paper" | "giga-tof-st",
      "input": {"scale": 0.002, "companding": "sqrt"},
      "constants": {"glr_iterations": 5, "mu_anchor": 0.1, "window": 7, "stages": 2,
                    "inner_iterations": 3, "lambda_max": 10.0},
@@ -22,7 +23,7 @@ import numpy as np
 
 from giga_tof_cl.errors import ModelFileError
 from giga_tof_cl.io import atomic_write
-from giga_tof_cl.layers import ARCHITECTURES, model_convs
+from giga_tof_cl.layers import ARCHITECTURES, TEMPORAL_ARCHITECTURES, model_convs
 
 FORMAT_VERSION = 1
 METADATA_KEY = "giga_tof"
@@ -193,6 +194,8 @@ def expected_shapes(architecture: str, metadata: dict | None = None) -> dict[str
         })
     if architecture == "giga-tof-paper":
         shapes["glr.lam"] = (consts["stages"] - 1, 2)
+    if architecture in TEMPORAL_ARCHITECTURES:
+        shapes["temporal.log_sigma"] = (2,)     # per component, MODEL.md §8
     return shapes
 
 

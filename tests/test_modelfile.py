@@ -26,7 +26,8 @@ def random_tensors(arch, seed=0, metadata=None):
 def test_parameter_counts_of_layouts():
     counts = {arch: sum(int(np.prod(s)) for s in expected_shapes(arch).values())
               for arch in ARCHITECTURES}
-    assert counts == {"glrun": 279_200, "giga-tof": 300_890, "giga-tof-paper": 299_124}
+    assert counts == {"glrun": 279_200, "giga-tof": 300_890, "giga-tof-paper": 299_124,
+                      "giga-tof-st": 300_890 + 96 * 2 * 9 + 2 + 2 * 2 * 9 + 2 + 2}
 
 
 @pytest.mark.parametrize("arch", ARCHITECTURES)

@@ -81,8 +81,9 @@ def phase_fraction(iq):
     return torch.remainder(torch.atan2(iq[:, 0:1], iq[:, 1:2]), 2 * math.pi) / (2 * math.pi)
 
 
-def release_loss(out, gt, mask, aux=None):
-    """MODEL.md §4 composite loss per sample -> (B,). aux: forward_aux's dict (or None)."""
+def release_loss(out, gt, mask, aux=None, entropy_weight=ENTROPY_WEIGHT):
+    """MODEL.md §4 composite loss per sample -> (B,). aux: forward_aux's dict (or None).
+    `entropy_weight` 0 drops the attention-entropy term (giga-tof-st, MODEL.md §8.2)."""
     aux = aux or {}
     h, w = out.shape[-2:]
     e = (out - gt).abs().clamp_max(ERROR_CLIP)
@@ -98,10 +99,10 @@ def release_loss(out, gt, mask, aux=None):
     if conf_h8 is not None:
         loss = loss + CONF_REG_WEIGHT * (conf_h8.mean(dim=(1, 2, 3)) - CONF_TARGET) ** 2
     a = aux.get("attention")
-    if a is not None and a.requires_grad:
+    if a is not None and a.requires_grad and entropy_weight:
         # -entropy = sum_j a log a, averaged over the H/8 pixels (xlogy: 0 log 0 = 0)
         neg_entropy = torch.special.xlogy(a, a).sum(dim=1).mean(dim=(1, 2))
-        loss = loss + ENTROPY_WEIGHT * neg_entropy
+        loss = loss + entropy_weight * neg_entropy
     return loss
 
 
@@ -160,13 +161,15 @@ def phase_depth_loss(out, gt, mask, depth, freq_hz, beta=EDGE_WEIGHT):
 
 
 def compute_loss(name, out, gt, mask, aux=None, *, depth=None, freq_hz=None,
-                 phase_weight=PHASE_DEPTH_WEIGHT, edge_weight=EDGE_WEIGHT):
+                 phase_weight=PHASE_DEPTH_WEIGHT, edge_weight=EDGE_WEIGHT,
+                 entropy_weight=ENTROPY_WEIGHT):
     """Per-sample loss `name` (LOSSES) -> (B,). depth (B, 1, H, W) gt depth in metres and
-    freq_hz (B,) are needed by the +phase losses only."""
+    freq_hz (B,) are needed by the +phase losses only; entropy_weight: release_loss's."""
     base, _, extra = name.partition("+")
     if name not in LOSSES:
         raise ValueError(f"unknown loss {name!r} (known: {', '.join(LOSSES)})")
-    loss = l1_loss(out, gt, mask) if base == "l1" else release_loss(out, gt, mask, aux)
+    loss = (l1_loss(out, gt, mask) if base == "l1"
+            else release_loss(out, gt, mask, aux, entropy_weight))
     if extra == "phase":
         loss = loss + phase_weight * phase_depth_loss(out, gt, mask, depth, freq_hz, edge_weight)
     return loss

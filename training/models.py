@@ -1,15 +1,17 @@
 """PyTorch reference networks, exactly as docs/MODEL.md defines them.
 
-`GLRUN` (§3), `GigaToF` (§4, the authors' release, default) and `GigaToFPaper` (§5, the
-paper's equations). All take network-space I/Q (B, 2, H, W) (MODEL.md §1), pad H and W
-to multiples of 8 by edge replication (giga_tof_cl.padding) and crop the output back.
+`GLRUN` (§3), `GigaToF` (§4, the authors' release, default), `GigaToFPaper` (§5, the
+paper's equations) and `GigaToFST` (§8, ours: the previous output enters the GLR). All
+take network-space I/Q (B, 2, H, W) (MODEL.md §1), pad H and W to multiples of 8 by edge
+replication (giga_tof_cl.padding) and crop the output back.
 `state_dict()` keys are the canonical tensor names of giga_tof_cl.modelfile, so
 `to_tensors(model)` can be saved as a model file and `giga_tof_train.load_model` reads one.
 Everything is differentiable; the same modules are used for training.
 
 The pieces the engine mirrors are module-level functions (one place each):
 `backbone` pieces, `attention_logits`, `fuse_release` / `fuse_paper`, `glr_release`,
-`glr_paper`, `apply_stencil`; the mapped graph is in `giga_tof_train.graph`.
+`glr_paper`, `apply_stencil`, `temporal_flow`, `warp_reference`, `glr_temporal`; the
+mapped graph is in `giga_tof_train.graph`.
 
 Ablations (paper Table 2; reference side only, the engine ignores them). A model takes
 `ablation` as None, a name, "a+b" or a list; GIGA forms only:
@@ -39,9 +41,10 @@ import math
 import numpy as np
 import torch
 import torch.nn.functional as F
-from giga_tof_train.graph import TAP_OFFSETS, sparse_mapped_graph
+from giga_tof_train.graph import TAP_OFFSETS, sparse_mapped_graph, window_offsets
 from torch import nn
 
+from giga_tof_cl.layers import TEMPORAL_ARCHITECTURES
 from giga_tof_cl.modelfile import (
     DEFAULT_CONSTANTS,
     default_metadata,
@@ -52,6 +55,7 @@ from giga_tof_cl.padding import padded_size
 
 LRELU_SLOPE = 0.01
 FEATURES_H8 = 64           # e3 channels; the attention scales logits by 1/sqrt(64) = 1/8
+H8_SCALE = 8               # full-resolution pixels per H/8 node (the attention's motion unit)
 
 
 # ----------------------------------------------------------------------------- helpers
@@ -145,8 +149,15 @@ class Backbone(nn.Module):
 
     def decode(self, e1, e2, e3):
         """-> (G (B,20,H,W) full resolution, mu (B,2,H,W) or None)."""
+        return self.heads(self.decoder_features(e1, e2, e3))
+
+    def decoder_features(self, e1, e2, e3):
+        """s1 = cat(up2(d0), e1) at H/2, 96 channels: what the heads read."""
         d0 = self.d0(torch.cat([up2(e3), e2], dim=1))
-        s1 = torch.cat([up2(d0), e1], dim=1)
+        return torch.cat([up2(d0), e1], dim=1)
+
+    def heads(self, s1):
+        """-> (G (B,20,H,W) full resolution, mu (B,2,H,W) or None)."""
         G = up2(self.guide(s1))
         mu = torch.sigmoid(up2(self.mu(s1))) if hasattr(self, "mu") else None
         return G, mu
@@ -161,6 +172,23 @@ def glr_release(x0, kernel, mu, bias, iterations=5, anchor=0.1):
     x = x0
     for _ in range(iterations):
         x = (mu * x + anchor * x0) / (mu + anchor)
+        x = apply_stencil(x, kernel)
+    return x + bias
+
+
+def glr_temporal(x0, kernel, mu, bias, ref, tau, sigma, iterations=5, anchor=0.1):
+    """MODEL.md §8 (4): the GLR of §3 with a temporal fidelity term toward `ref`, gated by
+    how well the iterate matches it:
+        w = tau exp(-(x - ref)^2 / (2 sigma^2))          (from the x entering the iteration)
+        x = (mu x + anchor x0 + w ref) / (mu + anchor + w);  x = kernel * x;  + bias.
+
+    x0, mu, bias, ref, tau (B, 2, H, W); kernel (B, 2, 9, H, W); sigma (2,) per component.
+    """
+    two_var = (2 * sigma * sigma).view(1, -1, 1, 1)
+    x = x0
+    for _ in range(iterations):
+        w = tau * torch.exp(-(x - ref) ** 2 / two_var)
+        x = (mu * x + anchor * x0 + w * ref) / (mu + anchor + w)
         x = apply_stencil(x, kernel)
     return x + bias
 
@@ -258,6 +286,38 @@ class Attention(nn.Module):
         return logits, conf
 
 
+def temporal_flow(attention, window):
+    """MODEL.md §8 (2): the attention's expected displacement at H/8, in full-resolution
+    pixels: flow(m) = 8 sum_j a(m, j) (dx_j, dy_j). attention (B, J, h, w) -> (B, 2, h, w),
+    x displacement first."""
+    offsets = torch.tensor(window_offsets(window), dtype=attention.dtype)   # (J, 2) = (dy, dx)
+    dxdy = offsets.flip(1) * H8_SCALE
+    return torch.einsum("bjhw,jc->bchw", attention, dxdy)
+
+
+def warp_reference(v, flow):
+    """MODEL.md §8 (3): r(p) = v bilinearly sampled at p + flow(p), each coordinate clamped
+    into the image (border replicate); torch grid_sample(bilinear, border, align_corners=True)
+    up to rounding, written out so that the sample point is p + flow exactly (grid_sample's
+    normalised coordinates move it by ~2e-5 px at 320 wide). v (B, C, H, W), flow (B, 2, H, W)."""
+    b, c, h, w = v.shape
+    ys = torch.arange(h, dtype=v.dtype).view(1, h, 1)
+    xs = torch.arange(w, dtype=v.dtype).view(1, 1, w)
+    x = (xs + flow[:, 0]).clamp(0, w - 1)
+    y = (ys + flow[:, 1]).clamp(0, h - 1)
+    x0, y0 = x.floor(), y.floor()
+    lx, ly = (x - x0)[:, None], (y - y0)[:, None]
+    x0, y0 = x0.long(), y0.long()
+    x1, y1 = (x0 + 1).clamp(max=w - 1), (y0 + 1).clamp(max=h - 1)
+    flat = v.flatten(2)
+
+    def at(yi, xi):
+        return flat.gather(2, (yi * w + xi).flatten(1)[:, None].expand(b, c, -1)).view(b, c, h, w)
+    top = (1 - lx) * at(y0, x0) + lx * at(y0, x1)
+    bottom = (1 - lx) * at(y1, x0) + lx * at(y1, x1)
+    return (1 - ly) * top + ly * bottom
+
+
 def centre_attention(like, window):
     """'no-attention': a(m, j) = 1 at the window centre, 0 elsewhere, shaped like (B, J, h, w)."""
     a = torch.zeros_like(like)
@@ -339,18 +399,28 @@ class _GigaBase(Backbone):
                 aux.update(ref_graph=w_ref, mapped_h8=mapped, conf_h8=conf)
                 mapped = up8(mapped.flatten(1, 2)).unflatten(1, (2, 9))
                 conf = up8(conf)
-        G, mu = self.decode(e1, e2, e3)
+        s1 = self.decoder_features(e1, e2, e3)
+        G, mu = self.heads(s1)
         taps, bias = split_guide(G)
-        aux.update(G=G, mu=mu, taps=taps, bias=bias, mapped=mapped, conf=conf)
+        aux.update(G=G, mu=mu, taps=taps, bias=bias, mapped=mapped, conf=conf, s1=s1)
         return aux
 
-    def forward(self, x_t, x_ref=None):
-        """x_t, x_ref (B, 2, H, W) network space (x_ref None: first frame) -> (B, 2, H, W)."""
-        return self.forward_aux(x_t, x_ref)["out"]
+    def forward(self, x_t, x_ref=None, ref_out=None):
+        """x_t, x_ref (B, 2, H, W) network space (x_ref None: first frame) -> (B, 2, H, W).
+        `ref_out`: the previous frame's output, which only giga-tof-st takes (§8)."""
+        return self.forward_aux(x_t, x_ref, ref_out)["out"]
 
-    def forward_aux(self, x_t, x_ref=None):
+    def forward_aux(self, x_t, x_ref=None, ref_out=None):
         """-> dict(out, conf, attention, logits, mapped, ... and the form's GLR inputs)."""
+        if ref_out is not None and self.architecture not in TEMPORAL_ARCHITECTURES:
+            raise ValueError(f"{self.architecture} takes no previous output (giga-tof-st does)")
+        if ref_out is not None and x_ref is None:
+            raise ValueError("a previous output needs its reference frame (x_ref)")
+        if ref_out is not None and ref_out.shape != x_t.shape:
+            raise ValueError(f"previous output of shape {tuple(ref_out.shape)} for a frame "
+                             f"of shape {tuple(x_t.shape)}")
         aux = self._common(x_t, x_ref)
+        aux["ref_out"] = None if ref_out is None else pad_input(ref_out)[0]
         h, w = aux.pop("size")
         x = aux.pop("x")
         out = x + aux["bias"] if self.has("no-glr") else self.graph_glr(x, aux)
@@ -393,7 +463,40 @@ class GigaToFPaper(_GigaBase):
                          self.constants["inner_iterations"], self.constants["lambda_max"])
 
 
-MODEL_CLASSES = {"glrun": GLRUN, "giga-tof": GigaToF, "giga-tof-paper": GigaToFPaper}
+class GigaToFST(GigaToF):
+    """MODEL.md §8: giga-tof whose GLR gains a temporal fidelity term toward the previous
+    frame's output, warped by the attention's motion and gated by how well it matches.
+
+    forward(x_t, x_ref, ref_out): ref_out = the previous frame's output (as this model
+    delivered it, the input's size); None (a restart) gives giga-tof's output exactly."""
+
+    architecture = "giga-tof-st"
+
+    def __init__(self, constants=None, ablation=None):
+        if normalize_ablation(ablation):
+            raise ValueError("giga-tof-st has no ablations")
+        super().__init__(constants, ablation)
+        self.temporal = ConvPair(96, 2, 2, final_activation=False)
+        self.temporal.log_sigma = nn.Parameter(torch.zeros(2))
+
+    def temporal_inputs(self, aux):
+        """tau and the warped previous output r, both (B, 2, H, W): MODEL.md §8 (1)-(3)."""
+        tau = aux["conf"] * torch.sigmoid(up2(self.temporal(aux["s1"])))
+        flow = up8(temporal_flow(aux["attention"], self.window))
+        return tau, warp_reference(aux["ref_out"], flow)
+
+    def graph_glr(self, x, aux):
+        if aux["ref_out"] is None:
+            return super().graph_glr(x, aux)
+        aux["kernel"] = fuse_release(aux["taps"], aux["conf"], aux["mapped"])
+        aux["tau"], aux["warped"] = self.temporal_inputs(aux)
+        return glr_temporal(x, aux["kernel"], aux["mu"], aux["bias"], aux["warped"], aux["tau"],
+                            torch.exp(self.temporal.log_sigma),
+                            self.constants["glr_iterations"], self.constants["mu_anchor"])
+
+
+MODEL_CLASSES = {"glrun": GLRUN, "giga-tof": GigaToF, "giga-tof-paper": GigaToFPaper,
+                 "giga-tof-st": GigaToFST}
 
 
 def build_model(architecture: str, metadata: dict | None = None, ablation=None) -> nn.Module:

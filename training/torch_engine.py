@@ -4,6 +4,8 @@
 For the GIGA forms each frequency index is a stream whose reference is the previous
 call's input frame (the first after construction or reset() is its own), as
 giga_tof_cl.Engine does (MODEL.md §6); here the reference is simply recomputed.
+giga-tof-st also keeps each stream's previous output, which its next frame reads
+(MODEL.md §8); the first frame after a reset has none.
 """
 from __future__ import annotations
 
@@ -18,6 +20,7 @@ from giga_tof_cl.engine import (
     denoise_frame,
     model_calibration,
 )
+from giga_tof_cl.layers import TEMPORAL_ARCHITECTURES
 from giga_tof_cl.modelfile import DEFAULT_MODEL, resolve_model
 
 
@@ -41,6 +44,7 @@ class TorchEngine:
         self.input_space = dict(metadata["input"])
         self.calibration = model_calibration(metadata)
         self._prev: dict[int, np.ndarray] = {}
+        self._prev_out: dict[int, np.ndarray] = {}     # giga-tof-st: per frequency
         self._stream_shape = None
 
     @property
@@ -59,7 +63,13 @@ class TorchEngine:
                 if self.streaming:
                     prev = self._prev.get(k)
                     ref = None if prev is None else torch.from_numpy(prev)[None]
-                    out[k] = self.module(t, ref)[0].numpy()
+                    if self.architecture in TEMPORAL_ARCHITECTURES:
+                        prev_out = self._prev_out.get(k)
+                        ref_out = None if prev_out is None else torch.from_numpy(prev_out)[None]
+                        out[k] = self.module(t, ref, ref_out)[0].numpy()
+                        self._prev_out[k] = out[k].copy()
+                    else:
+                        out[k] = self.module(t, ref)[0].numpy()
                     self._prev[k] = x[k].copy()
                 else:
                     out[k] = self.module(t)[0].numpy()
@@ -73,6 +83,7 @@ class TorchEngine:
 
     def reset(self) -> None:
         self._prev.clear()
+        self._prev_out.clear()
         self._stream_shape = None
 
     def close(self) -> None:

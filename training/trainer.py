@@ -1,4 +1,5 @@
-"""Training of glrun, giga-tof and giga-tof-paper on (reference, current) frame pairs.
+"""Training of glrun, giga-tof, giga-tof-paper and giga-tof-st on (reference, current)
+frame pairs.
 
 The recipe is the paper's (§6.1): Adam, initial learning rate 1e-3, decayed x0.7 at 25, 50
 and 75 % of the epochs (its 15/30/45 of 60), trained from scratch; loss `l1` (eq. (17)) or
@@ -41,6 +42,7 @@ import torch
 import torch.distributed as dist
 from giga_tof_train.losses import (
     EDGE_WEIGHT,
+    ENTROPY_WEIGHT,
     LOSSES,
     PHASE_DEPTH_WEIGHT,
     compute_loss,
@@ -52,6 +54,7 @@ from giga_tof_train.models import build_model, model_metadata
 from torch import nn
 
 from giga_tof_cl.errors import InputError
+from giga_tof_cl.layers import TEMPORAL_ARCHITECTURES
 from giga_tof_cl.modelfile import ARCHITECTURES, RELEASE_INPUT, normalize_ablation, save_model
 
 STATE_FORMAT = 1
@@ -95,7 +98,7 @@ class TrainConfig:
         if self.loss not in LOSSES:
             raise InputError(f"unknown loss {self.loss!r} (known: {', '.join(LOSSES)})")
         self.ablation = "+".join(normalize_ablation(self.ablation) or []) or None
-        if self.ablation and self.arch == "glrun":
+        if self.ablation and self.arch in ("glrun", *TEMPORAL_ARCHITECTURES):
             raise InputError("ablations apply to giga-tof and giga-tof-paper only")
         for name in ("epochs", "crop", "batch", "time_step", "val_crop", "val_samples",
                      "log_every"):
@@ -368,14 +371,27 @@ class LossModel(nn.Module):
         return self.losses(x_t, x_ref, gt, mask, depth, freq_hz)[0]
 
     def losses(self, x_t, x_ref, gt, mask, depth=None, freq_hz=None):
-        """-> (training loss per sample, L1 of eq. (17) per sample, network output)."""
-        if self.model.architecture == "glrun":
+        """-> (training loss per sample, L1 of eq. (17) per sample, network output).
+
+        giga-tof-st (MODEL.md §8): the reference frame is first denoised as a restart frame
+        (its own reference, no previous output; no gradient), and that output is the
+        current frame's previous output, as in a stream's second frame."""
+        arch = self.model.architecture
+        if arch == "glrun":
             aux = self.model.forward_aux(x_t)
+        elif arch in TEMPORAL_ARCHITECTURES:
+            with torch.no_grad():
+                ref_out = self.model(x_ref)
+            aux = self.model.forward_aux(x_t, x_ref, ref_out)
         else:
             aux = self.model.forward_aux(x_t, x_ref)
         out = aux["out"]
+        # giga-tof-st's attention is also its motion (MODEL.md §8): the release's push
+        # toward a uniform attention would hold that motion at zero
+        entropy = 0.0 if arch in TEMPORAL_ARCHITECTURES else ENTROPY_WEIGHT
         loss = compute_loss(self.loss, out, gt, mask, aux, depth=depth, freq_hz=freq_hz,
-                            phase_weight=self.phase_weight, edge_weight=self.edge_weight)
+                            phase_weight=self.phase_weight, edge_weight=self.edge_weight,
+                            entropy_weight=entropy)
         return loss, l1_loss(out, gt, mask), out
 
 
@@ -447,6 +463,11 @@ class Trainer:
         torch.manual_seed(cfg.seed)
         self.model = build_model(cfg.arch, ablation=cfg.ablation)
         self.init_info = _load_init(self.model, cfg) if cfg.init else None
+        if cfg.arch in TEMPORAL_ARCHITECTURES and not resume and (
+                self.init_info is None or self.init_info["architecture"] != cfg.arch):
+            sigma = residual_sigma(self.model, self.sampler)
+            init_temporal(self.model, sigma)
+            self.init_info = {**(self.init_info or {}), "temporal": {"sigma": sigma}}
         self.model = self.model.to(self.device)
         self.loss_model = LossModel(self.model, cfg.loss, cfg.phase_weight, cfg.edge_weight)
         if self.world > 1:
@@ -649,9 +670,42 @@ def _file_sha256(path) -> str:
     return h.hexdigest()
 
 
+def residual_sigma(model, sampler: PairSampler, frames: int = 8) -> float:
+    """The gate width the temporal term starts from (MODEL.md §8.2): sqrt(2) x the robust
+    standard deviation (1.4826 x MAD) of out - gt of `model` run as a restart frame on
+    `frames` training frames spread over the sequences (frequency 0), i.e. the spread of
+    the difference of two such outputs of one unmoved point."""
+    diffs = []
+    with torch.no_grad():
+        for i in range(frames):
+            s = sampler.sequences[i * len(sampler.sequences) // frames]
+            t = (i * 7) % (s.noisy.shape[0] - sampler.cfg.val_frames)
+            x = torch.from_numpy(np.array(s.noisy[t, 0]))[None]
+            out = model(x)[0].numpy()
+            valid = np.asarray(s.mask[t]) > 0.5
+            diffs.append((out - np.asarray(s.gt[t, 0]))[:, valid].ravel())
+    d = np.concatenate(diffs)
+    return float(math.sqrt(2) * 1.4826 * np.median(np.abs(d - np.median(d))))
+
+
+TEMPORAL_BIAS_INIT = -math.log(7.0)     # sigmoid = 1/8: tau starts at conf / 8
+
+
+def init_temporal(model, sigma: float) -> None:
+    """MODEL.md §8.2: the starting point of the temporal term: the gate width `sigma`,
+    tau = conf / 8 (head bias) with small head weights, a term that starts weak and
+    uniform (measured: it then neither helps nor harms) and that training shapes."""
+    with torch.no_grad():
+        model.temporal.log_sigma.fill_(math.log(sigma))
+        model.temporal[1].weight.mul_(0.1)
+        model.temporal[1].bias.fill_(TEMPORAL_BIAS_INIT)
+
+
 def _load_init(model, cfg: TrainConfig) -> dict:
     """Load the weights of model file cfg.init into `model` (the fine-tuning start) after
     checking that it is the same network: architecture, ablation, constants, input space.
+    giga-tof-st may start from a giga-tof file: its tensors, and the temporal ones of the
+    fresh model (then set by init_temporal).
     -> its provenance record: path, sha256, architecture and the file's own provenance."""
     from giga_tof_train.models import from_tensors
 
@@ -666,7 +720,8 @@ def _load_init(model, cfg: TrainConfig) -> dict:
     except GigaTofError as e:
         raise InputError(f"--init {cfg.init}: {e}") from None
     arch = metadata.get("architecture")
-    if arch != cfg.arch:
+    extends = cfg.arch in TEMPORAL_ARCHITECTURES and arch == "giga-tof"
+    if arch != cfg.arch and not extends:
         raise InputError(f"--init {cfg.init} holds a {arch} model, not --arch {cfg.arch}")
     if (metadata.get("ablation") or None) != (model.ablation or None):
         raise InputError(f"--init {cfg.init} has ablation {metadata.get('ablation')!r}, "
@@ -680,6 +735,10 @@ def _load_init(model, cfg: TrainConfig) -> dict:
     if constants != dict(model.constants):
         raise InputError(f"--init {cfg.init} has constants {constants}, "
                          f"the trainer builds {model.constants}")
+    if extends:
+        fresh = {k: v.detach().numpy().copy() for k, v in model.state_dict().items()
+                 if k.startswith("temporal.")}
+        tensors = {**tensors, **fresh}
     from_tensors(model, tensors)
     prov = metadata.get("provenance") or {}
     return {"path": str(path), "sha256": _file_sha256(path), "architecture": arch,

@@ -1,4 +1,5 @@
-"""`giga-tof train`: train glrun / giga-tof / giga-tof-paper on generated data (torch side).
+"""`giga-tof train`: train glrun / giga-tof / giga-tof-paper / giga-tof-st on generated data
+(torch side).
 
 torch is imported only when the command runs, so the engine's CLI stays torch-free.
 Data-parallel: `torchrun --nproc_per_node N -m giga_tof_cl train ...` (gloo on CPU, nccl on GPU).
@@ -11,12 +12,14 @@ import sys
 import click
 
 from giga_tof_cl.cli import require_torch
+from giga_tof_cl.layers import ARCHITECTURES
 
 
 @click.command("train")
 @click.argument("data", type=click.Path(file_okay=False))
-@click.option("--arch", required=True, type=click.Choice(["glrun", "giga-tof", "giga-tof-paper"]),
-              help="Architecture to train (MODEL.md).")
+@click.option("--arch", required=True, type=click.Choice(ARCHITECTURES),
+              help="Architecture to train (MODEL.md); giga-tof-st may start (--init) from a "
+                   "giga-tof model file.")
 @click.option("--ablation", default=None,
               help="Table 2 switch of the GIGA forms: no-glr, no-fusion, feature-fusion, "
                    "no-attention (combine with '+').")

@@ -1,0 +1,202 @@
+"""giga-tof-st's torch reference (MODEL.md §8): layout, restarts, streams, the temporal
+term's pieces and gradients, and its pair training step."""
+import math
+
+import numpy as np
+import pytest
+import torch
+from giga_tof_train import models
+from giga_tof_train.models import (
+    build_model,
+    from_tensors,
+    parameter_count,
+    temporal_flow,
+    to_tensors,
+    warp_reference,
+)
+from giga_tof_train.torch_engine import TorchEngine
+
+from giga_tof_cl.modelfile import default_metadata, expected_shapes, save_model
+
+OPEN_GATE = math.log(0.3)
+
+
+def make(seed=0, log_sigma=OPEN_GATE, temporal_bias=0.0):
+    """Random He-scaled weights (as tests/test_models.py makes them), with a gate width and
+    temporal head bias that leave the temporal term visibly open on unit-range inputs."""
+    torch.manual_seed(seed)
+    model = build_model("giga-tof-st")
+    with torch.no_grad():
+        for _, p in model.named_parameters():
+            if p.dim() > 1:
+                p.normal_(0, (2.0 / p[0].numel()) ** 0.5)
+            else:
+                p.normal_(0, 0.1)
+        model.temporal.log_sigma.fill_(log_sigma)
+        model.temporal[1].bias.fill_(temporal_bias)
+    return model.eval()
+
+
+def giga_twin(model):
+    """A giga-tof with the ST model's non-temporal tensors."""
+    twin = build_model("giga-tof")
+    tensors = {k: v for k, v in to_tensors(model).items() if not k.startswith("temporal.")}
+    return from_tensors(twin, tensors).eval()
+
+
+def stream(seed, n, h, w, b=1):
+    g = torch.Generator().manual_seed(seed)
+    return [torch.randn(b, 2, h, w, generator=g) * 0.5 for _ in range(n)]
+
+
+def test_layout_and_parameter_count():
+    model = build_model("giga-tof-st")
+    got = {k: tuple(v.shape) for k, v in model.state_dict().items()}
+    assert got == expected_shapes("giga-tof-st")
+    assert got["temporal.0.weight"] == (2, 96, 3, 3) and got["temporal.log_sigma"] == (2,)
+    assert parameter_count(model) == parameter_count(build_model("giga-tof")) + 1770 == 302_660
+
+
+@pytest.mark.parametrize("size", [(16, 24), (21, 30)])
+def test_restart_is_giga_tof_exactly(size):
+    model = make()
+    x, ref = stream(2, 2, *size)
+    twin = giga_twin(model)
+    with torch.no_grad():
+        assert torch.equal(model(x), twin(x))
+        assert torch.equal(model(x, ref), twin(x, ref))
+        assert torch.equal(model(x), model(x, x))        # its own reference
+
+
+def test_the_previous_output_moves_the_output_toward_itself():
+    """The property giga-tof lacks: the previous frame's values reach the filter. With the
+    gate wide open the term is a weighted mean with the warped previous output, so raising
+    that output raises the output everywhere; with a narrow gate it still does on average
+    (a value far from the iterate loses weight, so not at every pixel)."""
+    x, ref = stream(3, 2, 24, 32)
+    for log_sigma, everywhere in ((math.log(100.0), True), (OPEN_GATE, False)):
+        model = make(log_sigma=log_sigma)
+        with torch.no_grad():
+            base = model(x, ref)
+            diff = model(x, ref, base + 0.05) - model(x, ref, base - 0.05)
+        assert diff.mean() > 0.005
+        if everywhere:
+            assert diff.min() > 0
+        assert diff.max() < 0.1 + 1e-6        # a convex weight: at most the 0.1 moved
+
+
+def test_temporal_flow_is_the_expected_window_offset_times_8():
+    window = 7
+    a = torch.zeros(1, window * window, 2, 3)
+    a[:, 7 * (1 + 3) + (2 + 3)] = 0.75              # (dy, dx) = (1, 2)
+    a[:, 7 * (-3 + 3) + (0 + 3)] = 0.25             # (dy, dx) = (-3, 0)
+    flow = temporal_flow(a, window)
+    assert torch.allclose(flow[:, 0], torch.full((1, 2, 3), 8 * 0.75 * 2))
+    assert torch.allclose(flow[:, 1], torch.full((1, 2, 3), 8 * (0.75 * 1 - 0.25 * 3)))
+
+
+def test_warp_samples_at_p_plus_flow_with_clamped_coordinates():
+    h, w = 5, 7
+    v = torch.arange(h * w, dtype=torch.float32).view(1, 1, h, w)   # v(y, x) = 7 y + x
+    flow = torch.zeros(1, 2, h, w)
+    flow[:, 0], flow[:, 1] = 1.5, -0.25
+    r = warp_reference(v, flow)
+    ys, xs = torch.meshgrid(torch.arange(h), torch.arange(w), indexing="ij")
+    sx = (xs + 1.5).clamp(0, w - 1)
+    sy = (ys - 0.25).clamp(0, h - 1)
+    assert torch.allclose(r[0, 0], 7 * sy + sx, atol=1e-5)     # bilinear of a linear ramp
+
+
+def test_gradients_reach_q_and_k_through_the_warp():
+    """The warped output depends on q and k only through the attention's motion."""
+    model = make()
+    x, ref, prev = stream(4, 3, 24, 32)
+    aux = model.forward_aux(x, ref, prev)
+    weight = torch.randn_like(aux["warped"])
+    gq, gk = torch.autograd.grad((aux["warped"] * weight).sum(),
+                                 [model.attn.q.weight, model.attn.k.weight])
+    assert gq.abs().sum() > 0 and gk.abs().sum() > 0
+    assert torch.isfinite(gq).all() and torch.isfinite(gk).all()
+    # and the output's gradient reaches the temporal tensors
+    out = model(x, ref, prev).sum()
+    grads = torch.autograd.grad(out, [model.temporal.log_sigma, model.temporal[1].bias])
+    assert all(g.abs().sum() > 0 for g in grads)
+
+
+def test_refuses_what_it_cannot_mean():
+    model = make()
+    x, ref = stream(5, 2, 16, 16)
+    with pytest.raises(ValueError, match="reference frame"):
+        model(x, None, ref)
+    with pytest.raises(ValueError, match="shape"):
+        model(x, ref, ref[..., :8])
+    with pytest.raises(ValueError, match="takes no previous output"):
+        giga_twin(model)(x, ref, ref)
+    with pytest.raises(ValueError, match="no ablations"):
+        build_model("giga-tof-st", ablation="no-fusion")
+
+
+@pytest.mark.parametrize("size", [(16, 24), (19, 26)])
+def test_stream_equals_explicit_pairs_bitwise(tmp_path, size):
+    """TorchEngine keeps each frequency's previous input and output; its stream equals the
+    pair form fed the previous input and the previous output explicitly, and a reset
+    starts over (the first frame has no previous output)."""
+    model = make()
+    path = save_model(tmp_path / "st.safetensors", to_tensors(model), default_metadata("giga-tof-st"))
+    h, w = size
+    rng = np.random.default_rng(0)
+    seq = [(0.5 * rng.standard_normal((2, 2, h, w))).astype(np.float32) for _ in range(3)]
+    with TorchEngine(path) as engine:
+        got = [engine.denoise_iq(x) for x in seq]
+        engine.reset()
+        again = engine.denoise_iq(seq[1])
+    with torch.no_grad():
+        for f in range(2):
+            prev_x = prev_out = None
+            for t, x in enumerate(seq):
+                xt = torch.from_numpy(x[f])[None]
+                want = model(xt, prev_x, prev_out)[0].numpy()
+                assert np.array_equal(got[t][f], want), (t, f)
+                prev_x, prev_out = xt, torch.from_numpy(want)[None]
+            assert np.array_equal(again[f], model(torch.from_numpy(seq[1][f])[None])[0].numpy())
+    assert not np.array_equal(got[1], again)
+
+
+def test_pair_step_uses_the_restart_output_of_the_reference_frame():
+    from giga_tof_train.trainer import LossModel
+
+    model = make()
+    x, ref, gt = stream(6, 3, 16, 16, b=2)
+    mask = torch.ones(2, 1, 16, 16)
+    loss_model = LossModel(model, "l1")
+    _, l1, out = loss_model.losses(x, ref, gt, mask)
+    with torch.no_grad():
+        want = model(x, ref, model(ref))
+    assert torch.equal(out, want)
+    assert torch.allclose(l1, (want - gt).abs().sum(dim=(1, 2, 3)) / 256)
+
+
+def test_init_from_giga_tof_keeps_its_tensors_and_sets_the_gate(tmp_path):
+    from giga_tof_train.trainer import TEMPORAL_BIAS_INIT, TrainConfig, Trainer
+    from test_trainer import tiny_sequences
+
+    torch.manual_seed(0)
+    giga = build_model("giga-tof")
+    init = save_model(tmp_path / "giga.safetensors", to_tensors(giga), default_metadata("giga-tof"))
+    cfg = TrainConfig(arch="giga-tof-st", loss="release", epochs=1, steps_per_epoch=2, crop=16,
+                      batch=2, val_frames=1, val_crop=16, val_samples=2, log_every=1,
+                      init=str(init))
+    trainer = Trainer(cfg, tiny_sequences(), tmp_path / "run")
+    got = to_tensors(trainer.model)
+    for name, value in to_tensors(giga).items():
+        assert np.array_equal(got[name], value), name
+    sigma = trainer.init_info["temporal"]["sigma"]
+    assert 0 < sigma < 0.1          # the tiny data's noise is 0.03; the restart output's less
+    assert np.allclose(got["temporal.log_sigma"], math.log(sigma))
+    assert np.allclose(got["temporal.1.bias"], TEMPORAL_BIAS_INIT)
+    records = trainer.fit(progress=False)
+    assert all(math.isfinite(r["loss"]) for r in records if r["type"] == "train")
+
+
+def test_module_level_pieces_are_the_models():
+    assert models.MODEL_CLASSES["giga-tof-st"] is models.GigaToFST
