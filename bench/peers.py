@@ -1,0 +1,285 @@
+"""The engine against its peers on the shipped models: the torch reference, and onnxruntime
+and OpenVINO running the torch reference exported to ONNX. Each runs in a process of its
+own with the same thread count, and they are sampled round robin (one frame of each in
+turn, a short sleep before each), on the same network-space 320x240 frames, one
+per-frequency network call a sample.
+
+    .venv/bin/python bench/peers.py [--models glrun-dvtof,giga-tof-dvtof,giga-tof-paper-dvtof]
+        [--size 320x240] [--reps 15] [--threads 2] [--peers engine,torch,onnxruntime,openvino,
+        openvino-f32] [--device D] [--out F]
+
+Peers: `engine` (OpenCL, fp32), `torch` (fp32), `onnxruntime` (CPU provider, fp32), `openvino` (CPU, its
+default inference precision on this CPU: bf16 where the CPU has AMX or AVX-512 BF16) and
+`openvino-f32` (INFERENCE_PRECISION_HINT f32). Each peer's precision is read back from the
+library where it has one and recorded. The GIGA forms: the engine streams (it keeps the
+reference frame's contribution); torch and the exported graphs take (frame, previous
+frame) and recompute the reference's encoder, as the torch module does.
+
+Prints per model the median ms per frame of each peer, its ratio to the engine's median
+and its output error against torch (max|y - y_torch| / max|y_torch|, on the last timed
+frame), and writes bench/results/peers.json. onnxruntime, onnx and openvino come with the
+`bench` extra (`pip install -e .[bench]`).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing as mp
+import os
+import platform
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+RESULTS = Path(__file__).parent / "results"
+DEFAULT_MODELS = "glrun-dvtof,giga-tof-dvtof,giga-tof-paper-dvtof"
+DEFAULT_PEERS = "engine,torch,onnxruntime,openvino,openvino-f32"
+KNOWN_PEERS = ("engine", "torch", "onnxruntime", "openvino", "openvino-f32")
+ONNX_PEERS = ("onnxruntime", "openvino", "openvino-f32")
+OPSET = 18
+SLEEP_S = 0.02      # lets the last sample's worker threads go idle (torch's OpenMP spin)
+
+
+# ----------------------------------------------------------------------------- workers
+def _runner(peer: str, model: str, onnx_path: str | None, threads: int, device):
+    """(run(x, x_ref or None) -> (2, H, W) array, precision string) for one peer, built in
+    the worker process (the thread settings are made before the library loads)."""
+    if peer == "engine":
+        os.environ.setdefault("POCL_MAX_PTHREAD_COUNT", str(threads))
+        from giga_tof_cl import Engine
+
+        engine = Engine(model, device=device)
+        return (lambda x, ref: engine.denoise_iq(x)), "fp32"
+    if peer == "torch":
+        import torch
+        from giga_tof_train import load_model
+
+        from giga_tof_cl.modelfile import resolve_model
+
+        torch.set_num_threads(threads)
+        module = load_model(resolve_model(model))
+
+        def run_torch(x, ref):
+            with torch.inference_mode():
+                t = torch.from_numpy(x)[None]
+                if module.architecture == "glrun":
+                    return module(t)[0].numpy()
+                return module(t, torch.from_numpy(ref)[None])[0].numpy()
+        return run_torch, "fp32"
+    if peer == "onnxruntime":
+        import onnxruntime as ort
+
+        options = ort.SessionOptions()
+        options.intra_op_num_threads, options.inter_op_num_threads = threads, 1
+        session = ort.InferenceSession(onnx_path, options, providers=["CPUExecutionProvider"])
+        names = [i.name for i in session.get_inputs()]
+
+        def run_ort(x, ref):
+            feed = {names[0]: x[None]}
+            if len(names) > 1:
+                feed[names[1]] = ref[None]
+            return session.run(None, feed)[0][0]
+        return run_ort, "fp32"
+    import openvino as ov
+
+    config = {"INFERENCE_NUM_THREADS": threads}
+    if peer == "openvino-f32":
+        config["INFERENCE_PRECISION_HINT"] = "f32"
+    compiled = ov.Core().compile_model(onnx_path, "CPU", config)
+    request = compiled.create_infer_request()
+    n_inputs = len(compiled.inputs)
+
+    def run_ov(x, ref):
+        feed = {0: x[None]} if n_inputs == 1 else {0: x[None], 1: ref[None]}
+        return request.infer(feed)[0][0].copy()
+    precision = str(compiled.get_property("INFERENCE_PRECISION_HINT")).split("'")[-2]
+    return run_ov, {"bfloat16": "bf16", "f32": "fp32", "float32": "fp32"}.get(precision, precision)
+
+
+def _worker(conn, peer, model, onnx_path, threads, device, frames):
+    """One peer in its own process: build, then answer ("frame", i) with the seconds one
+    frame took (frame i, reference frame i - 1, itself for i = 0) and ("output",) with the
+    last frame's output, until ("stop",)."""
+    os.environ["OMP_NUM_THREADS"] = str(threads)
+    try:
+        run, precision = _runner(peer, model, onnx_path, threads, device)
+    except Exception as e:  # noqa: BLE001  (any library's failure: the parent records it)
+        conn.send(("error", f"{type(e).__name__}: {str(e).strip().splitlines()[0]}"))
+        return
+    conn.send(("ready", precision))
+    out = None
+    while True:
+        try:
+            msg = conn.recv()
+        except EOFError:       # the parent is gone
+            return
+        if msg[0] == "frame":
+            i = msg[1]
+            t0 = time.perf_counter()
+            out = run(frames[i], frames[max(i - 1, 0)])
+            conn.send(time.perf_counter() - t0)
+        elif msg[0] == "output":
+            conn.send(np.asarray(out, np.float32))
+        else:
+            return
+
+
+# ----------------------------------------------------------------------------- parent
+def export_onnx(model: str, path: Path, h: int, w: int) -> str | None:
+    """The shipped model through the torch reference to ONNX at (h, w); None, or the
+    exporter's error as a string."""
+    import warnings
+
+    import torch
+    from giga_tof_train import load_model
+
+    from giga_tof_cl.modelfile import resolve_model
+
+    module = load_model(resolve_model(model))
+    x = torch.zeros(1, 2, h, w)
+    glrun = module.architecture == "glrun"
+    try:
+        with warnings.catch_warnings():       # the tracer's notes on Python control flow
+            warnings.simplefilter("ignore")
+            torch.onnx.export(module, (x,) if glrun else (x, x), str(path),
+                              input_names=["x"] if glrun else ["x", "x_ref"],
+                              output_names=["y"], opset_version=OPSET, dynamo=False)
+    except Exception as e:  # noqa: BLE001  (the exporter raises many types: recorded)
+        return f"{type(e).__name__}: {str(e).strip().splitlines()[0]}"
+    return None
+
+
+def load_average() -> str:
+    return " ".join(f"{v:.2f}" for v in os.getloadavg())
+
+
+def bench_model(model, peers, h, w, reps, threads, device, folder):
+    from engine_vs_torch import stream
+
+    frames = stream(h, w, reps + 3)
+    onnx_path, export_error = folder / f"{model}.onnx", None
+    if any(p in ONNX_PEERS for p in peers):
+        export_error = export_onnx(model, onnx_path, h, w)
+    ctx = mp.get_context("spawn")
+    workers, rows = {}, {}
+    for peer in peers:
+        if peer in ONNX_PEERS and export_error:
+            rows[peer] = {"error": f"ONNX export failed: {export_error}"}
+            continue
+        parent, child = ctx.Pipe()
+        proc = ctx.Process(target=_worker, args=(child, peer, model, str(onnx_path), threads,
+                                                 device, frames), daemon=True)
+        proc.start()
+        status, value = parent.recv()
+        if status == "error":
+            rows[peer] = {"error": value}
+            proc.join()
+            continue
+        workers[peer] = (proc, parent)
+        rows[peer] = {"precision": value, "times": []}
+    try:
+        for i in range(reps + 3):           # frames 0-2 warm every peer up
+            for peer, (_, conn) in workers.items():
+                time.sleep(SLEEP_S)
+                conn.send(("frame", i))
+                elapsed = conn.recv()
+                if i >= 3:
+                    rows[peer]["times"].append(elapsed)
+        outputs = {}
+        for peer, (_, conn) in workers.items():
+            conn.send(("output",))
+            outputs[peer] = conn.recv()
+    finally:
+        for proc, conn in workers.values():
+            conn.send(("stop",))
+            proc.join(timeout=30)
+    ref = outputs.get("torch")
+    base = statistics.median(rows["engine"]["times"]) if "engine" in workers else None
+    for peer, row in rows.items():
+        times = row.pop("times", None)
+        if not times:
+            continue
+        row["ms"] = 1e3 * statistics.median(times)
+        row["min_ms"] = 1e3 * min(times)
+        row["ratio_to_engine"] = row["ms"] / (1e3 * base) if base else None
+        if ref is not None:
+            row["rel_err_vs_torch"] = float(np.abs(outputs[peer] - ref).max()
+                                            / max(float(np.abs(ref).max()), 1e-12))
+    return {"model": model, "size": f"{w}x{h}", "reps": reps, "peers": rows,
+            "onnx_export": export_error or f"torch.onnx.export (TorchScript), opset {OPSET}"}
+
+
+def versions() -> dict:
+    from importlib.metadata import PackageNotFoundError, version
+
+    out = {}
+    for name in ("torch", "onnxruntime", "openvino", "onnx", "pyopencl", "numpy"):
+        try:
+            out[name] = version(name)
+        except PackageNotFoundError:
+            out[name] = None
+    return out
+
+
+def cpu_flags() -> dict:
+    try:
+        text = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return {}
+    flags = next((line.split(":", 1)[1].split() for line in text.splitlines()
+                  if line.startswith("flags")), [])
+    name = next((line.split(":", 1)[1].strip() for line in text.splitlines()
+                 if line.startswith("model name")), platform.processor())
+    return {"cpu": name, "amx_bf16": "amx_bf16" in flags, "avx512_bf16": "avx512_bf16" in flags,
+            "avx512f": "avx512f" in flags}
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--models", default=DEFAULT_MODELS)
+    ap.add_argument("--size", default="320x240")
+    ap.add_argument("--reps", type=int, default=15)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--peers", default=DEFAULT_PEERS, help=f"of {', '.join(KNOWN_PEERS)}")
+    ap.add_argument("--device", default=None, help="the engine's OpenCL device")
+    ap.add_argument("--out", default=str(RESULTS / "peers.json"))
+    args = ap.parse_args()
+    peers = [p.strip() for p in args.peers.split(",") if p.strip()]
+    unknown = [p for p in peers if p not in KNOWN_PEERS]
+    if unknown:
+        sys.exit(f"error: unknown peer(s) {', '.join(unknown)} (known: {', '.join(KNOWN_PEERS)})")
+    try:
+        w, h = (int(v) for v in args.size.lower().split("x"))
+    except ValueError:
+        sys.exit(f"error: --size {args.size!r} is not WxH")
+    if args.reps < 1 or args.threads < 1:
+        sys.exit("error: --reps and --threads must be at least 1")
+    result = {"threads": args.threads, "machine": cpu_flags(), "versions": versions(),
+              "load_average_start": load_average(), "models": []}
+    with tempfile.TemporaryDirectory() as tmp:
+        for model in args.models.split(","):
+            r = bench_model(model.strip(), peers, h, w, args.reps, args.threads, args.device,
+                            Path(tmp))
+            result["models"].append(r)
+            print(f"{r['model']} {r['size']} (load {load_average()})", flush=True)
+            for peer, row in r["peers"].items():
+                if "error" in row:
+                    print(f"  {peer:13s} not run: {row['error']}", flush=True)
+                    continue
+                ratio = f"{row['ratio_to_engine']:5.2f}x engine" if row["ratio_to_engine"] else ""
+                err = f"  err vs torch {row['rel_err_vs_torch']:.1e}" \
+                    if "rel_err_vs_torch" in row else ""
+                print(f"  {peer:13s} {row['precision']:5s} {row['ms']:8.2f} ms "
+                      f"(min {row['min_ms']:7.2f})  {ratio}{err}", flush=True)
+    result["load_average_end"] = load_average()
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(json.dumps(result, indent=2))
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
