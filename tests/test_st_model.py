@@ -200,3 +200,51 @@ def test_init_from_giga_tof_keeps_its_tensors_and_sets_the_gate(tmp_path):
 
 def test_module_level_pieces_are_the_models():
     assert models.MODEL_CLASSES["giga-tof-st"] is models.GigaToFST
+
+
+def test_output_is_the_temporal_glr_of_its_pieces_toward_warped_minus_bias():
+    """MODEL.md §8 (4): the GLR pulls its pre-bias state toward the warped previous output
+    minus the current bias, so a stream does not add the bias once more every frame."""
+    model = make()
+    x, ref, prev = stream(7, 3, 16, 24)
+    with torch.no_grad():
+        aux = model.forward_aux(x, ref, prev)
+        sigma = torch.exp(model.temporal.log_sigma)
+        want = models.glr_temporal(x, aux["kernel"], aux["mu"], aux["bias"],
+                                   aux["warped"] - aux["bias"], aux["tau"], sigma)
+        biased = models.glr_temporal(x, aux["kernel"], aux["mu"], aux["bias"],
+                                     aux["warped"], aux["tau"], sigma)
+    assert torch.equal(aux["out"], want)
+    assert not torch.allclose(aux["out"], biased)
+
+
+def test_temporal_tensors_learn_at_their_multiple_of_the_learning_rate(tmp_path):
+    from giga_tof_train.trainer import TEMPORAL_LR_SCALE, TrainConfig, Trainer
+    from test_trainer import tiny_sequences
+
+    cfg = TrainConfig(arch="giga-tof-st", loss="release", epochs=1, steps_per_epoch=1, crop=16,
+                      batch=2, val_frames=1, val_crop=16, val_samples=2, log_every=1, lr=1e-3)
+    trainer = Trainer(cfg, tiny_sequences(), tmp_path / "run")
+    trainer.fit(progress=False)
+    groups = trainer.optimizer.param_groups
+    temporal = {id(p) for n, p in trainer.model.named_parameters() if n.startswith("temporal.")}
+    assert [len(g["params"]) for g in groups] == [len(list(trainer.model.parameters())) - 5, 5]
+    assert {id(p) for p in groups[1]["params"]} == temporal
+    assert groups[0]["lr"] == pytest.approx(1e-3)
+    assert groups[1]["lr"] == pytest.approx(1e-3 * TEMPORAL_LR_SCALE)
+
+
+def test_motion_term_is_zero_for_the_right_motion_and_reaches_q_k():
+    from giga_tof_train.losses import warp_loss
+    from giga_tof_train.trainer import LossModel
+
+    gt = torch.randn(2, 2, 16, 16) * 0.1
+    mask = torch.ones(2, 1, 16, 16)
+    assert torch.equal(warp_loss(gt, gt, mask), torch.zeros(2))
+    assert torch.allclose(warp_loss(gt + 0.01, gt, mask), torch.full((2,), 0.01))
+    model = make()
+    model.train()
+    x, ref, target = stream(8, 3, 16, 16, b=2)
+    loss = LossModel(model, "release")(x, ref, target, mask).mean()
+    gq, = torch.autograd.grad(loss, [model.attn.q.weight])
+    assert gq.abs().sum() > 0

@@ -51,6 +51,7 @@ PHASE_WEIGHT = 0.1
 CONF_TARGET = 0.5
 CONF_REG_WEIGHT = 1e-3
 ENTROPY_WEIGHT = 1e-3
+WARP_WEIGHT = 0.5               # giga-tof-st's motion term (warp_loss), ours
 # Depth-space phase term (our addition; see the module docstring).
 PHASE_DEPTH_WEIGHT = 0.5        # lambda_phase: default of --phase-weight
 EDGE_WEIGHT = 2.0               # beta: default of --edge-weight
@@ -104,6 +105,15 @@ def release_loss(out, gt, mask, aux=None, entropy_weight=ENTROPY_WEIGHT):
         neg_entropy = torch.special.xlogy(a, a).sum(dim=1).mean(dim=(1, 2))
         loss = loss + entropy_weight * neg_entropy
     return loss
+
+
+def warp_loss(warped, gt, mask):
+    """giga-tof-st's motion term (MODEL.md §8.2) per sample -> (B,): the previous frame's
+    output moved by the attention's motion should be the current frame,
+    mean over the valid pixels of min(|warped - gt|, 0.15) (the release's clip). Its
+    gradient reaches the motion, hence q, k and the encoder, through the warp only."""
+    h, w = gt.shape[-2:]
+    return _valid_mean((warped[..., :h, :w] - gt).abs().clamp_max(ERROR_CLIP), mask)
 
 
 def unit_phasor(iq, eps=UNIT_EPS):

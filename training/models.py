@@ -490,7 +490,9 @@ class GigaToFST(GigaToF):
             return super().graph_glr(x, aux)
         aux["kernel"] = fuse_release(aux["taps"], aux["conf"], aux["mapped"])
         aux["tau"], aux["warped"] = self.temporal_inputs(aux)
-        return glr_temporal(x, aux["kernel"], aux["mu"], aux["bias"], aux["warped"], aux["tau"],
+        # the previous output carries its bias, the GLR state not yet (it is added last)
+        return glr_temporal(x, aux["kernel"], aux["mu"], aux["bias"], aux["warped"] - aux["bias"],
+                            aux["tau"],
                             torch.exp(self.temporal.log_sigma),
                             self.constants["glr_iterations"], self.constants["mu_anchor"])
 

@@ -45,10 +45,12 @@ from giga_tof_train.losses import (
     ENTROPY_WEIGHT,
     LOSSES,
     PHASE_DEPTH_WEIGHT,
+    WARP_WEIGHT,
     compute_loss,
     l1_loss,
     metres_per_radian,
     phase_chord,
+    warp_loss,
 )
 from giga_tof_train.models import build_model, model_metadata
 from torch import nn
@@ -392,6 +394,8 @@ class LossModel(nn.Module):
         loss = compute_loss(self.loss, out, gt, mask, aux, depth=depth, freq_hz=freq_hz,
                             phase_weight=self.phase_weight, edge_weight=self.edge_weight,
                             entropy_weight=entropy)
+        if arch in TEMPORAL_ARCHITECTURES:
+            loss = loss + WARP_WEIGHT * warp_loss(aux["warped"], gt, mask)
         return loss, l1_loss(out, gt, mask), out
 
 
@@ -476,7 +480,7 @@ class Trainer:
                 find_unused_parameters=bool(cfg.ablation))
         else:
             self.step_model = self.loss_model
-        self.optimizer = torch.optim.Adam(self.model.parameters(), lr=cfg.lr,
+        self.optimizer = torch.optim.Adam(parameter_groups(self.model), lr=cfg.lr,
                                           weight_decay=cfg.weight_decay)
         self.epoch, self.step, self.best_val, self.elapsed = 0, 0, math.inf, 0.0
         self.best_epoch = None
@@ -605,7 +609,7 @@ class Trainer:
         while self.epoch < cfg.epochs:
             lr = cfg.lr_at(self.epoch)
             for group in self.optimizer.param_groups:
-                group["lr"] = lr
+                group["lr"] = lr * group.get("lr_scale", 1.0)   # states saved before groups had one
             while self.step < spe:
                 t0 = time.monotonic()
                 batch = self.sampler.train_batch(self.epoch, self.step, self.rank, self.world)
@@ -668,6 +672,23 @@ def _file_sha256(path) -> str:
         for block in iter(lambda: f.read(1 << 20), b""):
             h.update(block)
     return h.hexdigest()
+
+
+# giga-tof-st's temporal tensors learn at this multiple of the learning rate: they start
+# far from where they end (measured at 2e-4: tau's head bias moved 0.02 in 600 steps).
+TEMPORAL_LR_SCALE = 10.0
+
+
+def parameter_groups(model) -> list[dict]:
+    """Adam's parameter groups, each with its multiple of the learning rate (lr_scale):
+    one group, or for giga-tof-st the temporal tensors apart at TEMPORAL_LR_SCALE."""
+    named = list(model.named_parameters())
+    temporal = [p for n, p in named if n.startswith("temporal.")]
+    rest = [p for n, p in named if not n.startswith("temporal.")]
+    groups = [{"params": rest, "lr_scale": 1.0}]
+    if temporal:
+        groups.append({"params": temporal, "lr_scale": TEMPORAL_LR_SCALE})
+    return groups
 
 
 def residual_sigma(model, sampler: PairSampler, frames: int = 8) -> float:
