@@ -39,6 +39,11 @@ RESULTS = Path(__file__).parent / "results"
 LAYERS = engine_convs("giga-tof")
 
 
+def variant_name(key) -> str:
+    variant, nb, xt, group = key
+    return f"{variant} NB{nb} {'TX' if variant == ops.WINOGRAD else 'XT'}{xt} L{group}"
+
+
 def timed(fn, calls):
     # Let the previous sample's worker threads go idle first: torch's OpenMP threads spin
     # after a call and slowed whichever sample ran next by 1.2-1.5x here (two identical
@@ -81,10 +86,10 @@ class LayerBench:
         self.torch_calls = torch_calls
 
         self.launches = {}
-        for tile, group in variants(cout, w):
-            cw = ops.ConvWeights(rt, weight, bias, w, tile=tile)
+        for variant, tile, group in variants(cin_a + cin_b, cout, h, w):
+            cw = ops.ConvWeights(rt, weight, bias, w, tile=tile, height=h, variant=variant)
             self.buffers += [cw.weight, cw.bias]
-            self.launches[(cw.nb, cw.xt, group)] = ops.conv3x3(
+            self.launches[(variant, cw.nb, cw.xt, group)] = ops.conv3x3(
                 rt, a_buf, b_buf, cw, out, cin_a, cin_b, h, w, lrelu, group_tiles=group)
 
         # correctness of every variant against torch (1e-5 of max|ref|)
@@ -141,8 +146,9 @@ class LayerBench:
             row.update(best_tile=list(best), best_min_ms=1e3 * low[best],
                        best_gflops=flops / low[best] / 1e9,
                        default_min_gflops=flops / low[default] / 1e9,
-                       variants={f"NB{k[0]} XT{k[1]} L{k[2]}": [1e3 * med[k], 1e3 * low[k]]
-                                 for k in med})
+                       variants={variant_name(k): [1e3 * med[k], 1e3 * low[k]] for k in med})
+            # every variant's median against the first (the direct default), per layer
+            row["ratios"] = {variant_name(k): med[k] / med[default] for k in med}
         return row
 
 
@@ -153,6 +159,8 @@ def main():
     ap.add_argument("--calls", type=int, default=20)
     ap.add_argument("--layers", default=None, help="comma-separated layer names")
     ap.add_argument("--sweep", action="store_true")
+    ap.add_argument("--variants", default="direct,winograd",
+                    help="kernels to time: direct (conv.cl), winograd (winograd.cl, even sizes)")
     ap.add_argument("--device", default=None)
     ap.add_argument("--out", default=str(RESULTS / "conv_gflops.json"))
     args = ap.parse_args()
@@ -161,15 +169,27 @@ def main():
     H, W = padded_size(h), padded_size(w)
     rt = get_runtime(args.device)
 
-    def variants(cout, width):
-        found = [(None, 16)]
+    kinds = args.variants.split(",")
+
+    def variants(cin, cout, height, width):
+        """(variant, tile or None for its default, work-group width): the direct default
+        first (the reference of the ratios)."""
+        found = [(ops.DIRECT, None, 16)]
+        winograd = ops.WINOGRAD in kinds and ops.winograd_fits(height, width)
+        if winograd:
+            found.append((ops.WINOGRAD, None, 16))
         if args.sweep:
             nblk = ops.blocks(cout)
             for nb in sorted({1, 2 if nblk % 2 == 0 else 1, 4 if nblk % 4 == 0 else 1}):
                 for xt in ((8, 10, 12, 16) if nb == 1 else (4, 5, 6, 8, 10) if nb == 2 else (3, 4, 5)):
                     if xt <= width:
-                        found.append(((nb, xt), 16))
-            found += [(None, 4), (None, 64)]
+                        found.append((ops.DIRECT, (nb, xt), 16))
+                for tx in ((4, 6, 8, 10) if nb == 1 else (3, 4, 5, 6, 8) if nb == 2 else (2, 3, 4)):
+                    if winograd and tx <= width // 2:
+                        found.append((ops.WINOGRAD, (nb, tx), 16))
+            found += [(ops.DIRECT, None, 4), (ops.DIRECT, None, 64)]
+            if winograd:
+                found += [(ops.WINOGRAD, None, 4), (ops.WINOGRAD, None, 64)]
         return found
 
     names = set(args.layers.split(",")) if args.layers else None
@@ -191,8 +211,12 @@ def main():
         line += f"  (min: engine/torch {r['min_ratio']:.2f})"
         if "best_tile" in r:
             line += (f"  by min: default {r['default_min_gflops']:.1f} GF/s, best "
-                     f"{r['best_tile']} {r['best_gflops']:.1f} GF/s")
+                     f"{variant_name(r['best_tile'])} {r['best_gflops']:.1f} GF/s")
         print(line, flush=True)
+        for name, ratio in r.get("ratios", {}).items():
+            ms = r["variants"][name][0]
+            print(f"{'':14s}{name:28s} {ms:7.3f} ms {r['gflop'] / ms * 1e3:6.1f} GF/s  "
+                  f"x{ratio:.2f} of direct", flush=True)
     tot_f = sum(r["gflop"] for r in rows)
     tot_e = sum(r["engine_ms"] for r in rows)
     tot_t = sum(r["torch_ms"] for r in rows)

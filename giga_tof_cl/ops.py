@@ -210,61 +210,120 @@ def from_blk(flat: np.ndarray, channels: int, h: int, w: int) -> np.ndarray:
 
 # ----------------------------------------------------------------------------- conv.cl
 def conv_tile(cout: int, width: int, even: bool = False, gpu: bool = False) -> tuple[int, int]:
-    """(NB, XT) register tile (docs/ENGINE.md, PoCL): 2 x 16 output channels x 8-10 pixels when
-    there are >= 2 output blocks, else 1 x 16 x 10-16 pixels (XT = 20 spilled here:
-    16->16 at 320x240 ran 3x slower than XT = 12-16). XT prefers a divisor of the width
-    (no partial tile); NB must divide the output block count. even: XT even (fused
-    pooling, conv.cl POOL). gpu: 1 x 16 channels x 2 pixels (32 accumulator registers
-    per work-item: the CPU tile's 320 would spill on a GPU; not timed on one yet)."""
+    """(NB, XT) register tile (docs/ENGINE.md, PoCL): 2 x 16 output channels x 10 pixels when
+    there are >= 2 output blocks, else 1 x 16 x 16 pixels (XT = 20 spilled here: 16->16 at
+    320x240 ran 3x slower than XT = 12-16). The same tile at every width above it (a row
+    that is not a whole number of tiles ends in a partial one), so the kernels compiled for
+    one frame size serve the others (PoCL builds one program per -D set; 10 and 16 divide
+    every level's width at 320x240); a narrower row is one tile. NB must divide the output
+    block count. even: XT even (fused pooling, conv.cl POOL). gpu: 1 x 16 channels x 2
+    pixels (32 accumulator registers per work-item: the CPU tile's 320 would spill on a
+    GPU; not timed on one yet)."""
     if gpu:
         return 1, 2 if width >= 2 or even else 1
-    nblk = blocks(cout)
-    nb = 2 if nblk % 2 == 0 else 1
-    target = 10 if nb == 2 else 16
-    low = 8 if nb == 2 else 10
-    for xt in range(target, low - 1, -1):
-        if width % xt == 0 and not (even and xt % 2):
-            return nb, xt
-    if width <= target and not (even and width % 2):
-        return nb, width
-    return nb, target
+    nb = 2 if blocks(cout) % 2 == 0 else 1
+    xt = min(10 if nb == 2 else 16, max(width, 1))
+    return nb, xt + (xt % 2 if even else 0)
 
 
 def conv_weights(weight: np.ndarray, bias: np.ndarray, nb: int):
     """[Cout, Cin, 3, 3], [Cout] -> kernel layout [Cout/(16 NB)][Cin][3][3][16 NB] and the
     bias padded to a multiple of 16 NB (zeros keep padding channels at 0)."""
-    cout, cin = weight.shape[:2]
+    w, b = _padded_cout(weight, bias, nb)
     group = 16 * nb
-    padded = -(-cout // group) * group
-    w = np.zeros((padded, cin, 3, 3), np.float32)
-    w[:cout] = weight
-    b = np.zeros(padded, np.float32)
-    b[:cout] = bias
-    w = w.reshape(padded // group, group, cin, 3, 3).transpose(0, 2, 3, 4, 1)
+    cin = weight.shape[1]
+    w = w.reshape(-1, group, cin, 3, 3).transpose(0, 2, 3, 4, 1)
     return np.ascontiguousarray(w).reshape(-1), b
 
 
+def _padded_cout(weight: np.ndarray, bias: np.ndarray, nb: int):
+    cout = weight.shape[0]
+    padded = -(-cout // (16 * nb)) * 16 * nb
+    w = np.zeros((padded, *weight.shape[1:]), np.float32)
+    w[:cout] = weight
+    b = np.zeros(padded, np.float32)
+    b[:cout] = bias
+    return w, b
+
+
+# Winograd F(2x2, 3x3) filter transform (kernels/winograd.cl)
+WINOGRAD_G = np.array([[1, 0, 0], [0.5, 0.5, 0.5], [0.5, -0.5, 0.5], [0, 0, 1]])
+
+
+def winograd_weights(weight: np.ndarray, bias: np.ndarray, nb: int):
+    """[Cout, Cin, 3, 3], [Cout] -> U = G g G^T (in float64, rounded once) in the layout of
+    winograd.cl, [Cout/(16 NB)][16 positions][Cin][16 NB], and the padded bias."""
+    w, b = _padded_cout(weight, bias, nb)
+    u = np.einsum("ij,ocjk,lk->ocil", WINOGRAD_G, w.astype(np.float64), WINOGRAD_G)
+    cin = weight.shape[1]
+    u = u.astype(np.float32).reshape(-1, 16 * nb, cin, 16).transpose(0, 3, 2, 1)
+    return np.ascontiguousarray(u).reshape(-1), b
+
+
+DIRECT, WINOGRAD = "direct", "winograd"
+
+
+def winograd_fits(h: int | None, w: int) -> bool:
+    """winograd.cl's 2x2 output tiles need an even size (h None: unknown, so not)."""
+    return h is not None and h % 2 == 0 and w % 2 == 0 and h > 0 and w > 0
+
+
+def winograd_tile(cout: int, width: int) -> tuple[int, int]:
+    """(NB, TX) default tile of winograd.cl: NB x TX float16 accumulators per position, as
+    conv_tile's NB x XT: 2 x 16 channels x 5 tiles (10 pixels) when there are >= 2 output
+    blocks, else 1 x 16 x 10 tiles; the same at every width above it (5 divides every
+    level's tile count at 320x240; 8 was within noise of 5 where both divide)."""
+    nb = 2 if blocks(cout) % 2 == 0 else 1
+    return nb, min(5 if nb == 2 else 10, max(width // 2, 1))
+
+
+def default_variant(cin: int, cout: int, h: int | None, w: int, gpu: bool = False) -> str:
+    """The conv variant a layer gets without a tuned entry (giga_tof_cl.tuning): Winograd on
+    CPU devices for the convs of at least 32 input channels at an even size, direct
+    otherwise. Measured on the pip PoCL (bench/conv_gflops.py, 320x240, alternating, device
+    time of Winograd over direct): 0.58-0.80 for 32-128 input channels, 0.93-1.04 at 16-22
+    (e0.1, e1.0, heads.1, ref_graph.1), 2.5 at 2 (e0.0); docs/ENGINE.md. On GPUs untimed,
+    so the direct one."""
+    return WINOGRAD if not gpu and cin >= 32 and winograd_fits(h, w) else DIRECT
+
+
 class ConvWeights:
-    """A conv layer's weights on the device, in the layout its tile wants, and the tile's
-    work-group size in tiles (CPU: ~16 tiles, PoCL pays per work-item; GPU: 128). Without
-    a `tile`: the one `giga-tof tune` measured best for this conv on this device
-    (giga_tof_cl.tuning), else conv_tile's."""
+    """A conv layer's weights on the device, in the layout its variant and tile want, and
+    the tile's work-group size in tiles (CPU: ~16 tiles, PoCL pays per work-item; GPU: 128).
+    variant: DIRECT (conv.cl, tile (NB, XT)) or WINOGRAD (winograd.cl, tile (NB, TX), needs
+    `height` and an even size). Without a `tile`: the variant and tile `giga-tof tune`
+    measured best for this conv on this device (giga_tof_cl.tuning), else default_variant
+    with conv_tile's or winograd_tile's tile."""
 
     def __init__(self, rt, weight: np.ndarray, bias: np.ndarray, width: int, tile=None,
-                 even: bool = False):
+                 even: bool = False, height: int | None = None, variant: str | None = None):
         from giga_tof_cl.tuning import tuned_tile
 
         self.cout, self.cin = weight.shape[:2]
         gpu = not rt.device.type & rt.cl.device_type.CPU
         self.group_tiles = 128 if gpu else 16
-        tuned = tuned_tile(rt, self.cin, self.cout, width, even) if tile is None else None
+        tuned = tuned_tile(rt, self.cin, self.cout, height, width, even) \
+            if tile is None and variant is None else None
         if tuned is not None:
-            self.nb, self.xt, self.group_tiles = tuned
+            self.variant, self.nb, self.xt, self.group_tiles = tuned
         else:
-            self.nb, self.xt = conv_tile(self.cout, width, even, gpu) if tile is None else tile
-        w, b = conv_weights(weight, bias, self.nb)
+            self.variant = variant or (default_variant(self.cin, self.cout, height, width, gpu)
+                                       if tile is None else DIRECT)
+            if self.variant == WINOGRAD:
+                if not winograd_fits(height, width):
+                    raise ValueError(f"the Winograd conv needs an even size, got {height}x{width}")
+                self.nb, self.xt = tile or winograd_tile(self.cout, width)
+            else:
+                self.nb, self.xt = tile or conv_tile(self.cout, width, even, gpu)
+        make = winograd_weights if self.variant == WINOGRAD else conv_weights
+        w, b = make(weight, bias, self.nb)
         self.weight = rt.upload(w)
         self.bias = rt.upload(b)
+
+    @property
+    def tile(self) -> tuple:
+        """(variant, NB, XT or TX, work-group width in tiles)."""
+        return self.variant, self.nb, self.xt, self.group_tiles
 
 
 def conv3x3(rt, a, b, weights: ConvWeights, out, cin_a: int, cin_b: int, h: int, w: int,
@@ -272,29 +331,36 @@ def conv3x3(rt, a, b, weights: ConvWeights, out, cin_a: int, cin_b: int, h: int,
             store_full: bool = True) -> Launch:
     """out = [lrelu](conv3x3(cat(a, b)) + bias), all BLK at h x w. b may be None (cin_b 0).
     With `pooled` (BLK at h/2 x w/2) also its 2x2 average pooling (conv.cl POOL; then out
-    is written only if store_full).
+    is written only if store_full). The kernel is the weights' variant: conv.cl or
+    winograd.cl (the same operation on the same layouts).
 
-    Geometry: (ceil(w / XT), h, blocks / NB) work-items, each XT pixels x 16 NB channels
-    (with pooled: rows 2y and 2y + 1, h / 2 work-items along y); local size about
-    `group_tiles` tiles (default: the weights' choice per device), along x first (the
-    explicit choice matters on PoCL)."""
+    Geometry (direct): (ceil(w / XT), h, blocks / NB) work-items, each XT pixels x 16 NB
+    channels (with pooled: rows 2y and 2y + 1, h / 2 work-items along y); Winograd:
+    (ceil(w / 2 / TX), h / 2, blocks / NB), each TX 2x2 tiles x 16 NB channels. Local size
+    about `group_tiles` tiles (default: the weights' choice per device), along x first
+    (the explicit choice matters on PoCL). The profiler's FLOPs are the direct conv's for
+    both (Winograd's GFLOP/s are direct-equivalent)."""
     if cin_a + cin_b != weights.cin:
         raise ValueError(f"conv input channels {cin_a}+{cin_b} != weight's {weights.cin}")
     nb, xt = weights.nb, weights.xt
     pool = pooled is not None
-    if pool and (xt % 2 or w % 2 or h % 2):
+    winograd = weights.variant == WINOGRAD
+    if winograd and not winograd_fits(h, w):
+        raise ValueError(f"the Winograd conv needs an even size, got {h}x{w}")
+    if pool and (xt % 2 and not winograd or w % 2 or h % 2):
         raise ValueError(f"fused pooling needs even XT and size, got XT {xt} at {h}x{w}")
-    tiles = -(-w // xt)
-    rows = h // 2 if pool else h
+    tiles = -(-w // (2 * xt)) if winograd else -(-w // xt)
+    rows = h // 2 if pool or winograd else h
     group_tiles = weights.group_tiles if group_tiles is None else group_tiles
     groups = blocks(weights.cout) // nb
-    defines = {"CIN_A": cin_a, "CIN_B": cin_b, "NB": nb, "XT": xt, "LRELU": int(lrelu),
-               "POOL": int(pool), "STORE_FULL": int(store_full or not pool)}
+    defines = {"CIN_A": cin_a, "CIN_B": cin_b, "NB": nb, "TX" if winograd else "XT": xt,
+               "LRELU": int(lrelu), "POOL": int(pool), "STORE_FULL": int(store_full or not pool)}
     flops = 2 * 9 * (cin_a + cin_b) * weights.cout * h * w + (weights.cout * h * w if pool else 0)
     written = (weights.cout * h * w if defines["STORE_FULL"] else 0) + (
         weights.cout * h * w // 4 if pool else 0)
     nbytes = F32 * ((cin_a + cin_b) * h * w + written)
-    return _launch(rt, "conv.cl", "conv3x3",
+    filename, name = ("winograd.cl", "conv3x3_winograd") if winograd else ("conv.cl", "conv3x3")
+    return _launch(rt, filename, name,
                    (a, b if b is not None else a, weights.weight, weights.bias, out,
                     pooled if pool else out, i32(h), i32(w)),
                    (tiles, rows, groups), local_2d(tiles, rows, group_tiles), defines,

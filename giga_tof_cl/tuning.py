@@ -1,13 +1,17 @@
-"""Conv register tiles chosen by measurement on the device at hand (`giga-tof tune`), as ARM
-Compute Library and MNN autotune: for each conv layer of an architecture at a frame size, the
-tile variants (NB output blocks x XT pixels, work-group width in tiles) are timed against the
-default (ops.conv_tile), interleaved, and the fastest is kept where it beats the default by
-more than MARGIN. Every variant's output must match the default's first.
+"""Conv kernels and register tiles chosen by measurement on the device at hand (`giga-tof
+tune`), as ARM Compute Library and MNN autotune: for each conv layer of an architecture at a
+frame size, the variants — the direct kernel (conv.cl) or Winograd F(2x2, 3x3)
+(winograd.cl, even sizes, CPU devices), each with its register tiles (NB output blocks x
+XT pixels or TX 2x2 tiles) and work-group widths in tiles — are timed against the default
+(ops.default_variant with ops.conv_tile / ops.winograd_tile), interleaved, and the fastest
+is kept where it beats the default by more than MARGIN. Every variant's output must match
+the default's first.
 
-The tiles live in one JSON file per device, driver and conv kernel source
-(`tile_file(rt)`, under the kernel cache folder); `ops.ConvWeights` reads it through
-`tuned_tile` and takes the default tile where it has no entry. A damaged or foreign file is
-ignored (debug log), never an error: the default tile is always correct.
+The choices live in one JSON file per device, driver and conv kernel sources
+(`tile_file(rt)`, under the kernel cache folder): {layer_key: [variant, nb, xt, group]};
+`ops.ConvWeights` reads it through `tuned_tile` and takes the default where it has no
+entry. A damaged or foreign file is ignored (debug log), never an error: the default is
+always correct.
 """
 from __future__ import annotations
 
@@ -26,7 +30,7 @@ from giga_tof_cl.runtime import cache_dir, kernel_source
 
 log = logging.getLogger(__name__)
 
-FORMAT = 1
+FORMAT = 2             # 1: [nb, xt, group] entries of the direct kernel only
 MARGIN = 0.05          # a variant must be this much faster than the default to be kept
 GROUPS = (4, 16, 64)   # work-group widths in tiles besides the device default
 _LOADED: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()   # rt -> (path, tiles)
@@ -38,23 +42,33 @@ def layer_key(cin: int, cout: int, width: int, even: bool) -> str:
 
 def tile_file(rt) -> Path:
     """The tile file of rt's device: named by device, platform, driver, OpenCL version and
-    the conv kernel's source (a changed kernel is tuned again)."""
+    the conv kernels' sources (a changed kernel is tuned again)."""
     d = rt.device
     h = hashlib.sha256()
-    for part in (d.name, d.platform.name, d.driver_version, d.version, kernel_source("conv.cl")):
+    for part in (d.name, d.platform.name, d.driver_version, d.version, kernel_source("conv.cl"),
+                 kernel_source("winograd.cl")):
         h.update(part.encode())
         h.update(b"\0")
     return cache_dir() / "tiles" / f"{h.hexdigest()[:24]}.json"
 
 
-def _valid(tile, cout: int, width: int, even: bool) -> bool:
-    nb, xt, group = tile
-    return (nb >= 1 and ops.blocks(cout) % nb == 0 and 1 <= xt <= max(width, 1) and group >= 1
-            and not (even and xt % 2))
+def tile_name(tile) -> str:
+    """'direct NB 2 XT 10 L 16' / 'winograd NB 2 TX 8 L 16' for a (variant, nb, xt, group)."""
+    variant, nb, xt, group = tile
+    return f"{variant} NB {nb} {'TX' if variant == ops.WINOGRAD else 'XT'} {xt} L {group}"
+
+
+def _valid(tile, cout: int, height, width: int, even: bool) -> bool:
+    variant, nb, xt, group = tile
+    if nb < 1 or ops.blocks(cout) % nb or group < 1 or xt < 1:
+        return False
+    if variant == ops.WINOGRAD:
+        return ops.winograd_fits(height, width) and xt <= max(width // 2, 1)
+    return variant == ops.DIRECT and xt <= max(width, 1) and not (even and xt % 2)
 
 
 def load_tiles(rt) -> dict:
-    """{layer_key: (nb, xt, group_tiles)} of rt's tile file ({} when there is none)."""
+    """{layer_key: (variant, nb, xt, group_tiles)} of rt's tile file ({} when there is none)."""
     path = tile_file(rt)
     cached = _LOADED.get(rt)
     if cached is not None and cached[0] == path:
@@ -64,36 +78,53 @@ def load_tiles(rt) -> dict:
         data = json.loads(path.read_text())
         if data.get("format") != FORMAT or data.get("device") != rt.device.name.strip():
             raise ValueError("another format or device")
-        tiles = {k: tuple(int(v) for v in t) for k, t in data["tiles"].items() if len(t) == 3}
+        tiles = {k: (str(t[0]), *(int(v) for v in t[1:])) for k, t in data["tiles"].items()
+                 if len(t) == 4}
     except FileNotFoundError:
         pass
-    except (OSError, ValueError, KeyError, TypeError, AttributeError) as e:
+    except (OSError, ValueError, KeyError, TypeError, AttributeError, IndexError) as e:
         log.debug("tile file %s ignored (%s)", path, e)
     _LOADED[rt] = (path, tiles)
     return tiles
 
 
-def tuned_tile(rt, cin: int, cout: int, width: int, even: bool):
-    """(nb, xt, group_tiles) tuned for this conv on rt's device, or None."""
+def tuned_tile(rt, cin: int, cout: int, height, width: int, even: bool):
+    """(variant, nb, xt, group_tiles) tuned for this conv on rt's device, or None (also for
+    an entry this conv cannot take: a Winograd one at an odd or unknown height)."""
     tile = load_tiles(rt).get(layer_key(cin, cout, width, even))
-    return tile if tile is not None and _valid(tile, cout, width, even) else None
+    return tile if tile is not None and _valid(tile, cout, height, width, even) else None
 
 
-def variants(rt, cout: int, width: int, even: bool) -> list[tuple[int, int, int]]:
-    """The default tile first, then the others worth timing for this conv."""
+def default_tile(rt, cin: int, cout: int, height, width: int, even: bool) -> tuple:
+    """What ops.ConvWeights takes for this conv without a tuned entry."""
     gpu = not rt.device.type & rt.cl.device_type.CPU
-    nb0, xt0 = ops.conv_tile(cout, width, even, gpu)
-    group0 = 128 if gpu else 16
-    found = [(nb0, xt0, group0)]
+    variant = ops.default_variant(cin, cout, height, width, gpu)
+    nb, xt = ops.winograd_tile(cout, width) if variant == ops.WINOGRAD else \
+        ops.conv_tile(cout, width, even, gpu)
+    return variant, nb, xt, 128 if gpu else 16
+
+
+def variants(rt, cin: int, cout: int, height, width: int, even: bool) -> list[tuple]:
+    """The default first, then the other variants and tiles worth timing for this conv."""
+    gpu = not rt.device.type & rt.cl.device_type.CPU
+    default = default_tile(rt, cin, cout, height, width, even)
+    group0 = default[3]
+    found = [default]
     nblk = ops.blocks(cout)
+    winograd = not gpu and ops.winograd_fits(height, width)
     for nb in sorted({1, 2 if nblk % 2 == 0 else 1, 4 if nblk % 4 == 0 else 1}):
         xts = (1, 2, 4) if gpu else (8, 10, 12, 16) if nb == 1 else (4, 5, 6, 8, 10) \
             if nb == 2 else (3, 4, 5)
-        found += [(nb, xt, group0) for xt in xts]
-    found += [(nb0, xt0, g) for g in GROUPS]
+        found += [(ops.DIRECT, nb, xt, group0) for xt in xts]
+        if winograd:
+            txs = (6, 8, 10) if nb == 1 else (4, 5, 8) if nb == 2 else (3, 4, 5)
+            found += [(ops.WINOGRAD, nb, tx, group0) for tx in txs]
+    for variant, nb, xt in {default[:3], (ops.DIRECT, *ops.conv_tile(cout, width, even, gpu))} | (
+            {(ops.WINOGRAD, *ops.winograd_tile(cout, width))} if winograd else set()):
+        found += [(variant, nb, xt, g) for g in GROUPS]
     out = []
     for v in found:
-        if v not in out and _valid(v, cout, width, even):
+        if v not in out and _valid(v, cout, height, width, even):
             out.append(v)
     return out
 
@@ -115,11 +146,12 @@ class _Layer:
         self.bufs += [x for x in (b_buf, self.out, pooled) if x is not None]
         self.launches = {}
         want = None
-        for v in variants(rt, conv.cout, w, conv.pool):
-            cw = ops.ConvWeights(rt, weight, bias, w, tile=v[:2], even=conv.pool)
+        for v in variants(rt, conv.cin, conv.cout, h, w, conv.pool):
+            cw = ops.ConvWeights(rt, weight, bias, w, tile=v[1:3], even=conv.pool, height=h,
+                                 variant=v[0])
             self.bufs += [cw.weight, cw.bias]
             launch = ops.conv3x3(rt, self.bufs[0], b_buf, cw, self.out, conv.cin_a, conv.cin_b,
-                                 h, w, conv.lrelu, group_tiles=v[2], pooled=pooled,
+                                 h, w, conv.lrelu, group_tiles=v[3], pooled=pooled,
                                  store_full=True)
             launch.enqueue(rt.queue)
             got = rt.download(self.out, (ops.blk_nbytes(conv.cout, h, w) // 4,))

@@ -29,13 +29,13 @@ def _write(rt, tiles, **fields):
     return path
 
 
-def _weights(rt, cin, cout, width, even=False):
+def _weights(rt, cin, cout, width, even=False, height=None):
     rng = np.random.default_rng(0)
     w = rng.standard_normal((cout, cin, 3, 3)).astype(np.float32)
-    cw = ops.ConvWeights(rt, w, np.zeros(cout, np.float32), width, even=even)
+    cw = ops.ConvWeights(rt, w, np.zeros(cout, np.float32), width, even=even, height=height)
     rt.free(cw.weight)
     rt.free(cw.bias)
-    return cw.nb, cw.xt, cw.group_tiles
+    return cw.tile
 
 
 def test_tune_writes_valid_tiles(rt, tile_cache):
@@ -56,20 +56,21 @@ def test_engine_uses_the_tuned_tile_with_the_same_results(rt, tile_cache, models
     x = np.random.default_rng(3).uniform(-0.5, 0.5, size).astype(np.float32)
     with Engine(models["glrun"].path, device=rt) as engine:
         want = engine.denoise_iq(x)
-    # e1.0 (16 -> 32 at the half-resolution width 20): a tile other than the default
-    default = _weights(rt, 16, 32, 20)
-    forced = (1, 8, 4)
-    assert default != forced
-    _write(rt, {tuning.layer_key(16, 32, 20, False): list(forced)})
-    assert _weights(rt, 16, 32, 20) == forced
-    with Engine(models["glrun"].path, device=rt) as engine:
-        got = engine.denoise_iq(x)
-    np.testing.assert_allclose(got, want, rtol=0, atol=1e-5 * np.abs(want).max())
+    # e1.0 (16 -> 32 at the half-resolution size 20x12): a tile other than the default, in
+    # either kernel
+    default = _weights(rt, 16, 32, 20, height=12)
+    for forced in (("direct", 1, 8, 4), ("winograd", 1, 4, 4)):
+        assert default != forced
+        _write(rt, {tuning.layer_key(16, 32, 20, False): list(forced)})
+        assert _weights(rt, 16, 32, 20, height=12) == forced
+        with Engine(models["glrun"].path, device=rt) as engine:
+            got = engine.denoise_iq(x)
+        np.testing.assert_allclose(got, want, rtol=0, atol=1e-5 * np.abs(want).max())
 
 
 @pytest.mark.parametrize("content", ["not json", json.dumps({"format": 99, "tiles": {}}),
                                      json.dumps({"format": tuning.FORMAT, "device": "other",
-                                                 "tiles": {"16->32 w20": [1, 8, 4]}})])
+                                                 "tiles": {"16->32 w20": ["direct", 1, 8, 4]}})])
 def test_damaged_or_foreign_tile_file_is_ignored(rt, tile_cache, content):
     default = _weights(rt, 16, 32, 20)
     path = tuning.tile_file(rt)
@@ -79,12 +80,38 @@ def test_damaged_or_foreign_tile_file_is_ignored(rt, tile_cache, content):
     assert _weights(rt, 16, 32, 20) == default
 
 
-@pytest.mark.parametrize("tile", [[3, 8, 16], [1, 7, 16], [1, 0, 16]])
+def test_a_file_of_the_format_without_variants_is_ignored(rt, tile_cache):
+    default = _weights(rt, 16, 32, 20)
+    _write(rt, {tuning.layer_key(16, 32, 20, False): [1, 8, 4]}, format=1)
+    assert _weights(rt, 16, 32, 20) == default
+
+
+@pytest.mark.parametrize("tile", [["direct", 3, 8, 16], ["direct", 1, 7, 16],
+                                  ["direct", 1, 0, 16], ["other", 1, 8, 16],
+                                  ["winograd", 1, 11, 16]])
 def test_tiles_the_conv_cannot_take_are_ignored(rt, tile_cache, tile):
-    """3 blocks do not divide 2 output blocks; an odd XT cannot feed the fused pool."""
-    default = _weights(rt, 16, 32, 20, even=True)
+    """3 blocks do not divide 2 output blocks; an odd XT cannot feed the fused pool; no such
+    kernel; more 2x2 tiles than the row has."""
+    default = _weights(rt, 16, 32, 20, even=True, height=12)
     _write(rt, {tuning.layer_key(16, 32, 20, True): tile})
-    assert _weights(rt, 16, 32, 20, even=True) == default
+    assert _weights(rt, 16, 32, 20, even=True, height=12) == default
+
+
+def test_a_winograd_entry_needs_an_even_height(rt, tile_cache):
+    """The key holds the width only: at an odd (or unknown) height the Winograd entry is not
+    taken, the direct default is."""
+    _write(rt, {tuning.layer_key(16, 32, 20, False): ["winograd", 2, 5, 4]})
+    assert _weights(rt, 16, 32, 20, height=12) == ("winograd", 2, 5, 4)
+    assert _weights(rt, 16, 32, 20, height=11) == tuning.default_tile(rt, 16, 32, 11, 20, False)
+    assert _weights(rt, 16, 32, 20)[0] == "direct"
+
+
+def test_variants_start_with_the_default_and_include_both_kernels(rt):
+    found = tuning.variants(rt, 64, 64, 30, 40, False)
+    assert found[0] == tuning.default_tile(rt, 64, 64, 30, 40, False)
+    assert {v[0] for v in found} == {"direct", "winograd"}
+    assert len(set(found)) == len(found)
+    assert {v[0] for v in tuning.variants(rt, 64, 64, 31, 40, False)} == {"direct"}
 
 
 def test_unknown_architecture_is_one_clear_error(tile_cache):

@@ -1,0 +1,134 @@
+"""kernels/winograd.cl (Winograd F(2x2, 3x3)) against torch conv2d (+ LeakyReLU, + the fused
+2x2 average pool), at the shapes the engine runs it and at the edges of its tiling: partial
+input and output blocks, a cat of two inputs, a last work-item whose tiles run past the row,
+every tile shape `giga-tof tune` times; then the choice between it and the direct kernel."""
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+from giga_tof_cl import ops
+
+TOL = 1e-5      # of max|ref|, validate's per-kernel tolerance
+
+
+def _case(rt, cin_a, cin_b, cout, h, w, lrelu=True, pool=False, store_full=True, tile=None,
+          variant=ops.WINOGRAD, seed=0):
+    rng = np.random.default_rng(seed)
+    a = rng.standard_normal((cin_a, h, w)).astype(np.float32)
+    b = rng.standard_normal((cin_b, h, w)).astype(np.float32) if cin_b else None
+    weight = (rng.standard_normal((cout, cin_a + cin_b, 3, 3)) / np.sqrt(9 * (cin_a + cin_b))
+              ).astype(np.float32)
+    bias = rng.standard_normal(cout).astype(np.float32)
+    cw = ops.ConvWeights(rt, weight, bias, w, tile=tile, even=pool, height=h, variant=variant)
+    assert cw.variant == variant
+    inputs = [ops.to_blk(a)] + ([] if b is None else [ops.to_blk(b)])
+    n = len(inputs)
+    outs = [(ops.blk_nbytes(cout, h, w) // ops.F32,)] + (
+        [(ops.blk_nbytes(cout, h // 2, w // 2) // ops.F32,)] if pool else [])
+    try:
+        flats = ops.run_numpy(
+            rt, lambda *bufs: ops.conv3x3(rt, bufs[0], bufs[1] if b is not None else None, cw,
+                                          bufs[n], cin_a, cin_b, h, w, lrelu,
+                                          pooled=bufs[n + 1] if pool else None,
+                                          store_full=store_full),
+            inputs, outs, zero_outputs=True)
+    finally:
+        rt.free(cw.weight)
+        rt.free(cw.bias)
+    x = torch.from_numpy(a if b is None else np.concatenate([a, b]))[None]
+    ref = F.conv2d(x, torch.from_numpy(weight), torch.from_numpy(bias), padding=1)
+    ref = F.leaky_relu(ref, 0.01) if lrelu else ref
+    full = ops.from_blk(flats[0], cout, h, w)
+    if store_full or not pool:
+        want = ref[0].numpy()
+        assert np.abs(full - want).max() <= TOL * np.abs(want).max()
+        # border, padding channels and slack stay zero
+        inside = ops.to_blk(full)
+        np.testing.assert_array_equal(flats[0][inside == 0], 0)
+    else:
+        assert not flats[0].any()
+    if pool:
+        want = F.avg_pool2d(ref, 2)[0].numpy()
+        got = ops.from_blk(flats[1], cout, h // 2, w // 2)
+        assert np.abs(got - want).max() <= TOL * np.abs(want).max()
+        np.testing.assert_array_equal(flats[1][ops.to_blk(got) == 0], 0)
+    return cw
+
+
+@pytest.mark.parametrize("cin_a,cin_b,cout,h,w,lrelu", [
+    (64, 64, 64, 6, 10, True),       # d0.0: a cat of two inputs
+    (64, 32, 22, 12, 20, True),      # heads.0: 22 channels in two blocks
+    (22, 0, 22, 6, 14, False),       # heads.1: a partial input block
+    (64, 0, 18, 4, 6, False),        # ref_graph.0, 18 channels
+    (2, 0, 16, 8, 8, True),          # 2 input channels
+    (40, 8, 32, 2, 2, True),         # one tile; partial blocks in a and b
+    (32, 0, 32, 8, 26, True),        # 13 tiles a row: the last work-item runs past it
+])
+def test_winograd_matches_torch(rt, cin_a, cin_b, cout, h, w, lrelu):
+    _case(rt, cin_a, cin_b, cout, h, w, lrelu)
+
+
+@pytest.mark.parametrize("store_full", [True, False])
+@pytest.mark.parametrize("cin,cout,h,w", [(32, 32, 8, 26), (64, 64, 6, 10), (16, 16, 4, 4)])
+def test_winograd_fused_pool(rt, cin, cout, h, w, store_full):
+    _case(rt, cin, 0, cout, h, w, pool=True, store_full=store_full)
+
+
+@pytest.mark.parametrize("tile", [(1, 3), (1, 8), (2, 2), (2, 7), (4, 4)])
+def test_winograd_tiles(rt, tile):
+    """Every tile shape gives the same operation (64 output channels: 4 blocks)."""
+    _case(rt, 48, 16, 64, 6, 30, tile=tile)
+
+
+def test_both_variants_write_only_the_interior(rt):
+    """The direct and the Winograd kernel: the same values (to rounding), nothing written
+    to the border, the padding channels or the slack."""
+    for variant in (ops.DIRECT, ops.WINOGRAD):
+        _case(rt, 32, 0, 20, 10, 12, variant=variant, seed=4)
+
+
+@pytest.mark.parametrize("h,w", [(7, 10), (6, 9), (None, 10)])
+def test_winograd_refuses_odd_or_unknown_sizes(rt, h, w):
+    weight = np.zeros((16, 32, 3, 3), np.float32)
+    with pytest.raises(ValueError, match="even size"):
+        ops.ConvWeights(rt, weight, np.zeros(16, np.float32), w, height=h,
+                        variant=ops.WINOGRAD)
+
+
+def test_winograd_weights_are_the_filter_transform():
+    """U = G g G^T: the transform of a filter applied to a transformed input window and
+    transformed back (A^T (U . V) A) is the 3x3 correlation of the 4x4 window."""
+    rng = np.random.default_rng(1)
+    g = rng.standard_normal((16, 1, 3, 3)).astype(np.float32)
+    u, _ = ops.winograd_weights(g, np.zeros(16, np.float32), 1)
+    u = u.reshape(16, 16)[:, 0].reshape(4, 4)                 # output channel 0
+    d = rng.standard_normal((4, 4))
+    bt = np.array([[1, 0, -1, 0], [0, 1, 1, 0], [0, -1, 1, 0], [0, 1, 0, -1]])
+    at = np.array([[1, 1, 1, 0], [0, 1, -1, -1]])
+    y = at @ (u * (bt @ d @ bt.T)) @ at.T
+    want = [[(d[i:i + 3, j:j + 3] * g[0, 0]).sum() for j in range(2)] for i in range(2)]
+    np.testing.assert_allclose(y, want, rtol=1e-5, atol=1e-5)
+
+
+def test_default_variant():
+    """Winograd where it measured faster (>= 32 input channels at an even size, CPU), the
+    direct kernel elsewhere."""
+    assert ops.default_variant(64, 64, 60, 80) == ops.WINOGRAD
+    assert ops.default_variant(96, 22, 120, 160) == ops.WINOGRAD
+    assert ops.default_variant(16, 16, 240, 320) == ops.DIRECT
+    assert ops.default_variant(2, 16, 240, 320) == ops.DIRECT
+    assert ops.default_variant(64, 64, 31, 40) == ops.DIRECT
+    assert ops.default_variant(64, 64, None, 40) == ops.DIRECT
+    assert ops.default_variant(64, 64, 60, 80, gpu=True) == ops.DIRECT
+
+
+def test_conv_weights_take_the_default_variant(rt, tmp_path, monkeypatch):
+    monkeypatch.setenv("GIGA_TOF_CACHE_DIR", str(tmp_path))     # no tuned entries
+    weight = np.zeros((64, 64, 3, 3), np.float32)
+    bias = np.zeros(64, np.float32)
+    for h, variant in ((30, ops.WINOGRAD), (31, ops.DIRECT), (None, ops.DIRECT)):
+        cw = ops.ConvWeights(rt, weight, bias, 40, height=h)
+        rt.free(cw.weight)
+        rt.free(cw.bias)
+        assert cw.variant == variant
