@@ -6,7 +6,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test test-all test-opencl venv bench device-wheels clean
+.PHONY: demo test test-all test-opencl venv bench bench-peers device-wheels clean
 
 venv: $(STAMP)
 
@@ -44,6 +44,13 @@ test-opencl: $(STAMP)
 
 bench: $(STAMP)
 	$(PY) bench/engine_vs_torch.py
+
+# The engine against torch, onnxruntime and OpenVINO (bench/peers.py); their packages are the
+# optional bench extra, installed here only.
+bench-peers: $(STAMP)
+	$(PY) -m pip install -q -e '.[train,dev,bench]'
+	@rm -rf giga_tof_cl.egg-info
+	$(PY) bench/peers.py
 
 # Wheels for bench/device_check.sh on a GPU machine without network access (Python 3.12 there).
 device-wheels: $(STAMP)
