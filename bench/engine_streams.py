@@ -1,6 +1,7 @@
-"""Engine per-frame time of giga-tof and giga-tof-paper streams against glrun, interleaved in
-one process (glrun, giga-tof, giga-tof-paper, glrun, ...), same random-init weights and
-input stream as bench/engine_vs_torch.py (the goal: giga-tof <= 1.3 x glrun).
+"""Engine per-frame time of giga-tof, giga-tof-paper and giga-tof-st streams against glrun,
+interleaved in one process (glrun, giga-tof, giga-tof-paper, giga-tof-st, glrun, ...), same
+random-init weights and input stream as bench/engine_vs_torch.py (the goals: giga-tof <= 1.3 x
+glrun, giga-tof-st <= 1.5 x glrun).
 
     .venv/bin/python bench/engine_streams.py [--sizes 320x240,512x424] [--reps 15]
 
@@ -21,7 +22,7 @@ from engine_vs_torch import model_file, stream
 from giga_tof_cl import Engine
 
 RESULTS = Path(__file__).parent / "results"
-ARCHS = ("glrun", "giga-tof", "giga-tof-paper")
+ARCHS = ("glrun", "giga-tof", "giga-tof-paper", "giga-tof-st")
 
 
 def bench_size(h, w, reps, folder, device):

@@ -28,7 +28,7 @@ from giga_tof_cl import depth, tof, tof_ops
 from giga_tof_cl.errors import InputError
 from giga_tof_cl.io import Frame
 from giga_tof_cl.modelfile import DEFAULT_MODEL, MAX_NETWORK_IQ, load_model, resolve_model
-from giga_tof_cl.network import GIGA_ARCHITECTURES, Network
+from giga_tof_cl.network import GIGA_ARCHITECTURES, TEMPORAL_ARCHITECTURES, Network
 from giga_tof_cl.runtime import Runtime, get_runtime
 
 
@@ -256,18 +256,27 @@ class Engine:
             self._stream_shape = (f, h, w)
         return out[0] if single else out
 
-    def denoise_pair(self, iq, iq_ref=None) -> np.ndarray:
+    def denoise_pair(self, iq, iq_ref=None, ref_out=None) -> np.ndarray:
         """Recompute one GIGA step explicitly: frame iq against reference iq_ref (None: its
-        own) with no stream state used or changed. Same shapes as denoise_iq."""
+        own) and, giga-tof-st only, the previous frame's output ref_out as denoise_iq
+        returned it (None: no temporal term, as after a reset), with no stream state used
+        or changed. Same shapes as denoise_iq."""
         single = np.ndim(iq) == 3
         x = check_network_iq(iq)
-        ref = None if iq_ref is None else check_network_iq(iq_ref)
-        if ref is not None and ref.shape != x.shape:
-            raise InputError(f"reference shape {ref.shape} differs from the frame's {x.shape}")
+        given = {name: None if a is None else check_network_iq(a)
+                 for name, a in (("reference", iq_ref), ("previous output", ref_out))}
+        for name, a in given.items():
+            if a is not None and a.shape != x.shape:
+                raise InputError(f"{name} shape {a.shape} differs from the frame's {x.shape}")
+        if ref_out is not None and self.architecture not in TEMPORAL_ARCHITECTURES:
+            raise InputError(f"a previous output is an input of giga-tof-st only, "
+                             f"not of {self.architecture}")
+        ref, prev = given["reference"], given["previous output"]
         net = self._network(*x.shape[2:])
         out = np.empty_like(x)
         for k in range(x.shape[0]):
-            out[k] = net.run_pair(x[k], None if ref is None else ref[k])
+            out[k] = net.run_pair(x[k], None if ref is None else ref[k],
+                                  None if prev is None else prev[k])
         return out[0] if single else out
 
     def reset(self) -> None:

@@ -11,12 +11,14 @@ BLK = `[ceil(C/16)][h+2][w+2][16]` with a zero border, PL = `[C][h][w]`
         weight_t  [64 in][64 out] = project_weight(W) of W stored [out, in], bias [64]
         out       PL [64][h][w]         y = W x + b per pixel (q = Lq e3(t), k = Lk e3(t))
 
-    attention(rt, q, k, k_padded, conf_weight, conf_bias, attn, conf, h, w, self_loop)
+    attention(rt, q, k, k_padded, conf_weight, conf_bias, attn, conf, h, w, self_loop,
+              flow=False)
         q, k        PL [64][h][w]                                        -> [pad, attention]
         k_padded    scratch of attention_scratch_nbytes(h, w), zeroed at allocation
         conf_weight [1, 49] (La), conf_bias [1] (ba)
         attn        PL [49][h][w]   a(m, j), + 1 at j = 24 when self_loop (giga-tof)
-        conf        PL [1][h][w]    sigmoid(La l(m, :) + ba)
+        conf        PL [1][h][w]    sigmoid(La l(m, :) + ba); with flow PL [3][h][w]:
+                    then the motion 8 sum_j a(m, j) off_j (x, y; docs/MODEL.md §8)
 
     reference_graph_softmax(rt, r_blk, wc, h, w)                         -> Launch
         r_blk   BLK, 18 channels (R = conv(lrelu(conv(e3))))
@@ -136,9 +138,9 @@ def project(rt, e3_blk, weight_t, bias, out, h: int, w: int, vw: int | None = No
 
 
 def attention(rt, q, k, k_padded, conf_weight, conf_bias, attn, conf, h: int, w: int,
-              self_loop: bool, vw: int | None = None) -> list[Launch]:
-    """7x7 windowed attention and its confidence: a zero-bordered copy of k (pad_x),
-    then the attention kernel."""
+              self_loop: bool, vw: int | None = None, flow: bool = False) -> list[Launch]:
+    """7x7 windowed attention and its confidence (with flow: and the attention's motion,
+    planes 1, 2 of conf): a zero-bordered copy of k (pad_x), then the attention kernel."""
     _check_size(h, w)
     for buf, name in ((q, "q"), (k, "k")):
         _check_buffer(buf, FEATURES * h * w * F32, name)
@@ -146,7 +148,7 @@ def attention(rt, q, k, k_padded, conf_weight, conf_bias, attn, conf, h: int, w:
     _check_buffer(conf_weight, WINDOW * F32, "confidence weight")
     _check_buffer(conf_bias, F32, "confidence bias")
     _check_buffer(attn, WINDOW * h * w * F32, "attention output")
-    _check_buffer(conf, h * w * F32, "confidence output")
+    _check_buffer(conf, (1 + 2 * flow) * h * w * F32, "confidence output")
     vw = _vw(w, vw)
     kw = padded_width(w, K_BORDER, vw)
     return [
@@ -156,9 +158,10 @@ def attention(rt, q, k, k_padded, conf_weight, conf_bias, attn, conf, h: int, w:
                 (0, F32 * 2 * FEATURES * h * w)),
         _launch(rt, KERNEL_FILE, "attention",
                 (q, k_padded, conf_weight, conf_bias, attn, conf, *_hw(h, w)),
-                *_vector_geometry(h, w, vw), {"VW": vw, "SELF_LOOP": int(bool(self_loop))},
-                (2 * WINDOW * (FEATURES + 3) * h * w,
-                 F32 * (2 * FEATURES + WINDOW + 1) * h * w)),
+                *_vector_geometry(h, w, vw),
+                {"VW": vw, "SELF_LOOP": int(bool(self_loop)), "FLOW": int(bool(flow))},
+                (2 * WINDOW * (FEATURES + 3 + 4 * flow) * h * w,
+                 F32 * (2 * FEATURES + WINDOW + 1 + 2 * flow) * h * w)),
     ]
 
 

@@ -14,14 +14,19 @@ itself is not kept: k and W_c are all that is read from it. The first frame of a
 reads its own k and W_c (its own reference). The cached result is bitwise the
 recomputed one: the same kernels run on the same inputs (`run_pair` recomputes, tests
 compare).
+
+giga-tof-st (docs/MODEL.md §8) also keeps, per stream, the previous frame's delivered output,
+padded to the network size: each frame ends by padding its cropped output into the slot,
+and a later frame warps it (temporal_inputs) into its GLR. The first frame of a stream
+has no temporal term: it runs giga-tof's GLR.
 """
 from __future__ import annotations
 
 import numpy as np
 
 from giga_tof_cl import giga_ops, ops
-from giga_tof_cl.errors import ModelFileError
-from giga_tof_cl.layers import GIGA_ARCHITECTURES, WITH_MU, engine_convs
+from giga_tof_cl.errors import InputError, ModelFileError
+from giga_tof_cl.layers import GIGA_ARCHITECTURES, TEMPORAL_ARCHITECTURES, engine_convs, head_parts
 from giga_tof_cl.modelfile import DEFAULT_CONSTANTS, check_tensors
 from giga_tof_cl.padding import padded_size
 
@@ -33,22 +38,24 @@ def conv_label(conv) -> str:
     return f"conv3x3 {conv.name}" + (" + pool" if conv.pool else "")
 
 
-def decoder_heads(t: dict, with_mu: bool) -> dict:
-    """The guide head g and the mu head mh read the same s1 (docs/MODEL.md §2), so they run as
-    one conv pair: heads.0 = [guide.0; mu.0] (96 -> 22; the guide's 20 channels fill two
-    16-channel blocks anyway, mu's 2 ride in the padding), heads.1 block-diagonal
-    (22 -> 22: guide.1 on channels 0-19, mu.1 on 20-21). The zero cross terms add exact
-    zeros, so the values equal the separate convs'. Without mu: the guide alone."""
-    if not with_mu:
-        return {"heads.0": (t["guide.0.weight"], t["guide.0.bias"]),
-                "heads.1": (t["guide.1.weight"], t["guide.1.bias"])}
-    w0 = np.concatenate([t["guide.0.weight"], t["mu.0.weight"]])
-    b0 = np.concatenate([t["guide.0.bias"], t["mu.0.bias"]])
-    g, m = t["guide.1.weight"].shape[0], t["mu.1.weight"].shape[0]
-    w1 = np.zeros((g + m, g + m, 3, 3), np.float32)
-    w1[:g, :g] = t["guide.1.weight"]
-    w1[g:, g:] = t["mu.1.weight"]
-    b1 = np.concatenate([t["guide.1.bias"], t["mu.1.bias"]])
+def decoder_heads(t: dict, architecture: str) -> dict:
+    """The guide head g, the mu head mh and (giga-tof-st) the temporal head tg read the same
+    s1 (docs/MODEL.md §2, §8), so they run as one conv pair (layers.engine_convs):
+    heads.0 = [guide.0; mu.0; temporal.0] (96 -> 20 + 2 + 2; the guide's 20 channels fill two
+    16-channel blocks anyway, the others ride in the padding), heads.1 block-diagonal
+    (guide.1 on channels 0-19, mu.1 on 20-21, temporal.1 on 22-23). The zero cross terms
+    add exact zeros, so the values equal the separate convs'. giga-tof-paper: the guide
+    alone."""
+    parts = head_parts(architecture)
+    w0 = np.concatenate([t[f"{p}.0.weight"] for p in parts])
+    b0 = np.concatenate([t[f"{p}.0.bias"] for p in parts])
+    sizes = [t[f"{p}.1.weight"].shape[0] for p in parts]
+    w1 = np.zeros((sum(sizes), sum(sizes), 3, 3), np.float32)
+    start = 0
+    for p, n in zip(parts, sizes):
+        w1[start:start + n, start:start + n] = t[f"{p}.1.weight"]
+        start += n
+    b1 = np.concatenate([t[f"{p}.1.bias"] for p in parts])
     return {"heads.0": (w0, b0), "heads.1": (w1, b1)}
 
 
@@ -68,6 +75,7 @@ class Network:
         self.h, self.w = h, w
         self.H, self.W = padded_size(h), padded_size(w)
         self.giga = architecture in GIGA_ARCHITECTURES
+        self.temporal = architecture in TEMPORAL_ARCHITECTURES
         self._owned: list = []
         self._streams: dict = {}
         try:
@@ -84,14 +92,17 @@ class Network:
 
         # -- weights (uploaded once, in the conv kernel's layout) ---------------------
         self.convs = {c.name: c for c in engine_convs(architecture)}
-        head_weights = decoder_heads(t, with_mu=architecture in WITH_MU)
+        head_weights = decoder_heads(t, architecture)
         self.weights = {}
         for name, conv in self.convs.items():
             weight, bias = head_weights.get(name) or (t[f"{name}.weight"], t[f"{name}.bias"])
-            # the encoder's pool is fused into its conv, which wants an even tile then
-            cw = ops.ConvWeights(rt, weight, bias, sizes[conv.level][1], even=conv.pool)
+            # the encoder's pool is fused into its conv, which wants an even tile then;
+            # the size picks the kernel (direct or Winograd: ops.ConvWeights)
+            cw = ops.ConvWeights(rt, weight, bias, sizes[conv.level][1], even=conv.pool,
+                                 height=sizes[conv.level][0])
             self.weights[name] = self._track(cw, "weight", "bias")
-        heads = self.convs["heads.1"].cout         # 20 guide channels (+ 2 mu logits)
+        # 20 guide channels (+ 2 mu logits, + 2 temporal logits: decoder_heads)
+        heads = self.convs["heads.1"].cout
 
         # -- activations ---------------------------------------------------------------
         blk, pl = self._blk, self._pl
@@ -155,6 +166,7 @@ class Network:
 
         # -- graph fusion and GLR at full resolution -----------------------------------
         c = self.constants
+        self.glr_temporal = None         # giga-tof-st: the GLR with the temporal term
         if architecture == "giga-tof-paper":
             weights, degree, lambda0 = pl(18, H, W), pl(2, H, W), pl(2, H, W)
             glr = [ops.fuse_paper(rt, g_rows, *stencil_in, weights, degree, lambda0, H, W,
@@ -167,30 +179,49 @@ class Network:
                 self._owned.append(band_scratch)
             glr += ops.paper_glr(rt, x0, weights, degree, lambda0, t["glr.lam"], glr_out, H, W,
                                  c["inner_iterations"], c["lambda_max"], scratch, band_scratch)
+            crop = ops.crop_pl(rt, glr_out, self.output, 2, H, W, h, w)
         else:
             stencil = pl(18, H, W)
-            if architecture == "giga-tof":
+            if self.giga:
                 glr = [ops.fuse_release(rt, g_rows, *stencil_in, stencil, H, W,
                                         rows=self.up8_rows, g_rows=g_up)]
             else:
                 glr = [ops.stencil_softmax(rt, g_rows, stencil, 10, H, W, g_rows=g_up)]
             n = c["glr_iterations"]
+            scratch = None
             if ops.glr_fused_pays(rt):
                 scratch = rt.alloc(ops.glr_fused_scratch_nbytes(H, W, n))
                 self._owned.append(scratch)
-                glr.append(ops.glr_fused(rt, x0, mu, stencil, bias, glr_out, scratch, H, W,
-                                         c["mu_anchor"], n, bias_group=1, bias_offset=0))
             else:
                 ping = [pl(2, H, W), pl(2, H, W)]
-                src = x0
+
+            def iterations(temporal=None):
+                """The GLR's launches (the temporal term of §8 with `temporal`)."""
+                if scratch is not None:
+                    return [ops.glr_fused(rt, x0, mu, stencil, bias, glr_out, scratch, H, W,
+                                          c["mu_anchor"], n, bias_group=1, bias_offset=0,
+                                          temporal=temporal)]
+                seq, src = [], x0
                 for i in range(n):
                     last = i == n - 1
                     dst = glr_out if last else ping[i % 2]
-                    glr.append(ops.glr_iteration(rt, src, x0, mu, stencil, bias, dst, H, W,
+                    seq.append(ops.glr_iteration(rt, src, x0, mu, stencil, bias, dst, H, W,
                                                  c["mu_anchor"], last, bias_group=1,
-                                                 bias_offset=0))
+                                                 bias_offset=0, temporal=temporal))
                     src = dst
-        glr.append(ops.crop_pl(rt, glr_out, self.output, 2, H, W, h, w))
+                return seq
+            crop = ops.crop_pl(rt, glr_out, self.output, 2, H, W, h, w)
+            if self.temporal:
+                # the target (the warped previous output - bias) and tau: temporal_inputs,
+                # per stream
+                temporal = ops.Temporal(pl(2, H, W), pl(2, H, W),
+                                        ops.Temporal.two_s2_of(t["temporal.log_sigma"]))
+                self.temporal_term = temporal
+                # tg: the last two heads
+                self.temporal_rows = (g_rows, g_up, heads - 2, bias)
+                self.glr_temporal = [*glr, *iterations(temporal), crop]
+            glr += iterations()
+        glr.append(crop)
         self.glr = glr
         self._single = encoder + decoder + glr
 
@@ -258,49 +289,78 @@ class Network:
         self.project_q = giga_ops.project(rt, e3, lq_w, lq_b, q, h3, w3)
         self.q = q
         self.attn = self._pl(giga_ops.WINDOW, h3, w3)
-        self.conf = self._pl(1, h3, w3)
+        # the confidence; giga-tof-st: and the attention's motion (flow x, y) after it
+        conf_planes = 3 if self.temporal else 1
+        self.conf = self._pl(conf_planes, h3, w3)
         self.mapped = self._pl(18, h3, w3)
-        # up8 of conf and mapped: the x step here, the y step inside the fusion kernel
-        # (ops.fuse_release / fuse_paper rows=...), so the 19 full-resolution planes are
-        # never written (ops.up_matrix: the composed three up2 steps).
+        # up8 of conf (and flow) and mapped: the x step here, the y step inside the fusion
+        # (and temporal) kernels (ops.fuse_release / fuse_paper / temporal_inputs rows=...),
+        # so the 19 (21) full-resolution planes are never written (ops.up_matrix: the
+        # composed three up2 steps).
         W = self.W
-        self.conf_rows, self.mapped_rows = self._pl(1, h3, W), self._pl(18, h3, W)
+        self.conf_rows, self.mapped_rows = self._pl(conf_planes, h3, W), self._pl(18, h3, W)
         up8_x = self._table(ops.up_matrix(w3, 8))
         self.up8_rows = (self._table(ops.up_matrix(h3, 8)), h3)
         self.upsample_graph = [
-            ops.resample_x(rt, self.conf, self.conf_rows, up8_x, 1, h3, w3),
+            ops.resample_x(rt, self.conf, self.conf_rows, up8_x, conf_planes, h3, w3),
             ops.resample_x(rt, self.mapped, self.mapped_rows, up8_x, 18, h3, w3)]
 
     def _fusion(self, k_ref, wc_ref) -> list:
         """Attention and mapped graph against a given reference (k, W_c), then up8."""
         rt, h3, w3 = self.rt, self.h8, self.w8
+        # giga-tof-st's graph is giga-tof's (docs/MODEL.md §8)
+        form = "giga-tof-paper" if self.architecture == "giga-tof-paper" else "giga-tof"
         return [
             self.project_q,
             *giga_ops.attention(rt, self.q, k_ref, self.k_padded, self.conf_w, self.conf_b,
-                                self.attn, self.conf, h3, w3,
-                                self_loop=self.architecture == "giga-tof"),
+                                self.attn, self.conf, h3, w3, self_loop=form == "giga-tof",
+                                flow=self.temporal),
             *giga_ops.mapped_graph(rt, self.attn, wc_ref, self.pe, self.qe, self.mapped,
-                                   h3, w3, self.architecture),
+                                   h3, w3, form),
             *self.upsample_graph,
         ]
 
     def _stream(self, key):
-        """Per-stream reference slot (k, W_c) and its two chains: first frame (its own
-        reference) and later frames (the slot), each ending by saving this frame's own."""
+        """Per-stream reference slots (k, W_c; giga-tof-st: the previous output) and the
+        launches that save this frame's own into them at the end of a frame."""
         s = self._streams.get(key)
         if s is None:
-            k_ref, wc_ref = self._pl(64, self.h8, self.w8), self._pl(18, self.h8, self.w8)
-            save = [ops.Copy(self.rt, self.k_cur, k_ref, 64 * self.h8 * self.w8 * F32),
-                    ops.Copy(self.rt, self.wc_cur, wc_ref, 18 * self.h8 * self.w8 * F32)]
-            head = self.encoder + self.reference
-            tail = self.decoder + self.glr + save
+            h3, w3 = self.h8, self.w8
+            k_ref, wc_ref = self._pl(64, h3, w3), self._pl(18, h3, w3)
+            save = [ops.Copy(self.rt, self.k_cur, k_ref, 64 * h3 * w3 * F32),
+                    ops.Copy(self.rt, self.wc_cur, wc_ref, 18 * h3 * w3 * F32)]
             s = self._streams[key] = {
-                "primed": False,
-                "first": head + self._fusion(self.k_cur, self.wc_cur) + tail,
-                "next": head + self._fusion(k_ref, wc_ref) + tail,
-                "ref": head + save,     # run_pair: the reference frame's contribution only
+                "primed": False, "k": k_ref, "wc": wc_ref, "v": None, "chains": {},
+                # run_pair: the reference frame's contribution only
+                "ref": self.encoder + self.reference + save,
             }
+            if self.temporal:
+                # the delivered (cropped) output, padded like the input (docs/MODEL.md §8)
+                s["v"] = self._pl(2, self.H, self.W)
+                save = save + [ops.pad_edge_pl(self.rt, self.output, s["v"], 2, self.h,
+                                               self.w, self.H, self.W)]
+            s["save"] = save
         return s
+
+    def _stream_chain(self, s, own_reference: bool, temporal: bool) -> list:
+        """A frame's launches against the stream's slots: k and W_c its own (own_reference)
+        or the slots', with or without the temporal term (which reads the output slot);
+        each ends by saving this frame's own into the slots. Built once per combination."""
+        key = (own_reference, temporal)
+        if key not in s["chains"]:
+            k, wc = (self.k_cur, self.wc_cur) if own_reference else (s["k"], s["wc"])
+            glr = self.glr
+            if temporal:
+                term = self.temporal_term
+                g_rows, g_up, tg_first, bias = self.temporal_rows
+                warp = ops.temporal_inputs(self.rt, s["v"], self.conf_rows, g_rows, bias,
+                                           term.target, term.tau, self.H, self.W, tg_first,
+                                           rows=self.up8_rows, g_rows=g_up)
+                # the graph fusion first, then the target and tau, then the temporal GLR
+                glr = [self.glr_temporal[0], warp, *self.glr_temporal[1:]]
+            s["chains"][key] = (self.encoder + self.reference + self._fusion(k, wc)
+                                + self.decoder + glr + s["save"])
+        return s["chains"][key]
 
     # -- frames --------------------------------------------------------------------------
     def _enqueue(self, launches, iq):
@@ -313,11 +373,12 @@ class Network:
         return self.rt.download(self.output, (2, self.h, self.w))
 
     def _chain(self, stream):
-        """The launches of the next frame of `stream` (GIGA forms: marks it primed)."""
+        """The launches of the next frame of `stream` (GIGA forms: marks it primed). The
+        first frame of a stream is its own reference, without a temporal term."""
         if not self.giga:
             return self._single
         s = self._stream(stream)
-        chain = s["next"] if s["primed"] else s["first"]
+        chain = self._stream_chain(s, not s["primed"], self.temporal and s["primed"])
         s["primed"] = True
         return chain
 
@@ -336,17 +397,25 @@ class Network:
             launch.enqueue(q)
         cl.enqueue_copy(q, dst, self.output, byte_count=n, dst_offset=dst_offset)
 
-    def run_pair(self, iq: np.ndarray, iq_ref: np.ndarray | None) -> np.ndarray:
-        """Recompute: frame iq against reference iq_ref (None: its own), no stream state
-        kept. The reference's k and W_c are computed here from iq_ref itself."""
-        if not self.giga or iq_ref is None:
-            if self.giga:
-                self._enqueue(self._stream("pair")["first"], iq)
-                return self._download()
+    def run_pair(self, iq: np.ndarray, iq_ref: np.ndarray | None,
+                 ref_out: np.ndarray | None = None) -> np.ndarray:
+        """Recompute: frame iq against reference iq_ref (None: its own) and, giga-tof-st,
+        the previous delivered output ref_out (2, h, w) (None: no temporal term); no stream
+        state kept. The reference's k and W_c are computed here from iq_ref itself."""
+        if ref_out is not None and not self.temporal:
+            raise InputError(f"a previous output is an input of giga-tof-st only, "
+                             f"not of {self.architecture}")
+        if not self.giga:
             return self.run(iq)
         s = self._stream("pair")
-        self._enqueue(s["ref"], iq_ref)
-        self._enqueue(s["next"], iq)
+        if ref_out is not None:        # into the output slot, padded as a frame pads it
+            if "load_v" not in s:
+                s["load_v"] = ops.pad_edge_pl(self.rt, self.input, s["v"], 2, self.h, self.w,
+                                              self.H, self.W)
+            self._enqueue([s["load_v"]], ref_out)
+        if iq_ref is not None:
+            self._enqueue(s["ref"], iq_ref)
+        self._enqueue(self._stream_chain(s, iq_ref is None, ref_out is not None), iq)
         return self._download()
 
     def reset(self):

@@ -512,15 +512,42 @@ def sigmoid_pl(rt, src, dst, n: int, src_offset: int = 0) -> Launch:
                    (divisor_at_most(n // vw, 64),), {"VW": vw}, (4 * n, F32 * 2 * n))
 
 
+@dataclass(frozen=True)
+class Temporal:
+    """giga-tof-st's temporal term of the GLR (docs/MODEL.md §8): its target t (the warped
+    previous output minus the bias) and weight tau ([2][h][w] device buffers,
+    temporal_inputs' outputs) and two_s2 = 2 s_c^2 per component, s_c = exp(log_sigma[c])."""
+    target: object
+    tau: object
+    two_s2: tuple
+
+    @staticmethod
+    def two_s2_of(log_sigma) -> tuple:
+        """2 s_c^2 of the model's temporal.log_sigma [2], in float32 as torch forms it."""
+        s = np.exp(np.asarray(log_sigma, np.float32).reshape(2))
+        return tuple(float(np.float32(2) * (v * v)) for v in s)
+
+
+def _temporal_args(temporal: Temporal | None):
+    """The glr.cl TEMPORAL_ARGS (null buffers without the temporal term) and the define."""
+    if temporal is None:
+        return (None, None, f32(0), f32(0)), {"TEMPORAL": 0}
+    return (temporal.target, temporal.tau, *(f32(v) for v in temporal.two_s2)), {"TEMPORAL": 1}
+
+
 def glr_iteration(rt, x, x0, mu, kernel, bias, out, h, w, anchor: float, add_bias: bool,
-                  bias_group: int = 10, bias_offset: int = 9) -> Launch:
+                  bias_group: int = 10, bias_offset: int = 9,
+                  temporal: Temporal | None = None) -> Launch:
     """One GLR iteration of docs/MODEL.md §3 for both components; `bias` is the guide G whose
-    channel bias_group c + bias_offset is added when add_bias (the last iteration).
-    Per VW pixels and component."""
+    channel bias_group c + bias_offset is added when add_bias (the last iteration). With
+    `temporal`, giga-tof-st's fidelity step (§8). Per VW pixels and component."""
+    t_args, t_defines = _temporal_args(temporal)
+    temporal_work = 0 if temporal is None else 3 * 9
     return _glr(rt, "glr_iteration",
                 (x, x0, mu, kernel, bias, out, f32(anchor), i32(add_bias),
-                 i32(bias_group), i32(bias_offset), i32(h), i32(w)), w, h, 2,
-                (2 * (9 * 2 + 4) * h * w, F32 * 2 * (9 + 5) * h * w))
+                 i32(bias_group), i32(bias_offset), *t_args, i32(h), i32(w)), w, h, 2,
+                (2 * (9 * 2 + 4 + temporal_work) * h * w,
+                 F32 * 2 * (9 + 5 + 2 * (temporal is not None)) * h * w), t_defines)
 
 
 GLR_BAND = 16     # rows per band of glr_fused (halo overhead (n - 1) / 16)
@@ -538,17 +565,22 @@ def glr_fused_scratch_nbytes(h: int, w: int, iterations: int, band: int = GLR_BA
 
 
 def glr_fused(rt, x0, mu, kernel, bias, out, scratch, h, w, anchor: float, iterations: int,
-              bias_group: int = 10, bias_offset: int = 9, band: int = GLR_BAND) -> Launch:
-    """All `iterations` GLR iterations of glr_iteration (the last adding the bias) in one
-    launch: work-item (band of `band` rows, component), halos recomputed (glr.cl
-    glr_fused); scratch of glr_fused_scratch_nbytes bytes."""
+              bias_group: int = 10, bias_offset: int = 9, band: int = GLR_BAND,
+              temporal: Temporal | None = None) -> Launch:
+    """All `iterations` GLR iterations of glr_iteration (the last adding the bias; with
+    `temporal`, giga-tof-st's fidelity step) in one launch: work-item (band of `band` rows,
+    component), halos recomputed (glr.cl glr_fused); scratch of glr_fused_scratch_nbytes
+    bytes."""
     bands = -(-h // band)
+    t_args, t_defines = _temporal_args(temporal)
+    temporal_work = 0 if temporal is None else 3 * 9
     # useful work (halos not counted); each input read once from memory
-    work = (2 * (9 * 2 + 4) * h * w * iterations, F32 * 2 * (9 + 5) * h * w)
+    work = (2 * (9 * 2 + 4 + temporal_work) * h * w * iterations,
+            F32 * 2 * (9 + 5 + 2 * (temporal is not None)) * h * w)
     return _launch(rt, "glr.cl", "glr_fused",
                    (x0, mu, kernel, bias, out, scratch, f32(anchor), i32(bias_group),
-                    i32(bias_offset), i32(iterations), i32(h), i32(w)),
-                   (bands, 2), (1, 1), {"VW": vector_width(w), "BAND": band}, work)
+                    i32(bias_offset), *t_args, i32(iterations), i32(h), i32(w)),
+                   (bands, 2), (1, 1), {"VW": vector_width(w), "BAND": band, **t_defines}, work)
 
 
 def _up_rows_args(rows, flag="UP_ROWS", taps_define="YT"):
@@ -575,6 +607,22 @@ def fuse_release(rt, G, conf, mapped, kernel, h, w, rows=None, g_rows=None) -> L
     return _glr(rt, "fuse_release",
                 (G, conf, mapped, kernel, *table_args, *g_args, i32(h), i32(w)),
                 w, h, 2, (2 * 9 * 8 * h * w, F32 * 2 * 28 * h * w), {**defines, **g_defines})
+
+
+def temporal_inputs(rt, v, conf, G, bias, target, tau, h, w, tg_first: int, rows=None,
+                    g_rows=None) -> Launch:
+    """giga-tof-st (docs/MODEL.md §8): the GLR's temporal target [2] = the previous output v
+    [2][h][w] sampled at p + up8(flow), minus bias [2][h][w], and its weight tau [2] =
+    up8(conf) sigmoid(up2(tg)), from conf = [conf, flow x, flow y] (3 planes, or their
+    x-resampled rows, `rows`) and the guide-head tensor G whose channels tg_first,
+    tg_first + 1 are tg (`g_rows` as in _up_rows_args). Per VW pixels, both components."""
+    table_args, defines = _up_rows_args(rows)
+    g_args, g_defines = _g_rows_args(g_rows)
+    return _glr(rt, "temporal_inputs",
+                (v, conf, G, bias, target, tau, i32(tg_first), *table_args, *g_args, i32(h),
+                 i32(w)),
+                w, h, None, (2 * (6 + 4 + 12) * h * w, F32 * 2 * 11 * h * w),
+                {**defines, **g_defines})
 
 
 def fuse_paper(rt, G, conf, mapped, weights, degree, lambda0, h, w, lambda_max,

@@ -12,16 +12,26 @@
  * Work-item (x / VW, y, c), x is dimension 0.
  *
  * glr_iteration is one GLR iteration per launch; glr_fused runs all of them in one
- * launch over row bands with halos (see there).
+ * launch over row bands with halos (see there). With TEMPORAL = 1 (-D) both take
+ * giga-tof-st's fidelity step (docs/MODEL.md §8: temporal_fidelity), whose inputs
+ * temporal_inputs makes.
  */
 
 #if VW == 8
 typedef float8 floatv;
+typedef int8 intv;
+#define convert_intv convert_int8
+#define convert_floatv convert_float8
+#define LANE_X ((floatv)(0.0f, 1.0f, 2.0f, 3.0f, 4.0f, 5.0f, 6.0f, 7.0f))
 /* the pixel row shifted by one: value at x - 1 (`l` enters at lane 0), at x + 1 (`r` at lane 7) */
 #define FROM_LEFT(l, v) ((floatv)((l), (v).s0123, (v).s456))
 #define FROM_RIGHT(v, r) ((floatv)((v).s1234, (v).s567, (r)))
 #elif VW == 1
 typedef float floatv;
+typedef int intv;
+#define convert_intv convert_int
+#define convert_floatv convert_float
+#define LANE_X 0.0f
 #define FROM_LEFT(l, v) (l)
 #define FROM_RIGHT(v, r) (r)
 #else
@@ -157,6 +167,35 @@ inline float fidelity(__global const float *x, __global const float *x0,
     return (mu[q] * x[q] + anchor * x0[q]) / (mu[q] + anchor);
 }
 
+/* giga-tof-st's fidelity step (docs/MODEL.md §8): the temporal target r (temporal_inputs'
+ * t = warped previous output - bias) joins the anchor with the weight
+ * w = tau exp(-(x - r)^2 / (2 s^2)), recomputed from the x entering each iteration,
+ * f = (mu x + anchor x0 + w r) / (mu + anchor + w). two_s2 = 2 s^2 of the component
+ * (exp(log_sigma) squared on the host, as torch forms it). */
+#ifndef TEMPORAL
+#define TEMPORAL 0
+#endif
+#define TEMPORAL_FIDELITY_BODY                                                      \
+    const T d = x - r;                                                              \
+    const T wt = tau * EXP(-(d * d) / two_s2);                                      \
+    return (m * x + anchor * x0 + wt * r) / (m + anchor + wt);
+#define T floatv
+inline floatv temporal_fidelity(floatv m, floatv x, floatv x0, floatv r, floatv tau,
+                                float anchor, float two_s2) { TEMPORAL_FIDELITY_BODY }
+#undef T
+#if VW != 1
+#define T float
+inline float temporal_fidelity_1(float m, float x, float x0, float r, float tau,
+                                 float anchor, float two_s2) { TEMPORAL_FIDELITY_BODY }
+#undef T
+#else
+#define temporal_fidelity_1 temporal_fidelity
+#endif
+/* The temporal planes t (as r), tau [2][H][W] and 2 s^2 of both components: arguments of the GLR
+ * kernels either way (null and unused without TEMPORAL). */
+#define TEMPORAL_ARGS __global const float *restrict r, __global const float *restrict tau, \
+                      const float two_s2_0, const float two_s2_1
+
 __kernel void glr_iteration(__global const float *restrict x,       /* [2][H][W] */
                             __global const float *restrict x0,      /* [2][H][W] */
                             __global const float *restrict mu,      /* [2][H][W] */
@@ -165,7 +204,7 @@ __kernel void glr_iteration(__global const float *restrict x,       /* [2][H][W]
                             __global float *restrict out,           /* [2][H][W] */
                             const float anchor, const int add_bias,
                             const int bias_group, const int bias_offset,
-                            const int H, const int W)
+                            TEMPORAL_ARGS, const int H, const int W)
 {
     const int px = get_global_id(0) * VW, py = get_global_id(1), c = get_global_id(2);
     const int hw = H * W, p = py * W + px;
@@ -177,9 +216,20 @@ __kernel void glr_iteration(__global const float *restrict x,       /* [2][H][W]
         if (qy < 0 || qy >= H)
             continue;
         const int q = c * hw + qy * W + px;
+#if TEMPORAL
+        const float two_s2 = c ? two_s2_1 : two_s2_0;
+        const floatv fc = temporal_fidelity(V(mu + q), V(x + q), V(x0 + q), V(r + q),
+                                            V(tau + q), anchor, two_s2);
+        const float fl = px > 0 ? temporal_fidelity_1(mu[q - 1], x[q - 1], x0[q - 1], r[q - 1],
+                                                      tau[q - 1], anchor, two_s2) : 0.0f;
+        const float fr = px + VW < W ? temporal_fidelity_1(mu[q + VW], x[q + VW], x0[q + VW],
+                                                           r[q + VW], tau[q + VW], anchor,
+                                                           two_s2) : 0.0f;
+#else
         const floatv fc = (V(mu + q) * V(x + q) + anchor * V(x0 + q)) / (V(mu + q) + anchor);
         const float fl = px > 0 ? fidelity(x, x0, mu, q - 1, anchor) : 0.0f;
         const float fr = px + VW < W ? fidelity(x, x0, mu, q + VW, anchor) : 0.0f;
+#endif
         const int d = 3 * (dy + 1);
         s += V(k + d * hw) * FROM_LEFT(fl, fc);
         s += V(k + (d + 1) * hw) * fc;
@@ -207,11 +257,14 @@ __kernel void glr_fused(__global const float *restrict x0,      /* [2][H][W] */
                         __global float *restrict out,           /* [2][H][W] */
                         __global float *restrict scratch,       /* [bands][2][2][BAND + 2n][W] */
                         const float anchor, const int bias_group, const int bias_offset,
-                        const int n, const int H, const int W)
+                        TEMPORAL_ARGS, const int n, const int H, const int W)
 {
     const int band = get_global_id(0), c = get_global_id(1);
     const int hw = H * W, y0 = band * BAND, y1 = min(y0 + BAND, H);
     const int rows = BAND + 2 * n;
+#if TEMPORAL
+    const float two_s2 = c ? two_s2_1 : two_s2_0;
+#endif
     __global float *f[2];
     f[0] = scratch + (band * 2 + c) * 2 * rows * W;
     f[1] = f[0] + rows * W;
@@ -219,7 +272,12 @@ __kernel void glr_fused(__global const float *restrict x0,      /* [2][H][W] */
         for (int px = 0; px < W; px += VW) {
             const int q = c * hw + y * W + px;
             V_OUT(f[0] + (y - y0 + n) * W + px) =
+#if TEMPORAL
+                temporal_fidelity(V(mu + q), V(x0 + q), V(x0 + q), V(r + q), V(tau + q),
+                                  anchor, two_s2);
+#else
                 (V(mu + q) * V(x0 + q) + anchor * V(x0 + q)) / (V(mu + q) + anchor);
+#endif
         }
     for (int i = 1; i <= n; ++i) {
         __global const float *src = f[(i - 1) & 1];
@@ -232,7 +290,12 @@ __kernel void glr_fused(__global const float *restrict x0,      /* [2][H][W] */
                 const int q = c * hw + p;
                 if (i < n)
                     V_OUT(dst + (py - y0 + n) * W + px) =
+#if TEMPORAL
+                        temporal_fidelity(V(mu + q), s, V(x0 + q), V(r + q), V(tau + q),
+                                          anchor, two_s2);
+#else
                         (V(mu + q) * s + anchor * V(x0 + q)) / (V(mu + q) + anchor);
+#endif
                 else
                     V_OUT(out + q) = s + V(bias + (c * bias_group + bias_offset) * hw + p);
             }
@@ -264,6 +327,62 @@ __kernel void fuse_release(__global const float *restrict G,        /* [20][H][W
     _Pragma("unroll")
     for (int d = 0; d < TAPS; ++d)
         V_OUT(stencil + (c * TAPS + d) * hw + p) = k[d] / s;
+}
+
+/* giga-tof-st's temporal inputs at full resolution (docs/MODEL.md §8), both components:
+ *     tau_c = up8(conf) sigmoid(up2(tg)[c]),  tg = channels tg_first, tg_first + 1 of G,
+ *     t_c = r_c - bias_c, the GLR's temporal target (v carries its frame's bias, the GLR
+ *     state gets it only at the end), with
+ *     r_c(p) = v_c bilinear at p + F(p), F = up8(flow): planes 1 (x) and 2 (y) of `conf`,
+ * the sample point clamped into [0, W-1] x [0, H-1] (border replicate; torch grid_sample
+ * with align_corners=True and padding "border"): x = clamp(px + Fx), x0 = floor(x),
+ * lx = x - x0, x1 = min(x0 + 1, W - 1) (likewise y), and
+ *     r = (1 - ly) ((1 - lx) v[y0, x0] + lx v[y0, x1]) + ly ((1 - lx) v[y1, x0] + lx v[y1, x1]).
+ * The four corners are gathered per lane (a pixel's neighbours are anywhere); the rest runs
+ * on the vector. Work-item (x / VW, y). */
+__kernel void temporal_inputs(__global const float *restrict v,        /* [2][H][W] */
+                              __global const float *restrict conf,     /* [3][H][W]: up8 of conf, Fx, Fy */
+                              __global const float *restrict G,        /* [.][H][W]: up2 of the heads */
+                              __global const float *restrict bias,     /* [2][H][W] */
+                              __global float *restrict t,              /* [2][H][W] */
+                              __global float *restrict tau,            /* [2][H][W] */
+                              const int tg_first, UP_TABLE_ARGS, G_TABLE_ARGS,
+                              const int H, const int W)
+{
+    const int x = get_global_id(0) * VW, y = get_global_id(1);
+    const int hw = H * W, p = y * W + x;
+    const floatv cf = UP_IN(conf, 0);
+    V_OUT(tau + p) = cf * sigmoid_v(G_IN(G, tg_first));
+    V_OUT(tau + hw + p) = cf * sigmoid_v(G_IN(G, tg_first + 1));
+
+    floatv sx = ((float)x + LANE_X) + UP_IN(conf, 1), sy = (float)y + UP_IN(conf, 2);
+    sx = sx < 0.0f ? 0.0f : (sx > (float)(W - 1) ? (float)(W - 1) : sx);
+    sy = sy < 0.0f ? 0.0f : (sy > (float)(H - 1) ? (float)(H - 1) : sy);
+    /* non-negative after the clamp: truncation is floor */
+    const intv ix0 = convert_intv(sx), iy0 = convert_intv(sy);
+    const floatv lx = sx - convert_floatv(ix0), ly = sy - convert_floatv(iy0);
+    const intv ix1 = ix0 < W - 1 ? ix0 + 1 : ix0, iy1 = iy0 < H - 1 ? iy0 + 1 : iy0;
+    int i00[VW] __attribute__((aligned(4 * VW))), i01[VW] __attribute__((aligned(4 * VW)));
+    int i10[VW] __attribute__((aligned(4 * VW))), i11[VW] __attribute__((aligned(4 * VW)));
+    *(intv *)i00 = iy0 * W + ix0;
+    *(intv *)i01 = iy0 * W + ix1;
+    *(intv *)i10 = iy1 * W + ix0;
+    *(intv *)i11 = iy1 * W + ix1;
+    for (int c = 0; c < 2; ++c) {
+        __global const float *vc = v + c * hw;
+        float v00[VW] __attribute__((aligned(4 * VW))), v01[VW] __attribute__((aligned(4 * VW)));
+        float v10[VW] __attribute__((aligned(4 * VW))), v11[VW] __attribute__((aligned(4 * VW)));
+        _Pragma("unroll")
+        for (int i = 0; i < VW; ++i) {
+            v00[i] = vc[i00[i]];
+            v01[i] = vc[i01[i]];
+            v10[i] = vc[i10[i]];
+            v11[i] = vc[i11[i]];
+        }
+        const floatv top = (1.0f - lx) * *(floatv *)v00 + lx * *(floatv *)v01;
+        const floatv bottom = (1.0f - lx) * *(floatv *)v10 + lx * *(floatv *)v11;
+        V_OUT(t + c * hw + p) = ((1.0f - ly) * top + ly * bottom) - V(bias + c * hw + p);
+    }
 }
 
 /* giga-tof-paper fused graph, eq. (6), and the stage-1 Lambda (docs/MODEL.md §5):

@@ -1,5 +1,5 @@
 """The one conv table (giga_tof_cl.layers) against what uses it: model files hold exactly
-its convs, and the engine's merged heads are the guide and mu convs side by side."""
+its convs, and the engine's merged heads are the guide, mu and temporal convs side by side."""
 import numpy as np
 import pytest
 
@@ -15,12 +15,15 @@ def test_model_file_convs_are_the_table(arch):
 
 
 @pytest.mark.parametrize("arch", ARCHITECTURES)
-def test_engine_heads_merge_guide_and_mu(arch):
+def test_engine_heads_merge_guide_mu_and_temporal(arch):
     shapes = expected_shapes(arch)
     tensors = {n: np.zeros(s, np.float32) for n, s in shapes.items()}
-    merged = decoder_heads(tensors, with_mu=arch in layers.WITH_MU)
+    merged = decoder_heads(tensors, arch)
     engine = {c.name: c for c in layers.engine_convs(arch)}
-    assert not any(n.startswith(("guide.", "mu.")) for n in engine)
+    assert not any(n.startswith(tuple(f"{p}." for p in layers.HEAD_PARTS)) for n in engine)
+    heads = {n.rsplit(".", 2)[0] for n in shapes if n.endswith(".0.weight")} & set(layers.HEAD_PARTS)
+    assert set(layers.head_parts(arch)) == heads
+    assert engine["heads.0"].cout == sum(shapes[f"{p}.0.bias"][0] for p in heads)
     for name, (weight, bias) in merged.items():
         conv = engine[name]
         assert weight.shape == (conv.cout, conv.cin, 3, 3) and bias.shape == (conv.cout,)

@@ -35,9 +35,11 @@ def test_validate_passes_on_small_sizes(tmp_path):
                    "attention + self-loop (after pad_x)",
                    "mapped_graph giga-tof (after graph_tables)",
                    "mapped_graph giga-tof-paper (after graph_tables)", "to_network (sqrt)",
-                   "phase_unwrap_iq depth (scene)"):
+                   "phase_unwrap_iq depth (scene)", "temporal_inputs (rows) target",
+                   "glr_fused (5 iterations + bias) (temporal)",
+                   "attention + self-loop + flow flow"):
         assert needle in checks, needle
-    for arch in ("glrun", "giga-tof", "giga-tof-paper"):
+    for arch in ARCHITECTURES:
         assert any(c.startswith(f"end to end {arch} (random") for c in checks), arch
     assert any(c.endswith("frame 2") for c in checks)          # GIGA forms over a stream
     shapes = {r["shape"] for r in report["rows"]}

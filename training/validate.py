@@ -300,25 +300,48 @@ def sigmoid_pl(rt, x):
 
 
 def glr_release(rt, x0, mu, kernel, bias, fused, iterations=GLR_ITERATIONS, anchor=MU_ANCHOR,
-                band=ops.GLR_BAND):
+                band=ops.GLR_BAND, temporal=()):
     """The glrun / giga-tof GLR (bias: 2 planes, as the engine gives it): one launch per
-    iteration (GPU path) or glr_fused (CPU path)."""
+    iteration (GPU path) or glr_fused (CPU path); temporal = (r, tau, log_sigma): with
+    giga-tof-st's temporal term (docs/MODEL.md §8)."""
     _, h, w = x0.shape
 
-    def build(x0b, mub, kb, bb, out, *scratch):
+    def build(x0b, mub, kb, bb, *rest):
+        term = None
+        if temporal:
+            term = ops.Temporal(*rest[:2], ops.Temporal.two_s2_of(temporal[2]))
+            rest = rest[2:]
+        out, *scratch = rest
         if fused:
             return ops.glr_fused(rt, x0b, mub, kb, bb, out, scratch[0], h, w, anchor,
-                                 iterations, bias_group=1, bias_offset=0, band=band)
+                                 iterations, bias_group=1, bias_offset=0, band=band,
+                                 temporal=term)
         seq, src = [], x0b
         for i in range(iterations):
             dst = out if i == iterations - 1 else scratch[i % 2]
             seq.append(ops.glr_iteration(rt, src, x0b, mub, kb, bb, dst, h, w, anchor,
-                                         i == iterations - 1, bias_group=1, bias_offset=0))
+                                         i == iterations - 1, bias_group=1, bias_offset=0,
+                                         temporal=term))
             src = dst
         return seq
     scratch = ([ops.glr_fused_scratch_nbytes(h, w, iterations, band)] if fused
                else [x0.nbytes, x0.nbytes])
-    return ops.run_numpy(rt, build, [x0, mu, kernel, bias], [(2, h, w)], scratch)[0]
+    return ops.run_numpy(rt, build, [x0, mu, kernel, bias, *temporal[:2]], [(2, h, w)],
+                         scratch)[0]
+
+
+def temporal_inputs(rt, v, conf, G, bias, up=None, g_up=None, tg_first=22):
+    """giga-tof-st's (target, tau) (2, H, W) each from the previous output v, conf = [conf,
+    flow x, flow y], the heads G (tg at channels tg_first, tg_first + 1) and the bias (2, H,
+    W); up / g_up: conf and G are x-resampled rows finished inside the kernel (up8 / up2)."""
+    _, h, w = v.shape
+    with _tables(rt, (conf.shape[1], up) if up else None,
+                 (G.shape[1], g_up) if g_up else None) as (table, g_table):
+        return tuple(ops.run_numpy(
+            rt, lambda vb, cb, gb, bb, target, tau: ops.temporal_inputs(
+                rt, vb, cb, gb, bb, target, tau, h, w, tg_first,
+                rows=_rows(table, conf.shape[1]), g_rows=_rows(g_table, G.shape[1])),
+            [v, conf, G, bias], [(2, h, w), (2, h, w)]))
 
 
 def _fusion_tables(rt, G, conf, g_up, up):
@@ -372,14 +395,16 @@ def project(rt, e3, weight, bias, vw=None):
         [ops.to_blk(e3), giga_ops.project_weight(weight), bias], [(64, h, w)])[0]
 
 
-def attention(rt, q, k, conf_weight, conf_bias, self_loop, vw=None):
-    """q, k (64, h, w), La [1, 49], ba [1] -> (attn (49, h, w), conf (1, h, w))."""
+def attention(rt, q, k, conf_weight, conf_bias, self_loop, vw=None, flow=False):
+    """q, k (64, h, w), La [1, 49], ba [1] -> (attn (49, h, w), conf (1, h, w)), and with
+    flow the attention's motion (2, h, w) (giga-tof-st)."""
     _, h, w = q.shape
-    return tuple(ops.run_numpy(
+    attn, conf = ops.run_numpy(
         rt, lambda qb, kb, lw, lb, attn, conf, kpad: giga_ops.attention(
-            rt, qb, kb, kpad, lw, lb, attn, conf, h, w, self_loop, vw),
-        [q, k, conf_weight, conf_bias], [(49, h, w), (1, h, w)],
-        [giga_ops.attention_scratch_nbytes(h, w, vw)]))
+            rt, qb, kb, kpad, lw, lb, attn, conf, h, w, self_loop, vw, flow),
+        [q, k, conf_weight, conf_bias], [(49, h, w), (1 + 2 * flow, h, w)],
+        [giga_ops.attention_scratch_nbytes(h, w, vw)])
+    return (attn, conf[:1], conf[1:]) if flow else (attn, conf)
 
 
 def reference_graph_softmax(rt, r):
@@ -412,8 +437,19 @@ def torch_conv3x3(a, b, weight, bias, lrelu, pool=False, store_full=True, label=
 
 
 def torch_glr_release(x0, mu, kernel, bias, fused, iterations=GLR_ITERATIONS,
-                      anchor=MU_ANCHOR, band=None):
+                      anchor=MU_ANCHOR, band=None, temporal=()):
+    if temporal:
+        r, tau, log_sigma = temporal
+        return ref.glr_temporal(_t(x0), _t(kernel), _t(mu), _t(bias), _t(r), _t(tau),
+                                torch.exp(torch.from_numpy(log_sigma)), iterations, anchor)[0]
     return ref.glr_release(_t(x0), _t(kernel), _t(mu), _t(bias), iterations, anchor)[0]
+
+
+def torch_temporal_inputs(v, conf, G, bias, up=None, g_up=None, tg_first=22):
+    """From the tensors at the resolution the kernel reads (rows finished here along y)."""
+    conf, G = _t(_full(conf, up)), _t(_full(G, g_up))
+    tau = conf[:, :1] * torch.sigmoid(G[:, tg_first:tg_first + 2])
+    return (ref.warp_reference(_t(v), conf[:, 1:3]) - _t(bias))[0], tau[0]
 
 
 def _taps(G):
@@ -454,14 +490,15 @@ def torch_project(e3, weight, bias, vw=None):
         return ref.linear_per_pixel(lin, _t(e3))[0]
 
 
-def torch_attention(q, k, conf_weight, conf_bias, self_loop, vw=None):
+def torch_attention(q, k, conf_weight, conf_bias, self_loop, vw=None, flow=False):
     logits = ref.attention_logits(_t(q), _t(k), 7)
     a = logits.softmax(dim=1)
+    motion = ref.temporal_flow(a, 7)[0]
     if self_loop:
         a[:, 24] += 1
     conf = torch.sigmoid(torch.einsum("oj,bjhw->bohw", torch.from_numpy(conf_weight), logits)
                          + torch.from_numpy(conf_bias).view(1, 1, 1, 1))
-    return a[0], conf[0]
+    return (a[0], conf[0], motion) if flow else (a[0], conf[0])
 
 
 def torch_mapped_graph(attn, wc, form, vw=None):
@@ -616,6 +653,38 @@ def _glr_inputs_at(rng, s):
     return glr_release_inputs(rng, *s.level(0))
 
 
+def _temporal_glr_inputs_at(rng, s):
+    """glr_release_inputs and giga-tof-st's temporal term: r near x0 (so that its weight
+    matters), tau in (0, 1), log_sigma."""
+    x0, mu, kernel, bias = glr_release_inputs(rng, *s.level(0))
+    r = x0 + normal(rng, *x0.shape, scale=0.3)
+    tau = torch.sigmoid(_t(normal(rng, *x0.shape, scale=2.0)))[0].numpy()
+    return x0, mu, kernel, bias, r, tau, np.array([-1.2, -0.7], np.float32)
+
+
+def _temporal_rows(rng, s):
+    """temporal_inputs' inputs as the engine gives them: v at full resolution, [conf, flow]
+    as x-resampled rows at H/8 (flow up to +-24 px: the window's reach), the heads as
+    x-resampled rows at H/2. v is smooth, as a denoised output is: up8 by tables and by
+    three up2 steps round the flow differently (~1e-5 px at 24 px), which on per-pixel noise
+    would be an error of that times its gradient (the full-resolution row has noisy v)."""
+    h3, w3 = s.level(3)
+    conf = np.concatenate([torch.sigmoid(_t(normal(rng, 1, h3, w3)))[0].numpy(),
+                           np.clip(normal(rng, 2, h3, w3, scale=8.0), -24, 24)])
+    heads = normal(rng, 24, *s.level(1), scale=2.0)
+    v = ref.up8(_t(normal(rng, 2, h3, w3)))[0].numpy()
+    bias = normal(rng, 2, *s.level(0), scale=0.1)
+    return v, _up_along(conf, 8, "x"), _up_along(heads, 2, "x"), bias, 8, 2
+
+
+def _temporal_full(rng, s):
+    H, W = s.level(0)
+    conf = np.concatenate([torch.sigmoid(_t(normal(rng, 1, H, W)))[0].numpy(),
+                           np.clip(normal(rng, 2, H, W, scale=8.0), -24, 24)])
+    return (normal(rng, 2, H, W), conf, normal(rng, 24, H, W, scale=2.0),
+            normal(rng, 2, H, W, scale=0.1), None, None)
+
+
 def _paper_inputs_at(rng, s):
     return paper_glr_inputs(rng, *s.level(0))
 
@@ -640,6 +709,19 @@ GLR_CHECKS = [
     KernelCheck("glr_fused (5 iterations + bias)", _glr_inputs_at,
                 lambda rt, *a: glr_release(rt, *a, fused=True),
                 lambda *a: torch_glr_release(*a, fused=True)),
+    # giga-tof-st: its temporal inputs (rows as the engine gives them, and at full
+    # resolution) and the GLR with the temporal term, both paths (docs/MODEL.md §8)
+    KernelCheck("temporal_inputs (rows)", _temporal_rows, temporal_inputs,
+                torch_temporal_inputs, parts=("target", "tau")),
+    KernelCheck("temporal_inputs", _temporal_full, temporal_inputs, torch_temporal_inputs,
+                parts=("target", "tau")),
+    *[KernelCheck(f"{name} (temporal)", _temporal_glr_inputs_at,
+                  lambda rt, *a, fused=fused: glr_release(rt, *a[:4], fused=fused,
+                                                          temporal=a[4:]),
+                  lambda *a, fused=fused: torch_glr_release(*a[:4], fused=fused,
+                                                            temporal=a[4:]))
+      for name, fused in (("glr_iteration x5 + bias", False),
+                          ("glr_fused (5 iterations + bias)", True))],
     # giga-tof / giga-tof-paper fusion, inputs as the engine gives them (rows) and at
     # full resolution
     KernelCheck("fuse_release (rows)", _fusion_rows, fuse_release, torch_fuse_release),
@@ -689,6 +771,15 @@ GIGA_CHECKS = [
                   _attention_inputs(self_loop), attention, torch_attention,
                   parts=("(after pad_x)", "conf"))
       for self_loop in (True, False)],
+    # giga-tof-st: the motion of the attention (before its self-loop) as well, relative to
+    # the window's reach (a symmetric window's motion is 0 up to rounding: at 1 x 1 every
+    # position but the centre is outside)
+    *[KernelCheck("attention + self-loop + flow",
+                  lambda rng, s: (*_attention_inputs(True)(rng, s), None, True),
+                  lambda rt, *a, keep=keep: attention(rt, *a)[keep],
+                  lambda *a, keep=keep: torch_attention(*a)[keep], parts=parts, scale=scale)
+      for keep, parts, scale in ((slice(0, 2), ("(after pad_x)", "conf"), None),
+                                 (slice(2, 3), ("flow",), 8.0 * 3))],
     KernelCheck("reference_graph_softmax",
                 lambda rng, s: (normal(rng, 18, *s.level(3), scale=2.0),),
                 reference_graph_softmax,
@@ -872,6 +963,11 @@ def random_model(architecture: str, seed: int = 0):
     if architecture == "giga-tof-paper":
         with torch.no_grad():
             model.glr.lam.copy_(torch.tensor([[0.4, -0.6]]))
+    if architecture == "giga-tof-st":
+        # a gate that opens (sigmoid(tg) ~ 0.7, s = 0.37): the temporal term moves the output
+        with torch.no_grad():
+            model.temporal[1].bias.fill_(1.0)
+            model.temporal.log_sigma.fill_(-1.0)
     return model
 
 
