@@ -28,8 +28,11 @@ from giga_tof_cl.layers import ARCHITECTURES, TEMPORAL_ARCHITECTURES, model_conv
 FORMAT_VERSION = 1
 METADATA_KEY = "giga_tof"
 COMPANDINGS = ("none", "sqrt")
-# Table 2 switches of the reference side (giga_tof_train.models documents each one).
-ABLATIONS = ("no-glr", "no-fusion", "feature-fusion", "no-attention")
+# Table 2 switches of the reference side (giga_tof_train.models documents each one), and
+# giga-tof-st's switches of its temporal term (the only ones it takes).
+GIGA_ABLATIONS = ("no-glr", "no-fusion", "feature-fusion", "no-attention")
+TEMPORAL_ABLATIONS = ("no-temporal", "no-motion", "temporal-input")
+ABLATIONS = GIGA_ABLATIONS + TEMPORAL_ABLATIONS
 DEFAULT_CONSTANTS = {
     "glr_iterations": 5,     # glrun / giga-tof GLR iterations (MODEL.md §3)
     "mu_anchor": 0.1,        # weight of x0 in the GLR fidelity step (MODEL.md §3)
@@ -101,7 +104,24 @@ def normalize_ablation(ablation) -> list[str] | None:
         raise ModelFileError("ablation 'no-glr' does not combine with others")
     if "no-fusion" in chosen and chosen & {"feature-fusion", "no-attention"}:
         raise ModelFileError("ablation 'no-fusion' does not combine with fusion ablations")
+    if "no-temporal" in chosen and len(chosen) > 1:
+        raise ModelFileError("ablation 'no-temporal' does not combine with others")
     return sorted(chosen)
+
+
+def check_ablation(architecture: str, ablation) -> list[str] | None:
+    """normalize_ablation, and ModelFileError unless `architecture` takes those switches:
+    glrun none, giga-tof-st only TEMPORAL_ABLATIONS, the other GIGA forms only GIGA_ABLATIONS."""
+    names = normalize_ablation(ablation)
+    if not names:
+        return names
+    allowed = {"glrun": (), **{a: TEMPORAL_ABLATIONS for a in TEMPORAL_ARCHITECTURES}}.get(
+        architecture, GIGA_ABLATIONS)
+    wrong = [n for n in names if n not in allowed]
+    if wrong:
+        raise ModelFileError(f"{architecture} has no ablation {wrong[0]!r} "
+                             f"(its ablations: {', '.join(allowed) or 'none'})")
+    return names
 
 
 def _is_number(value) -> bool:
@@ -155,7 +175,7 @@ def check_metadata(meta: dict) -> None:
         check_constant(name, consts[name])
     if consts["window"] % 2 != 1:
         raise ModelFileError(f"constant window must be odd, got {consts['window']}")
-    normalize_ablation(meta.get("ablation"))
+    check_ablation(arch, meta.get("ablation"))
     if meta.get("confidence") is not None:
         from giga_tof_cl.depth import Calibration  # raises ModelFileError naming the problem
 

@@ -16,6 +16,7 @@ from giga_tof_train.models import (
 )
 from giga_tof_train.torch_engine import TorchEngine
 
+from giga_tof_cl.errors import ModelFileError
 from giga_tof_cl.modelfile import default_metadata, expected_shapes, save_model
 
 OPEN_GATE = math.log(0.3)
@@ -132,8 +133,12 @@ def test_refuses_what_it_cannot_mean():
         model(x, ref, ref[..., :8])
     with pytest.raises(ValueError, match="takes no previous output"):
         giga_twin(model)(x, ref, ref)
-    with pytest.raises(ValueError, match="no ablations"):
+    with pytest.raises(ModelFileError, match="giga-tof-st has no ablation 'no-fusion'"):
         build_model("giga-tof-st", ablation="no-fusion")
+    with pytest.raises(ModelFileError, match="giga-tof has no ablation 'no-motion'"):
+        build_model("giga-tof", ablation="no-motion")
+    with pytest.raises(ModelFileError, match="does not combine"):
+        build_model("giga-tof-st", ablation="no-temporal+no-motion")
 
 
 @pytest.mark.parametrize("size", [(16, 24), (19, 26)])
@@ -248,3 +253,20 @@ def test_motion_term_is_zero_for_the_right_motion_and_reaches_q_k():
     loss = LossModel(model, "release")(x, ref, target, mask).mean()
     gq, = torch.autograd.grad(loss, [model.attn.q.weight])
     assert gq.abs().sum() > 0
+
+
+def test_ablations_switch_the_parts_of_the_temporal_term():
+    whole = make()
+    tensors = to_tensors(whole)
+    x, ref, prev = stream(9, 3, 16, 24)
+
+    def ablated(name):
+        return from_tensors(build_model("giga-tof-st", ablation=name), tensors).eval()
+
+    with torch.no_grad():
+        out = whole(x, ref, prev)
+        assert torch.equal(ablated("no-temporal")(x, ref, prev), whole(x, ref))
+        assert torch.equal(ablated("temporal-input")(x, ref, prev), whole(x, ref, ref))
+        still = ablated("no-motion").forward_aux(x, ref, prev)
+        assert torch.equal(still["warped"], prev)
+        assert not torch.allclose(still["out"], out)

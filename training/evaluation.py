@@ -38,11 +38,11 @@ from giga_tof_train import metrics
 from giga_tof_cl.errors import InputError
 
 BASELINE_METHODS = ("noisy", "bilateral")
-GIGA_METHODS = ("giga-tof", "giga-tof-paper")
+GIGA_METHODS = ("giga-tof", "giga-tof-paper", "giga-tof-st")
 MODEL_METHODS = ("glrun", *GIGA_METHODS)
 METHODS = BASELINE_METHODS + MODEL_METHODS
 DEFAULT_MODELS = {"glrun": "glrun-dvtof", "giga-tof": "giga-tof-dvtof",
-                  "giga-tof-paper": "giga-tof-paper-dvtof"}
+                  "giga-tof-paper": "giga-tof-paper-dvtof", "giga-tof-st": "giga-tof-st-dvtof"}
 BACKENDS = ("opencl", "torch")
 REFERENCES = ("previous", "self")
 DEFAULT_REFERENCE = "previous"

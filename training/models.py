@@ -31,6 +31,7 @@ Ablations (paper Table 2; reference side only, the engine ignores them). A model
   the confidence comes from the attention logits, it becomes the learned constant
   conf = sigmoid(attn.conf.bias) (La applied to zero logits). Combines with
   "feature-fusion" (then e3' = e3_t + e3_{t-1}).
+giga-tof-st takes only its own switches of the temporal term (GigaToFST documents them).
 Ablated models keep the full tensor set of their architecture (unused tensors stay in
 the file), so one model file format covers all variants.
 """
@@ -47,6 +48,7 @@ from torch import nn
 from giga_tof_cl.layers import TEMPORAL_ARCHITECTURES
 from giga_tof_cl.modelfile import (
     DEFAULT_CONSTANTS,
+    check_ablation,
     default_metadata,
     expected_shapes,
     normalize_ablation,
@@ -356,7 +358,8 @@ class _GigaBase(Backbone):
     def __init__(self, with_mu, constants=None, ablation=None):
         super().__init__(with_mu)
         self.constants = {**DEFAULT_CONSTANTS, **(constants or {})}
-        self.ablation = normalize_ablation(ablation)   # also refuses invalid combinations
+        # also refuses invalid combinations and another architecture's switches
+        self.ablation = check_ablation(self.architecture, ablation)
         self.window = self.constants["window"]
         self.ref_graph = ConvPair(FEATURES_H8, 18, 18, final_activation=False)
         self.attn = Attention(self.window)
@@ -419,6 +422,8 @@ class _GigaBase(Backbone):
         if ref_out is not None and ref_out.shape != x_t.shape:
             raise ValueError(f"previous output of shape {tuple(ref_out.shape)} for a frame "
                              f"of shape {tuple(x_t.shape)}")
+        if ref_out is not None and self.has("temporal-input"):
+            ref_out = x_ref
         aux = self._common(x_t, x_ref)
         aux["ref_out"] = None if ref_out is None else pad_input(ref_out)[0]
         h, w = aux.pop("size")
@@ -468,13 +473,16 @@ class GigaToFST(GigaToF):
     frame's output, warped by the attention's motion and gated by how well it matches.
 
     forward(x_t, x_ref, ref_out): ref_out = the previous frame's output (as this model
-    delivered it, the input's size); None (a restart) gives giga-tof's output exactly."""
+    delivered it, the input's size); None (a restart) gives giga-tof's output exactly.
+
+    Its ablations (reference side, evaluation only) switch parts of the temporal term:
+    "no-temporal" none at all (tau = 0: every frame is giga-tof's output, streaming or not),
+    "no-motion" F = 0 (the previous output unmoved), "temporal-input" the previous input
+    frame in place of the previous output (v = x_ref)."""
 
     architecture = "giga-tof-st"
 
     def __init__(self, constants=None, ablation=None):
-        if normalize_ablation(ablation):
-            raise ValueError("giga-tof-st has no ablations")
         super().__init__(constants, ablation)
         self.temporal = ConvPair(96, 2, 2, final_activation=False)
         self.temporal.log_sigma = nn.Parameter(torch.zeros(2))
@@ -482,11 +490,13 @@ class GigaToFST(GigaToF):
     def temporal_inputs(self, aux):
         """tau and the warped previous output r, both (B, 2, H, W): MODEL.md §8 (1)-(3)."""
         tau = aux["conf"] * torch.sigmoid(up2(self.temporal(aux["s1"])))
+        if self.has("no-motion"):
+            return tau, aux["ref_out"]
         flow = up8(temporal_flow(aux["attention"], self.window))
         return tau, warp_reference(aux["ref_out"], flow)
 
     def graph_glr(self, x, aux):
-        if aux["ref_out"] is None:
+        if aux["ref_out"] is None or self.has("no-temporal"):
             return super().graph_glr(x, aux)
         aux["kernel"] = fuse_release(aux["taps"], aux["conf"], aux["mapped"])
         aux["tau"], aux["warped"] = self.temporal_inputs(aux)

@@ -55,9 +55,15 @@ from giga_tof_train.losses import (
 from giga_tof_train.models import build_model, model_metadata
 from torch import nn
 
-from giga_tof_cl.errors import InputError
+from giga_tof_cl.errors import InputError, ModelFileError
 from giga_tof_cl.layers import TEMPORAL_ARCHITECTURES
-from giga_tof_cl.modelfile import ARCHITECTURES, RELEASE_INPUT, normalize_ablation, save_model
+from giga_tof_cl.modelfile import (
+    ARCHITECTURES,
+    RELEASE_INPUT,
+    check_ablation,
+    normalize_ablation,
+    save_model,
+)
 
 STATE_FORMAT = 1
 # Config fields that must match for --resume (the rest, e.g. threads, may change).
@@ -101,7 +107,12 @@ class TrainConfig:
             raise InputError(f"unknown loss {self.loss!r} (known: {', '.join(LOSSES)})")
         self.ablation = "+".join(normalize_ablation(self.ablation) or []) or None
         if self.ablation and self.arch in ("glrun", *TEMPORAL_ARCHITECTURES):
+            # giga-tof-st's switches are evaluation-only (models.GigaToFST)
             raise InputError("ablations apply to giga-tof and giga-tof-paper only")
+        try:
+            check_ablation(self.arch, self.ablation)
+        except ModelFileError as e:
+            raise InputError(str(e)) from None
         for name in ("epochs", "crop", "batch", "time_step", "val_crop", "val_samples",
                      "log_every"):
             if getattr(self, name) < 1:
