@@ -11,6 +11,7 @@ from giga_tof_train import validate as validation
 from giga_tof_train.models import to_tensors
 from test_giga_ops import ref_attention, softmax
 
+from giga_tof_cl import ops
 from giga_tof_cl.engine import Engine
 from giga_tof_cl.errors import InputError
 from giga_tof_cl.modelfile import default_metadata, save_model
@@ -215,6 +216,18 @@ def test_network_matches_torch_over_a_stream(rt, st_model, h, w):
     with torch.no_grad():
         pair_only = model(torch.from_numpy(xs[2])[None], torch.from_numpy(xs[1])[None])[0]
     assert np.abs(want[2] - pair_only.numpy()).max() > 1e-2
+
+
+def test_per_iteration_glr_path_matches_torch(rt, st_model, monkeypatch):
+    """The GPU form of the GLR (one launch per iteration, ops.glr_fused_pays False) with the
+    temporal term, end to end."""
+    monkeypatch.setattr(ops, "glr_fused_pays", lambda rt: False)
+    model, path = st_model
+    xs = moving_frames(3, 24, 40, seed=9)
+    with Engine(path, device=rt) as engine:
+        got = [engine.denoise_iq(x) for x in xs]
+    for g, ref in zip(got, torch_stream(model, xs)):
+        assert_close(g, ref, validation.END_TO_END_TOLERANCE)
 
 
 def test_streaming_equals_the_explicit_pair_form_bitwise(rt, st_model):
