@@ -278,3 +278,21 @@ def test_previous_output_is_checked(rt, st_model, models):
             pytest.raises(InputError, match="giga-tof-st only"):
         engine.denoise_pair(x, x, x)
 
+
+
+def test_no_buffer_leak_across_frames_and_pairs(rt, st_model):
+    xs = moving_frames(3, 16, 24, seed=10)
+    before = (rt.live_buffers, rt.allocated_bytes)
+    engine = Engine(st_model[1], device=rt)
+    out = engine.denoise_iq(xs[0])
+    engine.denoise_pair(xs[1], xs[0], out)
+    steady = (rt.live_buffers, rt.allocated_bytes)
+    for i in range(6):
+        out = engine.denoise_iq(xs[i % 3])
+        engine.denoise_pair(xs[(i + 1) % 3], xs[i % 3], out)
+        assert (rt.live_buffers, rt.allocated_bytes) == steady
+    engine.reset()
+    engine.denoise_iq(xs[0])
+    assert (rt.live_buffers, rt.allocated_bytes) == steady
+    engine.close()
+    assert rt.allocated_bytes - before[1] < 0.05 * (steady[1] - before[1])
