@@ -117,3 +117,25 @@ def test_report_gives_every_giga_model_streamed_and_restarted(checkout, data, mo
     text = (checkout / "docs" / "RESULTS.md").read_text()
     assert ("| giga-tof-dvtof | scene01_path00 | 0.02000 | 0.000100 | 0.0050 | 0.000300 (lag 10) "
             "| 0.0150 | 100 | 101 | 1.01 | 1.10 | cpu |") in text
+
+
+def test_report_switches_giga_tof_st_temporal_term_part_by_part(checkout, data, models):
+    """A shipped giga-tof-st gets the streamed and restarted rows of every GIGA model and a
+    section of its temporal term's switches (torch reference, normal test set), each
+    against the whole model at equal coverage."""
+    import shutil
+
+    shutil.copyfile(models["giga-tof-st"].path,
+                    checkout / "giga_tof_cl" / "models" / f"{results.TEMPORAL_MODEL}.safetensors")
+    res = report(checkout, data, "--backend", "torch")
+    assert res.exit_code == 0, res.output
+    keys = [json.loads(f.read_text())["key"]
+            for f in (checkout / "training-logs" / "eval").glob("giga-tof-st-*.json")]
+    assert len(keys) == 2 * 2 + len(results.TEMPORAL_ABLATION_ROWS)
+    assert sum(k["data"].endswith("test-edge") for k in keys) == 2
+    text = (checkout / "docs" / "RESULTS.md").read_text()
+    section = text[text.index("## giga-tof-st: its temporal term"):text.index("## Training runs")]
+    for label, _ in results.TEMPORAL_ABLATION_ROWS:
+        assert f"| {label} | " in section
+        assert "giga-tof-st-dvtof has MAE" in section and f"for {label} (" in section
+    assert "| giga-tof-st-dvtof (reference self) | " in section

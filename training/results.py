@@ -43,7 +43,16 @@ LOGS = "training-logs"      # tracked: log.jsonl + summary.json per training run
 RUNS = "runs"               # ignored: run folders with their checkpoints
 # The shipped models and the log folders of the runs they come from (docs/TRAINING.md).
 SHIPPED = {"glrun-dvtof": "glrun-dvtof", "giga-tof-dvtof": "giga-tof-dvtof",
-           "giga-tof-paper-dvtof": "giga-tof-paper-dvtof"}
+           "giga-tof-paper-dvtof": "giga-tof-paper-dvtof",
+           "giga-tof-st-dvtof": "giga-tof-st-dvtof"}
+# giga-tof-st's switches of its temporal term (MODEL.md §8), evaluated on the shipped model
+# with the torch reference (the engine has no ablation switches), on the normal test set.
+TEMPORAL_MODEL = "giga-tof-st-dvtof"
+TEMPORAL_ABLATION_ROWS = [
+    ("temporal term off (tau = 0)", "no-temporal"),
+    ("previous output unmoved (F = 0)", "no-motion"),
+    ("previous input instead of output", "temporal-input"),
+]
 # Runs the comparisons use (label -> run folder name); rows whose model file is missing
 # are left out.
 ABLATION_RUNS = [
@@ -102,7 +111,7 @@ def find_project(root=None) -> Project:
 @dataclass
 class Row:
     label: str
-    method: str                 # noisy | bilateral | glrun | giga-tof | giga-tof-paper
+    method: str                 # noisy | bilateral | an architecture (glrun, giga-tof, ...)
     model: Path | None = None   # model file (None for the baselines)
     backend: str | None = None  # opencl | torch (None for the baselines)
     reference: str | None = None  # a GIGA model's reference frame (evaluation.REFERENCES)
@@ -117,6 +126,37 @@ def model_row(label, model, backend, reference: str = "previous") -> Row:
     arch = meta["architecture"]
     return Row(label, arch, Path(model).resolve(), backend,
                reference if arch in GIGA_METHODS else None)
+
+
+def temporal_ablation_rows(project: Project) -> list[Row]:
+    """Rows of TEMPORAL_ABLATION_ROWS: the shipped TEMPORAL_MODEL's tensors with each switch
+    in the metadata, written under runs/ablations/ (derived files, not tracked); none when
+    the model is not shipped."""
+    src = project.models / f"{TEMPORAL_MODEL}.safetensors"
+    if not src.is_file():
+        return []
+    tensors, meta = load_model(src)
+    rows = []
+    for label, ablation in TEMPORAL_ABLATION_ROWS:
+        path = project.runs / "ablations" / f"{TEMPORAL_MODEL}-{ablation}.safetensors"
+        save_model(path, tensors, {**meta, "ablation": [ablation]})
+        rows.append(model_row(label, path, "torch"))
+    return rows
+
+
+def _temporal_ablation_section(stream, restart, rows, results) -> list[str]:
+    """giga-tof-st's ablations against the whole model, streaming and restarted."""
+    L = ["## giga-tof-st: its temporal term switched part by part", "",
+         ("The shipped giga-tof-st model (MODEL.md §8) streamed with parts of its temporal "
+          "term switched off, on the torch reference (the engine has no ablation switches), "
+          "normal test set; the whole model's rows are the engine's. Restarted: every frame "
+          "its own reference, so no previous output at all."), ""]
+    table = [r for r in (stream, restart) if r is not None] + rows
+    L += _accuracy_table(table, results)
+    L += ["", "At equal coverage, against the whole model streaming:", ""]
+    L += [f"- {_compare(stream.label, r.label, results)};" for r in table[1:]]
+    L[-1] = L[-1][:-1] + "."
+    return L
 
 
 def restarted_row(row: Row) -> Row:
@@ -545,7 +585,7 @@ def report_command(test, edge, figures, backend, extra_models) -> str:
 
 
 def write_report(path, project, rows, ablation_rows, loss_rows, res_n, res_e, test, edge,
-                 backend, figures, command, reference_pairs=()) -> str:
+                 backend, figures, command, reference_pairs=(), temporal_rows=()) -> str:
     info = dataset_info(test)
     n_seq = len(info.get("splits", {}).get(Path(test).name, [])) or "?"
     L = ["# Results", "", "Regenerate (from the checkout):", "", f"    {command}", "",
@@ -607,6 +647,10 @@ def write_report(path, project, rows, ablation_rows, loss_rows, res_n, res_e, te
                    "training log is in `training-logs/` (below).")]
     glrun = next((r for r in rows if r.method == "glrun"), None)
     L += [""] + reference_section(project, list(reference_pairs), glrun, res_n, res_e)
+    if temporal_rows:
+        stream, restart = next(((a, b) for a, b in reference_pairs if a.label == TEMPORAL_MODEL),
+                               (None, None))
+        L += [""] + _temporal_ablation_section(stream, restart, list(temporal_rows), res_n)
     L += ["", "## Training runs", "",
           ("| run (`training-logs/`) | arch | loss | ablation | epochs | steps | crop x batch "
            "| hours (shared CPU) | best val L1 (epoch) |"),
@@ -709,12 +753,15 @@ def report_cmd(project, test, edge, backend, out, figures, refresh, extra_models
                            backend) for loss, d in LOSS_RUNS.items()
                  if (project.runs / d / "best.safetensors").is_file()]
     reference_pairs = [(r, restarted_row(r)) for r in rows if r.reference is not None]
+    temporal_rows = temporal_ablation_rows(project)
     code = code_hash()
     res_n, res_e, fresh = {}, {}, False
     for row in rows + [p[1] for p in reference_pairs] + ablation_rows + loss_rows:
         res_n[row.label], new_n = evaluate_row(project, row, test, code, refresh)
         res_e[row.label], new_e = evaluate_row(project, row, edge, code, refresh)
         fresh = fresh or new_n or new_e
+    for row in temporal_rows:       # the torch reference streams slowly: one test set
+        res_n[row.label], _ = evaluate_row(project, row, test, code, refresh)
     for f in prune_cache(project, code):
         click.echo(f"removed {project.relative(f)} (evaluated by code that is no longer current)",
                    err=True)
@@ -723,7 +770,8 @@ def report_cmd(project, test, edge, backend, out, figures, refresh, extra_models
     out = Path(out) if out else project.root / "docs" / "RESULTS.md"
     text = write_report(out, project, rows, ablation_rows, loss_rows, res_n, res_e, test, edge,
                         backend, figures, report_command(test, edge, figures, backend,
-                                                         extra_models), reference_pairs)
+                                                         extra_models), reference_pairs,
+                        temporal_rows)
     click.echo(text)
 
 
