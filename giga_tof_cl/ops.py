@@ -130,6 +130,16 @@ def local_2d(width: int, height: int, items: int = 256) -> tuple[int, int, int]:
     return (lx, divisor_at_most(height, max(1, items // lx)), 1)
 
 
+# PoCL compiles a kernel once per local size, at its first launch (cached on disk): a local
+# size chosen from the image size (local_2d divides it) recompiles every kernel at a new
+# resolution, a few tenths of a second each. The kernels that take `size_free_grid` get one
+# local size at every resolution, their global size rounded up to it, and return at once
+# in the work-items outside the image.
+def size_free_grid(extent: tuple, local: tuple) -> tuple[tuple, tuple]:
+    """(global size: `extent` rounded up to multiples of `local`, local)."""
+    return tuple(-(-int(e) // int(v)) * int(v) for e, v in zip(extent, local)), tuple(local)
+
+
 def i32(v):
     return np.int32(v)
 
@@ -368,12 +378,20 @@ def conv3x3(rt, a, b, weights: ConvWeights, out, cin_a: int, cin_b: int, h: int,
 
 
 # ----------------------------------------------------------------------------- resample.cl
+# Local sizes of the resample.cl kernels (size_free_grid): 32 x 8 pixels for one output
+# pixel a work-item (PoCL pays about 1 us per group); 8 work-items of one row for the table
+# steps, each XR or VW outputs wide (measured at 320x240: as fast as a whole row a group,
+# 8 x 8 was 17 % slower).
+PIXEL_GROUP = (32, 8, 1)
+TABLE_GROUP = (8, 1, 1)
+
+
 def upsample_blk(rt, src, dst, channels: int, h: int, w: int, oh: int, ow: int) -> Launch:
     """Bilinear, align_corners=True, BLK (C, h, w) -> BLK (C, oh, ow); per output pixel
     and block."""
     return _launch(rt, "resample.cl", "upsample_blk",
                    (src, dst, i32(h), i32(w), i32(oh), i32(ow)),
-                   (ow, oh, blocks(channels)), local_2d(ow, oh),
+                   *size_free_grid((ow, oh, blocks(channels)), PIXEL_GROUP),
                    work=(8 * channels * oh * ow, F32 * 5 * channels * oh * ow))
 
 
@@ -441,7 +459,7 @@ def resample_x(rt, src, rows, table: ResampleTable, channels: int, h: int, w: in
         args = (src, rows, table.index, table.weight, i32(h), i32(w), i32(ow))
         grid = (ow, h, channels)
     return _launch(rt, "resample.cl", "resample_x_blk" if src_blk else "resample_x_pl",
-                   args, grid, local_2d(grid[0], h, 64), defines,
+                   args, *size_free_grid(grid, TABLE_GROUP), defines,
                    work=(2 * table.interp_taps * channels * h * ow,
                          F32 * (table.interp_taps + 1) * channels * h * ow))
 
@@ -454,7 +472,7 @@ def resample_y(rt, rows, dst, table: ResampleTable, channels: int, h: int, w: in
     return _launch(rt, "resample.cl", "resample_y",
                    (rows, dst, table.index, table.weight, i32(first), i32(step), i32(h),
                     i32(oh), i32(w)),
-                   (w // vw, oh, channels), local_2d(w // vw, oh, 64),
+                   *size_free_grid((w // vw, oh, channels), TABLE_GROUP),
                    {"INTERP_TAPS": table.interp_taps, "VW": vw},
                    work=(2 * table.interp_taps * channels * oh * w, F32 * 2 * channels * oh * w))
 
@@ -464,21 +482,24 @@ def pad_edge_pl_to_blk(rt, src, dst, channels, h, w, oh, ow) -> Launch:
     from giga_tof_cl.padding.padded_size), bottom/right edge replication."""
     return _launch(rt, "resample.cl", "pad_edge_pl_to_blk",
                    (src, dst, i32(channels), i32(h), i32(w), i32(oh), i32(ow)),
-                   (ow, oh), local_2d(ow, oh)[:2], work=(0, F32 * 2 * channels * oh * ow))
+                   *size_free_grid((ow, oh), PIXEL_GROUP[:2]),
+                   work=(0, F32 * 2 * channels * oh * ow))
 
 
 def pad_edge_pl(rt, src, dst, channels, h, w, oh, ow) -> Launch:
     """The same padding, PL -> PL (the GLR's x0 is the padded input)."""
     return _launch(rt, "resample.cl", "pad_edge_pl",
                    (src, dst, i32(h), i32(w), i32(oh), i32(ow)),
-                   (ow, oh, channels), local_2d(ow, oh), work=(0, F32 * 2 * channels * oh * ow))
+                   *size_free_grid((ow, oh, channels), PIXEL_GROUP),
+                   work=(0, F32 * 2 * channels * oh * ow))
 
 
 def crop_pl(rt, src, dst, channels, h, w, oh, ow) -> Launch:
     """The crop back: PL (C, h, w) -> PL (C, oh, ow), top-left."""
     return _launch(rt, "resample.cl", "crop_pl",
                    (src, dst, i32(h), i32(w), i32(oh), i32(ow)),
-                   (ow, oh, channels), local_2d(ow, oh), work=(0, F32 * 2 * channels * oh * ow))
+                   *size_free_grid((ow, oh, channels), PIXEL_GROUP),
+                   work=(0, F32 * 2 * channels * oh * ow))
 
 
 # ----------------------------------------------------------------------------- glr.cl

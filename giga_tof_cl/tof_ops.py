@@ -18,13 +18,16 @@ import numpy as np
 from giga_tof_cl import depth as depth_model
 from giga_tof_cl import ops, tof
 from giga_tof_cl.errors import InputError
-from giga_tof_cl.ops import Launch, divisor_at_most, f32, i32, run_numpy
+from giga_tof_cl.ops import Launch, f32, i32, run_numpy, size_free_grid
 
 SOURCE = "tof.cl"
 # The depth stage runs VECTOR_WIDTH consecutive pixels of a row per work-item (tof.cl).
 VECTOR_WIDTH = 8
-# Work-items per work-group: PoCL pays about 1 us per group, so groups span rows.
-GROUP_ITEMS = 256
+# Local sizes (ops.size_free_grid): the depth stage's 8 vectors x 16 rows (PoCL pays about
+# 1 us per group, so groups span rows; at 320x240 within the noise of the whole-row groups
+# chosen from the size before), 64 pixels for the per-pixel kernels.
+DEPTH_LOCAL = (8, 16)
+PIXEL_LOCAL = 64
 
 
 @dataclass(frozen=True)
@@ -58,9 +61,7 @@ class DepthGeometry:
 
     @property
     def grid(self):
-        nx = self.ow // self.vw
-        lx = divisor_at_most(nx, 64)
-        return (nx, self.h), (lx, divisor_at_most(self.h, max(1, GROUP_ITEMS // lx)))
+        return size_free_grid((self.ow // self.vw, self.h), DEPTH_LOCAL)
 
     def crop_output(self, a: np.ndarray) -> np.ndarray:
         return a[..., :self.w] if self.ow != self.w else a
@@ -77,7 +78,7 @@ class DepthGeometry:
 
 
 def _pixel_grid(pixels: int, planes: int):
-    return (pixels, planes), (divisor_at_most(pixels, 64), 1)
+    return size_free_grid((pixels, planes), (PIXEL_LOCAL, 1))
 
 
 def _launch(rt, name, defines, args, grid) -> Launch:
@@ -145,7 +146,7 @@ def launch_input_usable(rt, iq_buf, usable_buf, plan: tof.UnwrapPlan, g: DepthGe
     """Sensor I/Q before the network -> usable (H, W): 1 where some I or Q is non-zero."""
     p = g.h * g.w
     return _launch(rt, "input_usable", unwrap_defines(plan, g), (iq_buf, usable_buf, i32(p)),
-                   ((p,), (divisor_at_most(p, 64),)))
+                   size_free_grid((p,), (PIXEL_LOCAL,)))
 
 
 def launch_phase_unwrap_iq(rt, iq_buf, usable_buf, depth_buf, confidence_buf, valid_buf,
@@ -171,7 +172,7 @@ def launch_unwrap_kde(rt, hyp_depth_buf, hyp_residual_buf, amplitude_buf, depth_
     """The 5x5 kernel-density vote -> depth, margin, residual (padded)."""
     return _launch(rt, "unwrap_kde", kde_defines(g),
                    (hyp_depth_buf, hyp_residual_buf, amplitude_buf, depth_buf, margin_buf,
-                    residual_buf, i32(g.h)), g.grid)
+                    residual_buf, i32(g.w), i32(g.h)), g.grid)
 
 
 def launch_depth_confidence(rt, kde_depth_buf, margin_buf, residual_buf, amplitude_buf,
@@ -181,7 +182,8 @@ def launch_depth_confidence(rt, kde_depth_buf, margin_buf, residual_buf, amplitu
     depth (0 where invalid), confidence, valid (1/0) outputs."""
     return _launch(rt, "depth_confidence", kde_defines(g),
                    (kde_depth_buf, margin_buf, residual_buf, amplitude_buf, calibration_buf,
-                    depth_buf, confidence_buf, valid_buf, f32(min_confidence)), g.grid)
+                    depth_buf, confidence_buf, valid_buf, f32(min_confidence), i32(g.w),
+                    i32(g.h)), g.grid)
 
 
 # --- numpy forms (tests, validate) ----------------------------------------------------------

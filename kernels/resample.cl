@@ -4,8 +4,10 @@
  * crop back.
  *
  * One work-item per output pixel (and channel block / channel), or per XR / VW outputs
- * along x; x is dimension 0. Sizes are kernel arguments. BLK tensors are handled a
- * 16-channel block at a time as float16.
+ * along x; x is dimension 0. Sizes are kernel arguments, and the global size may exceed
+ * them (it is rounded up to a local size that does not depend on the image size:
+ * giga_tof_cl.ops.size_free_grid): work-items outside the output return at once.
+ * BLK tensors are handled a 16-channel block at a time as float16.
  */
 
 /* Source coordinate of output index o for align_corners=True, as torch computes it:
@@ -21,6 +23,8 @@ __kernel void upsample_blk(__global const float16 *restrict in, __global float16
                            const int h, const int w, const int H, const int W)
 {
     const int X = get_global_id(0), Y = get_global_id(1), cb = get_global_id(2);
+    if (X >= W || Y >= H)
+        return;
     const float sy = ac_scale(h, H) * (float)Y, sx = ac_scale(w, W) * (float)X;
     const int y0 = (int)sy, x0 = (int)sx;
     const int y1 = y0 + (y0 < h - 1 ? 1 : 0), x1 = x0 + (x0 < w - 1 ? 1 : 0);
@@ -40,6 +44,8 @@ __kernel void pad_edge_pl_to_blk(__global const float *restrict in, __global flo
                                  const int C, const int h, const int w, const int H, const int W)
 {
     const int x = get_global_id(0), y = get_global_id(1);
+    if (x >= W || y >= H)
+        return;
     const int sy = y < h ? y : h - 1, sx = x < w ? x : w - 1;
     for (int c = 0; c < C; ++c)
         out[BLK(c, y, x, H, W)] = in[PL(c, sy, sx, h, w)];
@@ -50,6 +56,8 @@ __kernel void pad_edge_pl(__global const float *restrict in, __global float *res
                           const int h, const int w, const int H, const int W)
 {
     const int x = get_global_id(0), y = get_global_id(1), c = get_global_id(2);
+    if (x >= W || y >= H)
+        return;
     const int sy = y < h ? y : h - 1, sx = x < w ? x : w - 1;
     out[PL(c, y, x, H, W)] = in[PL(c, sy, sx, h, w)];
 }
@@ -59,6 +67,8 @@ __kernel void crop_pl(__global const float *restrict in, __global float *restric
                       const int H, const int W, const int h, const int w)
 {
     const int x = get_global_id(0), y = get_global_id(1), c = get_global_id(2);
+    if (x >= w || y >= h)
+        return;
     out[PL(c, y, x, h, w)] = in[PL(c, y, x, H, W)];
 }
 
@@ -84,6 +94,8 @@ __kernel void resample_x_pl(__global const float *restrict in,      /* PL (C, h,
                             const int h, const int w, const int W)
 {
     const int X = get_global_id(0), y = get_global_id(1), c = get_global_id(2);
+    if (X >= W || y >= h)
+        return;
     __global const float *row = in + PL(c, y, 0, h, w);
     float s = weight[X * INTERP_TAPS] * row[index[X * INTERP_TAPS]];
     _Pragma("unroll")
@@ -108,6 +120,8 @@ __kernel void resample_x_blk(__global const float16 *restrict in,   /* BLK (C, h
                              const int C, const int h, const int w, const int W)
 {
     const int X0 = get_global_id(0) * XR, y = get_global_id(1), cb = get_global_id(2);
+    if (X0 >= W || y >= h)       /* W is a multiple of XR */
+        return;
     __global const float16 *row = in + (cb * (h + 2) + y + 1) * (w + 2) + 1;
     float16 v[XR];
     _Pragma("unroll")
@@ -150,6 +164,8 @@ __kernel void resample_y(__global const float *restrict rows,       /* PL (., h,
                          const int h, const int H, const int W)
 {
     const int X = get_global_id(0) * VW, Y = get_global_id(1), c = get_global_id(2);
+    if (X >= W || Y >= H)        /* W is a multiple of VW */
+        return;
     __global const float *src = rows + (first + step * c) * h * W + X;
     __global const int *in_rows = index + Y * INTERP_TAPS;
     __global const float *in_weights = weight + Y * INTERP_TAPS;

@@ -13,7 +13,9 @@
  * Depth-stage kernels are vectorised along x (each work-item VW consecutive pixels of a
  * row as a floatv; VW -D, 8 or 1): PoCL does not vectorise across work-items here, and
  * its vector sqrt/log/exp cost about what one scalar call costs. Work-item (x / VW, y),
- * x is dimension 0; global sizes are exact.
+ * x is dimension 0. Sizes are kernel arguments; global sizes are rounded up to a local size
+ * that does not depend on the image size (giga_tof_cl.ops.size_free_grid: PoCL compiles
+ * a kernel once per local size), and work-items outside the image return at once.
  *
  * A pixel whose I or Q is not finite, or whose amplitude is zero at some frequency, is
  * unusable: amplitude 0, depth 0, confidence 0, invalid. No output is ever NaN. */
@@ -40,6 +42,8 @@ typedef int intv;
 #endif
 typedef floatv floatv_u __attribute__((aligned(4)));  /* unaligned vector access */
 #define INLINE inline __attribute__((always_inline))
+/* OW: the width of the output planes, W rounded up to whole vectors */
+#define OUTPUT_WIDTH(W) (((W) + VW - 1) / VW * VW)
 INLINE floatv load_v(__global const float *p) { return *(__global const floatv_u *)p; }
 INLINE void store_v(__global float *p, const floatv v) { *(__global floatv_u *)p = v; }
 
@@ -97,6 +101,8 @@ __kernel void to_network(__global const float *iq, __global float *out, const fl
                          const int P)
 {
     const int p = get_global_id(0), f = get_global_id(1);
+    if (p >= P)
+        return;
     const size_t oi = (size_t)(2 * f) * P + p, oq = oi + P;
     float i = iq[oi], q = iq[oq];
 #if COMPANDING == 1
@@ -112,6 +118,8 @@ __kernel void from_network(__global const float *iq, __global float *out, const 
                            const int P)
 {
     const int p = get_global_id(0), f = get_global_id(1);
+    if (p >= P)
+        return;
     const size_t oi = (size_t)(2 * f) * P + p, oq = oi + P;
     const float inv_scale = 1.0f / scale;
     float i = iq[oi] * inv_scale, q = iq[oq] * inv_scale;
@@ -141,6 +149,8 @@ __constant float ls_weight[NUM_FREQS] = {LS_WEIGHTS};
 __kernel void input_usable(__global const float *iq, __global float *usable, const int P)
 {
     const int p = get_global_id(0);
+    if (p >= P)
+        return;
     int any = 0;
     for (int k = 0; k < 2 * NUM_FREQS; ++k)
         any = any | (iq[(size_t)k * P + p] != 0.0f);
@@ -204,7 +214,9 @@ __kernel void phase_unwrap_iq(__global const float *iq, __global const float *in
                               const int H)
 {
     const int x = get_global_id(0) * VW, y = get_global_id(1);
-    const int P = W * H, OW = get_global_size(0) * VW;
+    const int P = W * H, OW = OUTPUT_WIDTH(W);
+    if (x >= OW || y >= H)
+        return;
     floatv t[NUM_FREQS], amp[NUM_FREQS];
     const intv usable = read_pixels(iq, input, P, W, x, y, t, amp);
     floatv d0, r0, d1, r1;
@@ -225,7 +237,9 @@ __kernel void unwrap_hypotheses(__global const float *iq, __global const float *
                                 __global float *amplitude, const int W, const int H)
 {
     const int x = get_global_id(0) * VW, y = get_global_id(1);
-    const int P = W * H, PW = get_global_size(0) * VW + 2 * PAD;
+    const int P = W * H, PW = OUTPUT_WIDTH(W) + 2 * PAD;
+    if (x >= W || y >= H)
+        return;
     const int plane = (H + 2 * PAD) * PW, o = (y + PAD) * PW + x + PAD;
     floatv t[NUM_FREQS], amp[NUM_FREQS];
     const intv usable = read_pixels(iq, input, P, W, x, y, t, amp);
@@ -260,10 +274,13 @@ __constant float kde_spatial[(2 * KDE_RADIUS + 1) * (2 * KDE_RADIUS + 1)] = {KDE
  * margin, residual of the chosen hypothesis. */
 __kernel void unwrap_kde(__global const float *hyp_depth, __global const float *hyp_residual,
                          __global const float *amplitude, __global float *depth,
-                         __global float *margin, __global float *residual, const int H)
+                         __global float *margin, __global float *residual, const int W,
+                         const int H)
 {
     const int x = get_global_id(0) * VW, y = get_global_id(1);
-    const int PW = get_global_size(0) * VW + 2 * PAD;
+    const int PW = OUTPUT_WIDTH(W) + 2 * PAD;
+    if (x >= W || y >= H)
+        return;
     const int plane = (H + 2 * PAD) * PW, o = (y + PAD) * PW + x + PAD;
     const floatv d0 = load_v(hyp_depth + o), d1 = load_v(hyp_depth + plane + o);
     floatv s0 = 0.0f, s1 = 0.0f;
@@ -300,10 +317,12 @@ __kernel void depth_confidence(__global const float *kde_depth, __global const f
                                __global const float *residual, __global const float *amplitude,
                                __constant float *calibration, __global float *depth,
                                __global float *confidence, __global float *valid,
-                               const float min_confidence)
+                               const float min_confidence, const int W, const int H)
 {
     const int x = get_global_id(0) * VW, y = get_global_id(1);
-    const int OW = get_global_size(0) * VW, PW = OW + 2 * PAD;
+    const int OW = OUTPUT_WIDTH(W), PW = OW + 2 * PAD;
+    if (x >= OW || y >= H)
+        return;
     const int o = (y + PAD) * PW + x + PAD;
     const floatv d = load_v(kde_depth + o), a = load_v(amplitude + o);
     floatv brightest = 0.0f, spread = 0.0f, num = 0.0f, den = 0.0f;
