@@ -131,8 +131,11 @@ def test_report_switches_giga_tof_st_temporal_term_part_by_part(checkout, data, 
     assert res.exit_code == 0, res.output
     keys = [json.loads(f.read_text())["key"]
             for f in (checkout / "training-logs" / "eval").glob("giga-tof-st-*.json")]
-    assert len(keys) == 2 * 2 + len(results.TEMPORAL_ABLATION_ROWS)
-    assert sum(k["data"].endswith("test-edge") for k in keys) == 2
+    whole = [k for k in keys if "max_frames" not in k]
+    assert len(whole) == 2 * 2                     # previous, self x 2 test sets
+    section = [k for k in keys if k.get("max_frames") == results.TEMPORAL_FRAMES]
+    assert len(section) == 2 + len(results.TEMPORAL_ABLATION_ROWS)
+    assert all(k["data"].endswith("test") for k in section)
     text = (checkout / "docs" / "RESULTS.md").read_text()
     section = text[text.index("## giga-tof-st: its temporal term"):text.index("## Training runs")]
     for label, _ in results.TEMPORAL_ABLATION_ROWS:

@@ -46,8 +46,11 @@ SHIPPED = {"glrun-dvtof": "glrun-dvtof", "giga-tof-dvtof": "giga-tof-dvtof",
            "giga-tof-paper-dvtof": "giga-tof-paper-dvtof",
            "giga-tof-st-dvtof": "giga-tof-st-dvtof"}
 # giga-tof-st's switches of its temporal term (MODEL.md §8), evaluated on the shipped model
-# with the torch reference (the engine has no ablation switches), on the normal test set.
+# with the torch reference (the engine has no ablation switches), on the first
+# TEMPORAL_FRAMES frames of every sequence of the normal test set (the torch reference
+# streams at seconds a frame on a shared CPU).
 TEMPORAL_MODEL = "giga-tof-st-dvtof"
+TEMPORAL_FRAMES = 10
 TEMPORAL_ABLATION_ROWS = [
     ("temporal term off (tau = 0)", "no-temporal"),
     ("previous output unmoved (F = 0)", "no-motion"),
@@ -144,17 +147,18 @@ def temporal_ablation_rows(project: Project) -> list[Row]:
     return rows
 
 
-def _temporal_ablation_section(stream, restart, rows, results) -> list[str]:
-    """giga-tof-st's ablations against the whole model, streaming and restarted."""
+def _temporal_ablation_section(rows, results) -> list[str]:
+    """giga-tof-st's ablations (rows[2:]) against the whole model streaming (rows[0]) and
+    restarted (rows[1])."""
     L = ["## giga-tof-st: its temporal term switched part by part", "",
          ("The shipped giga-tof-st model (MODEL.md §8) streamed with parts of its temporal "
           "term switched off, on the torch reference (the engine has no ablation switches), "
-          "normal test set; the whole model's rows are the engine's. Restarted: every frame "
-          "its own reference, so no previous output at all."), ""]
-    table = [r for r in (stream, restart) if r is not None] + rows
-    L += _accuracy_table(table, results)
+          f"over the first {TEMPORAL_FRAMES} frames of every sequence of the normal test set; "
+          "the whole model's two rows are the engine's, on the same frames. Restarted: every "
+          "frame its own reference, so no previous output at all."), ""]
+    L += _accuracy_table(rows, results)
     L += ["", "At equal coverage, against the whole model streaming:", ""]
-    L += [f"- {_compare(stream.label, r.label, results)};" for r in table[1:]]
+    L += [f"- {_compare(rows[0].label, r.label, results)};" for r in rows[1:]]
     L[-1] = L[-1][:-1] + "."
     return L
 
@@ -221,12 +225,16 @@ def code_hash() -> str:
     return h.hexdigest()
 
 
-def cache_key(project: Project, row: Row, data, code: str, engine_options=None) -> dict:
-    return {"method": row.method, "data": project.relative(data), "data_sha256": data_hash(data),
-            "backend": row.backend, "engine_options": dict(engine_options or {}),
-            "reference": row.reference,
-            "weights_sha256": weights_hash(row.model) if row.model else None,
-            "code_sha256": code}
+def cache_key(project: Project, row: Row, data, code: str, engine_options=None,
+              max_frames=None) -> dict:
+    key = {"method": row.method, "data": project.relative(data), "data_sha256": data_hash(data),
+           "backend": row.backend, "engine_options": dict(engine_options or {}),
+           "reference": row.reference,
+           "weights_sha256": weights_hash(row.model) if row.model else None,
+           "code_sha256": code}
+    if max_frames is not None:      # all frames: no entry (the keys of whole evaluations)
+        key["max_frames"] = max_frames
+    return key
 
 
 def cache_path(project: Project, key: dict) -> Path:
@@ -244,12 +252,12 @@ def _write_json(path: Path, obj) -> None:
 
 
 def evaluate_row(project: Project, row: Row, data, code: str, refresh=False,
-                 engine_options=None) -> tuple[dict, bool]:
-    """(the evaluation row of `row` on `data`, whether it was computed now rather than read
-    from the cache)."""
+                 engine_options=None, max_frames=None) -> tuple[dict, bool]:
+    """(the evaluation row of `row` on `data` (its first `max_frames` frames per sequence,
+    all by default), whether it was computed now rather than read from the cache)."""
     from giga_tof_train import evaluation
 
-    key = cache_key(project, row, data, code, engine_options)
+    key = cache_key(project, row, data, code, engine_options, max_frames)
     cache = cache_path(project, key)
     if cache.is_file() and not refresh:
         return json.loads(cache.read_text())["result"], False
@@ -258,7 +266,7 @@ def evaluate_row(project: Project, row: Row, data, code: str, refresh=False,
                                     engine_options=engine_options,
                                     reference=row.reference or evaluation.DEFAULT_REFERENCE)
     try:
-        result = evaluation.evaluate(data, [method]).rows[0]
+        result = evaluation.evaluate(data, [method], max_frames=max_frames).rows[0]
     finally:
         method.close()
     result["model"] = project.relative(row.model) if row.model else None
@@ -585,7 +593,9 @@ def report_command(test, edge, figures, backend, extra_models) -> str:
 
 
 def write_report(path, project, rows, ablation_rows, loss_rows, res_n, res_e, test, edge,
-                 backend, figures, command, reference_pairs=(), temporal_rows=()) -> str:
+                 backend, figures, command, reference_pairs=(), temporal=None) -> str:
+    """Write docs/RESULTS.md (path) from the evaluated rows; `temporal`: the rows and
+    results of _temporal_ablation_section, or None for no such section."""
     info = dataset_info(test)
     n_seq = len(info.get("splits", {}).get(Path(test).name, [])) or "?"
     L = ["# Results", "", "Regenerate (from the checkout):", "", f"    {command}", "",
@@ -647,10 +657,8 @@ def write_report(path, project, rows, ablation_rows, loss_rows, res_n, res_e, te
                    "training log is in `training-logs/` (below).")]
     glrun = next((r for r in rows if r.method == "glrun"), None)
     L += [""] + reference_section(project, list(reference_pairs), glrun, res_n, res_e)
-    if temporal_rows:
-        stream, restart = next(((a, b) for a, b in reference_pairs if a.label == TEMPORAL_MODEL),
-                               (None, None))
-        L += [""] + _temporal_ablation_section(stream, restart, list(temporal_rows), res_n)
+    if temporal:
+        L += [""] + _temporal_ablation_section(*temporal)
     L += ["", "## Training runs", "",
           ("| run (`training-logs/`) | arch | loss | ablation | epochs | steps | crop x batch "
            "| hours (shared CPU) | best val L1 (epoch) |"),
@@ -753,15 +761,19 @@ def report_cmd(project, test, edge, backend, out, figures, refresh, extra_models
                            backend) for loss, d in LOSS_RUNS.items()
                  if (project.runs / d / "best.safetensors").is_file()]
     reference_pairs = [(r, restarted_row(r)) for r in rows if r.reference is not None]
-    temporal_rows = temporal_ablation_rows(project)
     code = code_hash()
     res_n, res_e, fresh = {}, {}, False
     for row in rows + [p[1] for p in reference_pairs] + ablation_rows + loss_rows:
         res_n[row.label], new_n = evaluate_row(project, row, test, code, refresh)
         res_e[row.label], new_e = evaluate_row(project, row, edge, code, refresh)
         fresh = fresh or new_n or new_e
-    for row in temporal_rows:       # the torch reference streams slowly: one test set
-        res_n[row.label], _ = evaluate_row(project, row, test, code, refresh)
+    temporal = None
+    whole = next((p for p in reference_pairs if p[0].label == TEMPORAL_MODEL), None)
+    if whole:
+        t_rows = list(whole) + temporal_ablation_rows(project)
+        temporal = (t_rows, {r.label: evaluate_row(project, r, test, code, refresh,
+                                                   max_frames=TEMPORAL_FRAMES)[0]
+                             for r in t_rows})
     for f in prune_cache(project, code):
         click.echo(f"removed {project.relative(f)} (evaluated by code that is no longer current)",
                    err=True)
@@ -771,7 +783,7 @@ def report_cmd(project, test, edge, backend, out, figures, refresh, extra_models
     text = write_report(out, project, rows, ablation_rows, loss_rows, res_n, res_e, test, edge,
                         backend, figures, report_command(test, edge, figures, backend,
                                                          extra_models), reference_pairs,
-                        temporal_rows)
+                        temporal)
     click.echo(text)
 
 
