@@ -34,6 +34,11 @@ from giga_tof_cl.runtime import Runtime, get_runtime
 
 def check_network_iq(iq) -> np.ndarray:
     """(2, H, W) or (F, 2, H, W) finite float -> float32 (F, 2, H, W); InputError otherwise."""
+    return check_network_values(check_network_shape(iq))
+
+
+def check_network_shape(iq) -> np.ndarray:
+    """check_network_iq's rank, shape and dtype part -> C-contiguous float32 (F, 2, H, W)."""
     a = np.asarray(iq)
     if a.dtype.kind != "f":
         raise InputError(f"network-space I/Q must be a float array, got dtype {a.dtype}")
@@ -43,15 +48,22 @@ def check_network_iq(iq) -> np.ndarray:
     if a.shape[-1] < 1 or a.shape[-2] < 1 or (a.ndim == 4 and a.shape[0] < 1):
         raise InputError(f"network-space I/Q has an empty dimension: shape {a.shape}")
     a = np.ascontiguousarray(a, dtype=np.float32)
+    return a if a.ndim == 4 else a[None]
+
+
+def check_network_values(a: np.ndarray) -> np.ndarray:
+    """check_network_iq's value part: float32 `a` itself, else InputError for non-finite
+    values or values beyond MAX_NETWORK_IQ (where the network would overflow float32). Per
+    frame it costs two passes without temporaries (a NaN fails both comparisons)."""
+    low, high = float(a.min()), float(a.max())
+    if -MAX_NETWORK_IQ <= low and high <= MAX_NETWORK_IQ:
+        return a
     if not np.all(np.isfinite(a)):
         bad = int(np.count_nonzero(~np.isfinite(a)))
         raise InputError(f"network-space I/Q has {bad} non-finite values (NaN/Inf); "
                          f"replace them or use Engine.denoise, which masks them")
-    peak = float(np.max(np.abs(a)))
-    if peak > MAX_NETWORK_IQ:      # modelfile.MAX_NETWORK_IQ: where float32 overflows
-        raise InputError(f"network-space I/Q reaches {peak:.3g}, beyond the engine's range "
-                         f"of +-{MAX_NETWORK_IQ:g} (the network would overflow float32)")
-    return a if a.ndim == 4 else a[None]
+    raise InputError(f"network-space I/Q reaches {max(-low, high):.3g}, beyond the engine's "
+                     f"range of +-{MAX_NETWORK_IQ:g} (the network would overflow float32)")
 
 
 def check_stream_shape(stream_shape, x: np.ndarray) -> None:
@@ -244,14 +256,23 @@ class Engine:
     def denoise_iq(self, iq) -> np.ndarray:
         """Network-space (2, H, W) or (F, 2, H, W) float32 -> the same shape."""
         single = np.ndim(iq) == 3
-        x = check_network_iq(iq)
+        x = check_network_shape(iq)
         f, _, h, w = x.shape
         if self.streaming:
             check_stream_shape(self._stream_shape, x)
         net = self._network(h, w)
+        # The first upload runs while the values are checked (a refused frame has written
+        # only the input buffer, which every frame overwrites); each result is copied
+        # straight into the returned array, and one wait covers every frequency.
+        events = [net.upload(x[0])]
+        check_network_values(x)
         out = np.empty_like(x)
         for k in range(f):
-            out[k] = net.run(x[k], stream=k)
+            if k:
+                events.append(net.upload(x[k]))
+            events.append(net.enqueue_frame(stream=k, out=out[k]))
+        events[-1].wait()          # the queue is in order: every frequency is done
+        del events
         if self.streaming:
             self._stream_shape = (f, h, w)
         return out[0] if single else out
@@ -311,7 +332,8 @@ class Engine:
             self._sensor = SensorChain(self.rt, freqs, h, w, self.input_space,
                                        self.depth_settings, self.calibration)
         chain, rt, q = self._sensor, self.rt, self.rt.queue
-        rt.cl.enqueue_copy(q, chain.iq, iq, is_blocking=False)
+        # held until the download: a dropped pyopencl copy event would wait for its copy
+        upload = rt.cl.enqueue_copy(q, chain.iq, iq, is_blocking=False)
         for launch in chain.before:
             launch.enqueue(q)
         for k in range(f):
@@ -320,6 +342,7 @@ class Engine:
         for launch in chain.after:
             launch.enqueue(q)
         den, d, conf, valid, amplitude = chain.download(f)
+        del upload
         if self.streaming:
             self._stream_shape = (f, h, w)
         return frame_result(den, d, conf, valid, amplitude, bad)

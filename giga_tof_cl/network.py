@@ -108,7 +108,11 @@ class Network:
         blk, pl = self._blk, self._pl
         self.input = pl(2, h, w)                      # network-space (2, h, w) upload
         self.output = pl(2, h, w)                     # cropped result, downloaded
-        x0 = pl(2, H, W)                              # padded input: the GLR's anchor
+        # At sizes that need no padding (multiples of 8) there is no pad or crop kernel:
+        # the padded input (the GLR's anchor x0) is the input buffer, and the GLR writes
+        # the output buffer.
+        unpadded = (H, W) == (h, w)
+        x0 = self.input if unpadded else pl(2, H, W)
         (h1, w1), (h2, w2), (h3, w3) = sizes[1], sizes[2], sizes[3]
         # e0 (full resolution) is never written: e0.1 writes only its pool p0 (nothing
         # else reads e0), so the padded input (2 channels in one 16-channel block) has
@@ -128,14 +132,15 @@ class Network:
         g_rows = pl(heads, h1, W)
         up2_x, up2_y = self._table(ops.up_matrix(w1, 2)), self._table(ops.up_matrix(h1, 2))
         g_up = (up2_y, h1)
-        glr_out = pl(2, H, W)
+        glr_out = self.output if unpadded else pl(2, H, W)
+        crop = [] if unpadded else [ops.crop_pl(rt, glr_out, self.output, 2, H, W, h, w)]
 
         conv = self._conv
         # pooling fused into e0.1 / e1.1 / e2.1 (layers.Conv.pool); e0 itself is read by
         # nothing else, so e0.1 writes only its pool p0
         encoder = [
             ops.pad_edge_pl_to_blk(rt, self.input, xb, 2, h, w, H, W),
-            ops.pad_edge_pl(rt, self.input, x0, 2, h, w, H, W),
+            *([] if unpadded else [ops.pad_edge_pl(rt, self.input, x0, 2, h, w, H, W)]),
             conv("e0.0", xb, None, e0a), conv("e0.1", e0a, None, e0, pooled=p0),
             conv("e1.0", p0, None, e1a), conv("e1.1", e1a, None, e1, pooled=p1),
             conv("e2.0", p1, None, e2a), conv("e2.1", e2a, None, e2, pooled=p2),
@@ -179,7 +184,6 @@ class Network:
                 self._owned.append(band_scratch)
             glr += ops.paper_glr(rt, x0, weights, degree, lambda0, t["glr.lam"], glr_out, H, W,
                                  c["inner_iterations"], c["lambda_max"], scratch, band_scratch)
-            crop = ops.crop_pl(rt, glr_out, self.output, 2, H, W, h, w)
         else:
             stencil = pl(18, H, W)
             if self.giga:
@@ -210,7 +214,6 @@ class Network:
                                                  bias_offset=0, temporal=temporal))
                     src = dst
                 return seq
-            crop = ops.crop_pl(rt, glr_out, self.output, 2, H, W, h, w)
             if self.temporal:
                 # the target (the warped previous output - bias) and tau: temporal_inputs,
                 # per stream
@@ -219,9 +222,9 @@ class Network:
                 self.temporal_term = temporal
                 # tg: the last two heads
                 self.temporal_rows = (g_rows, g_up, heads - 2, bias)
-                self.glr_temporal = [*glr, *iterations(temporal), crop]
+                self.glr_temporal = [*glr, *iterations(temporal), *crop]
             glr += iterations()
-        glr.append(crop)
+        glr += crop
         self.glr = glr
         self._single = encoder + decoder + glr
 
@@ -363,14 +366,31 @@ class Network:
         return s["chains"][key]
 
     # -- frames --------------------------------------------------------------------------
-    def _enqueue(self, launches, iq):
-        q = self.rt.queue
-        self.rt.cl.enqueue_copy(q, self.input, np.ascontiguousarray(iq, np.float32))
-        for launch in launches:
-            launch.enqueue(q)
+    def upload(self, iq: np.ndarray):
+        """Enqueue the upload of a (2, h, w) frame without waiting; -> its event, to be held
+        until the frame's download (pyopencl keeps the host array alive until the copy is
+        done, and a dropped event waits for it)."""
+        return self.rt.cl.enqueue_copy(self.rt.queue, self.input,
+                                       np.ascontiguousarray(iq, np.float32), is_blocking=False)
 
-    def _download(self):
+    def _enqueue(self, launches, iq):
+        """Upload iq, then enqueue `launches` behind it; -> the upload's event."""
+        upload = self.upload(iq)
+        for launch in launches:
+            launch.enqueue(self.rt.queue)
+        return upload
+
+    def _download(self) -> np.ndarray:
         return self.rt.download(self.output, (2, self.h, self.w))
+
+    def enqueue_frame(self, stream=0, out=None):
+        """Enqueue the next frame of `stream` on the uploaded input and the copy of its result
+        into `out` ((2, h, w) float32, C-contiguous), nothing waited for; -> the copy's
+        event (wait for it, or for a later one: the queue is in order)."""
+        q = self.rt.queue
+        for launch in self._chain(stream):
+            launch.enqueue(q)
+        return self.rt.cl.enqueue_copy(q, out, self.output, is_blocking=False)
 
     def _chain(self, stream):
         """The launches of the next frame of `stream` (GIGA forms: marks it primed). The
@@ -384,8 +404,10 @@ class Network:
 
     def run(self, iq: np.ndarray, stream=0) -> np.ndarray:
         """Denoise one network-space (2, h, w) frame; GIGA forms continue stream `stream`."""
-        self._enqueue(self._chain(stream), iq)
-        return self._download()
+        upload = self._enqueue(self._chain(stream), iq)
+        out = self._download()
+        del upload          # done: the download waited behind it
+        return out
 
     def enqueue_device(self, src, src_offset: int, dst, dst_offset: int, stream=0) -> None:
         """Enqueue one frame that is already on the device: network-space (2, h, w) at byte
@@ -408,15 +430,19 @@ class Network:
         if not self.giga:
             return self.run(iq)
         s = self._stream("pair")
+        uploads = []
         if ref_out is not None:        # into the output slot, padded as a frame pads it
             if "load_v" not in s:
                 s["load_v"] = ops.pad_edge_pl(self.rt, self.input, s["v"], 2, self.h, self.w,
                                               self.H, self.W)
-            self._enqueue([s["load_v"]], ref_out)
+            uploads.append(self._enqueue([s["load_v"]], ref_out))
         if iq_ref is not None:
-            self._enqueue(s["ref"], iq_ref)
-        self._enqueue(self._stream_chain(s, iq_ref is None, ref_out is not None), iq)
-        return self._download()
+            uploads.append(self._enqueue(s["ref"], iq_ref))
+        uploads.append(self._enqueue(self._stream_chain(s, iq_ref is None, ref_out is not None),
+                                     iq))
+        out = self._download()
+        del uploads
+        return out
 
     def reset(self):
         for s in self._streams.values():

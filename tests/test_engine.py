@@ -145,6 +145,23 @@ def test_non_finite_network_input_is_input_error(rt, models):
         engine.denoise_iq(x)
 
 
+@pytest.mark.parametrize("bad_value", [np.nan, np.inf, 1e30])
+def test_rejected_frame_leaves_the_stream_as_it_was(rt, models, bad_value):
+    """The first frequency's upload starts before the values are checked: a frame refused
+    for its values (in its last frequency here) changes no stream, and the next frame's
+    output is the one it gives without the refused call."""
+    good = frames(3, 16, 24, f=2)
+    bad = good[1].copy()
+    bad[1, 0, 5, 7] = bad_value
+    with Engine(models["giga-tof"][1], device=rt) as engine:
+        expected = [engine.denoise_iq(x) for x in (good[0], good[2])]
+        engine.reset()
+        engine.denoise_iq(good[0])
+        with pytest.raises(InputError, match="non-finite|range"):
+            engine.denoise_iq(bad)
+        np.testing.assert_array_equal(engine.denoise_iq(good[2]), expected[1])
+
+
 def test_denoise_frame_masks_non_finite_pixels(rt, models):
     rng = np.random.default_rng(5)
     freqs = (40e6, 100e6 / 3.3, 100e6 / 1.7)
