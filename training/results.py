@@ -170,11 +170,13 @@ def restarted_row(row: Row) -> Row:
 
 # ----------------------------------------------------------------------------- cache keys
 def weights_hash(path) -> str:
-    """sha256 of a model file's tensors and architecture/ablation (not its provenance), so
-    shipping a run's best model with its metrics added keeps its cached evaluations."""
+    """sha256 of a model file's tensors, architecture, ablation and calibrated confidence
+    (which decides the coverage), not its provenance, so shipping a run's best model with
+    its metrics added keeps its cached evaluations."""
     tensors, meta = load_model(path)
     h = hashlib.sha256(json.dumps([meta["architecture"], meta.get("ablation"),
-                                   meta["input"], meta["constants"]], sort_keys=True).encode())
+                                   meta["input"], meta["constants"], meta.get("confidence")],
+                                  sort_keys=True).encode())
     for name in sorted(tensors):
         h.update(name.encode())
         h.update(tensors[name].tobytes())
