@@ -28,7 +28,7 @@ from giga_tof_cl import depth, tof, tof_ops
 from giga_tof_cl.errors import InputError
 from giga_tof_cl.io import Frame
 from giga_tof_cl.modelfile import DEFAULT_MODEL, MAX_NETWORK_IQ, load_model, resolve_model
-from giga_tof_cl.network import GIGA_ARCHITECTURES, TEMPORAL_ARCHITECTURES, Network
+from giga_tof_cl.network import GIGA_ARCHITECTURES, Network
 from giga_tof_cl.runtime import Runtime, get_runtime
 
 
@@ -289,9 +289,6 @@ class Engine:
         for name, a in given.items():
             if a is not None and a.shape != x.shape:
                 raise InputError(f"{name} shape {a.shape} differs from the frame's {x.shape}")
-        if ref_out is not None and self.architecture not in TEMPORAL_ARCHITECTURES:
-            raise InputError(f"a previous output is an input of giga-tof-st only, "
-                             f"not of {self.architecture}")
         ref, prev = given["reference"], given["previous output"]
         net = self._network(*x.shape[2:])
         out = np.empty_like(x)

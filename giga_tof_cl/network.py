@@ -427,6 +427,8 @@ class Network:
         if ref_out is not None and not self.temporal:
             raise InputError(f"a previous output is an input of giga-tof-st only, "
                              f"not of {self.architecture}")
+        if ref_out is not None and iq_ref is None:     # as the torch reference refuses it
+            raise InputError("a previous output needs its reference frame (iq_ref)")
         if not self.giga:
             return self.run(iq)
         s = self._stream("pair")

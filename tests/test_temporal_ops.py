@@ -274,6 +274,8 @@ def test_previous_output_is_checked(rt, st_model, models):
             engine.denoise_pair(x, x, x[:, :8])
         with pytest.raises(InputError, match="non-finite"):
             engine.denoise_pair(x, x, np.full_like(x, np.nan))
+        with pytest.raises(InputError, match="needs its reference frame"):
+            engine.denoise_pair(x, None, x)
     with Engine(models["giga-tof"].path, device=rt) as engine, \
             pytest.raises(InputError, match="giga-tof-st only"):
         engine.denoise_pair(x, x, x)
