@@ -15,7 +15,9 @@ import click
 from giga_tof_train.evaluation import (
     BACKENDS,
     BASELINE_METHODS,
+    DEFAULT_MODELS,
     DEFAULT_REFERENCE,
+    GIGA_METHODS,
     METHODS,
     REFERENCES,
 )
@@ -119,7 +121,7 @@ def synth_dataset(out, scenes, paths, frames, test_scenes, size, preset, seed, j
 @click.option("--method", "-m", "methods", multiple=True, type=click.Choice(METHODS),
               help=f"Repeatable [{' and '.join(BASELINE_METHODS)}].")
 @click.option("--model", default=None, help="Model name or file for the model methods "
-              "[glrun-dvtof / giga-tof-dvtof / giga-tof-paper-dvtof].")
+              f"[{' / '.join(DEFAULT_MODELS.values())}].")
 @click.option("--device", default=None, help="OpenCL device (see `giga-tof devices`); not "
               "with --backend torch (the CPU).")
 @click.option("--backend", type=click.Choice(BACKENDS), default="opencl", show_default=True)
@@ -136,10 +138,10 @@ def synth_dataset(out, scenes, paths, frames, test_scenes, size, preset, seed, j
               help="Validity threshold of the models' depth confidence [the model's calibrated one].")
 @click.option("--reference", type=click.Choice(REFERENCES), default=DEFAULT_REFERENCE,
               show_default=True,
-              help="The reference frame of the GIGA methods (giga-tof, giga-tof-paper): the "
+              help=f"The reference frame of the GIGA methods ({', '.join(GIGA_METHODS)}): the "
                    "previous frame (streaming), or the frame itself (the stream restarted "
-                   "before every frame). glrun and the baselines use no reference and are "
-                   "unaffected.")
+                   "before every frame; giga-tof-st then has no previous output). glrun and "
+                   "the baselines use no reference and are unaffected.")
 @sensor_options("for frames that store none (checked against those that do)")
 def evaluate(data, methods, model, device, backend, json_path, figures, max_frames, unwrap,
              min_confidence, reference, sensor, frequencies):
