@@ -15,6 +15,8 @@ from dataclasses import asdict, dataclass, field, replace
 from importlib import resources
 from pathlib import Path
 
+import numpy as np
+
 from giga_tof_cl import tof
 from giga_tof_cl.errors import InputError
 
@@ -84,6 +86,18 @@ def decode_range(freqs, max_range=None) -> float:
     """The range a frame of frequencies `freqs` is decoded within: `max_range` (a
     sensor's), else default_max_range."""
     return float(max_range) if max_range else default_max_range(freqs)
+
+
+def unwrap_iq(iq, freqs, max_range=None):
+    """Per-pixel depth of sensor I/Q (F, 2, H, W): (depth, confidence, valid) of
+    tof.unwrap, within decode_range(freqs, max_range)."""
+    phases, amplitudes = [], []
+    for k, f in enumerate(freqs):
+        phase, _, amp = tof.iq_to_phase_depth_amplitude(iq[k, 0], iq[k, 1], f)
+        phases.append(phase)
+        amplitudes.append(amp)
+    return tof.unwrap(np.stack(phases), np.stack(amplitudes), freqs,
+                      decode_range(freqs, max_range))
 
 
 def denoise_within_range(engine, frame, max_range=None):

@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from giga_tof_cl import sensors, tof
+from giga_tof_cl import sensors
 from giga_tof_cl.errors import InputError
 
 PARAMS_FILE = Path(__file__).with_name("bilateral_params.json")
@@ -38,13 +38,7 @@ MIN_KEPT_SHARE = 0.97
 def unwrap_iq(iq, freqs, max_range=None):
     """(depth, confidence, valid) of sensor I/Q (F, 2, H, W), decoded within
     sensors.decode_range(freqs, max_range)."""
-    phases, amplitudes = [], []
-    for k, f in enumerate(freqs):
-        phase, _, amp = tof.iq_to_phase_depth_amplitude(iq[k, 0], iq[k, 1], f)
-        phases.append(phase)
-        amplitudes.append(amp)
-    return tof.unwrap(np.stack(phases), np.stack(amplitudes), freqs,
-                      sensors.decode_range(freqs, max_range))
+    return sensors.unwrap_iq(iq, freqs, max_range)
 
 
 def noisy_depth(iq, freqs):

@@ -245,6 +245,40 @@ def load_sequence(seq_dir, input_space=RELEASE_INPUT, cache=True) -> Sequence:
     return seq
 
 
+def load_pairs_sequence(folder, input_space=RELEASE_INPUT, frequencies_hz=None,
+                        max_range=None) -> Sequence:
+    """One pairs folder (giga_tof_cl.groundtruth: noisy/ and gt/, the user's own captures)
+    as a network-space Sequence; `frequencies_hz` for frames that store none."""
+    from giga_tof_cl import groundtruth
+
+    folder = Path(folder)
+    frames = [groundtruth.read_pair(n, g, frequencies_hz, max_range)
+              for n, g in groundtruth.pair_files(folder)]
+    shapes = {f.iq.shape for f in frames}
+    if len(shapes) > 1:
+        raise InputError(f"{folder}: frames of different shapes {sorted(shapes)}; one pairs "
+                         f"folder is one sequence of one size")
+    n_freq = frames[0].iq.shape[0]
+    gt = np.stack([[np.stack([f.channels[f"gt.f{k}.I"], f.channels[f"gt.f{k}.Q"]])
+                    for k in range(n_freq)] for f in frames])
+    return sequence_from_sensor(folder.name, np.stack([f.iq for f in frames]), gt,
+                                np.stack([f.channels["gt.depth"] for f in frames]),
+                                np.stack([f.channels["gt.valid"] for f in frames]),
+                                input_space, frames[0].frequencies_hz)
+
+
+def load_training_data(data_dir, cache=True, frequencies_hz=None, max_range=None) -> list:
+    """The Sequences of DATA: the pairs folders in it (the user's captures, read afresh
+    each run), else its generated sequences (sequence_dirs, cached as load_sequence)."""
+    from giga_tof_cl import groundtruth
+
+    pairs = groundtruth.pairs_folders(data_dir)
+    if pairs:
+        return [load_pairs_sequence(p, frequencies_hz=frequencies_hz, max_range=max_range)
+                for p in pairs]
+    return [load_sequence(d, cache=cache) for d in sequence_dirs(data_dir)]
+
+
 def _manifest_frequencies(seq_dir):
     freqs = json.loads((Path(seq_dir) / "manifest.json").read_text()).get("frequencies_hz")
     return None if freqs is None else tuple(float(f) for f in freqs)
@@ -256,6 +290,8 @@ def data_spec(data_dir, sequences) -> dict:
             "frames": int(sum(s.noisy.shape[0] for s in sequences)),
             "frequencies": int(sequences[0].noisy.shape[1]),
             "size": [int(sequences[0].noisy.shape[-1]), int(sequences[0].noisy.shape[-2])]}
+    if sequences[0].frequencies_hz is not None:
+        spec["frequencies_hz"] = list(sequences[0].frequencies_hz)
     try:
         manifest = json.loads((sequence_dirs(data_dir)[0] / "manifest.json").read_text())
         for key in ("preset", "frequencies_hz", "generator_version", "noise", "edge_noise"):
@@ -795,13 +831,13 @@ def _distributed_setup():
 
 
 def train(data_dir, out_dir, cfg: TrainConfig, *, resume=False, command=None, progress=True,
-          cache=True):
-    """Load DATA (a split folder of generated sequences), train, return the log records."""
+          cache=True, frequencies_hz=None, max_range=None):
+    """Load DATA (a split folder of generated sequences, or pairs folders of the user's own
+    captures: load_training_data), train, return the log records."""
     cfg.check()
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
-    dirs = sequence_dirs(data_dir)
-    sequences = [load_sequence(d, cache=cache) for d in dirs]
+    sequences = load_training_data(data_dir, cache, frequencies_hz, max_range)
     trainer = Trainer(cfg, sequences, out_dir, data_info=data_spec(data_dir, sequences),
                       command=command, resume=resume)
     try:

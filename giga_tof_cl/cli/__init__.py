@@ -29,6 +29,7 @@ COMMANDS = {
     "profile": "giga_tof_cl.cli.profile:profile",
     "tune": "giga_tof_cl.cli.tune:tune",
     "sample": "giga_tof_cl.cli.sample:sample",
+    "make-gt": "giga_tof_cl.cli.make_gt:make_gt",
     "train": "giga_tof_train.cli.train:train",
     "synth": "giga_tof_train.cli.data:synth",
     "synth-dataset": "giga_tof_train.cli.data:synth_dataset",

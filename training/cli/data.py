@@ -44,8 +44,12 @@ def _report(line):
 @click.option("--seed", type=int, default=0, show_default=True, help="Scene, path and noise seed.")
 @click.option("--scene", type=click.Choice(["room", "plane", "sphere"]), default="room", show_default=True)
 @click.option("--edge-noise", is_flag=True, help="Add mixed and flying pixels at depth edges.")
+@click.option("--static", is_flag=True,
+              help="Hold the camera still: every frame sees the first view with noise of its "
+                   "own (a static capture, as `make-gt` averages).")
 @click.option("--overwrite", is_flag=True, help="Replace OUT if it exists and is not empty.")
-def synth(out, frames, size, preset, sensor, frequencies, seed, scene, edge_noise, overwrite):
+def synth(out, frames, size, preset, sensor, frequencies, seed, scene, edge_noise, static,
+          overwrite):
     """Write one synthetic ToF sequence: OUT/frame_*.exr + OUT/manifest.json. With --sensor
     it renders that sensor: its frequencies, phase steps, size, intrinsics, noise and range
     (ground truth beyond the range is invalid).
@@ -70,7 +74,7 @@ def synth(out, frames, size, preset, sensor, frequencies, seed, scene, edge_nois
     width, height = dataset.parse_size(size) if size else (None, None)
     spec = dataset.SequenceSpec(preset=preset, width=width, height=height, frames=frames,
                                 seed=seed, scene=scene, edge_noise=edge_noise, noise=noise,
-                                sensor=profile).resolved()
+                                sensor=profile, static=static).resolved()
     dataset.check_output_folder(out, overwrite)
     start = time.perf_counter()
     with progress_bar(frames, "synth") as bar:
@@ -151,7 +155,8 @@ def evaluate(data, methods, model, device, backend, json_path, figures, max_fram
     (|error| > 0.3 m), MAE@95 (the 95 % of pixels the method trusts most; '-' when it keeps
     fewer), MAE_valid / RMSE_valid (the pixels it keeps), pooled over all frames; the JSON
     rows add TEPE by ground-truth motion (thirds of the pixels by |flow|).
-    DATA: a sequence folder or a split folder (e.g. DATA/test). ms/frame is the median
+    DATA: a sequence folder or a split folder (e.g. DATA/test), or your own captures as
+    pairs folders (noisy/ and gt/, docs/DATA.md: no flow, so no TEPE). ms/frame is the median
     time per frame of the method alone (no file reading). `--reference self` against the
     default `previous` measures what the previous frame contributes to the GIGA methods.
 
@@ -165,7 +170,8 @@ def evaluate(data, methods, model, device, backend, json_path, figures, max_fram
         require_training_extra("eval --figures", "matplotlib")
     profile = resolve_sensor(sensor, frequencies)
     sequences = evaluation.read_sequences(
-        data, max_frames, None if profile is None else profile.frequencies_hz)
+        data, max_frames, None if profile is None else profile.frequencies_hz,
+        None if profile is None else profile.max_range_m)
     options = evaluation.engine_options(unwrap=unwrap, min_confidence=min_confidence)
     chosen = evaluation.open_methods(methods, model, device, backend, options, reference,
                                      None if profile is None else profile.max_range_m)

@@ -12,6 +12,7 @@ import sys
 import click
 
 from giga_tof_cl.cli import require_torch
+from giga_tof_cl.cli.options import resolve_sensor, sensor_options
 from giga_tof_cl.layers import ARCHITECTURES
 
 
@@ -57,14 +58,18 @@ from giga_tof_cl.layers import ARCHITECTURES
 @click.option("--no-progress", is_flag=True, help="No progress bar.")
 @click.option("--no-cache", is_flag=True,
               help="Do not keep network-space arrays in SEQ/.train-cache/ (decode EXRs each time).")
+@sensor_options("for pairs-folder frames that store none")
 def train(data, arch, ablation, loss, phase_weight, edge_weight, init, select, out_dir, epochs,
           steps_per_epoch, resume, crop, batch, time_step, seed, lr, val_frames, threads,
-          checkpoint_every, no_progress, no_cache):
-    """Train a model on DATA (a split folder of `giga-tof synth-dataset`, or its root).
+          checkpoint_every, no_progress, no_cache, sensor, frequencies):
+    """Train a model on DATA: a split folder of `giga-tof synth-dataset` (or its root), or
+    your own captures as pairs folders (noisy/ and gt/, docs/DATA.md; `giga-tof make-gt`
+    makes ground truth), e.g. to fine-tune with --init.
 
     Example: giga-tof train data/dvtof --arch giga-tof --out runs/giga-tof-dvtof --epochs 20
     """
     require_torch("training")
+    profile = resolve_sensor(sensor, frequencies)
     from giga_tof_train.trainer import TrainConfig
     from giga_tof_train.trainer import train as run_training
 
@@ -77,7 +82,9 @@ def train(data, arch, ablation, loss, phase_weight, edge_weight, init, select, o
                       checkpoint_every_s=checkpoint_every, threads=threads)
     command = "giga-tof " + " ".join(shlex.quote(a) for a in sys.argv[1:])
     records = run_training(data, out_dir, cfg, resume=resume, command=command,
-                           progress=not (no_progress or is_quiet()), cache=not no_cache)
+                           progress=not (no_progress or is_quiet()), cache=not no_cache,
+                           frequencies_hz=None if profile is None else profile.frequencies_hz,
+                           max_range=None if profile is None else profile.max_range_m)
     vals = [r for r in records if r["type"] == "val"]
     if vals:
         best = min(vals, key=lambda r: r[select])

@@ -82,6 +82,7 @@ class SequenceSpec:
     # a giga_tof_cl.sensors.SensorProfile rendered instead of the preset: its frequencies,
     # phase steps, size (unless given), intrinsics (scaled to the size) and range
     sensor: object = None
+    static: bool = False    # the camera holds the first pose: a static capture (make-gt)
 
     def resolved(self) -> SequenceSpec:
         p = self.sensor_preset()
@@ -158,8 +159,10 @@ def _seed_rng(*keys):
 
 def camera_path(spec: SequenceSpec, scene) -> np.ndarray:
     if spec.scene == "room":
-        return camera.random_path(scene, spec.frames, spec.path_seed)
-    return camera.pan_path(spec.frames, spec.path_seed)
+        path = camera.random_path(scene, spec.frames, spec.path_seed)
+    else:
+        path = camera.pan_path(spec.frames, spec.path_seed)
+    return np.repeat(path[:1], spec.frames, axis=0) if spec.static else path
 
 
 def manifest_for(spec: SequenceSpec, intrinsics, poses, edge_noise: bool) -> dict:
@@ -171,7 +174,7 @@ def manifest_for(spec: SequenceSpec, intrinsics, poses, edge_noise: bool) -> dic
         "phase_steps": p.phase_steps, "width": spec.width, "height": spec.height,
         "intrinsics": intrinsics.as_dict(), "fps": camera.FPS,
         "noise": spec.noise.as_dict(), "edge_noise": spec.edge.as_dict() if edge_noise else None,
-        "seed": spec.seed, "scene": spec.scene, "scene_seed": spec.scene_seed,
+        "seed": spec.seed, "scene": spec.scene, "static": spec.static, "scene_seed": spec.scene_seed,
         "path_seed": spec.path_seed, "pose_convention": "camera-to-world 4x4, OpenCV camera axes",
         "frames": [{"file": frame_name(t), "pose": np.round(pose, 9).tolist()}
                    for t, pose in enumerate(poses)],
