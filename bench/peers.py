@@ -142,14 +142,25 @@ def export_onnx(model: str, path: Path, h: int, w: int) -> str | None:
     module = load_model(resolve_model(model))
     x = torch.zeros(1, 2, h, w)
     glrun = module.architecture == "glrun"
+    one_hot = torch.nn.functional.one_hot
+
+    def one_hot_exportable(index, n=-1):
+        # The mapped graph's self-loop is one_hot of a 0-d index; its ONNX OneHot node is
+        # refused by onnxruntime (indices of rank 0): the same values through a 1-d index.
+        if index.dim() == 0:
+            return one_hot(index.reshape(1), n).reshape(-1)
+        return one_hot(index, n)
     try:
         with warnings.catch_warnings():       # the tracer's notes on Python control flow
             warnings.simplefilter("ignore")
+            torch.nn.functional.one_hot = one_hot_exportable
             torch.onnx.export(module, (x,) if glrun else (x, x), str(path),
                               input_names=["x"] if glrun else ["x", "x_ref"],
                               output_names=["y"], opset_version=OPSET, dynamo=False)
     except Exception as e:  # noqa: BLE001  (the exporter raises many types: recorded)
         return f"{type(e).__name__}: {str(e).strip().splitlines()[0]}"
+    finally:
+        torch.nn.functional.one_hot = one_hot
     return None
 
 
