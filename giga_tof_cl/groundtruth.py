@@ -78,6 +78,16 @@ def moved_share(iq: np.ndarray) -> float:
     return float(np.count_nonzero(moved.any(axis=0) & lit.all(axis=0)) / max(lit_pixels, 1))
 
 
+def check_alike(frame: io.Frame, other: io.Frame, where: str, other_name: str) -> None:
+    """InputError unless `frame` has the I/Q shape and frequencies of `other`."""
+    if frame.iq.shape != other.iq.shape:
+        raise InputError(f"{where} has I/Q of shape {frame.iq.shape}, but {other_name} "
+                         f"{other.iq.shape}")
+    if frame.frequencies_hz != other.frequencies_hz:
+        raise InputError(f"{where} has frequencies {frame.frequencies_hz}, but {other_name} "
+                         f"{other.frequencies_hz}")
+
+
 def make_ground_truth(frames, max_range=None, clip: float = CLIP_SIGMAS,
                       where: str = "capture") -> io.Frame:
     """A ground-truth Frame (I/Q; channels gt.depth, gt.valid, gt.frames) from the Frames
@@ -89,12 +99,7 @@ def make_ground_truth(frames, max_range=None, clip: float = CLIP_SIGMAS,
                          f"{MIN_FRAMES} frames of a static capture (16 or more pay)")
     first = frames[0]
     for n, f in enumerate(frames[1:], 1):
-        if f.iq.shape != first.iq.shape:
-            raise InputError(f"{where}: frame {n} has I/Q of shape {f.iq.shape}, frame 0 "
-                             f"{first.iq.shape}; one capture has one size")
-        if f.frequencies_hz != first.frequencies_hz:
-            raise InputError(f"{where}: frame {n} has frequencies {f.frequencies_hz}, frame 0 "
-                             f"{first.frequencies_hz}")
+        check_alike(f, first, f"{where}: frame {n}", "frame 0")
     stack = np.stack([f.iq for f in frames])
     if not np.all(np.isfinite(stack)):
         raise InputError(f"{where}: the frames hold non-finite I/Q values (NaN/Inf)")
@@ -171,12 +176,7 @@ def read_pair(noisy_path, gt_path, frequencies_hz=None, max_range=None) -> io.Fr
     noisy = io.read_frame(noisy_path, frequencies_hz)
     gt = io.read_frame(gt_path, frequencies_hz if frequencies_hz is not None
                        else noisy.frequencies_hz)
-    if gt.iq.shape != noisy.iq.shape:
-        raise InputError(f"{gt_path}: ground truth of shape {gt.iq.shape}, but {noisy_path} "
-                         f"has {noisy.iq.shape}")
-    if gt.frequencies_hz != noisy.frequencies_hz:
-        raise InputError(f"{gt_path}: frequencies {gt.frequencies_hz}, but {noisy_path} has "
-                         f"{noisy.frequencies_hz}")
+    check_alike(gt, noisy, f"{gt_path}: the ground truth", str(noisy_path))
     if "gt.depth" in gt.channels:
         depth = np.asarray(gt.channels["gt.depth"], np.float32)
         valid = np.asarray(gt.channels.get("gt.valid", depth > 0), np.float32) > 0.5

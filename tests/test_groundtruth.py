@@ -77,6 +77,10 @@ def test_a_moving_capture_and_too_few_frames_are_refused(capture):
     assert groundtruth.moved_share(np.stack([f.iq for f in _frames(capture / "static")])) < 0.01
     with pytest.raises(InputError, match="at least 2 frames"):
         groundtruth.make_ground_truth(_frames(capture / "static", 1))
+    frames = _frames(capture / "static", 3)
+    frames[2] = io.Frame(frames[2].iq[:, :, :8], frames[2].frequencies_hz)
+    with pytest.raises(InputError, match="frame 2 has I/Q of shape"):
+        groundtruth.make_ground_truth(frames)
 
 
 def test_make_gt_command_and_its_refusals(capture, tmp_path):
@@ -142,7 +146,7 @@ def test_pairs_folder_layout_and_its_refusals(pairs, tmp_path):
     small.mkdir()
     frame = io.read_frame(pairs / "gt" / "desk.exr")
     io.write_frame(small / "g.exr", io.Frame(frame.iq[:, :, :8, :8], frame.frequencies_hz))
-    with pytest.raises(InputError, match="ground truth of shape"):
+    with pytest.raises(InputError, match="the ground truth has I/Q of shape"):
         groundtruth.read_pair(files[0][0], small / "g.exr")
     half = tmp_path / "half"
     shutil.copytree(pairs / "noisy", half / "noisy")
