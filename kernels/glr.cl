@@ -23,6 +23,9 @@ typedef int8 intv;
 #define convert_intv convert_int8
 #define convert_floatv convert_float8
 #define LANE_X ((floatv)(0.0f, 1.0f, 2.0f, 3.0f, 4.0f, 5.0f, 6.0f, 7.0f))
+/* p[i] for each lane's index i (lane by lane: no type punning through private arrays) */
+#define GATHER(p, i) ((floatv)((p)[(i).s0], (p)[(i).s1], (p)[(i).s2], (p)[(i).s3], \
+                               (p)[(i).s4], (p)[(i).s5], (p)[(i).s6], (p)[(i).s7]))
 /* the pixel row shifted by one: value at x - 1 (`l` enters at lane 0), at x + 1 (`r` at lane 7) */
 #define FROM_LEFT(l, v) ((floatv)((l), (v).s0123, (v).s456))
 #define FROM_RIGHT(v, r) ((floatv)((v).s1234, (v).s567, (r)))
@@ -32,6 +35,7 @@ typedef int intv;
 #define convert_intv convert_int
 #define convert_floatv convert_float
 #define LANE_X 0.0f
+#define GATHER(p, i) ((p)[i])
 #define FROM_LEFT(l, v) (l)
 #define FROM_RIGHT(v, r) (r)
 #else
@@ -338,8 +342,8 @@ __kernel void fuse_release(__global const float *restrict G,        /* [20][H][W
  * with align_corners=True and padding "border"): x = clamp(px + Fx), x0 = floor(x),
  * lx = x - x0, x1 = min(x0 + 1, W - 1) (likewise y), and
  *     r = (1 - ly) ((1 - lx) v[y0, x0] + lx v[y0, x1]) + ly ((1 - lx) v[y1, x0] + lx v[y1, x1]).
- * The four corners are gathered per lane (a pixel's neighbours are anywhere); the rest runs
- * on the vector. Work-item (x / VW, y). */
+ * The four corners are gathered lane by lane (GATHER: a pixel's neighbours are anywhere); the
+ * rest runs on the vector. Work-item (x / VW, y). */
 __kernel void temporal_inputs(__global const float *restrict v,        /* [2][H][W] */
                               __global const float *restrict conf,     /* [3][H][W]: up8 of conf, Fx, Fy */
                               __global const float *restrict G,        /* [.][H][W]: up2 of the heads */
@@ -359,28 +363,19 @@ __kernel void temporal_inputs(__global const float *restrict v,        /* [2][H]
     sx = sx < 0.0f ? 0.0f : (sx > (float)(W - 1) ? (float)(W - 1) : sx);
     sy = sy < 0.0f ? 0.0f : (sy > (float)(H - 1) ? (float)(H - 1) : sy);
     /* non-negative after the clamp: truncation is floor */
-    const intv ix0 = convert_intv(sx), iy0 = convert_intv(sy);
-    const floatv lx = sx - convert_floatv(ix0), ly = sy - convert_floatv(iy0);
-    const intv ix1 = ix0 < W - 1 ? ix0 + 1 : ix0, iy1 = iy0 < H - 1 ? iy0 + 1 : iy0;
-    int i00[VW] __attribute__((aligned(4 * VW))), i01[VW] __attribute__((aligned(4 * VW)));
-    int i10[VW] __attribute__((aligned(4 * VW))), i11[VW] __attribute__((aligned(4 * VW)));
-    *(intv *)i00 = iy0 * W + ix0;
-    *(intv *)i01 = iy0 * W + ix1;
-    *(intv *)i10 = iy1 * W + ix0;
-    *(intv *)i11 = iy1 * W + ix1;
+    const floatv fx0 = convert_floatv(convert_intv(sx)), fy0 = convert_floatv(convert_intv(sy));
+    const floatv lx = sx - fx0, ly = sy - fy0;
+    /* the next column and row, clamped, chosen in float (Oclgrind gets ?: on int vectors
+     * wrong) */
+    const floatv fx1 = fx0 < (float)(W - 1) ? fx0 + 1.0f : fx0;
+    const floatv fy1 = fy0 < (float)(H - 1) ? fy0 + 1.0f : fy0;
+    const intv ix0 = convert_intv(fx0), iy0 = convert_intv(fy0);
+    const intv ix1 = convert_intv(fx1), iy1 = convert_intv(fy1);
+    const intv i00 = iy0 * W + ix0, i01 = iy0 * W + ix1, i10 = iy1 * W + ix0, i11 = iy1 * W + ix1;
     for (int c = 0; c < 2; ++c) {
         __global const float *vc = v + c * hw;
-        float v00[VW] __attribute__((aligned(4 * VW))), v01[VW] __attribute__((aligned(4 * VW)));
-        float v10[VW] __attribute__((aligned(4 * VW))), v11[VW] __attribute__((aligned(4 * VW)));
-        _Pragma("unroll")
-        for (int i = 0; i < VW; ++i) {
-            v00[i] = vc[i00[i]];
-            v01[i] = vc[i01[i]];
-            v10[i] = vc[i10[i]];
-            v11[i] = vc[i11[i]];
-        }
-        const floatv top = (1.0f - lx) * *(floatv *)v00 + lx * *(floatv *)v01;
-        const floatv bottom = (1.0f - lx) * *(floatv *)v10 + lx * *(floatv *)v11;
+        const floatv top = (1.0f - lx) * GATHER(vc, i00) + lx * GATHER(vc, i01);
+        const floatv bottom = (1.0f - lx) * GATHER(vc, i10) + lx * GATHER(vc, i11);
         V_OUT(t + c * hw + p) = ((1.0f - ly) * top + ly * bottom) - V(bias + c * hw + p);
     }
 }
