@@ -41,7 +41,7 @@ LAYERS = engine_convs("giga-tof")
 
 def variant_name(key) -> str:
     variant, nb, xt, group = key
-    return f"{variant} NB{nb} {'TX' if variant == ops.WINOGRAD else 'XT'}{xt} L{group}"
+    return f"{variant} NB{nb} {'XT' if variant == ops.DIRECT else 'TX'}{xt} L{group}"
 
 
 def timed(fn, calls):
@@ -159,8 +159,9 @@ def main():
     ap.add_argument("--calls", type=int, default=20)
     ap.add_argument("--layers", default=None, help="comma-separated layer names")
     ap.add_argument("--sweep", action="store_true")
-    ap.add_argument("--variants", default="direct,winograd",
-                    help="kernels to time: direct (conv.cl), winograd (winograd.cl, even sizes)")
+    ap.add_argument("--variants", default="direct,winograd,winograd4",
+                    help="kernels to time: direct (conv.cl), winograd / winograd4 (winograd.cl "
+                         "F(2x2, 3x3) / F(4x4, 3x3): sizes in multiples of 2 / 4)")
     ap.add_argument("--device", default=None)
     ap.add_argument("--out", default=str(RESULTS / "conv_gflops.json"))
     args = ap.parse_args()
@@ -175,21 +176,21 @@ def main():
         """(variant, tile or None for its default, work-group width): the direct default
         first (the reference of the ratios)."""
         found = [(ops.DIRECT, None, 16)]
-        winograd = ops.WINOGRAD in kinds and ops.winograd_fits(height, width)
-        if winograd:
-            found.append((ops.WINOGRAD, None, 16))
+        winograds = [v for v in ops.WINOGRAD_TILE_SIDE
+                     if v in kinds and ops.variant_fits(v, cin, height, width)]
+        found += [(v, None, 16) for v in winograds]
         if args.sweep:
             nblk = ops.blocks(cout)
             for nb in sorted({1, 2 if nblk % 2 == 0 else 1, 4 if nblk % 4 == 0 else 1}):
                 for xt in ((8, 10, 12, 16) if nb == 1 else (4, 5, 6, 8, 10) if nb == 2 else (3, 4, 5)):
                     if xt <= width:
                         found.append((ops.DIRECT, (nb, xt), 16))
-                for tx in ((4, 6, 8, 10) if nb == 1 else (3, 4, 5, 6, 8) if nb == 2 else (2, 3, 4)):
-                    if winograd and tx <= width // 2:
-                        found.append((ops.WINOGRAD, (nb, tx), 16))
+                for v in winograds:
+                    for tx in ((4, 6, 8, 10) if nb == 1 else (3, 4, 5, 6, 8) if nb == 2 else (2, 3, 4)):
+                        if tx <= width // ops.WINOGRAD_TILE_SIDE[v]:
+                            found.append((v, (nb, tx), 16))
             found += [(ops.DIRECT, None, 4), (ops.DIRECT, None, 64)]
-            if winograd:
-                found += [(ops.WINOGRAD, None, 4), (ops.WINOGRAD, None, 64)]
+            found += [(v, None, g) for v in winograds for g in (4, 64)]
         return found
 
     names = set(args.layers.split(",")) if args.layers else None

@@ -256,52 +256,85 @@ def _padded_cout(weight: np.ndarray, bias: np.ndarray, nb: int):
     return w, b
 
 
-# Winograd F(2x2, 3x3) filter transform (kernels/winograd.cl)
-WINOGRAD_G = np.array([[1, 0, 0], [0.5, 0.5, 0.5], [0.5, -0.5, 0.5], [0, 0, 1]])
+DIRECT, WINOGRAD, WINOGRAD4 = "direct", "winograd", "winograd4"
+# output tile side WM of the Winograd variants: F(2x2, 3x3) and F(4x4, 3x3) (winograd.cl)
+WINOGRAD_TILE_SIDE = {WINOGRAD: 2, WINOGRAD4: 4}
+# G of F(WM x WM, 3x3) (Lavin and Gray's points 0, +-1, +-2): U = G g G^T
+WINOGRAD_G = {
+    2: np.array([[1, 0, 0], [1 / 2, 1 / 2, 1 / 2], [1 / 2, -1 / 2, 1 / 2], [0, 0, 1]]),
+    4: np.array([[1 / 4, 0, 0], [-1 / 6, -1 / 6, -1 / 6], [-1 / 6, 1 / 6, -1 / 6],
+                 [1 / 24, 1 / 12, 1 / 6], [1 / 24, -1 / 12, 1 / 6], [0, 0, 1]]),
+}
 
 
-def winograd_weights(weight: np.ndarray, bias: np.ndarray, nb: int):
+def winograd_weights(weight: np.ndarray, bias: np.ndarray, nb: int, side: int = 2):
     """[Cout, Cin, 3, 3], [Cout] -> U = G g G^T (in float64, rounded once) in the layout of
-    winograd.cl, [Cout/(16 NB)][16 positions][Cin][16 NB], and the padded bias."""
+    winograd.cl, [Cout/(16 NB)][(side + 2)^2 positions][Cin][16 NB], and the padded bias."""
     w, b = _padded_cout(weight, bias, nb)
-    u = np.einsum("ij,ocjk,lk->ocil", WINOGRAD_G, w.astype(np.float64), WINOGRAD_G)
+    g = WINOGRAD_G[side]
+    u = np.einsum("ij,ocjk,lk->ocil", g, w.astype(np.float64), g)
     cin = weight.shape[1]
-    u = u.astype(np.float32).reshape(-1, 16 * nb, cin, 16).transpose(0, 3, 2, 1)
+    u = u.astype(np.float32).reshape(-1, 16 * nb, cin, (side + 2) ** 2).transpose(0, 3, 2, 1)
     return np.ascontiguousarray(u).reshape(-1), b
 
 
-DIRECT, WINOGRAD = "direct", "winograd"
+def winograd_fits(h: int | None, w: int, variant: str = WINOGRAD) -> bool:
+    """winograd.cl's WM x WM output tiles need a size in multiples of WM (h None: unknown,
+    so not)."""
+    side = WINOGRAD_TILE_SIDE[variant]
+    return h is not None and h > 0 and w > 0 and h % side == 0 and w % side == 0
 
 
-def winograd_fits(h: int | None, w: int) -> bool:
-    """winograd.cl's 2x2 output tiles need an even size (h None: unknown, so not)."""
-    return h is not None and h % 2 == 0 and w % 2 == 0 and h > 0 and w > 0
-
-
-def winograd_tile(cout: int, width: int) -> tuple[int, int]:
+def winograd_tile(cout: int, width: int, variant: str = WINOGRAD) -> tuple[int, int]:
     """(NB, TX) default tile of winograd.cl: NB x TX float16 accumulators per position, as
-    conv_tile's NB x XT: 2 x 16 channels x 5 tiles (10 pixels) when there are >= 2 output
-    blocks, else 1 x 16 x 10 tiles; the same at every width above it (5 divides every
-    level's tile count at 320x240; 8 was within noise of 5 where both divide)."""
+    conv_tile's NB x XT: 2 x 16 channels x 5 tiles when there are >= 2 output blocks, else
+    1 x 16 x 10 tiles; the same at every width above it (5 divides every level's tile count
+    at 320x240 for F(2x2) and at its half and quarter levels for F(4x4); 8 was within noise
+    of 5 where both divide)."""
     nb = 2 if blocks(cout) % 2 == 0 else 1
-    return nb, min(5 if nb == 2 else 10, max(width // 2, 1))
+    return nb, min(5 if nb == 2 else 10, max(width // WINOGRAD_TILE_SIDE[variant], 1))
+
+
+# F(4x4, 3x3)'s error grows with the input channels (its transforms' entries reach 8; the
+# sums run over the input channels): measured against float64 with validate's inputs at
+# 320x240, 3.1-4.5e-6 of max|y| at 2-16 input channels, 4.1-6.8e-6 at 32-64, 8.0-9.3e-6 at
+# 128 (d0.0) and 8.9-10.3e-6 at 96 (heads.0), against validate's 1e-5 per kernel; F(2x2) and
+# the direct kernel stay at 1-5e-7 and 2-16e-7. So F(4x4) only up to 64 input channels.
+WINOGRAD4_MAX_CIN = 64
+
+
+def variant_fits(variant: str, cin: int, h: int | None, w: int) -> bool:
+    """Whether `variant` can run a conv of cin input channels at h x w (direct: always)."""
+    if variant == DIRECT:
+        return True
+    if variant == WINOGRAD4 and cin > WINOGRAD4_MAX_CIN:
+        return False
+    return variant in WINOGRAD_TILE_SIDE and winograd_fits(h, w, variant)
 
 
 def default_variant(cin: int, cout: int, h: int | None, w: int, gpu: bool = False) -> str:
-    """The conv variant a layer gets without a tuned entry (giga_tof_cl.tuning): Winograd on
-    CPU devices for the convs of at least 32 input channels at an even size, direct
-    otherwise. Measured on the pip PoCL (bench/conv_gflops.py, 320x240, alternating, device
-    time of Winograd over direct): 0.58-0.80 for 32-128 input channels, 0.93-1.04 at 16-22
-    (e0.1, e1.0, heads.1, ref_graph.1), 2.5 at 2 (e0.0); docs/ENGINE.md. On GPUs untimed,
-    so the direct one."""
-    return WINOGRAD if not gpu and cin >= 32 and winograd_fits(h, w) else DIRECT
+    """The conv variant a layer gets without a tuned entry (giga_tof_cl.tuning), on CPU
+    devices: F(4x4, 3x3) for 16-64 input channels at sizes in multiples of 4, F(2x2, 3x3)
+    for the others of at least 32 input channels at even sizes, the direct kernel for the
+    rest. Measured on the pip PoCL (bench/conv_gflops.py, 320x240, alternating in one run,
+    median device time over the direct kernel's): F(4x4) 0.46-0.54 at 32-128 input
+    channels, 0.63-0.70 at 16-22 (e0.1, e1.0, heads.1), 2.1 at 2 (e0.0); F(2x2) 0.66-0.73
+    at 64-128, 0.80-0.88 at 16-32, 0.93-0.96 at 16-18; docs/ENGINE.md. On GPUs untimed, so
+    the direct one."""
+    if gpu:
+        return DIRECT
+    if cin >= 16 and variant_fits(WINOGRAD4, cin, h, w):
+        return WINOGRAD4
+    if cin >= 32 and variant_fits(WINOGRAD, cin, h, w):
+        return WINOGRAD
+    return DIRECT
 
 
 class ConvWeights:
     """A conv layer's weights on the device, in the layout its variant and tile want, and
     the tile's work-group size in tiles (CPU: ~16 tiles, PoCL pays per work-item; GPU: 128).
-    variant: DIRECT (conv.cl, tile (NB, XT)) or WINOGRAD (winograd.cl, tile (NB, TX), needs
-    `height` and an even size). Without a `tile`: the variant and tile `giga-tof tune`
+    variant: DIRECT (conv.cl, tile (NB, XT)), WINOGRAD or WINOGRAD4 (winograd.cl F(2x2, 3x3) or
+    F(4x4, 3x3), tile (NB, TX); they need `height` and a size in multiples of 2 or 4). Without a `tile`: the variant and tile `giga-tof tune`
     measured best for this conv on this device (giga_tof_cl.tuning), else default_variant
     with conv_tile's or winograd_tile's tile."""
 
@@ -319,14 +352,21 @@ class ConvWeights:
         else:
             self.variant = variant or (default_variant(self.cin, self.cout, height, width, gpu)
                                        if tile is None else DIRECT)
-            if self.variant == WINOGRAD:
-                if not winograd_fits(height, width):
-                    raise ValueError(f"the Winograd conv needs an even size, got {height}x{width}")
-                self.nb, self.xt = tile or winograd_tile(self.cout, width)
-            else:
+            if self.variant in WINOGRAD_TILE_SIDE:
+                if not variant_fits(self.variant, self.cin, height, width):
+                    raise ValueError(f"the {self.variant} conv needs a size in multiples of "
+                                     f"{WINOGRAD_TILE_SIDE[self.variant]} (and F(4x4) at most "
+                                     f"{WINOGRAD4_MAX_CIN} input channels), got {self.cin} "
+                                     f"channels at {height}x{width}")
+                self.nb, self.xt = tile or winograd_tile(self.cout, width, self.variant)
+            elif self.variant == DIRECT:
                 self.nb, self.xt = tile or conv_tile(self.cout, width, even, gpu)
-        make = winograd_weights if self.variant == WINOGRAD else conv_weights
-        w, b = make(weight, bias, self.nb)
+            else:
+                raise ValueError(f"unknown conv variant {self.variant!r}")
+        if self.variant == DIRECT:
+            w, b = conv_weights(weight, bias, self.nb)
+        else:
+            w, b = winograd_weights(weight, bias, self.nb, WINOGRAD_TILE_SIDE[self.variant])
         self.weight = rt.upload(w)
         self.bias = rt.upload(b)
 
@@ -345,36 +385,47 @@ def conv3x3(rt, a, b, weights: ConvWeights, out, cin_a: int, cin_b: int, h: int,
     winograd.cl (the same operation on the same layouts).
 
     Geometry (direct): (ceil(w / XT), h, blocks / NB) work-items, each XT pixels x 16 NB
-    channels (with pooled: rows 2y and 2y + 1, h / 2 work-items along y); Winograd:
-    (ceil(w / 2 / TX), h / 2, blocks / NB), each TX 2x2 tiles x 16 NB channels. Local size
-    about `group_tiles` tiles (default: the weights' choice per device), along x first
-    (the explicit choice matters on PoCL). The profiler's FLOPs are the direct conv's for
-    both (Winograd's GFLOP/s are direct-equivalent)."""
+    channels (with pooled: rows 2y and 2y + 1, h / 2 work-items along y); Winograd F(WM x
+    WM): (ceil(w / WM / TX), h / WM, blocks / NB), each TX WM x WM tiles x 16 NB channels;
+    each rounded up to the local size conv_group(group_tiles) (default: the weights' choice
+    per device; the explicit choice matters on PoCL). The profiler's FLOPs are the direct
+    conv's for all (Winograd's GFLOP/s are direct-equivalent)."""
     if cin_a + cin_b != weights.cin:
         raise ValueError(f"conv input channels {cin_a}+{cin_b} != weight's {weights.cin}")
     nb, xt = weights.nb, weights.xt
     pool = pooled is not None
-    winograd = weights.variant == WINOGRAD
-    if winograd and not winograd_fits(h, w):
-        raise ValueError(f"the Winograd conv needs an even size, got {h}x{w}")
-    if pool and (xt % 2 and not winograd or w % 2 or h % 2):
+    side = WINOGRAD_TILE_SIDE.get(weights.variant)
+    if side and not winograd_fits(h, w, weights.variant):
+        raise ValueError(f"the {weights.variant} conv needs a size in multiples of {side}, "
+                         f"got {h}x{w}")
+    if pool and (xt % 2 and not side or w % 2 or h % 2):
         raise ValueError(f"fused pooling needs even XT and size, got XT {xt} at {h}x{w}")
-    tiles = -(-w // (2 * xt)) if winograd else -(-w // xt)
-    rows = h // 2 if pool or winograd else h
+    tiles = -(-w // (side * xt)) if side else -(-w // xt)
+    rows = h // side if side else h // 2 if pool else h
     group_tiles = weights.group_tiles if group_tiles is None else group_tiles
     groups = blocks(weights.cout) // nb
-    defines = {"CIN_A": cin_a, "CIN_B": cin_b, "NB": nb, "TX" if winograd else "XT": xt,
+    defines = {"CIN_A": cin_a, "CIN_B": cin_b, "NB": nb, "TX" if side else "XT": xt,
                "LRELU": int(lrelu), "POOL": int(pool), "STORE_FULL": int(store_full or not pool)}
+    if side:
+        defines["WM"] = side
     flops = 2 * 9 * (cin_a + cin_b) * weights.cout * h * w + (weights.cout * h * w if pool else 0)
     written = (weights.cout * h * w if defines["STORE_FULL"] else 0) + (
         weights.cout * h * w // 4 if pool else 0)
     nbytes = F32 * ((cin_a + cin_b) * h * w + written)
-    filename, name = ("winograd.cl", "conv3x3_winograd") if winograd else ("conv.cl", "conv3x3")
+    filename, name = ("winograd.cl", "conv3x3_winograd") if side else ("conv.cl", "conv3x3")
     return _launch(rt, filename, name,
                    (a, b if b is not None else a, weights.weight, weights.bias, out,
                     pooled if pool else out, i32(h), i32(w)),
-                   (tiles, rows, groups), local_2d(tiles, rows, group_tiles), defines,
+                   *size_free_grid((tiles, rows, groups), conv_group(group_tiles)), defines,
                    (flops, nbytes), label)
+
+
+def conv_group(group_tiles: int) -> tuple[int, int, int]:
+    """The conv kernels' local size for about `group_tiles` tiles a work-group, the same at
+    every image size (size_free_grid): up to 4 tiles along x, the rest along y (measured
+    at 320x240 against local_2d's width-dependent shapes: within noise)."""
+    lx = min(group_tiles, 4)
+    return lx, max(group_tiles // lx, 1), 1
 
 
 # ----------------------------------------------------------------------------- resample.cl

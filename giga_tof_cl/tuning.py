@@ -1,8 +1,9 @@
 """Conv kernels and register tiles chosen by measurement on the device at hand (`giga-tof
 tune`), as ARM Compute Library and MNN autotune: for each conv layer of an architecture at a
-frame size, the variants — the direct kernel (conv.cl) or Winograd F(2x2, 3x3)
-(winograd.cl, even sizes, CPU devices), each with its register tiles (NB output blocks x
-XT pixels or TX 2x2 tiles) and work-group widths in tiles — are timed against the default
+frame size, the variants — the direct kernel (conv.cl) or Winograd F(2x2, 3x3) or F(4x4,
+3x3) (winograd.cl, sizes in multiples of 2 or 4, CPU devices; F(4x4) up to
+ops.WINOGRAD4_MAX_CIN input channels), each with its register tiles (NB output blocks x XT
+pixels or TX output tiles) and work-group widths in tiles — are timed against the default
 (ops.default_variant with ops.conv_tile / ops.winograd_tile), interleaved, and the fastest
 is kept where it beats the default by more than MARGIN. Every variant's output must match
 the default's first.
@@ -55,15 +56,16 @@ def tile_file(rt) -> Path:
 def tile_name(tile) -> str:
     """'direct NB 2 XT 10 L 16' / 'winograd NB 2 TX 8 L 16' for a (variant, nb, xt, group)."""
     variant, nb, xt, group = tile
-    return f"{variant} NB {nb} {'TX' if variant == ops.WINOGRAD else 'XT'} {xt} L {group}"
+    return f"{variant} NB {nb} {'XT' if variant == ops.DIRECT else 'TX'} {xt} L {group}"
 
 
-def _valid(tile, cout: int, height, width: int, even: bool) -> bool:
+def _valid(tile, cin: int, cout: int, height, width: int, even: bool) -> bool:
     variant, nb, xt, group = tile
     if nb < 1 or ops.blocks(cout) % nb or group < 1 or xt < 1:
         return False
-    if variant == ops.WINOGRAD:
-        return ops.winograd_fits(height, width) and xt <= max(width // 2, 1)
+    if variant in ops.WINOGRAD_TILE_SIDE:
+        return (ops.variant_fits(variant, cin, height, width)
+                and xt <= max(width // ops.WINOGRAD_TILE_SIDE[variant], 1))
     return variant == ops.DIRECT and xt <= max(width, 1) and not (even and xt % 2)
 
 
@@ -92,15 +94,15 @@ def tuned_tile(rt, cin: int, cout: int, height, width: int, even: bool):
     """(variant, nb, xt, group_tiles) tuned for this conv on rt's device, or None (also for
     an entry this conv cannot take: a Winograd one at an odd or unknown height)."""
     tile = load_tiles(rt).get(layer_key(cin, cout, width, even))
-    return tile if tile is not None and _valid(tile, cout, height, width, even) else None
+    return tile if tile is not None and _valid(tile, cin, cout, height, width, even) else None
 
 
 def default_tile(rt, cin: int, cout: int, height, width: int, even: bool) -> tuple:
     """What ops.ConvWeights takes for this conv without a tuned entry."""
     gpu = not rt.device.type & rt.cl.device_type.CPU
     variant = ops.default_variant(cin, cout, height, width, gpu)
-    nb, xt = ops.winograd_tile(cout, width) if variant == ops.WINOGRAD else \
-        ops.conv_tile(cout, width, even, gpu)
+    nb, xt = ops.conv_tile(cout, width, even, gpu) if variant == ops.DIRECT else \
+        ops.winograd_tile(cout, width, variant)
     return variant, nb, xt, 128 if gpu else 16
 
 
@@ -111,20 +113,21 @@ def variants(rt, cin: int, cout: int, height, width: int, even: bool) -> list[tu
     group0 = default[3]
     found = [default]
     nblk = ops.blocks(cout)
-    winograd = not gpu and ops.winograd_fits(height, width)
+    winograds = [] if gpu else [v for v in ops.WINOGRAD_TILE_SIDE
+                                if ops.variant_fits(v, cin, height, width)]
     for nb in sorted({1, 2 if nblk % 2 == 0 else 1, 4 if nblk % 4 == 0 else 1}):
         xts = (1, 2, 4) if gpu else (8, 10, 12, 16) if nb == 1 else (4, 5, 6, 8, 10) \
             if nb == 2 else (3, 4, 5)
         found += [(ops.DIRECT, nb, xt, group0) for xt in xts]
-        if winograd:
-            txs = (6, 8, 10) if nb == 1 else (4, 5, 8) if nb == 2 else (3, 4, 5)
-            found += [(ops.WINOGRAD, nb, tx, group0) for tx in txs]
-    for variant, nb, xt in {default[:3], (ops.DIRECT, *ops.conv_tile(cout, width, even, gpu))} | (
-            {(ops.WINOGRAD, *ops.winograd_tile(cout, width))} if winograd else set()):
+        txs = (6, 8, 10) if nb == 1 else (4, 5, 8) if nb == 2 else (3, 4, 5)
+        found += [(v, nb, tx, group0) for v in winograds for tx in txs]
+    base = {default[:3], (ops.DIRECT, *ops.conv_tile(cout, width, even, gpu))}
+    base |= {(v, *ops.winograd_tile(cout, width, v)) for v in winograds}
+    for variant, nb, xt in sorted(base):
         found += [(variant, nb, xt, g) for g in GROUPS]
     out = []
     for v in found:
-        if v not in out and _valid(v, cout, height, width, even):
+        if v not in out and _valid(v, cin, cout, height, width, even):
             out.append(v)
     return out
 

@@ -30,7 +30,8 @@
  * Work-item (tx, y, g) (POOL 0): pixels x = tx XT .. tx XT + XT - 1 of row y, output blocks
  * g NB .. g NB + NB - 1. When W is not a multiple of XT the last tile reads past the row
  * (into the next row or the buffer's slack, see ops.BLK_SLACK_PIXELS) and stores only
- * x < W.
+ * x < W. Work-items past the last tile or row (the grid is rounded up to the local size)
+ * return at once.
  */
 
 #define CIN (CIN_A + CIN_B)
@@ -72,6 +73,10 @@ __kernel void conv3x3(__global const float *restrict a,      /* BLK, CIN_A chann
 {
     const int x0 = get_global_id(0) * XT;
     const int g = get_global_id(2);
+    /* the grid is rounded up to the fixed local size (ops.conv3x3: one compiled
+     * work-group function at every image size) */
+    if (x0 >= W || get_global_id(1) >= (POOL ? H / 2 : H))
+        return;
     const int wp = W + 2;
     const int plane = (H + 2) * wp * 16;          /* floats per channel block */
 #if POOL

@@ -1,28 +1,31 @@
 /* 3x3 convolution, stride 1, zero padding 1, + bias (+ LeakyReLU, + the fused 2x2 average
- * pool) by Winograd's minimal filtering F(2x2, 3x3): the same operation as conv.cl's
- * conv3x3, on the same BLK layout [C/16][H+2][W+2][16] (inputs, outputs, pool), so a layer
- * can run either kernel and layers chain unchanged. Each 2x2 output tile costs 16
- * multiply-adds per (input, output) channel pair instead of 36.
+ * pool) by Winograd's minimal filtering F(WM x WM, 3x3), WM = 2 or 4: the same operation as
+ * conv.cl's conv3x3, on the same BLK layout [C/16][H+2][W+2][16] (inputs, outputs, pool), so
+ * a layer can run either kernel and layers chain unchanged. Each WM x WM output tile costs
+ * P^2 (P = WM + 2) multiply-adds per (input, output) channel pair instead of 9 WM^2: 16
+ * for 4 outputs (F(2x2)), 36 for 16 (F(4x4)).
  *
  *   Y = A^T [ sum over ci of U(co, ci) . V(ci) ] A,   V = B^T d B,   U = G g G^T
  *
- * with d the 4x4 input window of the tile, g the 3x3 filter and
- *   B^T = [1 0 -1 0; 0 1 1 0; 0 -1 1 0; 0 1 0 -1],  A^T = [1 1 1 0; 0 1 -1 -1],
- *   G = [1 0 0; 1/2 1/2 1/2; 1/2 -1/2 1/2; 0 0 1].
- * U is computed once at upload (ops.winograd_weights, in float64) and laid out as
- * [Cout/(16 NB)][16 positions][CIN_A + CIN_B][16 NB]; the bias is added after A^T . A.
+ * with d the P x P input window of the tile and g the 3x3 filter (Lavin and Gray's
+ * matrices; F(2x2): B^T = [1 0 -1 0; 0 1 1 0; 0 -1 1 0; 0 1 0 -1], A^T = [1 1 1 0;
+ * 0 1 -1 -1]; F(4x4): B_T4 / A_T4 below, and ops.WINOGRAD_G for G). U is computed once at
+ * upload (ops.winograd_weights, in float64) and laid out as
+ * [Cout/(16 NB)][P^2 positions][CIN_A + CIN_B][16 NB]; the bias is added after A^T . A.
  *
  * Work-item (tx, ty, g): output tiles tx TX .. tx TX + TX - 1 of tile row ty (output rows
- * 2 ty, 2 ty + 1), output blocks g NB .. g NB + NB - 1. Per 16-channel input block it
- * transforms its TX input windows (vectorised over the block's 16 channels, into private
- * `v`), then for each of the 16 positions runs the same register tile as conv.cl
- * (NB x TX float16 accumulators, one broadcast input value times NB weight vectors)
- * over the block's channels, accumulating into private `m` (16 x TX x NB float16: 16 KB
- * at TX 8, NB 2, L1-resident). The output transform, bias, activation and pool follow.
- * Needs H and W even; a last tile run past W/2 tiles reads past the row (slack, as in
- * conv.cl) and stores nothing there.
+ * WM ty .. WM ty + WM - 1), output blocks g NB .. g NB + NB - 1. Per 16-channel input block
+ * it transforms its TX input windows (vectorised over the block's 16 channels, into
+ * private `v`), then for each of the P^2 positions runs the same register tile as conv.cl
+ * (NB x TX float16 accumulators, one broadcast input value times NB weight vectors) over
+ * the block's channels, accumulating into private `m` (P^2 x TX x NB float16, L1-resident:
+ * 10 KB for F(2x2) at TX 5, NB 2). The output transform, bias, activation and pool follow.
+ * Needs H and W multiples of WM; a last tile run past W / WM tiles reads past the row
+ * (slack, as in conv.cl) and stores nothing there; work-items past the last run or tile
+ * row (the grid is rounded up to the local size) return at once.
  *
- * Compile-time constants (-D): CIN_A, CIN_B, NB, TX, LRELU, POOL, STORE_FULL (as conv.cl).
+ * Compile-time constants (-D): WM, CIN_A, CIN_B, NB, TX, LRELU, POOL, STORE_FULL (as
+ * conv.cl).
  */
 
 #ifndef POOL
@@ -32,45 +35,86 @@
 #define STORE_FULL 1
 #endif
 #define CIN (CIN_A + CIN_B)
+#define P (WM + 2)                  /* input window side */
+#define NPOS (P * P)
 
 /* a*b + c through a by-value float16 function: clang then marks the kernel as using
  * 512-bit vectors (min-legal-vector-width), and the float16 accumulators live in 512-bit
  * registers instead of being split into two 256-bit halves (which doubled the register
- * count of the tile and spilled it). */
+ * count of the tile and spilled it: 0.67x the time with it on 128->64 at 80x60). */
 inline float16 madd16(const float16 a, const float16 b, const float16 c) { return a * b + c; }
 
-/* One 16-channel input block at `src` (BLK(block, 2 ty - 1, 2 tx0 - 1)) with `n` channels,
- * whose weights start at channel `c0`. */
+/* y[i * sy] = (B^T x)[i] for the P values x[j * sx] */
+#if WM == 2
+#define INPUT_TRANSFORM(x, sx, y, sy)                                                   \
+    {                                                                                   \
+        y[0] = x[0] - x[2 * sx];                                                        \
+        y[sy] = x[sx] + x[2 * sx];                                                      \
+        y[2 * sy] = x[2 * sx] - x[sx];                                                  \
+        y[3 * sy] = x[sx] - x[3 * sx];                                                  \
+    }
+#else
+#define INPUT_TRANSFORM(x, sx, y, sy)                                                   \
+    {                                                                                   \
+        const float16 x0 = x[0], x1 = x[sx], x2 = x[2 * sx], x3 = x[3 * sx];            \
+        const float16 x4 = x[4 * sx], x5 = x[5 * sx];                                   \
+        y[0] = (4.0f * x0 - 5.0f * x2) + x4;                                            \
+        y[sy] = (x3 + x4) - 4.0f * (x1 + x2);                                           \
+        y[2 * sy] = (x4 - x3) + 4.0f * (x1 - x2);                                       \
+        y[3 * sy] = (x4 - x2) + 2.0f * (x3 - x1);                                       \
+        y[4 * sy] = (x4 - x2) + 2.0f * (x1 - x3);                                       \
+        y[5 * sy] = (4.0f * x1 - 5.0f * x3) + x5;                                       \
+    }
+#endif
+
+/* y[i * sy] = (A^T x)[i] for the P values x[j * sx] */
+#if WM == 2
+#define OUTPUT_TRANSFORM(x, sx, y, sy)                                                  \
+    {                                                                                   \
+        y[0] = (x[0] + x[sx]) + x[2 * sx];                                              \
+        y[sy] = (x[sx] - x[2 * sx]) - x[3 * sx];                                        \
+    }
+#else
+#define OUTPUT_TRANSFORM(x, sx, y, sy)                                                  \
+    {                                                                                   \
+        const float16 x0 = x[0], x1 = x[sx], x2 = x[2 * sx], x3 = x[3 * sx];            \
+        const float16 x4 = x[4 * sx], x5 = x[5 * sx];                                   \
+        const float16 s12 = x1 + x2, d12 = x1 - x2, s34 = x3 + x4, d34 = x3 - x4;       \
+        y[0] = (x0 + s12) + s34;                                                        \
+        y[sy] = d12 + 2.0f * d34;                                                       \
+        y[2 * sy] = s12 + 4.0f * s34;                                                   \
+        y[3 * sy] = (d12 + 8.0f * d34) + x5;                                            \
+    }
+#endif
+
+/* One 16-channel input block at `src` (BLK(block, WM ty - 1, WM tx0 - 1)) with `n`
+ * channels, whose weights start at channel `c0`. */
 #define ACCUMULATE_BLOCK(src, n, c0)                                                   \
     {                                                                                  \
         _Pragma("unroll")                                                              \
         for (int t = 0; t < TX; ++t) {                                                 \
-            __global const float16 *p = (__global const float16 *)(src) + 2 * t;      \
-            float16 d[4][4];                                                           \
+            __global const float16 *p = (__global const float16 *)(src) + WM * t;     \
+            float16 d[P * P], e[P * P];                                                \
             _Pragma("unroll")                                                          \
-            for (int r = 0; r < 4; ++r) {                                              \
+            for (int r = 0; r < P; ++r) {                                              \
                 _Pragma("unroll")                                                      \
-                for (int c = 0; c < 4; ++c)                                            \
-                    d[r][c] = p[r * wp + c];                                           \
-            }                                                                          \
-            float16 e[4][4];            /* B^T d */                                    \
-            _Pragma("unroll")                                                          \
-            for (int c = 0; c < 4; ++c) {                                              \
-                e[0][c] = d[0][c] - d[2][c];                                           \
-                e[1][c] = d[1][c] + d[2][c];                                           \
-                e[2][c] = d[2][c] - d[1][c];                                           \
-                e[3][c] = d[1][c] - d[3][c];                                           \
+                for (int c = 0; c < P; ++c)                                            \
+                    d[r * P + c] = p[r * wp + c];                                      \
             }                                                                          \
             _Pragma("unroll")                                                          \
-            for (int r = 0; r < 4; ++r) {  /* (B^T d) B */                             \
-                v[(r * 4 + 0) * TX + t] = e[r][0] - e[r][2];                           \
-                v[(r * 4 + 1) * TX + t] = e[r][1] + e[r][2];                           \
-                v[(r * 4 + 2) * TX + t] = e[r][2] - e[r][1];                           \
-                v[(r * 4 + 3) * TX + t] = e[r][1] - e[r][3];                           \
+            for (int c = 0; c < P; ++c)        /* B^T d, column by column */           \
+                INPUT_TRANSFORM((d + c), P, (e + c), P)                                \
+            _Pragma("unroll")                                                          \
+            for (int r = 0; r < P; ++r) {      /* (B^T d) B, row by row */             \
+                float16 f[P];                                                          \
+                INPUT_TRANSFORM((e + r * P), 1, f, 1)                                  \
+                _Pragma("unroll")                                                      \
+                for (int c = 0; c < P; ++c)                                            \
+                    v[(r * P + c) * TX + t] = f[c];                                    \
             }                                                                          \
         }                                                                              \
         const float *vs = (const float *)v;                                            \
-        for (int k = 0; k < 16; ++k) {                                                 \
+        for (int k = 0; k < NPOS; ++k) {                                               \
             float16 acc[TX][NB];                                                       \
             _Pragma("unroll")                                                          \
             for (int t = 0; t < TX; ++t) {                                             \
@@ -109,17 +153,20 @@ __kernel void conv3x3_winograd(__global const float *restrict a,   /* BLK, CIN_A
     const int tx0 = get_global_id(0) * TX;
     const int ty = get_global_id(1);
     const int g = get_global_id(2);
+    /* the grid is rounded up to the fixed local size (as conv.cl) */
+    if (WM * tx0 >= W || WM * ty >= H)
+        return;
     const int wp = W + 2;
     const int plane = (H + 2) * wp * 16;          /* floats per channel block */
 
-    float16 m[16 * TX * NB];                      /* [position][tile][block] */
-    float16 v[16 * TX];                           /* [position][tile], 16 input channels */
-    for (int k = 0; k < 16 * TX * NB; ++k)
+    float16 m[NPOS * TX * NB];                    /* [position][tile][block] */
+    float16 v[NPOS * TX];                         /* [position][tile], 16 input channels */
+    for (int k = 0; k < NPOS * TX * NB; ++k)
         m[k] = 0.0f;
 
-    __global const float16 *wg = weight + g * 16 * CIN * NB;
-    /* padded row 2 ty (= image row 2 ty - 1), padded column 2 tx0 (= image column - 1) */
-    const int window = (2 * ty * wp + 2 * tx0) * 16;
+    __global const float16 *wg = weight + g * NPOS * CIN * NB;
+    /* padded row WM ty (= image row WM ty - 1), padded column WM tx0 (= image column - 1) */
+    const int window = (WM * ty * wp + WM * tx0) * 16;
     /* whole blocks, then the last partial one: constant channel counts (unrolled) */
     for (int cb = 0; cb < CIN_A / 16; ++cb)
         ACCUMULATE_BLOCK(a + cb * plane + window, 16, 16 * cb)
@@ -134,51 +181,58 @@ __kernel void conv3x3_winograd(__global const float *restrict a,   /* BLK, CIN_A
 #endif
 #endif
 
-    const int y = 2 * ty;
+    const int y = WM * ty;
     _Pragma("unroll")
     for (int nb = 0; nb < NB; ++nb) {
         const float16 b0 = bias[g * NB + nb];
         __global float16 *dst = out + (g * NB + nb) * (plane / 16);
 #if POOL
         const int ph = H / 2, pw = W / 2;
-        __global float16 *pdst = pooled + (g * NB + nb) * (ph + 2) * (pw + 2)
-                                 + (ty + 1) * (pw + 2) + tx0 + 1;
+        __global float16 *pdst = pooled + (g * NB + nb) * (ph + 2) * (pw + 2);
 #endif
         _Pragma("unroll")
         for (int t = 0; t < TX; ++t) {
-            const int x = 2 * (tx0 + t);
-            float16 f[2][4];             /* A^T M */
+            const int x = WM * (tx0 + t);
+            float16 mt[NPOS], f[WM * P], o[WM * WM];
             _Pragma("unroll")
-            for (int c = 0; c < 4; ++c) {
-                const float16 m0 = m[((0 * 4 + c) * TX + t) * NB + nb];
-                const float16 m1 = m[((1 * 4 + c) * TX + t) * NB + nb];
-                const float16 m2 = m[((2 * 4 + c) * TX + t) * NB + nb];
-                const float16 m3 = m[((3 * 4 + c) * TX + t) * NB + nb];
-                f[0][c] = (m0 + m1) + m2;
-                f[1][c] = (m1 - m2) - m3;
-            }
-            float16 o[2][2];             /* (A^T M) A + bias */
+            for (int k = 0; k < NPOS; ++k)
+                mt[k] = m[(k * TX + t) * NB + nb];
             _Pragma("unroll")
-            for (int r = 0; r < 2; ++r) {
-                o[r][0] = ((f[r][0] + f[r][1]) + f[r][2]) + b0;
-                o[r][1] = ((f[r][1] - f[r][2]) - f[r][3]) + b0;
+            for (int c = 0; c < P; ++c)          /* A^T M, column by column */
+                OUTPUT_TRANSFORM((mt + c), P, (f + c), P)
+            _Pragma("unroll")
+            for (int r = 0; r < WM; ++r) {       /* (A^T M) A + bias, row by row */
+                OUTPUT_TRANSFORM((f + r * P), 1, (o + r * WM), 1)
+                _Pragma("unroll")
+                for (int c = 0; c < WM; ++c) {
+                    float16 val = o[r * WM + c] + b0;
 #if LRELU
-                o[r][0] = o[r][0] > 0.0f ? o[r][0] : LRELU_SLOPE * o[r][0];
-                o[r][1] = o[r][1] > 0.0f ? o[r][1] : LRELU_SLOPE * o[r][1];
+                    val = val > 0.0f ? val : LRELU_SLOPE * val;
 #endif
+                    o[r * WM + c] = val;
+                }
             }
             if (x < W) {
                 if (STORE_FULL) {
                     _Pragma("unroll")
-                    for (int r = 0; r < 2; ++r) {
+                    for (int r = 0; r < WM; ++r) {
                         const int row = (y + r + 1) * wp + x + 1;
-                        dst[row] = o[r][0];
-                        dst[row + 1] = o[r][1];
+                        _Pragma("unroll")
+                        for (int c = 0; c < WM; ++c)
+                            dst[row + c] = o[r * WM + c];
                     }
                 }
 #if POOL
                 /* torch's avg_pool2d order, as conv.cl: row by row, then x 1/4 */
-                pdst[t] = (((o[0][0] + o[0][1]) + o[1][0]) + o[1][1]) * 0.25f;
+                _Pragma("unroll")
+                for (int pr = 0; pr < WM / 2; ++pr) {
+                    _Pragma("unroll")
+                    for (int pc = 0; pc < WM / 2; ++pc) {
+                        const float16 *q = o + 2 * pr * WM + 2 * pc;
+                        pdst[(y / 2 + pr + 1) * (pw + 2) + x / 2 + pc + 1] =
+                            (((q[0] + q[1]) + q[WM]) + q[WM + 1]) * 0.25f;
+                    }
+                }
 #endif
             }
         }

@@ -1,7 +1,8 @@
-"""kernels/winograd.cl (Winograd F(2x2, 3x3)) against torch conv2d (+ LeakyReLU, + the fused
-2x2 average pool), at the shapes the engine runs it and at the edges of its tiling: partial
-input and output blocks, a cat of two inputs, a last work-item whose tiles run past the row,
-every tile shape `giga-tof tune` times; then the choice between it and the direct kernel."""
+"""kernels/winograd.cl (Winograd F(2x2, 3x3) and F(4x4, 3x3)) against torch conv2d (+ LeakyReLU,
++ the fused 2x2 average pool), at the shapes the engine runs them and at the edges of their
+tiling: partial input and output blocks, a cat of two inputs, a last work-item whose tiles
+run past the row, tile shapes `giga-tof tune` times; then the choice between them and the
+direct kernel."""
 import numpy as np
 import pytest
 import torch
@@ -56,67 +57,97 @@ def _case(rt, cin_a, cin_b, cout, h, w, lrelu=True, pool=False, store_full=True,
     return cw
 
 
-@pytest.mark.parametrize("cin_a,cin_b,cout,h,w,lrelu", [
-    (64, 64, 64, 6, 10, True),       # d0.0: a cat of two inputs
-    (64, 32, 22, 12, 20, True),      # heads.0: 22 channels in two blocks
-    (22, 0, 22, 6, 14, False),       # heads.1: a partial input block
-    (64, 0, 18, 4, 6, False),        # ref_graph.0, 18 channels
-    (2, 0, 16, 8, 8, True),          # 2 input channels
-    (40, 8, 32, 2, 2, True),         # one tile; partial blocks in a and b
-    (32, 0, 32, 8, 26, True),        # 13 tiles a row: the last work-item runs past it
+F2, F4 = ops.WINOGRAD, ops.WINOGRAD4
+
+
+@pytest.mark.parametrize("variant,cin_a,cin_b,cout,h,w,lrelu", [
+    (F2, 64, 64, 64, 6, 10, True),       # d0.0: a cat of two inputs
+    (F2, 64, 32, 22, 12, 20, True),      # heads.0: 22 channels in two blocks
+    (F2, 22, 0, 22, 6, 14, False),       # heads.1: a partial input block
+    (F2, 64, 0, 18, 4, 6, False),        # ref_graph.0, 18 channels
+    (F2, 2, 0, 16, 8, 8, True),          # 2 input channels
+    (F2, 40, 8, 32, 2, 2, True),         # one tile; partial blocks in a and b
+    (F2, 32, 0, 32, 8, 26, True),        # 13 tiles a row: the last work-item runs past it
+    (F4, 32, 32, 64, 8, 12, True),       # a cat of two inputs
+    (F4, 22, 0, 22, 12, 20, False),      # heads.1: partial blocks
+    (F4, 16, 0, 16, 4, 4, True),         # one tile
+    (F4, 64, 0, 18, 8, 44, False),       # 11 tiles a row: the last work-item runs past it
+    (F4, 2, 0, 16, 8, 8, True),          # 2 input channels
 ])
-def test_winograd_matches_torch(rt, cin_a, cin_b, cout, h, w, lrelu):
-    _case(rt, cin_a, cin_b, cout, h, w, lrelu)
+def test_winograd_matches_torch(rt, variant, cin_a, cin_b, cout, h, w, lrelu):
+    _case(rt, cin_a, cin_b, cout, h, w, lrelu, variant=variant)
 
 
 @pytest.mark.parametrize("store_full", [True, False])
-@pytest.mark.parametrize("cin,cout,h,w", [(32, 32, 8, 26), (64, 64, 6, 10), (16, 16, 4, 4)])
-def test_winograd_fused_pool(rt, cin, cout, h, w, store_full):
-    _case(rt, cin, 0, cout, h, w, pool=True, store_full=store_full)
+@pytest.mark.parametrize("variant,cin,cout,h,w", [
+    (F2, 32, 32, 8, 26), (F2, 64, 64, 6, 10), (F2, 16, 16, 4, 4),
+    (F4, 32, 32, 8, 28), (F4, 16, 16, 4, 4), (F4, 64, 64, 12, 8)])
+def test_winograd_fused_pool(rt, variant, cin, cout, h, w, store_full):
+    _case(rt, cin, 0, cout, h, w, pool=True, store_full=store_full, variant=variant)
 
 
-@pytest.mark.parametrize("tile", [(1, 3), (1, 8), (2, 2), (2, 7), (4, 4)])
-def test_winograd_tiles(rt, tile):
+@pytest.mark.parametrize("variant,tile", [(F2, (1, 3)), (F2, (1, 8)), (F2, (2, 2)),
+                                          (F2, (2, 7)), (F2, (4, 4)), (F4, (1, 3)),
+                                          (F4, (2, 4)), (F4, (4, 2))])
+def test_winograd_tiles(rt, variant, tile):
     """Every tile shape gives the same operation (64 output channels: 4 blocks)."""
-    _case(rt, 48, 16, 64, 6, 30, tile=tile)
+    _case(rt, 48, 16, 64, 8, 28, tile=tile, variant=variant)
 
 
-def test_both_variants_write_only_the_interior(rt):
-    """The direct and the Winograd kernel: the same values (to rounding), nothing written
+def test_every_variant_writes_only_the_interior(rt):
+    """The direct and the Winograd kernels: the same values (to rounding), nothing written
     to the border, the padding channels or the slack."""
-    for variant in (ops.DIRECT, ops.WINOGRAD):
-        _case(rt, 32, 0, 20, 10, 12, variant=variant, seed=4)
+    for variant in (ops.DIRECT, F2, F4):
+        _case(rt, 32, 0, 20, 12, 16, variant=variant, seed=4)
 
 
-@pytest.mark.parametrize("h,w", [(7, 10), (6, 9), (None, 10)])
-def test_winograd_refuses_odd_or_unknown_sizes(rt, h, w):
-    weight = np.zeros((16, 32, 3, 3), np.float32)
-    with pytest.raises(ValueError, match="even size"):
-        ops.ConvWeights(rt, weight, np.zeros(16, np.float32), w, height=h,
-                        variant=ops.WINOGRAD)
+@pytest.mark.parametrize("variant,cin,h,w", [(F2, 32, 7, 10), (F2, 32, 6, 9), (F2, 32, None, 10),
+                                             (F4, 32, 6, 8), (F4, 32, 8, 10),
+                                             (F4, 65, 8, 8)])
+def test_winograd_refuses_sizes_it_cannot_tile(rt, variant, cin, h, w):
+    """Odd (F(4x4): not multiples of 4) or unknown sizes; F(4x4) above 64 input channels."""
+    weight = np.zeros((16, cin, 3, 3), np.float32)
+    with pytest.raises(ValueError, match="needs a size in multiples"):
+        ops.ConvWeights(rt, weight, np.zeros(16, np.float32), w, height=h, variant=variant)
 
 
-def test_winograd_weights_are_the_filter_transform():
+# B^T and A^T of F(2x2, 3x3) and F(4x4, 3x3) (winograd.cl)
+TRANSFORMS = {
+    2: (np.array([[1, 0, -1, 0], [0, 1, 1, 0], [0, -1, 1, 0], [0, 1, 0, -1]]),
+        np.array([[1, 1, 1, 0], [0, 1, -1, -1]])),
+    4: (np.array([[4, 0, -5, 0, 1, 0], [0, -4, -4, 1, 1, 0], [0, 4, -4, -1, 1, 0],
+                  [0, -2, -1, 2, 1, 0], [0, 2, -1, -2, 1, 0], [0, 4, 0, -5, 0, 1]]),
+        np.array([[1, 1, 1, 1, 1, 0], [0, 1, -1, 2, -2, 0], [0, 1, 1, 4, 4, 0],
+                  [0, 1, -1, 8, -8, 1]])),
+}
+
+
+@pytest.mark.parametrize("side", [2, 4])
+def test_winograd_weights_are_the_filter_transform(side):
     """U = G g G^T: the transform of a filter applied to a transformed input window and
-    transformed back (A^T (U . V) A) is the 3x3 correlation of the 4x4 window."""
+    transformed back (A^T (U . V) A) is the 3x3 correlation of the window."""
     rng = np.random.default_rng(1)
     g = rng.standard_normal((16, 1, 3, 3)).astype(np.float32)
-    u, _ = ops.winograd_weights(g, np.zeros(16, np.float32), 1)
-    u = u.reshape(16, 16)[:, 0].reshape(4, 4)                 # output channel 0
-    d = rng.standard_normal((4, 4))
-    bt = np.array([[1, 0, -1, 0], [0, 1, 1, 0], [0, -1, 1, 0], [0, 1, 0, -1]])
-    at = np.array([[1, 1, 1, 0], [0, 1, -1, -1]])
+    n = side + 2
+    u, _ = ops.winograd_weights(g, np.zeros(16, np.float32), 1, side)
+    u = u.reshape(n * n, 16)[:, 0].reshape(n, n)                 # output channel 0
+    d = rng.standard_normal((n, n))
+    bt, at = TRANSFORMS[side]
     y = at @ (u * (bt @ d @ bt.T)) @ at.T
-    want = [[(d[i:i + 3, j:j + 3] * g[0, 0]).sum() for j in range(2)] for i in range(2)]
+    want = [[(d[i:i + 3, j:j + 3] * g[0, 0]).sum() for j in range(side)] for i in range(side)]
     np.testing.assert_allclose(y, want, rtol=1e-5, atol=1e-5)
 
 
 def test_default_variant():
-    """Winograd where it measured faster (>= 32 input channels at an even size, CPU), the
-    direct kernel elsewhere."""
-    assert ops.default_variant(64, 64, 60, 80) == ops.WINOGRAD
-    assert ops.default_variant(96, 22, 120, 160) == ops.WINOGRAD
-    assert ops.default_variant(16, 16, 240, 320) == ops.DIRECT
+    """Where each measured fastest within the error budget (CPU devices): F(4x4) for 16-64
+    input channels at sizes in multiples of 4, F(2x2) for >= 32 at even sizes, else
+    direct."""
+    assert ops.default_variant(64, 64, 60, 80) == F4
+    assert ops.default_variant(16, 16, 240, 320) == F4
+    assert ops.default_variant(64, 64, 30, 40) == F2         # 30 rows: no 4x4 tiles
+    assert ops.default_variant(128, 64, 60, 80) == F2        # F(4x4)'s error at 128
+    assert ops.default_variant(96, 22, 120, 160) == F2
+    assert ops.default_variant(18, 18, 30, 40) == ops.DIRECT
     assert ops.default_variant(2, 16, 240, 320) == ops.DIRECT
     assert ops.default_variant(64, 64, 31, 40) == ops.DIRECT
     assert ops.default_variant(64, 64, None, 40) == ops.DIRECT
@@ -127,7 +158,7 @@ def test_conv_weights_take_the_default_variant(rt, tmp_path, monkeypatch):
     monkeypatch.setenv("GIGA_TOF_CACHE_DIR", str(tmp_path))     # no tuned entries
     weight = np.zeros((64, 64, 3, 3), np.float32)
     bias = np.zeros(64, np.float32)
-    for h, variant in ((30, ops.WINOGRAD), (31, ops.DIRECT), (None, ops.DIRECT)):
+    for h, variant in ((32, F4), (30, F2), (31, ops.DIRECT), (None, ops.DIRECT)):
         cw = ops.ConvWeights(rt, weight, bias, 40, height=h)
         rt.free(cw.weight)
         rt.free(cw.bias)

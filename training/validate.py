@@ -229,7 +229,8 @@ def conv3x3_blk(rt, a, b, weight, bias, lrelu, pool=False, store_full=True, labe
     cin_a, h, w = a.shape
     cin_b = 0 if b is None else b.shape[0]
     cout = weight.shape[0]
-    cw = ops.ConvWeights(rt, weight, bias, w, tile=tile, even=pool)
+    # the height too: the engine's choice of kernel (direct or Winograd) depends on the size
+    cw = ops.ConvWeights(rt, weight, bias, w, tile=tile, even=pool, height=h)
     outs = [(ops.blk_nbytes(cout, h, w) // ops.F32,)] + (
         [(ops.blk_nbytes(cout, h // 2, w // 2) // ops.F32,)] if pool else [])
     inputs = [ops.to_blk(a)] + ([] if b is None else [ops.to_blk(b)])

@@ -12,10 +12,10 @@ from giga_tof_cl.cli.profile import parse_size
               help="Timed rounds per variant (interleaved).")
 @click.option("--reset", is_flag=True, help="Remove this device's tuned tiles and stop.")
 def tune(device, architectures, size, reps, reset):
-    """Time the conv tile variants on this device and keep the fastest per layer.
+    """Time the conv kernels (direct, Winograd) and tiles on this device; keep the fastest.
 
-    The tiles are cached per device, driver and conv kernel source; the engine uses them
-    from then on (the default tile where none was measured faster by 5 %).
+    The choices are cached per device, driver and conv kernel sources; the engine uses
+    them from then on (the default where none was measured faster by 5 %).
 
     Example: giga-tof tune --size 320x240
     """
@@ -42,9 +42,8 @@ def tune(device, architectures, size, reps, reset):
             if r["key"] in seen:
                 continue
             seen.add(r["key"])
-            kept = "default" if r["best"] == r["default"] else \
-                f"NB {r['best'][0]} XT {r['best'][1]} L {r['best'][2]}"
-            click.echo(f"{r['layer']:12s} {r['key']:22s} default NB {r['default'][0]} "
-                       f"XT {r['default'][1]} L {r['default'][2]} {r['default_ms']:7.3f} ms, "
-                       f"best of {r['variants']}: {r['best_ms']:7.3f} ms -> {kept}")
+            kept = "default" if r["best"] == r["default"] else tuning.tile_name(r["best"])
+            click.echo(f"{r['layer']:12s} {r['key']:22s} default {tuning.tile_name(r['default'])} "
+                       f"{r['default_ms']:7.3f} ms, best of {r['variants']}: "
+                       f"{r['best_ms']:7.3f} ms -> {kept}")
     click.echo(f"tiles of {rt.device.name.strip()} written to {path}")
