@@ -173,3 +173,16 @@ def test_train_on_a_pairs_folder_runs_end_to_end(pairs, tmp_path):
     assert (tmp_path / "run" / "best.safetensors").is_file()
     log = [json.loads(line) for line in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
     assert any(r["type"] == "val" and np.isfinite(r["val_l1"]) for r in log)
+
+
+def test_pairs_frames_without_frequencies_take_the_sensor_option(pairs, tmp_path):
+    raw = tmp_path / "raw"
+    (raw / "noisy").mkdir(parents=True)
+    shutil.copytree(pairs / "gt", raw / "gt")
+    for n, (noisy, _) in enumerate(groundtruth.pair_files(pairs)[:3]):
+        io.write_npy(raw / "noisy" / f"f{n}.npy", io.read_frame(noisy).iq)   # I/Q alone
+    code, _, err = run_main("eval", raw, "-m", "noisy")
+    assert code == 1 and err.count("\n") == 1
+    assert "not their modulation frequencies" in err and "--sensor" in err
+    code, _, err = run_main("-q", "eval", raw, "-m", "noisy", "--sensor", "dvtof")
+    assert code == 0, err
