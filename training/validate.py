@@ -972,8 +972,25 @@ def random_model(architecture: str, seed: int = 0):
     return model
 
 
+def moving_scene(rng, h: int, w: int, t: int) -> np.ndarray:
+    """Frame t of a smooth I/Q scene moving 2 px a frame along x, with noise of 0.03 (about
+    the sensor's in network space)."""
+    yy, xx = np.mgrid[0:h, 0:w] / max(h, w, 2)
+    xx = xx + 2 * t / max(h, w, 2)
+    scene = 0.4 * np.stack([np.cos(6 * xx + 3 * yy), np.sin(5 * yy - 2 * xx)])
+    return (scene + 0.03 * rng.standard_normal((2, h, w))).astype(np.float32)
+
+
 def end_to_end(rt, model_path, label: str, sizes, seed: int = 0):
-    """Engine vs TorchEngine on the same file over a stream (3 frames for GIGA forms)."""
+    """Engine vs TorchEngine on the same file over a stream (3 frames for GIGA forms): white
+    noise, except for giga-tof-st, which streams a moving scene. Its temporal gate
+    exp(-(x - t)^2 / (2 s^2)) has the width of the denoised outputs' differences (s ~ 0.008
+    in the trained model) and multiplies a change of the target t by up to ~1/s; on white
+    noise the warped previous output t changes by its whole range from pixel to pixel, so
+    the float32 rounding of the motion (1e-5 px: up8 and a sum of 49 terms) moves it by
+    ~5e-5 and the output by ~2e-4 of its range (measured, engine against torch), which
+    measures that conditioning rather than the engine. On this scene they agree to 5e-7-7e-7
+    (1x1 to 320x240), on a training sequence to 2.5e-6."""
     from giga_tof_train.torch_engine import TorchEngine
 
     from giga_tof_cl.engine import Engine
@@ -981,11 +998,13 @@ def end_to_end(rt, model_path, label: str, sizes, seed: int = 0):
     rng = np.random.default_rng(seed)
     with Engine(model_path, device=rt) as engine, TorchEngine(model_path) as reference:
         frames = STREAM_FRAMES if engine.streaming else 1
+        scene = engine.architecture in layers.TEMPORAL_ARCHITECTURES
         for h, w in sizes:
             engine.reset()
             reference.reset()
             for t in range(frames):
-                x = (0.5 * rng.standard_normal((2, h, w))).astype(np.float32)
+                x = (moving_scene(rng, h, w, t) if scene
+                     else (0.5 * rng.standard_normal((2, h, w))).astype(np.float32))
                 yield compare(f"end to end {label}" + (f" frame {t}" if frames > 1 else ""),
                               (2, h, w), engine.denoise_iq(x), reference.denoise_iq(x),
                               END_TO_END_TOLERANCE)
