@@ -186,11 +186,9 @@ def st_model(tmp_path_factory):
 
 
 def moving_frames(n, h, w, seed=4):
-    """A textured scene moving 2 px a frame along x, with fresh noise each frame."""
+    """n frames of validate's moving scene (2 px a frame, fresh noise each frame)."""
     rng = np.random.default_rng(seed)
-    scene = (0.5 * rng.standard_normal((2, h, w + 2 * n))).astype(np.float32)
-    return [scene[:, :, 2 * t:2 * t + w] + (0.05 * rng.standard_normal((2, h, w))).astype(np.float32)
-            for t in range(n)]
+    return [validation.moving_scene(rng, h, w, t) for t in range(n)]
 
 
 def torch_stream(model, xs):
