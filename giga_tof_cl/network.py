@@ -78,6 +78,7 @@ class Network:
         self.temporal = architecture in TEMPORAL_ARCHITECTURES
         self._owned: list = []
         self._streams: dict = {}
+        self._bound_chains: dict = {}      # id(chain) -> (chain, its bound calls)
         try:
             self._build(tensors)
             rt.check_memory(f"the {architecture} network for a {w}x{h} frame")
@@ -387,10 +388,23 @@ class Network:
         """Enqueue the next frame of `stream` on the uploaded input and the copy of its result
         into `out` ((2, h, w) float32, C-contiguous), nothing waited for; -> the copy's
         event (wait for it, or for a later one: the queue is in order)."""
-        q = self.rt.queue
-        for launch in self._chain(stream):
-            launch.enqueue(q)
+        q, launches = self.rt.queue, self._chain(stream)
+        if self.rt.trace is None:          # nothing records launches: the bound calls
+            for call in self._bound(launches):
+                call()
+        else:
+            for launch in launches:
+                launch.enqueue(q)
         return self.rt.cl.enqueue_copy(q, out, self.output, is_blocking=False)
+
+    def _bound(self, launches: list) -> list:
+        """The chain `launches` as calls with every argument bound (ops.Launch.bind), made
+        once per chain (the chains live as long as the network)."""
+        entry = self._bound_chains.get(id(launches))
+        if entry is None or entry[0] is not launches:
+            calls = [launch.bind(self.rt.cl, self.rt.queue) for launch in launches]
+            entry = self._bound_chains[id(launches)] = (launches, calls)
+        return entry[1]
 
     def _chain(self, stream):
         """The launches of the next frame of `stream` (GIGA forms: marks it primed). The
@@ -456,3 +470,4 @@ class Network:
             self.rt.free(buf)
         self._owned.clear()
         self._streams.clear()
+        self._bound_chains.clear()

@@ -14,6 +14,7 @@ Layouts (one for the convs, one for everything else; kernels/common.h):
 """
 from __future__ import annotations
 
+import functools
 import os
 import weakref
 from dataclasses import dataclass
@@ -38,6 +39,13 @@ class Launch:
     def enqueue(self, queue, wait_for=None):
         return self.kernel.enqueue(queue, self.global_size, self.local_size,
                                    wait_for=wait_for, work=self.work)
+
+    def bind(self, cl, queue):
+        """enqueue(queue) as a call without arguments and without the profiler's record:
+        pyopencl's own call with everything bound (1-2 µs less a launch than enqueue;
+        a frame's chain while nothing traces, giga_tof_cl.network)."""
+        return functools.partial(cl.enqueue_nd_range_kernel, queue, self.kernel.kernel,
+                                 self.global_size, self.local_size)
 
 
 # The kernel files whose exponentials go through kernels/common.h's EXP.
@@ -737,9 +745,13 @@ class Copy:
         self.nbytes, self.src_offset, self.dst_offset = int(nbytes), int(src_offset), int(dst_offset)
 
     def enqueue(self, queue, wait_for=None):
-        return self.rt.cl.enqueue_copy(queue, self.dst, self.src, byte_count=self.nbytes,
-                                       src_offset=self.src_offset, dst_offset=self.dst_offset,
-                                       wait_for=wait_for)
+        return self.bind(self.rt.cl, queue)(wait_for=wait_for)
+
+    def bind(self, cl, queue):
+        """enqueue(queue) as a call without arguments (as Launch.bind)."""
+        return functools.partial(cl.enqueue_copy, queue, self.dst, self.src,
+                                 byte_count=self.nbytes, src_offset=self.src_offset,
+                                 dst_offset=self.dst_offset)
 
 
 def paper_glr_fused_scratch_nbytes(h: int, w: int, inner_iterations: int,
