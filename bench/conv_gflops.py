@@ -177,7 +177,7 @@ def main():
         first (the reference of the ratios)."""
         found = [(ops.DIRECT, None, 16)]
         winograds = [v for v in ops.WINOGRAD_TILE_SIDE
-                     if v in kinds and ops.variant_fits(v, cin, height, width)]
+                     if v in kinds and ops.variant_fits(v, height, width)]
         found += [(v, None, 16) for v in winograds]
         if args.sweep:
             nblk = ops.blocks(cout)

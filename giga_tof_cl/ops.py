@@ -303,37 +303,25 @@ def winograd_tile(cout: int, width: int, variant: str = WINOGRAD) -> tuple[int, 
     return nb, min(5 if nb == 2 else 10, max(width // WINOGRAD_TILE_SIDE[variant], 1))
 
 
-# F(4x4, 3x3)'s error grows with the input channels (its transforms' entries reach 8; the
-# sums run over the input channels): measured against float64 with validate's inputs at
-# 320x240, 3.1-4.5e-6 of max|y| at 2-16 input channels, 4.1-6.8e-6 at 32-64, 8.0-9.3e-6 at
-# 128 (d0.0) and 8.9-10.3e-6 at 96 (heads.0), against validate's 1e-5 per kernel; F(2x2) and
-# the direct kernel stay at 1-5e-7 and 2-16e-7. So F(4x4) only up to 64 input channels.
-WINOGRAD4_MAX_CIN = 64
-
-
-def variant_fits(variant: str, cin: int, h: int | None, w: int) -> bool:
-    """Whether `variant` can run a conv of cin input channels at h x w (direct: always)."""
-    if variant == DIRECT:
-        return True
-    if variant == WINOGRAD4 and cin > WINOGRAD4_MAX_CIN:
-        return False
-    return variant in WINOGRAD_TILE_SIDE and winograd_fits(h, w, variant)
+def variant_fits(variant: str, h: int | None, w: int) -> bool:
+    """Whether `variant` can run a conv at h x w (direct: always)."""
+    return variant == DIRECT or (variant in WINOGRAD_TILE_SIDE and winograd_fits(h, w, variant))
 
 
 def default_variant(cin: int, cout: int, h: int | None, w: int, gpu: bool = False) -> str:
     """The conv variant a layer gets without a tuned entry (giga_tof_cl.tuning), on CPU
-    devices: F(4x4, 3x3) for 16-64 input channels at sizes in multiples of 4, F(2x2, 3x3)
-    for the others of at least 32 input channels at even sizes, the direct kernel for the
-    rest. Measured on the pip PoCL (bench/conv_gflops.py, 320x240, alternating in one run,
-    median device time over the direct kernel's): F(4x4) 0.46-0.54 at 32-128 input
+    devices: F(4x4, 3x3) for 16 or more input channels at sizes in multiples of 4, F(2x2,
+    3x3) for the others of at least 32 input channels at even sizes, the direct kernel for
+    the rest. Measured on the pip PoCL (bench/conv_gflops.py, 320x240, alternating in one
+    run, median device time over the direct kernel's): F(4x4) 0.46-0.54 at 32-128 input
     channels, 0.63-0.70 at 16-22 (e0.1, e1.0, heads.1), 2.1 at 2 (e0.0); F(2x2) 0.66-0.73
     at 64-128, 0.80-0.88 at 16-32, 0.93-0.96 at 16-18; docs/ENGINE.md. On GPUs untimed, so
     the direct one."""
     if gpu:
         return DIRECT
-    if cin >= 16 and variant_fits(WINOGRAD4, cin, h, w):
+    if cin >= 16 and variant_fits(WINOGRAD4, h, w):
         return WINOGRAD4
-    if cin >= 32 and variant_fits(WINOGRAD, cin, h, w):
+    if cin >= 32 and variant_fits(WINOGRAD, h, w):
         return WINOGRAD
     return DIRECT
 
@@ -361,11 +349,9 @@ class ConvWeights:
             self.variant = variant or (default_variant(self.cin, self.cout, height, width, gpu)
                                        if tile is None else DIRECT)
             if self.variant in WINOGRAD_TILE_SIDE:
-                if not variant_fits(self.variant, self.cin, height, width):
+                if not variant_fits(self.variant, height, width):
                     raise ValueError(f"the {self.variant} conv needs a size in multiples of "
-                                     f"{WINOGRAD_TILE_SIDE[self.variant]} (and F(4x4) at most "
-                                     f"{WINOGRAD4_MAX_CIN} input channels), got {self.cin} "
-                                     f"channels at {height}x{width}")
+                                     f"{WINOGRAD_TILE_SIDE[self.variant]}, got {height}x{width}")
                 self.nb, self.xt = tile or winograd_tile(self.cout, width, self.variant)
             elif self.variant == DIRECT:
                 self.nb, self.xt = tile or conv_tile(self.cout, width, even, gpu)

@@ -1,8 +1,7 @@
 """Conv kernels and register tiles chosen by measurement on the device at hand (`giga-tof
 tune`), as ARM Compute Library and MNN autotune: for each conv layer of an architecture at a
 frame size, the variants — the direct kernel (conv.cl) or Winograd F(2x2, 3x3) or F(4x4,
-3x3) (winograd.cl, sizes in multiples of 2 or 4, CPU devices; F(4x4) up to
-ops.WINOGRAD4_MAX_CIN input channels), each with its register tiles (NB output blocks x XT
+3x3) (winograd.cl, sizes in multiples of 2 or 4, CPU devices), each with its register tiles (NB output blocks x XT
 pixels or TX output tiles) and work-group widths in tiles — are timed against the default
 (ops.default_variant with ops.conv_tile / ops.winograd_tile), interleaved, and the fastest
 is kept where it beats the default by more than MARGIN. Every variant's output must match
@@ -59,12 +58,12 @@ def tile_name(tile) -> str:
     return f"{variant} NB {nb} {'XT' if variant == ops.DIRECT else 'TX'} {xt} L {group}"
 
 
-def _valid(tile, cin: int, cout: int, height, width: int, even: bool) -> bool:
+def _valid(tile, cout: int, height, width: int, even: bool) -> bool:
     variant, nb, xt, group = tile
     if nb < 1 or ops.blocks(cout) % nb or group < 1 or xt < 1:
         return False
     if variant in ops.WINOGRAD_TILE_SIDE:
-        return (ops.variant_fits(variant, cin, height, width)
+        return (ops.variant_fits(variant, height, width)
                 and xt <= max(width // ops.WINOGRAD_TILE_SIDE[variant], 1))
     return variant == ops.DIRECT and xt <= max(width, 1) and not (even and xt % 2)
 
@@ -94,7 +93,7 @@ def tuned_tile(rt, cin: int, cout: int, height, width: int, even: bool):
     """(variant, nb, xt, group_tiles) tuned for this conv on rt's device, or None (also for
     an entry this conv cannot take: a Winograd one at an odd or unknown height)."""
     tile = load_tiles(rt).get(layer_key(cin, cout, width, even))
-    return tile if tile is not None and _valid(tile, cin, cout, height, width, even) else None
+    return tile if tile is not None and _valid(tile, cout, height, width, even) else None
 
 
 def default_tile(rt, cin: int, cout: int, height, width: int, even: bool) -> tuple:
@@ -114,7 +113,7 @@ def variants(rt, cin: int, cout: int, height, width: int, even: bool) -> list[tu
     found = [default]
     nblk = ops.blocks(cout)
     winograds = [] if gpu else [v for v in ops.WINOGRAD_TILE_SIDE
-                                if ops.variant_fits(v, cin, height, width)]
+                                if ops.variant_fits(v, height, width)]
     for nb in sorted({1, 2 if nblk % 2 == 0 else 1, 4 if nblk % 4 == 0 else 1}):
         xts = (1, 2, 4) if gpu else (8, 10, 12, 16) if nb == 1 else (4, 5, 6, 8, 10) \
             if nb == 2 else (3, 4, 5)
@@ -127,7 +126,7 @@ def variants(rt, cin: int, cout: int, height, width: int, even: bool) -> list[tu
         found += [(variant, nb, xt, g) for g in GROUPS]
     out = []
     for v in found:
-        if v not in out and _valid(v, cin, cout, height, width, even):
+        if v not in out and _valid(v, cout, height, width, even):
             out.append(v)
     return out
 

@@ -88,7 +88,9 @@ inline float16 madd16(const float16 a, const float16 b, const float16 c) { retur
 #endif
 
 /* One 16-channel input block at `src` (BLK(block, WM ty - 1, WM tx0 - 1)) with `n`
- * channels, whose weights start at channel `c0`. */
+ * channels, whose weights start at channel `c0`. Each block's products are summed on
+ * their own and then added to m: the sums over the input channels are F(4x4)'s main
+ * error (one running sum over 96 channels: 1.0e-5 of max|y|; by blocks: 3.8e-6). */
 #define ACCUMULATE_BLOCK(src, n, c0)                                                   \
     {                                                                                  \
         _Pragma("unroll")                                                              \
@@ -120,7 +122,7 @@ inline float16 madd16(const float16 a, const float16 b, const float16 c) { retur
             for (int t = 0; t < TX; ++t) {                                             \
                 _Pragma("unroll")                                                      \
                 for (int nb = 0; nb < NB; ++nb)                                        \
-                    acc[t][nb] = m[(k * TX + t) * NB + nb];                            \
+                    acc[t][nb] = 0.0f;                                                 \
             }                                                                          \
             __global const float16 *wk = wg + (k * CIN + (c0)) * NB;                   \
             _Pragma("unroll")                                                          \
@@ -137,7 +139,7 @@ inline float16 madd16(const float16 a, const float16 b, const float16 c) { retur
             for (int t = 0; t < TX; ++t) {                                             \
                 _Pragma("unroll")                                                      \
                 for (int nb = 0; nb < NB; ++nb)                                        \
-                    m[(k * TX + t) * NB + nb] = acc[t][nb];                            \
+                    m[(k * TX + t) * NB + nb] += acc[t][nb];                           \
             }                                                                          \
         }                                                                              \
     }

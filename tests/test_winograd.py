@@ -73,6 +73,8 @@ F2, F4 = ops.WINOGRAD, ops.WINOGRAD4
     (F4, 16, 0, 16, 4, 4, True),         # one tile
     (F4, 64, 0, 18, 8, 44, False),       # 11 tiles a row: the last work-item runs past it
     (F4, 2, 0, 16, 8, 8, True),          # 2 input channels
+    (F4, 64, 64, 64, 8, 12, True),       # d0.0: 128 input channels, 8 blocks
+    (F4, 64, 32, 22, 12, 20, True),      # heads.0
 ])
 def test_winograd_matches_torch(rt, variant, cin_a, cin_b, cout, h, w, lrelu):
     _case(rt, cin_a, cin_b, cout, h, w, lrelu, variant=variant)
@@ -102,10 +104,9 @@ def test_every_variant_writes_only_the_interior(rt):
 
 
 @pytest.mark.parametrize("variant,cin,h,w", [(F2, 32, 7, 10), (F2, 32, 6, 9), (F2, 32, None, 10),
-                                             (F4, 32, 6, 8), (F4, 32, 8, 10),
-                                             (F4, 65, 8, 8)])
+                                             (F4, 32, 6, 8), (F4, 32, 8, 10)])
 def test_winograd_refuses_sizes_it_cannot_tile(rt, variant, cin, h, w):
-    """Odd (F(4x4): not multiples of 4) or unknown sizes; F(4x4) above 64 input channels."""
+    """Odd (F(4x4): not multiples of 4) or unknown sizes."""
     weight = np.zeros((16, cin, 3, 3), np.float32)
     with pytest.raises(ValueError, match="needs a size in multiples"):
         ops.ConvWeights(rt, weight, np.zeros(16, np.float32), w, height=h, variant=variant)
@@ -139,15 +140,14 @@ def test_winograd_weights_are_the_filter_transform(side):
 
 
 def test_default_variant():
-    """Where each measured fastest within the error budget (CPU devices): F(4x4) for 16-64
-    input channels at sizes in multiples of 4, F(2x2) for >= 32 at even sizes, else
-    direct."""
+    """Where each measured fastest (CPU devices): F(4x4) for >= 16 input channels at sizes
+    in multiples of 4, F(2x2) for >= 32 at even sizes, else direct."""
     assert ops.default_variant(64, 64, 60, 80) == F4
     assert ops.default_variant(16, 16, 240, 320) == F4
+    assert ops.default_variant(128, 64, 60, 80) == F4
     assert ops.default_variant(64, 64, 30, 40) == F2         # 30 rows: no 4x4 tiles
-    assert ops.default_variant(128, 64, 60, 80) == F2        # F(4x4)'s error at 128
-    assert ops.default_variant(96, 22, 120, 160) == F2
     assert ops.default_variant(18, 18, 30, 40) == ops.DIRECT
+    assert ops.default_variant(96, 22, 122, 160) == F2
     assert ops.default_variant(2, 16, 240, 320) == ops.DIRECT
     assert ops.default_variant(64, 64, 31, 40) == ops.DIRECT
     assert ops.default_variant(64, 64, None, 40) == ops.DIRECT
