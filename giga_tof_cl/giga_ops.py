@@ -44,7 +44,7 @@ from __future__ import annotations
 import numpy as np
 
 from giga_tof_cl.errors import InputError
-from giga_tof_cl.ops import F32, Launch, _launch, blk_nbytes, local_2d
+from giga_tof_cl.ops import F32, Launch, _launch, blk_nbytes, size_free_grid
 
 KERNEL_FILE = "giga.cl"
 FEATURES = 64     # e3 channels, q/k channels
@@ -53,12 +53,15 @@ STENCIL_TAPS = 9  # 3 x 3 graph stencil, d = 3(dy+1) + (dx+1)
 GRAPH_CHANNELS = 2 * STENCIL_TAPS  # W_c and mapped_c for c = I, Q
 FORMS = ("giga-tof", "giga-tof-paper")
 
-# Exact grids, x as dimension 0 (kernels/common.h). The reference-graph softmax: one
-# work-item per H/8 pixel. The others: one work-item per giga_vector_width(w) consecutive
-# pixels of a row (pad_x, attention, graph_tables, mapped_graph) or PROJECT_XT (project),
-# in work-groups of VECTOR_LOCAL.
+# x as dimension 0 (kernels/common.h). The reference-graph softmax: one work-item per H/8
+# pixel, the grid rounded up to SOFTMAX_GROUP. The others (exact grids, in work-groups of
+# VECTOR_LOCAL, which divide every size): one work-item per giga_vector_width(w) consecutive
+# pixels of a row (pad_x, attention, graph_tables, mapped_graph) or PROJECT_XT (project).
 PROJECT_XT = 2     # pixels per work-item of project (giga.cl PROJECT_XT); 4 spills
 VECTOR_LOCAL = (1, 1)   # measured: (1..4, 1..2) all within noise; 1 x 1 wastes nothing
+# The reference-graph softmax: one local size at every size (ops.size_free_grid), the grid
+# rounded up to it; the kernel skips the pixels outside.
+SOFTMAX_GROUP = (8, 4)
 PE_BORDER, QE_BORDER, K_BORDER = 1, 3, 3   # zero borders of the scratch copies (giga.cl)
 
 
@@ -171,7 +174,7 @@ def reference_graph_softmax(rt, r_blk, wc, h: int, w: int) -> Launch:
     _check_buffer(r_blk, blk_nbytes(GRAPH_CHANNELS, h, w), "R")
     _check_buffer(wc, GRAPH_CHANNELS * h * w * F32, "reference graph output")
     return _launch(rt, KERNEL_FILE, "reference_graph_softmax", (r_blk, wc, *_hw(h, w)),
-                   (w, h), local_2d(w, h, 32)[:2], None,
+                   *size_free_grid((w, h), SOFTMAX_GROUP), None,
                    (4 * GRAPH_CHANNELS * h * w, F32 * 2 * GRAPH_CHANNELS * h * w))
 
 

@@ -554,11 +554,17 @@ def vector_width(w: int) -> int:
     return 8 if w % 8 == 0 else 1
 
 
+# One local size for the per-pixel glr.cl kernels at every image size (size_free_grid): 8
+# vectors of a row (64 pixels), so only x rounds up, not at all for widths that are multiples
+# of 64. Measured on fuse_release at 320x240 (interleaved): as fast as the group fitted to the
+# width (40 x 1); groups of several rows were slower (8 x 8: 1.3x, 4 x 16: 1.6x).
+GLR_GROUP = (8, 1, 1)
+
+
 def _glr(rt, name, args, w, h, planes, work, defines=None):
     vw = vector_width(w)
-    gsize = (w // vw, h) if planes is None else (w // vw, h, planes)
-    lsize = local_2d(w // vw, h, 64)
-    return _launch(rt, "glr.cl", name, args, gsize, lsize[:len(gsize)],
+    extent = (w // vw, h) if planes is None else (w // vw, h, planes)
+    return _launch(rt, "glr.cl", name, args, *size_free_grid(extent, GLR_GROUP[:len(extent)]),
                    {"VW": vw, **(defines or {})}, work)
 
 
@@ -574,8 +580,8 @@ def stencil_softmax(rt, logits, kernel, group: int, h: int, w: int, g_rows=None)
 def sigmoid_pl(rt, src, dst, n: int, src_offset: int = 0) -> Launch:
     """Elementwise logistic of n floats from src[src_offset:] into dst."""
     vw = vector_width(n)
-    return _launch(rt, "glr.cl", "sigmoid_pl", (src, dst, i32(src_offset)), (n // vw,),
-                   (divisor_at_most(n // vw, 64),), {"VW": vw}, (4 * n, F32 * 2 * n))
+    return _launch(rt, "glr.cl", "sigmoid_pl", (src, dst, i32(src_offset), i32(n)),
+                   *size_free_grid((n // vw,), (64,)), {"VW": vw}, (4 * n, F32 * 2 * n))
 
 
 @dataclass(frozen=True)

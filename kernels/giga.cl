@@ -256,6 +256,8 @@ __kernel void reference_graph_softmax(__global const float *restrict r, /* BLK 1
                                       const int h, const int w)
 {
     const int x = get_global_id(0), y = get_global_id(1);
+    if (x >= w || y >= h)       /* the grid is rounded up (giga_ops.SOFTMAX_GROUP) */
+        return;
     const float16 lo = *(__global const float16 *)(r + BLK(0, y, x, h, w));
     const float2 hi = *(__global const float2 *)(r + BLK(16, y, x, h, w));
     float top0 = lo.s0, top1 = lo.s9;

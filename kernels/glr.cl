@@ -2,7 +2,10 @@
  *
  * All tensors planar PL [C][H][W]; per-pixel 3x3 stencils as [2][9][H][W] (component,
  * tap). Taps are row-major, tap d = 3(dy+1) + (dx+1); a tap reads zero outside the image.
- * Sizes are kernel arguments, global sizes exact.
+ * Sizes are kernel arguments. The per-pixel kernels run on grids rounded up to one local
+ * size at every image size (ops.size_free_grid: PoCL compiles a kernel once per local
+ * size) and return at once in the work-items outside the image (OUTSIDE); the banded ones
+ * (glr_fused, paper_glr_fused) have one work-item per band.
  *
  * Vectorised along x: each work-item handles VW (-D, 8 or 1) consecutive pixels of one
  * row as a floatv. The network's full-resolution W is a multiple of 8 (the padding rule),
@@ -41,6 +44,8 @@ typedef int intv;
 #else
 #error "VW must be 8 or 1"
 #endif
+/* A work-item of a rounded-up grid whose VW pixels at (x, y) lie outside the image. */
+#define OUTSIDE(x, y) ((x) >= W || (y) >= H)
 /* VW consecutive floats at p (aligned: every row offset is a multiple of VW) */
 #define V(p) (*(__global const floatv *)(p))
 #define V_OUT(p) (*(__global floatv *)(p))
@@ -117,6 +122,8 @@ __kernel void stencil_softmax(__global const float *restrict logits,
                               const int group, G_TABLE_ARGS, const int H, const int W)
 {
     const int x = get_global_id(0) * VW, y = get_global_id(1), c = get_global_id(2);
+    if (OUTSIDE(x, y))
+        return;
     const int hw = H * W, p = y * W + x;
     TAP_LOGITS(l, logits, c, group)
     floatv k[TAPS];
@@ -129,9 +136,11 @@ __kernel void stencil_softmax(__global const float *restrict logits,
 /* Elementwise logistic over n floats from in + offset: mu = sigmoid(up2(mh)) (docs/MODEL.md §2).
  * Work-item i handles floats VW i .. VW i + VW - 1 (n a multiple of VW). */
 __kernel void sigmoid_pl(__global const float *restrict in, __global float *restrict out,
-                         const int offset)
+                         const int offset, const int n)
 {
     const int i = get_global_id(0) * VW;
+    if (i >= n)
+        return;
     V_OUT(out + i) = sigmoid_v(V(in + offset + i));
 }
 
@@ -211,6 +220,8 @@ __kernel void glr_iteration(__global const float *restrict x,       /* [2][H][W]
                             TEMPORAL_ARGS, const int H, const int W)
 {
     const int px = get_global_id(0) * VW, py = get_global_id(1), c = get_global_id(2);
+    if (OUTSIDE(px, py))
+        return;
     const int hw = H * W, p = py * W + px;
     __global const float *k = stencil + c * TAPS * hw + p;
     floatv s = 0.0f;
@@ -316,6 +327,8 @@ __kernel void fuse_release(__global const float *restrict G,        /* [20][H][W
                            UP_TABLE_ARGS, G_TABLE_ARGS, const int H, const int W)
 {
     const int x = get_global_id(0) * VW, y = get_global_id(1), c = get_global_id(2);
+    if (OUTSIDE(x, y))
+        return;
     const int hw = H * W, p = y * W + x;
     TAP_LOGITS(l, G, c, 10)
     floatv k[TAPS];
@@ -354,6 +367,8 @@ __kernel void temporal_inputs(__global const float *restrict v,        /* [2][H]
                               const int H, const int W)
 {
     const int x = get_global_id(0) * VW, y = get_global_id(1);
+    if (OUTSIDE(x, y))
+        return;
     const int hw = H * W, p = y * W + x;
     const floatv cf = UP_IN(conf, 0);
     V_OUT(tau + p) = cf * sigmoid_v(G_IN(G, tg_first));
@@ -393,6 +408,8 @@ __kernel void fuse_paper(__global const float *restrict G,
                          const int H, const int W)
 {
     const int x = get_global_id(0) * VW, y = get_global_id(1), c = get_global_id(2);
+    if (OUTSIDE(x, y))
+        return;
     const int hw = H * W, p = y * W + x;
     TAP_LOGITS(l, G, c, 10)
     floatv k[TAPS];
@@ -419,6 +436,8 @@ __kernel void paper_lambda(__global const float *restrict x,        /* [2][H][W]
                            const int c, const float strength, const float lambda_max,
                            const int H, const int W)
 {
+    if (OUTSIDE((int)get_global_id(0) * VW, (int)get_global_id(1)))
+        return;
     const int hw = H * W, p = get_global_id(1) * W + get_global_id(0) * VW;
     const floatv a = V(x + p), b = V(x + hw + p);
     const floatv o = c == 0 ? b : a;
@@ -440,6 +459,8 @@ __kernel void paper_glr_iteration(__global const float *x,                 /* [2
                                   const int c, const int H, const int W)
 {
     const int px = get_global_id(0) * VW, py = get_global_id(1);
+    if (OUTSIDE(px, py))
+        return;
     const int hw = H * W, p = py * W + px;
     const floatv s = stencil_sum(weights + c * TAPS * hw + p, z + c * hw, 0, py, px, H, W);
     const int i = c * hw + p;
