@@ -14,7 +14,8 @@ the frame-to-frame differences show (a slow drift barely changes those); where m
 MOVING_SHARE of the lit pixels differ by more than MOVING_SIGMAS, it moved.
 
 A pairs folder (docs/DATA.md, "Your own data") holds `noisy/` and `gt/`, frame files in
-any frame format the readers know (io.read_frame). A noisy frame's ground truth is the gt
+any frame format the readers know (io.read_frame; the noisy ones in a named format, e.g. the
+authors' giga9, with `fmt`). A noisy frame's ground truth is the gt
 frame of the same name without its suffix (noisy/a.raw -> gt/a.exr); a `gt/` of a single
 frame is the ground truth of every noisy frame (one static scene). The noisy frames are
 one stream in natural order. Ground-truth frames are I/Q frames; their depth and validity
@@ -137,18 +138,26 @@ def pairs_folders(root) -> list[Path]:
     return sorted(p for p in root.iterdir() if not p.name.startswith(".") and is_pairs_folder(p))
 
 
+def check_no_format(data, fmt) -> None:
+    """A frame format names the noisy frames of pairs folders: with other data, an error."""
+    if fmt is not None:
+        raise InputError(f"{data}: --format {fmt} reads the noisy frames of pairs folders "
+                         f"({NOISY}/ and {GT}/), and there are none here")
+
+
 def _stem(path: Path) -> str:
     return path.name[:-len(path.suffix)] if path.suffix else path.name
 
 
-def pair_files(folder) -> list[tuple[Path, Path]]:
-    """[(noisy file, gt file)] of a pairs folder, the noisy frames in natural order."""
+def pair_files(folder, fmt=None) -> list[tuple[Path, Path]]:
+    """[(noisy file, gt file)] of a pairs folder, the noisy frames in natural order; `fmt`
+    names the noisy frames' format (io.FRAME_FORMATS; None: by suffix)."""
     folder = Path(folder)
     if not is_pairs_folder(folder):
         missing = NOISY if not (folder / NOISY).is_dir() else GT
         raise InputError(f"{folder}: not a pairs folder (no {missing}/ folder beside "
                          f"{GT if missing == NOISY else NOISY}/)")
-    noisy, _ = io.list_frames(folder / NOISY)
+    noisy, _ = io.list_frames(folder / NOISY, fmt)
     gt, _ = io.list_frames(folder / GT)
     if len(gt) == 1 and len(noisy) > 1:
         return [(n, gt[0]) for n in noisy]
@@ -170,10 +179,10 @@ def pair_files(folder) -> list[tuple[Path, Path]]:
     return [(n, by_stem[_stem(n)]) for n in noisy]
 
 
-def read_pair(noisy_path, gt_path, frequencies_hz=None, max_range=None) -> io.Frame:
+def read_pair(noisy_path, gt_path, frequencies_hz=None, max_range=None, fmt=None) -> io.Frame:
     """The noisy Frame with its ground truth as channels gt.f{k}.I / gt.f{k}.Q, gt.depth and
     gt.valid (the channels the synthetic sequences' readers add)."""
-    noisy = io.read_frame(noisy_path, frequencies_hz)
+    noisy = io.read_frame(noisy_path, frequencies_hz, fmt=fmt)
     gt = io.read_frame(gt_path, frequencies_hz if frequencies_hz is not None
                        else noisy.frequencies_hz)
     check_alike(gt, noisy, f"{gt_path}: the ground truth", str(noisy_path))

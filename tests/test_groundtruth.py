@@ -186,3 +186,17 @@ def test_pairs_frames_without_frequencies_take_the_sensor_option(pairs, tmp_path
     assert "not their modulation frequencies" in err and "--sensor" in err
     code, _, err = run_main("-q", "eval", raw, "-m", "noisy", "--sensor", "dvtof")
     assert code == 0, err
+
+
+def test_pairs_in_the_authors_giga9_layout_with_format(pairs, tmp_path, capture):
+    nine = tmp_path / "nine"
+    (nine / "noisy").mkdir(parents=True)
+    shutil.copytree(pairs / "gt", nine / "gt")
+    for n, (noisy, _) in enumerate(groundtruth.pair_files(pairs)[:3]):
+        io.write_giga9(nine / "noisy" / f"f{n}.npy", io.read_frame(noisy))
+    code, _, err = run_main("-q", "eval", nine, "-m", "noisy", "--format", "giga9",
+                            "--sensor", "dvtof", "--json", tmp_path / "r.json")
+    assert code == 0, err
+    assert json.loads((tmp_path / "r.json").read_text())[0]["frames"] == 3
+    code, _, err = run_main("eval", capture / "static", "-m", "noisy", "--format", "giga9")
+    assert code == 1 and "reads the noisy frames of pairs folders" in err

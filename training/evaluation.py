@@ -249,21 +249,21 @@ def warm_up(methods, sequences) -> None:
 
 
 def read_pairs_sequence(folder, max_frames: int | None = None, frequencies_hz=None,
-                        max_range=None) -> Sequence:
+                        max_range=None, fmt=None) -> Sequence:
     """A pairs folder (giga_tof_cl.groundtruth: the user's noisy frames and their ground
     truth) as a Sequence, read one frame at a time; no flow, so no TEPE."""
     from giga_tof_cl import groundtruth
 
-    files = groundtruth.pair_files(folder)[:max_frames]
+    files = groundtruth.pair_files(folder, fmt)[:max_frames]
     return Sequence(Path(folder).name, _Reread(
-        lambda t: groundtruth.read_pair(*files[t], frequencies_hz, max_range), len(files)))
+        lambda t: groundtruth.read_pair(*files[t], frequencies_hz, max_range, fmt), len(files)))
 
 
 def read_sequences(data, max_frames: int | None = None, frequencies_hz=None,
-                   max_range=None) -> list[Sequence]:
-    """The Sequences of DATA: its pairs folders (read_pairs_sequence), else its synthetic
-    sequences (sequence_folders); `max_range`: the sensor's, for ground truth decoded from
-    I/Q."""
+                   max_range=None, fmt=None) -> list[Sequence]:
+    """The Sequences of DATA: its pairs folders (read_pairs_sequence; `fmt`: their noisy
+    frames' format), else its synthetic sequences (sequence_folders); `max_range`: the
+    sensor's, for ground truth decoded from I/Q."""
     from giga_tof_cl import groundtruth
 
     if max_frames is not None and max_frames < 2:
@@ -271,7 +271,9 @@ def read_sequences(data, max_frames: int | None = None, frequencies_hz=None,
                          f"(TEPE needs a predecessor)")
     pairs = groundtruth.pairs_folders(data)
     if pairs:
-        return [read_pairs_sequence(p, max_frames, frequencies_hz, max_range) for p in pairs]
+        return [read_pairs_sequence(p, max_frames, frequencies_hz, max_range, fmt)
+                for p in pairs]
+    groundtruth.check_no_format(data, fmt)
     return [read_sequence(folder, max_frames, frequencies_hz) for folder in sequence_folders(data)]
 
 

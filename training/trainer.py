@@ -246,14 +246,15 @@ def load_sequence(seq_dir, input_space=RELEASE_INPUT, cache=True) -> Sequence:
 
 
 def load_pairs_sequence(folder, input_space=RELEASE_INPUT, frequencies_hz=None,
-                        max_range=None) -> Sequence:
+                        max_range=None, fmt=None) -> Sequence:
     """One pairs folder (giga_tof_cl.groundtruth: noisy/ and gt/, the user's own captures)
-    as a network-space Sequence; `frequencies_hz` for frames that store none."""
+    as a network-space Sequence; `frequencies_hz` for frames that store none, `fmt` the
+    noisy frames' format (None: by suffix)."""
     from giga_tof_cl import groundtruth
 
     folder = Path(folder)
-    frames = [groundtruth.read_pair(n, g, frequencies_hz, max_range)
-              for n, g in groundtruth.pair_files(folder)]
+    frames = [groundtruth.read_pair(n, g, frequencies_hz, max_range, fmt)
+              for n, g in groundtruth.pair_files(folder, fmt)]
     shapes = {f.iq.shape for f in frames}
     if len(shapes) > 1:
         raise InputError(f"{folder}: frames of different shapes {sorted(shapes)}; one pairs "
@@ -267,15 +268,17 @@ def load_pairs_sequence(folder, input_space=RELEASE_INPUT, frequencies_hz=None,
                                 input_space, frames[0].frequencies_hz)
 
 
-def load_training_data(data_dir, cache=True, frequencies_hz=None, max_range=None) -> list:
+def load_training_data(data_dir, cache=True, frequencies_hz=None, max_range=None,
+                       fmt=None) -> list:
     """The Sequences of DATA: the pairs folders in it (the user's captures, read afresh
     each run), else its generated sequences (sequence_dirs, cached as load_sequence)."""
     from giga_tof_cl import groundtruth
 
     pairs = groundtruth.pairs_folders(data_dir)
     if pairs:
-        return [load_pairs_sequence(p, frequencies_hz=frequencies_hz, max_range=max_range)
-                for p in pairs]
+        return [load_pairs_sequence(p, frequencies_hz=frequencies_hz, max_range=max_range,
+                                    fmt=fmt) for p in pairs]
+    groundtruth.check_no_format(data_dir, fmt)
     return [load_sequence(d, cache=cache) for d in sequence_dirs(data_dir)]
 
 
@@ -831,13 +834,13 @@ def _distributed_setup():
 
 
 def train(data_dir, out_dir, cfg: TrainConfig, *, resume=False, command=None, progress=True,
-          cache=True, frequencies_hz=None, max_range=None):
+          cache=True, frequencies_hz=None, max_range=None, fmt=None):
     """Load DATA (a split folder of generated sequences, or pairs folders of the user's own
     captures: load_training_data), train, return the log records."""
     cfg.check()
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
-    sequences = load_training_data(data_dir, cache, frequencies_hz, max_range)
+    sequences = load_training_data(data_dir, cache, frequencies_hz, max_range, fmt)
     trainer = Trainer(cfg, sequences, out_dir, data_info=data_spec(data_dir, sequences),
                       command=command, resume=resume)
     try:

@@ -1,11 +1,12 @@
 """Options that several commands share, defined once: --sensor and --frequencies (denoise,
-eval, synth). `sensor_options(purpose)` adds both to a command; `resolve_sensor` turns
-their values into the one SensorProfile the command uses (or None: the frames' own)."""
+eval, synth, make-gt, train), --format of pairs folders (eval, train).
+`sensor_options(purpose)` adds the first two to a command; `resolve_sensor` turns their
+values into the one SensorProfile the command uses (or None: the frames' own)."""
 from __future__ import annotations
 
 import click
 
-from giga_tof_cl import sensors
+from giga_tof_cl import io, sensors
 from giga_tof_cl.errors import InputError
 
 
@@ -22,6 +23,14 @@ def sensor_options(frequencies_purpose: str):
             help=f"Sensor profile: built-in ({', '.join(sensors.BUILTIN)}) or a .toml file "
                  f"(docs/FORMATS.md): frequencies, range, intrinsics, noise.")(command)
     return decorate
+
+
+def pairs_format_option(command):
+    """--format: the noisy frames' format in pairs folders (giga_tof_cl.groundtruth)."""
+    return click.option(
+        "--format", "fmt", type=click.Choice(io.FRAME_FORMATS), default=None,
+        help="Read the noisy frames of pairs folders in this format (giga9: the authors' "
+             "(9, H, W) .npy) [by suffix].")(command)
 
 
 def resolve_sensor(sensor, frequencies) -> sensors.SensorProfile | None:

@@ -23,7 +23,7 @@ from giga_tof_train.evaluation import (
 )
 
 from giga_tof_cl.cli import is_quiet, progress_bar, require_training_extra, torch_backend
-from giga_tof_cl.cli.options import resolve_sensor, sensor_options
+from giga_tof_cl.cli.options import pairs_format_option, resolve_sensor, sensor_options
 from giga_tof_cl.depth import UNWRAP_METHODS
 from giga_tof_cl.errors import InputError
 
@@ -147,8 +147,9 @@ def synth_dataset(out, scenes, paths, frames, test_scenes, size, preset, seed, j
                    "before every frame; giga-tof-st then has no previous output). glrun and "
                    "the baselines use no reference and are unaffected.")
 @sensor_options("for frames that store none (checked against those that do)")
+@pairs_format_option
 def evaluate(data, methods, model, device, backend, json_path, figures, max_frames, unwrap,
-             min_confidence, reference, sensor, frequencies):
+             min_confidence, reference, sensor, frequencies, fmt):
     """Table 1 metrics of baselines and models on synthetic data (DATA.md): the release
     columns (MAE, RMSE, AbsRel, delta1, TEPE) over the pixels each method keeps, and the
     equal-coverage columns over every ground-truth-valid pixel: coverage, outliers
@@ -171,7 +172,7 @@ def evaluate(data, methods, model, device, backend, json_path, figures, max_fram
     profile = resolve_sensor(sensor, frequencies)
     sequences = evaluation.read_sequences(
         data, max_frames, None if profile is None else profile.frequencies_hz,
-        None if profile is None else profile.max_range_m)
+        None if profile is None else profile.max_range_m, fmt)
     options = evaluation.engine_options(unwrap=unwrap, min_confidence=min_confidence)
     chosen = evaluation.open_methods(methods, model, device, backend, options, reference,
                                      None if profile is None else profile.max_range_m)

@@ -12,7 +12,7 @@ import sys
 import click
 
 from giga_tof_cl.cli import require_torch
-from giga_tof_cl.cli.options import resolve_sensor, sensor_options
+from giga_tof_cl.cli.options import pairs_format_option, resolve_sensor, sensor_options
 from giga_tof_cl.layers import ARCHITECTURES
 
 
@@ -59,9 +59,10 @@ from giga_tof_cl.layers import ARCHITECTURES
 @click.option("--no-cache", is_flag=True,
               help="Do not keep network-space arrays in SEQ/.train-cache/ (decode EXRs each time).")
 @sensor_options("for pairs-folder frames that store none")
+@pairs_format_option
 def train(data, arch, ablation, loss, phase_weight, edge_weight, init, select, out_dir, epochs,
           steps_per_epoch, resume, crop, batch, time_step, seed, lr, val_frames, threads,
-          checkpoint_every, no_progress, no_cache, sensor, frequencies):
+          checkpoint_every, no_progress, no_cache, sensor, frequencies, fmt):
     """Train a model on DATA: a split folder of `giga-tof synth-dataset` (or its root), or
     your own captures as pairs folders (noisy/ and gt/, docs/DATA.md; `giga-tof make-gt`
     makes ground truth), e.g. to fine-tune with --init.
@@ -84,7 +85,7 @@ def train(data, arch, ablation, loss, phase_weight, edge_weight, init, select, o
     records = run_training(data, out_dir, cfg, resume=resume, command=command,
                            progress=not (no_progress or is_quiet()), cache=not no_cache,
                            frequencies_hz=None if profile is None else profile.frequencies_hz,
-                           max_range=None if profile is None else profile.max_range_m)
+                           max_range=None if profile is None else profile.max_range_m, fmt=fmt)
     vals = [r for r in records if r["type"] == "val"]
     if vals:
         best = min(vals, key=lambda r: r[select])
