@@ -159,3 +159,17 @@ def test_pyopencl_chatter_is_debug_only(caplog):
         logging.getLogger("pyopencl").info("build program: lengthy uncached source build")
     assert [r.levelname for r in caplog.records] == ["DEBUG"]
     logging.getLogger("giga_tof_cl").setLevel(logging.NOTSET)
+
+
+def test_synth_dataset_renders_the_sensor_in_every_sequence(tmp_path):
+    code, _, err = run_main("-q", "synth-dataset", tmp_path / "d", "--scenes", "2", "--paths",
+                            "1", "--frames", "2", "--size", "32x24", "--sensor", "generic-2f")
+    assert code == 0, err
+    assert json.loads((tmp_path / "d" / "dataset.json").read_text())["sensor"] == "generic-2f"
+    for split in dataset.SPLITS:
+        (seq,) = dataset.find_sequences(tmp_path / "d" / split)
+        manifest = json.loads((seq / "manifest.json").read_text())
+        assert manifest["frequencies_hz"] == [80e6, 100e6] and manifest["sensor"]["name"] == "generic-2f"
+    code, _, err = run_main("synth-dataset", tmp_path / "e", "--sensor", "dvtof", "--preset",
+                            "dvtof")
+    assert code == 1 and "exclude" in err

@@ -59,18 +59,7 @@ def synth(out, frames, size, preset, sensor, frequencies, seed, scene, edge_nois
     require_training_extra("synth", "moderngl")
     from giga_tof_train.synth import dataset
 
-    from giga_tof_cl import tof
-
-    if sensor and preset:
-        raise InputError("--sensor and --preset exclude each other (a sensor profile holds "
-                         "what a preset gives)")
-    preset = preset or "dvtof"
-    profile = resolve_sensor(sensor, frequencies)
-    noise = dataset.NoiseModel()
-    if frequencies:          # the frequencies alone: everything else is the preset's
-        profile = dataclasses.replace(profile, phase_steps=tof.get_preset(preset).phase_steps)
-    elif profile is not None:
-        noise = dataset.noise_for_sensor(profile)
+    preset, profile, noise = _render_settings(preset, sensor, frequencies)
     width, height = dataset.parse_size(size) if size else (None, None)
     spec = dataset.SequenceSpec(preset=preset, width=width, height=height, frames=frames,
                                 seed=seed, scene=scene, edge_noise=edge_noise, noise=noise,
@@ -85,19 +74,43 @@ def synth(out, frames, size, preset, sensor, frequencies, seed, scene, edge_nois
             f"in {elapsed:.1f} s ({frames / elapsed:.1f} frames/s)")
 
 
+def _render_settings(preset, sensor, frequencies):
+    """(preset, SensorProfile or None, NoiseModel) of synth's --preset, --sensor and
+    --frequencies: a sensor brings its frequencies, phase steps, size, intrinsics, noise
+    and range; the frequencies alone replace the preset's and nothing else."""
+    from giga_tof_train.synth import dataset
+
+    from giga_tof_cl import tof
+
+    if sensor and preset:
+        raise InputError("--sensor and --preset exclude each other (a sensor profile holds "
+                         "what a preset gives)")
+    preset = preset or "dvtof"
+    profile = resolve_sensor(sensor, frequencies)
+    noise = dataset.NoiseModel()
+    if frequencies:
+        profile = dataclasses.replace(profile, phase_steps=tof.get_preset(preset).phase_steps)
+    elif profile is not None:
+        noise = dataset.noise_for_sensor(profile)
+    return preset, profile, noise
+
+
 @click.command("synth-dataset")
 @click.argument("out", type=click.Path(file_okay=False, path_type=Path))
 @click.option("--scenes", type=int, default=5, show_default=True, help="Scenes in all (train + test).")
 @click.option("--paths", type=int, default=10, show_default=True, help="Camera paths per scene.")
 @click.option("--frames", "-n", type=int, default=250, show_default=True, help="Frames per path.")
 @click.option("--test-scenes", type=int, default=None, help="Scenes held out for test [a quarter, >= 1].")
-@click.option("--size", default=None, help="WxH (default: the preset's).")
-@click.option("--preset", type=click.Choice(["dvtof", "kinect-v2"]), default="dvtof", show_default=True)
+@click.option("--size", default=None, help="WxH (default: the sensor's or preset's).")
+@click.option("--preset", type=click.Choice(["dvtof", "kinect-v2"]), default=None,
+              help="Frequencies, phase steps and size of a preset [dvtof]; not with --sensor.")
+@sensor_options("to render with (the preset's phase steps, size and noise)")
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--jobs", "-j", type=int, default=1, show_default=True,
               help="Sequences written at once, in worker processes (same files for any value).")
 @click.option("--overwrite", is_flag=True, help="Replace OUT if it exists and is not empty.")
-def synth_dataset(out, scenes, paths, frames, test_scenes, size, preset, seed, jobs, overwrite):
+def synth_dataset(out, scenes, paths, frames, test_scenes, size, preset, sensor, frequencies,
+                  seed, jobs, overwrite):
     """Write a synthetic dataset: OUT/train, OUT/test (disjoint scene seeds) and OUT/test-edge
     (the test sequences with edge noise), one folder per camera path.
 
@@ -106,14 +119,17 @@ def synth_dataset(out, scenes, paths, frames, test_scenes, size, preset, seed, j
     require_training_extra("synth-dataset", "moderngl")
     from giga_tof_train.synth import dataset
 
+    preset, profile, noise = _render_settings(preset, sensor, frequencies)
     width, height = dataset.parse_size(size) if size else (None, None)
-    dataset.dataset_plan(scenes, paths, frames, seed, test_scenes, preset, width, height)  # validate
+    dataset.dataset_plan(scenes, paths, frames, seed, test_scenes, preset, width, height, noise,
+                         profile)[0][2].resolved()     # validate
     dataset.check_output_folder(out, overwrite)
     total = dataset.dataset_frame_count(scenes, paths, frames, test_scenes)
     start = time.perf_counter()
     with progress_bar(total, "synth-dataset") as bar:
         dataset.write_dataset(out, scenes, paths, frames, seed, test_scenes, preset, width, height,
-                              overwrite=overwrite, progress=bar.update, jobs=jobs)
+                              overwrite=overwrite, progress=bar.update, jobs=jobs, noise=noise,
+                              sensor=profile)
     elapsed = time.perf_counter() - start
     _report(f"wrote {total} frames to {out} in {elapsed:.1f} s ({total / elapsed:.1f} frames/s)")
 

@@ -409,9 +409,10 @@ def write_sequence(out, spec: SequenceSpec, overwrite=False, progress=None, rend
 
 
 def dataset_plan(scenes_n: int, paths: int, frames: int, seed: int = 0, test_scenes=None,
-                 preset="dvtof", width=None, height=None, noise=None):
+                 preset="dvtof", width=None, height=None, noise=None, sensor=None):
     """The sequences of a train/test dataset: [(split, name, spec)], train scenes and test
-    scenes from disjoint scene seeds (test_scenes default: a quarter, at least one)."""
+    scenes from disjoint scene seeds (test_scenes default: a quarter, at least one);
+    `sensor`: a SensorProfile rendered instead of the preset (SequenceSpec.sensor)."""
     for name, v, lo in (("scene count", scenes_n, 2), ("path count", paths, 1)):
         if not isinstance(v, (int, np.integer)) or not lo <= v <= 1000:
             raise InputError(f"{name} must be an integer in [{lo}, 1000], got {v}")
@@ -432,18 +433,20 @@ def dataset_plan(scenes_n: int, paths: int, frames: int, seed: int = 0, test_sce
             k = 2 * (i * paths + j)
             spec = SequenceSpec(preset=preset, width=width, height=height, frames=frames,
                                 seed=int(rest[k]), scene="room", scene_seed=ss,
-                                path_seed=int(rest[k + 1]), noise=noise or NoiseModel())
+                                path_seed=int(rest[k + 1]), noise=noise or NoiseModel(),
+                                sensor=sensor)
             plan.append((split, f"scene{i:02d}_path{j:02d}", spec))
     return plan
 
 
 def write_dataset(out, scenes_n: int, paths: int, frames: int, seed: int = 0, test_scenes=None,
                   preset="dvtof", width=None, height=None, overwrite=False, progress=None,
-                  noise=None, jobs: int = 1):
+                  noise=None, jobs: int = 1, sensor=None):
     """Write train/, test/ and test-edge/ sequence folders plus dataset.json. `jobs` > 1 writes
     that many sequences at once in worker processes (each with its own GL context); the
     files do not depend on it."""
-    plan = dataset_plan(scenes_n, paths, frames, seed, test_scenes, preset, width, height, noise)
+    plan = dataset_plan(scenes_n, paths, frames, seed, test_scenes, preset, width, height, noise,
+                        sensor)
     if not isinstance(jobs, (int, np.integer)) or not 1 <= jobs <= 64:
         raise InputError(f"jobs must be an integer in [1, 64], got {jobs}")
     first = plan[0][2].resolved()
@@ -480,6 +483,7 @@ def write_dataset(out, scenes_n: int, paths: int, frames: int, seed: int = 0, te
         _write_json(tmp / DATASET_MANIFEST, {
             "generator_version": GENERATOR_VERSION, "seed": seed, "scenes": scenes_n,
             "paths": paths, "frames": frames, "preset": preset,
+            "sensor": None if sensor is None else sensor.name,
             "width": first.width, "height": first.height, "splits": splits,
             "scene_seeds": {k: sorted(v) for k, v in scene_seeds.items()},
         })
