@@ -11,6 +11,7 @@ from giga_tof_train.synth import dataset
 
 from giga_tof_cl.cli import cli
 from giga_tof_cl.errors import InputError
+from giga_tof_cl.layers import TEMPORAL_ARCHITECTURES
 
 
 @pytest.fixture(scope="module")
@@ -205,8 +206,9 @@ def test_eval_passes_unwrap_and_min_confidence_to_the_engine(data, tmp_path, mod
 @pytest.mark.parametrize("arch", evaluation.GIGA_METHODS)
 def test_reference_self_is_a_stream_restarted_before_every_frame(data, models, rt, arch):
     """reference "self" = an Engine reset before every frame; "previous" streams, so from
-    frame 1 on its output differs. The difference is the reference's: streaming a repeated
-    frame gives exactly the restarted output."""
+    frame 1 on its output differs. For giga-tof and giga-tof-paper the difference is the
+    reference's: streaming a repeated frame gives exactly the restarted output. giga-tof-st's
+    stream also carries the previous output (docs/MODEL.md §8), so there it does not."""
     from giga_tof_cl.engine import Engine
 
     frames, _ = dataset.load_sequence(data / "test" / "scene01_path00")
@@ -228,7 +230,10 @@ def test_reference_self_is_a_stream_restarted_before_every_frame(data, models, r
             restarted.append(engine.denoise(frame))
         engine.reset()
         repeated = [engine.denoise(frames[1]) for _ in range(2)]
-    np.testing.assert_array_equal(repeated[1]["iq"], restarted[1]["iq"])
+    if arch in TEMPORAL_ARCHITECTURES:
+        assert not np.array_equal(repeated[1]["iq"], restarted[1]["iq"])
+    else:
+        np.testing.assert_array_equal(repeated[1]["iq"], restarted[1]["iq"])
     assert [r["reference"] for r in rows.values()] == list(evaluation.REFERENCES)
     for ours, expected in zip(outputs["self"], restarted):
         for key in ("iq", "depth", "valid", "confidence"):
