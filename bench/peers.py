@@ -96,8 +96,14 @@ def _runner(peer: str, model: str, onnx_path: str | None, threads: int, device):
     def run_ov(x, ref):
         feed = {0: x[None]} if n_inputs == 1 else {0: x[None], 1: ref[None]}
         return request.infer(feed)[0][0].copy()
-    precision = str(compiled.get_property("INFERENCE_PRECISION_HINT")).split("'")[-2]
-    return run_ov, {"bfloat16": "bf16", "f32": "fp32", "float32": "fp32"}.get(precision, precision)
+    return run_ov, openvino_precision(compiled)
+
+
+def openvino_precision(compiled) -> str:
+    """The inference precision an OpenVINO compiled model runs in: bf16, fp32, ..."""
+    name = str(compiled.get_property("INFERENCE_PRECISION_HINT")).split("'")[-2]
+    return {"bfloat16": "bf16", "f32": "fp32", "float32": "fp32", "f16": "fp16",
+            "float16": "fp16"}.get(name, name)
 
 
 def _worker(conn, peer, model, onnx_path, threads, device, frames):
