@@ -1,9 +1,9 @@
 """The engine's host overhead per frame: wall time of `Engine.denoise_iq` minus the device
 time of its kernels (profiling events, as `giga-tof profile` counts it), split into the
 head (call to the first kernel's start: checks, upload, first launch), the gaps between
-kernels and the tail (last kernel's end to the return: download, wake-up). Medians over
-frames, a 20 ms sleep before each (as the other benches); the models are sampled round
-robin, each its own engine.
+kernels and the tail (last kernel's end to the return: download, wake-up). Medians and
+minima over frames, a 20 ms sleep before each (as the other benches); the models are
+sampled round robin, each its own engine.
 
     .venv/bin/python bench/host_overhead.py [--models glrun-dvtof,giga-tof-dvtof]
         [--size 320x240] [--frames 40] [--device D] [--out F]
@@ -74,9 +74,12 @@ def main():
         row = {"model": m, "size": args.size, "frames": args.frames,
                "launches": parts[0]["launches"]}
         row.update({f"{p}_ms": statistics.median(s[p] for s in parts) / 1e6 for p in PARTS})
+        # the least a frame took: load only ever adds (on a busy machine the closer figure)
+        row.update({f"{p}_min_ms": min(s[p] for s in parts) / 1e6 for p in PARTS})
         rows.append(row)
         print(f"{m:22s} {args.size} launches {row['launches']:2d}  " + "  ".join(
-            f"{p} {row[p + '_ms']:.2f}" for p in PARTS) + " ms (medians)", flush=True)
+            f"{p} {row[p + '_ms']:.2f}" for p in PARTS) + " ms (medians); host min "
+            f"{row['host_min_ms']:.2f}", flush=True)
         engines[m].close()
     print(f"load average {load[0]:.2f} -> {load[1]:.2f}")
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
