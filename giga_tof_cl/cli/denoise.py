@@ -39,7 +39,7 @@ import numpy as np
 
 from giga_tof_cl import io, sensors, writers
 from giga_tof_cl.cli import is_quiet, torch_backend
-from giga_tof_cl.cli.options import resolve_sensor, sensor_options
+from giga_tof_cl.cli.options import frames_of_folder, resolve_sensor, sensor_options
 from giga_tof_cl.errors import InputError, OutputError, signals_as_exceptions
 
 NETWORK_SUFFIX = ".npy"
@@ -69,12 +69,7 @@ def input_files(path: Path, fmt=None) -> list[Path]:
     if not path.exists():
         raise InputError(f"{path}: no such file or folder")
     if path.is_dir():
-        files, skipped = io.list_frames(path, fmt)
-        if skipped and not is_quiet():
-            names = ", ".join(p.name for p in skipped[:3]) + (", ..." if len(skipped) > 3 else "")
-            click.echo(f"note: skipped {len(skipped)} file(s) of {path} without a frame suffix "
-                       f"({names}); name the format with --format to read every file",
-                       err=True)
+        files = frames_of_folder(path, fmt)
     else:
         files = [path]
     kinds = {is_network(f, fmt) for f in files}

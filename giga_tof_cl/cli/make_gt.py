@@ -10,7 +10,7 @@ import numpy as np
 
 from giga_tof_cl import groundtruth, io
 from giga_tof_cl.cli import is_quiet
-from giga_tof_cl.cli.options import resolve_sensor, sensor_options
+from giga_tof_cl.cli.options import frames_of_folder, resolve_sensor, sensor_options
 from giga_tof_cl.errors import InputError
 
 OUTPUT_SUFFIXES = (".exr", ".npz")
@@ -42,10 +42,7 @@ def make_gt(capture, out, sensor, frequencies, fmt, clip, overwrite):
     if not capture.is_dir():
         raise InputError(f"{capture}: not a folder of frames (a static capture)")
     profile = resolve_sensor(sensor, frequencies)
-    files, skipped = io.list_frames(capture, fmt)
-    if skipped and not is_quiet():
-        click.echo(f"note: skipped {len(skipped)} file(s) of {capture} without a frame suffix",
-                   err=True)
+    files = frames_of_folder(capture, fmt)
     freqs = None if profile is None else profile.frequencies_hz
     frames = [io.read_frame(f, freqs, fmt=fmt) for f in files]
     gt = groundtruth.make_ground_truth(frames, None if profile is None else profile.max_range_m,

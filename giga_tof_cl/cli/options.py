@@ -33,6 +33,19 @@ def pairs_format_option(command):
              "(9, H, W) .npy) [by suffix].")(command)
 
 
+def frames_of_folder(folder, fmt=None) -> list:
+    """io.list_frames(folder, fmt), with one note on stderr naming the files skipped for
+    want of a frame suffix (a README)."""
+    from giga_tof_cl.cli import is_quiet
+
+    files, skipped = io.list_frames(folder, fmt)
+    if skipped and not is_quiet():
+        names = ", ".join(p.name for p in skipped[:3]) + (", ..." if len(skipped) > 3 else "")
+        click.echo(f"note: skipped {len(skipped)} file(s) of {folder} without a frame suffix "
+                   f"({names}); name the format with --format to read every file", err=True)
+    return files
+
+
 def resolve_sensor(sensor, frequencies) -> sensors.SensorProfile | None:
     """The profile of --sensor NAME|FILE, or the one --frequencies alone describes; None
     when neither is given."""
