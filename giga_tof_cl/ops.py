@@ -286,44 +286,37 @@ def winograd_weights(weight: np.ndarray, bias: np.ndarray, nb: int, side: int = 
     return np.ascontiguousarray(u).reshape(-1), b
 
 
-def winograd_fits(h: int | None, w: int, variant: str = WINOGRAD) -> bool:
-    """winograd.cl's WM x WM output tiles need a size in multiples of WM (h None: unknown,
-    so not)."""
-    side = WINOGRAD_TILE_SIDE[variant]
-    return h is not None and h > 0 and w > 0 and h % side == 0 and w % side == 0
+def winograd_fits(h: int | None, w: int) -> bool:
+    """winograd.cl runs any size (partial tiles read the zero border); h None: the size is
+    unknown, so not."""
+    return h is not None and h > 0 and w > 0
 
 
 def winograd_tile(cout: int, width: int, variant: str = WINOGRAD) -> tuple[int, int]:
     """(NB, TX) default tile of winograd.cl: NB x TX float16 accumulators per position, as
-    conv_tile's NB x XT: 2 x 16 channels x 5 tiles when there are >= 2 output blocks, else
-    1 x 16 x 10 tiles; the same at every width above it (5 divides every level's tile count
-    at 320x240 for F(2x2) and at its half and quarter levels for F(4x4); 8 was within noise
-    of 5 where both divide)."""
+    conv_tile's NB x XT: 2 (or 1 where the output blocks are odd) x 16 channels x 5 tiles,
+    the same at every width above it (5 divides every level's tile count at 320x240 for
+    F(2x2) and at its half and quarter levels for F(4x4)). Measured (one PoCL thread,
+    alternating): NB 2 TX 4-8 and NB 4 TX 4-5 within 3 % of NB 2 TX 5 on 128->64 at
+    80x60; NB 1: TX 5 0.91x the time of TX 10 on 16->16 at 320x240, TX 16 1.5x."""
     nb = 2 if blocks(cout) % 2 == 0 else 1
-    return nb, min(5 if nb == 2 else 10, max(width // WINOGRAD_TILE_SIDE[variant], 1))
+    return nb, min(5, max(width // WINOGRAD_TILE_SIDE[variant], 1))
 
 
 def variant_fits(variant: str, h: int | None, w: int) -> bool:
     """Whether `variant` can run a conv at h x w (direct: always)."""
-    return variant == DIRECT or (variant in WINOGRAD_TILE_SIDE and winograd_fits(h, w, variant))
+    return variant == DIRECT or (variant in WINOGRAD_TILE_SIDE and winograd_fits(h, w))
 
 
 def default_variant(cin: int, cout: int, h: int | None, w: int, gpu: bool = False) -> str:
     """The conv variant a layer gets without a tuned entry (giga_tof_cl.tuning), on CPU
-    devices: F(4x4, 3x3) for 16 or more input channels at sizes in multiples of 4, F(2x2,
-    3x3) for the others of at least 32 input channels at even sizes, the direct kernel for
-    the rest. Measured on the pip PoCL (bench/conv_gflops.py, 320x240, alternating in one
-    run, median device time over the direct kernel's): F(4x4) 0.46-0.54 at 32-128 input
-    channels, 0.63-0.70 at 16-22 (e0.1, e1.0, heads.1), 2.1 at 2 (e0.0); F(2x2) 0.66-0.73
-    at 64-128, 0.80-0.88 at 16-32, 0.93-0.96 at 16-18; docs/ENGINE.md. On GPUs untimed, so
-    the direct one."""
-    if gpu:
-        return DIRECT
-    if cin >= 16 and variant_fits(WINOGRAD4, h, w):
-        return WINOGRAD4
-    if cin >= 32 and variant_fits(WINOGRAD, h, w):
-        return WINOGRAD
-    return DIRECT
+    devices: F(4x4, 3x3) for 16 or more input channels, the direct kernel below (and where
+    the height is unknown). Measured on the pip PoCL (bench/conv_gflops.py, 320x240,
+    alternating in one run, median device time over the direct kernel's): F(4x4) 0.46-0.54
+    at 32-128 input channels (0.52 at 40x30, with partial tiles), 0.63-0.81 at 16-22 (e0.1,
+    e1.0, heads.1, ref_graph.1), 2.1 at 2 (e0.0); F(2x2) slower than F(4x4) at every
+    layer (0.66-0.97); docs/ENGINE.md. On GPUs untimed, so the direct one."""
+    return WINOGRAD4 if not gpu and cin >= 16 and winograd_fits(h, w) else DIRECT
 
 
 class ConvWeights:
@@ -350,8 +343,8 @@ class ConvWeights:
                                        if tile is None else DIRECT)
             if self.variant in WINOGRAD_TILE_SIDE:
                 if not variant_fits(self.variant, height, width):
-                    raise ValueError(f"the {self.variant} conv needs a size in multiples of "
-                                     f"{WINOGRAD_TILE_SIDE[self.variant]}, got {height}x{width}")
+                    raise ValueError(f"the {self.variant} conv needs the layer's height, got "
+                                     f"{height}x{width}")
                 self.nb, self.xt = tile or winograd_tile(self.cout, width, self.variant)
             elif self.variant == DIRECT:
                 self.nb, self.xt = tile or conv_tile(self.cout, width, even, gpu)
@@ -389,13 +382,11 @@ def conv3x3(rt, a, b, weights: ConvWeights, out, cin_a: int, cin_b: int, h: int,
     nb, xt = weights.nb, weights.xt
     pool = pooled is not None
     side = WINOGRAD_TILE_SIDE.get(weights.variant)
-    if side and not winograd_fits(h, w, weights.variant):
-        raise ValueError(f"the {weights.variant} conv needs a size in multiples of {side}, "
-                         f"got {h}x{w}")
+
     if pool and (xt % 2 and not side or w % 2 or h % 2):
         raise ValueError(f"fused pooling needs even XT and size, got XT {xt} at {h}x{w}")
     tiles = -(-w // (side * xt)) if side else -(-w // xt)
-    rows = h // side if side else h // 2 if pool else h
+    rows = -(-h // side) if side else h // 2 if pool else h
     group_tiles = weights.group_tiles if group_tiles is None else group_tiles
     groups = blocks(weights.cout) // nb
     defines = {"CIN_A": cin_a, "CIN_B": cin_b, "NB": nb, "TX" if side else "XT": xt,

@@ -1,7 +1,7 @@
 """Conv kernels and register tiles chosen by measurement on the device at hand (`giga-tof
 tune`), as ARM Compute Library and MNN autotune: for each conv layer of an architecture at a
 frame size, the variants — the direct kernel (conv.cl) or Winograd F(2x2, 3x3) or F(4x4,
-3x3) (winograd.cl, sizes in multiples of 2 or 4, CPU devices), each with its register tiles (NB output blocks x XT
+3x3) (winograd.cl, CPU devices), each with its register tiles (NB output blocks x XT
 pixels or TX output tiles) and work-group widths in tiles — are timed against the default
 (ops.default_variant with ops.conv_tile / ops.winograd_tile), interleaved, and the fastest
 is kept where it beats the default by more than MARGIN. Every variant's output must match
@@ -118,7 +118,7 @@ def variants(rt, cin: int, cout: int, height, width: int, even: bool) -> list[tu
         xts = (1, 2, 4) if gpu else (8, 10, 12, 16) if nb == 1 else (4, 5, 6, 8, 10) \
             if nb == 2 else (3, 4, 5)
         found += [(ops.DIRECT, nb, xt, group0) for xt in xts]
-        txs = (6, 8, 10) if nb == 1 else (4, 5, 8) if nb == 2 else (3, 4, 5)
+        txs = (4, 8, 10) if nb == 1 else (4, 5, 8) if nb == 2 else (3, 4, 5)
         found += [(v, nb, tx, group0) for v in winograds for tx in txs]
     base = {default[:3], (ops.DIRECT, *ops.conv_tile(cout, width, even, gpu))}
     base |= {(v, *ops.winograd_tile(cout, width, v)) for v in winograds}

@@ -20,9 +20,11 @@
  * (NB x TX float16 accumulators, one broadcast input value times NB weight vectors) over
  * the block's channels, accumulating into private `m` (P^2 x TX x NB float16, L1-resident:
  * 10 KB for F(2x2) at TX 5, NB 2). The output transform, bias, activation and pool follow.
- * Needs H and W multiples of WM; a last tile run past W / WM tiles reads past the row
- * (slack, as in conv.cl) and stores nothing there; work-items past the last run or tile
- * row (the grid is rounded up to the local size) return at once.
+ * Any size: a tile that runs past the image (H or W not a multiple of WM, or the last
+ * run of TX tiles) reads the zero border instead of what lies beyond it (its window's
+ * rows and columns clamped to the border) and stores only inside the image; work-items
+ * past the last run or tile row (the grid is rounded up to the local size) return at
+ * once.
  *
  * Compile-time constants (-D): WM, CIN_A, CIN_B, NB, TX, LRELU, POOL, STORE_FULL (as
  * conv.cl).
@@ -101,7 +103,7 @@ inline float16 madd16(const float16 a, const float16 b, const float16 c) { retur
             for (int r = 0; r < P; ++r) {                                              \
                 _Pragma("unroll")                                                      \
                 for (int c = 0; c < P; ++c)                                            \
-                    d[r * P + c] = p[r * wp + c];                                      \
+                    d[r * P + c] = p[min(r, rlast) * wp + min(WM * t + c, clast) - WM * t]; \
             }                                                                          \
             _Pragma("unroll")                                                          \
             for (int c = 0; c < P; ++c)        /* B^T d, column by column */           \
@@ -160,6 +162,9 @@ __kernel void conv3x3_winograd(__global const float *restrict a,   /* BLK, CIN_A
         return;
     const int wp = W + 2;
     const int plane = (H + 2) * wp * 16;          /* floats per channel block */
+    /* the last padded row and column (the zero border) as offsets in the window: a tile
+     * that runs past the image reads zeros there instead (partial tiles) */
+    const int rlast = H + 1 - WM * ty, clast = W + 1 - WM * tx0;
 
     float16 m[NPOS * TX * NB];                    /* [position][tile][block] */
     float16 v[NPOS * TX];                         /* [position][tile], 16 input channels */
@@ -214,29 +219,29 @@ __kernel void conv3x3_winograd(__global const float *restrict a,   /* BLK, CIN_A
                     o[r * WM + c] = val;
                 }
             }
-            if (x < W) {
-                if (STORE_FULL) {
-                    _Pragma("unroll")
-                    for (int r = 0; r < WM; ++r) {
-                        const int row = (y + r + 1) * wp + x + 1;
-                        _Pragma("unroll")
-                        for (int c = 0; c < WM; ++c)
-                            dst[row + c] = o[r * WM + c];
-                    }
-                }
-#if POOL
-                /* torch's avg_pool2d order, as conv.cl: row by row, then x 1/4 */
+            if (STORE_FULL) {
                 _Pragma("unroll")
-                for (int pr = 0; pr < WM / 2; ++pr) {
+                for (int r = 0; r < WM; ++r) {
+                    const int row = (y + r + 1) * wp + x + 1;
                     _Pragma("unroll")
-                    for (int pc = 0; pc < WM / 2; ++pc) {
-                        const float16 *q = o + 2 * pr * WM + 2 * pc;
+                    for (int c = 0; c < WM; ++c)
+                        if (y + r < H && x + c < W)
+                            dst[row + c] = o[r * WM + c];
+                }
+            }
+#if POOL
+            /* torch's avg_pool2d order, as conv.cl: row by row, then x 1/4 */
+            _Pragma("unroll")
+            for (int pr = 0; pr < WM / 2; ++pr) {
+                _Pragma("unroll")
+                for (int pc = 0; pc < WM / 2; ++pc) {
+                    const float16 *q = o + 2 * pr * WM + 2 * pc;
+                    if (y + 2 * pr < H && x + 2 * pc < W)
                         pdst[(y / 2 + pr + 1) * (pw + 2) + x / 2 + pc + 1] =
                             (((q[0] + q[1]) + q[WM]) + q[WM + 1]) * 0.25f;
-                    }
                 }
-#endif
             }
+#endif
         }
     }
 }

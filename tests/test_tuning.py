@@ -97,21 +97,21 @@ def test_tiles_the_conv_cannot_take_are_ignored(rt, tile_cache, tile):
     assert _weights(rt, 16, 32, 20, even=True, height=12) == default
 
 
-def test_a_winograd_entry_needs_an_even_height(rt, tile_cache):
-    """The key holds the width only: at an odd (or unknown) height the Winograd entry is not
-    taken, the direct default is."""
+def test_a_winograd_entry_needs_a_known_height(rt, tile_cache):
+    """A Winograd entry is taken at any height, but not where the height is unknown (the
+    direct default then)."""
     _write(rt, {tuning.layer_key(16, 32, 20, False): ["winograd", 2, 5, 4]})
     assert _weights(rt, 16, 32, 20, height=12) == ("winograd", 2, 5, 4)
-    assert _weights(rt, 16, 32, 20, height=11) == tuning.default_tile(rt, 16, 32, 11, 20, False)
+    assert _weights(rt, 16, 32, 20, height=11) == ("winograd", 2, 5, 4)
     assert _weights(rt, 16, 32, 20)[0] == "direct"
 
 
 def test_variants_start_with_the_default_and_include_both_kernels(rt):
     found = tuning.variants(rt, 64, 64, 30, 40, False)
     assert found[0] == tuning.default_tile(rt, 64, 64, 30, 40, False)
-    assert {v[0] for v in found} == {"direct", "winograd"}
+    assert {v[0] for v in found} == {"direct", "winograd", "winograd4"}
     assert len(set(found)) == len(found)
-    assert {v[0] for v in tuning.variants(rt, 64, 64, 31, 40, False)} == {"direct"}
+    assert {v[0] for v in tuning.variants(rt, 64, 64, None, 40, False)} == {"direct"}
 
 
 def test_unknown_architecture_is_one_clear_error(tile_cache):

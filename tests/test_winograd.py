@@ -75,6 +75,12 @@ F2, F4 = ops.WINOGRAD, ops.WINOGRAD4
     (F4, 2, 0, 16, 8, 8, True),          # 2 input channels
     (F4, 64, 64, 64, 8, 12, True),       # d0.0: 128 input channels, 8 blocks
     (F4, 64, 32, 22, 12, 20, True),      # heads.0
+    # partial tiles: sizes that are not multiples of the tile (the zero border is read)
+    (F4, 64, 0, 64, 30, 40, True),       # e3.0's 30 rows
+    (F4, 18, 0, 18, 7, 9, False),
+    (F4, 16, 16, 32, 1, 1, True),
+    (F4, 64, 64, 64, 3, 5, True),
+    (F2, 22, 0, 22, 13, 21, False),
 ])
 def test_winograd_matches_torch(rt, variant, cin_a, cin_b, cout, h, w, lrelu):
     _case(rt, cin_a, cin_b, cout, h, w, lrelu, variant=variant)
@@ -83,7 +89,8 @@ def test_winograd_matches_torch(rt, variant, cin_a, cin_b, cout, h, w, lrelu):
 @pytest.mark.parametrize("store_full", [True, False])
 @pytest.mark.parametrize("variant,cin,cout,h,w", [
     (F2, 32, 32, 8, 26), (F2, 64, 64, 6, 10), (F2, 16, 16, 4, 4),
-    (F4, 32, 32, 8, 28), (F4, 16, 16, 4, 4), (F4, 64, 64, 12, 8)])
+    (F4, 32, 32, 8, 28), (F4, 16, 16, 4, 4), (F4, 64, 64, 12, 8), (F4, 16, 16, 10, 14),
+    (F4, 32, 32, 6, 10)])
 def test_winograd_fused_pool(rt, variant, cin, cout, h, w, store_full):
     _case(rt, cin, 0, cout, h, w, pool=True, store_full=store_full, variant=variant)
 
@@ -103,13 +110,11 @@ def test_every_variant_writes_only_the_interior(rt):
         _case(rt, 32, 0, 20, 12, 16, variant=variant, seed=4)
 
 
-@pytest.mark.parametrize("variant,cin,h,w", [(F2, 32, 7, 10), (F2, 32, 6, 9), (F2, 32, None, 10),
-                                             (F4, 32, 6, 8), (F4, 32, 8, 10)])
-def test_winograd_refuses_sizes_it_cannot_tile(rt, variant, cin, h, w):
-    """Odd (F(4x4): not multiples of 4) or unknown sizes."""
-    weight = np.zeros((16, cin, 3, 3), np.float32)
-    with pytest.raises(ValueError, match="needs a size in multiples"):
-        ops.ConvWeights(rt, weight, np.zeros(16, np.float32), w, height=h, variant=variant)
+@pytest.mark.parametrize("variant", [F2, F4])
+def test_winograd_needs_the_height(rt, variant):
+    weight = np.zeros((16, 32, 3, 3), np.float32)
+    with pytest.raises(ValueError, match="needs the layer's height"):
+        ops.ConvWeights(rt, weight, np.zeros(16, np.float32), 10, variant=variant)
 
 
 # B^T and A^T of F(2x2, 3x3) and F(4x4, 3x3) (winograd.cl)
@@ -140,16 +145,12 @@ def test_winograd_weights_are_the_filter_transform(side):
 
 
 def test_default_variant():
-    """Where each measured fastest (CPU devices): F(4x4) for >= 16 input channels at sizes
-    in multiples of 4, F(2x2) for >= 32 at even sizes, else direct."""
-    assert ops.default_variant(64, 64, 60, 80) == F4
-    assert ops.default_variant(16, 16, 240, 320) == F4
-    assert ops.default_variant(128, 64, 60, 80) == F4
-    assert ops.default_variant(64, 64, 30, 40) == F2         # 30 rows: no 4x4 tiles
-    assert ops.default_variant(18, 18, 30, 40) == ops.DIRECT
-    assert ops.default_variant(96, 22, 122, 160) == F2
+    """Where it measured fastest (CPU devices): F(4x4) for >= 16 input channels at any
+    size, the direct kernel below."""
+    for h, w in ((60, 80), (240, 320), (30, 40), (31, 41), (1, 1)):
+        assert ops.default_variant(64, 64, h, w) == F4
+        assert ops.default_variant(16, 16, h, w) == F4
     assert ops.default_variant(2, 16, 240, 320) == ops.DIRECT
-    assert ops.default_variant(64, 64, 31, 40) == ops.DIRECT
     assert ops.default_variant(64, 64, None, 40) == ops.DIRECT
     assert ops.default_variant(64, 64, 60, 80, gpu=True) == ops.DIRECT
 
@@ -158,7 +159,7 @@ def test_conv_weights_take_the_default_variant(rt, tmp_path, monkeypatch):
     monkeypatch.setenv("GIGA_TOF_CACHE_DIR", str(tmp_path))     # no tuned entries
     weight = np.zeros((64, 64, 3, 3), np.float32)
     bias = np.zeros(64, np.float32)
-    for h, variant in ((32, F4), (30, F2), (31, ops.DIRECT), (None, ops.DIRECT)):
+    for h, variant in ((32, F4), (31, F4), (None, ops.DIRECT)):
         cw = ops.ConvWeights(rt, weight, bias, 40, height=h)
         rt.free(cw.weight)
         rt.free(cw.bias)
