@@ -6,14 +6,15 @@ per-frequency network call a sample.
 
     .venv/bin/python bench/peers.py [--models glrun-dvtof,giga-tof-dvtof,giga-tof-paper-dvtof]
         [--size 320x240] [--reps 15] [--threads 2] [--peers engine,torch,onnxruntime,openvino,
-        openvino-f32] [--device D] [--out F]
+        openvino-f32] [--giga stream|pair] [--device D] [--out F]
 
 Peers: `engine` (OpenCL, fp32), `torch` (fp32), `onnxruntime` (CPU provider, fp32), `openvino` (CPU, its
 default inference precision on this CPU: bf16 where the CPU has AMX or AVX-512 BF16) and
 `openvino-f32` (INFERENCE_PRECISION_HINT f32). Each peer's precision is read back from the
-library where it has one and recorded. The GIGA forms: the engine streams (it keeps the
-reference frame's contribution); torch and the exported graphs take (frame, previous
-frame) and recompute the reference's encoder, as the torch module does.
+library where it has one and recorded. The GIGA forms stream as the engine does (`--giga
+stream`, the default: each peer keeps the reference frame's contribution, k and W_c,
+between calls, `stream_step`), or the peers take (frame, previous frame) and rerun the
+encoder on both, as the torch module's forward does (`--giga pair`).
 
 Prints per model the median ms per frame of each peer, its ratio to the engine's median
 and its output error against torch (max|y - y_torch| / max|y_torch|, on the last timed
@@ -45,15 +46,52 @@ SLEEP_S = 0.02      # lets the last sample's worker threads go idle (torch's Ope
 
 
 # ----------------------------------------------------------------------------- workers
-def _runner(peer: str, model: str, onnx_path: str | None, threads: int, device):
-    """(run(x, x_ref or None) -> (2, H, W) array, precision string) for one peer, built in
-    the worker process (the thread settings are made before the library loads)."""
-    if peer == "engine":
-        os.environ.setdefault("POCL_MAX_PTHREAD_COUNT", str(threads))
-        from giga_tof_cl import Engine
+def stream_step(module):
+    """The torch GIGA module as one frame of a stream, as the engine runs it (docs/MODEL.md
+    §6): (x, k_ref, wc_ref) -> (y, k, wc), the reference's contribution k = Lk e3 and W_c =
+    softmax(R(e3)) handed over from the previous frame instead of rerunning the encoder on
+    it; the same steps as the module's forward, from the torch reference's functions."""
+    import torch
+    from giga_tof_train import models
+    from giga_tof_train.graph import sparse_mapped_graph
 
-        engine = Engine(model, device=device)
-        return (lambda x, ref: engine.denoise_iq(x)), "fp32"
+    class StreamStep(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.m = module
+
+        def forward(self, x, k_ref, wc_ref):
+            m = self.m
+            x, (h, w) = models.pad_input(x)
+            e1, e2, e3 = m.encode(x)
+            k = models.linear_per_pixel(m.attn.k, e3)
+            wc = models.stack_components(m.ref_graph(e3)).softmax(dim=2)
+            logits = models.attention_logits(models.linear_per_pixel(m.attn.q, e3), k_ref,
+                                             m.window)
+            conf = models.up8(torch.sigmoid(models.linear_per_pixel(m.attn.conf, logits)))
+            mapped = sparse_mapped_graph(logits.softmax(dim=1), wc_ref, m.graph_form)
+            mapped = models.up8(mapped.flatten(1, 2)).unflatten(1, (2, 9))
+            G, mu = m.decode(e1, e2, e3)
+            taps, bias = models.split_guide(G)
+            aux = {"taps": taps, "bias": bias, "mu": mu, "mapped": mapped, "conf": conf}
+            return m.graph_glr(x, aux)[..., :h, :w], k, wc
+
+    return StreamStep().eval()
+
+
+def stream_state(h: int, w: int) -> list[np.ndarray]:
+    """Zero (k, W_c) of a stream at h x w. A stream's first call reads them; only its
+    output is wrong then, its own k and W_c (the next frame's reference) are not."""
+    from giga_tof_cl.padding import padded_size
+
+    h8, w8 = padded_size(h) // 8, padded_size(w) // 8
+    return [np.zeros((1, 64, h8, w8), np.float32), np.zeros((1, 2, 9, h8, w8), np.float32)]
+
+
+def _backend(peer: str, model: str, onnx_path: str | None, threads: int, giga: str):
+    """(call(list of (1, ...) arrays) -> list of arrays, precision string) of a peer other
+    than the engine, built in the worker process (the thread settings are made before the
+    library loads)."""
     if peer == "torch":
         import torch
         from giga_tof_train import load_model
@@ -62,14 +100,14 @@ def _runner(peer: str, model: str, onnx_path: str | None, threads: int, device):
 
         torch.set_num_threads(threads)
         module = load_model(resolve_model(model))
+        if giga == "stream" and module.architecture != "glrun":
+            module = stream_step(module)
 
-        def run_torch(x, ref):
+        def call_torch(inputs):
             with torch.inference_mode():
-                t = torch.from_numpy(x)[None]
-                if module.architecture == "glrun":
-                    return module(t)[0].numpy()
-                return module(t, torch.from_numpy(ref)[None])[0].numpy()
-        return run_torch, "fp32"
+                outs = module(*[torch.from_numpy(a) for a in inputs])
+            return [o.numpy() for o in (outs if isinstance(outs, tuple) else (outs,))]
+        return call_torch, "fp32"
     if peer == "onnxruntime":
         import onnxruntime as ort
 
@@ -77,13 +115,7 @@ def _runner(peer: str, model: str, onnx_path: str | None, threads: int, device):
         options.intra_op_num_threads, options.inter_op_num_threads = threads, 1
         session = ort.InferenceSession(onnx_path, options, providers=["CPUExecutionProvider"])
         names = [i.name for i in session.get_inputs()]
-
-        def run_ort(x, ref):
-            feed = {names[0]: x[None]}
-            if len(names) > 1:
-                feed[names[1]] = ref[None]
-            return session.run(None, feed)[0][0]
-        return run_ort, "fp32"
+        return (lambda inputs: session.run(None, dict(zip(names, inputs)))), "fp32"
     import openvino as ov
 
     config = {"INFERENCE_NUM_THREADS": threads}
@@ -91,12 +123,39 @@ def _runner(peer: str, model: str, onnx_path: str | None, threads: int, device):
         config["INFERENCE_PRECISION_HINT"] = "f32"
     compiled = ov.Core().compile_model(onnx_path, "CPU", config)
     request = compiled.create_infer_request()
-    n_inputs = len(compiled.inputs)
 
-    def run_ov(x, ref):
-        feed = {0: x[None]} if n_inputs == 1 else {0: x[None], 1: ref[None]}
-        return request.infer(feed)[0][0].copy()
-    return run_ov, openvino_precision(compiled)
+    def call_ov(inputs):
+        outs = request.infer(dict(enumerate(inputs)))
+        return [outs[i].copy() for i in range(len(compiled.outputs))]
+    return call_ov, openvino_precision(compiled)
+
+
+def _runner(peer: str, model: str, onnx_path: str | None, threads: int, device, giga: str):
+    """(run(x, x_ref) -> (2, H, W) array, precision string) for one peer. GIGA forms: with
+    giga "pair" the peers take (frame, reference frame); with "stream" they keep the
+    reference's contribution between calls (stream_step), as the engine does."""
+    if peer == "engine":
+        os.environ.setdefault("POCL_MAX_PTHREAD_COUNT", str(threads))
+        from giga_tof_cl import Engine
+
+        engine = Engine(model, device=device)
+        return (lambda x, ref: engine.denoise_iq(x)), "fp32"
+    from giga_tof_cl.modelfile import load_model, resolve_model
+
+    architecture = load_model(resolve_model(model))[1]["architecture"]
+    call, precision = _backend(peer, model, onnx_path, threads, giga)
+    state: list = []
+
+    def run(x, ref):
+        if architecture == "glrun":
+            return call([x[None]])[0][0]
+        if giga == "pair":
+            return call([x[None], ref[None]])[0][0]
+        if not state:
+            state.extend(stream_state(*x.shape[1:]))
+        y, *state[:] = call([x[None], *state])
+        return y[0]
+    return run, precision
 
 
 def openvino_precision(compiled) -> str:
@@ -106,13 +165,13 @@ def openvino_precision(compiled) -> str:
             "float16": "fp16"}.get(name, name)
 
 
-def _worker(conn, peer, model, onnx_path, threads, device, frames):
+def _worker(conn, peer, model, onnx_path, threads, device, frames, giga):
     """One peer in its own process: build, then answer ("frame", i) with the seconds one
     frame took (frame i, reference frame i - 1, itself for i = 0) and ("output",) with the
     last frame's output, until ("stop",)."""
     os.environ["OMP_NUM_THREADS"] = str(threads)
     try:
-        run, precision = _runner(peer, model, onnx_path, threads, device)
+        run, precision = _runner(peer, model, onnx_path, threads, device, giga)
     except Exception as e:  # noqa: BLE001  (any library's failure: the parent records it)
         conn.send(("error", f"{type(e).__name__}: {str(e).strip().splitlines()[0]}"))
         return
@@ -135,9 +194,9 @@ def _worker(conn, peer, model, onnx_path, threads, device, frames):
 
 
 # ----------------------------------------------------------------------------- parent
-def export_onnx(model: str, path: Path, h: int, w: int) -> str | None:
-    """The shipped model through the torch reference to ONNX at (h, w); None, or the
-    exporter's error as a string."""
+def export_onnx(model: str, path: Path, h: int, w: int, giga: str = "pair") -> str | None:
+    """The shipped model through the torch reference to ONNX at (h, w) (GIGA forms with
+    giga "stream": its stream_step); None, or the exporter's error as a string."""
     import warnings
 
     import torch
@@ -160,9 +219,16 @@ def export_onnx(model: str, path: Path, h: int, w: int) -> str | None:
         with warnings.catch_warnings():       # the tracer's notes on Python control flow
             warnings.simplefilter("ignore")
             torch.nn.functional.one_hot = one_hot_exportable
-            torch.onnx.export(module, (x,) if glrun else (x, x), str(path),
-                              input_names=["x"] if glrun else ["x", "x_ref"],
-                              output_names=["y"], opset_version=OPSET, dynamo=False)
+            if glrun:
+                args, inputs, outputs = (x,), ["x"], ["y"]
+            elif giga == "stream":
+                module = stream_step(module)
+                args = (x, *(torch.from_numpy(a) for a in stream_state(h, w)))
+                inputs, outputs = ["x", "k_ref", "wc_ref"], ["y", "k", "wc"]
+            else:
+                args, inputs, outputs = (x, x), ["x", "x_ref"], ["y"]
+            torch.onnx.export(module, args, str(path), input_names=inputs,
+                              output_names=outputs, opset_version=OPSET, dynamo=False)
     except Exception as e:  # noqa: BLE001  (the exporter raises many types: recorded)
         return f"{type(e).__name__}: {str(e).strip().splitlines()[0]}"
     finally:
@@ -174,13 +240,13 @@ def load_average() -> str:
     return " ".join(f"{v:.2f}" for v in os.getloadavg())
 
 
-def bench_model(model, peers, h, w, reps, threads, device, folder):
+def bench_model(model, peers, h, w, reps, threads, device, folder, giga):
     from engine_vs_torch import stream
 
     frames = stream(h, w, reps + 3)
     onnx_path, export_error = folder / f"{model}.onnx", None
     if any(p in ONNX_PEERS for p in peers):
-        export_error = export_onnx(model, onnx_path, h, w)
+        export_error = export_onnx(model, onnx_path, h, w, giga)
     ctx = mp.get_context("spawn")
     workers, rows = {}, {}
     for peer in peers:
@@ -189,7 +255,7 @@ def bench_model(model, peers, h, w, reps, threads, device, folder):
             continue
         parent, child = ctx.Pipe()
         proc = ctx.Process(target=_worker, args=(child, peer, model, str(onnx_path), threads,
-                                                 device, frames), daemon=True)
+                                                 device, frames, giga), daemon=True)
         proc.start()
         status, value = parent.recv()
         if status == "error":
@@ -226,7 +292,7 @@ def bench_model(model, peers, h, w, reps, threads, device, folder):
         if ref is not None:
             row["rel_err_vs_torch"] = float(np.abs(outputs[peer] - ref).max()
                                             / max(float(np.abs(ref).max()), 1e-12))
-    return {"model": model, "size": f"{w}x{h}", "reps": reps, "peers": rows,
+    return {"model": model, "size": f"{w}x{h}", "reps": reps, "giga": giga, "peers": rows,
             "onnx_export": export_error or f"torch.onnx.export (TorchScript), opset {OPSET}"}
 
 
@@ -263,6 +329,10 @@ def main():
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--peers", default=DEFAULT_PEERS, help=f"of {', '.join(KNOWN_PEERS)}")
     ap.add_argument("--device", default=None, help="the engine's OpenCL device")
+    ap.add_argument("--giga", choices=("stream", "pair"), default="stream",
+                    help="GIGA forms' peers: keep the reference's contribution between frames "
+                         "as the engine does (stream), or take (frame, reference frame) and "
+                         "rerun the encoder on both, as the torch module's forward (pair)")
     ap.add_argument("--out", default=str(RESULTS / "peers.json"))
     args = ap.parse_args()
     peers = [p.strip() for p in args.peers.split(",") if p.strip()]
@@ -280,7 +350,7 @@ def main():
     with tempfile.TemporaryDirectory() as tmp:
         for model in args.models.split(","):
             r = bench_model(model.strip(), peers, h, w, args.reps, args.threads, args.device,
-                            Path(tmp))
+                            Path(tmp), args.giga)
             result["models"].append(r)
             print(f"{r['model']} {r['size']} (load {load_average()})", flush=True)
             for peer, row in r["peers"].items():
