@@ -159,7 +159,7 @@ def pair_files(folder, fmt=None) -> list[tuple[Path, Path]]:
                          f"{GT if missing == NOISY else NOISY}/)")
     noisy, _ = io.list_frames(folder / NOISY, fmt)
     gt, _ = io.list_frames(folder / GT)
-    if len(gt) == 1 and len(noisy) > 1:
+    if len(gt) == 1:
         return [(n, gt[0]) for n in noisy]
     by_stem = {}
     for g in gt:
