@@ -728,7 +728,10 @@ class Copy:
         self.nbytes, self.src_offset, self.dst_offset = int(nbytes), int(src_offset), int(dst_offset)
 
     def enqueue(self, queue, wait_for=None):
-        return self.bind(self.rt.cl, queue)(wait_for=wait_for)
+        event = self.bind(self.rt.cl, queue)(wait_for=wait_for)
+        if self.rt.trace is not None:      # device time too: profiled as a kernel is
+            self.rt.trace.append(("copy", event, (0, 2 * self.nbytes)))
+        return event
 
     def bind(self, cl, queue):
         """enqueue(queue) as a call without arguments (as Launch.bind)."""
