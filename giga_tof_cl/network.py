@@ -388,23 +388,23 @@ class Network:
         """Enqueue the next frame of `stream` on the uploaded input and the copy of its result
         into `out` ((2, h, w) float32, C-contiguous), nothing waited for; -> the copy's
         event (wait for it, or for a later one: the queue is in order)."""
-        q, launches = self.rt.queue, self._chain(stream)
-        if self.rt.trace is None:          # nothing records launches: the bound calls
-            for call in self._bound(launches):
-                call()
-        else:
-            for launch in launches:
-                launch.enqueue(q)
-        return self.rt.cl.enqueue_copy(q, out, self.output, is_blocking=False)
+        self._enqueue_chain(self._chain(stream))
+        return self.rt.cl.enqueue_copy(self.rt.queue, out, self.output, is_blocking=False)
 
-    def _bound(self, launches: list) -> list:
-        """The chain `launches` as calls with every argument bound (ops.Launch.bind), made
-        once per chain (the chains live as long as the network)."""
+    def _enqueue_chain(self, launches: list) -> None:
+        """Enqueue a frame's chain: while nothing records launches, as calls with every
+        argument bound (ops.Launch.bind), made once per chain (the chains live as long as
+        the network); else through Launch.enqueue, which the profiler records."""
+        if self.rt.trace is not None:
+            for launch in launches:
+                launch.enqueue(self.rt.queue)
+            return
         entry = self._bound_chains.get(id(launches))
         if entry is None or entry[0] is not launches:
             calls = [launch.bind(self.rt.cl, self.rt.queue) for launch in launches]
             entry = self._bound_chains[id(launches)] = (launches, calls)
-        return entry[1]
+        for call in entry[1]:
+            call()
 
     def _chain(self, stream):
         """The launches of the next frame of `stream` (GIGA forms: marks it primed). The
@@ -429,8 +429,7 @@ class Network:
         Nothing waits: the caller downloads once after its whole chain."""
         q, cl, n = self.rt.queue, self.rt.cl, 2 * self.h * self.w * F32
         cl.enqueue_copy(q, self.input, src, byte_count=n, src_offset=src_offset)
-        for launch in self._chain(stream):
-            launch.enqueue(q)
+        self._enqueue_chain(self._chain(stream))
         cl.enqueue_copy(q, dst, self.output, byte_count=n, dst_offset=dst_offset)
 
     def run_pair(self, iq: np.ndarray, iq_ref: np.ndarray | None,
