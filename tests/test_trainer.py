@@ -305,6 +305,28 @@ def test_init_and_phase_loss_refuse_what_does_not_fit(tmp_path):
         tiny_config(edge_weight=-1.0).check()
 
 
+def test_ablated_run_starts_from_the_whole_model_but_not_from_another_ablation(tmp_path):
+    """Table 2's fine-tunes: an ablated run takes the whole model's tensors as its start."""
+    from giga_tof_cl.errors import InputError
+
+    torch.set_num_threads(1)
+    seqs = tiny_sequences(n_seq=1, frames=4, n_freq=1)
+    small = {"arch": "giga-tof-paper", "epochs": 1, "steps_per_epoch": 1, "batch": 2}
+    Trainer(tiny_config(**small), seqs, tmp_path / "whole").fit(progress=False)
+    whole = tmp_path / "whole" / "last.safetensors"
+    from giga_tof_cl.modelfile import load_model
+    tensors = load_model(whole)[0]
+    ablated = Trainer(tiny_config(**small, ablation="no-fusion", init=str(whole)), seqs,
+                      tmp_path / "no-fusion")
+    for name, value in ablated.model.state_dict().items():
+        np.testing.assert_array_equal(value.numpy(), tensors[name], err_msg=name)
+    ablated.fit(progress=False)
+    with pytest.raises(InputError, match="has ablation \\['no-fusion'\\]"):
+        Trainer(tiny_config(**small, ablation="feature-fusion",
+                            init=str(tmp_path / "no-fusion" / "last.safetensors")),
+                seqs, tmp_path / "x")
+
+
 def test_giga_forms_train_with_both_losses(tmp_path):
     torch.set_num_threads(1)
     plain = tiny_sequences(n_seq=1, frames=4, n_freq=1)

@@ -774,7 +774,8 @@ def init_temporal(model, sigma: float) -> None:
 
 def _load_init(model, cfg: TrainConfig) -> dict:
     """Load the weights of model file cfg.init into `model` (the fine-tuning start) after
-    checking that it is the same network: architecture, ablation, constants, input space.
+    checking that it is the same network: architecture, ablation (or none: an ablated run
+    may start from the whole model), constants, input space.
     giga-tof-st may start from a giga-tof file: its tensors, and the temporal ones of the
     fresh model (then set by init_temporal).
     -> its provenance record: path, sha256, architecture and the file's own provenance."""
@@ -794,7 +795,9 @@ def _load_init(model, cfg: TrainConfig) -> dict:
     extends = cfg.arch in TEMPORAL_ARCHITECTURES and arch == "giga-tof"
     if arch != cfg.arch and not extends:
         raise InputError(f"--init {cfg.init} holds a {arch} model, not --arch {cfg.arch}")
-    if (metadata.get("ablation") or None) != (model.ablation or None):
+    # An ablated run may start from the whole model (ablated models keep its full tensor
+    # set): Table 2's equal-schedule fine-tunes.
+    if (metadata.get("ablation") or None) not in (None, model.ablation or None):
         raise InputError(f"--init {cfg.init} has ablation {metadata.get('ablation')!r}, "
                          f"the run {model.ablation!r}")
     if dict(metadata.get("input", {})) != dict(RELEASE_INPUT):
