@@ -142,3 +142,46 @@ def test_report_switches_giga_tof_st_temporal_term_part_by_part(checkout, data, 
         assert f"| {label} | " in section
         assert "giga-tof-st-dvtof has MAE" in section and f"for {label} (" in section
     assert "| giga-tof-st-dvtof (reference self) | " in section
+
+
+def test_table2_rows_come_from_the_checkpoints_in_training_logs(checkout, data, models):
+    """Every Table 2 run with a best checkpoint in training-logs/ becomes a row (torch
+    reference, normal test set, cached), all at one coverage; its summary.json gets the test
+    metrics; a run without a checkpoint has no row."""
+    from giga_tof_cl.modelfile import load_model, save_model
+
+    tensors, meta = load_model(models["giga-tof-paper"].path)
+    present = {"table2-full": None, "table2-no-glr": ["no-glr"]}
+    for run, ablation in present.items():
+        save_model(checkout / "training-logs" / run / "best.safetensors", tensors,
+                   {**meta, "ablation": ablation})
+    res = CliRunner().invoke(results.cli, ["--root", str(checkout), "table2",
+                                           "--test", str(data / "test")])
+    assert res.exit_code == 0, res.output
+    entries = [json.loads(f.read_text())
+               for f in (checkout / "training-logs" / "eval").glob("giga-tof-paper-*.json")]
+    assert len(entries) == 2 and {e["key"]["backend"] for e in entries} == {"torch"}
+    assert all(e["key"]["data"].endswith("test") for e in entries)
+    by_run = {e["result"]["model"].split("/")[1]: e["result"] for e in entries}
+    rows = [ln for ln in res.output.splitlines() if ln.startswith("| ")][1:]
+    assert [ln.split(" | ")[3] for ln in rows] == ["table2-no-glr", "table2-full"]
+    assert "| - | - | - | table2-no-glr |" in rows[0] and "0.0409 | 0.0793 |" in rows[0]
+    c = results.common_coverage(list(by_run.values()))
+    header = next(ln for ln in res.output.splitlines() if ln.startswith("| GLR"))
+    assert f"| MAE @{100 * c:.0f} % (m) |" in header
+    for line, run in zip(rows, ("table2-no-glr", "table2-full")):
+        cells = line.split(" | ")
+        assert cells[4] == f"{results.mae_at(by_run[run], c):.4f}"
+        assert cells[5] == f"{by_run[run]['TEPE']:.4f}"
+    assert "table2-no-attention" not in res.output
+    assert rows[0].split(" | ")[4:6] != rows[1].split(" | ")[4:6]   # the switch matters
+    summary = json.loads((checkout / "training-logs" / "table2-no-glr" / "summary.json")
+                         .read_text())
+    assert set(summary["test_metrics"]) == {results.find_project(checkout).relative(
+        data / "test")}
+    again = report(checkout, data, "--backend", "torch")
+    assert again.exit_code == 0, again.output
+    assert "eval table2" not in again.stderr        # the report reads the cached rows
+    text = (checkout / "docs" / "RESULTS.md").read_text()
+    section = text[text.index("## Table 2"):text.index("## Release form")]
+    assert rows[0] in section and rows[1] in section and "not the paper's" in section

@@ -56,12 +56,19 @@ TEMPORAL_ABLATION_ROWS = [
     ("previous output unmoved (F = 0)", "no-motion"),
     ("previous input instead of output", "temporal-input"),
 ]
-# Runs the comparisons use (label -> run folder name); rows whose model file is missing
-# are left out.
-ABLATION_RUNS = [
-    ("single frame (no fusion)", "paper-no-fusion"),
-    ("graph fusion w/o attention", "paper-no-attention"),
-    ("feature fusion", "paper-feature-fusion"),
+# The paper's Table 2 rows (GLR, fusion, attention) and the run folder in training-logs/
+# whose best.safetensors is the row's model: equal-schedule fine-tunes of giga-tof-paper
+# from the shipped model (TABLE2_INIT), each with its ablation (their logs: the command). The
+# paper's own figures (MAE, TEPE; trained from scratch, its metrics) stand beside ours.
+# Rows whose checkpoint is missing are left out.
+TABLE2_INIT = "giga-tof-paper-dvtof"
+TABLE2_ROWS = [
+    ("-", "-", "-", "table2-no-glr", 0.0409, 0.0793),
+    ("unrolled", "-", "-", "table2-no-fusion", 0.0357, 0.0734),
+    ("unrolled", "feature", "-", "table2-feature-fusion-no-attention", 0.0238, 0.0718),
+    ("unrolled", "feature", "yes", "table2-feature-fusion", 0.0214, 0.0713),
+    ("unrolled", "graph", "-", "table2-no-attention", 0.0219, 0.0702),
+    ("unrolled", "graph", "yes", "table2-full", 0.0193, 0.0637),
 ]
 LOSS_RUNS = {"l1": "giga-tof-l1", "release": "giga-tof-dvtof"}
 BASELINE_ROWS = ("noisy", "bilateral")
@@ -160,6 +167,57 @@ def _temporal_ablation_section(rows, results) -> list[str]:
     L += ["", "At equal coverage, against the whole model streaming:", ""]
     L += [f"- {_compare(rows[0].label, r.label, results)};" for r in rows[1:]]
     L[-1] = L[-1][:-1] + "."
+    return L
+
+
+def table2_rows(project: Project) -> list[tuple[tuple, Row]]:
+    """(TABLE2_ROWS entry, its torch row) for every Table 2 run whose best checkpoint is in
+    training-logs/; the row is labelled by the run folder."""
+    out = []
+    for entry in TABLE2_ROWS:
+        best = project.logs / entry[3] / "best.safetensors"
+        if best.is_file():
+            out.append((entry, model_row(entry[3], best, "torch")))
+    return out
+
+
+def evaluate_table2(project: Project, test, code: str, refresh=False) -> tuple[list, dict]:
+    """The Table 2 rows evaluated (cached) on the normal test set -> (table2_rows, {label:
+    result}); each run's summary.json gets its test metrics."""
+    rows = table2_rows(project)
+    found = {row.label: evaluate_row(project, row, test, code, refresh)[0] for _, row in rows}
+    for _, row in rows:
+        keep_run_log(project, row.model.parent, cached_metrics(project, row.model) or None)
+    return rows, found
+
+
+def _table2_section(rows, results) -> list[str]:
+    """Table 2 at one coverage for every row (the highest all of them reach)."""
+    L = ["## Table 2: ablation (giga-tof-paper, l1 loss)", ""]
+    if not rows:
+        return L + [("The ablation models are not in the checkout (`training-logs/table2-*/"
+                     "best.safetensors`), so this table has no rows.")]
+    c = common_coverage([results[r.label] for _, r in rows])
+    L += [("Each row is giga-tof-paper with the paper's Table 2 switches, fine-tuned from the "
+           f"shipped {TABLE2_INIT} model with one equal schedule (same data, loss l1, steps, "
+           "learning rate, seed and crops; the schedule is in the training runs below) and "
+           "evaluated with the torch reference (the engine has no ablation switches) on the "
+           "normal test set. These are short fine-tunes from the whole model, not the paper's "
+           "trainings from scratch, so a switch that removes a part can keep what the part "
+           "taught the rest. The paper's figures are its own (trained from scratch, its "
+           "metrics), for the ordering only."), ""]
+    if c is None:
+        L += ["The rows share no coverage level of 80 % or more.", ""]
+    at = f"MAE @{100 * c:.0f} % (m)" if c is not None else "MAE @- (m)"
+    L += [(f"| GLR | fusion | attention | run (`training-logs/`) | {at} | TEPE (m) | coverage "
+           "| outliers | MAE valid (m) | paper MAE (m) | paper TEPE (m) |"),
+          "|---|---|---|---|" + "---:|" * 7]
+    for (glr, fusion, attention, _, paper_mae, paper_tepe), row in rows:
+        r = results[row.label]
+        mae = mae_at(r, c) if c is not None else None
+        L.append(f"| {glr} | {fusion} | {attention} | {row.label} | {_fmt(mae)} | "
+                 f"{_fmt(r['TEPE'])} | {_pct(r['coverage'])} | {_pct(r['outliers'], 3)} | "
+                 f"{_fmt(r['MAE_valid'])} | {paper_mae:.4f} | {paper_tepe:.4f} |")
     return L
 
 
@@ -594,10 +652,11 @@ def report_command(test, edge, figures, backend, extra_models) -> str:
     return " ".join(parts + [str(m) for m in extra_models])
 
 
-def write_report(path, project, rows, ablation_rows, loss_rows, res_n, res_e, test, edge,
+def write_report(path, project, rows, table2, loss_rows, res_n, res_e, test, edge,
                  backend, figures, command, reference_pairs=(), temporal=None) -> str:
-    """Write docs/RESULTS.md (path) from the evaluated rows; `temporal`: the rows and
-    results of _temporal_ablation_section, or None for no such section."""
+    """Write docs/RESULTS.md (path) from the evaluated rows; `table2`: evaluate_table2's
+    (rows, results); `temporal`: the rows and results of _temporal_ablation_section, or None
+    for no such section."""
     info = dataset_info(test)
     n_seq = len(info.get("splits", {}).get(Path(test).name, [])) or "?"
     L = ["# Results", "", "Regenerate (from the checkout):", "", f"    {command}", "",
@@ -635,15 +694,7 @@ def write_report(path, project, rows, ablation_rows, loss_rows, res_n, res_e, te
     L += _sparsification_table(rows, res_n, res_e)
     L += ["", "## Comparisons at equal coverage", ""]
     L += _comparisons(rows, res_n, "normal") + [""] + _comparisons(rows, res_e, "edge-noise")
-    L += ["", "## Table 2: ablation (giga-tof-paper, l1 loss)", ""]
-    if ablation_rows:
-        L += [("Every row trained with the same data, schedule and seed; ablated models run on "
-               "the torch reference (the engine has no ablation switches)."), ""]
-        L += _accuracy_table(ablation_rows, res_n)
-    else:
-        L.append("The ablation models are not shipped (their checkpoints are not in the "
-                 f"checkout, under `{RUNS}/<run>/best.safetensors`), so this table has no rows; "
-                 "their training logs are in `training-logs/` (below).")
+    L += [""] + _table2_section(*table2)
     L += ["", "## Release form vs paper form, l1 vs release loss", "",
           ("giga-tof (MODEL.md §4, the authors' code, trained with their composite loss) "
            "against giga-tof-paper (§5, the paper's equations, trained with eq. (17), `l1`).")]
@@ -737,6 +788,16 @@ def ship_cmd(project, run_dir, name, test, edge, backend):
     click.echo(ship(project, run_dir, name, cached_metrics(project, best) or None))
 
 
+@cli.command("table2")
+@click.option("--test", "test", required=True, type=click.Path(exists=True, file_okay=False))
+@click.option("--refresh", is_flag=True, help="Evaluate every row again (ignore the cache).")
+@click.pass_obj
+def table2_cmd(project, test, refresh):
+    """Evaluate the Table 2 runs (cached, as `report` does), write their summary.json and
+    print the section `report` puts into docs/RESULTS.md."""
+    click.echo("\n".join(_table2_section(*evaluate_table2(project, test, code_hash(), refresh))))
+
+
 @cli.command("report")
 @click.option("--test", "test", required=True, type=click.Path(exists=True, file_okay=False))
 @click.option("--edge", "edge", required=True, type=click.Path(exists=True, file_okay=False))
@@ -756,19 +817,17 @@ def report_cmd(project, test, edge, backend, out, figures, refresh, extra_models
     for m in extra_models:
         p = Path(m)    # runs/<name>/best.safetensors is labelled by its run folder
         rows.append(model_row(p.parent.name if p.stem in ("best", "last") else p.stem, m, backend))
-    ablation_rows = [model_row(label, project.runs / d / "best.safetensors", "torch")
-                     for label, d in ABLATION_RUNS
-                     if (project.runs / d / "best.safetensors").is_file()]
     loss_rows = [model_row(f"giga-tof ({loss} loss)", project.runs / d / "best.safetensors",
                            backend) for loss, d in LOSS_RUNS.items()
                  if (project.runs / d / "best.safetensors").is_file()]
     reference_pairs = [(r, restarted_row(r)) for r in rows if r.reference is not None]
     code = code_hash()
     res_n, res_e, fresh = {}, {}, False
-    for row in rows + [p[1] for p in reference_pairs] + ablation_rows + loss_rows:
+    for row in rows + [p[1] for p in reference_pairs] + loss_rows:
         res_n[row.label], new_n = evaluate_row(project, row, test, code, refresh)
         res_e[row.label], new_e = evaluate_row(project, row, edge, code, refresh)
         fresh = fresh or new_n or new_e
+    table2 = evaluate_table2(project, test, code, refresh)
     temporal = None
     whole = next((p for p in reference_pairs if p[0].label == TEMPORAL_MODEL), None)
     if whole:
@@ -782,7 +841,7 @@ def report_cmd(project, test, edge, backend, out, figures, refresh, extra_models
     if figures and (fresh or refresh or not (Path(figures) / "sparsification.png").is_file()):
         write_figures(figures, rows, test, res_n, res_e)
     out = Path(out) if out else project.root / "docs" / "RESULTS.md"
-    text = write_report(out, project, rows, ablation_rows, loss_rows, res_n, res_e, test, edge,
+    text = write_report(out, project, rows, table2, loss_rows, res_n, res_e, test, edge,
                         backend, figures, report_command(test, edge, figures, backend,
                                                          extra_models), reference_pairs,
                         temporal)
