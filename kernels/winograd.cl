@@ -26,16 +26,10 @@
  * past the last run or tile row (the grid is rounded up to the local size) return at
  * once.
  *
- * Compile-time constants (-D): WM, CIN_A, CIN_B, NB, TX, LRELU, POOL, STORE_FULL (as
- * conv.cl).
+ * Compile-time constants (-D, all given by ops.conv3x3): WM, CIN_A, CIN_B, NB, TX, LRELU,
+ * POOL, STORE_FULL (as conv.cl).
  */
 
-#ifndef POOL
-#define POOL 0
-#endif
-#ifndef STORE_FULL
-#define STORE_FULL 1
-#endif
 #define CIN (CIN_A + CIN_B)
 #define P (WM + 2)                  /* input window side */
 #define NPOS (P * P)
