@@ -8,7 +8,7 @@ shipped models, alternating frame by frame in one process, and each model's fp32
 The floor is the model's conv FLOPs per frame (the model file's convs at the padded size,
 useful channels only: 2 x 9 x Cin x Cout x h x w each) over the device's fp32 FMA rate:
 compute units x FMA units per core x 16 lanes (512-bit) x 2 FLOP x the device's clock
-(PoCL reports the nominal one). Frames are GIGA streams (the reference cached, as a
+(PoCL reports the nominal one; --clock-ghz where a device reports none). Frames are GIGA streams (the reference cached, as a
 deployment runs them). No tuned tiles are read (both engines take the defaults). Prints
 per model the median ms per frame of each, the ratio, each against the floor, and the
 largest difference between the two outputs (of max|out|); writes
@@ -40,10 +40,14 @@ def conv_flops(architecture: str, h: int, w: int) -> int:
                for c in model_convs(architecture))
 
 
-def fma_rate(rt, fma_units: int) -> float:
-    """fp32 FLOP/s of the device at its reported clock: 512-bit FMAs (16 lanes, 2 FLOP)."""
+def fma_rate(rt, fma_units: int, clock_ghz: float | None) -> float:
+    """fp32 FLOP/s of the device at `clock_ghz` (None: its reported clock): 512-bit FMAs
+    (16 lanes, 2 FLOP)."""
     d = rt.device
-    return d.max_compute_units * fma_units * 16 * 2 * d.max_clock_frequency * 1e6
+    ghz = clock_ghz if clock_ghz is not None else d.max_clock_frequency / 1e3
+    if not ghz > 0:
+        raise SystemExit(f"{d.name.strip()} reports no clock: give --clock-ghz")
+    return d.max_compute_units * fma_units * 16 * 2 * ghz * 1e9
 
 
 def frames(h: int, w: int, n: int) -> list[np.ndarray]:
@@ -60,6 +64,8 @@ def main():
     ap.add_argument("--models", default="glrun-dvtof,giga-tof-dvtof,giga-tof-paper-dvtof")
     ap.add_argument("--fma-units", type=int, default=2,
                     help="512-bit FMA units per core (2 measured on this machine kind)")
+    ap.add_argument("--clock-ghz", type=float, default=None,
+                    help="the clock of the floor (default: the device's reported one)")
     ap.add_argument("--device", default=None)
     ap.add_argument("--out", default=str(RESULTS / "conv_variants_frame.json"))
     args = ap.parse_args()
@@ -79,7 +85,7 @@ def main():
             direct.reset()
             chosen.reset()
             arch = chosen.architecture
-            rate = fma_rate(chosen.rt, args.fma_units)
+            rate = fma_rate(chosen.rt, args.fma_units, args.clock_ghz)
             floor = conv_flops(arch, h, w) / rate
             times = {"direct": [], "chosen": []}
             err = 0.0
