@@ -77,6 +77,7 @@ def temporal_inputs(rt, v, conf, G, bias=None):
     return target + bias, tau
 
 
+@pytest.mark.opencl_portable
 @pytest.mark.parametrize("h, w", [(8, 8), (16, 24), (40, 56)])
 def test_warp_and_weight_match_numpy(rt, h, w):
     rng = np.random.default_rng(h * 100 + w)
@@ -91,6 +92,7 @@ def test_warp_and_weight_match_numpy(rt, h, w):
     assert_close(tau, conf[0] / (1 + np.exp(-G[22:24].astype(np.float64))))
 
 
+@pytest.mark.opencl_portable
 def test_integer_flow_is_a_shift_with_border_replication(rt):
     rng = np.random.default_rng(1)
     h, w = 16, 24
@@ -104,6 +106,7 @@ def test_integer_flow_is_a_shift_with_border_replication(rt):
     np.testing.assert_array_equal(r, v[:, ys][:, :, xs])
 
 
+@pytest.mark.opencl_portable
 def test_attention_flow_matches_numpy(rt):
     rng = np.random.default_rng(2)
     h, w = 5, 11
@@ -119,6 +122,7 @@ def test_attention_flow_matches_numpy(rt):
     assert_close(conf, want_conf)
 
 
+@pytest.mark.opencl_portable
 def test_flow_points_at_the_matched_feature(rt):
     """k is q shifted by (dx, dy) = (2, -1): the attention concentrates there, so the
     motion is 8 (2, -1) full-resolution pixels away from the borders."""
@@ -143,6 +147,7 @@ def random_glr_inputs(rng, h, w):
     return x0, mu, kernel, bias, r, tau
 
 
+@pytest.mark.opencl_portable
 @pytest.mark.parametrize("fused", [False, True], ids=["per iteration", "fused"])
 @pytest.mark.parametrize("h, w", [(8, 8), (24, 40), (40, 16)])
 def test_temporal_glr_matches_numpy(rt, fused, h, w):
