@@ -169,7 +169,28 @@ def _free_bytes(folder: Path) -> int:
 # What C libraries (OpenEXR's core and its Python binding) print on the process's stdout
 # and stderr while a file is read or written: collected, so a bad file gives one line.
 _LIBRARY_MESSAGE = re.compile(r"EXR_ERR_|Exception raised|has \d+ parts?\b|^Warning: ")
-_FD_LOCK = threading.Lock()
+# Reentrant: a log line written through the bar while this thread collects is collected too.
+_FD_LOCK = threading.RLock()
+
+
+class UncollectedStream:
+    """A text stream (a progress bar's) that never writes while another thread collects a
+    library's output: its text would land in the collected lines (a bar redrawn with '\r'
+    and no newline prefixes the library's message)."""
+
+    def __init__(self, stream):
+        self.stream = stream
+
+    def write(self, text):
+        with _FD_LOCK:
+            return self.stream.write(text)
+
+    def flush(self):
+        with _FD_LOCK:
+            self.stream.flush()
+
+    def __getattr__(self, name):
+        return getattr(self.stream, name)
 
 
 def _flush_c_stdio() -> None:

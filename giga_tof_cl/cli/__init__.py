@@ -145,6 +145,9 @@ def progress_bar(total: int, desc: str | None = None, unit: str = "frame", leave
     from tqdm import tqdm
     from tqdm.contrib.logging import logging_redirect_tqdm
 
+    from giga_tof_cl.io import UncollectedStream
+
     with logging_redirect_tqdm(), tqdm(total=total, desc=desc, unit=unit, leave=leave,
-                                       disable=disable or is_quiet()) as bar:
+                                       disable=disable or is_quiet(),
+                                       file=UncollectedStream(sys.stderr)) as bar:
         yield bar
