@@ -721,7 +721,11 @@ def paper_glr_iteration(rt, x, z, weights, degree, lam, out, component: int, h, 
 
 
 class Copy:
-    """A device-side buffer copy in a frame's chain (stream state hand-over)."""
+    """A device-side buffer copy in a frame's chain (stream state hand-over). The profiler
+    records it under LABEL; it is no kernel, so validate has no row for it (the streams'
+    bitwise tests cover what it hands over)."""
+
+    LABEL = "copy"
 
     def __init__(self, rt, src, dst, nbytes: int, src_offset: int = 0, dst_offset: int = 0):
         self.rt, self.src, self.dst = rt, src, dst
@@ -730,7 +734,7 @@ class Copy:
     def enqueue(self, queue, wait_for=None):
         event = self.bind(self.rt.cl, queue)(wait_for=wait_for)
         if self.rt.trace is not None:      # device time too: profiled as a kernel is
-            self.rt.trace.append(("copy", event, (0, 2 * self.nbytes)))
+            self.rt.trace.append((self.LABEL, event, (0, 2 * self.nbytes)))
         return event
 
     def bind(self, cl, queue):

@@ -68,7 +68,8 @@ def test_a_failing_check_exits_1(monkeypatch, tmp_path):
 
 def engine_kernel_names(rt, path, glr_fused: bool, unwrap: str, monkeypatch) -> set:
     """Names of every kernel one Engine launches: two frames of a stream (the first is its
-    own reference) and one sensor-space frame (Engine.denoise's ToF kernels)."""
+    own reference) and one sensor-space frame (Engine.denoise's ToF kernels). Buffer copies
+    (ops.Copy) are traced too but are no kernels."""
     monkeypatch.setattr(ops, "glr_fused_pays", lambda rt: glr_fused)
     freqs = tof.PRESETS["dvtof"].frequencies_hz
     rng = np.random.default_rng(0)
@@ -80,7 +81,7 @@ def engine_kernel_names(rt, path, glr_fused: bool, unwrap: str, monkeypatch) -> 
             engine.reset()
             engine.denoise(Frame(iq=(100 * rng.standard_normal((3, 2, 17, 30))).astype(np.float32),
                                  frequencies_hz=freqs, channels={}))
-            return {name for name, _, _ in rt.trace}
+            return {name for name, _, _ in rt.trace} - {ops.Copy.LABEL}
         finally:
             rt.trace = None
 
