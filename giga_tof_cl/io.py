@@ -13,6 +13,7 @@ from __future__ import annotations
 import contextlib
 import errno
 import functools
+import json
 import os
 import re
 import secrets
@@ -31,6 +32,7 @@ from giga_tof_cl.sensors import frame_frequencies
 FRAME_EXTENSIONS = (".exr", ".npz", ".npy")
 FLAT_EXTENSIONS = ("", ".raw", ".bin")  # FLAT files are named by timestamp, no suffix
 FREQUENCIES_ATTR = "frequencies_hz"
+PROVENANCE_KEY = "provenance"      # JSON: what made a written frame (model, sensor, version)
 # Header attributes OpenEXR writes itself; everything else is a custom attribute.
 _EXR_STANDARD_ATTRS = {"channels", "compression", "dataWindow", "displayWindow", "lineOrder",
                        "pixelAspectRatio", "screenWindowCenter", "screenWindowWidth", "type"}
@@ -650,6 +652,7 @@ def read_frame(path, frequencies_hz=None, flat_dtype="float32", fmt=None) -> Fra
             raise InputError(f"{path}: no 'iq' array (keys: {sorted(arrays)})")
         iq = arrays.pop("iq")
         freqs = arrays.pop(FREQUENCIES_ATTR, None)
+        arrays.pop(PROVENANCE_KEY, None)
         iq = _frame_iq(iq, path)
         if freqs is not None:
             freqs = np.asarray(freqs).reshape(-1)
@@ -692,11 +695,15 @@ def _checked_frame(iq, freqs, channels, path) -> Frame:
         raise InputError(f"{path}: {e}") from None
 
 
-def write_frame(path, frame: Frame, half=(), compression: str = "zip") -> None:
+def write_frame(path, frame: Frame, half=(), compression: str = "zip",
+                provenance: dict | None = None) -> None:
     """Write a frame as .exr (channels f{k}.I/Q + frame.channels; frequencies in the header
     attribute 'frequencies_hz'; `half` and `compression` as in write_exr) or .npz (keys
-    'iq', 'frequencies_hz', channel names)."""
+    'iq', 'frequencies_hz', channel names). `provenance` (what made the frame) is stored as
+    JSON: the EXR header attribute / .npz key PROVENANCE_KEY (read_frame ignores it)."""
     path = Path(path)
+    recorded = {} if provenance is None else {PROVENANCE_KEY: json.dumps(provenance,
+                                                                          sort_keys=True)}
     suffix = path.suffix.lower()
     if suffix == ".exr":
         channels = {}
@@ -708,13 +715,15 @@ def write_frame(path, frame: Frame, half=(), compression: str = "zip") -> None:
                 raise InputError(f"frame channel '{name}' clashes with the I/Q channel names")
             channels[name] = a
         write_exr(path, channels, half=half, compression=compression,
-                  attrs={FREQUENCIES_ATTR: format_frequencies(frame.frequencies_hz)})
+                  attrs={FREQUENCIES_ATTR: format_frequencies(frame.frequencies_hz),
+                         **recorded})
     elif suffix == ".npz":
-        reserved = {"iq", FREQUENCIES_ATTR} & set(frame.channels)
+        reserved = {"iq", FREQUENCIES_ATTR, PROVENANCE_KEY} & set(frame.channels)
         if reserved:
             raise InputError(f"frame channel names {sorted(reserved)} are reserved in .npz")
         write_npz(path, {"iq": frame.iq,
                          FREQUENCIES_ATTR: np.asarray(frame.frequencies_hz, np.float64),
+                         **{k: np.asarray(v) for k, v in recorded.items()},
                          **frame.channels})
     else:
         raise InputError(f"{path}: frames are written as .exr or .npz, not '{suffix}'")

@@ -90,6 +90,12 @@ def test_make_gt_command_and_its_refusals(capture, tmp_path):
     gt = io.read_frame(out)
     assert gt.iq.shape == (3, 2, SIZE[1], SIZE[0]) and "gt.depth" in gt.channels
     assert "ground truth of 16 frames" in stdout
+    made = json.loads(io.read_exr(out)[1][io.PROVENANCE_KEY])
+    assert made["frames"] == 16 and made["made_by"] == "giga-tof make-gt"
+    code, _, err = run_main("-q", "make-gt", capture / "static", "-o", tmp_path / "desk.npz")
+    assert code == 0, err
+    assert json.loads(str(np.load(tmp_path / "desk.npz")[io.PROVENANCE_KEY]))["frames"] == 16
+    assert set(io.read_frame(tmp_path / "desk.npz").channels) == set(gt.channels)
     code, _, err = run_main("make-gt", capture / "static", "-o", out)
     assert code == 1 and "exists" in err and err.count("\n") == 1
     one = tmp_path / "one"

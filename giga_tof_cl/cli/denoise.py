@@ -146,7 +146,7 @@ def write_result(result, data, dst: Path, identity: dict, sensor=None,
     formats = tuple(identity["settings"].get("write", ("exr",)))
     provenance = {**(provenance or {}), "frequencies_hz": list(data.frequencies_hz)}
     attrs = {RECORD_ATTR: json.dumps(identity, sort_keys=True),
-             "provenance": json.dumps(provenance, sort_keys=True)}
+             io.PROVENANCE_KEY: json.dumps(provenance, sort_keys=True)}
     writers.write_outputs(frame_output_paths(dst, formats), result, data, sensor, provenance,
                           attrs)
 
