@@ -171,10 +171,10 @@ def test_table2_rows_come_from_the_checkpoints_in_training_logs(checkout, data, 
     assert f"| MAE @{100 * c:.0f} % (m) |" in header
     for line, run in zip(rows, ("table2-no-glr", "table2-full")):
         cells = line.split(" | ")
-        assert cells[4] == f"{results.mae_at(by_run[run], c):.4f}"
-        assert cells[5] == f"{by_run[run]['TEPE']:.4f}"
+        assert cells[4] == f"{results.mae_at(by_run[run], c):.5f}"
+        assert cells[6] == f"{by_run[run]['TEPE']:.5f}"
     assert "table2-no-attention" not in res.output
-    assert rows[0].split(" | ")[4:6] != rows[1].split(" | ")[4:6]   # the switch matters
+    assert rows[0].split(" | ")[4:7] != rows[1].split(" | ")[4:7]   # the switch matters
     summary = json.loads((checkout / "training-logs" / "table2-no-glr" / "summary.json")
                          .read_text())
     assert set(summary["test_metrics"]) == {results.find_project(checkout).relative(

@@ -208,16 +208,18 @@ def _table2_section(rows, results) -> list[str]:
            "metrics), for the ordering only."), ""]
     if c is None:
         L += ["The rows share no coverage level of 80 % or more.", ""]
+    # MAE@95 too: a sharper comparison of the rows that reach 95 % ('-': fewer kept)
     at = f"MAE @{100 * c:.0f} % (m)" if c is not None else "MAE @- (m)"
-    L += [(f"| GLR | fusion | attention | run (`training-logs/`) | {at} | TEPE (m) | coverage "
-           "| outliers | MAE valid (m) | paper MAE (m) | paper TEPE (m) |"),
-          "|---|---|---|---|" + "---:|" * 7]
+    L += [(f"| GLR | fusion | attention | run (`training-logs/`) | {at} | MAE@95 (m) | TEPE (m) "
+           "| coverage | outliers | MAE valid (m) | paper MAE (m) | paper TEPE (m) |"),
+          "|---|---|---|---|" + "---:|" * 8]
     for (glr, fusion, attention, _, paper_mae, paper_tepe), row in rows:
         r = results[row.label]
         mae = mae_at(r, c) if c is not None else None
-        L.append(f"| {glr} | {fusion} | {attention} | {row.label} | {_fmt(mae)} | "
-                 f"{_fmt(r['TEPE'])} | {_pct(r['coverage'])} | {_pct(r['outliers'], 3)} | "
-                 f"{_fmt(r['MAE_valid'])} | {paper_mae:.4f} | {paper_tepe:.4f} |")
+        L.append(f"| {glr} | {fusion} | {attention} | {row.label} | {_fmt(mae, 5)} | "
+                 f"{_fmt(r['MAE_at_95'], 5)} | {_fmt(r['TEPE'], 5)} | {_pct(r['coverage'])} | "
+                 f"{_pct(r['outliers'], 3)} | {_fmt(r['MAE_valid'], 5)} | {paper_mae:.4f} | "
+                 f"{paper_tepe:.4f} |")
     return L
 
 
