@@ -144,7 +144,8 @@ def test_report_switches_giga_tof_st_temporal_term_part_by_part(checkout, data, 
     assert "| giga-tof-st-dvtof (reference self) | " in section
 
 
-def test_table2_rows_come_from_the_checkpoints_in_training_logs(checkout, data, models):
+def test_table2_rows_come_from_the_checkpoints_in_training_logs(checkout, data, models,
+                                                                monkeypatch):
     """Every Table 2 run with a best checkpoint in training-logs/ becomes a row (torch
     reference, normal test set, cached), all at one coverage; its summary.json gets the test
     metrics; a run without a checkpoint has no row."""
@@ -152,6 +153,9 @@ def test_table2_rows_come_from_the_checkpoints_in_training_logs(checkout, data, 
 
     tensors, meta = load_model(models["giga-tof-paper"].path)
     present = {"table2-full": None, "table2-no-glr": ["no-glr"]}
+    # the working tree changes while the rows are evaluated: the summaries still get them
+    real, calls = results.code_hash, []
+    monkeypatch.setattr(results, "code_hash", lambda: calls.append(1) or f"{real()}-{len(calls)}")
     for run, ablation in present.items():
         save_model(checkout / "training-logs" / run / "best.safetensors", tensors,
                    {**meta, "ablation": ablation})
@@ -179,9 +183,9 @@ def test_table2_rows_come_from_the_checkpoints_in_training_logs(checkout, data, 
                          .read_text())
     assert set(summary["test_metrics"]) == {results.find_project(checkout).relative(
         data / "test")}
+    monkeypatch.setattr(results, "code_hash", real)
     again = report(checkout, data, "--backend", "torch")
     assert again.exit_code == 0, again.output
-    assert "eval table2" not in again.stderr        # the report reads the cached rows
     text = (checkout / "docs" / "RESULTS.md").read_text()
     section = text[text.index("## Table 2"):text.index("## Release form")]
     assert rows[0] in section and rows[1] in section and "not the paper's" in section

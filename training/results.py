@@ -187,7 +187,8 @@ def evaluate_table2(project: Project, test, code: str, refresh=False) -> tuple[l
     rows = table2_rows(project)
     found = {row.label: evaluate_row(project, row, test, code, refresh)[0] for _, row in rows}
     for _, row in rows:
-        keep_run_log(project, row.model.parent, cached_metrics(project, row.model) or None)
+        # the code the rows were evaluated by: the tree may change meanwhile
+        keep_run_log(project, row.model.parent, cached_metrics(project, row.model, code) or None)
     return rows, found
 
 
@@ -350,12 +351,12 @@ def prune_cache(project: Project, code: str) -> list[Path]:
     return removed
 
 
-def cached_metrics(project: Project, model_path) -> dict:
-    """{data set: metrics} of every current cached evaluation of these weights (streamed
-    with the engine's defaults)."""
+def cached_metrics(project: Project, model_path, code: str | None = None) -> dict:
+    """{data set: metrics} of every cached evaluation of these weights by `code` (default:
+    the current code_hash; streamed with the engine's defaults)."""
     from giga_tof_train.evaluation import JSON_KEYS
 
-    wanted, code, found = weights_hash(model_path), code_hash(), {}
+    wanted, code, found = weights_hash(model_path), code or code_hash(), {}
     for f in sorted(project.eval_cache.glob("*.json")):
         entry = json.loads(f.read_text())
         key = entry["key"]
