@@ -217,7 +217,7 @@ class SensorChain:
 
 
 class Engine:
-    """OpenCL inference for one model (glrun, giga-tof or giga-tof-paper)."""
+    """OpenCL inference for one model (any architecture of layers.ARCHITECTURES)."""
 
     def __init__(self, model=None, device=None, unwrap: str = depth.DEFAULT_UNWRAP,
                  min_confidence: float | None = None, max_range: float = tof.DEFAULT_MAX_RANGE):
