@@ -1,4 +1,4 @@
-"""The three architectures (docs/MODEL.md §2-§5) as kernel sequences over preallocated buffers.
+"""The four architectures (docs/MODEL.md §2-§5, §8) as kernel sequences over preallocated buffers.
 
 A `Network` is built once per (runtime, model, input size): it uploads the weights,
 allocates every buffer and creates every kernel object with its arguments set. A frame

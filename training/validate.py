@@ -11,7 +11,7 @@ that holds a non-multiple of 8 and the smallest legal input (1 x 1, padded to 8 
 each shipped or given model file; the GIGA forms over a 3-frame stream (the engine's
 cached reference state against the reference's recomputation).
 
-Every kernel a frame launches (giga_tof_cl.network for the three architectures, the CPU and
+Every kernel a frame launches (giga_tof_cl.network for every architecture, the CPU and
 GPU GLR paths of ops.glr_fused_pays, and Engine.denoise's ToF kernels) has a row whose check
 names it, with the engine's inputs as it gives them (guide and up8 inputs as x-resampled
 rows read through y tables) and at full resolution; tests/test_validate.py compares the
