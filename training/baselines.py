@@ -25,20 +25,14 @@ from pathlib import Path
 
 import numpy as np
 
-from giga_tof_cl import sensors
 from giga_tof_cl.errors import InputError
+from giga_tof_cl.sensors import unwrap_iq  # (depth, confidence, valid) of sensor I/Q
 
 PARAMS_FILE = Path(__file__).with_name("bilateral_params.json")
 DEFAULT_PARAMS = {"sigma_spatial": 1.0, "sigma_range": 0.5, "max_spread_rel": 0.05}
 # Tuning keeps at least this share of the pixels the noisy baseline keeps: dropping pixels
 # always lowers the release's MAE (its mask ignores them), so it must not come for free.
 MIN_KEPT_SHARE = 0.97
-
-
-def unwrap_iq(iq, freqs, max_range=None):
-    """(depth, confidence, valid) of sensor I/Q (F, 2, H, W), decoded within
-    sensors.decode_range(freqs, max_range)."""
-    return sensors.unwrap_iq(iq, freqs, max_range)
 
 
 def noisy_depth(iq, freqs):
