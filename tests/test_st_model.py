@@ -15,6 +15,7 @@ from giga_tof_train.models import (
     warp_reference,
 )
 from giga_tof_train.torch_engine import TorchEngine
+from test_models import make as he_model
 
 from giga_tof_cl.errors import ModelFileError
 from giga_tof_cl.modelfile import default_metadata, expected_shapes, save_model
@@ -23,19 +24,13 @@ OPEN_GATE = math.log(0.3)
 
 
 def make(seed=0, log_sigma=OPEN_GATE, temporal_bias=0.0):
-    """Random He-scaled weights (as tests/test_models.py makes them), with a gate width and
-    temporal head bias that leave the temporal term visibly open on unit-range inputs."""
-    torch.manual_seed(seed)
-    model = build_model("giga-tof-st")
+    """Random He-scaled weights (tests/test_models.make), with a gate width and temporal
+    head bias that leave the temporal term visibly open on unit-range inputs."""
+    model = he_model("giga-tof-st", seed)
     with torch.no_grad():
-        for _, p in model.named_parameters():
-            if p.dim() > 1:
-                p.normal_(0, (2.0 / p[0].numel()) ** 0.5)
-            else:
-                p.normal_(0, 0.1)
         model.temporal.log_sigma.fill_(log_sigma)
         model.temporal[1].bias.fill_(temporal_bias)
-    return model.eval()
+    return model
 
 
 def giga_twin(model):
