@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from giga_tof_cl import depth, tof, tof_ops
+from giga_tof_cl import depth, ops, tof, tof_ops
 from giga_tof_cl.errors import InputError
 from giga_tof_cl.io import Frame
 from giga_tof_cl.modelfile import DEFAULT_MODEL, MAX_NETWORK_IQ, load_model, resolve_model
@@ -156,6 +156,7 @@ class SensorChain:
                  calibration: depth.Calibration):
         f = len(freqs)
         self.key, self.rt = (freqs, h, w, settings), rt
+        self.bound = ops.BoundChains(rt)
         self.geometry = g = tof_ops.DepthGeometry(h, w)
         plan = tof.unwrap_plan(freqs, settings.max_range)
         scale, companding = input_space["scale"], input_space["companding"]
@@ -331,13 +332,11 @@ class Engine:
         chain, rt, q = self._sensor, self.rt, self.rt.queue
         # held until the download: a dropped pyopencl copy event would wait for its copy
         upload = rt.cl.enqueue_copy(q, chain.iq, iq, is_blocking=False)
-        for launch in chain.before:
-            launch.enqueue(q)
+        chain.bound.enqueue(chain.before)
         for k in range(f):
             offset = k * 2 * h * w * 4
             net.enqueue_device(chain.iq, offset, chain.iq, offset, stream=k)
-        for launch in chain.after:
-            launch.enqueue(q)
+        chain.bound.enqueue(chain.after)
         den, d, conf, valid, amplitude = chain.download(f)
         del upload
         if self.streaming:

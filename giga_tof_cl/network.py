@@ -78,7 +78,7 @@ class Network:
         self.temporal = architecture in TEMPORAL_ARCHITECTURES
         self._owned: list = []
         self._streams: dict = {}
-        self._bound_chains: dict = {}      # id(chain) -> (chain, its bound calls)
+        self._bound = ops.BoundChains(rt)
         try:
             self._build(tensors)
             rt.check_memory(f"the {architecture} network for a {w}x{h} frame")
@@ -388,23 +388,8 @@ class Network:
         """Enqueue the next frame of `stream` on the uploaded input and the copy of its result
         into `out` ((2, h, w) float32, C-contiguous), nothing waited for; -> the copy's
         event (wait for it, or for a later one: the queue is in order)."""
-        self._enqueue_chain(self._chain(stream))
+        self._bound.enqueue(self._chain(stream))
         return self.rt.cl.enqueue_copy(self.rt.queue, out, self.output, is_blocking=False)
-
-    def _enqueue_chain(self, launches: list) -> None:
-        """Enqueue a frame's chain: while nothing records launches, as calls with every
-        argument bound (ops.Launch.bind), made once per chain (the chains live as long as
-        the network); else through Launch.enqueue, which the profiler records."""
-        if self.rt.trace is not None:
-            for launch in launches:
-                launch.enqueue(self.rt.queue)
-            return
-        entry = self._bound_chains.get(id(launches))
-        if entry is None or entry[0] is not launches:
-            calls = [launch.bind(self.rt.cl, self.rt.queue) for launch in launches]
-            entry = self._bound_chains[id(launches)] = (launches, calls)
-        for call in entry[1]:
-            call()
 
     def _chain(self, stream):
         """The launches of the next frame of `stream` (GIGA forms: marks it primed). The
@@ -429,7 +414,7 @@ class Network:
         Nothing waits: the caller downloads once after its whole chain."""
         q, cl, n = self.rt.queue, self.rt.cl, 2 * self.h * self.w * F32
         cl.enqueue_copy(q, self.input, src, byte_count=n, src_offset=src_offset)
-        self._enqueue_chain(self._chain(stream))
+        self._bound.enqueue(self._chain(stream))
         cl.enqueue_copy(q, dst, self.output, byte_count=n, dst_offset=dst_offset)
 
     def run_pair(self, iq: np.ndarray, iq_ref: np.ndarray | None,
@@ -469,4 +454,4 @@ class Network:
             self.rt.free(buf)
         self._owned.clear()
         self._streams.clear()
-        self._bound_chains.clear()
+        self._bound.clear()

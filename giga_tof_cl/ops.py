@@ -48,6 +48,32 @@ class Launch:
                                  self.global_size, self.local_size)
 
 
+class BoundChains:
+    """Enqueues a frame's launch lists (Launch, Copy): while nothing traces launches, as
+    calls with every argument bound (Launch.bind), made once per list (the lists live as
+    long as their owner); else through enqueue, which the profiler records."""
+
+    def __init__(self, rt):
+        self.rt = rt
+        self._calls: dict = {}      # id(list) -> (list, its bound calls)
+
+    def enqueue(self, launches: list) -> None:
+        rt = self.rt
+        if rt.trace is not None:
+            for launch in launches:
+                launch.enqueue(rt.queue)
+            return
+        entry = self._calls.get(id(launches))
+        if entry is None or entry[0] is not launches:
+            calls = [launch.bind(rt.cl, rt.queue) for launch in launches]
+            entry = self._calls[id(launches)] = (launches, calls)
+        for call in entry[1]:
+            call()
+
+    def clear(self) -> None:
+        self._calls.clear()
+
+
 # The kernel files whose exponentials go through kernels/common.h's EXP.
 EXP_SOURCES = ("glr.cl", "giga.cl")
 
