@@ -18,6 +18,11 @@ GT_MIN, GT_MAX = 0.01, 10.0   # ground-truth-valid depths, as the metrics' mask
 DEFAULT_REJECT = 0.015
 
 
+def gt_valid(gt):
+    """The ground-truth-valid pixels of a depth map: GT_MIN < gt < GT_MAX."""
+    return (gt > GT_MIN) & (gt < GT_MAX)
+
+
 def frame_samples(den_iq, freqs, gt_depth, max_range=depth.tof.DEFAULT_MAX_RANGE):
     """(features (len(FEATURES), N), |error| (N)) of one frame's gt-valid usable pixels,
     from its denoised sensor-space I/Q (F, 2, H, W), through the KDE unwrapping; the error
@@ -25,23 +30,29 @@ def frame_samples(den_iq, freqs, gt_depth, max_range=depth.tof.DEFAULT_MAX_RANGE
     d, margin, residual, amplitude = depth.voted_depth(den_iq, freqs, max_range)
     feats = depth.confidence_features(d, margin, residual, amplitude)
     gt = np.asarray(gt_depth, np.float64)
-    keep = (gt > GT_MIN) & (gt < GT_MAX) & (amplitude > 0)
+    keep = gt_valid(gt) & (amplitude > 0)
     return feats[:, keep], np.abs(depth.refine(d, amplitude) - gt)[keep]
+
+
+def streamed(engine, sequences, load_sequence):
+    """(t, frame, engine output) of every frame of each sequence, each sequence streamed
+    through `engine` (an Engine or TorchEngine) from a reset."""
+    for seq in sequences:
+        frames, _ = load_sequence(seq)
+        engine.reset()
+        for t, frame in enumerate(frames):
+            yield t, frame, engine.denoise(frame)
 
 
 def collect(engine, sequences, load_sequence, every: int = 4):
     """Features and errors of every `every`-th frame of each sequence, each sequence
     streamed through `engine` (an Engine or TorchEngine) from a reset."""
     feats, errs = [], []
-    for seq in sequences:
-        frames, _ = load_sequence(seq)
-        engine.reset()
-        for t, frame in enumerate(frames):
-            out = engine.denoise(frame)
-            if t % every == every - 1:
-                f, e = frame_samples(out["iq"], frame.frequencies_hz, frame.channels["gt.depth"])
-                feats.append(f)
-                errs.append(e)
+    for t, frame, out in streamed(engine, sequences, load_sequence):
+        if t % every == every - 1:
+            f, e = frame_samples(out["iq"], frame.frequencies_hz, frame.channels["gt.depth"])
+            feats.append(f)
+            errs.append(e)
     if not errs:
         raise InputError("no frames to calibrate on (sequences shorter than --every?)")
     return np.concatenate(feats, axis=1), np.concatenate(errs)

@@ -98,17 +98,13 @@ def reliability(data, models, every, device, figure, json_path):
     for model in models:
         confs, errs = [], []
         with Engine(model, device, min_confidence=0.0) as engine:
-            for seq in sequences:
-                frames, _ = load_sequence(seq)
-                engine.reset()
-                for t, frame in enumerate(frames):
-                    out = engine.denoise(frame)
-                    if t % every:
-                        continue
-                    gt = frame.channels["gt.depth"]
-                    keep = (gt > calibration.GT_MIN) & (gt < calibration.GT_MAX) & out["valid"]
-                    confs.append(out["confidence"][keep])
-                    errs.append(abs(out["depth"][keep] - gt[keep]))
+            for t, frame, out in calibration.streamed(engine, sequences, load_sequence):
+                if t % every:
+                    continue
+                gt = frame.channels["gt.depth"]
+                keep = calibration.gt_valid(gt) & out["valid"]
+                confs.append(out["confidence"][keep])
+                errs.append(abs(out["depth"][keep] - gt[keep]))
         import numpy as np
 
         rows = calibration.reliability(np.concatenate(confs), np.concatenate(errs))
