@@ -156,16 +156,8 @@ def fit_local_size(global_size: tuple, local_size: tuple, limit: int,
     return tuple(local)
 
 
-def local_2d(width: int, height: int, items: int = 256) -> tuple[int, int, int]:
-    """Local size for the per-pixel kernels: up to 64 x-neighbours times rows, about
-    `items` work-items, one channel. PoCL pays a fixed cost per work-group (~1 us,
-    measured), so small groups over a full-resolution image cost more than the work."""
-    lx = divisor_at_most(width, 64)
-    return (lx, divisor_at_most(height, max(1, items // lx)), 1)
-
-
 # PoCL compiles a kernel once per local size, at its first launch (cached on disk): a local
-# size chosen from the image size (local_2d divides it) recompiles every kernel at a new
+# size chosen from the image size (a divisor of it) recompiles every kernel at a new
 # resolution, a few tenths of a second each. The kernels that take `size_free_grid` get one
 # local size at every resolution, their global size rounded up to it, and return at once
 # in the work-items outside the image.
@@ -434,7 +426,7 @@ def conv3x3(rt, a, b, weights: ConvWeights, out, cin_a: int, cin_b: int, h: int,
 def conv_group(group_tiles: int) -> tuple[int, int, int]:
     """The conv kernels' local size for about `group_tiles` tiles a work-group, the same at
     every image size (size_free_grid): up to 4 tiles along x, the rest along y (measured
-    at 320x240 against local_2d's width-dependent shapes: within noise)."""
+    at 320x240 against width-dependent shapes (divisors of the width): within noise)."""
     lx = min(group_tiles, 4)
     return lx, max(group_tiles // lx, 1), 1
 
