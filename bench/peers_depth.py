@@ -20,26 +20,20 @@ import tempfile
 from pathlib import Path
 
 import numpy as np
-from peers import export_onnx, openvino_precision
+from peers import _backend, export_onnx
 
 RESULTS = Path(__file__).parent / "results"
 METRICS = ("MAE", "RMSE", "AbsRel", "delta1", "TEPE")
 
 
 class OpenVINOModule:
-    """An exported model compiled by OpenVINO, called like the torch module:
-    (x (1, 2, H, W), x_ref or None) -> (1, 2, H, W) tensor."""
+    """An exported model compiled by OpenVINO (peers.py's openvino peers), called like the
+    torch module: (x (1, 2, H, W), x_ref or None) -> (1, 2, H, W) tensor."""
 
     def __init__(self, onnx_path, architecture: str, threads: int, precision: str | None):
-        import openvino as ov
-
-        config = {"INFERENCE_NUM_THREADS": threads}
-        if precision:
-            config["INFERENCE_PRECISION_HINT"] = precision
-        self.compiled = ov.Core().compile_model(str(onnx_path), "CPU", config)
-        self.request = self.compiled.create_infer_request()
+        peer = {None: "openvino", "f32": "openvino-f32"}[precision]
+        self.call, self.precision = _backend(peer, "", str(onnx_path), threads, "pair")
         self.architecture = architecture
-        self.precision = openvino_precision(self.compiled)
 
     def eval(self):
         return self
@@ -47,10 +41,10 @@ class OpenVINOModule:
     def __call__(self, x, x_ref=None):
         import torch
 
-        feed = {0: x.numpy()}
+        feed = [x.numpy()]
         if self.architecture != "glrun":
-            feed[1] = (x if x_ref is None else x_ref).numpy()
-        return torch.from_numpy(self.request.infer(feed)[0].copy())
+            feed.append((x if x_ref is None else x_ref).numpy())
+        return torch.from_numpy(self.call(feed)[0])
 
 
 def main():
