@@ -415,15 +415,17 @@ class _GigaBase(Backbone):
 
     def forward_aux(self, x_t, x_ref=None, ref_out=None):
         """-> dict(out, conf, attention, logits, mapped, ... and the form's GLR inputs)."""
-        if ref_out is not None and self.architecture not in TEMPORAL_ARCHITECTURES:
-            raise ValueError(f"{self.architecture} takes no previous output (giga-tof-st does)")
-        if ref_out is not None and x_ref is None:
-            raise ValueError("a previous output needs its reference frame (x_ref)")
-        if ref_out is not None and ref_out.shape != x_t.shape:
-            raise ValueError(f"previous output of shape {tuple(ref_out.shape)} for a frame "
-                             f"of shape {tuple(x_t.shape)}")
-        if ref_out is not None and self.has("temporal-input"):
-            ref_out = x_ref
+        if ref_out is not None:
+            if self.architecture not in TEMPORAL_ARCHITECTURES:
+                raise ValueError(f"{self.architecture} takes no previous output "
+                                 "(giga-tof-st does)")
+            if x_ref is None:
+                raise ValueError("a previous output needs its reference frame (x_ref)")
+            if ref_out.shape != x_t.shape:
+                raise ValueError(f"previous output of shape {tuple(ref_out.shape)} for a frame "
+                                 f"of shape {tuple(x_t.shape)}")
+            if self.has("temporal-input"):
+                ref_out = x_ref
         aux = self._common(x_t, x_ref)
         aux["ref_out"] = None if ref_out is None else pad_input(ref_out)[0]
         h, w = aux.pop("size")
