@@ -417,12 +417,6 @@ def _parse_frequencies(text, path) -> tuple:
     return freqs
 
 
-def _default_frequencies(num_freqs, path, given) -> tuple:
-    """Frequencies for a file that does not store them: the caller's, else an InputError
-    naming the options (sensors.frame_frequencies; frequencies are never guessed)."""
-    return frame_frequencies(None, num_freqs, given, path)
-
-
 def _frame_from_channels(channels, freqs, path, given_freqs) -> Frame:
     found = {}
     for name in channels:
@@ -466,7 +460,7 @@ def read_flat(path, dtype="float32", width=512, height=424, frequencies_hz=None)
     iq = np.stack([np.stack([raw[:, :, 3 * g + 1], raw[:, :, 3 * g]]) for g in range(groups)])
     amplitude = {f"f{g}.amplitude": np.ascontiguousarray(raw[:, :, 3 * g + 2])
                  for g in range(groups)}
-    return Frame(iq, _default_frequencies(groups, path, frequencies_hz), amplitude)
+    return Frame(iq, frame_frequencies(None, groups, frequencies_hz, path), amplitude)
 
 
 def write_flat(path, frame: Frame, dtype="float32") -> None:
@@ -608,7 +602,7 @@ def read_giga9(path, frequencies_hz=None) -> Frame:
     groups = GIGA9_CHANNELS // 3
     iq = np.stack([np.stack([raw[3 * g + 1], raw[3 * g]]) for g in range(groups)])
     amplitude = {f"f{g}.amplitude": np.ascontiguousarray(raw[3 * g + 2]) for g in range(groups)}
-    return _checked_frame(iq, _default_frequencies(groups, path, frequencies_hz), amplitude,
+    return _checked_frame(iq, frame_frequencies(None, groups, frequencies_hz, path), amplitude,
                           path)
 
 
@@ -658,9 +652,6 @@ def read_frame(path, frequencies_hz=None, flat_dtype="float32", fmt=None) -> Fra
             freqs = np.asarray(freqs).reshape(-1)
             if freqs.dtype.kind not in "fiu":
                 raise InputError(f"{path}: '{FREQUENCIES_ATTR}' must be numeric")
-            if freqs.size != iq.shape[0]:
-                raise InputError(f"{path}: {iq.shape[0]} frequencies of I/Q but "
-                                 f"{FREQUENCIES_ATTR} lists {freqs.size}")
             if not np.all(np.isfinite(freqs) & (freqs > 0)):
                 raise InputError(f"{path}: {FREQUENCIES_ATTR} {freqs.tolist()} must be "
                                  f"positive and finite")
@@ -668,7 +659,7 @@ def read_frame(path, frequencies_hz=None, flat_dtype="float32", fmt=None) -> Fra
                               arrays, path)
     if kind == "npy":
         iq = _frame_iq(read_npy(path), path)
-        return _checked_frame(iq, _default_frequencies(iq.shape[0], path, frequencies_hz), {},
+        return _checked_frame(iq, frame_frequencies(None, iq.shape[0], frequencies_hz, path), {},
                               path)
     raise InputError(f"{path}: unsupported frame format '{suffix}' "
                      f"(supported: {', '.join(FRAME_EXTENSIONS)}, FLAT raw)")
