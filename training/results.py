@@ -540,9 +540,13 @@ def stream_bench_rows(project: Project, giga_rows) -> list[tuple[str, dict]]:
             if isinstance(b, dict) and b.get("weights_sha256") in labels]
 
 
+def _by_flow(result) -> dict:
+    """A result's TEPE_by_flow ({} where it has none)."""
+    return (result or {}).get("TEPE_by_flow") or {}
+
+
 def _flow_cells(result) -> list:
-    by_flow = (result or {}).get("TEPE_by_flow") or {}
-    return list(by_flow.get("TEPE") or [None] * 3)
+    return list(_by_flow(result).get("TEPE") or [None] * 3)
 
 
 def _motion_table(glrun, pairs, res_n, res_e) -> list[str]:
@@ -563,7 +567,7 @@ def _motion_table(glrun, pairs, res_n, res_e) -> list[str]:
 
 def _flow_boundaries(results, labels) -> str:
     for label in labels:
-        edges = ((results[label] or {}).get("TEPE_by_flow") or {}).get("flow_px")
+        edges = _by_flow(results[label]).get("flow_px")
         if edges:
             return " and ".join(f"{e:.2f}" for e in edges) + " px"
     return "-"
