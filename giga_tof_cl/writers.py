@@ -188,6 +188,12 @@ def preview_range(depth, valid) -> tuple:
     return (lo, hi if hi > lo else lo + 1.0)
 
 
+def _planar(sensor) -> bool:
+    """Whether png16 holds planar z: a sensor with intrinsics and the planar convention."""
+    return sensor is not None and sensor.intrinsics is not None and \
+        sensor.depth_convention == "planar"
+
+
 def write_outputs(paths: dict, result: dict, frame, sensor, provenance: dict,
                   exr_attrs: dict, depth_range=None) -> None:
     """A sensor-space frame's outputs, {format: path}, in WRITE_ORDER. sensor: a
@@ -200,8 +206,7 @@ def write_outputs(paths: dict, result: dict, frame, sensor, provenance: dict,
             continue
         path = paths[fmt]
         if fmt == "png16":
-            planar = intrinsics is not None and \
-                (sensor.depth_convention == "planar")
+            planar = _planar(sensor)
             if planar:
                 check_intrinsics(intrinsics, h, w, "--write png16 (planar depth)")
             z = planar_depth(depth, intrinsics) if planar else depth
@@ -222,5 +227,5 @@ def check_writable(formats, sensor, h: int, w: int) -> None:
     intrinsics = sensor.intrinsics if sensor is not None else None
     if "ply" in formats:
         check_intrinsics(intrinsics, h, w, "--write ply")
-    if "png16" in formats and intrinsics is not None and sensor.depth_convention == "planar":
+    if "png16" in formats and _planar(sensor):
         check_intrinsics(intrinsics, h, w, "--write png16 (planar depth)")
