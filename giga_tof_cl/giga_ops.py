@@ -59,9 +59,7 @@ FORMS = ("giga-tof", "giga-tof-paper")
 # pixels of a row (pad_x, attention, graph_tables, mapped_graph) or PROJECT_XT (project).
 PROJECT_XT = 2     # pixels per work-item of project (giga.cl PROJECT_XT); 4 spills
 VECTOR_LOCAL = (1, 1)   # measured: (1..4, 1..2) all within noise; 1 x 1 wastes nothing
-# The reference-graph softmax: one local size at every size (ops.size_free_grid), the grid
-# rounded up to it; the kernel skips the pixels outside.
-SOFTMAX_GROUP = (8, 4)
+SOFTMAX_GROUP = (8, 4)  # one local size at every size (ops.size_free_grid); pixels outside skipped
 PE_BORDER, QE_BORDER, K_BORDER = 1, 3, 3   # zero borders of the scratch copies (giga.cl)
 
 
