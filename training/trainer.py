@@ -250,11 +250,10 @@ def load_pairs_sequence(folder, input_space=RELEASE_INPUT, frequencies_hz=None,
     """One pairs folder (giga_tof_cl.groundtruth: noisy/ and gt/, the user's own captures)
     as a network-space Sequence; `frequencies_hz` for frames that store none, `fmt` the
     noisy frames' format (None: by suffix)."""
-    from giga_tof_cl import groundtruth
+    from giga_tof_train.evaluation import read_pairs_sequence
 
     folder = Path(folder)
-    frames = [groundtruth.read_pair(n, g, frequencies_hz, max_range, fmt)
-              for n, g in groundtruth.pair_files(folder, fmt)]
+    frames = list(read_pairs_sequence(folder, None, frequencies_hz, max_range, fmt).frames)
     shapes = {f.iq.shape for f in frames}
     if len(shapes) > 1:
         raise InputError(f"{folder}: frames of different shapes {sorted(shapes)}; one pairs "
