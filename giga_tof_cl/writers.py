@@ -52,6 +52,13 @@ def package_version() -> str:
         return "unknown"
 
 
+def provenance(sensor, **fields) -> dict:
+    """What made an output: `fields`, then its sensor's name (None: the frames' own
+    frequencies) and this package's version."""
+    return {**fields, "sensor": "the frames' own frequencies" if sensor is None else sensor.name,
+            "package": f"giga-tof-cl {package_version()}"}
+
+
 # --- geometry -------------------------------------------------------------------------------
 
 def check_intrinsics(intrinsics, h: int, w: int, what: str):

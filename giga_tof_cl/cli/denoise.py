@@ -373,10 +373,8 @@ def denoise(input_path, outdir, model, device, backend, resume, overwrite, flat_
         max_range_m=None if profile is None else profile.max_range_m)
     from giga_tof_cl.modelfile import DEFAULT_MODEL
 
-    provenance = {"model": str(DEFAULT_MODEL if model is None else model),
-                  "model_sha256": identity["model_sha256"],
-                  "sensor": "the frames' own frequencies" if profile is None else profile.name,
-                  "package": f"giga-tof-cl {writers.package_version()}"}
+    provenance = writers.provenance(profile, model=str(DEFAULT_MODEL if model is None else model),
+                                    model_sha256=identity["model_sha256"])
     created = make_output_folder(outdir)
     wrote = []
     try:

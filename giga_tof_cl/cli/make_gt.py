@@ -49,12 +49,11 @@ def make_gt(capture, out, sensor, frequencies, fmt, clip, overwrite):
                                        clip, where=str(capture))
     if not out.parent.is_dir():
         out.parent.mkdir(parents=True)
-    from giga_tof_cl.writers import package_version
+    from giga_tof_cl.writers import provenance
 
-    io.write_frame(out, gt, provenance={
-        "made_by": "giga-tof make-gt", "capture": str(capture), "frames": len(frames),
-        "clip_sigmas": clip, "sensor": "the frames' own frequencies" if profile is None
-        else profile.name, "package": f"giga-tof-cl {package_version()}"})
+    io.write_frame(out, gt, provenance=provenance(
+        profile, made_by="giga-tof make-gt", capture=str(capture), frames=len(frames),
+        clip_sigmas=clip))
     if not is_quiet():
         valid = float(np.mean(gt.channels["gt.valid"]))
         click.echo(f"wrote {out}: ground truth of {len(frames)} frames {gt.width}x{gt.height}, "
