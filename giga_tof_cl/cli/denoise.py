@@ -39,7 +39,7 @@ import numpy as np
 
 from giga_tof_cl import io, sensors, writers
 from giga_tof_cl.cli import is_quiet, torch_backend
-from giga_tof_cl.cli.options import frames_of_folder, resolve_sensor, sensor_options
+from giga_tof_cl.cli.options import format_option, frames_of_folder, resolve_sensor, sensor_options
 from giga_tof_cl.errors import InputError, OutputError, signals_as_exceptions
 
 NETWORK_SUFFIX = ".npy"
@@ -335,9 +335,8 @@ class Record:
               help="Pixels below this confidence are invalid (depth 0) [the model's "
                    "calibrated threshold].")
 @sensor_options("for frames that store none")
-@click.option("--format", "fmt", type=click.Choice(io.FRAME_FORMATS), default=None,
-              help="Read every input file in this format (giga9: the authors' (9, H, W) .npy; "
-                   "npy: sensor-space I/Q) [by suffix; .npy is network space].")
+@format_option("Read every input file in this format (giga9: the authors' (9, H, W) .npy; "
+               "npy: sensor-space I/Q) [by suffix; .npy is network space].")
 @click.option("--write", "write", default="exr", show_default=True,
               help=f"Outputs per frame, comma-separated: {', '.join(writers.FORMATS)}.")
 def denoise(input_path, outdir, model, device, backend, resume, overwrite, flat_dtype, unwrap,

@@ -10,7 +10,7 @@ import numpy as np
 
 from giga_tof_cl import groundtruth, io
 from giga_tof_cl.cli import is_quiet
-from giga_tof_cl.cli.options import frames_of_folder, resolve_sensor, sensor_options
+from giga_tof_cl.cli.options import format_option, frames_of_folder, resolve_sensor, sensor_options
 from giga_tof_cl.errors import InputError
 
 OUTPUT_SUFFIXES = (".exr", ".npz")
@@ -21,9 +21,8 @@ OUTPUT_SUFFIXES = (".exr", ".npz")
 @click.option("-o", "--output", "out", required=True, type=click.Path(path_type=Path),
               help="Ground-truth frame to write (.exr or .npz).")
 @sensor_options("for frames that store none")
-@click.option("--format", "fmt", type=click.Choice(io.FRAME_FORMATS), default=None,
-              help="Read every file of CAPTURE in this format (giga9: the authors' (9, H, W) "
-                   ".npy) [by suffix].")
+@format_option("Read every file of CAPTURE in this format (giga9: the authors' (9, H, W) "
+               ".npy) [by suffix].")
 @click.option("--clip", type=click.FloatRange(min=1.0), default=groundtruth.CLIP_SIGMAS,
               show_default=True,
               help="Outlier rejection: a frame's I/Q at a pixel is left out beyond this many "

@@ -1,5 +1,5 @@
 """Options that several commands share, defined once: --sensor and --frequencies (denoise,
-eval, synth, make-gt, train), --format of pairs folders (eval, train).
+eval, synth, make-gt, train), --format (denoise, make-gt; of pairs folders: eval, train).
 `sensor_options(purpose)` adds the first two to a command; `resolve_sensor` turns their
 values into the one SensorProfile the command uses (or None: the frames' own)."""
 from __future__ import annotations
@@ -25,12 +25,17 @@ def sensor_options(frequencies_purpose: str):
     return decorate
 
 
-def pairs_format_option(command):
-    """--format: the noisy frames' format in pairs folders (giga_tof_cl.groundtruth)."""
-    return click.option(
-        "--format", "fmt", type=click.Choice(io.FRAME_FORMATS), default=None,
-        help="Read the noisy frames of pairs folders in this format (giga9: the authors' "
-             "(9, H, W) .npy) [by suffix].")(command)
+def format_option(help: str):
+    """Decorator adding --format (parameter `fmt`): a frame format of io.FRAME_FORMATS that
+    the command reads its frames in, None by suffix; `help` says which frames."""
+    return click.option("--format", "fmt", type=click.Choice(io.FRAME_FORMATS), default=None,
+                        help=help)
+
+
+#: --format: the noisy frames' format in pairs folders (giga_tof_cl.groundtruth).
+pairs_format_option = format_option(
+    "Read the noisy frames of pairs folders in this format (giga9: the authors' (9, H, W) "
+    ".npy) [by suffix].")
 
 
 def frames_of_folder(folder, fmt=None) -> list:
