@@ -40,11 +40,17 @@ MAD_TO_SIGMA = 1.4826          # standard deviation per median absolute deviatio
 NOISY, GT = "noisy", "gt"
 
 
+def _median_phasor(z: np.ndarray) -> np.ndarray:
+    """The per-component median over axis 0 of complex phasors (an outlier frame does not
+    move it)."""
+    return np.median(z.real, axis=0) + 1j * np.median(z.imag, axis=0)
+
+
 def robust_mean(iq: np.ndarray, clip: float = CLIP_SIGMAS):
     """iq (N, F, 2, H, W) -> (mean (F, 2, H, W) of the phasors within `clip` robust standard
     deviations of their median, kept (F, H, W): how many frames each mean holds)."""
     z = iq[:, :, 0].astype(np.float64) + 1j * iq[:, :, 1].astype(np.float64)
-    centre = np.median(z.real, axis=0) + 1j * np.median(z.imag, axis=0)
+    centre = _median_phasor(z)
     distance = np.abs(z - centre)
     spread = MAD_TO_SIGMA * np.median(distance, axis=0)
     # all frames equal at a pixel (a spread of 0): nothing there is an outlier
@@ -63,11 +69,7 @@ def moved_share(iq: np.ndarray) -> float:
         return 0.0
     z = iq[:, :, 0].astype(np.float64) + 1j * iq[:, :, 1].astype(np.float64)
     third = n // 3
-
-    def median(part):      # per component: an outlier frame does not move it
-        return np.median(part.real, axis=0) + 1j * np.median(part.imag, axis=0)
-
-    change = np.abs(median(z[:third]) - median(z[-third:]))
+    change = np.abs(_median_phasor(z[:third]) - _median_phasor(z[-third:]))
     # noise per frame from consecutive differences (each holds the noise twice); a median
     # of m samples scatters sqrt(pi / 2) times as much as their mean
     noise = MAD_TO_SIGMA * np.median(np.abs(np.diff(z, axis=0)), axis=0) / math.sqrt(2)
