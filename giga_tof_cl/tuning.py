@@ -96,9 +96,14 @@ def tuned_tile(rt, cin: int, cout: int, height, width: int, even: bool):
     return tile if tile is not None and _valid(tile, cout, height, width, even) else None
 
 
+def _gpu(rt) -> bool:
+    """ops' defaults tell GPUs from CPU devices (whatever is not a CPU is taken as a GPU)."""
+    return not rt.device.type & rt.cl.device_type.CPU
+
+
 def default_tile(rt, cin: int, cout: int, height, width: int, even: bool) -> tuple:
     """What ops.ConvWeights takes for this conv without a tuned entry."""
-    gpu = not rt.device.type & rt.cl.device_type.CPU
+    gpu = _gpu(rt)
     variant = ops.default_variant(cin, cout, height, width, gpu)
     nb, xt = ops.conv_tile(cout, width, even, gpu) if variant == ops.DIRECT else \
         ops.winograd_tile(cout, width, variant)
@@ -107,7 +112,7 @@ def default_tile(rt, cin: int, cout: int, height, width: int, even: bool) -> tup
 
 def variants(rt, cin: int, cout: int, height, width: int, even: bool) -> list[tuple]:
     """The default first, then the other variants and tiles worth timing for this conv."""
-    gpu = not rt.device.type & rt.cl.device_type.CPU
+    gpu = _gpu(rt)
     default = default_tile(rt, cin, cout, height, width, even)
     group0 = default[3]
     found = [default]
