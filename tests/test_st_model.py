@@ -169,7 +169,7 @@ def test_pair_step_uses_the_restart_output_of_the_reference_frame():
     x, ref, gt = stream(6, 3, 16, 16, b=2)
     mask = torch.ones(2, 1, 16, 16)
     loss_model = LossModel(model, "l1")
-    _, l1, out = loss_model.losses(x, ref, gt, mask)
+    _, l1, out, _aux = loss_model.losses(x, ref, gt, mask)
     with torch.no_grad():
         want = model(x, ref, model(ref))
     assert torch.equal(out, want)
@@ -265,3 +265,71 @@ def test_ablations_switch_the_parts_of_the_temporal_term():
         still = ablated("no-motion").forward_aux(x, ref, prev)
         assert torch.equal(still["warped"], prev)
         assert not torch.allclose(still["out"], out)
+
+
+def test_flow_loss_is_the_clipped_end_point_error_in_nodes_over_weighted_pixels():
+    from giga_tof_train.losses import FLOW_CLIP_PX, FLOW_EPS_PX, flow_loss
+
+    motion = torch.zeros(2, 3, 8, 8)
+    motion[:, 0], motion[:, 1] = 3.0, -4.0              # gt flow (3, -4): 5 px
+    motion[:, 2, :, :4] = 1                              # half of the pixels weighted
+    flow = motion[:, :2].clone()
+    assert torch.allclose(flow_loss(flow, motion), torch.full((2,), FLOW_EPS_PX / 8))
+    assert torch.allclose(flow_loss(torch.zeros_like(flow), motion), torch.full((2,), 5 / 8),
+                          atol=1e-5)
+    far = flow.clone()
+    far[1, 0] += 100                                     # sample 1 off by 100 px: clipped
+    assert torch.allclose(flow_loss(far, motion)[1], torch.tensor(FLOW_CLIP_PX / 8))
+    off_weight = flow.clone()
+    off_weight[:, :, :, 4:] += 7                         # errors only where the weight is 0
+    assert torch.allclose(flow_loss(off_weight, motion), flow_loss(flow, motion))
+
+
+def test_flow_supervision_reaches_q_k_and_the_trainer_logs_the_motion_error(tmp_path):
+    from giga_tof_train.trainer import LossModel, TrainConfig, Trainer
+    from test_trainer import tiny_sequences
+
+    model = make()
+    model.train()
+    x, ref, target = stream(8, 3, 16, 16, b=2)
+    mask = torch.ones(2, 1, 16, 16)
+    motion = torch.cat([torch.full((2, 2, 16, 16), 5.0), mask], 1)
+    with_flow = LossModel(model, "release", flow_weight=1.0).losses(x, ref, target, mask,
+                                                                     motion=motion)
+    without = LossModel(model, "release").losses(x, ref, target, mask)
+    assert (with_flow[0] > without[0]).all()             # the model's motion is not (5, 5)
+    gq, gk = torch.autograd.grad((with_flow[0] - without[0]).sum(),
+                                 [model.attn.q.weight, model.attn.k.weight])
+    assert gq.abs().sum() > 0 and gk.abs().sum() > 0
+
+    seqs = tiny_sequences(frames=5)
+    for s in seqs:                   # a uniform 2 px motion to the right, frame 0 unweighted
+        s.motion = np.zeros((5, 3) + s.mask.shape[1:], np.float32)
+        s.motion[:, 0] = 2.0
+        s.motion[1:, 2] = s.mask[1:]
+    cfg = TrainConfig(arch="giga-tof-st", loss="release", epochs=1, steps_per_epoch=2, crop=16,
+                      batch=2, val_frames=1, val_crop=16, val_samples=2, log_every=1,
+                      flow_weight=0.1)
+    trainer = Trainer(cfg, seqs, tmp_path / "run")
+    val = trainer.validate()
+    assert val["val_flow_zero_px"] == pytest.approx(2.0, abs=1e-3)
+    assert 0 < val["val_flow_px"] < 30
+    trainer.fit(progress=False)
+
+
+def test_flow_supervision_is_refused_where_it_cannot_apply(tmp_path):
+    from giga_tof_train.trainer import TrainConfig, Trainer
+    from test_trainer import tiny_sequences
+
+    from giga_tof_cl.errors import InputError
+
+    with pytest.raises(InputError, match="--flow-weight supervises giga-tof-st"):
+        TrainConfig(arch="giga-tof", flow_weight=0.1).check()
+    with pytest.raises(InputError, match="--time-step 1"):
+        TrainConfig(arch="giga-tof-st", flow_weight=0.1, time_step=2).check()
+    with pytest.raises(InputError, match="finite number"):
+        TrainConfig(arch="giga-tof-st", flow_weight=-1.0).check()
+    cfg = TrainConfig(arch="giga-tof-st", loss="release", epochs=1, steps_per_epoch=1, crop=16,
+                      batch=2, val_frames=1, val_crop=16, val_samples=2, flow_weight=0.1)
+    with pytest.raises(InputError, match="ground-truth flow.*sequence seq0 has none"):
+        Trainer(cfg, tiny_sequences(), tmp_path / "run")

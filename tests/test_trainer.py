@@ -219,7 +219,7 @@ def test_sampler_holds_out_last_frames_and_pairs_reference_time_step_earlier():
     sampler = PairSampler(seqs, cfg)
     assert sampler.train[:, 1].min() == 2 and sampler.train[:, 1].max() == 5
     assert set(sampler.val[:, 1]) == {6, 7}
-    x_t, x_ref, gt, _mask, depth, freq = sampler._gather(np.array([[1, 5, 1]]), [3], [4], 16)
+    x_t, x_ref, gt, _mask, depth, freq, _motion = sampler._gather(np.array([[1, 5, 1]]), [3], [4], 16)
     assert depth is None and freq is None          # the tiny sequences carry neither
     np.testing.assert_array_equal(x_t[0].numpy(), seqs[1].noisy[5, 1, :, 3:19, 4:20])
     np.testing.assert_array_equal(x_ref[0].numpy(), seqs[1].noisy[3, 1, :, 3:19, 4:20])
@@ -393,8 +393,12 @@ def test_train_command_on_generated_sequences(tmp_path):
     assert (seq_dir / ".train-cache" / "key.json").is_file()
     cached, fresh = load_sequence(seq_dir), load_sequence(seq_dir, cache=False)
     assert isinstance(cached.noisy, np.memmap)
-    for name in ("noisy", "gt", "mask"):
+    for name in ("noisy", "gt", "mask", "motion"):
         np.testing.assert_array_equal(getattr(cached, name), getattr(fresh, name))
+    # the motion: the generator's backward flow, weighted on valid unoccluded pixels of t >= 1
+    assert cached.motion.shape == (4, 3, 24, 32) and not cached.motion[0, 2].any()
+    assert cached.motion[1:, 2].any() and np.abs(cached.motion[1:, :2]).max() > 0
+    assert set(np.unique(cached.motion[:, 2])) <= {0.0, 1.0}
     # An existing run is not overwritten without --resume.
     from giga_tof_cl.errors import InputError
     with pytest.raises(InputError, match="--resume"):

@@ -52,6 +52,8 @@ CONF_TARGET = 0.5
 CONF_REG_WEIGHT = 1e-3
 ENTROPY_WEIGHT = 1e-3
 WARP_WEIGHT = 0.5               # giga-tof-st's motion term (warp_loss), ours
+FLOW_CLIP_PX = 16.0             # flow_loss: a pixel's end-point error counts up to 2 H/8 nodes
+FLOW_EPS_PX = 0.01              # flow_loss: a finite gradient of the end-point error at 0
 # Depth-space phase term (our addition; see the module docstring).
 PHASE_DEPTH_WEIGHT = 0.5        # lambda_phase: default of --phase-weight
 EDGE_WEIGHT = 2.0               # beta: default of --edge-weight
@@ -114,6 +116,25 @@ def warp_loss(warped, gt, mask):
     gradient reaches the motion, hence q, k and the encoder, through the warp only."""
     h, w = gt.shape[-2:]
     return _valid_mean((warped[..., :h, :w] - gt).abs().clamp_max(ERROR_CLIP), mask)
+
+
+def flow_error_px(flow, motion):
+    """End-point error |flow - gt flow| in pixels, (B, 1, H, W): flow (B, 2, H', W') the
+    model's full-resolution motion (x first; cropped to motion's size), motion (B, 3, H, W) the
+    ground-truth backward flow (u, v) and its weight (1 on valid, unoccluded pixels)."""
+    h, w = motion.shape[-2:]
+    d = flow[:, :, :h, :w] - motion[:, :2]
+    return torch.sqrt(d.square().sum(dim=1, keepdim=True) + FLOW_EPS_PX * FLOW_EPS_PX)
+
+
+def flow_loss(flow, motion):
+    """giga-tof-st's flow supervision (MODEL.md §8.2) per sample -> (B,): the end-point
+    error of the attention's motion against the ground-truth flow, in H/8 nodes (8 px),
+    clipped at FLOW_CLIP_PX, averaged over the weighted pixels. The warp loss moves the
+    motion only where a moved value differs from an unmoved one (textured pixels); this term
+    supervises it at every valid, unoccluded pixel."""
+    err = flow_error_px(flow, motion).clamp_max(FLOW_CLIP_PX) / 8.0
+    return _valid_mean(err, motion[:, 2:3])
 
 
 def unit_phasor(iq, eps=UNIT_EPS):

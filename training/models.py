@@ -490,12 +490,14 @@ class GigaToFST(GigaToF):
         self.temporal.log_sigma = nn.Parameter(torch.zeros(2))
 
     def temporal_inputs(self, aux):
-        """tau and the warped previous output r, both (B, 2, H, W): MODEL.md §8 (1)-(3)."""
+        """tau and the warped previous output r, both (B, 2, H, W): MODEL.md §8 (1)-(3).
+        The motion F it used is left in aux["flow"] (the flow supervision's input)."""
         tau = aux["conf"] * torch.sigmoid(up2(self.temporal(aux["s1"])))
         if self.has("no-motion"):
+            aux["flow"] = torch.zeros_like(aux["ref_out"])
             return tau, aux["ref_out"]
-        flow = up8(temporal_flow(aux["attention"], self.window))
-        return tau, warp_reference(aux["ref_out"], flow)
+        aux["flow"] = up8(temporal_flow(aux["attention"], self.window))
+        return tau, warp_reference(aux["ref_out"], aux["flow"])
 
     def graph_glr(self, x, aux):
         if aux["ref_out"] is None or self.has("no-temporal"):

@@ -47,6 +47,8 @@ from giga_tof_train.losses import (
     PHASE_DEPTH_WEIGHT,
     WARP_WEIGHT,
     compute_loss,
+    flow_error_px,
+    flow_loss,
     l1_loss,
     metres_per_radian,
     phase_chord,
@@ -69,7 +71,8 @@ STATE_FORMAT = 1
 # Config fields that must match for --resume (the rest, e.g. threads, may change).
 RESUME_KEYS = ("arch", "loss", "ablation", "epochs", "steps_per_epoch", "crop", "batch",
                "time_step", "seed", "lr", "lr_decay", "weight_decay", "val_frames",
-               "val_crop", "val_samples", "phase_weight", "edge_weight", "init", "select")
+               "val_crop", "val_samples", "phase_weight", "edge_weight", "flow_weight", "init",
+               "select")
 MAX_DEPTH_M = 10.0         # gt depth range of a valid training pixel (MODEL.md §4)
 OUTLIER_M = 0.3            # a pixel whose depth is off by more than this is an outlier
 SELECT_METRICS = ("val_l1", "val_loss", "val_depth")
@@ -94,6 +97,7 @@ class TrainConfig:
     val_samples: int = 24
     phase_weight: float = PHASE_DEPTH_WEIGHT   # lambda_phase of the +phase losses
     edge_weight: float = EDGE_WEIGHT     # beta of the +phase losses (0: no edge weighting)
+    flow_weight: float = 0.0             # giga-tof-st's flow supervision (losses.flow_loss)
     init: str | None = None              # model file to start from (fine-tuning)
     select: str = "val_l1"               # validation figure that picks best.safetensors
     log_every: int = 10                  # steps per train record (checkpoints fall on these)
@@ -124,10 +128,16 @@ class TrainConfig:
                              f"got --crop {self.crop}, val crop {self.val_crop}")
         if self.val_frames < 0:
             raise InputError(f"val_frames must be >= 0, got {self.val_frames}")
-        for name in ("phase_weight", "edge_weight"):
+        for name in ("phase_weight", "edge_weight", "flow_weight"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
                 raise InputError(f"--{name.replace('_', '-')} must be a finite number >= 0, got {value}")
+        if self.flow_weight and self.arch not in TEMPORAL_ARCHITECTURES:
+            raise InputError(f"--flow-weight supervises giga-tof-st's motion; --arch {self.arch} "
+                             f"has none")
+        if self.flow_weight and self.time_step != 1:
+            raise InputError(f"--flow-weight needs --time-step 1: the ground-truth flow is to "
+                             f"the previous frame, not {self.time_step} frames back")
         if self.select not in SELECT_METRICS:
             raise InputError(f"unknown selection figure {self.select!r} "
                              f"(known: {', '.join(SELECT_METRICS)})")
@@ -154,13 +164,18 @@ class Sequence:
 
     depth (T, H, W): ground-truth radial depth in metres (0 where invalid), and
     frequencies_hz (F,): the modulation frequency of each frequency index. The depth-space
-    losses need both; the eq. (17) and release losses need neither."""
+    losses need both; the eq. (17) and release losses need neither.
+
+    motion (T, 3, H, W): the ground-truth backward flow to frame t-1 (u, v in pixels) and its
+    weight (1 on valid pixels with a counterpart in frame t-1, 0 elsewhere and in frame 0);
+    generated data has it, a user's pairs folder has not. The flow supervision needs it."""
     name: str
     noisy: np.ndarray
     gt: np.ndarray
     mask: np.ndarray
     depth: np.ndarray | None = None
     frequencies_hz: tuple | None = None
+    motion: np.ndarray | None = None
 
 
 def sequence_from_sensor(name, noisy_iq, gt_iq, gt_depth, gt_valid, input_space=RELEASE_INPUT,
@@ -198,7 +213,21 @@ def sequence_dirs(data_dir) -> list[Path]:
 
 
 CACHE_DIR = ".train-cache"     # inside a sequence folder: its network-space arrays as .npy
-CACHE_ARRAYS = ("noisy", "gt", "mask", "depth")
+CACHE_ARRAYS = ("noisy", "gt", "mask", "depth", "motion")
+
+
+def motion_from_frames(frames, mask):
+    """Sequence.motion from generated frames' gt.flow.u/v and gt.occluded channels, or None
+    where a frame lacks them. mask (T, H, W): the valid training pixels."""
+    try:
+        flow = np.stack([np.stack([f.channels["gt.flow.u"], f.channels["gt.flow.v"]])
+                         for f in frames]).astype(np.float32)
+        occluded = np.stack([f.channels["gt.occluded"] for f in frames]) > 0.5
+    except KeyError:
+        return None
+    weight = (mask > 0.5) & ~occluded
+    weight[0] = False              # frame 0 has no predecessor
+    return np.ascontiguousarray(np.concatenate([flow, weight[:, None].astype(np.float32)], 1))
 
 
 def load_sequence(seq_dir, input_space=RELEASE_INPUT, cache=True) -> Sequence:
@@ -212,9 +241,13 @@ def load_sequence(seq_dir, input_space=RELEASE_INPUT, cache=True) -> Sequence:
     key = {"input": dict(input_space), "arrays": list(CACHE_ARRAYS),
            "manifest_mtime_ns": (seq_dir / "manifest.json").stat().st_mtime_ns}
     cdir = seq_dir / CACHE_DIR
-    if cache and (cdir / "key.json").is_file() and json.loads((cdir / "key.json").read_text()) == key:
-        arrays = {n: np.load(cdir / f"{n}.npy", mmap_mode="r", allow_pickle=False) for n in CACHE_ARRAYS}
-        return Sequence(seq_dir.name, **arrays, frequencies_hz=_manifest_frequencies(seq_dir))
+    if cache and (cdir / "key.json").is_file():
+        stored = json.loads((cdir / "key.json").read_text())
+        present = stored.pop("present", CACHE_ARRAYS)     # arrays the sequence has
+        if stored == key:
+            arrays = {n: np.load(cdir / f"{n}.npy", mmap_mode="r", allow_pickle=False)
+                      for n in present}
+            return Sequence(seq_dir.name, **arrays, frequencies_hz=_manifest_frequencies(seq_dir))
     from giga_tof_train.synth.dataset import load_sequence as load_frames
 
     frames, manifest = load_frames(seq_dir)
@@ -232,14 +265,16 @@ def load_sequence(seq_dir, input_space=RELEASE_INPUT, cache=True) -> Sequence:
     noisy = np.stack([fr.iq for fr in frames])
     seq = sequence_from_sensor(seq_dir.name, noisy, gt, depth, valid, input_space,
                                manifest.get("frequencies_hz"))
+    seq.motion = motion_from_frames(frames, seq.mask)
     if cache:
+        present = [n for n in CACHE_ARRAYS if getattr(seq, n) is not None]
         try:
             cdir.mkdir(exist_ok=True)
-            for name in CACHE_ARRAYS:
+            for name in present:
                 tmp = cdir / f".{name}.{os.getpid()}.npy"
                 np.save(tmp, getattr(seq, name))
                 os.replace(tmp, cdir / f"{name}.npy")
-            _atomic_write_text(cdir / "key.json", json.dumps(key))
+            _atomic_write_text(cdir / "key.json", json.dumps({**key, "present": present}))
         except OSError:
             pass       # a read-only data folder: no cache, nothing else changes
     return seq
@@ -328,6 +363,12 @@ class PairSampler:
             missing = next(s.name for s in sequences if s.depth is None or s.frequencies_hz is None)
             raise InputError(f"--loss {cfg.loss} needs gt depth and the modulation frequencies; "
                              f"sequence {missing} has none")
+        # the ground-truth motion rides along where every sequence has it
+        self.with_motion = all(s.motion is not None for s in sequences)
+        if cfg.flow_weight and not self.with_motion:
+            missing = next(s.name for s in sequences if s.motion is None)
+            raise InputError(f"--flow-weight needs the ground-truth flow (generated data); "
+                             f"sequence {missing} has none")
         for s in sequences:
             if s.frequencies_hz is not None and len(s.frequencies_hz) != s.noisy.shape[1]:
                 raise InputError(f"sequence {s.name}: {len(s.frequencies_hz)} frequencies listed "
@@ -366,7 +407,8 @@ class PairSampler:
 
     def train_batch(self, epoch, step, rank=0, world=1):
         """This process's slice of global batch `step` of `epoch`: (x_t, x_ref, gt, mask,
-        depth, freq_hz); depth (B, 1, c, c) and freq_hz (B,) are None without them."""
+        depth, freq_hz, motion); depth (B, 1, c, c), freq_hz (B,) and motion (B, 3, c, c)
+        are None without them."""
         gb = self.cfg.batch
         idx = self._epoch_order(epoch)[step * gb:(step + 1) * gb]
         rng = np.random.default_rng([self.cfg.seed, epoch, step])
@@ -388,7 +430,7 @@ class PairSampler:
             yield self._gather(chunk, np.full(n, (h - c) // 2), np.full(n, (w - c) // 2), c)
 
     def _gather(self, samples, ys, xs, c):
-        cur, ref, gt, mask, depth, freq = [], [], [], [], [], []
+        cur, ref, gt, mask, depth, freq, motion = [], [], [], [], [], [], []
         dt = self.cfg.time_step
         for (si, t, f), y, x in zip(samples, ys, xs):
             s = self.sequences[si]
@@ -400,11 +442,13 @@ class PairSampler:
             if self.with_depth:
                 depth.append(s.depth[t][win][None])
                 freq.append(s.frequencies_hz[f])
+            if self.with_motion:
+                motion.append(s.motion[t][(slice(None),) + win])
         as_tensor = lambda arrs: torch.from_numpy(np.ascontiguousarray(np.stack(arrs)))
-        if not self.with_depth:
-            return as_tensor(cur), as_tensor(ref), as_tensor(gt), as_tensor(mask), None, None
-        return (as_tensor(cur), as_tensor(ref), as_tensor(gt), as_tensor(mask), as_tensor(depth),
-                torch.tensor(freq, dtype=torch.float64))
+        return (as_tensor(cur), as_tensor(ref), as_tensor(gt), as_tensor(mask),
+                as_tensor(depth) if self.with_depth else None,
+                torch.tensor(freq, dtype=torch.float64) if self.with_depth else None,
+                as_tensor(motion) if self.with_motion else None)
 
 
 # ----------------------------------------------------------------------------- model + loss
@@ -412,17 +456,19 @@ class LossModel(nn.Module):
     """The network and its loss in one module, so DDP wraps the whole training forward
     (forward_aux gives the loss its auxiliary maps). Returns per-sample losses (B,)."""
 
-    def __init__(self, model, loss, phase_weight=PHASE_DEPTH_WEIGHT, edge_weight=EDGE_WEIGHT):
+    def __init__(self, model, loss, phase_weight=PHASE_DEPTH_WEIGHT, edge_weight=EDGE_WEIGHT,
+                 flow_weight=0.0):
         super().__init__()
         self.model = model
         self.loss = loss
         self.phase_weight, self.edge_weight = phase_weight, edge_weight
+        self.flow_weight = flow_weight
 
-    def forward(self, x_t, x_ref, gt, mask, depth=None, freq_hz=None):
-        return self.losses(x_t, x_ref, gt, mask, depth, freq_hz)[0]
+    def forward(self, x_t, x_ref, gt, mask, depth=None, freq_hz=None, motion=None):
+        return self.losses(x_t, x_ref, gt, mask, depth, freq_hz, motion)[0]
 
-    def losses(self, x_t, x_ref, gt, mask, depth=None, freq_hz=None):
-        """-> (training loss per sample, L1 of eq. (17) per sample, network output).
+    def losses(self, x_t, x_ref, gt, mask, depth=None, freq_hz=None, motion=None):
+        """-> (training loss per sample, L1 of eq. (17) per sample, network output, aux).
 
         giga-tof-st (MODEL.md §8): the reference frame is first denoised as a restart frame
         (its own reference, no previous output; no gradient), and that output is the
@@ -445,7 +491,9 @@ class LossModel(nn.Module):
                             entropy_weight=entropy)
         if arch in TEMPORAL_ARCHITECTURES:
             loss = loss + WARP_WEIGHT * warp_loss(aux["warped"], gt, mask)
-        return loss, l1_loss(out, gt, mask), out
+            if self.flow_weight:
+                loss = loss + self.flow_weight * flow_loss(aux["flow"], motion)
+        return loss, l1_loss(out, gt, mask), out, aux
 
 
 def depth_figures(out, gt, mask, freq_hz):
@@ -522,7 +570,8 @@ class Trainer:
             init_temporal(self.model, sigma)
             self.init_info = {**(self.init_info or {}), "temporal": {"sigma": sigma}}
         self.model = self.model.to(self.device)
-        self.loss_model = LossModel(self.model, cfg.loss, cfg.phase_weight, cfg.edge_weight)
+        self.loss_model = LossModel(self.model, cfg.loss, cfg.phase_weight, cfg.edge_weight,
+                                    cfg.flow_weight)
         if self.world > 1:
             self.step_model = nn.parallel.DistributedDataParallel(
                 self.loss_model, device_ids=[self.device.index] if self.device.type == "cuda" else None,
@@ -616,21 +665,32 @@ class Trainer:
     def validate(self) -> dict:
         """On the fixed held-out samples: L1 (eq. 17), the training loss and, where the data
         has gt depth and frequencies, the depth-space figures of `depth_figures`
-        (val_depth in metres, val_outliers a fraction of the valid pixels)."""
-        sums = torch.zeros(5, dtype=torch.float64)
+        (val_depth in metres, val_outliers a fraction of the valid pixels); for giga-tof-st
+        on data with ground-truth motion, the motion's mean end-point error val_flow_px and
+        that of no motion at all, val_flow_zero_px (pixels, over the weighted pixels)."""
+        sums = torch.zeros(8, dtype=torch.float64)
+        with_flow = self.sampler.with_motion and self.cfg.arch in TEMPORAL_ARCHITECTURES
         self.model.eval()
         with torch.no_grad():
             for batch in self.sampler.val_batches(self.cfg.batch, self.rank, self.world):
-                x_t, x_ref, gt, mask, depth, freq = (None if v is None else v.to(self.device)
-                                                     for v in batch)
-                loss, l1, out = self.loss_model.losses(x_t, x_ref, gt, mask, depth, freq)
+                x_t, x_ref, gt, mask, depth, freq, motion = (
+                    None if v is None else v.to(self.device) for v in batch)
+                loss, l1, out, aux = self.loss_model.losses(x_t, x_ref, gt, mask, depth, freq,
+                                                            motion)
                 if freq is not None:
                     depth_err, outliers = (v.sum() for v in depth_figures(out, gt, mask, freq))
                 else:
                     depth_err = outliers = torch.tensor(math.nan)
-                sums += torch.stack([l1.sum().double().cpu(), loss.sum().double().cpu(),
-                                     depth_err.double().cpu(), outliers.double().cpu(),
-                                     torch.tensor(float(len(x_t)), dtype=torch.float64)])
+                flow = torch.zeros(3, dtype=torch.float64)
+                if with_flow:
+                    weight = motion[:, 2:3]
+                    flow = torch.stack([(flow_error_px(aux["flow"], motion) * weight).sum(),
+                                        (flow_error_px(torch.zeros_like(motion[:, :2]), motion) * weight).sum(),
+                                        weight.sum()]).double().cpu()
+                sums += torch.cat([torch.stack([l1.sum().double().cpu(), loss.sum().double().cpu(),
+                                                depth_err.double().cpu(), outliers.double().cpu(),
+                                                torch.tensor(float(len(x_t)), dtype=torch.float64)]),
+                                   flow])
         self.model.train()
         if self.world > 1:
             dist.all_reduce(sums)
@@ -638,6 +698,9 @@ class Trainer:
         val = {"val_l1": float(sums[0]) / n, "val_loss": float(sums[1]) / n}
         if self.sampler.with_depth:
             val.update(val_depth=float(sums[2]) / n, val_outliers=float(sums[3]) / n)
+        if with_flow:
+            pixels = max(float(sums[7]), 1.0)
+            val.update(val_flow_px=float(sums[5]) / pixels, val_flow_zero_px=float(sums[6]) / pixels)
         return {**val, "val_samples": int(sums[4])}
 
     def fit(self, stop_after_steps: int | None = None, progress: bool = True) -> list[dict]:
@@ -662,10 +725,9 @@ class Trainer:
             while self.step < spe:
                 t0 = time.monotonic()
                 batch = self.sampler.train_batch(self.epoch, self.step, self.rank, self.world)
-                x_t, x_ref, gt, mask, depth, freq = (None if v is None else v.to(self.device)
-                                                     for v in batch)
+                batch = [None if v is None else v.to(self.device) for v in batch]
                 self.optimizer.zero_grad(set_to_none=True)
-                loss = self.step_model(x_t, x_ref, gt, mask, depth, freq).mean()
+                loss = self.step_model(*batch).mean()
                 loss.backward()
                 self.optimizer.step()
                 window.append(self._global_mean(loss))
