@@ -13,8 +13,9 @@ default inference precision on this CPU: bf16 where the CPU has AMX or AVX-512 B
 `openvino-f32` (INFERENCE_PRECISION_HINT f32). Each peer's precision is read back from the
 library where it has one and recorded. The GIGA forms stream as the engine does (`--giga
 stream`, the default: each peer keeps the reference frame's contribution, k and W_c,
-between calls, `stream_step`), or the peers take (frame, previous frame) and rerun the
-encoder on both, as the torch module's forward does (`--giga pair`).
+between calls, `stream_step`, and giga-tof-st its previous output), or the peers take
+(frame, previous frame) and rerun the encoder on both, as the torch module's forward does
+(`--giga pair`; not for giga-tof-st, whose pair form would need the previous output too).
 
 Prints per model the median ms per frame of each peer, its ratio to the engine's median
 and its output error against torch (max|y - y_torch| / max|y_torch|, on the last timed
@@ -50,7 +51,9 @@ def stream_step(module):
     """The torch GIGA module as one frame of a stream, as the engine runs it (docs/MODEL.md
     §6): (x, k_ref, wc_ref) -> (y, k, wc), the reference's contribution k = Lk e3 and W_c =
     softmax(R(e3)) handed over from the previous frame instead of rerunning the encoder on
-    it; the same steps as the module's forward, from the torch reference's functions."""
+    it; giga-tof-st (§8) also takes the previous output and a restart gain, (x, k_ref,
+    wc_ref, ref_out, gain) -> (y, k, wc): gain 0 (a restart) makes tau 0, giga-tof's output
+    exactly. The same steps as the module's forward, from the torch reference's functions."""
     import torch
     from giga_tof_train import models
     from giga_tof_train.graph import sparse_mapped_graph
@@ -60,7 +63,7 @@ def stream_step(module):
             super().__init__()
             self.m = module
 
-        def forward(self, x, k_ref, wc_ref):
+        def forward(self, x, k_ref, wc_ref, ref_out=None, gain=None):
             m = self.m
             x, (h, w) = models.pad_input(x)
             e1, e2, e3 = m.encode(x)
@@ -69,23 +72,39 @@ def stream_step(module):
             logits = models.attention_logits(models.linear_per_pixel(m.attn.q, e3), k_ref,
                                              m.window)
             conf = models.up8(torch.sigmoid(models.linear_per_pixel(m.attn.conf, logits)))
-            mapped = sparse_mapped_graph(logits.softmax(dim=1), wc_ref, m.graph_form)
+            attention = logits.softmax(dim=1)
+            mapped = sparse_mapped_graph(attention, wc_ref, m.graph_form)
             mapped = models.up8(mapped.flatten(1, 2)).unflatten(1, (2, 9))
-            G, mu = m.decode(e1, e2, e3)
+            s1 = m.decoder_features(e1, e2, e3)
+            G, mu = m.heads(s1)
             taps, bias = models.split_guide(G)
-            aux = {"taps": taps, "bias": bias, "mu": mu, "mapped": mapped, "conf": conf}
-            return m.graph_glr(x, aux)[..., :h, :w], k, wc
+            aux = {"taps": taps, "bias": bias, "mu": mu, "mapped": mapped, "conf": conf,
+                   "attention": attention, "s1": s1}
+            if ref_out is None:
+                return m.graph_glr(x, aux)[..., :h, :w], k, wc
+            aux["ref_out"] = models.pad_input(ref_out)[0]
+            tau, warped = m.temporal_inputs(aux)
+            # GigaToFST.graph_glr with tau scaled by the gain (graph_glr takes no gain)
+            y = models.glr_temporal(x, models.fuse_release(taps, conf, mapped), mu, bias,
+                                    warped - bias, tau * gain, torch.exp(m.temporal.log_sigma),
+                                    m.constants["glr_iterations"], m.constants["mu_anchor"])
+            return y[..., :h, :w], k, wc
 
     return StreamStep().eval()
 
 
-def stream_state(h: int, w: int) -> list[np.ndarray]:
-    """Zero (k, W_c) of a stream at h x w. A stream's first call reads them; only its
-    output is wrong then, its own k and W_c (the next frame's reference) are not."""
+def stream_state(architecture: str, h: int, w: int) -> list[np.ndarray]:
+    """Zero stream state at h x w: (k, W_c), and for giga-tof-st the previous output and a
+    gain of 0 (a restart). Only a call's output reads them; its own k and W_c do not, so a
+    call on zero state gives the state a stream's first frame is its own reference with."""
+    from giga_tof_cl.layers import TEMPORAL_ARCHITECTURES
     from giga_tof_cl.padding import padded_size
 
     h8, w8 = padded_size(h) // 8, padded_size(w) // 8
-    return [np.zeros((1, 64, h8, w8), np.float32), np.zeros((1, 2, 9, h8, w8), np.float32)]
+    state = [np.zeros((1, 64, h8, w8), np.float32), np.zeros((1, 2, 9, h8, w8), np.float32)]
+    if architecture in TEMPORAL_ARCHITECTURES:
+        state += [np.zeros((1, 2, h, w), np.float32), np.zeros(1, np.float32)]
+    return state
 
 
 def _backend(peer: str, model: str, onnx_path: str | None, threads: int, giga: str):
@@ -140,9 +159,7 @@ def _runner(peer: str, model: str, onnx_path: str | None, threads: int, device, 
 
         engine = Engine(model, device=device)
         return (lambda x, ref: engine.denoise_iq(x)), "fp32"
-    from giga_tof_cl.modelfile import load_model, resolve_model
-
-    architecture = load_model(resolve_model(model))[1]["architecture"]
+    architecture = architecture_of(model)
     call, precision = _backend(peer, model, onnx_path, threads, giga)
     state: list = []
 
@@ -151,11 +168,20 @@ def _runner(peer: str, model: str, onnx_path: str | None, threads: int, device, 
             return call([x[None]])[0][0]
         if giga == "pair":
             return call([x[None], ref[None]])[0][0]
-        if not state:
-            state.extend(stream_state(*x.shape[1:]))
-        y, *state[:] = call([x[None], *state])
+        if not state:      # a stream's first frame is its own reference (MODEL.md §6)
+            state.extend(stream_state(architecture, *x.shape[1:]))
+            state[:2] = call([x[None], *state])[1:]
+        y, *state[:2] = call([x[None], *state])
+        if len(state) > 2:     # giga-tof-st: this output is the next frame's previous output
+            state[2:] = [y, np.ones(1, np.float32)]
         return y[0]
     return run, precision
+
+
+def architecture_of(model: str) -> str:
+    from giga_tof_cl.modelfile import load_model, resolve_model
+
+    return load_model(resolve_model(model))[1]["architecture"]
 
 
 def openvino_precision(compiled) -> str:
@@ -223,8 +249,10 @@ def export_onnx(model: str, path: Path, h: int, w: int, giga: str = "pair") -> s
                 args, inputs, outputs = (x,), ["x"], ["y"]
             elif giga == "stream":
                 module = stream_step(module)
-                args = (x, *(torch.from_numpy(a) for a in stream_state(h, w)))
-                inputs, outputs = ["x", "k_ref", "wc_ref"], ["y", "k", "wc"]
+                args = tuple(torch.from_numpy(a)
+                             for a in [x.numpy(), *stream_state(module.m.architecture, h, w)])
+                inputs = ["x", "k_ref", "wc_ref", "ref_out", "gain"][:len(args)]
+                outputs = ["y", "k", "wc"]
             else:
                 args, inputs, outputs = (x, x), ["x", "x_ref"], ["y"]
             torch.onnx.export(module, args, str(path), input_names=inputs,
@@ -345,11 +373,19 @@ def main():
         sys.exit(f"error: --size {args.size!r} is not WxH")
     if args.reps < 1 or args.threads < 1:
         sys.exit("error: --reps and --threads must be at least 1")
+    models = [m.strip() for m in args.models.split(",")]
+    if args.giga == "pair":
+        from giga_tof_cl.layers import TEMPORAL_ARCHITECTURES
+
+        temporal = [m for m in models if architecture_of(m) in TEMPORAL_ARCHITECTURES]
+        if temporal:
+            sys.exit(f"error: --giga pair has no previous output for {', '.join(temporal)} "
+                     "(its pair form is a restart): use --giga stream")
     result = {"threads": args.threads, "machine": cpu_flags(), "versions": versions(),
               "load_average_start": load_average(), "models": []}
     with tempfile.TemporaryDirectory() as tmp:
-        for model in args.models.split(","):
-            r = bench_model(model.strip(), peers, h, w, args.reps, args.threads, args.device,
+        for model in models:
+            r = bench_model(model, peers, h, w, args.reps, args.threads, args.device,
                             Path(tmp), args.giga)
             result["models"].append(r)
             print(f"{r['model']} {r['size']} (load {load_average()})", flush=True)
