@@ -47,7 +47,7 @@ def bench_case(rt, rng, preset, w, h, max_range, repeats):
     freqs = tof.PRESETS[preset].frequencies_hz
     plan = tof.unwrap_plan(freqs, max_range)
     true_depth = rng.uniform(0.3, max_range, (h, w))
-    iq = np.stack([np.stack(tof.depth_amplitude_to_iq(true_depth, 1000.0, f)) for f in freqs])
+    iq = tof.depth_amplitude_to_frame_iq(true_depth, 1000.0, freqs)
     iq += rng.normal(0, 10, iq.shape).astype(np.float32)
     nf = len(freqs)
     g = tof_ops.DepthGeometry(h, w)

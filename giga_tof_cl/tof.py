@@ -138,6 +138,14 @@ def depth_amplitude_to_iq(depth, amplitude, f, precision=np.float64):
             (amplitude * np.sin(phase)).astype(np.float32, copy=False))
 
 
+def depth_amplitude_to_frame_iq(depth, amplitude, freqs, precision=np.float64) -> np.ndarray:
+    """A multi-frequency frame's I/Q from depth: depth_amplitude_to_iq at every frequency of
+    `freqs`, stacked as a frame's I/Q (F, 2, ...) float32 (the shape of depth and amplitude
+    broadcast)."""
+    return np.stack([np.stack(depth_amplitude_to_iq(depth, amplitude, f, precision))
+                     for f in freqs])
+
+
 def _check_frequency(f) -> float:
     f = float(f)
     if not (math.isfinite(f) and f > 0):

@@ -25,7 +25,7 @@ def test_joint_bilateral_keeps_a_constant_phasor_field_and_smooths_noise():
     rng = np.random.default_rng(0)
     depth = np.full((20, 20), 2.0)
     freqs = tof.PRESETS["dvtof"].frequencies_hz
-    clean = np.stack([np.stack(tof.depth_amplitude_to_iq(depth, 400.0, f)) for f in freqs])
+    clean = tof.depth_amplitude_to_frame_iq(depth, 400.0, freqs)
     np.testing.assert_allclose(baselines.joint_bilateral_iq(clean, 1.0, 0.5), clean, rtol=1e-5, atol=1e-3)
     noisy = clean + rng.normal(0, 20, clean.shape)
     filtered = baselines.joint_bilateral_iq(noisy, 1.0, 0.5)

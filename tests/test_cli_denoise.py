@@ -305,7 +305,7 @@ def test_unwrap_and_min_confidence_options_change_validity_and_resume_redoes(tmp
     freqs = tof.PRESETS["dvtof"].frequencies_hz
     rng = np.random.default_rng(0)
     d = rng.uniform(1, 5, (16, 24))
-    iq = np.stack([np.stack(tof.depth_amplitude_to_iq(d, 500.0, f)) for f in freqs])
+    iq = tof.depth_amplitude_to_frame_iq(d, 500.0, freqs)
     inp = tmp_path / "in"
     inp.mkdir()
     np.savez(inp / "frame0.npz", iq=iq.astype(np.float32), frequencies_hz=np.array(freqs))
@@ -331,8 +331,7 @@ def _kinect_scene(h=12, w=16):
     from giga_tof_cl import tof
 
     freqs = tof.PRESETS["kinect-v2"].frequencies_hz
-    iq = np.stack([np.stack(tof.depth_amplitude_to_iq(np.full((h, w), 2.5), 800.0, f))
-                   for f in freqs]).astype(np.float32)
+    iq = tof.depth_amplitude_to_frame_iq(np.full((h, w), 2.5), 800.0, freqs)
     return iq, freqs
 
 
@@ -363,7 +362,7 @@ def test_single_frequency_sensor_decodes_within_its_unambiguous_range(tmp_path, 
 
     f = 20e6
     depth = np.linspace(0.5, 7.0, 12 * 16).reshape(12, 16)
-    iq = np.stack(tof.depth_amplitude_to_iq(depth, 2000.0, f))[None].astype(np.float32)
+    iq = tof.depth_amplitude_to_frame_iq(depth, 2000.0, [f])
     np.save(tmp_path / "one.npy", iq)
     run(tmp_path / "one.npy", "-o", tmp_path / "out", "--model", model_path, "--format", "npy",
         "--sensor", "generic-1f", "--min-confidence", "0")

@@ -87,8 +87,7 @@ def test_baselines_decode_one_frequency_within_its_range():
 
     f = 20e6
     depth = np.array([[1.0, 5.0, 7.0]], np.float32)
-    i, q = tof.depth_amplitude_to_iq(depth, np.full_like(depth, 500.0), f)
-    iq = np.stack([np.stack([i, q])]).astype(np.float32)
+    iq = tof.depth_amplitude_to_frame_iq(depth, 500.0, [f])
     out = baselines.noisy(iq, (f,))
     np.testing.assert_allclose(out["depth"], depth, atol=1e-3)
     assert out["depth"].max() < tof.unit_range(f)

@@ -13,11 +13,6 @@ SINGLE = (20e6,)
 SINGLE_RANGE = tof.unit_range(20e6)
 
 
-def synth_iq(true_depth, freqs, amplitude=1000.0):
-    return np.stack([np.stack(tof.depth_amplitude_to_iq(true_depth, amplitude, f))
-                     for f in freqs]).astype(np.float32)
-
-
 def noisy_scene(freqs, max_range, h=20, w=29, sigma=40.0, seed=0):
     """A tilted plane with a step (a depth edge) and I/Q noise; odd width on purpose."""
     rng = np.random.default_rng(seed)
@@ -25,7 +20,8 @@ def noisy_scene(freqs, max_range, h=20, w=29, sigma=40.0, seed=0):
     true_depth = 0.2 * max_range + 0.4 * max_range * x / w + 0.02 * y
     true_depth[:, w // 2:] += 0.2 * max_range
     amplitude = np.where(x < w // 2, 800.0, 300.0)
-    iq = synth_iq(true_depth, freqs, amplitude) + rng.normal(0, sigma, (len(freqs), 2, h, w))
+    iq = (tof.depth_amplitude_to_frame_iq(true_depth, amplitude, freqs)
+          + rng.normal(0, sigma, (len(freqs), 2, h, w)))
     return iq.astype(np.float32), true_depth
 
 
@@ -35,7 +31,8 @@ def noisy_scene(freqs, max_range, h=20, w=29, sigma=40.0, seed=0):
                                              (SINGLE, SINGLE_RANGE)])
 def test_hypotheses_rank_the_true_depth_first_on_clean_data(freqs, max_range):
     true_depth = np.linspace(0.05, 0.98 * max_range, 6 * 11).reshape(6, 11)
-    hd, hr, amplitude = depth.hypotheses(synth_iq(true_depth, freqs), freqs, max_range)
+    iq = tof.depth_amplitude_to_frame_iq(true_depth, 1000.0, freqs)
+    hd, hr, amplitude = depth.hypotheses(iq, freqs, max_range)
     np.testing.assert_allclose(hd[0], true_depth, atol=1e-6 * max_range)
     assert hr[0].max() < 1e-10
     assert np.all(hr[1] > hr[0])
@@ -64,8 +61,8 @@ def test_flying_pixels_at_a_depth_edge_get_low_confidence_and_are_rejected():
     far darker one: its depth lies between them; the default calibration rejects it."""
     h, w = 12, 12
     x = np.arange(w)[None, :] * np.ones((h, 1))
-    near = synth_iq(np.full((h, w), 2.0), DVTOF, 900.0)
-    far = synth_iq(np.full((h, w), 3.5), DVTOF, 400.0)
+    near = tof.depth_amplitude_to_frame_iq(np.full((h, w), 2.0), 900.0, DVTOF)
+    far = tof.depth_amplitude_to_frame_iq(np.full((h, w), 3.5), 400.0, DVTOF)
     iq = np.where(x < 6, near, far)
     iq[:, :, :, 6] = (0.3 * near + 0.3 * far)[:, :, :, 6]
     d, conf, valid, _ = depth.trusted_depth(iq, DVTOF)
@@ -97,7 +94,7 @@ def test_refine_averages_noise_and_keeps_a_depth_step():
 
 
 def test_trusted_depth_unusable_pixels_are_invalid_zero_never_nan():
-    iq = synth_iq(np.full((3, 10), 4.0), DVTOF)
+    iq = tof.depth_amplitude_to_frame_iq(np.full((3, 10), 4.0), 1000.0, DVTOF)
     iq[0, 0, 0, 0] = np.nan
     iq[1, 1, 0, 1] = np.inf
     iq[2, :, 0, 2] = 0.0

@@ -187,7 +187,7 @@ def test_device_depth_stage_equals_host_path(rt, models, unwrap):
     freqs = tof.PRESETS["dvtof"].frequencies_hz
     x = np.arange(30)[None, :] * np.ones((17, 1))
     true_depth = 1.0 + 0.1 * x + np.where(x > 15, 2.0, 0.0)
-    iq = np.stack([np.stack(tof.depth_amplitude_to_iq(true_depth, 600.0, f)) for f in freqs])
+    iq = tof.depth_amplitude_to_frame_iq(true_depth, 600.0, freqs)
     iq = (iq + 60 * rng.standard_normal(iq.shape)).astype(np.float32)
     iq[:, :, 3, 4] = 0.0                    # no signal: masked before the network
     with Engine(models["giga-tof"][1], device=rt, unwrap=unwrap) as engine:
@@ -210,8 +210,7 @@ def test_new_depth_settings_rebuild_the_depth_stage(rt, models):
     import dataclasses
 
     freqs = tof.PRESETS["dvtof"].frequencies_hz
-    iq = np.stack([np.stack(tof.depth_amplitude_to_iq(np.full((8, 16), 3.0), 500.0, f))
-                   for f in freqs]).astype(np.float32)
+    iq = tof.depth_amplitude_to_frame_iq(np.full((8, 16), 3.0), 500.0, freqs)
     with Engine(models["glrun"][1], device=rt) as engine:
         assert engine.denoise(Frame(iq, freqs))["valid"].mean() > 0.9
         engine.depth_settings = dataclasses.replace(engine.depth_settings, min_confidence=1.0)

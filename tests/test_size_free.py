@@ -55,8 +55,7 @@ def test_overhanging_work_items_leave_the_depth_stage_exact(rt):
     h, w = 29, 37     # neither a multiple of the depth stage's 8 x 16 groups
     rng = np.random.default_rng(4)
     d = rng.uniform(0.5, 9.0, (h, w))
-    iq = np.stack([np.stack(tof.depth_amplitude_to_iq(d, np.full((h, w), 800.0), f))
-                   for f in FREQS]).astype(np.float32)
+    iq = tof.depth_amplitude_to_frame_iq(d, 800.0, FREQS)
     got = tof_ops.unwrap_hypotheses(rt, iq, FREQS)
     want = depth.hypotheses(iq, FREQS)
     for a, b in zip(got, want):

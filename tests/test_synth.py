@@ -118,7 +118,7 @@ def test_iq_noise_std_matches_read_plus_shot_model(renderer, preset):
     p = tof.PRESETS[preset]
     noise = tofsim.NoiseModel()
     amp = tofsim.amplitude(g, noise)
-    clean = tofsim.clean_iq(g.radial, amp, p.frequencies_hz)
+    clean = tof.depth_amplitude_to_frame_iq(g.radial, amp, p.frequencies_hz)
     sd_i, sd_q = tofsim.iq_noise_std(clean, amp, g.albedo, p.thetas, noise)
     residuals = []
     for seed in range(4):

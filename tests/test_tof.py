@@ -28,10 +28,6 @@ def synth_phases(depth, freqs, amplitude=1000.0):
     return np.stack(phases), np.stack(amps)
 
 
-def synth_iq(depth, freqs, amplitude=1000.0):
-    return np.stack([np.stack(tof.depth_amplitude_to_iq(depth, amplitude, f)) for f in freqs])
-
-
 def circular_diff(a, b, period):
     d = np.mod(np.asarray(a, np.float64) - b, period)
     return np.minimum(d, period - d)
@@ -274,7 +270,7 @@ def numpy_unwrap_iq(iq, freqs, max_range, **kw):
 def test_kernel_unwrap_iq_matches_numpy_on_clean_and_noisy_data(rt, freqs, max_range):
     rng = np.random.default_rng(14)
     depth = rng.uniform(0, max_range, (24, 37))
-    iq = synth_iq(depth, freqs)
+    iq = tof.depth_amplitude_to_frame_iq(depth, 1000.0, freqs)
     d, conf, valid = tof_ops.unwrap_iq(rt, iq, freqs, max_range=max_range)
     assert valid.all()
     np.testing.assert_allclose(d, depth, atol=2e-5 * max_range)
@@ -292,7 +288,8 @@ def test_kernel_unwrap_iq_matches_numpy_on_clean_and_noisy_data(rt, freqs, max_r
 
 def test_kernel_unwrap_iq_min_confidence_marks_ambiguous_pixels_invalid(rt):
     rng = np.random.default_rng(15)
-    iq = synth_iq(rng.uniform(0, 10, (16, 21)), DVTOF) + rng.normal(0, 500, (3, 2, 16, 21))
+    iq = (tof.depth_amplitude_to_frame_iq(rng.uniform(0, 10, (16, 21)), 1000.0, DVTOF)
+          + rng.normal(0, 500, (3, 2, 16, 21)))
     _, conf, valid = tof_ops.unwrap_iq(rt, iq.astype(np.float32), DVTOF, min_confidence=0.5)
     _, _, valid_np = numpy_unwrap_iq(iq.astype(np.float32), DVTOF, 10.0, min_confidence=0.5)
     assert 0 < valid.sum() < valid.size
@@ -301,7 +298,7 @@ def test_kernel_unwrap_iq_min_confidence_marks_ambiguous_pixels_invalid(rt):
 
 
 def test_kernel_unwrap_invalid_pixels_never_nan(rt):
-    iq = synth_iq(np.full((2, 5), 6.5), DVTOF)
+    iq = tof.depth_amplitude_to_frame_iq(np.full((2, 5), 6.5), 1000.0, DVTOF)
     iq[0, 0, 0, 0] = np.nan
     iq[1, 1, 0, 1] = -np.inf
     iq[2, :, 0, 2] = 0.0           # zero amplitude at one frequency
@@ -327,7 +324,7 @@ def test_kernel_wrappers_reject_bad_shapes(rt):
 
 def test_kernel_wrappers_release_their_buffers(rt):
     before = rt.live_buffers
-    iq = synth_iq(np.full((4, 4), 3.0), DVTOF)
+    iq = tof.depth_amplitude_to_frame_iq(np.full((4, 4), 3.0), 1000.0, DVTOF)
     for _ in range(3):
         tof_ops.unwrap_iq(rt, iq, DVTOF)
         tof_ops.unwrap_hypotheses(rt, iq, DVTOF)

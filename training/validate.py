@@ -803,8 +803,7 @@ def _scene_iq(rng, s):
     pick the same wrap counts)."""
     depth = rng.uniform(0.2, 9.8, (s.h, s.w))
     amplitude = rng.uniform(20, 500, (s.h, s.w))
-    return (np.stack([np.stack(tof.depth_amplitude_to_iq(depth, amplitude, f))
-                      for f in FREQUENCIES]).astype(np.float32),)
+    return (tof.depth_amplitude_to_frame_iq(depth, amplitude, FREQUENCIES),)
 
 
 def _numpy_phase_depth_amplitude(iq):
@@ -823,7 +822,7 @@ def _depth_scene(rng, s):
     y, x = np.mgrid[0:s.h, 0:s.w]
     depth = 1.0 + 6.0 * x / max(s.w, 1) + 0.01 * y + np.where(x >= s.w // 2, 2.0, 0.0)
     amplitude = rng.uniform(60, 600, (s.h, s.w))
-    iq = np.stack([np.stack(tof.depth_amplitude_to_iq(depth, amplitude, f)) for f in FREQUENCIES])
+    iq = tof.depth_amplitude_to_frame_iq(depth, amplitude, FREQUENCIES)
     return ((iq + normal(rng, *iq.shape, scale=15.0)).astype(np.float32),)
 
 

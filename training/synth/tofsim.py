@@ -73,15 +73,6 @@ def amplitude(geom, noise: NoiseModel):
     return a
 
 
-def clean_iq(radial, amp, freqs, precision=np.float64):
-    """(F, 2, H, W) float32 ground-truth I/Q per frequency (`precision`: see
-    tof.depth_amplitude_to_iq; the simulation uses float32)."""
-    out = np.empty((len(freqs), 2) + radial.shape, np.float32)
-    for k, f in enumerate(freqs):
-        out[k, 0], out[k, 1] = tof.depth_amplitude_to_iq(radial, amp, f, precision)
-    return out
-
-
 def standard_normal(rng, shape):
     """float32 N(0, 1) draws: 16 random bits each pick one of 65,536 equally likely normal
     quantiles (`_normal_quantiles`). Twice as fast as Box-Muller on float32 uniforms here,
@@ -138,7 +129,7 @@ def simulate(geom, freqs, thetas, noise: NoiseModel, rng, edge: EdgeNoise | None
              edge_rng=None):
     """Noisy sensor I/Q (F, 2, H, W) float32 and the clean amplitude (H, W) of one view."""
     amp = amplitude(geom, noise)
-    z = clean_iq(geom.radial, amp, freqs, np.float32)
+    z = tof.depth_amplitude_to_frame_iq(geom.radial, amp, freqs, np.float32)
     if edge is not None:
         z, _ = apply_edge_noise(z, geom.radial, amp, geom.valid, freqs, edge, edge_rng)
     iq = np.empty_like(z)
@@ -221,7 +212,7 @@ def apply_edge_noise(iq, radial, amp, valid, freqs, edge: EdgeNoise, rng):
     mixed = alpha * iq + (1 - alpha) * other_iq
     flying = band & (rng.random((h, w)) < edge.flying_fraction)
     r_fly = radial + rng.random((h, w)) * (other_r - radial)
-    fly_iq = clean_iq(r_fly.astype(np.float32), amp, freqs)
+    fly_iq = tof.depth_amplitude_to_frame_iq(r_fly.astype(np.float32), amp, freqs)
     out = np.where(band, mixed, iq)
     out = np.where(flying, fly_iq, out)
     return out.astype(np.float32), band
