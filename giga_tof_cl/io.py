@@ -766,15 +766,3 @@ def list_frames(directory, fmt=None) -> tuple[list, list]:
     return sorted(files, key=_natural_key), sorted(skipped, key=_natural_key)
 
 
-def list_sequence(directory, extensions=FRAME_EXTENSIONS) -> list:
-    """Frame files in `directory` in natural order (frame2 before frame10); hidden files
-    (e.g. our own temporary files) are skipped."""
-    directory = Path(directory)
-    if not directory.is_dir():
-        raise InputError(f"{directory}: not a folder")
-    exts = {e.lower() for e in extensions}
-    files = [p for p in directory.iterdir()
-             if p.is_file() and not p.name.startswith(".") and p.suffix.lower() in exts]
-    if not files:
-        raise InputError(f"{directory}: no frames ({', '.join(sorted(exts))})")
-    return sorted(files, key=_natural_key)

@@ -281,21 +281,26 @@ def test_flat_reader_checks_size_exactly(tmp_path):
 
 # --- sequences and atomic writes ------------------------------------------------------------
 
-def test_list_sequence_natural_order(tmp_path):
+def test_list_frames_natural_order_skips_hidden_files_and_folders(tmp_path):
     names = ["frame10.exr", "frame2.exr", "frame1.exr", "Frame3.npz", "frame21.npy",
-             "notes.txt", ".frame0.tmp-1-ab.exr"]
+             "frame4.raw", "notes.txt", ".frame0.tmp-1-ab.exr"]
     for n in names:
         (tmp_path / n).write_bytes(b"")
     (tmp_path / "sub.exr").mkdir()
-    got = [p.name for p in io.list_sequence(tmp_path)]
-    assert got == ["frame1.exr", "frame2.exr", "Frame3.npz", "frame10.exr", "frame21.npy"]
+    files, skipped = io.list_frames(tmp_path)
+    assert [p.name for p in files] == ["frame1.exr", "frame2.exr", "Frame3.npz", "frame4.raw",
+                                       "frame10.exr", "frame21.npy"]
+    assert [p.name for p in skipped] == ["notes.txt"]
+    files, skipped = io.list_frames(tmp_path, "flat")      # a named format takes every file
+    assert "notes.txt" in [p.name for p in files] and skipped == []
 
 
-def test_list_sequence_bad_folders(tmp_path):
+def test_list_frames_bad_folders(tmp_path):
     with pytest.raises(InputError, match="not a folder"):
-        io.list_sequence(tmp_path / "absent")
+        io.list_frames(tmp_path / "absent")
+    (tmp_path / "notes.txt").write_bytes(b"")
     with pytest.raises(InputError, match="no frames"):
-        io.list_sequence(tmp_path)
+        io.list_frames(tmp_path)
 
 
 def test_atomic_write_leaves_nothing_on_exception(tmp_path):
