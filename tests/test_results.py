@@ -70,6 +70,24 @@ def test_cache_files_of_old_code_are_removed(checkout, data):
     assert not stale.exists()
 
 
+def test_weights_hash_reads_a_model_file_once_until_it_is_replaced(tmp_path, models,
+                                                                   monkeypatch):
+    from giga_tof_cl.modelfile import load_model, save_model
+
+    path = tmp_path / "m.safetensors"
+    path.write_bytes(models["glrun"].path.read_bytes())
+    reads = []
+    monkeypatch.setattr(results, "load_model", lambda p: reads.append(p) or load_model(p))
+    first = results.weights_hash(path)
+    assert results.weights_hash(tmp_path / "." / "m.safetensors") == first
+    assert len(reads) == 1
+    tensors, meta = load_model(path)
+    tensors["e0.0.bias"] = tensors["e0.0.bias"] + 1
+    save_model(path, tensors, meta)          # same size: a new file all the same
+    assert results.weights_hash(path) != first
+    assert len(reads) == 2
+
+
 def test_the_checkout_comes_from_root_or_the_current_folder(tmp_path, checkout, monkeypatch):
     assert results.find_project(checkout).root == checkout.resolve()
     monkeypatch.chdir(checkout)

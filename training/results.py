@@ -27,6 +27,7 @@ gave a row.
 """
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import os
@@ -233,7 +234,15 @@ def restarted_row(row: Row) -> Row:
 def weights_hash(path) -> str:
     """sha256 of a model file's tensors, architecture, ablation and calibrated confidence
     (which decides the coverage), not its provenance, so shipping a run's best model with
-    its metrics added keeps its cached evaluations."""
+    its metrics added keeps its cached evaluations. Read once per file as it stands (its
+    inode, size and modification time: save_model replaces a file, so it gets a new inode),
+    however many cache keys, runs and bench rows of a report ask for it."""
+    st = Path(path).stat()
+    return _weights_hash(Path(path).resolve(), st.st_ino, st.st_size, st.st_mtime_ns)
+
+
+@functools.cache
+def _weights_hash(path: Path, inode: int, size: int, mtime_ns: int) -> str:
     tensors, meta = load_model(path)
     h = hashlib.sha256(json.dumps([meta["architecture"], meta.get("ablation"),
                                    meta["input"], meta["constants"], meta.get("confidence")],
