@@ -131,15 +131,16 @@ def pid_alive(pid: int) -> bool:
     return True
 
 
-def remove_stale_temp_files(folder) -> None:
-    """Remove the temporary files (TEMP_NAME) in `folder` whose writing process is gone,
-    left by a run killed mid-write. This process's own count as stale: call it before
-    writing there."""
+def remove_stale_temp_files(folder, keep_own: bool = False) -> None:
+    """Remove the temporary files (TEMP_NAME; regular files only, a link is none of ours) in
+    `folder` whose writing process is gone, left by a run killed mid-write. This process's
+    own count as stale too (call it before writing there), unless `keep_own`: a folder that
+    other parts of this process may be writing at the time (the kernel cache)."""
     for entry in os.scandir(folder):
         m = TEMP_NAME.match(entry.name)
         if m and entry.is_file(follow_symlinks=False):
             pid = int(m.group(1))
-            if pid == os.getpid() or not pid_alive(pid):
+            if (pid == os.getpid() and not keep_own) or not pid_alive(pid):
                 with contextlib.suppress(OSError):
                     os.unlink(entry.path)
 

@@ -303,6 +303,26 @@ def test_list_frames_bad_folders(tmp_path):
         io.list_frames(tmp_path)
 
 
+@pytest.mark.parametrize("keep_own", [False, True])
+def test_stale_temp_files_are_those_of_gone_writers_and_this_process_unless_kept(tmp_path,
+                                                                                 keep_own):
+    import subprocess
+    import sys
+
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"],
+                          capture_output=True, text=True, check=True).stdout.strip()
+    names = {"dead": f".f1.tmp-{dead}-0badc0de.npy", "cache": f".{'0' * 64}.tmp-{dead}-0123abcd",
+             "own": f".f2.tmp-{os.getpid()}-12345678.exr",
+             "live": f".f3.tmp-{os.getppid()}-12345678.exr", "frame": "f4.npy"}
+    for n in names.values():
+        (tmp_path / n).write_bytes(b"")
+    (tmp_path / f".f5.tmp-{dead}-abcdef01.npy").symlink_to(tmp_path / names["frame"])
+    io.remove_stale_temp_files(tmp_path, keep_own=keep_own)
+    left = {p.name for p in tmp_path.iterdir()}
+    kept = {"live", "frame"} | ({"own"} if keep_own else set())
+    assert left == {names[k] for k in kept} | {f".f5.tmp-{dead}-abcdef01.npy"}
+
+
 def test_atomic_write_leaves_nothing_on_exception(tmp_path):
     target = tmp_path / "out.npz"
     with pytest.raises(RuntimeError), io.atomic_write(target) as tmp:
