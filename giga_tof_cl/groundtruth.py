@@ -127,17 +127,21 @@ def is_pairs_folder(path) -> bool:
     return (path / NOISY).is_dir() and (path / GT).is_dir()
 
 
-def pairs_folders(root) -> list[Path]:
+def pairs_folders(root, fmt=None) -> list[Path]:
     """The pairs folders of `root`: itself, else its sub-folders that are (sorted); [] when
-    there are none (the caller then reads another kind of data)."""
+    there are none: the caller then reads generated sequences, and `fmt` (the format of
+    pairs folders' noisy frames) is an error. The one choice of data kind of every reader
+    of a data folder."""
     root = Path(root)
     if is_pairs_folder(root):
         return [root]
     if (root / NOISY).is_dir() or (root / GT).is_dir():
         pair_files(root)           # half a pairs folder: say which half is missing
-    if not root.is_dir():
-        return []
-    return sorted(p for p in root.iterdir() if not p.name.startswith(".") and is_pairs_folder(p))
+    found = [] if not root.is_dir() else sorted(
+        p for p in root.iterdir() if not p.name.startswith(".") and is_pairs_folder(p))
+    if not found:
+        check_no_format(root, fmt)
+    return found
 
 
 def check_no_format(data, fmt) -> None:

@@ -160,6 +160,14 @@ def test_pairs_folder_layout_and_its_refusals(pairs, tmp_path):
     assert code == 1 and "no gt/ folder" in err and err.count("\n") == 1
 
 
+def test_pairs_folders_are_chosen_first_and_a_format_needs_them(pairs, capture):
+    assert groundtruth.pairs_folders(pairs, "giga9") == [pairs]
+    assert groundtruth.pairs_folders(pairs.parent) == [pairs]      # a folder of pairs folders
+    assert groundtruth.pairs_folders(capture / "static") == []    # generated: another reader
+    with pytest.raises(InputError, match="reads the noisy frames of pairs folders"):
+        groundtruth.pairs_folders(capture / "static", "giga9")
+
+
 def test_eval_on_a_pairs_folder_prints_metrics(pairs, tmp_path):
     code, out, err = run_main("eval", pairs.parent, "-m", "noisy", "-m", "glrun",
                               "--json", tmp_path / "r.json")

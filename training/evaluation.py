@@ -269,11 +269,10 @@ def read_sequences(data, max_frames: int | None = None, frequencies_hz=None,
     if max_frames is not None and max_frames < 2:
         raise InputError(f"at most {max_frames} frames per sequence: at least 2 are needed "
                          f"(TEPE needs a predecessor)")
-    pairs = groundtruth.pairs_folders(data)
+    pairs = groundtruth.pairs_folders(data, fmt)
     if pairs:
         return [read_pairs_sequence(p, max_frames, frequencies_hz, max_range, fmt)
                 for p in pairs]
-    groundtruth.check_no_format(data, fmt)
     return [read_sequence(folder, max_frames, frequencies_hz) for folder in sequence_folders(data)]
 
 
