@@ -25,6 +25,16 @@ class RandomModel(NamedTuple):
     path: Path      # its model file
 
 
+@pytest.fixture
+def dead_pid() -> int:
+    """The id of a process that has exited: a killed writer's, for its temporary files."""
+    import subprocess
+    import sys
+
+    return int(subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"],
+                              capture_output=True, text=True, check=True).stdout)
+
+
 @pytest.fixture(scope="session")
 def rt():
     """The runtime the tests share (GIGA_TOF_TEST_DEVICE picks the device). A test that

@@ -243,16 +243,11 @@ def test_resume_with_another_model_writes_everything_again(tmp_path, model_path,
     assert "model_sha256" in attrs["giga_tof_denoise"]   # the EXR names what made it
 
 
-def test_stale_temp_files_of_a_killed_run_are_removed(tmp_path, model_path):
-    import subprocess
-    import sys
-
+def test_stale_temp_files_of_a_killed_run_are_removed(tmp_path, model_path, dead_pid):
     seq = _sequence(tmp_path / "seq", network_frames(2, seed=8))
     out = tmp_path / "out"
     run(seq, "-o", out, "--model", model_path)
-    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"],
-                          capture_output=True, text=True, check=True).stdout.strip()
-    stale = [out / f".f1.tmp-{dead}-0badc0de.npy", out / f".f7.tmp-{dead}-12345678.exr"]
+    stale = [out / f".f1.tmp-{dead_pid}-0badc0de.npy", out / f".f7.tmp-{dead_pid}-12345678.exr"]
     for p in stale:
         p.write_bytes(b"")
     foreign = out / ".notes.txt"                    # not our naming: left alone

@@ -304,13 +304,9 @@ def test_list_frames_bad_folders(tmp_path):
 
 
 @pytest.mark.parametrize("keep_own", [False, True])
-def test_stale_temp_files_are_those_of_gone_writers_and_this_process_unless_kept(tmp_path,
-                                                                                 keep_own):
-    import subprocess
-    import sys
-
-    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"],
-                          capture_output=True, text=True, check=True).stdout.strip()
+def test_stale_temp_files_are_gone_writers_and_this_process_unless_kept(tmp_path, keep_own,
+                                                                        dead_pid):
+    dead = dead_pid
     names = {"dead": f".f1.tmp-{dead}-0badc0de.npy", "cache": f".{'0' * 64}.tmp-{dead}-0123abcd",
              "own": f".f2.tmp-{os.getpid()}-12345678.exr",
              "live": f".f3.tmp-{os.getppid()}-12345678.exr", "frame": "f4.npy"}

@@ -279,12 +279,10 @@ def test_unwritable_cache_folder_turns_the_cache_off_with_one_note(probe_kernel,
     assert sum("kernel cache off" in r.getMessage() for r in caplog.records) == 1
 
 
-def test_temp_files_of_killed_writers_are_swept(probe_kernel, monkeypatch):
+def test_temp_files_of_killed_writers_are_swept(probe_kernel, monkeypatch, dead_pid):
     cache = probe_kernel / "cache"
     cache.mkdir()
-    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"],
-                          capture_output=True, text=True, check=True).stdout.strip()
-    stale = cache / f".{'0' * 64}.tmp-{dead}-0123abcd"
+    stale = cache / f".{'0' * 64}.tmp-{dead_pid}-0123abcd"
     live = cache / f".{'1' * 64}.tmp-{os.getpid()}-0123abcd"    # a writer still running
     stale.write_bytes(b"")
     live.write_bytes(b"")
