@@ -248,9 +248,9 @@ def export_onnx(model: str, path: Path, h: int, w: int, giga: str = "pair") -> s
             if glrun:
                 args, inputs, outputs = (x,), ["x"], ["y"]
             elif giga == "stream":
+                state = stream_state(module.architecture, h, w)
                 module = stream_step(module)
-                args = tuple(torch.from_numpy(a)
-                             for a in [x.numpy(), *stream_state(module.m.architecture, h, w)])
+                args = (x, *(torch.from_numpy(a) for a in state))
                 inputs = ["x", "k_ref", "wc_ref", "ref_out", "gain"][:len(args)]
                 outputs = ["y", "k", "wc"]
             else:
