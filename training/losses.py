@@ -52,7 +52,7 @@ CONF_TARGET = 0.5
 CONF_REG_WEIGHT = 1e-3
 ENTROPY_WEIGHT = 1e-3
 WARP_WEIGHT = 0.5               # giga-tof-st's motion term (warp_loss), ours
-FLOW_CLIP_PX = 16.0             # flow_loss: a pixel's end-point error counts up to 2 H/8 nodes
+FLOW_CLIP_PX = 24.0             # flow_loss: the attention window reaches 3 H/8 nodes (24 px)
 FLOW_EPS_PX = 0.01              # flow_loss: a finite gradient of the end-point error at 0
 # Depth-space phase term (our addition; see the module docstring).
 PHASE_DEPTH_WEIGHT = 0.5        # lambda_phase: default of --phase-weight

@@ -43,6 +43,7 @@ import torch.distributed as dist
 from giga_tof_train.losses import (
     EDGE_WEIGHT,
     ENTROPY_WEIGHT,
+    FLOW_CLIP_PX,
     LOSSES,
     PHASE_DEPTH_WEIGHT,
     WARP_WEIGHT,
@@ -308,11 +309,10 @@ def load_training_data(data_dir, cache=True, frequencies_hz=None, max_range=None
     each run), else its generated sequences (sequence_dirs, cached as load_sequence)."""
     from giga_tof_cl import groundtruth
 
-    pairs = groundtruth.pairs_folders(data_dir)
+    pairs = groundtruth.pairs_folders(data_dir, fmt)
     if pairs:
         return [load_pairs_sequence(p, frequencies_hz=frequencies_hz, max_range=max_range,
                                     fmt=fmt) for p in pairs]
-    groundtruth.check_no_format(data_dir, fmt)
     return [load_sequence(d, cache=cache) for d in sequence_dirs(data_dir)]
 
 
@@ -667,7 +667,8 @@ class Trainer:
         has gt depth and frequencies, the depth-space figures of `depth_figures`
         (val_depth in metres, val_outliers a fraction of the valid pixels); for giga-tof-st
         on data with ground-truth motion, the motion's mean end-point error val_flow_px and
-        that of no motion at all, val_flow_zero_px (pixels, over the weighted pixels)."""
+        that of no motion at all, val_flow_zero_px (pixels, each clipped at the window's
+        reach FLOW_CLIP_PX as in the loss, over the weighted pixels)."""
         sums = torch.zeros(8, dtype=torch.float64)
         with_flow = self.sampler.with_motion and self.cfg.arch in TEMPORAL_ARCHITECTURES
         self.model.eval()
@@ -684,9 +685,9 @@ class Trainer:
                 flow = torch.zeros(3, dtype=torch.float64)
                 if with_flow:
                     weight = motion[:, 2:3]
-                    flow = torch.stack([(flow_error_px(aux["flow"], motion) * weight).sum(),
-                                        (flow_error_px(torch.zeros_like(motion[:, :2]), motion) * weight).sum(),
-                                        weight.sum()]).double().cpu()
+                    errors = [flow_error_px(f, motion).clamp_max(FLOW_CLIP_PX) * weight
+                              for f in (aux["flow"], torch.zeros_like(motion[:, :2]))]
+                    flow = torch.stack([e.sum() for e in errors] + [weight.sum()]).double().cpu()
                 sums += torch.cat([torch.stack([l1.sum().double().cpu(), loss.sum().double().cpu(),
                                                 depth_err.double().cpu(), outliers.double().cpu(),
                                                 torch.tensor(float(len(x_t)), dtype=torch.float64)]),
