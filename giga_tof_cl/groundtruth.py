@@ -139,16 +139,10 @@ def pairs_folders(root, fmt=None) -> list[Path]:
         pair_files(root)           # half a pairs folder: say which half is missing
     found = [] if not root.is_dir() else sorted(
         p for p in root.iterdir() if not p.name.startswith(".") and is_pairs_folder(p))
-    if not found:
-        check_no_format(root, fmt)
-    return found
-
-
-def check_no_format(data, fmt) -> None:
-    """A frame format names the noisy frames of pairs folders: with other data, an error."""
-    if fmt is not None:
-        raise InputError(f"{data}: --format {fmt} reads the noisy frames of pairs folders "
+    if not found and fmt is not None:
+        raise InputError(f"{root}: --format {fmt} reads the noisy frames of pairs folders "
                          f"({NOISY}/ and {GT}/), and there are none here")
+    return found
 
 
 def _stem(path: Path) -> str:
