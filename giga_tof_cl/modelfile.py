@@ -41,6 +41,10 @@ DEFAULT_CONSTANTS = {
     "inner_iterations": 3,   # giga-tof-paper P
     "lambda_max": 10.0,      # giga-tof-paper: Lambda0 = lambda_max sigmoid(.), Lambda <= lambda_max
 }
+# giga-tof-st's region motion (MODEL.md §8 (2)), fixed for every model file: the frames are
+# matched at H/pool over offsets -radius..radius in regions of region x region H/pool pixels,
+# with a softmax temperature beta relative to each region's best cost.
+REGION_MOTION = {"pool": 2, "radius": 10, "region": 32, "beta": 0.02}
 # The range each constant may take in a model file: beyond the release values enough to
 # tune, bounded so a tampered file cannot make a frame run for hours (iteration counts at
 # most ten times the release's) or divide by nothing (weights above 0). `window` must be

@@ -103,17 +103,9 @@ def test_warp_samples_at_p_plus_flow_with_clamped_coordinates():
     assert torch.allclose(r[0, 0], 7 * sy + sx, atol=1e-5)     # bilinear of a linear ramp
 
 
-def test_gradients_reach_q_and_k_through_the_warp():
-    """The warped output depends on q and k only through the attention's motion."""
+def test_gradients_reach_the_temporal_tensors():
     model = make()
     x, ref, prev = stream(4, 3, 24, 32)
-    aux = model.forward_aux(x, ref, prev)
-    weight = torch.randn_like(aux["warped"])
-    gq, gk = torch.autograd.grad((aux["warped"] * weight).sum(),
-                                 [model.attn.q.weight, model.attn.k.weight])
-    assert gq.abs().sum() > 0 and gk.abs().sum() > 0
-    assert torch.isfinite(gq).all() and torch.isfinite(gk).all()
-    # and the output's gradient reaches the temporal tensors
     out = model(x, ref, prev).sum()
     grads = torch.autograd.grad(out, [model.temporal.log_sigma, model.temporal[1].bias])
     assert all(g.abs().sum() > 0 for g in grads)
@@ -234,22 +226,6 @@ def test_temporal_tensors_learn_at_their_multiple_of_the_learning_rate(tmp_path)
     assert groups[1]["lr"] == pytest.approx(1e-3 * TEMPORAL_LR_SCALE)
 
 
-def test_motion_term_is_zero_for_the_right_motion_and_reaches_q_k():
-    from giga_tof_train.losses import warp_loss
-    from giga_tof_train.trainer import LossModel
-
-    gt = torch.randn(2, 2, 16, 16) * 0.1
-    mask = torch.ones(2, 1, 16, 16)
-    assert torch.equal(warp_loss(gt, gt, mask), torch.zeros(2))
-    assert torch.allclose(warp_loss(gt + 0.01, gt, mask), torch.full((2,), 0.01))
-    model = make()
-    model.train()
-    x, ref, target = stream(8, 3, 16, 16, b=2)
-    loss = LossModel(model, "release")(x, ref, target, mask).mean()
-    gq, = torch.autograd.grad(loss, [model.attn.q.weight])
-    assert gq.abs().sum() > 0
-
-
 def test_ablations_switch_the_parts_of_the_temporal_term():
     whole = make()
     tensors = to_tensors(whole)
@@ -267,69 +243,66 @@ def test_ablations_switch_the_parts_of_the_temporal_term():
         assert not torch.allclose(still["out"], out)
 
 
-def test_flow_loss_is_the_clipped_end_point_error_in_nodes_over_weighted_pixels():
-    from giga_tof_train.losses import FLOW_CLIP_PX, FLOW_EPS_PX, flow_loss
 
-    motion = torch.zeros(2, 3, 8, 8)
-    motion[:, 0], motion[:, 1] = 3.0, -4.0              # gt flow (3, -4): 5 px
-    motion[:, 2, :, :4] = 1                              # half of the pixels weighted
-    flow = motion[:, :2].clone()
-    assert torch.allclose(flow_loss(flow, motion), torch.full((2,), FLOW_EPS_PX / 8))
-    assert torch.allclose(flow_loss(torch.zeros_like(flow), motion), torch.full((2,), 5 / 8),
-                          atol=1e-5)
-    far = flow.clone()
-    far[1, 0] += 100                                     # sample 1 off by 100 px: clipped
-    assert torch.allclose(flow_loss(far, motion)[1], torch.tensor(FLOW_CLIP_PX / 8))
-    off_weight = flow.clone()
-    off_weight[:, :, :, 4:] += 7                         # errors only where the weight is 0
-    assert torch.allclose(flow_loss(off_weight, motion), flow_loss(flow, motion))
+def textured(seed, h, w, b=1):
+    """Smooth random I/Q texture (B, 2, h, w): blurred noise, so shifts are unambiguous."""
+    g = torch.Generator().manual_seed(seed)
+    z = torch.randn(b, 2, h, w, generator=g)
+    return torch.nn.functional.avg_pool2d(z, 5, stride=1, padding=2) * 0.3
 
 
-def test_flow_supervision_reaches_q_k_and_the_trainer_logs_the_motion_error(tmp_path):
-    from giga_tof_train.trainer import LossModel, TrainConfig, Trainer
-    from test_trainer import tiny_sequences
+def test_region_motion_finds_a_known_shift_and_zero_for_equal_frames():
+    from giga_tof_train.models import region_motion
+
+    h, w = 128, 192
+    big = textured(1, h + 40, w + 40)
+    ref = big[..., 20:20 + h, 20:20 + w]
+    # frame t at p shows frame t-1 at p + (6, -4): the backward flow is (6, -4) everywhere
+    cur = big[..., 20 - 4:20 - 4 + h, 20 + 6:20 + 6 + w]
+    motion = region_motion(cur, ref)
+    assert motion.shape == (1, 2, 2, 3)
+    assert torch.allclose(motion[0, 0], torch.full((2, 3), 6.0), atol=0.05)
+    assert torch.allclose(motion[0, 1], torch.full((2, 3), -4.0), atol=0.05)
+    assert torch.equal(region_motion(ref, ref), torch.zeros(1, 2, 2, 3))
+    # an image edge region averages the pixels it has (ceil): 136 wide -> 3 regions
+    assert region_motion(cur[..., :136], ref[..., :136]).shape == (1, 2, 2, 3)
+
+
+def test_upsample_regions_is_bilinear_between_centres_and_clamped_beyond():
+    from giga_tof_train.models import upsample_regions
+
+    m = torch.tensor([[[[0.0, 64.0]], [[1.0, 1.0]]]])            # (1, 2, 1, 2): x ramps
+    up = upsample_regions(m, (8, 128), cell=64)
+    assert up.shape == (1, 2, 8, 128)
+    assert torch.equal(up[0, 1], torch.ones(8, 128))
+    assert torch.equal(up[0, 0, :, :32], torch.zeros(8, 32))      # left of the first centre
+    assert torch.equal(up[0, 0, :, 96:], torch.full((8, 32), 64.0))
+    assert torch.allclose(up[0, 0, 0, 32:96], torch.arange(32, 96) + 0.5 - 32)
+
+
+def test_the_motion_is_the_region_motion_of_the_padded_frames():
+    from giga_tof_train.models import region_motion, upsample_regions
 
     model = make()
-    model.train()
-    x, ref, target = stream(8, 3, 16, 16, b=2)
-    mask = torch.ones(2, 1, 16, 16)
-    motion = torch.cat([torch.full((2, 2, 16, 16), 5.0), mask], 1)
-    with_flow = LossModel(model, "release", flow_weight=1.0).losses(x, ref, target, mask,
-                                                                     motion=motion)
-    without = LossModel(model, "release").losses(x, ref, target, mask)
-    assert (with_flow[0] > without[0]).all()             # the model's motion is not (5, 5)
-    gq, gk = torch.autograd.grad((with_flow[0] - without[0]).sum(),
-                                 [model.attn.q.weight, model.attn.k.weight])
-    assert gq.abs().sum() > 0 and gk.abs().sum() > 0
+    x, ref, prev = stream(3, 3, 64, 72)
+    aux = model.forward_aux(x, ref, prev)
+    pad = lambda z: models.pad_input(z)[0]
+    want = upsample_regions(region_motion(pad(x), pad(ref)), pad(x).shape[-2:])
+    assert torch.equal(aux["flow"], want)
+    assert torch.equal(aux["warped"], warp_reference(aux["ref_out"], want))
+
+
+def test_validation_scores_the_motion_against_the_ground_truth(tmp_path):
+    from giga_tof_train.trainer import TrainConfig, Trainer
+    from test_trainer import tiny_sequences
 
     seqs = tiny_sequences(frames=5)
     for s in seqs:                   # a uniform 2 px motion to the right, frame 0 unweighted
         s.motion = np.zeros((5, 3) + s.mask.shape[1:], np.float32)
         s.motion[:, 0] = 2.0
         s.motion[1:, 2] = s.mask[1:]
-    cfg = TrainConfig(arch="giga-tof-st", loss="release", epochs=1, steps_per_epoch=2, crop=16,
-                      batch=2, val_frames=1, val_crop=16, val_samples=2, log_every=1,
-                      flow_weight=0.1)
-    trainer = Trainer(cfg, seqs, tmp_path / "run")
-    val = trainer.validate()
-    assert val["val_flow_zero_px"] == pytest.approx(2.0, abs=1e-3)
-    assert 0 < val["val_flow_px"] < 30
-    trainer.fit(progress=False)
-
-
-def test_flow_supervision_is_refused_where_it_cannot_apply(tmp_path):
-    from giga_tof_train.trainer import TrainConfig, Trainer
-    from test_trainer import tiny_sequences
-
-    from giga_tof_cl.errors import InputError
-
-    with pytest.raises(InputError, match="--flow-weight supervises giga-tof-st"):
-        TrainConfig(arch="giga-tof", flow_weight=0.1).check()
-    with pytest.raises(InputError, match="--time-step 1"):
-        TrainConfig(arch="giga-tof-st", flow_weight=0.1, time_step=2).check()
-    with pytest.raises(InputError, match="finite number"):
-        TrainConfig(arch="giga-tof-st", flow_weight=-1.0).check()
     cfg = TrainConfig(arch="giga-tof-st", loss="release", epochs=1, steps_per_epoch=1, crop=16,
-                      batch=2, val_frames=1, val_crop=16, val_samples=2, flow_weight=0.1)
-    with pytest.raises(InputError, match="ground-truth flow.*sequence seq0 has none"):
-        Trainer(cfg, tiny_sequences(), tmp_path / "run")
+                      batch=2, val_frames=1, val_crop=16, val_samples=2, log_every=1)
+    val = Trainer(cfg, seqs, tmp_path / "run").validate()
+    assert val["val_flow_zero_px"] == pytest.approx(2.0, abs=1e-5)
+    assert 0 <= val["val_flow_px"] <= 24

@@ -51,9 +51,6 @@ PHASE_WEIGHT = 0.1
 CONF_TARGET = 0.5
 CONF_REG_WEIGHT = 1e-3
 ENTROPY_WEIGHT = 1e-3
-WARP_WEIGHT = 0.5               # giga-tof-st's motion term (warp_loss), ours
-FLOW_CLIP_PX = 24.0             # flow_loss: the attention window reaches 3 H/8 nodes (24 px)
-FLOW_EPS_PX = 0.01              # flow_loss: a finite gradient of the end-point error at 0
 # Depth-space phase term (our addition; see the module docstring).
 PHASE_DEPTH_WEIGHT = 0.5        # lambda_phase: default of --phase-weight
 EDGE_WEIGHT = 2.0               # beta: default of --edge-weight
@@ -84,9 +81,8 @@ def phase_fraction(iq):
     return torch.remainder(torch.atan2(iq[:, 0:1], iq[:, 1:2]), 2 * math.pi) / (2 * math.pi)
 
 
-def release_loss(out, gt, mask, aux=None, entropy_weight=ENTROPY_WEIGHT):
-    """MODEL.md §4 composite loss per sample -> (B,). aux: forward_aux's dict (or None).
-    `entropy_weight` 0 drops the attention-entropy term (giga-tof-st, MODEL.md §8.2)."""
+def release_loss(out, gt, mask, aux=None):
+    """MODEL.md §4 composite loss per sample -> (B,). aux: forward_aux's dict (or None)."""
     aux = aux or {}
     h, w = out.shape[-2:]
     e = (out - gt).abs().clamp_max(ERROR_CLIP)
@@ -102,39 +98,11 @@ def release_loss(out, gt, mask, aux=None, entropy_weight=ENTROPY_WEIGHT):
     if conf_h8 is not None:
         loss = loss + CONF_REG_WEIGHT * (conf_h8.mean(dim=(1, 2, 3)) - CONF_TARGET) ** 2
     a = aux.get("attention")
-    if a is not None and a.requires_grad and entropy_weight:
+    if a is not None and a.requires_grad:
         # -entropy = sum_j a log a, averaged over the H/8 pixels (xlogy: 0 log 0 = 0)
         neg_entropy = torch.special.xlogy(a, a).sum(dim=1).mean(dim=(1, 2))
-        loss = loss + entropy_weight * neg_entropy
+        loss = loss + ENTROPY_WEIGHT * neg_entropy
     return loss
-
-
-def warp_loss(warped, gt, mask):
-    """giga-tof-st's motion term (MODEL.md §8.2) per sample -> (B,): the previous frame's
-    output moved by the attention's motion should be the current frame,
-    mean over the valid pixels of min(|warped - gt|, 0.15) (the release's clip). Its
-    gradient reaches the motion, hence q, k and the encoder, through the warp only."""
-    h, w = gt.shape[-2:]
-    return _valid_mean((warped[..., :h, :w] - gt).abs().clamp_max(ERROR_CLIP), mask)
-
-
-def flow_error_px(flow, motion):
-    """End-point error |flow - gt flow| in pixels, (B, 1, H, W): flow (B, 2, H', W') the
-    model's full-resolution motion (x first; cropped to motion's size), motion (B, 3, H, W) the
-    ground-truth backward flow (u, v) and its weight (1 on valid, unoccluded pixels)."""
-    h, w = motion.shape[-2:]
-    d = flow[:, :, :h, :w] - motion[:, :2]
-    return torch.sqrt(d.square().sum(dim=1, keepdim=True) + FLOW_EPS_PX * FLOW_EPS_PX)
-
-
-def flow_loss(flow, motion):
-    """giga-tof-st's flow supervision (MODEL.md §8.2) per sample -> (B,): the end-point
-    error of the attention's motion against the ground-truth flow, in H/8 nodes (8 px),
-    clipped at FLOW_CLIP_PX, averaged over the weighted pixels. The warp loss moves the
-    motion only where a moved value differs from an unmoved one (textured pixels); this term
-    supervises it at every valid, unoccluded pixel."""
-    err = flow_error_px(flow, motion).clamp_max(FLOW_CLIP_PX) / 8.0
-    return _valid_mean(err, motion[:, 2:3])
 
 
 def unit_phasor(iq, eps=UNIT_EPS):
@@ -192,15 +160,14 @@ def phase_depth_loss(out, gt, mask, depth, freq_hz, beta=EDGE_WEIGHT):
 
 
 def compute_loss(name, out, gt, mask, aux=None, *, depth=None, freq_hz=None,
-                 phase_weight=PHASE_DEPTH_WEIGHT, edge_weight=EDGE_WEIGHT,
-                 entropy_weight=ENTROPY_WEIGHT):
+                 phase_weight=PHASE_DEPTH_WEIGHT, edge_weight=EDGE_WEIGHT):
     """Per-sample loss `name` (LOSSES) -> (B,). depth (B, 1, H, W) gt depth in metres and
-    freq_hz (B,) are needed by the +phase losses only; entropy_weight: release_loss's."""
+    freq_hz (B,) are needed by the +phase losses only."""
     base, _, extra = name.partition("+")
     if name not in LOSSES:
         raise ValueError(f"unknown loss {name!r} (known: {', '.join(LOSSES)})")
     loss = (l1_loss(out, gt, mask) if base == "l1"
-            else release_loss(out, gt, mask, aux, entropy_weight))
+            else release_loss(out, gt, mask, aux))
     if extra == "phase":
         loss = loss + phase_weight * phase_depth_loss(out, gt, mask, depth, freq_hz, edge_weight)
     return loss

@@ -47,6 +47,7 @@ from torch import nn
 
 from giga_tof_cl.layers import TEMPORAL_ARCHITECTURES
 from giga_tof_cl.modelfile import (
+    REGION_MOTION,
     DEFAULT_CONSTANTS,
     check_ablation,
     default_metadata,
@@ -297,6 +298,46 @@ def temporal_flow(attention, window):
     return torch.einsum("bjhw,jc->bchw", attention, dxdy)
 
 
+def region_motion(x_t, x_ref, pool=REGION_MOTION["pool"], radius=REGION_MOTION["radius"],
+                  region=REGION_MOTION["region"], beta=REGION_MOTION["beta"]):
+    """The motion of each 64x64 px region (MODEL.md §8 (2)): the soft-argmin over offsets of
+    the region's mean squared difference between the frames' I/Q at H/2, in full-resolution
+    pixels, x first. x_t, x_ref (B, 2, H, W), H and W multiples of 2 -> (B, 2, rh, rw),
+    rh = ceil(H/2/32). Per offset k the cost is C_k = mean_p |x_t(p) - x_ref(clamp(p + k))|^2
+    over the region's H/2 pixels (a region at the image edge averages the pixels it has),
+    and the motion pool * sum_k softmax_k(-(C_k - C_min) / (beta C_min + 1e-20)) k."""
+    a, b = F.avg_pool2d(x_t, pool), F.avg_pool2d(x_ref, pool)
+    h, w = a.shape[-2:]
+    padded = F.pad(b, (radius,) * 4, mode="replicate")
+    costs = torch.stack([(a - padded[..., radius + dy:radius + dy + h, radius + dx:radius + dx + w])
+                         .square().sum(dim=1)
+                         for dy in range(-radius, radius + 1) for dx in range(-radius, radius + 1)],
+                        dim=1)                                    # (B, K, h, w), K = (2r+1)^2
+    costs = F.avg_pool2d(costs, region, ceil_mode=True)           # edge regions: their pixels
+    best = costs.amin(dim=1, keepdim=True)
+    a = (-(costs - best) / (beta * best + 1e-20)).softmax(dim=1)
+    steps = torch.arange(-radius, radius + 1, dtype=x_t.dtype)
+    kxy = torch.stack([steps.repeat(len(steps)), steps.repeat_interleave(len(steps))], 1) * pool
+    return torch.einsum("bkhw,kc->bchw", a, kxy)
+
+
+def upsample_regions(motion, size, cell=REGION_MOTION["pool"] * REGION_MOTION["region"]):
+    """Region motion (B, 2, rh, rw) -> (B, 2, H, W): bilinear between region centres, each
+    coordinate clamped to the centres (so constant beyond the outer ones):
+    u = clamp((px + 0.5) / cell - 0.5, 0, rw - 1), likewise v."""
+    h, w = size
+    rh, rw = motion.shape[-2:]
+
+    def axis(n, cells):
+        u = ((torch.arange(n, dtype=motion.dtype) + 0.5) / cell - 0.5).clamp(0, cells - 1)
+        i0 = u.floor().long()
+        return i0, (i0 + 1).clamp(max=cells - 1), u - i0
+    y0, y1, ly = axis(h, rh)
+    x0, x1, lx = axis(w, rw)
+    top = motion[..., y0, :] * (1 - ly)[:, None] + motion[..., y1, :] * ly[:, None]
+    return top[..., x0] * (1 - lx) + top[..., x1] * lx
+
+
 def warp_reference(v, flow):
     """MODEL.md §8 (3): r(p) = v bilinearly sampled at p + flow(p), each coordinate clamped
     into the image (border replicate); torch grid_sample(bilinear, border, align_corners=True)
@@ -382,7 +423,7 @@ class _GigaBase(Backbone):
             b = x_t.shape[0]
             e1, e2, e3_both = self.encode(torch.cat([x_t, x_ref], dim=0))
             e1, e2, e3, e3_ref = e1[:b], e2[:b], e3_both[:b], e3_both[b:]
-        aux = {"size": (h, w), "x": x_t}
+        aux = {"size": (h, w), "x": x_t, "x_ref": x_ref}
         mapped = conf = None
         if e3_ref is not None:
             logits, conf = self.attn(e3, e3_ref)
@@ -489,21 +530,21 @@ class GigaToFST(GigaToF):
         self.temporal = ConvPair(96, 2, 2, final_activation=False)
         self.temporal.log_sigma = nn.Parameter(torch.zeros(2))
 
-    def temporal_inputs(self, aux):
-        """tau and the warped previous output r, both (B, 2, H, W): MODEL.md §8 (1)-(3).
-        The motion F it used is left in aux["flow"] (the flow supervision's input)."""
+    def temporal_inputs(self, x, aux):
+        """tau and the warped previous output r, both (B, 2, H, W): MODEL.md §8 (1)-(3), x
+        the padded current frame. The motion F is left in aux["flow"]."""
         tau = aux["conf"] * torch.sigmoid(up2(self.temporal(aux["s1"])))
         if self.has("no-motion"):
             aux["flow"] = torch.zeros_like(aux["ref_out"])
-            return tau, aux["ref_out"]
-        aux["flow"] = up8(temporal_flow(aux["attention"], self.window))
+        else:
+            aux["flow"] = upsample_regions(region_motion(x, aux["x_ref"]), x.shape[-2:])
         return tau, warp_reference(aux["ref_out"], aux["flow"])
 
     def graph_glr(self, x, aux):
         if aux["ref_out"] is None or self.has("no-temporal"):
             return super().graph_glr(x, aux)
         aux["kernel"] = fuse_release(aux["taps"], aux["conf"], aux["mapped"])
-        aux["tau"], aux["warped"] = self.temporal_inputs(aux)
+        aux["tau"], aux["warped"] = self.temporal_inputs(x, aux)
         # the previous output carries its bias, the GLR state not yet (it is added last)
         return glr_temporal(x, aux["kernel"], aux["mu"], aux["bias"], aux["warped"] - aux["bias"],
                             aux["tau"],

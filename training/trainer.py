@@ -42,18 +42,12 @@ import torch
 import torch.distributed as dist
 from giga_tof_train.losses import (
     EDGE_WEIGHT,
-    ENTROPY_WEIGHT,
-    FLOW_CLIP_PX,
     LOSSES,
     PHASE_DEPTH_WEIGHT,
-    WARP_WEIGHT,
     compute_loss,
-    flow_error_px,
-    flow_loss,
     l1_loss,
     metres_per_radian,
     phase_chord,
-    warp_loss,
 )
 from giga_tof_train.models import build_model, model_metadata
 from torch import nn
@@ -72,10 +66,10 @@ STATE_FORMAT = 1
 # Config fields that must match for --resume (the rest, e.g. threads, may change).
 RESUME_KEYS = ("arch", "loss", "ablation", "epochs", "steps_per_epoch", "crop", "batch",
                "time_step", "seed", "lr", "lr_decay", "weight_decay", "val_frames",
-               "val_crop", "val_samples", "phase_weight", "edge_weight", "flow_weight", "init",
-               "select")
+               "val_crop", "val_samples", "phase_weight", "edge_weight", "init", "select")
 MAX_DEPTH_M = 10.0         # gt depth range of a valid training pixel (MODEL.md §4)
 OUTLIER_M = 0.3            # a pixel whose depth is off by more than this is an outlier
+MOTION_CLIP_PX = 24.0      # validation's motion error: a pixel off by more counts as 24 px
 SELECT_METRICS = ("val_l1", "val_loss", "val_depth")
 
 
@@ -98,7 +92,6 @@ class TrainConfig:
     val_samples: int = 24
     phase_weight: float = PHASE_DEPTH_WEIGHT   # lambda_phase of the +phase losses
     edge_weight: float = EDGE_WEIGHT     # beta of the +phase losses (0: no edge weighting)
-    flow_weight: float = 0.0             # giga-tof-st's flow supervision (losses.flow_loss)
     init: str | None = None              # model file to start from (fine-tuning)
     select: str = "val_l1"               # validation figure that picks best.safetensors
     log_every: int = 10                  # steps per train record (checkpoints fall on these)
@@ -129,16 +122,10 @@ class TrainConfig:
                              f"got --crop {self.crop}, val crop {self.val_crop}")
         if self.val_frames < 0:
             raise InputError(f"val_frames must be >= 0, got {self.val_frames}")
-        for name in ("phase_weight", "edge_weight", "flow_weight"):
+        for name in ("phase_weight", "edge_weight"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
                 raise InputError(f"--{name.replace('_', '-')} must be a finite number >= 0, got {value}")
-        if self.flow_weight and self.arch not in TEMPORAL_ARCHITECTURES:
-            raise InputError(f"--flow-weight supervises giga-tof-st's motion; --arch {self.arch} "
-                             f"has none")
-        if self.flow_weight and self.time_step != 1:
-            raise InputError(f"--flow-weight needs --time-step 1: the ground-truth flow is to "
-                             f"the previous frame, not {self.time_step} frames back")
         if self.select not in SELECT_METRICS:
             raise InputError(f"unknown selection figure {self.select!r} "
                              f"(known: {', '.join(SELECT_METRICS)})")
@@ -169,7 +156,8 @@ class Sequence:
 
     motion (T, 3, H, W): the ground-truth backward flow to frame t-1 (u, v in pixels) and its
     weight (1 on valid pixels with a counterpart in frame t-1, 0 elsewhere and in frame 0);
-    generated data has it, a user's pairs folder has not. The flow supervision needs it."""
+    generated data has it, a user's pairs folder has not. Validation scores giga-tof-st's
+    motion with it."""
     name: str
     noisy: np.ndarray
     gt: np.ndarray
@@ -363,12 +351,10 @@ class PairSampler:
             missing = next(s.name for s in sequences if s.depth is None or s.frequencies_hz is None)
             raise InputError(f"--loss {cfg.loss} needs gt depth and the modulation frequencies; "
                              f"sequence {missing} has none")
-        # the ground-truth motion rides along where every sequence has it
-        self.with_motion = all(s.motion is not None for s in sequences)
-        if cfg.flow_weight and not self.with_motion:
-            missing = next(s.name for s in sequences if s.motion is None)
-            raise InputError(f"--flow-weight needs the ground-truth flow (generated data); "
-                             f"sequence {missing} has none")
+        # the ground-truth motion rides along where every sequence has it (to the previous
+        # frame: it scores giga-tof-st's motion when the reference is that frame)
+        self.with_motion = (cfg.time_step == 1
+                            and all(s.motion is not None for s in sequences))
         for s in sequences:
             if s.frequencies_hz is not None and len(s.frequencies_hz) != s.noisy.shape[1]:
                 raise InputError(f"sequence {s.name}: {len(s.frequencies_hz)} frequencies listed "
@@ -456,18 +442,16 @@ class LossModel(nn.Module):
     """The network and its loss in one module, so DDP wraps the whole training forward
     (forward_aux gives the loss its auxiliary maps). Returns per-sample losses (B,)."""
 
-    def __init__(self, model, loss, phase_weight=PHASE_DEPTH_WEIGHT, edge_weight=EDGE_WEIGHT,
-                 flow_weight=0.0):
+    def __init__(self, model, loss, phase_weight=PHASE_DEPTH_WEIGHT, edge_weight=EDGE_WEIGHT):
         super().__init__()
         self.model = model
         self.loss = loss
         self.phase_weight, self.edge_weight = phase_weight, edge_weight
-        self.flow_weight = flow_weight
 
     def forward(self, x_t, x_ref, gt, mask, depth=None, freq_hz=None, motion=None):
-        return self.losses(x_t, x_ref, gt, mask, depth, freq_hz, motion)[0]
+        return self.losses(x_t, x_ref, gt, mask, depth, freq_hz)[0]
 
-    def losses(self, x_t, x_ref, gt, mask, depth=None, freq_hz=None, motion=None):
+    def losses(self, x_t, x_ref, gt, mask, depth=None, freq_hz=None):
         """-> (training loss per sample, L1 of eq. (17) per sample, network output, aux).
 
         giga-tof-st (MODEL.md §8): the reference frame is first denoised as a restart frame
@@ -483,17 +467,17 @@ class LossModel(nn.Module):
         else:
             aux = self.model.forward_aux(x_t, x_ref)
         out = aux["out"]
-        # giga-tof-st's attention is also its motion (MODEL.md §8): the release's push
-        # toward a uniform attention would hold that motion at zero
-        entropy = 0.0 if arch in TEMPORAL_ARCHITECTURES else ENTROPY_WEIGHT
         loss = compute_loss(self.loss, out, gt, mask, aux, depth=depth, freq_hz=freq_hz,
-                            phase_weight=self.phase_weight, edge_weight=self.edge_weight,
-                            entropy_weight=entropy)
-        if arch in TEMPORAL_ARCHITECTURES:
-            loss = loss + WARP_WEIGHT * warp_loss(aux["warped"], gt, mask)
-            if self.flow_weight:
-                loss = loss + self.flow_weight * flow_loss(aux["flow"], motion)
+                            phase_weight=self.phase_weight, edge_weight=self.edge_weight)
         return loss, l1_loss(out, gt, mask), out, aux
+
+
+def motion_error_px(flow, motion):
+    """End-point error |flow - gt flow| in pixels, (B, 1, H, W): flow (B, 2, H', W') a
+    full-resolution motion (x first; cropped to motion's size), motion (B, 3, H, W) a
+    batch's ground-truth backward flow (u, v) and its weight (Sequence.motion)."""
+    h, w = motion.shape[-2:]
+    return (flow[:, :, :h, :w] - motion[:, :2]).norm(dim=1, keepdim=True)
 
 
 def depth_figures(out, gt, mask, freq_hz):
@@ -570,8 +554,7 @@ class Trainer:
             init_temporal(self.model, sigma)
             self.init_info = {**(self.init_info or {}), "temporal": {"sigma": sigma}}
         self.model = self.model.to(self.device)
-        self.loss_model = LossModel(self.model, cfg.loss, cfg.phase_weight, cfg.edge_weight,
-                                    cfg.flow_weight)
+        self.loss_model = LossModel(self.model, cfg.loss, cfg.phase_weight, cfg.edge_weight)
         if self.world > 1:
             self.step_model = nn.parallel.DistributedDataParallel(
                 self.loss_model, device_ids=[self.device.index] if self.device.type == "cuda" else None,
@@ -667,8 +650,8 @@ class Trainer:
         has gt depth and frequencies, the depth-space figures of `depth_figures`
         (val_depth in metres, val_outliers a fraction of the valid pixels); for giga-tof-st
         on data with ground-truth motion, the motion's mean end-point error val_flow_px and
-        that of no motion at all, val_flow_zero_px (pixels, each clipped at the window's
-        reach FLOW_CLIP_PX as in the loss, over the weighted pixels)."""
+        that of no motion at all, val_flow_zero_px (pixels, each clipped at MOTION_CLIP_PX,
+        over the weighted pixels of motion_error_px)."""
         sums = torch.zeros(8, dtype=torch.float64)
         with_flow = self.sampler.with_motion and self.cfg.arch in TEMPORAL_ARCHITECTURES
         self.model.eval()
@@ -676,8 +659,7 @@ class Trainer:
             for batch in self.sampler.val_batches(self.cfg.batch, self.rank, self.world):
                 x_t, x_ref, gt, mask, depth, freq, motion = (
                     None if v is None else v.to(self.device) for v in batch)
-                loss, l1, out, aux = self.loss_model.losses(x_t, x_ref, gt, mask, depth, freq,
-                                                            motion)
+                loss, l1, out, aux = self.loss_model.losses(x_t, x_ref, gt, mask, depth, freq)
                 if freq is not None:
                     depth_err, outliers = (v.sum() for v in depth_figures(out, gt, mask, freq))
                 else:
@@ -685,7 +667,7 @@ class Trainer:
                 flow = torch.zeros(3, dtype=torch.float64)
                 if with_flow:
                     weight = motion[:, 2:3]
-                    errors = [flow_error_px(f, motion).clamp_max(FLOW_CLIP_PX) * weight
+                    errors = [motion_error_px(f, motion).clamp_max(MOTION_CLIP_PX) * weight
                               for f in (aux["flow"], torch.zeros_like(motion[:, :2]))]
                     flow = torch.stack([e.sum() for e in errors] + [weight.sum()]).double().cpu()
                 sums += torch.cat([torch.stack([l1.sum().double().cpu(), loss.sum().double().cpu(),

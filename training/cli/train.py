@@ -32,9 +32,6 @@ from giga_tof_cl.layers import ARCHITECTURES
               help="Weight of the +phase term (metres of depth error per unit of loss).")
 @click.option("--edge-weight", default=2.0, show_default=True, type=float,
               help="Extra weight of dark pixels at gt depth edges in the +phase term (0: none).")
-@click.option("--flow-weight", default=0.0, show_default=True, type=float,
-              help="giga-tof-st: weight of the flow supervision (the attention's motion against "
-                   "the ground-truth flow, in H/8 nodes; generated data only).")
 @click.option("--init", "init", default=None, type=click.Path(dir_okay=False),
               help="Model file to start from (fine-tuning) instead of a fresh initialisation.")
 @click.option("--select", default="val_l1", show_default=True,
@@ -63,7 +60,7 @@ from giga_tof_cl.layers import ARCHITECTURES
               help="Do not keep network-space arrays in SEQ/.train-cache/ (decode EXRs each time).")
 @sensor_options("for pairs-folder frames that store none")
 @pairs_format_option
-def train(data, arch, ablation, loss, phase_weight, edge_weight, flow_weight, init, select, out_dir, epochs,
+def train(data, arch, ablation, loss, phase_weight, edge_weight, init, select, out_dir, epochs,
           steps_per_epoch, resume, crop, batch, time_step, seed, lr, val_frames, threads,
           checkpoint_every, no_progress, no_cache, sensor, frequencies, fmt):
     """Train a model on DATA: a split folder of `giga-tof synth-dataset` (or its root), or
@@ -80,7 +77,7 @@ def train(data, arch, ablation, loss, phase_weight, edge_weight, flow_weight, in
     from giga_tof_cl.cli import is_quiet
 
     cfg = TrainConfig(arch=arch, loss=loss, phase_weight=phase_weight, edge_weight=edge_weight,
-                      flow_weight=flow_weight, init=init, select=select, ablation=ablation, epochs=epochs,
+                      init=init, select=select, ablation=ablation, epochs=epochs,
                       steps_per_epoch=steps_per_epoch, crop=crop, batch=batch,
                       time_step=time_step, seed=seed, lr=lr, val_frames=val_frames,
                       checkpoint_every_s=checkpoint_every, threads=threads)
