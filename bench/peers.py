@@ -51,9 +51,9 @@ def stream_step(module):
     """The torch GIGA module as one frame of a stream, as the engine runs it (docs/MODEL.md
     §6): (x, k_ref, wc_ref) -> (y, k, wc), the reference's contribution k = Lk e3 and W_c =
     softmax(R(e3)) handed over from the previous frame instead of rerunning the encoder on
-    it; giga-tof-st (§8) also takes the previous output and a restart gain, (x, k_ref,
-    wc_ref, ref_out, gain) -> (y, k, wc): gain 0 (a restart) makes tau 0, giga-tof's output
-    exactly. The same steps as the module's forward, from the torch reference's functions."""
+    it; giga-tof-st (§8) also takes the previous output, the previous input frame (its
+    motion's reference) and a restart gain, (x, k_ref, wc_ref, ref_out, x_ref, gain) -> (y,
+    k, wc): gain 0 (a restart) makes tau 0, giga-tof's output exactly. The same steps as the module's forward, from the torch reference's functions."""
     import torch
     from giga_tof_train import models
     from giga_tof_train.graph import sparse_mapped_graph
@@ -63,7 +63,7 @@ def stream_step(module):
             super().__init__()
             self.m = module
 
-        def forward(self, x, k_ref, wc_ref, ref_out=None, gain=None):
+        def forward(self, x, k_ref, wc_ref, ref_out=None, x_ref=None, gain=None):
             m = self.m
             x, (h, w) = models.pad_input(x)
             e1, e2, e3 = m.encode(x)
@@ -82,8 +82,8 @@ def stream_step(module):
                    "attention": attention, "s1": s1}
             if ref_out is None:
                 return m.graph_glr(x, aux)[..., :h, :w], k, wc
-            aux["ref_out"] = models.pad_input(ref_out)[0]
-            tau, warped = m.temporal_inputs(aux)
+            aux["ref_out"], aux["x_ref"] = models.pad_input(ref_out)[0], models.pad_input(x_ref)[0]
+            tau, warped = m.temporal_inputs(x, aux)
             # GigaToFST.graph_glr with tau scaled by the gain (graph_glr takes no gain)
             y = models.glr_temporal(x, models.fuse_release(taps, conf, mapped), mu, bias,
                                     warped - bias, tau * gain, torch.exp(m.temporal.log_sigma),
@@ -94,8 +94,8 @@ def stream_step(module):
 
 
 def stream_state(architecture: str, h: int, w: int) -> list[np.ndarray]:
-    """Zero stream state at h x w: (k, W_c), and for giga-tof-st the previous output and a
-    gain of 0 (a restart). Only a call's output reads them; its own k and W_c do not, so a
+    """Zero stream state at h x w: (k, W_c), and for giga-tof-st the previous output, the
+    previous input frame and a gain of 0 (a restart). Only a call's output reads them; its own k and W_c do not, so a
     call on zero state gives the state a stream's first frame is its own reference with."""
     from giga_tof_cl.layers import TEMPORAL_ARCHITECTURES
     from giga_tof_cl.padding import padded_size
@@ -103,7 +103,8 @@ def stream_state(architecture: str, h: int, w: int) -> list[np.ndarray]:
     h8, w8 = padded_size(h) // 8, padded_size(w) // 8
     state = [np.zeros((1, 64, h8, w8), np.float32), np.zeros((1, 2, 9, h8, w8), np.float32)]
     if architecture in TEMPORAL_ARCHITECTURES:
-        state += [np.zeros((1, 2, h, w), np.float32), np.zeros(1, np.float32)]
+        state += [np.zeros((1, 2, h, w), np.float32), np.zeros((1, 2, h, w), np.float32),
+                  np.zeros(1, np.float32)]
     return state
 
 
@@ -172,8 +173,8 @@ def _runner(peer: str, model: str, onnx_path: str | None, threads: int, device, 
             state.extend(stream_state(architecture, *x.shape[1:]))
             state[:2] = call([x[None], *state])[1:]
         y, *state[:2] = call([x[None], *state])
-        if len(state) > 2:     # giga-tof-st: this output is the next frame's previous output
-            state[2:] = [y, np.ones(1, np.float32)]
+        if len(state) > 2:     # giga-tof-st: the next frame's previous output and frame
+            state[2:] = [y, x[None], np.ones(1, np.float32)]
         return y[0]
     return run, precision
 
@@ -251,7 +252,7 @@ def export_onnx(model: str, path: Path, h: int, w: int, giga: str = "pair") -> s
                 state = stream_state(module.architecture, h, w)
                 module = stream_step(module)
                 args = (x, *(torch.from_numpy(a) for a in state))
-                inputs = ["x", "k_ref", "wc_ref", "ref_out", "gain"][:len(args)]
+                inputs = ["x", "k_ref", "wc_ref", "ref_out", "x_ref", "gain"][:len(args)]
                 outputs = ["y", "k", "wc"]
             else:
                 args, inputs, outputs = (x, x), ["x", "x_ref"], ["y"]
