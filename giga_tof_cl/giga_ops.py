@@ -11,14 +11,12 @@ BLK = `[ceil(C/16)][h+2][w+2][16]` with a zero border, PL = `[C][h][w]`
         weight_t  [64 in][64 out] = project_weight(W) of W stored [out, in], bias [64]
         out       PL [64][h][w]         y = W x + b per pixel (q = Lq e3(t), k = Lk e3(t))
 
-    attention(rt, q, k, k_padded, conf_weight, conf_bias, attn, conf, h, w, self_loop,
-              flow=False)
+    attention(rt, q, k, k_padded, conf_weight, conf_bias, attn, conf, h, w, self_loop)
         q, k        PL [64][h][w]                                        -> [pad, attention]
         k_padded    scratch of attention_scratch_nbytes(h, w), zeroed at allocation
         conf_weight [1, 49] (La), conf_bias [1] (ba)
         attn        PL [49][h][w]   a(m, j), + 1 at j = 24 when self_loop (giga-tof)
-        conf        PL [1][h][w]    sigmoid(La l(m, :) + ba); with flow PL [3][h][w]:
-                    then the motion 8 sum_j a(m, j) off_j (x, y; docs/MODEL.md §8)
+        conf        PL [1][h][w]    sigmoid(La l(m, :) + ba)
 
     reference_graph_softmax(rt, r_blk, wc, h, w)                         -> Launch
         r_blk   BLK, 18 channels (R = conv(lrelu(conv(e3))))
@@ -44,6 +42,7 @@ from __future__ import annotations
 import numpy as np
 
 from giga_tof_cl.errors import InputError
+from giga_tof_cl.modelfile import REGION_MOTION
 from giga_tof_cl.ops import F32, Launch, _launch, blk_nbytes, size_free_grid
 
 KERNEL_FILE = "giga.cl"
@@ -139,9 +138,9 @@ def project(rt, e3_blk, weight_t, bias, out, h: int, w: int, vw: int | None = No
 
 
 def attention(rt, q, k, k_padded, conf_weight, conf_bias, attn, conf, h: int, w: int,
-              self_loop: bool, vw: int | None = None, flow: bool = False) -> list[Launch]:
-    """7x7 windowed attention and its confidence (with flow: and the attention's motion,
-    planes 1, 2 of conf): a zero-bordered copy of k (pad_x), then the attention kernel."""
+              self_loop: bool, vw: int | None = None) -> list[Launch]:
+    """7x7 windowed attention and its confidence: a zero-bordered copy of k (pad_x), then
+    the attention kernel."""
     _check_size(h, w)
     for buf, name in ((q, "q"), (k, "k")):
         _check_buffer(buf, FEATURES * h * w * F32, name)
@@ -149,7 +148,7 @@ def attention(rt, q, k, k_padded, conf_weight, conf_bias, attn, conf, h: int, w:
     _check_buffer(conf_weight, WINDOW * F32, "confidence weight")
     _check_buffer(conf_bias, F32, "confidence bias")
     _check_buffer(attn, WINDOW * h * w * F32, "attention output")
-    _check_buffer(conf, (1 + 2 * flow) * h * w * F32, "confidence output")
+    _check_buffer(conf, h * w * F32, "confidence output")
     vw = _vw(w, vw)
     kw = padded_width(w, K_BORDER, vw)
     return [
@@ -160,9 +159,9 @@ def attention(rt, q, k, k_padded, conf_weight, conf_bias, attn, conf, h: int, w:
         _launch(rt, KERNEL_FILE, "attention",
                 (q, k_padded, conf_weight, conf_bias, attn, conf, *_hw(h, w)),
                 *_vector_geometry(h, w, vw),
-                {"VW": vw, "SELF_LOOP": int(bool(self_loop)), "FLOW": int(bool(flow))},
-                (2 * WINDOW * (FEATURES + 3 + 4 * flow) * h * w,
-                 F32 * (2 * FEATURES + WINDOW + 1 + 2 * flow) * h * w)),
+                {"VW": vw, "SELF_LOOP": int(bool(self_loop))},
+                (2 * WINDOW * (FEATURES + 3) * h * w,
+                 F32 * (2 * FEATURES + WINDOW + 1) * h * w)),
     ]
 
 
@@ -199,4 +198,83 @@ def mapped_graph(rt, attn, wc, pe, qe, mapped, h: int, w: int, form: str,
                 *geometry, {"VW": vw},
                 (2 * 2 * 2 * WINDOW * STENCIL_TAPS * h * w,
                  F32 * (WINDOW + 2 * GRAPH_CHANNELS) * h * w)),
+    ]
+
+
+# ------------------------------------------------------------------------------------------
+# giga-tof-st's region motion (kernels/motion.cl; docs/MODEL.md §8 (2)), on the padded
+# full-resolution frame (H, W multiples of 8), not at H/8:
+#
+#     motion_pool(rt, x, pooled, H, W)                                 -> Launch
+#         x       PL [2][H][W], the padded network-space frame
+#         pooled  [2][H/2 + 2R][W/2 + 2R] (motion_pooled_nbytes): its 2x2 mean, border
+#                 replicated R = REGION_MOTION["radius"] pixels deep
+#     region_motion(rt, cur, ref, costs, motion, H, W)                 -> [costs, softmax]
+#         cur, ref  motion_pool of frames t and t-1
+#         costs     scratch of region_costs_nbytes(H, W)
+#         motion    [2][rh][rw] (region_grid): each region's displacement in pixels, x then y
+#
+# Geometry: motion_pool one work-item per pooled pixel in MOTION_GROUP; region_costs one per
+# (offset, region), offsets along dimension 0 in groups of COST_GROUP (neighbouring offsets
+# read neighbouring pixels); region_softmax one per region. All grids rounded up.
+MOTION_FILE = "motion.cl"
+MOTION_GROUP = (16, 4)
+COST_GROUP = (64, 1)
+REGION_GROUP = (8,)
+
+
+def _motion_defines() -> dict:
+    return {"RADIUS": REGION_MOTION["radius"], "REGION": REGION_MOTION["region"],
+            "POOL": REGION_MOTION["pool"]}
+
+
+def _pooled_size(H: int, W: int) -> tuple[int, int]:
+    pool, r = REGION_MOTION["pool"], REGION_MOTION["radius"]
+    return H // pool + 2 * r, W // pool + 2 * r
+
+
+def region_grid(H: int, W: int) -> tuple[int, int]:
+    """(rh, rw): the regions of a padded H x W frame (edge regions hold what is left)."""
+    pool, region = REGION_MOTION["pool"], REGION_MOTION["region"]
+    return -(-(H // pool) // region), -(-(W // pool) // region)
+
+
+def motion_pooled_nbytes(H: int, W: int) -> int:
+    ph, pw = _pooled_size(H, W)
+    return 2 * ph * pw * F32
+
+
+def region_costs_nbytes(H: int, W: int) -> int:
+    rh, rw = region_grid(H, W)
+    return rh * rw * (2 * REGION_MOTION["radius"] + 1) ** 2 * F32
+
+
+def motion_pool(rt, x, pooled, H: int, W: int) -> Launch:
+    _check_buffer(x, 2 * H * W * F32, "frame")
+    _check_buffer(pooled, motion_pooled_nbytes(H, W), "pooled frame")
+    ph, pw = _pooled_size(H, W)
+    return _launch(rt, MOTION_FILE, "motion_pool", (x, pooled, np.int32(H), np.int32(W)),
+                   *size_free_grid((pw, ph), MOTION_GROUP), _motion_defines(),
+                   (2 * 4 * ph * pw, F32 * 2 * (H * W + ph * pw)))
+
+
+def region_motion(rt, cur, ref, costs, motion, H: int, W: int) -> list[Launch]:
+    for buf, name in ((cur, "pooled frame"), (ref, "pooled previous frame")):
+        _check_buffer(buf, motion_pooled_nbytes(H, W), name)
+    _check_buffer(costs, region_costs_nbytes(H, W), "region costs")
+    rh, rw = region_grid(H, W)
+    regions = rh * rw
+    _check_buffer(motion, 2 * regions * F32, "region motion")
+    offsets = (2 * REGION_MOTION["radius"] + 1) ** 2
+    h2, w2 = H // REGION_MOTION["pool"], W // REGION_MOTION["pool"]
+    defines = _motion_defines()
+    return [
+        _launch(rt, MOTION_FILE, "region_costs",
+                (cur, ref, costs, np.int32(h2), np.int32(w2), np.int32(rw), np.int32(regions)),
+                *size_free_grid((offsets, regions), COST_GROUP), defines,
+                (6 * offsets * h2 * w2, F32 * 4 * offsets * h2 * w2)),
+        _launch(rt, MOTION_FILE, "region_softmax",
+                (costs, motion, np.float32(REGION_MOTION["beta"]), np.int32(regions)),
+                *size_free_grid((regions,), REGION_GROUP), defines,
+                (12 * offsets * regions, F32 * offsets * regions)),
     ]

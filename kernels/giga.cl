@@ -18,8 +18,6 @@
  * Defines:
  *   VW        vector width in pixels (8 or 16; default 8).
  *   SELF_LOOP (attention)  1: a'(m, 24) += 1 (release `giga-tof`); 0: paper form.
- *   FLOW      (attention)  1: also the attention's motion (giga-tof-st, docs/MODEL.md §8),
- *             written as planes 1, 2 of `conf` after the confidence.
  *   W_PLUS_I  (graph_tables) 1: Q_c from W_c with +1 on its centre tap d = 4, the
  *             paper's A (W + I) A^T, eq. (5); 0: release form (P Q_c P^T from a').
  */
@@ -172,16 +170,13 @@ __kernel void pad_x(__global const float *restrict src,
  * outside the image (logit 0 there, no bias); conf(m) = sigmoid(La . l(m, :) + ba)
  * over the 49 pre-softmax logits in order j; a(m, :) = softmax over all 49 logits,
  * outside positions included; SELF_LOOP adds 1 at the centre j = 24.
- * FLOW: flow(m) = 8 sum_j a(m, j) (dx_j, dy_j) of the softmax a (before the self-loop), in
- * full-resolution pixels, x then y, as planes 1 and 2 of conf (plane 0 the confidence),
- * so one x step upsamples all three (the fusion reads plane 0 alone).
  * k comes zero-bordered along x (pad_x, border 3); rows outside are skipped. */
 __kernel void attention(__global const float *restrict q,       /* PL [64][h][w] */
                         __global const float *restrict kpad,    /* [64][h][PADDED_W(w, 3)] */
                         __global const float *restrict la_w,    /* [49] */
                         __global const float *restrict la_b,    /* [1] */
                         __global float *restrict attn,          /* PL [49][h][w] */
-                        __global float *restrict conf,          /* PL [1 + 2 FLOW][h][w] */
+                        __global float *restrict conf,          /* PL [1][h][w] */
                         const int h, const int w)
 {
     const int x0 = get_global_id(0) * VW, y = get_global_id(1);
@@ -224,26 +219,14 @@ _Pragma("unroll")
         total += logit[j];
     }
     const floatv inv_total = 1.0f / total;
-#if FLOW
-    floatv flow_x = 0.0f, flow_y = 0.0f;
-#endif
     for (int j = 0; j < WIN_SIZE; j++) {
         floatv a = logit[j] * inv_total;
-#if FLOW
-        /* the offsets times 8 (exact): H/8 steps in full-resolution pixels */
-        flow_x += a * (float)(8 * (j % WIN_SIDE - WIN_R));
-        flow_y += a * (float)(8 * (j / WIN_SIDE - WIN_R));
-#endif
 #if SELF_LOOP
         if (j == WIN_CENTRE)
             a += 1.0f;
 #endif
         store_row(attn + PL(j, y, x0, h, w), a, n);
     }
-#if FLOW
-    store_row(conf + PL(1, y, x0, h, w), flow_x, n);
-    store_row(conf + PL(2, y, x0, h, w), flow_y, n);
-#endif
 }
 
 /* ---------------------------------------------------------------------------------

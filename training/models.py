@@ -47,8 +47,8 @@ from torch import nn
 
 from giga_tof_cl.layers import TEMPORAL_ARCHITECTURES
 from giga_tof_cl.modelfile import (
-    REGION_MOTION,
     DEFAULT_CONSTANTS,
+    REGION_MOTION,
     check_ablation,
     default_metadata,
     expected_shapes,

@@ -1,0 +1,93 @@
+/* giga-tof-st's region motion (docs/MODEL.md §8 (2)): where frame t-1 holds what frame t
+ * holds, one displacement per region of REGION x REGION pixels at H/2, found by block
+ * matching the two frames' network-space I/Q:
+ *
+ *   motion_pool     the padded frame (PL [2][H][W]) averaged over 2x2 (H/2) into a plane
+ *                   with an edge-replicated border of RADIUS pixels, [2][h2 + 2R][w2 + 2R];
+ *                   a stream keeps the previous frame's (giga_tof_cl.network);
+ *   region_costs    C_k = mean over the region's pixels p of |a(p) - b(p + k)|^2 for every
+ *                   offset k = (dx, dy) in [-R, R]^2 (b at a clamped position: the border);
+ *   region_softmax  the soft-argmin 2 sum_k softmax_k(-(C_k - C_min) / (beta C_min + 1e-20)) k,
+ *                   in full-resolution pixels.
+ *
+ * The sums run in the reference's order (per pixel the I then the Q square, pixels row by
+ * row), so that the costs, which a temperature of 0.02 C_min magnifies, stay close to
+ * torch's. Build constants (-D, giga_tof_cl.giga_ops): RADIUS, REGION, POOL (= 2).
+ * Grids are rounded up (ops.size_free_grid): every kernel checks its ids.
+ */
+
+#define SIDE (2 * RADIUS + 1)
+#define OFFSETS (SIDE * SIDE)
+
+/* Work-item (x, y) of the bordered H/2 plane. */
+__kernel void motion_pool(__global const float *restrict x,        /* PL [2][H][W] */
+                          __global float *restrict pooled,         /* [2][h2 + 2R][w2 + 2R] */
+                          const int H, const int W)
+{
+    const int px = get_global_id(0), py = get_global_id(1);
+    const int h2 = H / POOL, w2 = W / POOL, pw = w2 + 2 * RADIUS, ph = h2 + 2 * RADIUS;
+    if (px >= pw || py >= ph)
+        return;
+    const int sx = clamp(px - RADIUS, 0, w2 - 1), sy = clamp(py - RADIUS, 0, h2 - 1);
+    for (int c = 0; c < 2; ++c) {
+        __global const float *p = x + (c * H + POOL * sy) * W + POOL * sx;
+        float s = 0.0f;
+        for (int dy = 0; dy < POOL; ++dy)
+            for (int dx = 0; dx < POOL; ++dx)
+                s += p[dy * W + dx];
+        pooled[(c * ph + py) * pw + px] = s / (float)(POOL * POOL);
+    }
+}
+
+/* Work-item (k, region): k = SIDE (dy + R) + (dx + R) fastest, so that neighbouring
+ * work-items read neighbouring pixels of b. A region at the image's right or bottom edge
+ * averages the pixels it has. */
+__kernel void region_costs(__global const float *restrict cur,     /* motion_pool of t */
+                           __global const float *restrict ref,     /* motion_pool of t-1 */
+                           __global float *restrict costs,         /* [regions][OFFSETS] */
+                           const int h2, const int w2, const int rw, const int regions)
+{
+    const int k = get_global_id(0), r = get_global_id(1);
+    if (k >= OFFSETS || r >= regions)
+        return;
+    const int dx = k % SIDE - RADIUS, dy = k / SIDE - RADIUS;
+    const int y0 = (r / rw) * REGION, x0 = (r % rw) * REGION;
+    const int y1 = min(y0 + REGION, h2), x1 = min(x0 + REGION, w2);
+    const int pw = w2 + 2 * RADIUS, plane = (h2 + 2 * RADIUS) * pw;
+    float s = 0.0f;
+    for (int y = y0; y < y1; ++y) {
+        __global const float *a = cur + (y + RADIUS) * pw + RADIUS;
+        __global const float *b = ref + (y + RADIUS + dy) * pw + RADIUS + dx;
+        for (int x = x0; x < x1; ++x) {
+            const float d0 = a[x] - b[x], d1 = a[plane + x] - b[plane + x];
+            s += d0 * d0 + d1 * d1;
+        }
+    }
+    costs[r * OFFSETS + k] = s / (float)((y1 - y0) * (x1 - x0));
+}
+
+/* Work-item (region): the soft-argmin of its costs, x into plane 0, y into plane 1. */
+__kernel void region_softmax(__global const float *restrict costs, /* [regions][OFFSETS] */
+                             __global float *restrict motion,      /* [2][regions] */
+                             const float beta, const int regions)
+{
+    const int r = get_global_id(0);
+    if (r >= regions)
+        return;
+    __global const float *c = costs + r * OFFSETS;
+    float best = c[0];
+    for (int k = 1; k < OFFSETS; ++k)
+        best = fmin(best, c[k]);
+    const float scale = beta * best + 1e-20f;
+    float sum = 0.0f;
+    for (int k = 0; k < OFFSETS; ++k)
+        sum += exp(-(c[k] - best) / scale);
+    float mx = 0.0f, my = 0.0f;
+    for (int k = 0; k < OFFSETS; ++k) {
+        const float a = exp(-(c[k] - best) / scale) / sum;
+        mx += a * (float)(POOL * (k % SIDE - RADIUS));
+        my += a * (float)(POOL * (k / SIDE - RADIUS));
+    }
+    motion[r] = mx;
+    motion[regions + r] = my;
+}
