@@ -115,11 +115,13 @@ class Network:
         unpadded = (H, W) == (h, w)
         x0 = self.input if unpadded else pl(2, H, W)
         (h1, w1), (h2, w2), (h3, w3) = sizes[1], sizes[2], sizes[3]
+        # The padded input xb: its 2 channels in one 2-lane block (ops.INPUT_LANES) for
+        # the direct kernel, else (a tuned Winograd e0.0) a 16-lane one.
+        lanes = ops.input_lanes(self.weights["e0.0"])
+        e0a, xb = blk(16, H, W), self._blk(2, H, W, lanes)
         # e0 (full resolution) is never written: e0.1 writes only its pool p0 (nothing
-        # else reads e0), so the padded input (2 channels in one 16-channel block) has
-        # the buffer to itself; e0 names it as e0.1's unused full-resolution output.
-        e0a, xb = blk(16, H, W), blk(16, H, W)
-        e0 = xb
+        # else reads e0), so e0.1's full-resolution output argument is a stand-in, e0a.
+        e0 = e0a
         p0, e1a, e1 = blk(16, h1, w1), blk(32, h1, w1), blk(32, h1, w1)
         p1, e2a, e2 = blk(32, h2, w2), blk(64, h2, w2), blk(64, h2, w2)
         p2, e3a, e3 = blk(64, h3, w3), blk(64, h3, w3), blk(64, h3, w3)
@@ -140,9 +142,9 @@ class Network:
         # pooling fused into e0.1 / e1.1 / e2.1 (layers.Conv.pool); e0 itself is read by
         # nothing else, so e0.1 writes only its pool p0
         encoder = [
-            ops.pad_edge_pl_to_blk(rt, self.input, xb, 2, h, w, H, W),
+            ops.pad_edge_pl_to_blk(rt, self.input, xb, 2, h, w, H, W, lanes=lanes),
             *([] if unpadded else [ops.pad_edge_pl(rt, self.input, x0, 2, h, w, H, W)]),
-            conv("e0.0", xb, None, e0a), conv("e0.1", e0a, None, e0, pooled=p0),
+            conv("e0.0", xb, None, e0a, a_lanes=lanes), conv("e0.1", e0a, None, e0, pooled=p0),
             conv("e1.0", p0, None, e1a), conv("e1.1", e1a, None, e1, pooled=p1),
             conv("e2.0", p1, None, e2a), conv("e2.1", e2a, None, e2, pooled=p2),
             conv("e3.0", p2, None, e3a), conv("e3.1", e3a, None, e3),
@@ -156,9 +158,8 @@ class Network:
         ]
         mu = bias = None
         if heads > 20:                              # mu = sigmoid(up2(mh)), mh at G[20:22]
-            mu, mh, bias = pl(2, H, W), pl(2, H, W), pl(2, H, W)
-            decoder += [ops.resample_y(rt, g_rows, mh, up2_y, 2, h1, W, first=20),
-                        ops.sigmoid_pl(rt, mh, mu, 2 * H * W),
+            mu, bias = pl(2, H, W), pl(2, H, W)
+            decoder += [ops.resample_y(rt, g_rows, mu, up2_y, 2, h1, W, first=20, sigmoid=True),
                         # the GLR's bias: guide channels 9 and 19
                         ops.resample_y(rt, g_rows, bias, up2_y, 2, h1, W, first=9, step=10)]
 
@@ -235,8 +236,8 @@ class Network:
             self._owned.append(getattr(obj, a))
         return obj
 
-    def _blk(self, channels, h, w):
-        buf = ops.alloc_blk(self.rt, channels, h, w)
+    def _blk(self, channels, h, w, lanes=16):
+        buf = ops.alloc_blk(self.rt, channels, h, w, lanes)
         self._owned.append(buf)
         return buf
 
@@ -254,9 +255,10 @@ class Network:
         self._owned.append(buf)
         return buf
 
-    def _conv(self, name, a, b, out, pooled=None):
+    def _conv(self, name, a, b, out, pooled=None, a_lanes=16):
         """The launch of table conv `name` (giga_tof_cl.layers) from a (and the skip b)
-        into out (and its pool into `pooled` for the convs the pool follows)."""
+        into out (and its pool into `pooled` for the convs the pool follows); a in blocks
+        of a_lanes channels."""
         conv = self.convs[name]
         if (pooled is not None) != conv.pool:
             raise ValueError(f"conv {name}: pooled output given {pooled is not None}, "
@@ -264,7 +266,7 @@ class Network:
         h, w = self.H >> conv.level, self.W >> conv.level
         return ops.conv3x3(self.rt, a, b, self.weights[name], out, conv.cin_a, conv.cin_b, h, w,
                            conv.lrelu, label=conv_label(conv), pooled=pooled,
-                           store_full=conv.store_full)
+                           store_full=conv.store_full, a_lanes=a_lanes)
 
     def _scratch(self, nbytes):
         """A zeroed scratch buffer of this network (kernels rewrite only its interior)."""

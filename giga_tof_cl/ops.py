@@ -75,7 +75,7 @@ class BoundChains:
 
 
 # The kernel files whose exponentials go through kernels/common.h's EXP.
-EXP_SOURCES = ("glr.cl", "giga.cl")
+EXP_SOURCES = ("glr.cl", "giga.cl", "resample.cl")
 
 
 def own_exp_pays(rt) -> bool:
@@ -185,7 +185,7 @@ def run_numpy(rt, build, inputs, outputs, scratch=(), zero_outputs=False) -> lis
     try:
         ins = [rt.upload(np.ascontiguousarray(a, np.float32)) for a in inputs]
         bufs += ins
-        outs = [alloc_blk(rt, o.channels, o.h, o.w) if isinstance(o, Blk)
+        outs = [alloc_blk(rt, o.channels, o.h, o.w, o.lanes) if isinstance(o, Blk)
                 else rt.alloc(int(np.prod(o)) * F32, zero=zero_outputs) for o in outputs]
         bufs += outs
         extra = [rt.alloc(n, zero=True) for n in scratch]
@@ -193,8 +193,8 @@ def run_numpy(rt, build, inputs, outputs, scratch=(), zero_outputs=False) -> lis
         launches = build(*ins, *outs, *extra)
         for launch in launches if isinstance(launches, list) else [launches]:
             launch.enqueue(rt.queue)
-        return [from_blk(rt.download(b, (blk_nbytes(o.channels, o.h, o.w) // F32,)),
-                         o.channels, o.h, o.w) if isinstance(o, Blk)
+        return [from_blk(rt.download(b, (blk_nbytes(o.channels, o.h, o.w, o.lanes) // F32,)),
+                         o.channels, o.h, o.w, o.lanes) if isinstance(o, Blk)
                 else rt.download(b, tuple(o)) for b, o in zip(outs, outputs)]
     finally:
         rt.queue.finish()
@@ -205,43 +205,59 @@ def run_numpy(rt, build, inputs, outputs, scratch=(), zero_outputs=False) -> lis
 # ----------------------------------------------------------------------------- buffers
 @dataclass(frozen=True)
 class Blk:
-    """A BLK tensor of `channels` channels at h x w (an output shape of run_numpy)."""
+    """A BLK tensor of `channels` channels at h x w (an output shape of run_numpy), in
+    blocks of `lanes` channels (kernels/common.h BLK_LANES)."""
     channels: int
     h: int
     w: int
+    lanes: int = 16
 
 
-def blocks(channels: int) -> int:
-    return -(-channels // 16)
+# The network input's lanes: its 2 channels in one 2-lane block (BLK_LANES), which
+# pad_edge_pl_to_blk writes and e0.0 (the direct kernel, conv3x3 a_lanes) reads: 1/8 of
+# a 16-lane block's bytes (measured at 320x240: e0.0 0.6-0.7x the time, outputs equal).
+INPUT_LANES = 2
 
 
-def blk_nbytes(channels: int, h: int, w: int) -> int:
-    return (blocks(channels) * (h + 2) * (w + 2) + BLK_SLACK_PIXELS) * 16 * F32
+def input_lanes(weights) -> int:
+    """The lanes of the first conv's input: INPUT_LANES for the direct kernel, else 16 (a
+    Winograd e0.0, which `giga-tof tune` may choose, reads 16-lane blocks)."""
+    return INPUT_LANES if weights.variant == DIRECT else 16
 
 
-def alloc_blk(rt, channels: int, h: int, w: int):
+def blocks(channels: int, lanes: int = 16) -> int:
+    return -(-channels // lanes)
+
+
+def blk_nbytes(channels: int, h: int, w: int, lanes: int = 16) -> int:
+    return (blocks(channels, lanes) * (h + 2) * (w + 2) + BLK_SLACK_PIXELS) * lanes * F32
+
+
+def alloc_blk(rt, channels: int, h: int, w: int, lanes: int = 16):
     """A zeroed BLK tensor (border, padding channels and slack stay zero forever)."""
-    return rt.alloc(blk_nbytes(channels, h, w), zero=True)
+    return rt.alloc(blk_nbytes(channels, h, w, lanes), zero=True)
 
 
 def alloc_pl(rt, channels: int, h: int, w: int, zero: bool = False):
     return rt.alloc(channels * h * w * F32, zero=zero)
 
 
-def to_blk(a: np.ndarray) -> np.ndarray:
+def to_blk(a: np.ndarray, lanes: int = 16) -> np.ndarray:
     """Host-side (C, H, W) -> the flat BLK array (tests, uploads)."""
     c, h, w = a.shape
-    out = np.zeros((blocks(c) * 16, h + 2, w + 2), np.float32)
+    nb = blocks(c, lanes)
+    out = np.zeros((nb * lanes, h + 2, w + 2), np.float32)
     out[:c, 1:h + 1, 1:w + 1] = a
-    flat = out.reshape(blocks(c), 16, h + 2, w + 2).transpose(0, 2, 3, 1).reshape(-1)
-    return np.concatenate([flat, np.zeros(BLK_SLACK_PIXELS * 16, np.float32)])
+    flat = out.reshape(nb, lanes, h + 2, w + 2).transpose(0, 2, 3, 1).reshape(-1)
+    return np.concatenate([flat, np.zeros(BLK_SLACK_PIXELS * lanes, np.float32)])
 
 
-def from_blk(flat: np.ndarray, channels: int, h: int, w: int) -> np.ndarray:
+def from_blk(flat: np.ndarray, channels: int, h: int, w: int, lanes: int = 16) -> np.ndarray:
     """Host-side flat BLK array -> (C, H, W) interior."""
-    nb = blocks(channels)
-    a = flat[:nb * (h + 2) * (w + 2) * 16].reshape(nb, h + 2, w + 2, 16).transpose(0, 3, 1, 2)
-    return np.ascontiguousarray(a.reshape(nb * 16, h + 2, w + 2)[:channels, 1:h + 1, 1:w + 1])
+    nb = blocks(channels, lanes)
+    a = flat[:nb * (h + 2) * (w + 2) * lanes].reshape(nb, h + 2, w + 2, lanes)
+    a = a.transpose(0, 3, 1, 2).reshape(nb * lanes, h + 2, w + 2)
+    return np.ascontiguousarray(a[:channels, 1:h + 1, 1:w + 1])
 
 
 # ----------------------------------------------------------------------------- conv.cl
@@ -383,7 +399,7 @@ class ConvWeights:
 
 def conv3x3(rt, a, b, weights: ConvWeights, out, cin_a: int, cin_b: int, h: int, w: int,
             lrelu: bool, label: str | None = None, group_tiles: int | None = None, pooled=None,
-            store_full: bool = True) -> Launch:
+            store_full: bool = True, a_lanes: int = 16) -> Launch:
     """out = [lrelu](conv3x3(cat(a, b)) + bias), all BLK at h x w. b may be None (cin_b 0).
     With `pooled` (BLK at h/2 x w/2) also its 2x2 average pooling (conv.cl POOL; then out
     is written only if store_full). The kernel is the weights' variant: conv.cl or
@@ -394,9 +410,14 @@ def conv3x3(rt, a, b, weights: ConvWeights, out, cin_a: int, cin_b: int, h: int,
     WM): (ceil(w / WM / TX), h / WM, blocks / NB), each TX WM x WM tiles x 16 NB channels;
     each rounded up to the local size conv_group(group_tiles) (default: the weights' choice
     per device; the explicit choice matters on PoCL). The profiler's FLOPs are the direct
-    conv's for all (Winograd's GFLOP/s are direct-equivalent)."""
+    conv's for all (Winograd's GFLOP/s are direct-equivalent). a_lanes: a's channels a block
+    (BLK_LANES; other than 16 on the direct kernel only, for inputs of at most that many
+    channels)."""
     if cin_a + cin_b != weights.cin:
         raise ValueError(f"conv input channels {cin_a}+{cin_b} != weight's {weights.cin}")
+    if a_lanes != 16 and (weights.variant != DIRECT or cin_a > a_lanes):
+        raise ValueError(f"a {a_lanes}-lane input needs the direct kernel and at most "
+                         f"{a_lanes} channels, got {weights.variant} with {cin_a}")
     nb, xt = weights.nb, weights.xt
     pool = pooled is not None
     side = WINOGRAD_TILE_SIDE.get(weights.variant)
@@ -409,6 +430,8 @@ def conv3x3(rt, a, b, weights: ConvWeights, out, cin_a: int, cin_b: int, h: int,
     groups = blocks(weights.cout) // nb
     defines = {"CIN_A": cin_a, "CIN_B": cin_b, "NB": nb, "TX" if side else "XT": xt,
                "LRELU": int(lrelu), "POOL": int(pool), "STORE_FULL": int(store_full or not pool)}
+    if a_lanes != 16:
+        defines["A_LANES"] = a_lanes
     if side:
         defines["WM"] = side
     flops = 2 * 9 * (cin_a + cin_b) * weights.cout * h * w + (weights.cout * h * w if pool else 0)
@@ -519,24 +542,26 @@ def resample_x(rt, src, rows, table: ResampleTable, channels: int, h: int, w: in
 
 
 def resample_y(rt, rows, dst, table: ResampleTable, channels: int, h: int, w: int,
-               first: int = 0, step: int = 1) -> Launch:
+               first: int = 0, step: int = 1, sigmoid: bool = False) -> Launch:
     """y step: PL rows (., h, w) -> PL (C, table.n_out, w), VW pixels per work-item; output
-    channel c from rows channel first + step c."""
+    channel c from rows channel first + step c; with sigmoid, its logistic."""
     oh, vw = table.n_out, vector_width(w)
     return _launch(rt, "resample.cl", "resample_y",
                    (rows, dst, table.index, table.weight, i32(first), i32(step), i32(h),
                     i32(oh), i32(w)),
                    *size_free_grid((w // vw, oh, channels), TABLE_GROUP),
-                   {"INTERP_TAPS": table.interp_taps, "VW": vw},
-                   work=(2 * table.interp_taps * channels * oh * w, F32 * 2 * channels * oh * w))
+                   {"INTERP_TAPS": table.interp_taps, "VW": vw, "SIGMOID": int(sigmoid)},
+                   work=((2 * table.interp_taps + 4 * sigmoid) * channels * oh * w,
+                         F32 * 2 * channels * oh * w))
 
 
-def pad_edge_pl_to_blk(rt, src, dst, channels, h, w, oh, ow) -> Launch:
+def pad_edge_pl_to_blk(rt, src, dst, channels, h, w, oh, ow, lanes: int = 16) -> Launch:
     """docs/MODEL.md §1 padding of the network input: PL (C, h, w) -> BLK (C, oh, ow) (oh, ow
-    from giga_tof_cl.padding.padded_size), bottom/right edge replication."""
+    from giga_tof_cl.padding.padded_size) in blocks of `lanes` channels, bottom/right edge
+    replication."""
     return _launch(rt, "resample.cl", "pad_edge_pl_to_blk",
                    (src, dst, i32(channels), i32(h), i32(w), i32(oh), i32(ow)),
-                   *size_free_grid((ow, oh), PIXEL_GROUP[:2]),
+                   *size_free_grid((ow, oh), PIXEL_GROUP[:2]), {"LANES": lanes},
                    work=(0, F32 * 2 * channels * oh * ow))
 
 
@@ -584,13 +609,6 @@ def stencil_softmax(rt, logits, kernel, group: int, h: int, w: int, g_rows=None)
     g_args, g_defines = _g_rows_args(g_rows)
     return _glr(rt, "stencil_softmax", (logits, kernel, i32(group), *g_args, i32(h), i32(w)),
                 w, h, 2, (2 * 9 * 4 * h * w, F32 * 2 * 18 * h * w), g_defines)
-
-
-def sigmoid_pl(rt, src, dst, n: int, src_offset: int = 0) -> Launch:
-    """Elementwise logistic of n floats from src[src_offset:] into dst."""
-    vw = vector_width(n)
-    return _launch(rt, "glr.cl", "sigmoid_pl", (src, dst, i32(src_offset), i32(n)),
-                   *size_free_grid((n // vw,), (64,)), {"VW": vw}, (4 * n, F32 * 2 * n))
 
 
 @dataclass(frozen=True)

@@ -51,6 +51,10 @@ inline float lrelu(float x) { return x > 0.0f ? x : LRELU_SLOPE * x; }
 /* Blocked layout for conv activations: [ceil(C/16)][H+2][W+2][16], zero 1-px border. */
 #define BLK(c, y, x, H, W) \
     (((((c) >> 4) * ((H) + 2) + ((y) + 1)) * ((W) + 2) + ((x) + 1)) * 16 + ((c) & 15))
+/* The same with blocks of `lanes` channels: [ceil(C/lanes)][H+2][W+2][lanes] (the network
+ * input's 2 channels in one 2-lane block: the first conv reads 1/8 of the bytes). */
+#define BLK_LANES(c, y, x, H, W, lanes) \
+    (((((c) / (lanes)) * ((H) + 2) + ((y) + 1)) * ((W) + 2) + ((x) + 1)) * (lanes) + ((c) % (lanes)))
 /* Planar layout for everything else: [C][H][W], no padding. */
 #define PL(c, y, x, H, W) ((((c) * (H)) + (y)) * (W) + (x))
 /* 3x3 graph stencil taps, row-major: tap d = 3(dy+1) + (dx+1), dy, dx in -1..1. */

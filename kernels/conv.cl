@@ -13,6 +13,7 @@
  *
  * Compile-time constants (-D):
  *   CIN_A, CIN_B  channels of a and of b (CIN_B = 0: one input)
+ *   A_LANES       channels per block of a (default 16; 2: the network input, BLK_LANES)
  *   NB            16-channel output blocks per work-item
  *   XT            pixels per work-item along x
  *   LRELU         1: LeakyReLU after the bias
@@ -36,13 +37,13 @@
 
 #define CIN (CIN_A + CIN_B)
 
-/* Accumulate one input channel: src points at BLK(ci, y - 1, x0 - 1), wv at its
- * 9 x NB weight vectors. */
-#define ACCUMULATE_CHANNEL(src, wv)                                               \
+/* Accumulate one input channel: src points at BLK(ci, y - 1, x0 - 1) of a layout with
+ * `lanes` channels a block, wv at its 9 x NB weight vectors. */
+#define ACCUMULATE_CHANNEL(src, wv, lanes)                                        \
     {                                                                             \
         _Pragma("unroll")                                                         \
         for (int ky = 0; ky < 3; ++ky) {                                          \
-            __global const float *v = (src) + ky * wp * 16;                       \
+            __global const float *v = (src) + ky * wp * (lanes);                  \
             _Pragma("unroll")                                                     \
             for (int kx = 0; kx < 3; ++kx) {                                      \
                 _Pragma("unroll")                                                 \
@@ -50,11 +51,16 @@
                     const float16 wk = (wv)[(ky * 3 + kx) * NB + nb];             \
                     _Pragma("unroll")                                             \
                     for (int i = 0; i < XT; ++i)                                  \
-                        acc[nb][i] = v[(i + kx) * 16] * wk + acc[nb][i];          \
+                        acc[nb][i] = v[(i + kx) * (lanes)] * wk + acc[nb][i];     \
                 }                                                                 \
             }                                                                     \
         }                                                                         \
     }
+
+/* A_LANES: channels per block of input a (16, or 2 for the network input: BLK_LANES) */
+#ifndef A_LANES
+#define A_LANES 16
+#endif
 
 #ifndef POOL
 #define POOL 0
@@ -98,15 +104,16 @@ __kernel void conv3x3(__global const float *restrict a,      /* BLK, CIN_A chann
     /* padded row y (= image row y - 1), padded column x0 (= image column x0 - 1) */
     const int window = (y * wp + x0) * 16;
     for (int ci = 0; ci < CIN_A; ++ci) {
-        __global const float *src = a + (ci >> 4) * plane + window + (ci & 15);
+        __global const float *src = a + (ci / A_LANES) * (plane / 16 * A_LANES)
+                                    + window / 16 * A_LANES + ci % A_LANES;
         __global const float16 *wv = wg + ci * 9 * NB;
-        ACCUMULATE_CHANNEL(src, wv)
+        ACCUMULATE_CHANNEL(src, wv, A_LANES)
     }
 #if CIN_B > 0
     for (int ci = 0; ci < CIN_B; ++ci) {
         __global const float *src = b + (ci >> 4) * plane + window + (ci & 15);
         __global const float16 *wv = wg + (CIN_A + ci) * 9 * NB;
-        ACCUMULATE_CHANNEL(src, wv)
+        ACCUMULATE_CHANNEL(src, wv, 16)
     }
 #endif
 

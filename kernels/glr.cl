@@ -133,17 +133,6 @@ __kernel void stencil_softmax(__global const float *restrict logits,
         V_OUT(stencil + (c * TAPS + d) * hw + p) = k[d];
 }
 
-/* Elementwise logistic over n floats from in + offset: mu = sigmoid(up2(mh)) (docs/MODEL.md §2).
- * Work-item i handles floats VW i .. VW i + VW - 1 (n a multiple of VW). */
-__kernel void sigmoid_pl(__global const float *restrict in, __global float *restrict out,
-                         const int offset, const int n)
-{
-    const int i = get_global_id(0) * VW;
-    if (i >= n)
-        return;
-    V_OUT(out + i) = sigmoid_v(V(in + offset + i));
-}
-
 /* sum_d k[d](p) f(p + off_d) for the VW pixels at (py, px..px+VW-1), f = 0 outside the
  * image; row y of f is at f_rows + (y - row0) W (a whole plane: row0 = 0; a band's row
  * buffer: row0 = its first row). k: tap planes [9][H][W] at the pixel (hw apart). */

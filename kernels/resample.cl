@@ -37,9 +37,13 @@ __kernel void upsample_blk(__global const float16 *restrict in, __global float16
 }
 
 /* docs/MODEL.md §1 padding: PL (C, h, w) -> BLK (C, H, W), H >= h and W >= w the network size
- * (giga_tof_cl.padding), extended at the bottom and right by edge replication.
+ * (giga_tof_cl.padding), extended at the bottom and right by edge replication; blocks of
+ * LANES (-D, default 16) channels (BLK_LANES).
  * Work-item (x, y) writes all C channels of its pixel: they share a cache line in BLK
  * (one work-item per channel wrote each line C times, far apart: 5x slower for C = 2). */
+#ifndef LANES
+#define LANES 16
+#endif
 __kernel void pad_edge_pl_to_blk(__global const float *restrict in, __global float *restrict out,
                                  const int C, const int h, const int w, const int H, const int W)
 {
@@ -48,7 +52,7 @@ __kernel void pad_edge_pl_to_blk(__global const float *restrict in, __global flo
         return;
     const int sy = y < h ? y : h - 1, sx = x < w ? x : w - 1;
     for (int c = 0; c < C; ++c)
-        out[BLK(c, y, x, H, W)] = in[PL(c, sy, sx, h, w)];
+        out[BLK_LANES(c, y, x, H, W, LANES)] = in[PL(c, sy, sx, h, w)];
 }
 
 /* The same padding for planar tensors: PL (C, h, w) -> PL (C, H, W). */
@@ -155,7 +159,11 @@ typedef float floatv;
 #endif
 #ifdef VW
 /* Output channel c reads rows channel first + step c (e.g. the guide's two bias
- * channels 9 and 19: first 9, step 10). */
+ * channels 9 and 19: first 9, step 10). SIGMOID (-D) 1: the logistic of the result
+ * (mu = sigmoid(up2(mh)), docs/MODEL.md §2), as glr.cl's sigmoid_v. */
+#ifndef SIGMOID
+#define SIGMOID 0
+#endif
 __kernel void resample_y(__global const float *restrict rows,       /* PL (., h, W) */
                          __global float *restrict out,              /* PL (C, H, W) */
                          __global const int *restrict index,        /* [H][INTERP_TAPS] */
@@ -173,6 +181,9 @@ __kernel void resample_y(__global const float *restrict rows,       /* PL (., h,
     _Pragma("unroll")
     for (int t = 1; t < INTERP_TAPS; ++t)
         s += in_weights[t] * *(__global const floatv *)(src + in_rows[t] * W);
+#if SIGMOID
+    s = 1.0f / (1.0f + EXP(-s));
+#endif
     *(__global floatv *)(out + PL(c, Y, X, H, W)) = s;
 }
 #endif

@@ -153,10 +153,12 @@ def test_stencil_softmax_reference_graph(rt):
 
 
 @pytest.mark.opencl_portable
-def test_sigmoid_scalar_width(rt):
-    """70 floats: not a multiple of 8, the scalar (VW = 1) form."""
-    assert_passes(validation.named("sigmoid_pl").run(
-        rt, (normal(np.random.default_rng(13), 2, 5, 7, scale=4.0),)))
+def test_resample_sigmoid_scalar_width(rt):
+    """mu's y step with its logistic at a width of 7: not a multiple of 8, the scalar
+    (VW = 1) form."""
+    heads = normal(np.random.default_rng(13), 22, 3, 7, scale=4.0)
+    assert_passes(validation.named("resample_y up2 + sigmoid (channels 20, 21)").run(
+        rt, (heads, validation._up_along(heads, 2, "x"))))
 
 
 def glr_inputs(h, w, seed):

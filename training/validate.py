@@ -204,10 +204,10 @@ def _rows(table, hr):
 # ----------------------------------------------------------------------------- engine forms
 # Numpy in, numpy out through the engine's launches (ops.run_numpy): what the table and
 # the tests run. Sizes come from the arrays.
-def pad_edge_pl_to_blk(rt, x, H, W):
+def pad_edge_pl_to_blk(rt, x, H, W, lanes=16):
     c, h, w = x.shape
-    return ops.run_numpy(rt, lambda s, d: ops.pad_edge_pl_to_blk(rt, s, d, c, h, w, H, W),
-                         [x], [ops.Blk(c, H, W)])[0]
+    return ops.run_numpy(rt, lambda s, d: ops.pad_edge_pl_to_blk(rt, s, d, c, h, w, H, W, lanes),
+                         [x], [ops.Blk(c, H, W, lanes)])[0]
 
 
 def pad_edge_pl(rt, x, H, W):
@@ -223,23 +223,26 @@ def crop_pl(rt, x, h, w):
 
 
 def conv3x3_blk(rt, a, b, weight, bias, lrelu, pool=False, store_full=True, label=None,
-                tile=None):
+                tile=None, input_lanes=False):
     """The conv's BLK outputs as flat arrays, border, padding channels and slack included:
-    [out] or [out, its 2x2 average pool]."""
+    [out] or [out, its 2x2 average pool]. input_lanes: `a` in the lanes the engine gives the
+    network input (ops.input_lanes)."""
     cin_a, h, w = a.shape
     cin_b = 0 if b is None else b.shape[0]
     cout = weight.shape[0]
     # the height too: the engine's choice of kernel (direct or Winograd) depends on the size
     cw = ops.ConvWeights(rt, weight, bias, w, tile=tile, even=pool, height=h)
+    lanes = ops.input_lanes(cw) if input_lanes else 16
     outs = [(ops.blk_nbytes(cout, h, w) // ops.F32,)] + (
         [(ops.blk_nbytes(cout, h // 2, w // 2) // ops.F32,)] if pool else [])
-    inputs = [ops.to_blk(a)] + ([] if b is None else [ops.to_blk(b)])
+    inputs = [ops.to_blk(a, lanes)] + ([] if b is None else [ops.to_blk(b)])
     try:
         return ops.run_numpy(
             rt, lambda *bufs: ops.conv3x3(
                 rt, bufs[0], bufs[1] if b is not None else None, cw, bufs[len(inputs)],
                 cin_a, cin_b, h, w, lrelu, label=label,
-                pooled=bufs[len(inputs) + 1] if pool else None, store_full=store_full),
+                pooled=bufs[len(inputs) + 1] if pool else None, store_full=store_full,
+                a_lanes=lanes),
             inputs, outs, zero_outputs=True)
     finally:
         rt.free(cw.weight)
@@ -247,10 +250,11 @@ def conv3x3_blk(rt, a, b, weight, bias, lrelu, pool=False, store_full=True, labe
 
 
 def conv3x3(rt, a, b, weight, bias, lrelu, pool=False, store_full=True, label=None,
-            tile=None):
+            tile=None, input_lanes=False):
     """out = [lrelu](conv3x3(cat(a, b)) + bias) (b may be None) as (C, h, w); with pool:
     (its 2x2 average pool, out), (pool,) without store_full."""
-    flats = conv3x3_blk(rt, a, b, weight, bias, lrelu, pool, store_full, label, tile)
+    flats = conv3x3_blk(rt, a, b, weight, bias, lrelu, pool, store_full, label, tile,
+                        input_lanes)
     cout, (h, w) = weight.shape[0], a.shape[1:]
     out = ops.from_blk(flats[0], cout, h, w)
     if not pool:
@@ -274,14 +278,15 @@ def resample_x(rt, a, factor, src_blk=False):
             [ops.to_blk(a) if src_blk else a], [(c, h, factor * w)])[0]
 
 
-def resample_y(rt, rows, factor, channels=None, first=0, step=1):
+def resample_y(rt, rows, factor, channels=None, first=0, step=1, sigmoid=False):
     """The y step of up`factor` of rows (., h, W): output channel c from rows channel
-    first + step c -> (channels, factor h, W)."""
+    first + step c -> (channels, factor h, W); with sigmoid, its logistic."""
     _, h, w = rows.shape
     c = rows.shape[0] if channels is None else channels
     with _tables(rt, (h, factor)) as (table,):
         return ops.run_numpy(
-            rt, lambda s, d: ops.resample_y(rt, s, d, table, c, h, w, first=first, step=step),
+            rt, lambda s, d: ops.resample_y(rt, s, d, table, c, h, w, first=first, step=step,
+                                            sigmoid=sigmoid),
             [rows], [(c, factor * h, w)])[0]
 
 
@@ -294,10 +299,6 @@ def stencil_softmax(rt, logits, group, up=None):
         return ops.run_numpy(
             rt, lambda s, d: ops.stencil_softmax(rt, s, d, group, h, w, g_rows=_rows(table, hr)),
             [logits], [(2, 9, h, w)])[0]
-
-
-def sigmoid_pl(rt, x):
-    return ops.run_numpy(rt, lambda s, d: ops.sigmoid_pl(rt, s, d, x.size), [x], [x.shape])[0]
 
 
 def glr_release(rt, x0, mu, kernel, bias, fused, iterations=GLR_ITERATIONS, anchor=MU_ANCHOR,
@@ -533,6 +534,9 @@ RESAMPLE_CHECKS = [
     # padding rule and crop back (docs/MODEL.md §1)
     KernelCheck("pad_edge_pl_to_blk", _pad_inputs, pad_edge_pl_to_blk,
                 lambda x, H, W: ref.pad_input(_t(x))[0][0]),
+    KernelCheck("pad_edge_pl_to_blk (input lanes)", _pad_inputs,
+                lambda rt, x, H, W: pad_edge_pl_to_blk(rt, x, H, W, ops.INPUT_LANES),
+                lambda x, H, W: ref.pad_input(_t(x))[0][0]),
     KernelCheck("pad_edge_pl", _pad_inputs, pad_edge_pl,
                 lambda x, H, W: ref.pad_input(_t(x))[0][0]),
     KernelCheck("crop_pl",
@@ -552,13 +556,13 @@ RESAMPLE_CHECKS = [
                 lambda rng, s: (normal(rng, 22, *s.level(1), scale=2.0),),
                 lambda rt, heads: resample_x(rt, heads, 2, src_blk=True),
                 lambda heads: _up_along(heads, 2, "x")),
-    *[KernelCheck(f"resample_y up2 (channels {first}, {first + step})",
-                  _heads_and_rows,
-                  lambda rt, heads, rows, first=first, step=step: resample_y(
-                      rt, rows, 2, channels=2, first=first, step=step),
-                  lambda heads, rows, first=first, step=step:
-                      ref.up2(_t(heads))[0, [first, first + step]])
-      for first, step in ((20, 1), (9, 10))],           # mu logits; the GLR bias (9, 19)
+    KernelCheck("resample_y up2 (channels 9, 19)", _heads_and_rows,    # the GLR bias
+                lambda rt, heads, rows: resample_y(rt, rows, 2, channels=2, first=9, step=10),
+                lambda heads, rows: ref.up2(_t(heads))[0, [9, 19]]),
+    KernelCheck("resample_y up2 + sigmoid (channels 20, 21)", _heads_and_rows,   # mu
+                lambda rt, heads, rows: resample_y(rt, rows, 2, channels=2, first=20,
+                                                   sigmoid=True),
+                lambda heads, rows: torch.sigmoid(ref.up2(_t(heads))[0, [20, 21]])),
     KernelCheck("resample_y up8",
                 _mapped_and_rows,
                 lambda rt, mapped, rows: resample_y(rt, rows, 8),
@@ -592,6 +596,7 @@ def _engine_conv_layers() -> list:
 
 
 CONV_LAYERS = _engine_conv_layers()
+FIRST_CONV = "e0.0"     # reads the padded network input
 
 
 def _conv_checks() -> list:
@@ -607,6 +612,12 @@ def _conv_checks() -> list:
             label, _conv_inputs(conv),
             lambda rt, *a, name=f"conv3x3 {conv.name}": conv3x3(rt, *a, label=name),
             torch_conv3x3))
+        if conv.name == FIRST_CONV:     # the network input's lanes (ops.input_lanes)
+            checks.append(KernelCheck(
+                f"{label} (input lanes)", _conv_inputs(conv),
+                lambda rt, *a, name=f"conv3x3 {conv.name}": conv3x3(rt, *a, label=name,
+                                                                    input_lanes=True),
+                torch_conv3x3))
         if conv.pool:
             flags = {"pool": True, "store_full": conv.store_full, "label": conv_label(conv)}
             checks.append(KernelCheck(
@@ -701,8 +712,6 @@ GLR_CHECKS = [
                 lambda rng, s: (normal(rng, 20, *s.level(0), scale=2.0),),
                 lambda rt, G: stencil_softmax(rt, G, 10),
                 lambda G: _taps(G)[0].softmax(dim=2)[0]),
-    KernelCheck("sigmoid_pl", lambda rng, s: (normal(rng, 2, *s.level(0), scale=2.0),),
-                sigmoid_pl, lambda x: torch.sigmoid(_t(x))[0]),
     # glrun / giga-tof GLR: 5 launches (GPU path) and glr_fused (CPU path)
     KernelCheck("glr_iteration x5 + bias", _glr_inputs_at,
                 lambda rt, *a: glr_release(rt, *a, fused=False),
