@@ -460,6 +460,10 @@ def conv_group(group_tiles: int) -> tuple[int, int, int]:
 # steps, each XR or VW outputs wide (measured at 320x240: as fast as a whole row a group,
 # 8 x 8 was 17 % slower).
 PIXEL_GROUP = (32, 8, 1)
+# pad_edge_pl_to_blk: PAD_XT pixels a work-item (resample.cl), 8 x 4 work-items a group
+# (measured at 320x240: the 2-lane input in 0.05 ms against 0.15-0.2 a pixel a work-item;
+# groups of 8 x 4 to 40 x 1 within noise)
+PAD_XT, PAD_GROUP = 8, (8, 4)
 TABLE_GROUP = (8, 1, 1)
 
 
@@ -561,7 +565,7 @@ def pad_edge_pl_to_blk(rt, src, dst, channels, h, w, oh, ow, lanes: int = 16) ->
     replication."""
     return _launch(rt, "resample.cl", "pad_edge_pl_to_blk",
                    (src, dst, i32(channels), i32(h), i32(w), i32(oh), i32(ow)),
-                   *size_free_grid((ow, oh), PIXEL_GROUP[:2]), {"LANES": lanes},
+                   *size_free_grid((-(-ow // PAD_XT), oh), PAD_GROUP), {"LANES": lanes},
                    work=(0, F32 * 2 * channels * oh * ow))
 
 

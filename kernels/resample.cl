@@ -39,20 +39,38 @@ __kernel void upsample_blk(__global const float16 *restrict in, __global float16
 /* docs/MODEL.md §1 padding: PL (C, h, w) -> BLK (C, H, W), H >= h and W >= w the network size
  * (giga_tof_cl.padding), extended at the bottom and right by edge replication; blocks of
  * LANES (-D, default 16) channels (BLK_LANES).
- * Work-item (x, y) writes all C channels of its pixel: they share a cache line in BLK
- * (one work-item per channel wrote each line C times, far apart: 5x slower for C = 2). */
+ * Work-item (x / PAD_XT, y) writes all C channels of PAD_XT pixels: they share cache lines
+ * in BLK (one work-item per channel wrote each line C times, far apart: 5x slower for
+ * C = 2). The network input (C = 2 in one 2-lane block) away from the replicated edge is
+ * two row vectors interleaved into one float16 store. */
 #ifndef LANES
 #define LANES 16
 #endif
+#define PAD_XT 8
+typedef float8 float8_u __attribute__((aligned(4)));
+typedef float16 float16_u __attribute__((aligned(4)));
 __kernel void pad_edge_pl_to_blk(__global const float *restrict in, __global float *restrict out,
                                  const int C, const int h, const int w, const int H, const int W)
 {
-    const int x = get_global_id(0), y = get_global_id(1);
-    if (x >= W || y >= H)
+    const int x0 = get_global_id(0) * PAD_XT, y = get_global_id(1);
+    if (x0 >= W || y >= H)
         return;
-    const int sy = y < h ? y : h - 1, sx = x < w ? x : w - 1;
-    for (int c = 0; c < C; ++c)
-        out[BLK_LANES(c, y, x, H, W, LANES)] = in[PL(c, sy, sx, h, w)];
+    const int sy = y < h ? y : h - 1;
+#if LANES == 2
+    if (C == 2 && x0 + PAD_XT <= w && x0 + PAD_XT <= W) {
+        float16 v;
+        v.even = *(__global const float8_u *)(in + PL(0, sy, x0, h, w));
+        v.odd = *(__global const float8_u *)(in + PL(1, sy, x0, h, w));
+        *(__global float16_u *)(out + BLK_LANES(0, y, x0, H, W, 2)) = v;
+        return;
+    }
+#endif
+    const int x1 = x0 + PAD_XT < W ? x0 + PAD_XT : W;
+    for (int x = x0; x < x1; ++x) {
+        const int sx = x < w ? x : w - 1;
+        for (int c = 0; c < C; ++c)
+            out[BLK_LANES(c, y, x, H, W, LANES)] = in[PL(c, sy, sx, h, w)];
+    }
 }
 
 /* The same padding for planar tensors: PL (C, h, w) -> PL (C, H, W). */
