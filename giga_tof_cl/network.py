@@ -16,8 +16,10 @@ recomputed one: the same kernels run on the same inputs (`run_pair` recomputes, 
 compare).
 
 giga-tof-st (docs/MODEL.md §8) also keeps, per stream, the previous frame's delivered output,
-padded to the network size: each frame ends by padding its cropped output into the slot,
-and a later frame warps it (temporal_inputs) into its GLR. The first frame of a stream
+padded to the network size, and its input's H/2 mean (motion_pool): each frame ends by
+saving both into the slots, and a later frame matches its own input's mean against the
+saved one (region_motion) and warps the saved output by that motion (temporal_inputs) into
+its GLR. The first frame of a stream
 has no temporal term: it runs giga-tof's GLR.
 """
 from __future__ import annotations
@@ -27,7 +29,7 @@ import numpy as np
 from giga_tof_cl import giga_ops, ops
 from giga_tof_cl.errors import InputError, ModelFileError
 from giga_tof_cl.layers import GIGA_ARCHITECTURES, TEMPORAL_ARCHITECTURES, engine_convs, head_parts
-from giga_tof_cl.modelfile import DEFAULT_CONSTANTS, check_tensors
+from giga_tof_cl.modelfile import DEFAULT_CONSTANTS, REGION_MOTION, check_tensors
 from giga_tof_cl.padding import padded_size
 
 F32 = 4
@@ -163,6 +165,14 @@ class Network:
                         # the GLR's bias: guide channels 9 and 19
                         ops.resample_y(rt, g_rows, bias, up2_y, 2, h1, W, first=9, step=10)]
 
+        if self.temporal:
+            # giga-tof-st's motion (docs/MODEL.md §8 (2)): every frame's H/2 mean, kept by
+            # its stream (_stream) for the next frame's region matching
+            self.pooled = self._scratch(giga_ops.motion_pooled_nbytes(H, W))
+            self.region_costs = self._scratch(giga_ops.region_costs_nbytes(H, W))
+            self.regions = giga_ops.region_grid(H, W)
+            self.region_motion = pl(2, *self.regions)
+            encoder.append(giga_ops.motion_pool(rt, x0, self.pooled, H, W))
         self.encoder = encoder
         self.reference = []          # this frame's own k and W_c (next frame's reference)
         self.fusion_inputs = []      # attention + mapped graph at H/8, up8 to full size
@@ -295,20 +305,18 @@ class Network:
         self.project_q = giga_ops.project(rt, e3, lq_w, lq_b, q, h3, w3)
         self.q = q
         self.attn = self._pl(giga_ops.WINDOW, h3, w3)
-        # the confidence; giga-tof-st: and the attention's motion (flow x, y) after it
-        conf_planes = 3 if self.temporal else 1
-        self.conf = self._pl(conf_planes, h3, w3)
+        self.conf = self._pl(1, h3, w3)
         self.mapped = self._pl(18, h3, w3)
-        # up8 of conf (and flow) and mapped: the x step here, the y step inside the fusion
-        # (and temporal) kernels (ops.fuse_release / fuse_paper / temporal_inputs rows=...),
-        # so the 19 (21) full-resolution planes are never written (ops.up_matrix: the
-        # composed three up2 steps).
+        # up8 of conf and mapped: the x step here, the y step inside the fusion (and
+        # temporal) kernels (ops.fuse_release / fuse_paper / temporal_inputs rows=...), so
+        # the 19 full-resolution planes are never written (ops.up_matrix: the composed
+        # three up2 steps).
         W = self.W
-        self.conf_rows, self.mapped_rows = self._pl(conf_planes, h3, W), self._pl(18, h3, W)
+        self.conf_rows, self.mapped_rows = self._pl(1, h3, W), self._pl(18, h3, W)
         up8_x = self._table(ops.up_matrix(w3, 8))
         self.up8_rows = (self._table(ops.up_matrix(h3, 8)), h3)
         self.upsample_graph = [
-            ops.resample_x(rt, self.conf, self.conf_rows, up8_x, conf_planes, h3, w3),
+            ops.resample_x(rt, self.conf, self.conf_rows, up8_x, 1, h3, w3),
             ops.resample_x(rt, self.mapped, self.mapped_rows, up8_x, 18, h3, w3)]
 
     def _fusion(self, k_ref, wc_ref) -> list:
@@ -319,8 +327,7 @@ class Network:
         return [
             self.project_q,
             *giga_ops.attention(rt, self.q, k_ref, self.k_padded, self.conf_w, self.conf_b,
-                                self.attn, self.conf, h3, w3, self_loop=form == "giga-tof",
-                                flow=self.temporal),
+                                self.attn, self.conf, h3, w3, self_loop=form == "giga-tof"),
             *giga_ops.mapped_graph(rt, self.attn, wc_ref, self.pe, self.qe, self.mapped,
                                    h3, w3, form),
             *self.upsample_graph,
@@ -341,10 +348,14 @@ class Network:
                 "ref": self.encoder + self.reference + save,
             }
             if self.temporal:
-                # the delivered (cropped) output, padded like the input (docs/MODEL.md §8)
+                # the delivered (cropped) output, padded like the input, and the input's H/2
+                # mean (docs/MODEL.md §8)
                 s["v"] = self._pl(2, self.H, self.W)
+                nbytes = giga_ops.motion_pooled_nbytes(self.H, self.W)
+                s["pooled"] = self._scratch(nbytes)
                 save = save + [ops.pad_edge_pl(self.rt, self.output, s["v"], 2, self.h,
-                                               self.w, self.H, self.W)]
+                                               self.w, self.H, self.W),
+                               ops.Copy(self.rt, self.pooled, s["pooled"], nbytes)]
             s["save"] = save
         return s
 
@@ -359,11 +370,17 @@ class Network:
             if temporal:
                 term = self.temporal_term
                 g_rows, g_up, tg_first, bias = self.temporal_rows
-                warp = ops.temporal_inputs(self.rt, s["v"], self.conf_rows, g_rows, bias,
-                                           term.target, term.tau, self.H, self.W, tg_first,
-                                           rows=self.up8_rows, g_rows=g_up)
-                # the graph fusion first, then the target and tau, then the temporal GLR
-                glr = [self.glr_temporal[0], warp, *self.glr_temporal[1:]]
+                cell = REGION_MOTION["pool"] * REGION_MOTION["region"]
+                warp = [*giga_ops.region_motion(self.rt, self.pooled, s["pooled"],
+                                                self.region_costs, self.region_motion,
+                                                self.H, self.W),
+                        ops.temporal_inputs(self.rt, s["v"], self.conf_rows, self.region_motion,
+                                            g_rows, bias, term.target, term.tau, self.H, self.W,
+                                            tg_first, self.regions, cell, rows=self.up8_rows,
+                                            g_rows=g_up)]
+                # the graph fusion first, then the motion, the target and tau, then the
+                # temporal GLR
+                glr = [self.glr_temporal[0], *warp, *self.glr_temporal[1:]]
             s["chains"][key] = (self.encoder + self.reference + self._fusion(k, wc)
                                 + self.decoder + glr + s["save"])
         return s["chains"][key]

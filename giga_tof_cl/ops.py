@@ -712,19 +712,21 @@ def fuse_release(rt, G, conf, mapped, kernel, h, w, rows=None, g_rows=None) -> L
                 w, h, 2, (2 * 9 * 8 * h * w, F32 * 2 * 28 * h * w), {**defines, **g_defines})
 
 
-def temporal_inputs(rt, v, conf, G, bias, target, tau, h, w, tg_first: int, rows=None,
-                    g_rows=None) -> Launch:
+def temporal_inputs(rt, v, conf, motion, G, bias, target, tau, h, w, tg_first: int,
+                    regions: tuple, cell: int, rows=None, g_rows=None) -> Launch:
     """giga-tof-st (docs/MODEL.md §8): the GLR's temporal target [2] = the previous output v
-    [2][h][w] sampled at p + up8(flow), minus bias [2][h][w], and its weight tau [2] =
-    up8(conf) sigmoid(up2(tg)), from conf = [conf, flow x, flow y] (3 planes, or their
-    x-resampled rows, `rows`) and the guide-head tensor G whose channels tg_first,
+    [2][h][w] sampled at p + F(p), minus bias [2][h][w], and its weight tau [2] =
+    up8(conf) sigmoid(up2(tg)), from conf (1 plane, or its x-resampled rows, `rows`), the
+    region motion [2][rh][rw] (regions = (rh, rw), centres `cell` pixels apart; F its
+    bilinear interpolation) and the guide-head tensor G whose channels tg_first,
     tg_first + 1 are tg (`g_rows` as in _up_rows_args). Per VW pixels, both components."""
     table_args, defines = _up_rows_args(rows)
     g_args, g_defines = _g_rows_args(g_rows)
+    rh, rw = regions
     return _glr(rt, "temporal_inputs",
-                (v, conf, G, bias, target, tau, i32(tg_first), *table_args, *g_args, i32(h),
-                 i32(w)),
-                w, h, None, (2 * (6 + 4 + 12) * h * w, F32 * 2 * 11 * h * w),
+                (v, conf, motion, G, bias, target, tau, i32(tg_first), i32(rh), i32(rw),
+                 f32(cell), *table_args, *g_args, i32(h), i32(w)),
+                w, h, None, (2 * (6 + 4 + 18) * h * w, F32 * 2 * 10 * h * w),
                 {**defines, **g_defines})
 
 

@@ -339,20 +339,25 @@ __kernel void fuse_release(__global const float *restrict G,        /* [20][H][W
  *     tau_c = up8(conf) sigmoid(up2(tg)[c]),  tg = channels tg_first, tg_first + 1 of G,
  *     t_c = r_c - bias_c, the GLR's temporal target (v carries its frame's bias, the GLR
  *     state gets it only at the end), with
- *     r_c(p) = v_c bilinear at p + F(p), F = up8(flow): planes 1 (x) and 2 (y) of `conf`,
+ *     r_c(p) = v_c bilinear at p + F(p), F the region motion M [2][rh][rw]
+ *     (kernels/motion.cl) bilinear between region centres `cell` pixels apart, each
+ *     coordinate clamped to the centres: u = clamp((px + 0.5) / cell - 0.5, 0, rw - 1),
+ *     i0 = floor(u), i1 = min(i0 + 1, rw - 1) (likewise v), the y step first;
  * the sample point clamped into [0, W-1] x [0, H-1] (border replicate; torch grid_sample
  * with align_corners=True and padding "border"): x = clamp(px + Fx), x0 = floor(x),
  * lx = x - x0, x1 = min(x0 + 1, W - 1) (likewise y), and
  *     r = (1 - ly) ((1 - lx) v[y0, x0] + lx v[y0, x1]) + ly ((1 - lx) v[y1, x0] + lx v[y1, x1]).
- * The four corners are gathered lane by lane (GATHER: a pixel's neighbours are anywhere); the
+ * The corners are gathered lane by lane (GATHER: a pixel's neighbours are anywhere); the
  * rest runs on the vector. Work-item (x / VW, y). */
 __kernel void temporal_inputs(__global const float *restrict v,        /* [2][H][W] */
-                              __global const float *restrict conf,     /* [3][H][W]: up8 of conf, Fx, Fy */
+                              __global const float *restrict conf,     /* [1][H][W]: up8 of conf */
+                              __global const float *restrict motion,   /* [2][rh][rw] */
                               __global const float *restrict G,        /* [.][H][W]: up2 of the heads */
                               __global const float *restrict bias,     /* [2][H][W] */
                               __global float *restrict t,              /* [2][H][W] */
                               __global float *restrict tau,            /* [2][H][W] */
-                              const int tg_first, UP_TABLE_ARGS, G_TABLE_ARGS,
+                              const int tg_first, const int rh, const int rw,
+                              const float cell, UP_TABLE_ARGS, G_TABLE_ARGS,
                               const int H, const int W)
 {
     const int x = get_global_id(0) * VW, y = get_global_id(1);
@@ -363,7 +368,25 @@ __kernel void temporal_inputs(__global const float *restrict v,        /* [2][H]
     V_OUT(tau + p) = cf * sigmoid_v(G_IN(G, tg_first));
     V_OUT(tau + hw + p) = cf * sigmoid_v(G_IN(G, tg_first + 1));
 
-    floatv sx = ((float)x + LANE_X) + UP_IN(conf, 1), sy = (float)y + UP_IN(conf, 2);
+    /* F at the VW pixels: one row of region centres (scalar), a column pair per lane */
+    float u = ((float)y + 0.5f) / cell - 0.5f;
+    u = u < 0.0f ? 0.0f : (u > (float)(rh - 1) ? (float)(rh - 1) : u);
+    const int j0 = (int)u, j1 = j0 < rh - 1 ? j0 + 1 : j0;
+    const float my = u - (float)j0;
+    floatv ux = (((float)x + LANE_X) + 0.5f) / cell - 0.5f;
+    ux = ux < 0.0f ? 0.0f : (ux > (float)(rw - 1) ? (float)(rw - 1) : ux);
+    const floatv fi0 = convert_floatv(convert_intv(ux));
+    const floatv mx = ux - fi0;
+    const intv i0 = convert_intv(fi0), i1 = convert_intv(fi0 < (float)(rw - 1) ? fi0 + 1.0f : fi0);
+    floatv flow[2];
+    for (int c = 0; c < 2; ++c) {
+        __global const float *row0 = motion + (c * rh + j0) * rw, *row1 = motion + (c * rh + j1) * rw;
+        const floatv left = GATHER(row0, i0) * (1.0f - my) + GATHER(row1, i0) * my;
+        const floatv right = GATHER(row0, i1) * (1.0f - my) + GATHER(row1, i1) * my;
+        flow[c] = left * (1.0f - mx) + right * mx;
+    }
+
+    floatv sx = ((float)x + LANE_X) + flow[0], sy = (float)y + flow[1];
     sx = sx < 0.0f ? 0.0f : (sx > (float)(W - 1) ? (float)(W - 1) : sx);
     sy = sy < 0.0f ? 0.0f : (sy > (float)(H - 1) ? (float)(H - 1) : sy);
     /* non-negative after the clamp: truncation is floor */

@@ -9,15 +9,15 @@ import pytest
 import torch
 from giga_tof_train import validate as validation
 from giga_tof_train.models import to_tensors
-from test_giga_ops import ref_attention, softmax
+from test_giga_ops import softmax
 
-from giga_tof_cl import ops
+from giga_tof_cl import giga_ops, ops
 from giga_tof_cl.engine import Engine
 from giga_tof_cl.errors import InputError
 from giga_tof_cl.modelfile import default_metadata, save_model
 
 TEMPORAL_CHECKS = [c for c in validation.KERNEL_CHECKS
-                   if "temporal" in c.name or c.name.endswith("flow")]
+                   if "temporal" in c.name or c.name.startswith("region_motion")]
 
 
 def assert_close(got, ref, tolerance=validation.KERNEL_TOLERANCE, scale=None):
@@ -27,7 +27,7 @@ def assert_close(got, ref, tolerance=validation.KERNEL_TOLERANCE, scale=None):
 
 def test_the_table_has_the_temporal_rows():
     names = {c.name for c in TEMPORAL_CHECKS}
-    assert {"temporal_inputs", "temporal_inputs (rows)", "attention + self-loop + flow",
+    assert {"temporal_inputs", "temporal_inputs (rows)", "region_motion (after motion_pool)",
             "glr_iteration x5 + bias (temporal)", "glr_fused (5 iterations + bias) (temporal)"} <= names
 
 
@@ -70,25 +70,43 @@ def ref_temporal_glr(x0, mu, kernel, bias, r, tau, log_sigma, iterations=5, anch
     return x + bias
 
 
-def temporal_inputs(rt, v, conf, G, bias=None):
+def ref_upsample_regions(motion, h, w, cell=64):
+    """docs/MODEL.md §8 (2): region motion (2, rh, rw) bilinear between region centres,
+    coordinates clamped to the centres (float64) -> (2, h, w)."""
+    _, rh, rw = motion.shape
+
+    def axis(n, cells):
+        u = np.clip((np.arange(n) + 0.5) / cell - 0.5, 0, cells - 1)
+        i0 = np.floor(u).astype(int)
+        return i0, np.minimum(i0 + 1, cells - 1), u - i0
+    y0, y1, ly = axis(h, rh)
+    x0, x1, lx = axis(w, rw)
+    m = motion.astype(np.float64)
+    top = m[:, y0] * (1 - ly)[:, None] + m[:, y1] * ly[:, None]
+    return top[:, :, x0] * (1 - lx) + top[:, :, x1] * lx
+
+
+def temporal_inputs(rt, v, conf, motion, G, bias=None):
     """(the warped v, tau): temporal_inputs' target plus the bias it subtracted."""
     bias = np.zeros_like(v) if bias is None else bias
-    target, tau = validation.temporal_inputs(rt, v, conf, G, bias)
+    target, tau = validation.temporal_inputs(rt, v, conf, motion, G, bias)
     return target + bias, tau
 
 
 @pytest.mark.opencl_portable
-@pytest.mark.parametrize("h, w", [(8, 8), (16, 24), (40, 56)])
+@pytest.mark.parametrize("h, w", [(8, 8), (16, 24), (40, 56), (136, 200)])
 def test_warp_and_weight_match_numpy(rt, h, w):
     rng = np.random.default_rng(h * 100 + w)
     v = rng.standard_normal((2, h, w)).astype(np.float32)
-    # flows reaching well past every border, and some exactly integer
-    flow = np.round(rng.standard_normal((2, h, w)) * 12, 1).astype(np.float32)
-    conf = np.concatenate([rng.random((1, h, w)), flow]).astype(np.float32)
+    # motions reaching well past every border, and some exactly integer
+    regions = giga_ops.region_grid(h, w)
+    motion = np.round(rng.standard_normal((2, *regions)) * 12, 1).astype(np.float32)
+    conf = rng.random((1, h, w)).astype(np.float32)
     G = rng.standard_normal((24, h, w)).astype(np.float32)
     bias = rng.standard_normal((2, h, w)).astype(np.float32)
-    target, tau = validation.temporal_inputs(rt, v, conf, G, bias)
-    assert_close(target, ref_warp(v, flow.astype(np.float64)) - bias)
+    target, tau = validation.temporal_inputs(rt, v, conf, motion, G, bias)
+    flow = ref_upsample_regions(motion, h, w)
+    assert_close(target, ref_warp(v, flow) - bias)
     assert_close(tau, conf[0] / (1 + np.exp(-G[22:24].astype(np.float64))))
 
 
@@ -97,44 +115,12 @@ def test_integer_flow_is_a_shift_with_border_replication(rt):
     rng = np.random.default_rng(1)
     h, w = 16, 24
     v = rng.standard_normal((2, h, w)).astype(np.float32)
-    flow = np.zeros((2, h, w), np.float32)
-    flow[0], flow[1] = 3.0, -2.0                   # sample at (x + 3, y - 2)
-    conf = np.concatenate([np.ones((1, h, w), np.float32), flow])
-    r, _ = temporal_inputs(rt, v, conf, np.zeros((24, h, w), np.float32))
+    motion = np.array([3.0, -2.0], np.float32).reshape(2, 1, 1)   # sample at (x + 3, y - 2)
+    r, _ = temporal_inputs(rt, v, np.ones((1, h, w), np.float32), motion,
+                           np.zeros((24, h, w), np.float32))
     ys = np.clip(np.arange(h) - 2, 0, h - 1)
     xs = np.clip(np.arange(w) + 3, 0, w - 1)
     np.testing.assert_array_equal(r, v[:, ys][:, :, xs])
-
-
-@pytest.mark.opencl_portable
-def test_attention_flow_matches_numpy(rt):
-    rng = np.random.default_rng(2)
-    h, w = 5, 11
-    q, k = (rng.standard_normal((64, h, w)).astype(np.float32) for _ in range(2))
-    la_w, la_b = (0.2 * rng.standard_normal((1, 49))).astype(np.float32), np.zeros(1, np.float32)
-    attn, conf, flow = validation.attention(rt, q, k, la_w, la_b, True, flow=True)
-    a, want_conf = ref_attention(q, k, la_w, la_b, self_loop=False)
-    dy, dx = np.mgrid[-3:4, -3:4].reshape(2, 49)
-    want = 8 * np.stack([np.tensordot(dx, a, axes=1), np.tensordot(dy, a, axes=1)])
-    assert_close(flow, want, scale=24.0)
-    a[24] += 1.0                                    # the self-loop comes after the motion
-    assert_close(attn, a)
-    assert_close(conf, want_conf)
-
-
-@pytest.mark.opencl_portable
-def test_flow_points_at_the_matched_feature(rt):
-    """k is q shifted by (dx, dy) = (2, -1): the attention concentrates there, so the
-    motion is 8 (2, -1) full-resolution pixels away from the borders."""
-    rng = np.random.default_rng(3)
-    h, w = 9, 12
-    q = rng.standard_normal((64, h, w)).astype(np.float32) * 3
-    k = np.roll(q, (-1, 2), axis=(1, 2))            # k(m + (2, -1)) = q(m)
-    flow = validation.attention(rt, q, k, np.zeros((1, 49), np.float32),
-                                np.zeros(1, np.float32), True, flow=True)[2]
-    inner = flow[:, 3:-3, 3:-3]
-    np.testing.assert_allclose(inner[0], 16.0, atol=0.5)
-    np.testing.assert_allclose(inner[1], -8.0, atol=0.5)
 
 
 def random_glr_inputs(rng, h, w):

@@ -68,9 +68,16 @@ def _last_assignment(index):
     return ~(same & later).any(dim=2)
 
 
-@functools.lru_cache(maxsize=32)
 def _plan(h: int, w: int, window: int):
-    """Index tensors of the sparse composition; they depend only on (h, w, window)."""
+    """Index tensors of the sparse composition; they depend only on (h, w, window). Made
+    outside inference mode: a cached tensor made inside it could not enter a later
+    forward that autograd records."""
+    with torch.inference_mode(False):
+        return _cached_plan(h, w, window)
+
+
+@functools.lru_cache(maxsize=32)
+def _cached_plan(h: int, w: int, window: int):
     ys = torch.arange(h).repeat_interleave(w)
     xs = torch.arange(w).repeat(h)
     offsets_j = window_offsets(window)

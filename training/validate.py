@@ -42,7 +42,13 @@ from giga_tof_train import models as ref
 
 from giga_tof_cl import depth as depth_stage
 from giga_tof_cl import giga_ops, layers, ops, tof, tof_ops
-from giga_tof_cl.modelfile import ARCHITECTURES, default_metadata, save_model, shipped_models
+from giga_tof_cl.modelfile import (
+    ARCHITECTURES,
+    REGION_MOTION,
+    default_metadata,
+    save_model,
+    shipped_models,
+)
 from giga_tof_cl.network import conv_label
 from giga_tof_cl.padding import padded_size
 
@@ -332,18 +338,33 @@ def glr_release(rt, x0, mu, kernel, bias, fused, iterations=GLR_ITERATIONS, anch
                          scratch)[0]
 
 
-def temporal_inputs(rt, v, conf, G, bias, up=None, g_up=None, tg_first=22):
-    """giga-tof-st's (target, tau) (2, H, W) each from the previous output v, conf = [conf,
-    flow x, flow y], the heads G (tg at channels tg_first, tg_first + 1) and the bias (2, H,
-    W); up / g_up: conf and G are x-resampled rows finished inside the kernel (up8 / up2)."""
+def temporal_inputs(rt, v, conf, motion, G, bias, up=None, g_up=None, tg_first=22):
+    """giga-tof-st's (target, tau) (2, H, W) each from the previous output v, conf (1, .,
+    W), the region motion (2, rh, rw), the heads G (tg at channels tg_first, tg_first + 1)
+    and the bias (2, H, W); up / g_up: conf and G are x-resampled rows finished inside the
+    kernel (up8 / up2)."""
     _, h, w = v.shape
+    cell = REGION_MOTION["pool"] * REGION_MOTION["region"]
     with _tables(rt, (conf.shape[1], up) if up else None,
                  (G.shape[1], g_up) if g_up else None) as (table, g_table):
         return tuple(ops.run_numpy(
-            rt, lambda vb, cb, gb, bb, target, tau: ops.temporal_inputs(
-                rt, vb, cb, gb, bb, target, tau, h, w, tg_first,
+            rt, lambda vb, cb, mb, gb, bb, target, tau: ops.temporal_inputs(
+                rt, vb, cb, mb, gb, bb, target, tau, h, w, tg_first, motion.shape[1:], cell,
                 rows=_rows(table, conf.shape[1]), g_rows=_rows(g_table, G.shape[1])),
-            [v, conf, G, bias], [(2, h, w), (2, h, w)]))
+            [v, conf, motion, G, bias], [(2, h, w), (2, h, w)]))
+
+
+def region_motion(rt, cur, ref):
+    """giga-tof-st's region motion (2, rh, rw) of two padded frames (2, H, W): motion_pool
+    of each, then region_motion (kernels/motion.cl)."""
+    _, H, W = cur.shape
+    pooled = giga_ops.motion_pooled_nbytes(H, W)
+
+    def build(c, r, motion, pc, pr, costs):
+        return [giga_ops.motion_pool(rt, c, pc, H, W), giga_ops.motion_pool(rt, r, pr, H, W),
+                *giga_ops.region_motion(rt, pc, pr, costs, motion, H, W)]
+    return ops.run_numpy(rt, build, [cur, ref], [(2, *giga_ops.region_grid(H, W))],
+                         scratch=(pooled, pooled, giga_ops.region_costs_nbytes(H, W)))[0]
 
 
 def _fusion_tables(rt, G, conf, g_up, up):
@@ -397,16 +418,15 @@ def project(rt, e3, weight, bias, vw=None):
         [ops.to_blk(e3), giga_ops.project_weight(weight), bias], [(64, h, w)])[0]
 
 
-def attention(rt, q, k, conf_weight, conf_bias, self_loop, vw=None, flow=False):
-    """q, k (64, h, w), La [1, 49], ba [1] -> (attn (49, h, w), conf (1, h, w)), and with
-    flow the attention's motion (2, h, w) (giga-tof-st)."""
+def attention(rt, q, k, conf_weight, conf_bias, self_loop, vw=None):
+    """q, k (64, h, w), La [1, 49], ba [1] -> (attn (49, h, w), conf (1, h, w))."""
     _, h, w = q.shape
     attn, conf = ops.run_numpy(
         rt, lambda qb, kb, lw, lb, attn, conf, kpad: giga_ops.attention(
-            rt, qb, kb, kpad, lw, lb, attn, conf, h, w, self_loop, vw, flow),
-        [q, k, conf_weight, conf_bias], [(49, h, w), (1 + 2 * flow, h, w)],
+            rt, qb, kb, kpad, lw, lb, attn, conf, h, w, self_loop, vw),
+        [q, k, conf_weight, conf_bias], [(49, h, w), (1, h, w)],
         [giga_ops.attention_scratch_nbytes(h, w, vw)])
-    return (attn, conf[:1], conf[1:]) if flow else (attn, conf)
+    return attn, conf
 
 
 def reference_graph_softmax(rt, r):
@@ -447,11 +467,16 @@ def torch_glr_release(x0, mu, kernel, bias, fused, iterations=GLR_ITERATIONS,
     return ref.glr_release(_t(x0), _t(kernel), _t(mu), _t(bias), iterations, anchor)[0]
 
 
-def torch_temporal_inputs(v, conf, G, bias, up=None, g_up=None, tg_first=22):
+def torch_temporal_inputs(v, conf, motion, G, bias, up=None, g_up=None, tg_first=22):
     """From the tensors at the resolution the kernel reads (rows finished here along y)."""
     conf, G = _t(_full(conf, up)), _t(_full(G, g_up))
-    tau = conf[:, :1] * torch.sigmoid(G[:, tg_first:tg_first + 2])
-    return (ref.warp_reference(_t(v), conf[:, 1:3]) - _t(bias))[0], tau[0]
+    tau = conf * torch.sigmoid(G[:, tg_first:tg_first + 2])
+    flow = ref.upsample_regions(_t(motion), v.shape[1:])
+    return (ref.warp_reference(_t(v), flow) - _t(bias))[0], tau[0]
+
+
+def torch_region_motion(cur, ref_frame):
+    return ref.region_motion(_t(cur), _t(ref_frame))[0]
 
 
 def _taps(G):
@@ -492,15 +517,14 @@ def torch_project(e3, weight, bias, vw=None):
         return ref.linear_per_pixel(lin, _t(e3))[0]
 
 
-def torch_attention(q, k, conf_weight, conf_bias, self_loop, vw=None, flow=False):
+def torch_attention(q, k, conf_weight, conf_bias, self_loop, vw=None):
     logits = ref.attention_logits(_t(q), _t(k), 7)
     a = logits.softmax(dim=1)
-    motion = ref.temporal_flow(a, 7)[0]
     if self_loop:
         a[:, 24] += 1
     conf = torch.sigmoid(torch.einsum("oj,bjhw->bohw", torch.from_numpy(conf_weight), logits)
                          + torch.from_numpy(conf_bias).view(1, 1, 1, 1))
-    return (a[0], conf[0], motion) if flow else (a[0], conf[0])
+    return a[0], conf[0]
 
 
 def torch_mapped_graph(attn, wc, form, vw=None):
@@ -674,27 +698,47 @@ def _temporal_glr_inputs_at(rng, s):
     return x0, mu, kernel, bias, r, tau, np.array([-1.2, -0.7], np.float32)
 
 
-def _temporal_rows(rng, s):
-    """temporal_inputs' inputs as the engine gives them: v at full resolution, [conf, flow]
-    as x-resampled rows at H/8 (flow up to +-24 px: the window's reach), the heads as
-    x-resampled rows at H/2. v is smooth, as a denoised output is: up8 by tables and by
-    three up2 steps round the flow differently (~1e-5 px at 24 px), which on per-pixel noise
-    would be an error of that times its gradient (the full-resolution row has noisy v)."""
+def _region_motion_of(rng, s):
+    """A region motion as region_motion gives it: up to 20 px (its reach) per region."""
+    return np.clip(normal(rng, 2, *giga_ops.region_grid(*s.level(0)), scale=8.0), -20, 20)
+
+
+def _smooth_output(rng, s):
+    """A previous output v at full resolution, smooth as a denoised output is: the sample
+    point p + F rounds differently where the engine and torch round F differently (an ulp
+    of p, 3e-5 px at x = 320), which on per-pixel noise would be an error of that times its
+    gradient."""
     h3, w3 = s.level(3)
-    conf = np.concatenate([torch.sigmoid(_t(normal(rng, 1, h3, w3)))[0].numpy(),
-                           np.clip(normal(rng, 2, h3, w3, scale=8.0), -24, 24)])
+    return ref.up8(_t(normal(rng, 2, h3, w3)))[0].numpy()
+
+
+def _temporal_rows(rng, s):
+    """temporal_inputs' inputs as the engine gives them: v at full resolution, conf as
+    x-resampled rows at H/8, a region motion, the heads as x-resampled rows at H/2."""
+    h3, w3 = s.level(3)
+    conf = torch.sigmoid(_t(normal(rng, 1, h3, w3)))[0].numpy()
     heads = normal(rng, 24, *s.level(1), scale=2.0)
-    v = ref.up8(_t(normal(rng, 2, h3, w3)))[0].numpy()
     bias = normal(rng, 2, *s.level(0), scale=0.1)
-    return v, _up_along(conf, 8, "x"), _up_along(heads, 2, "x"), bias, 8, 2
+    return (_smooth_output(rng, s), _up_along(conf, 8, "x"), _region_motion_of(rng, s),
+            _up_along(heads, 2, "x"), bias, 8, 2)
 
 
 def _temporal_full(rng, s):
     H, W = s.level(0)
-    conf = np.concatenate([torch.sigmoid(_t(normal(rng, 1, H, W)))[0].numpy(),
-                           np.clip(normal(rng, 2, H, W, scale=8.0), -24, 24)])
-    return (normal(rng, 2, H, W), conf, normal(rng, 24, H, W, scale=2.0),
-            normal(rng, 2, H, W, scale=0.1), None, None)
+    conf = torch.sigmoid(_t(normal(rng, 1, H, W)))[0].numpy()
+    return (_smooth_output(rng, s), conf, _region_motion_of(rng, s),
+            normal(rng, 24, H, W, scale=2.0), normal(rng, 2, H, W, scale=0.1), None, None)
+
+
+def _region_motion_inputs(rng, s):
+    """Two padded frames, the second a smooth texture, the first it moved by (6, -4) px plus
+    noise (a camera's motion), so that the soft-argmin has one clear minimum to find."""
+    H, W = s.level(0)
+    z = _t(normal(rng, 2, H + 24, W + 24))
+    big = torch.nn.functional.avg_pool2d(z, 5, stride=1, padding=2)[0].numpy() * 0.3
+    ref_frame = np.ascontiguousarray(big[:, 12:12 + H, 12:12 + W])
+    cur = big[:, 8:8 + H, 18:18 + W] + normal(rng, 2, H, W, scale=0.02)
+    return np.ascontiguousarray(cur, np.float32), ref_frame
 
 
 def _paper_inputs_at(rng, s):
@@ -781,15 +825,9 @@ GIGA_CHECKS = [
                   _attention_inputs(self_loop), attention, torch_attention,
                   parts=("(after pad_x)", "conf"))
       for self_loop in (True, False)],
-    # giga-tof-st: the motion of the attention (before its self-loop) as well, relative to
-    # the window's reach (a symmetric window's motion is 0 up to rounding: at 1 x 1 every
-    # position but the centre is outside)
-    *[KernelCheck("attention + self-loop + flow",
-                  lambda rng, s: (*_attention_inputs(True)(rng, s), None, True),
-                  lambda rt, *a, keep=keep: attention(rt, *a)[keep],
-                  lambda *a, keep=keep: torch_attention(*a)[keep], parts=parts, scale=scale)
-      for keep, parts, scale in ((slice(0, 2), ("(after pad_x)", "conf"), None),
-                                 (slice(2, 3), ("flow",), 8.0 * 3))],
+    # giga-tof-st's region motion, relative to its reach (20 px)
+    KernelCheck("region_motion (after motion_pool)", _region_motion_inputs, region_motion,
+                torch_region_motion, scale=2.0 * REGION_MOTION["radius"]),
     KernelCheck("reference_graph_softmax",
                 lambda rng, s: (normal(rng, 18, *s.level(3), scale=2.0),),
                 reference_graph_softmax,
