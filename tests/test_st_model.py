@@ -10,7 +10,6 @@ from giga_tof_train.models import (
     build_model,
     from_tensors,
     parameter_count,
-    temporal_flow,
     to_tensors,
     warp_reference,
 )
@@ -79,16 +78,6 @@ def test_the_previous_output_moves_the_output_toward_itself():
         if everywhere:
             assert diff.min() > 0
         assert diff.max() < 0.1 + 1e-6        # a convex weight: at most the 0.1 moved
-
-
-def test_temporal_flow_is_the_expected_window_offset_times_8():
-    window = 7
-    a = torch.zeros(1, window * window, 2, 3)
-    a[:, 7 * (1 + 3) + (2 + 3)] = 0.75              # (dy, dx) = (1, 2)
-    a[:, 7 * (-3 + 3) + (0 + 3)] = 0.25             # (dy, dx) = (-3, 0)
-    flow = temporal_flow(a, window)
-    assert torch.allclose(flow[:, 0], torch.full((1, 2, 3), 8 * 0.75 * 2))
-    assert torch.allclose(flow[:, 1], torch.full((1, 2, 3), 8 * (0.75 * 1 - 0.25 * 3)))
 
 
 def test_warp_samples_at_p_plus_flow_with_clamped_coordinates():

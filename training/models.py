@@ -10,8 +10,8 @@ Everything is differentiable; the same modules are used for training.
 
 The pieces the engine mirrors are module-level functions (one place each):
 `backbone` pieces, `attention_logits`, `fuse_release` / `fuse_paper`, `glr_release`,
-`glr_paper`, `apply_stencil`, `temporal_flow`, `warp_reference`, `glr_temporal`; the
-mapped graph is in `giga_tof_train.graph`.
+`glr_paper`, `apply_stencil`, `region_motion`, `upsample_regions`, `warp_reference`,
+`glr_temporal`; the mapped graph is in `giga_tof_train.graph`.
 
 Ablations (paper Table 2; reference side only, the engine ignores them). A model takes
 `ablation` as None, a name, "a+b" or a list; GIGA forms only:
@@ -42,7 +42,7 @@ import math
 import numpy as np
 import torch
 import torch.nn.functional as F
-from giga_tof_train.graph import TAP_OFFSETS, sparse_mapped_graph, window_offsets
+from giga_tof_train.graph import TAP_OFFSETS, sparse_mapped_graph
 from torch import nn
 
 from giga_tof_cl.layers import TEMPORAL_ARCHITECTURES
@@ -58,7 +58,6 @@ from giga_tof_cl.padding import padded_size
 
 LRELU_SLOPE = 0.01
 FEATURES_H8 = 64           # e3 channels; the attention scales logits by 1/sqrt(64) = 1/8
-H8_SCALE = 8               # full-resolution pixels per H/8 node (the attention's motion unit)
 
 
 # ----------------------------------------------------------------------------- helpers
@@ -287,15 +286,6 @@ class Attention(nn.Module):
                                   linear_per_pixel(self.k, e3_ref), self.window)
         conf = torch.sigmoid(linear_per_pixel(self.conf, logits))
         return logits, conf
-
-
-def temporal_flow(attention, window):
-    """MODEL.md §8 (2): the attention's expected displacement at H/8, in full-resolution
-    pixels: flow(m) = 8 sum_j a(m, j) (dx_j, dy_j). attention (B, J, h, w) -> (B, 2, h, w),
-    x displacement first."""
-    offsets = torch.tensor(window_offsets(window), dtype=attention.dtype)   # (J, 2) = (dy, dx)
-    dxdy = offsets.flip(1) * H8_SCALE
-    return torch.einsum("bjhw,jc->bchw", attention, dxdy)
 
 
 def region_motion(x_t, x_ref, pool=REGION_MOTION["pool"], radius=REGION_MOTION["radius"],
