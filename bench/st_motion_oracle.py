@@ -7,7 +7,7 @@ network-space MAE over the valid pixels and the temporal error |(gt_t - W gt_{t-
 flow; TEPE's form in network space), averaged over the frames t >= 2:
 
 - restart: no temporal term (every frame giga-tof's output for the model's tensors);
-- model: the model as it is, motion from its attention (MODEL.md §8);
+- model: the model as it is, its region motion (MODEL.md §8);
 - zero motion: the previous output unmoved;
 - true motion: the previous output warped by the ground-truth flow instead.
 
@@ -20,11 +20,11 @@ import argparse
 import numpy as np
 import torch
 from giga_tof_train import load_model
-from giga_tof_train.models import glr_temporal, region_motion, upsample_regions, warp_reference
+from giga_tof_train.models import glr_temporal, warp_reference
 from giga_tof_train.synth.dataset import load_sequence as load_frames
 from giga_tof_train.trainer import load_sequence, sequence_dirs
 
-WAYS = ("restart", "model", "zero motion", "regions", "true motion")
+WAYS = ("restart", "model", "zero motion", "true motion")
 
 
 def tensor(a):
@@ -48,13 +48,7 @@ def stream(model, seq, frames, flows, occluded, n):
             if way == "model":
                 outs[way] = aux["out"]
                 continue
-            if way == "zero motion":
-                moved = prev[way]
-            elif way == "regions":
-                moved = warp_reference(prev[way], upsample_regions(region_motion(x, ref),
-                                                                   x.shape[-2:]))
-            else:
-                moved = warp_reference(prev[way], flows[t])
+            moved = prev[way] if way == "zero motion" else warp_reference(prev[way], flows[t])
             outs[way] = glr_temporal(x, aux["kernel"], aux["mu"], aux["bias"],
                                      moved - aux["bias"], aux["tau"], sigma)
         valid = (tensor(seq.mask[t])[:, None] > 0.5).expand_as(x)
