@@ -101,12 +101,16 @@ __kernel void crop_pl(__global const float *restrict in, __global float *restric
  * giga_tof_cl.ops.ResampleTable) give, per output index o, INTERP_TAPS source indices
  * and weights: v(o) = sum_t weight[o][t] in(index[o][t]).
  *
- * resample_x_*: (C, h, w) -> rows (C, h, W), one work-item per output (X, y, c); the
- * rows tensor is small (h = H/2 or H/8). resample_y: rows (C, h, W) -> PL (C, H, W),
+ * resample_x_*: (C, h, w) -> rows (C, h, W), one work-item per XR outputs along x (of a
+ * channel, or of a 16-channel block); the rows tensor is small (h = H/2 or H/8). resample_y: rows (C, h, W) -> PL (C, H, W),
  * VW output pixels along x per work-item (rows are contiguous: vector loads). Consumers
  * that read an up8 tensor once (kernels/glr.cl, UP_ROWS) apply the y step themselves. */
 #ifndef INTERP_TAPS
 #define INTERP_TAPS 2
+#endif
+/* XR (-D, 8 or 1): consecutive outputs a work-item of resample_x_pl / resample_x_blk */
+#ifndef XR
+#define XR 1
 #endif
 
 __kernel void resample_x_pl(__global const float *restrict in,      /* PL (C, h, w) */
@@ -115,15 +119,28 @@ __kernel void resample_x_pl(__global const float *restrict in,      /* PL (C, h,
                             __global const float *restrict weight,  /* [W][INTERP_TAPS] */
                             const int h, const int w, const int W)
 {
-    const int X = get_global_id(0), y = get_global_id(1), c = get_global_id(2);
-    if (X >= W || y >= h)
+    const int X0 = get_global_id(0) * XR, y = get_global_id(1), c = get_global_id(2);
+    if (X0 >= W || y >= h)       /* W is a multiple of XR */
         return;
     __global const float *row = in + PL(c, y, 0, h, w);
-    float s = weight[X * INTERP_TAPS] * row[index[X * INTERP_TAPS]];
+    float v[XR];
     _Pragma("unroll")
-    for (int t = 1; t < INTERP_TAPS; ++t)
-        s += weight[X * INTERP_TAPS + t] * row[index[X * INTERP_TAPS + t]];
-    out[PL(c, y, X, h, W)] = s;
+    for (int j = 0; j < XR; ++j) {
+        const int X = X0 + j;
+        float s = weight[X * INTERP_TAPS] * row[index[X * INTERP_TAPS]];
+        _Pragma("unroll")
+        for (int t = 1; t < INTERP_TAPS; ++t)
+            s += weight[X * INTERP_TAPS + t] * row[index[X * INTERP_TAPS + t]];
+        v[j] = s;
+    }
+    __global float *dst = out + PL(c, y, X0, h, W);
+#if XR == 8
+    *(__global float8 *)dst = (float8)(v[0], v[1], v[2], v[3], v[4], v[5], v[6], v[7]);
+#else
+    _Pragma("unroll")
+    for (int j = 0; j < XR; ++j)
+        dst[j] = v[j];
+#endif
 }
 
 /* The same from a BLK tensor (the decoder's last conv output), no layout change first:
@@ -132,9 +149,6 @@ __kernel void resample_x_pl(__global const float *restrict in,      /* PL (C, h,
  * channel's XR outputs as one contiguous run. Why runs: the 16 planes are h W floats
  * apart, a multiple of 4 KiB at 512x424, so 16 single-float stores per output hit one
  * cache set (11 ms instead of 2.8 ms for one more row of padding). */
-#ifndef XR
-#define XR 1
-#endif
 __kernel void resample_x_blk(__global const float16 *restrict in,   /* BLK (C, h, w) */
                              __global float *restrict out,          /* PL (C, h, W) */
                              __global const int *restrict index,
