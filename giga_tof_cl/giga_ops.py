@@ -55,8 +55,8 @@ FORMS = ("giga-tof", "giga-tof-paper")
 # x as dimension 0 (kernels/common.h). The reference-graph softmax: one work-item per H/8
 # pixel, the grid rounded up to SOFTMAX_GROUP. The others (exact grids, in work-groups of
 # VECTOR_LOCAL, which divide every size): one work-item per giga_vector_width(w) consecutive
-# pixels of a row (pad_x, attention, graph_tables, mapped_graph) or PROJECT_XT (project).
-PROJECT_XT = 2     # pixels per work-item of project (giga.cl PROJECT_XT); 4 spills
+# pixels of a row (pad_x, attention, graph_tables, mapped_graph; project: for one of its 4
+# blocks of 16 outputs).
 VECTOR_LOCAL = (1, 1)   # measured: (1..4, 1..2) all within noise; 1 x 1 wastes nothing
 SOFTMAX_GROUP = (8, 4)  # one local size at every size (ops.size_free_grid); pixels outside skipped
 PE_BORDER, QE_BORDER, K_BORDER = 1, 3, 3   # zero borders of the scratch copies (giga.cl)
@@ -132,7 +132,7 @@ def project(rt, e3_blk, weight_t, bias, out, h: int, w: int, vw: int | None = No
     _check_buffer(bias, FEATURES * F32, "projection bias")
     _check_buffer(out, FEATURES * h * w * F32, "projection output")
     return _launch(rt, KERNEL_FILE, "project", (e3_blk, weight_t, bias, out, *_hw(h, w)),
-                   *_vector_geometry(h, w, PROJECT_XT), {"VW": _vw(w, vw)},
+                   *_vector_geometry(h, w, _vw(w, vw), FEATURES // 16), {"VW": _vw(w, vw)},
                    (2 * FEATURES * FEATURES * h * w,
                     F32 * (2 * FEATURES * h * w + FEATURES**2)))
 

@@ -103,11 +103,12 @@ inline int last_index(int c, int v, int n, int r)
  * y = W x + b per pixel, 64 -> 64, W stored [out, in] (docs/MODEL.md §4.2: q = Lq e3(t),
  * k = Lk e3(t-1)). Input in the blocked layout, output planar [64][h][w].
  * Vectorised over output channels: the wrapper uploads W^T ([in][out]) once
- * (giga_ops.project_weight), so each input value, broadcast, multiplies 4 float16
- * columns of 16 outputs; each work-item does PROJECT_XT pixels along x to reuse those 4
- * weight vectors (PoCL splits a float16 into two 256-bit registers: 4 x 2 accumulators
- * fit, 4 x 4 spill). */
-#define PROJECT_XT 2
+ * (giga_ops.project_weight), so each input value, broadcast, multiplies a float16 column
+ * of 16 outputs; work-item (x / VW, y, b) does outputs 16 b .. 16 b + 15 at VW pixels
+ * along x (VW accumulators reuse each weight vector) and stores each output's pixels as
+ * one row vector (store_row). Measured at 40x30 (VW 8): 0.8x the time of 4 blocks x 2
+ * pixels a work-item with one scalar store per output and pixel; 4 or 16 pixels slower. */
+#define PROJECT_XT VW
 
 __kernel void project(__global const float *restrict e3,         /* BLK [4][h+2][w+2][16] */
                       __global const float16 *restrict weight_t, /* [64 in][4 x 16 out] */
@@ -115,41 +116,36 @@ __kernel void project(__global const float *restrict e3,         /* BLK [4][h+2]
                       __global float *restrict out,              /* PL [64][h][w] */
                       const int h, const int w)
 {
-    const int x0 = get_global_id(0) * PROJECT_XT, y = get_global_id(1);
-    float16 acc[4][PROJECT_XT];
+    const int x0 = get_global_id(0) * PROJECT_XT, y = get_global_id(1), b = get_global_id(2);
+    float16 acc[PROJECT_XT];
 _Pragma("unroll")
-    for (int b = 0; b < 4; b++)
-_Pragma("unroll")
-        for (int p = 0; p < PROJECT_XT; p++)
-            acc[b][p] = bias[b];
-    /* pixels past the row's end read the border and the next row: in bounds, discarded */
+    for (int p = 0; p < PROJECT_XT; p++)
+        acc[p] = bias[b];
+    /* pixels past the row's end read the border, the next row or the slack: in bounds,
+     * discarded */
     const int block_stride = (h + 2) * (w + 2) * 16;
     __global const float *px = e3 + BLK(0, y, x0, h, w);
     for (int cb = 0; cb < 4; cb++, px += block_stride) {
         for (int ci = 0; ci < 16; ci++) {
-            __global const float16 *wt = weight_t + 4 * (16 * cb + ci);
-            const float16 w0 = wt[0], w1 = wt[1], w2 = wt[2], w3 = wt[3];
+            const float16 wv = weight_t[4 * (16 * cb + ci) + b];
 _Pragma("unroll")
-            for (int p = 0; p < PROJECT_XT; p++) {
-                const float v = px[16 * p + ci];
-                acc[0][p] += w0 * v;
-                acc[1][p] += w1 * v;
-                acc[2][p] += w2 * v;
-                acc[3][p] += w3 * v;
-            }
+            for (int p = 0; p < PROJECT_XT; p++)
+                acc[p] += wv * px[16 * p + ci];
         }
     }
+    /* [16 outputs][PROJECT_XT pixels], then one row segment per output */
+    float s[16][PROJECT_XT];
 _Pragma("unroll")
     for (int p = 0; p < PROJECT_XT; p++) {
-        if (x0 + p < w) {
-            float s[FEATURES];
+        float t[16];
+        *(float16_u *)t = acc[p];
 _Pragma("unroll")
-            for (int b = 0; b < 4; b++)
-                *(float16_u *)(s + 16 * b) = acc[b][p];
-            for (int o = 0; o < FEATURES; o++)
-                out[PL(o, y, x0 + p, h, w)] = s[o];
-        }
+        for (int o = 0; o < 16; o++)
+            s[o][p] = t[o];
     }
+    const int n = w - x0;
+    for (int o = 0; o < 16; o++)
+        store_row(out + PL(16 * b + o, y, x0, h, w), *(floatv_u *)s[o], n);
 }
 
 /* ---------------------------------------------------------------------------------
