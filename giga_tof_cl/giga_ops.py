@@ -215,11 +215,13 @@ def mapped_graph(rt, attn, wc, pe, qe, mapped, h: int, w: int, form: str,
 #         motion    [2][rh][rw] (region_grid): each region's displacement in pixels, x then y
 #
 # Geometry: motion_pool one work-item per pooled pixel in MOTION_GROUP; region_costs one per
-# (offset, region), offsets along dimension 0 in groups of COST_GROUP (neighbouring offsets
-# read neighbouring pixels); region_softmax one per region. All grids rounded up.
+# COST_CHUNK offsets dx (motion.cl CHUNK: the lanes of a vector) at COST_DYS offsets dy and
+# a region, in groups of COST_GROUP; region_softmax one per region. All grids rounded up.
 MOTION_FILE = "motion.cl"
 MOTION_GROUP = (16, 4)
-COST_GROUP = (64, 1)
+COST_CHUNK = 8
+COST_DYS = 3
+COST_GROUP = (16, 1)
 REGION_GROUP = (8,)
 
 
@@ -240,8 +242,10 @@ def region_grid(H: int, W: int) -> tuple[int, int]:
 
 
 def motion_pooled_nbytes(H: int, W: int) -> int:
+    """Bytes of a pooled frame and the slack region_costs' last lanes read past its end."""
     ph, pw = _pooled_size(H, W)
-    return 2 * ph * pw * F32
+    side = 2 * REGION_MOTION["radius"] + 1
+    return (2 * ph * pw + -side % COST_CHUNK) * F32
 
 
 def region_costs_nbytes(H: int, W: int) -> int:
@@ -265,13 +269,15 @@ def region_motion(rt, cur, ref, costs, motion, H: int, W: int) -> list[Launch]:
     rh, rw = region_grid(H, W)
     regions = rh * rw
     _check_buffer(motion, 2 * regions * F32, "region motion")
-    offsets = (2 * REGION_MOTION["radius"] + 1) ** 2
+    side = 2 * REGION_MOTION["radius"] + 1
+    offsets = side ** 2
     h2, w2 = H // REGION_MOTION["pool"], W // REGION_MOTION["pool"]
     defines = _motion_defines()
     return [
         _launch(rt, MOTION_FILE, "region_costs",
                 (cur, ref, costs, np.int32(h2), np.int32(w2), np.int32(rw), np.int32(regions)),
-                *size_free_grid((offsets, regions), COST_GROUP), defines,
+                *size_free_grid((-(-side // COST_CHUNK) * (side // COST_DYS), regions),
+                                COST_GROUP), {**defines, "DYS": COST_DYS},
                 (6 * offsets * h2 * w2, F32 * 4 * offsets * h2 * w2)),
         _launch(rt, MOTION_FILE, "region_softmax",
                 (costs, motion, np.float32(REGION_MOTION["beta"]), np.int32(regions)),

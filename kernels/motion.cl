@@ -18,6 +18,7 @@
 
 #define SIDE (2 * RADIUS + 1)
 #define OFFSETS (SIDE * SIDE)
+typedef float8 float8_u __attribute__((aligned(4)));   /* unaligned vector access */
 
 /* Work-item (x, y) of the bordered H/2 plane. */
 __kernel void motion_pool(__global const float *restrict x,        /* PL [2][H][W] */
@@ -39,31 +40,57 @@ __kernel void motion_pool(__global const float *restrict x,        /* PL [2][H][
     }
 }
 
-/* Work-item (k, region): k = SIDE (dy + R) + (dx + R) fastest, so that neighbouring
- * work-items read neighbouring pixels of b. A region at the image's right or bottom edge
- * averages the pixels it has. */
+/* Work-item (chunk of offsets, region): CHUNK consecutive offsets dx as the lanes of a
+ * float8 (their b values are consecutive: one vector load a pixel) at DYS (-D) consecutive
+ * dy, which share each a(p); each lane summed in the order above (the costs bitwise those
+ * of one offset a work-item); lanes past the last offset are computed and dropped
+ * (motion_pooled_nbytes leaves the slack they read). Dimension 0 is CHUNKS (dy0 / DYS) +
+ * chunk. A region at the image's right or bottom edge averages the pixels it has.
+ * Measured at 320x240 (giga-tof profile, loaded machine): 0.16x the time of one offset a
+ * work-item (5.4 -> 0.87 ms); DYS 7 the same, 1 (no sharing) 1.1 ms. */
+#define CHUNK 8
+#define CHUNKS ((SIDE + CHUNK - 1) / CHUNK)
+#ifndef DYS
+#define DYS 3
+#endif
 __kernel void region_costs(__global const float *restrict cur,     /* motion_pool of t */
                            __global const float *restrict ref,     /* motion_pool of t-1 */
                            __global float *restrict costs,         /* [regions][OFFSETS] */
                            const int h2, const int w2, const int rw, const int regions)
 {
-    const int k = get_global_id(0), r = get_global_id(1);
-    if (k >= OFFSETS || r >= regions)
+    const int q = get_global_id(0), r = get_global_id(1);
+    if (q >= CHUNKS * (SIDE / DYS) || r >= regions)
         return;
-    const int dx = k % SIDE - RADIUS, dy = k / SIDE - RADIUS;
+    const int dyi0 = (q / CHUNKS) * DYS, dx0 = (q % CHUNKS) * CHUNK;   /* offsets dx0 + lane */
     const int y0 = (r / rw) * REGION, x0 = (r % rw) * REGION;
     const int y1 = min(y0 + REGION, h2), x1 = min(x0 + REGION, w2);
     const int pw = w2 + 2 * RADIUS, plane = (h2 + 2 * RADIUS) * pw;
-    float s = 0.0f;
+    float8 s[DYS];
+    _Pragma("unroll")
+    for (int i = 0; i < DYS; ++i)
+        s[i] = 0.0f;
     for (int y = y0; y < y1; ++y) {
         __global const float *a = cur + (y + RADIUS) * pw + RADIUS;
-        __global const float *b = ref + (y + RADIUS + dy) * pw + RADIUS + dx;
+        /* b at offset (dx, dy) = (dx0 + lane - R, dyi0 + i - R) */
+        __global const float *b = ref + (y + dyi0) * pw + dx0;
         for (int x = x0; x < x1; ++x) {
-            const float d0 = a[x] - b[x], d1 = a[plane + x] - b[plane + x];
-            s += d0 * d0 + d1 * d1;
+            const float a0 = a[x], a1 = a[plane + x];
+            _Pragma("unroll")
+            for (int i = 0; i < DYS; ++i) {
+                const float8 d0 = a0 - *(__global const float8_u *)(b + i * pw + x);
+                const float8 d1 = a1 - *(__global const float8_u *)(b + plane + i * pw + x);
+                s[i] += d0 * d0 + d1 * d1;
+            }
         }
     }
-    costs[r * OFFSETS + k] = s / (float)((y1 - y0) * (x1 - x0));
+    const float n = (float)((y1 - y0) * (x1 - x0));
+    _Pragma("unroll")
+    for (int i = 0; i < DYS; ++i) {
+        float v[CHUNK];
+        *(float8_u *)v = s[i] / n;
+        for (int j = 0; j < CHUNK && dx0 + j < SIDE; ++j)
+            costs[r * OFFSETS + (dyi0 + i) * SIDE + dx0 + j] = v[j];
+    }
 }
 
 /* Work-item (region): the soft-argmin of its costs, x into plane 0, y into plane 1. */
