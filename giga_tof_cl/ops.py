@@ -75,7 +75,7 @@ class BoundChains:
 
 
 # The kernel files whose exponentials go through kernels/common.h's EXP.
-EXP_SOURCES = ("glr.cl", "giga.cl", "resample.cl")
+EXP_SOURCES = ("glr.cl", "giga.cl", "resample.cl", "motion.cl")
 
 
 def own_exp_pays(rt) -> bool:

@@ -53,6 +53,9 @@ __kernel void motion_pool(__global const float *restrict x,        /* PL [2][H][
 #ifndef DYS
 #define DYS 3
 #endif
+#if SIDE % DYS
+#error "DYS must divide the 2 RADIUS + 1 offsets dy"
+#endif
 __kernel void region_costs(__global const float *restrict cur,     /* motion_pool of t */
                            __global const float *restrict ref,     /* motion_pool of t-1 */
                            __global float *restrict costs,         /* [regions][OFFSETS] */
@@ -108,10 +111,10 @@ __kernel void region_softmax(__global const float *restrict costs, /* [regions][
     const float scale = beta * best + 1e-20f;
     float sum = 0.0f;
     for (int k = 0; k < OFFSETS; ++k)
-        sum += exp(-(c[k] - best) / scale);
+        sum += EXP(-(c[k] - best) / scale);
     float mx = 0.0f, my = 0.0f;
     for (int k = 0; k < OFFSETS; ++k) {
-        const float a = exp(-(c[k] - best) / scale) / sum;
+        const float a = EXP(-(c[k] - best) / scale) / sum;
         mx += a * (float)(POOL * (k % SIDE - RADIUS));
         my += a * (float)(POOL * (k / SIDE - RADIUS));
     }
