@@ -214,11 +214,13 @@ def mapped_graph(rt, attn, wc, pe, qe, mapped, h: int, w: int, form: str,
 #         costs     scratch of region_costs_nbytes(H, W)
 #         motion    [2][rh][rw] (region_grid): each region's displacement in pixels, x then y
 #
-# Geometry: motion_pool one work-item per pooled pixel in MOTION_GROUP; region_costs one per
-# COST_CHUNK offsets dx (motion.cl CHUNK: the lanes of a vector) at COST_DYS offsets dy and
-# a region, in groups of COST_GROUP; region_softmax one per region. All grids rounded up.
+# Geometry: motion_pool one work-item per POOL_XT pooled pixels in MOTION_GROUP;
+# region_costs one per COST_CHUNK offsets dx (motion.cl CHUNK: the lanes of a vector) at
+# COST_DYS offsets dy and a region, in groups of COST_GROUP; region_softmax one per region.
+# All grids rounded up.
 MOTION_FILE = "motion.cl"
 MOTION_GROUP = (16, 4)
+POOL_XT = 8          # pooled pixels a work-item of motion_pool (motion.cl POOL_XT)
 COST_CHUNK = 8
 COST_DYS = 3
 COST_GROUP = (16, 1)
@@ -258,7 +260,7 @@ def motion_pool(rt, x, pooled, H: int, W: int) -> Launch:
     _check_buffer(pooled, motion_pooled_nbytes(H, W), "pooled frame")
     ph, pw = _pooled_size(H, W)
     return _launch(rt, MOTION_FILE, "motion_pool", (x, pooled, np.int32(H), np.int32(W)),
-                   *size_free_grid((pw, ph), MOTION_GROUP), _motion_defines(),
+                   *size_free_grid((-(-pw // POOL_XT), ph), MOTION_GROUP), _motion_defines(),
                    (2 * 4 * ph * pw, F32 * 2 * (H * W + ph * pw)))
 
 
