@@ -72,7 +72,7 @@ MIN_INPUT_SCALE = 1e-9
 MAX_INPUT_SCALE = MAX_NETWORK_IQ / 2**24
 # The GLRUN and GIGA-ToF releases consume FLAT/Kinect counts this way (DATA.md).
 RELEASE_INPUT = {"scale": 1.0 / 500.0, "companding": "sqrt"}
-DEFAULT_MODEL = "giga-tof-dvtof"
+DEFAULT_MODEL = "giga-tof-st-dvtof"
 MODELS_DIR = Path(__file__).parent / "models"
 
 def default_metadata(architecture: str, *, input_space: dict | None = None,

@@ -26,7 +26,8 @@ W, H, N = 40, 24, 3
 def model_dir(tmp_path_factory, models):
     """The shared random-weight models under the shipped names the demo loads."""
     folder = tmp_path_factory.mktemp("demo-models")
-    for arch, name in (("glrun", "glrun-dvtof"), ("giga-tof", "giga-tof-dvtof")):
+    for arch, name in (("glrun", "glrun-dvtof"), ("giga-tof", "giga-tof-dvtof"),
+                       ("giga-tof-st", "giga-tof-st-dvtof")):
         shutil.copy(models[arch].path, folder / f"{name}.safetensors")
     return folder
 
@@ -49,7 +50,7 @@ def test_demo_writes_everything_and_metrics_match_the_files(tmp_path, model_dir)
     summary = json.loads(r.stdout)
     assert summary == json.loads((out / "metrics.json").read_text())
     rows = {row["method"]: row for row in summary["methods"]}
-    assert list(rows) == ["noisy", "glrun-dvtof", "giga-tof-dvtof"]
+    assert list(rows) == ["noisy", "glrun-dvtof", "giga-tof-dvtof", "giga-tof-st-dvtof"]
     for row in rows.values():
         assert tuple(row) == JSON_KEYS          # the rows of `giga-tof eval`
         assert row["frames"] == N and row["ms_per_frame"] > 0
@@ -68,15 +69,16 @@ def test_demo_writes_everything_and_metrics_match_the_files(tmp_path, model_dir)
         assert len(attrs["frequencies_hz"].split(",")) == 3
         preds.append(channels["depth"])
         gts.append(channels["gt.depth"])
-    # the table's giga-tof row is the metric of the depths in the EXRs
+    # the table's row of the default model (giga-tof-st) is the metric of the EXRs' depths
     frame_rows = [metrics.frame_metrics(p, g) for p, g in zip(preds, gts)]
     mae = metrics.average(frame_rows)["MAE"]
-    assert abs(mae - rows["giga-tof-dvtof"]["MAE"]) < 1e-6
+    assert abs(mae - rows["giga-tof-st-dvtof"]["MAE"]) < 1e-6
     valid = np.stack([io.read_exr(p)[0]["valid"] > 0.5 for p in exrs])
     confidence = np.stack([io.read_exr(p)[0]["confidence"] for p in exrs])
     pooled = metrics.coverage_metrics(np.stack(preds), valid, np.stack(gts), confidence)
-    assert pooled["coverage"] == pytest.approx(rows["giga-tof-dvtof"]["coverage"], abs=1e-12)
-    assert pooled["MAE_valid"] == pytest.approx(rows["giga-tof-dvtof"]["MAE_valid"], rel=1e-5)
+    assert pooled["coverage"] == pytest.approx(rows["giga-tof-st-dvtof"]["coverage"], abs=1e-12)
+    assert pooled["MAE_valid"] == pytest.approx(rows["giga-tof-st-dvtof"]["MAE_valid"],
+                                                rel=1e-5)
 
     previews = sorted((out / "previews").glob("*.png"))
     assert len(previews) == N
@@ -107,7 +109,8 @@ def test_demo_writes_everything_and_metrics_match_the_files(tmp_path, model_dir)
 def test_demo_table_and_paths_are_printed(tmp_path, model_dir):
     r = demo(tmp_path / "d", model_dir)
     assert r.returncode == 0, r.stderr
-    for text in ("noisy", "glrun-dvtof", "giga-tof-dvtof", "MAE", "TEPE", "ms/frame",
+    for text in ("noisy", "glrun-dvtof", "giga-tof-dvtof", "giga-tof-st-dvtof", "MAE", "TEPE",
+                 "ms/frame",
                  "coverage", "outliers", "MAE@95",
                  str(tmp_path / "d" / "xt_slice.png"), str(tmp_path / "d" / "metrics.md")):
         assert text in r.stdout
@@ -155,7 +158,8 @@ def test_demo_checks_each_models_architecture(tmp_path, model_dir):
     swapped = tmp_path / "swapped"
     swapped.mkdir()
     shutil.copy(model_dir / "giga-tof-dvtof.safetensors", swapped / "glrun-dvtof.safetensors")
-    shutil.copy(model_dir / "giga-tof-dvtof.safetensors", swapped / "giga-tof-dvtof.safetensors")
+    for name in ("giga-tof-dvtof", "giga-tof-st-dvtof"):
+        shutil.copy(model_dir / f"{name}.safetensors", swapped / f"{name}.safetensors")
     r = demo(tmp_path / "d", swapped)
     assert r.returncode == 1 and r.stderr.count("\n") == 1
     assert "is a giga-tof model, the demo expects glrun" in r.stderr

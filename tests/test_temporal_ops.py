@@ -17,7 +17,7 @@ from giga_tof_cl.errors import InputError
 from giga_tof_cl.modelfile import default_metadata, save_model
 
 TEMPORAL_CHECKS = [c for c in validation.KERNEL_CHECKS
-                   if "temporal" in c.name or c.name.startswith("region_motion")]
+                   if "temporal" in c.name or c.name.startswith("region_costs")]
 
 
 def assert_close(got, ref, tolerance=validation.KERNEL_TOLERANCE, scale=None):
@@ -27,7 +27,8 @@ def assert_close(got, ref, tolerance=validation.KERNEL_TOLERANCE, scale=None):
 
 def test_the_table_has_the_temporal_rows():
     names = {c.name for c in TEMPORAL_CHECKS}
-    assert {"temporal_inputs", "temporal_inputs (rows)", "region_motion (after motion_pool)",
+    assert {"temporal_inputs", "temporal_inputs (rows)",
+            "region_costs + region_softmax (after motion_pool)",
             "glr_iteration x5 + bias (temporal)", "glr_fused (5 iterations + bias) (temporal)"} <= names
 
 

@@ -37,7 +37,7 @@ def test_validate_passes_on_small_sizes(tmp_path):
                    "mapped_graph giga-tof-paper (after graph_tables)", "to_network (sqrt)",
                    "phase_unwrap_iq depth (scene)", "temporal_inputs (rows) target",
                    "glr_fused (5 iterations + bias) (temporal)",
-                   "attention + self-loop + flow flow"):
+                   "region_costs + region_softmax (after motion_pool)"):
         assert needle in checks, needle
     for arch in ARCHITECTURES:
         assert any(c.startswith(f"end to end {arch} (random") for c in checks), arch

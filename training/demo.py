@@ -2,8 +2,8 @@
 
 Renders a held-out synthetic DVToF-like sequence in memory (giga_tof_train.synth; the scene
 is the first test scene of the test set in docs/TRAINING.md, never seen in training),
-denoises it with the two shipped models (glrun-dvtof and the default giga-tof-dvtof) on
-an OpenCL device, scores them with giga_tof_train.evaluation, and writes to OUT:
+denoises it with three shipped models (glrun-dvtof, giga-tof-dvtof and the default
+giga-tof-st-dvtof) on an OpenCL device, scores them with giga_tof_train.evaluation, and writes to OUT:
 
     exr/frame_00000.exr ...      the default model's output per frame (docs/FORMATS.md:
                                  depth, amplitude, valid, confidence, den.f{k}.I/Q) plus
@@ -31,7 +31,8 @@ from giga_tof_cl.errors import InputError, ModelFileError
 from giga_tof_cl.modelfile import DEFAULT_MODEL, MODELS_DIR
 
 # (method, shipped model) in table order; None: the unfiltered input
-DEMO_METHODS = (("noisy", None), ("glrun", "glrun-dvtof"), ("giga-tof", DEFAULT_MODEL))
+DEMO_METHODS = (("noisy", None), ("glrun", "glrun-dvtof"), ("giga-tof", "giga-tof-dvtof"),
+                ("giga-tof-st", DEFAULT_MODEL))
 # The held-out test set of docs/TRAINING.md (synth-dataset --scenes 3 --test-scenes 2
 # --paths 2 --seed 1); the demo shows its first test sequence's scene and camera path.
 TEST_SET = {"scenes_n": 3, "paths": 2, "seed": 1, "test_scenes": 2}

@@ -826,8 +826,8 @@ GIGA_CHECKS = [
                   parts=("(after pad_x)", "conf"))
       for self_loop in (True, False)],
     # giga-tof-st's region motion, relative to its reach (20 px)
-    KernelCheck("region_motion (after motion_pool)", _region_motion_inputs, region_motion,
-                torch_region_motion, scale=2.0 * REGION_MOTION["radius"]),
+    KernelCheck("region_costs + region_softmax (after motion_pool)", _region_motion_inputs,
+                region_motion, torch_region_motion, scale=2.0 * REGION_MOTION["radius"]),
     KernelCheck("reference_graph_softmax",
                 lambda rng, s: (normal(rng, 18, *s.level(3), scale=2.0),),
                 reference_graph_softmax,

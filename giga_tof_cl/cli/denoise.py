@@ -318,7 +318,7 @@ class Record:
 @click.argument("input_path", metavar="INPUT", type=click.Path(path_type=Path))
 @click.option("-o", "--output", "outdir", required=True, type=click.Path(path_type=Path),
               help="Output folder (created if missing).")
-@click.option("--model", "-m", default=None, help="Model file or shipped name (default: giga-tof-dvtof).")
+@click.option("--model", "-m", default=None, help="Model file or shipped name (default: giga-tof-st-dvtof).")
 @click.option("--device", "-d", default=None, help="OpenCL device: 'P:D' or a name substring.")
 @click.option("--backend", type=click.Choice(["opencl", "torch"]), default="opencl",
               show_default=True, help="The engine, or the torch reference on the same model.")

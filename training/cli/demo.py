@@ -24,7 +24,7 @@ from giga_tof_cl.depth import UNWRAP_METHODS
 @click.option("--overwrite", is_flag=True, help="Write into an OUT that holds other files.")
 @click.option("--model-dir", hidden=True, type=click.Path(file_okay=False, path_type=Path),
               envvar="GIGA_TOF_DEMO_MODEL_DIR",
-              help="Folder with glrun-dvtof / giga-tof-dvtof .safetensors (tests).")
+              help="Folder with glrun-dvtof / giga-tof-dvtof / giga-tof-st-dvtof .safetensors (tests).")
 @click.option("--unwrap", type=click.Choice(UNWRAP_METHODS), default=None,
               help="Phase unwrapping of the models [the engine's: kde].")
 @click.option("--min-confidence", type=click.FloatRange(0, 1), default=None,
