@@ -112,6 +112,15 @@ __kernel void crop_pl(__global const float *restrict in, __global float *restric
 #ifndef XR
 #define XR 1
 #endif
+/* v = sum_t weight[X][t] row[index[X][t]] (row's element type: a float or a 16-channel
+ * float16), in the table's tap order */
+#define TABLE_STEP(v, row, X)                                                         \
+    {                                                                                 \
+        v = weight[(X) * INTERP_TAPS] * row[index[(X) * INTERP_TAPS]];                \
+        _Pragma("unroll")                                                             \
+        for (int t = 1; t < INTERP_TAPS; ++t)                                         \
+            v += weight[(X) * INTERP_TAPS + t] * row[index[(X) * INTERP_TAPS + t]];   \
+    }
 
 __kernel void resample_x_pl(__global const float *restrict in,      /* PL (C, h, w) */
                             __global float *restrict out,           /* PL (C, h, W) */
@@ -125,14 +134,8 @@ __kernel void resample_x_pl(__global const float *restrict in,      /* PL (C, h,
     __global const float *row = in + PL(c, y, 0, h, w);
     float v[XR];
     _Pragma("unroll")
-    for (int j = 0; j < XR; ++j) {
-        const int X = X0 + j;
-        float s = weight[X * INTERP_TAPS] * row[index[X * INTERP_TAPS]];
-        _Pragma("unroll")
-        for (int t = 1; t < INTERP_TAPS; ++t)
-            s += weight[X * INTERP_TAPS + t] * row[index[X * INTERP_TAPS + t]];
-        v[j] = s;
-    }
+    for (int j = 0; j < XR; ++j)
+        TABLE_STEP(v[j], row, X0 + j);
     __global float *dst = out + PL(c, y, X0, h, W);
 #if XR == 8
     *(__global float8 *)dst = (float8)(v[0], v[1], v[2], v[3], v[4], v[5], v[6], v[7]);
@@ -161,14 +164,8 @@ __kernel void resample_x_blk(__global const float16 *restrict in,   /* BLK (C, h
     __global const float16 *row = in + (cb * (h + 2) + y + 1) * (w + 2) + 1;
     float16 v[XR];
     _Pragma("unroll")
-    for (int j = 0; j < XR; ++j) {
-        const int X = X0 + j;
-        float16 s = weight[X * INTERP_TAPS] * row[index[X * INTERP_TAPS]];
-        _Pragma("unroll")
-        for (int t = 1; t < INTERP_TAPS; ++t)
-            s += weight[X * INTERP_TAPS + t] * row[index[X * INTERP_TAPS + t]];
-        v[j] = s;
-    }
+    for (int j = 0; j < XR; ++j)
+        TABLE_STEP(v[j], row, X0 + j);
     const float *f = (const float *)v;          /* f[16 j + lane] */
     const int n = C - 16 * cb < 16 ? C - 16 * cb : 16;
     for (int i = 0; i < n; ++i) {
