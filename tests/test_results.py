@@ -207,3 +207,20 @@ def test_table2_rows_come_from_the_checkpoints_in_training_logs(checkout, data, 
     text = (checkout / "docs" / "RESULTS.md").read_text()
     section = text[text.index("## Table 2"):text.index("## Release form")]
     assert rows[0] in section and rows[1] in section and "not the paper's" in section
+
+
+def test_training_curves_figure_draws_a_real_run_log(tmp_path):
+    """The figure reads what the trainer writes: a 2-epoch run's log.jsonl."""
+    from giga_tof_train import figures
+    from giga_tof_train.trainer import Trainer, read_log
+    from test_trainer import tiny_config, tiny_sequences
+
+    run = tmp_path / "run"
+    Trainer(tiny_config(), tiny_sequences(), run).fit(progress=False)
+    records = read_log(run / "log.jsonl")
+    out = tmp_path / "curves.png"
+    figures.training_curves_figure({"tiny": records, "no start record": records[1:]}, out)
+    from PIL import Image
+
+    with Image.open(out) as image:
+        assert image.size[0] > 500 and image.size[1] > 200

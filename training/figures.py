@@ -8,7 +8,9 @@
 - `preview_strip`: a fast per-frame PNG of labelled panels (PIL, no figure layout) in the
   same colormap, for the demo's per-frame previews;
 - `sparsification_figure`: MAE against coverage (100 % down to 80 %) per method, the
-  equal-coverage comparison of metrics.CoveragePool.
+  equal-coverage comparison of metrics.CoveragePool;
+- `training_curves_figure`: training runs' logs (giga_tof_train.trainer's log.jsonl):
+  training loss and validation L1 against the global step.
 """
 from __future__ import annotations
 
@@ -211,6 +213,39 @@ def reliability_figure(rows_by_model: dict, path, title=None):
     right.set_xlabel("confidence decile (1 = least confident)")
     right.set_ylabel(f"outlier rate / MAE (floor {floor:g})")
     for ax in (left, right):
+        ax.grid(True, alpha=0.3)
+        ax.legend(fontsize=7)
+    if title:
+        fig.suptitle(title)
+    _save(fig, path)
+    plt.close(fig)
+
+
+def training_curves_figure(runs: dict, path, title=None):
+    """runs: {label: the records of a run's log.jsonl}. Left, the training loss of each
+    `train` record (each run's own loss: the panel compares a run with itself over time);
+    right, the validation L1 (eq. 17, the same figure for every run) at each epoch's end
+    and, as a point at step 0, the starting point's of a fine-tune (`init_val`)."""
+    plt = _pyplot()
+    fig, (left, right) = plt.subplots(1, 2, figsize=(10.0, 3.8))
+    for label, records in runs.items():
+        start = next((r for r in records if r["type"] == "start"), None)
+        if start is None:
+            continue
+        per_epoch = start["steps_per_epoch"]
+        train = [(r["global_step"], r["loss"]) for r in records if r["type"] == "train"]
+        val = [((r["epoch"] + 1) * per_epoch, r["val_l1"]) for r in records
+               if r["type"] == "val"]
+        val = [(0, r["val_l1"]) for r in records if r["type"] == "init_val"] + val
+        (line,) = left.plot(*zip(*train), linewidth=0.8, label=label) if train else (None,)
+        if val:
+            right.plot(*zip(*val), marker="o", markersize=2, label=label,
+                       color=line.get_color() if line is not None else None)
+    left.set_ylabel("training loss (the run's own)")
+    right.set_ylabel("validation L1 (eq. 17)")
+    for ax in (left, right):
+        ax.set_xlabel("step")
+        ax.set_yscale("log")
         ax.grid(True, alpha=0.3)
         ax.legend(fontsize=7)
     if title:

@@ -46,6 +46,8 @@ RUNS = "runs"               # ignored: run folders with their checkpoints
 SHIPPED = {"glrun-dvtof": "glrun-dvtof", "giga-tof-dvtof": "giga-tof-dvtof",
            "giga-tof-paper-dvtof": "giga-tof-paper-dvtof",
            "giga-tof-st-dvtof": "giga-tof-st-dvtof"}
+# runs beside the shipped ones in the training-curves figure: giga-tof-st's equal-step control
+CURVE_RUNS = ("giga-tof-st-control",)
 # giga-tof-st's switches of its temporal term (MODEL.md §8), evaluated on the shipped model
 # with the torch reference (the engine has no ablation switches), on the first
 # TEMPORAL_FRAMES frames of every sequence of the normal test set (the torch reference
@@ -380,10 +382,12 @@ def cached_metrics(project: Project, model_path, code: str | None = None) -> dic
 # ----------------------------------------------------------------------------- runs
 def run_summary(log_dir) -> dict | None:
     """Epochs, steps, time and best validation of a run (from its log.jsonl)."""
+    from giga_tof_train.trainer import read_log
+
     log = Path(log_dir) / "log.jsonl"
     if not log.is_file():
         return None
-    records = [json.loads(line) for line in log.read_text().splitlines() if line.strip()]
+    records = read_log(log)
     start = next((r for r in records if r["type"] == "start"), {})
     vals = [r for r in records if r["type"] == "val"]
     trains = [r for r in records if r["type"] == "train"]
@@ -740,10 +744,19 @@ def write_report(path, project, rows, table2, loss_rows, res_n, res_e, test, edg
                  f"{s['epochs_done']}/{s['epochs']} | {s['steps']} | {s['crop']} x {s['batch']} | "
                  f"{s['hours']:.2f} | {_fmt(s['best_val_l1'], 5)} ({s['best_epoch']}) |")
     if figures:
+        from giga_tof_train import figures as figure_module
+        from giga_tof_train.trainer import read_log
+
+        curves = {name: read_log(project.logs / name / "log.jsonl")
+                  for name in (*SHIPPED.values(), *CURVE_RUNS)
+                  if (project.logs / name / "log.jsonl").is_file()}
+        figure_module.training_curves_figure(curves, Path(figures) / "training_curves.png",
+                                             "the shipped models' training runs")
         L += ["", "## Figures", "",
               ("The first test sequence: depth and error maps (one colormap, shared scale) and "
-               "an x-t slice along the middle row (paper Fig. 6) of every Table 1 method; and "
-               "MAE against coverage on both test sets:"), ""]
+               "an x-t slice along the middle row (paper Fig. 6) of every Table 1 method; MAE "
+               "against coverage on both test sets; and the training curves of the shipped "
+               "models' runs (`training-logs/`):"), ""]
         for p in sorted(Path(figures).glob("*.png")):
             L.append(f"![{p.stem}]({os.path.relpath(p, Path(path).parent)})")
     text = "\n".join(L) + "\n"
