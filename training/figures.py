@@ -212,7 +212,12 @@ def reliability_figure(rows_by_model: dict, path, title=None):
     right.set_yscale("log")
     right.set_xlabel("confidence decile (1 = least confident)")
     right.set_ylabel(f"outlier rate / MAE (floor {floor:g})")
-    for ax in (left, right):
+    _finish_pair(plt, fig, (left, right), path, title)
+
+
+def _finish_pair(plt, fig, axes, path, title):
+    """Grid and legend on each of a two-panel figure's axes, the title, saved and closed."""
+    for ax in axes:
         ax.grid(True, alpha=0.3)
         ax.legend(fontsize=7)
     if title:
@@ -246,9 +251,4 @@ def training_curves_figure(runs: dict, path, title=None):
     for ax in (left, right):
         ax.set_xlabel("step")
         ax.set_yscale("log")
-        ax.grid(True, alpha=0.3)
-        ax.legend(fontsize=7)
-    if title:
-        fig.suptitle(title)
-    _save(fig, path)
-    plt.close(fig)
+    _finish_pair(plt, fig, (left, right), path, title)
