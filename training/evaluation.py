@@ -410,7 +410,7 @@ def _percent(value, digits=2) -> str:
 
 # (heading, width, cell) of the terminal table
 _COLUMNS = (
-    ("method", -14, lambda r: r["method"]),
+    ("method", -14, lambda r: r["method"]),    # at least: format_table widens it
     ("frames", 7, lambda r: str(r["frames"])),
     ("MAE", 8, lambda r: _number(r["MAE"])),
     ("RMSE", 8, lambda r: _number(r["RMSE"])),
@@ -431,9 +431,12 @@ _COLUMNS = (
 
 def format_table(rows) -> str:
     """The rows as a fixed-width text table (one line per method); '-': no value."""
+    name_width = max([-_COLUMNS[0][1]] + [len(r["method"]) for r in rows])
+    widths = [-name_width] + [w for _, w, _ in _COLUMNS[1:]]
+
     def line(cells):     # right-aligned numbers; a left-aligned column starts 2 apart
-        return "".join(f"  {c:<{-w}}" if w < 0 else f"{c:>{w}}" for c, (_, w, _) in
-                       zip(cells, _COLUMNS)).strip()
+        return "".join(f"  {c:<{-w}}" if w < 0 else f"{c:>{w}}"
+                       for c, w in zip(cells, widths)).strip()
 
     head = line([h for h, _, _ in _COLUMNS])
     return "\n".join([head] + [line([cell(r) for _, _, cell in _COLUMNS]) for r in rows])
