@@ -503,7 +503,8 @@ class GigaToFPaper(_GigaBase):
 
 class GigaToFST(GigaToF):
     """MODEL.md §8: giga-tof whose GLR gains a temporal fidelity term toward the previous
-    frame's output, warped by the attention's motion and gated by how well it matches.
+    frame's output, moved by the region motion of the two input frames and gated by how
+    well it matches.
 
     forward(x_t, x_ref, ref_out): ref_out = the previous frame's output (as this model
     delivered it, the input's size); None (a restart) gives giga-tof's output exactly.
