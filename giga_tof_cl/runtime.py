@@ -9,7 +9,6 @@ import functools
 import hashlib
 import logging
 import os
-import re
 import resource
 import secrets
 import shutil
@@ -313,7 +312,6 @@ CACHE_MAGIC = b"GTCLBIN\0"
 MAX_CACHE_ENTRY = 1 << 30      # program binaries are a few MB
 CACHE_VERSION = 1
 _HEADER = struct.Struct("<8sI32sQ32s")    # magic, version, key, payload length, sha256
-_CACHE_TEMP = re.compile(r"^\.[0-9a-f]{64}\.tmp-(\d+)-[0-9a-f]{8}$")
 
 
 def pack_cache_entry(key: str, binary: bytes) -> bytes:
@@ -413,17 +411,13 @@ class BinaryCache:
 
     def _sweep(self) -> None:
         """Remove temporary files that processes killed mid-write left (once a process)."""
-        from giga_tof_cl.io import pid_alive
+        from giga_tof_cl.io import remove_stale_temp_files
 
         if self._swept:
             return
         self._swept = True
-        with contextlib.suppress(OSError):
-            for entry in os.scandir(self.folder):
-                m = _CACHE_TEMP.match(entry.name)
-                if m and not pid_alive(int(m.group(1))):
-                    with contextlib.suppress(OSError):
-                        os.unlink(entry.path)
+        with contextlib.suppress(OSError):     # no folder yet: nothing to sweep
+            remove_stale_temp_files(self.folder, keep_own=True)
 
 
 def _options(defines: dict | None) -> list[str]:
