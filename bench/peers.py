@@ -13,9 +13,10 @@ default inference precision on this CPU: bf16 where the CPU has AMX or AVX-512 B
 `openvino-f32` (INFERENCE_PRECISION_HINT f32). Each peer's precision is read back from the
 library where it has one and recorded. The GIGA forms stream as the engine does (`--giga
 stream`, the default: each peer keeps the reference frame's contribution, k and W_c,
-between calls, `stream_step`, and giga-tof-st its previous output), or the peers take
-(frame, previous frame) and rerun the encoder on both, as the torch module's forward does
-(`--giga pair`; not for giga-tof-st, whose pair form would need the previous output too).
+between calls, `stream_step`, and giga-tof-st its previous output and input frame), or the
+peers take (frame, previous frame) and rerun the encoder on both, as the torch module's
+forward does (`--giga pair`; not for giga-tof-st, whose pair form would need the previous
+output too).
 
 Prints per model the median ms per frame of each peer, its ratio to the engine's median
 and its output error against torch (max|y - y_torch| / max|y_torch|, on the last timed
