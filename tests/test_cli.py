@@ -33,6 +33,14 @@ def test_help_has_an_example_using_real_options(name):
             assert token.split("=")[0] in known, f"example of {name} uses unknown {token}"
 
 
+@pytest.mark.parametrize("name", ["denoise", "profile"])
+def test_help_names_the_default_model(name):
+    from giga_tof_cl.modelfile import DEFAULT_MODEL
+
+    option = next(p for p in command(name).params if "--model" in getattr(p, "opts", []))
+    assert f"(default: {DEFAULT_MODEL})" in option.help
+
+
 @pytest.mark.parametrize("name", sorted(COMMANDS))
 def test_unknown_option_is_a_usage_error(name):
     code, _, err = run(name, "--no-such-option")

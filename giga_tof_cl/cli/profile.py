@@ -23,7 +23,7 @@ def _ms(value: float) -> str:
 
 
 @click.command()
-@click.option("--model", "-m", default=None, help="Model file or shipped name (default: the default model).")
+@click.option("--model", "-m", default=None, help="Model file or shipped name (default: giga-tof-st-dvtof).")
 @click.option("--device", "-d", default=None, help="OpenCL device: 'P:D' or a name substring.")
 @click.option("--size", default="320x240", show_default=True, help="Frame size WxH.")
 @click.option("--frames", default=20, show_default=True, type=click.IntRange(1, 100000),
