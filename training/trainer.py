@@ -448,7 +448,7 @@ class LossModel(nn.Module):
         self.loss = loss
         self.phase_weight, self.edge_weight = phase_weight, edge_weight
 
-    def forward(self, x_t, x_ref, gt, mask, depth=None, freq_hz=None, motion=None):
+    def forward(self, x_t, x_ref, gt, mask, depth=None, freq_hz=None):
         return self.losses(x_t, x_ref, gt, mask, depth, freq_hz)[0]
 
     def losses(self, x_t, x_ref, gt, mask, depth=None, freq_hz=None):
@@ -708,9 +708,10 @@ class Trainer:
             while self.step < spe:
                 t0 = time.monotonic()
                 batch = self.sampler.train_batch(self.epoch, self.step, self.rank, self.world)
-                batch = [None if v is None else v.to(self.device) for v in batch]
+                # the ground-truth motion (last) only scores validation
+                inputs = [None if v is None else v.to(self.device) for v in batch[:-1]]
                 self.optimizer.zero_grad(set_to_none=True)
-                loss = self.step_model(*batch).mean()
+                loss = self.step_model(*inputs).mean()
                 loss.backward()
                 self.optimizer.step()
                 window.append(self._global_mean(loss))
