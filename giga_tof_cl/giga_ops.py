@@ -219,6 +219,8 @@ def mapped_graph(rt, attn, wc, pe, qe, mapped, h: int, w: int, form: str,
 # COST_DYS offsets dy and a region, in groups of COST_GROUP; region_softmax one per region.
 # All grids rounded up.
 MOTION_FILE = "motion.cl"
+OFFSET_SIDE = 2 * REGION_MOTION["radius"] + 1       # offsets dx (and dy) a region tries
+REGION_CELL = REGION_MOTION["pool"] * REGION_MOTION["region"]   # region side, full-res px
 MOTION_GROUP = (16, 4)
 POOL_XT = 8          # pooled pixels a work-item of motion_pool (motion.cl POOL_XT)
 COST_CHUNK = 8
@@ -246,13 +248,12 @@ def region_grid(H: int, W: int) -> tuple[int, int]:
 def motion_pooled_nbytes(H: int, W: int) -> int:
     """Bytes of a pooled frame and the slack region_costs' last lanes read past its end."""
     ph, pw = _pooled_size(H, W)
-    side = 2 * REGION_MOTION["radius"] + 1
-    return (2 * ph * pw + -side % COST_CHUNK) * F32
+    return (2 * ph * pw + -OFFSET_SIDE % COST_CHUNK) * F32
 
 
 def region_costs_nbytes(H: int, W: int) -> int:
     rh, rw = region_grid(H, W)
-    return rh * rw * (2 * REGION_MOTION["radius"] + 1) ** 2 * F32
+    return rh * rw * OFFSET_SIDE ** 2 * F32
 
 
 def motion_pool(rt, x, pooled, H: int, W: int) -> Launch:
@@ -271,15 +272,14 @@ def region_motion(rt, cur, ref, costs, motion, H: int, W: int) -> list[Launch]:
     rh, rw = region_grid(H, W)
     regions = rh * rw
     _check_buffer(motion, 2 * regions * F32, "region motion")
-    side = 2 * REGION_MOTION["radius"] + 1
-    offsets = side ** 2
+    offsets = OFFSET_SIDE ** 2
     h2, w2 = H // REGION_MOTION["pool"], W // REGION_MOTION["pool"]
     defines = _motion_defines()
     return [
         _launch(rt, MOTION_FILE, "region_costs",
                 (cur, ref, costs, np.int32(h2), np.int32(w2), np.int32(rw), np.int32(regions)),
-                *size_free_grid((-(-side // COST_CHUNK) * (side // COST_DYS), regions),
-                                COST_GROUP), {**defines, "DYS": COST_DYS},
+                *size_free_grid((-(-OFFSET_SIDE // COST_CHUNK) * (OFFSET_SIDE // COST_DYS),
+                                 regions), COST_GROUP), {**defines, "DYS": COST_DYS},
                 (6 * offsets * h2 * w2, F32 * 4 * offsets * h2 * w2)),
         _launch(rt, MOTION_FILE, "region_softmax",
                 (costs, motion, np.float32(REGION_MOTION["beta"]), np.int32(regions)),

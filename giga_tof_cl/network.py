@@ -29,7 +29,7 @@ import numpy as np
 from giga_tof_cl import giga_ops, ops
 from giga_tof_cl.errors import InputError, ModelFileError
 from giga_tof_cl.layers import GIGA_ARCHITECTURES, TEMPORAL_ARCHITECTURES, engine_convs, head_parts
-from giga_tof_cl.modelfile import DEFAULT_CONSTANTS, REGION_MOTION, check_tensors
+from giga_tof_cl.modelfile import DEFAULT_CONSTANTS, check_tensors
 from giga_tof_cl.padding import padded_size
 
 F32 = 4
@@ -370,14 +370,13 @@ class Network:
             if temporal:
                 term = self.temporal_term
                 g_rows, g_up, tg_first, bias = self.temporal_rows
-                cell = REGION_MOTION["pool"] * REGION_MOTION["region"]
                 warp = [*giga_ops.region_motion(self.rt, self.pooled, s["pooled"],
                                                 self.region_costs, self.region_motion,
                                                 self.H, self.W),
                         ops.temporal_inputs(self.rt, s["v"], self.conf_rows, self.region_motion,
                                             g_rows, bias, term.target, term.tau, self.H, self.W,
-                                            tg_first, self.regions, cell, rows=self.up8_rows,
-                                            g_rows=g_up)]
+                                            tg_first, self.regions, giga_ops.REGION_CELL,
+                                            rows=self.up8_rows, g_rows=g_up)]
                 # the graph fusion first, then the motion, the target and tau, then the
                 # temporal GLR
                 glr = [self.glr_temporal[0], *warp, *self.glr_temporal[1:]]

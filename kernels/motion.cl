@@ -117,7 +117,8 @@ __kernel void region_costs(__global const float *restrict cur,     /* motion_poo
     }
 }
 
-/* Work-item (region): the soft-argmin of its costs, x into plane 0, y into plane 1. */
+/* Work-item (region): the soft-argmin of its costs, x into plane 0, y into plane 1; each
+ * offset's exp computed once (kept for the weighted sum). */
 __kernel void region_softmax(__global const float *restrict costs, /* [regions][OFFSETS] */
                              __global float *restrict motion,      /* [2][regions] */
                              const float beta, const int regions)
@@ -130,12 +131,14 @@ __kernel void region_softmax(__global const float *restrict costs, /* [regions][
     for (int k = 1; k < OFFSETS; ++k)
         best = fmin(best, c[k]);
     const float scale = beta * best + 1e-20f;
-    float sum = 0.0f;
-    for (int k = 0; k < OFFSETS; ++k)
-        sum += EXP(-(c[k] - best) / scale);
+    float e[OFFSETS], sum = 0.0f;
+    for (int k = 0; k < OFFSETS; ++k) {
+        e[k] = EXP(-(c[k] - best) / scale);
+        sum += e[k];
+    }
     float mx = 0.0f, my = 0.0f;
     for (int k = 0; k < OFFSETS; ++k) {
-        const float a = EXP(-(c[k] - best) / scale) / sum;
+        const float a = e[k] / sum;
         mx += a * (float)(POOL * (k % SIDE - RADIUS));
         my += a * (float)(POOL * (k / SIDE - RADIUS));
     }

@@ -344,13 +344,13 @@ def temporal_inputs(rt, v, conf, motion, G, bias, up=None, g_up=None, tg_first=2
     and the bias (2, H, W); up / g_up: conf and G are x-resampled rows finished inside the
     kernel (up8 / up2)."""
     _, h, w = v.shape
-    cell = REGION_MOTION["pool"] * REGION_MOTION["region"]
     with _tables(rt, (conf.shape[1], up) if up else None,
                  (G.shape[1], g_up) if g_up else None) as (table, g_table):
         return tuple(ops.run_numpy(
             rt, lambda vb, cb, mb, gb, bb, target, tau: ops.temporal_inputs(
-                rt, vb, cb, mb, gb, bb, target, tau, h, w, tg_first, motion.shape[1:], cell,
-                rows=_rows(table, conf.shape[1]), g_rows=_rows(g_table, G.shape[1])),
+                rt, vb, cb, mb, gb, bb, target, tau, h, w, tg_first, motion.shape[1:],
+                giga_ops.REGION_CELL, rows=_rows(table, conf.shape[1]),
+                g_rows=_rows(g_table, G.shape[1])),
             [v, conf, motion, G, bias], [(2, h, w), (2, h, w)]))
 
 
