@@ -295,3 +295,34 @@ def test_validation_scores_the_motion_against_the_ground_truth(tmp_path):
     val = Trainer(cfg, seqs, tmp_path / "run").validate()
     assert val["val_flow_zero_px"] == pytest.approx(2.0, abs=1e-5)
     assert 0 <= val["val_flow_px"] <= 24
+
+
+def test_validation_scores_the_motion_once_per_run(tmp_path, monkeypatch):
+    """The region motion has no parameters: a later validation (after a training step moved
+    the weights) reports the first one's motion figures without scoring the motion again."""
+    from giga_tof_train import trainer
+    from test_trainer import tiny_sequences
+
+    seqs = tiny_sequences(frames=5)
+    for s in seqs:
+        s.motion = np.zeros((5, 3) + s.mask.shape[1:], np.float32)
+        s.motion[:, 0] = 2.0
+        s.motion[1:, 2] = s.mask[1:]
+    cfg = trainer.TrainConfig(arch="giga-tof-st", loss="release", epochs=1, steps_per_epoch=1,
+                              crop=16, batch=2, val_frames=1, val_crop=16, val_samples=2,
+                              log_every=1)
+    calls = []
+    score = trainer.motion_error_px
+    monkeypatch.setattr(trainer, "motion_error_px", lambda *a: calls.append(1) or score(*a))
+    run = trainer.Trainer(cfg, seqs, tmp_path / "run")
+    first = run.validate()
+    scored = len(calls)
+    assert scored > 0
+    run.fit(progress=False)
+    later = run.validate()
+    assert len(calls) == scored
+    assert later["val_l1"] != first["val_l1"]           # the weights did move
+    for key in ("val_flow_px", "val_flow_zero_px"):
+        assert later[key] == first[key]
+    logged = [r for r in trainer.read_log(tmp_path / "run" / "log.jsonl") if r["type"] == "val"]
+    assert logged and logged[-1]["val_flow_px"] == first["val_flow_px"]

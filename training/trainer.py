@@ -565,6 +565,7 @@ class Trainer:
                                           weight_decay=cfg.weight_decay)
         self.epoch, self.step, self.best_val, self.elapsed = 0, 0, math.inf, 0.0
         self.best_epoch = None
+        self._val_flow = None     # validate: the motion's figures, scored once
         if resume:
             self._load_state()
         else:
@@ -651,9 +652,12 @@ class Trainer:
         (val_depth in metres, val_outliers a fraction of the valid pixels); for giga-tof-st
         on data with ground-truth motion, the motion's mean end-point error val_flow_px and
         that of no motion at all, val_flow_zero_px (pixels, each clipped at MOTION_CLIP_PX,
-        over the weighted pixels of motion_error_px)."""
+        over the weighted pixels of motion_error_px). The motion (the region motion of the
+        two input frames) has no parameters, so on these fixed samples its figures are the
+        same every epoch: they are scored on the first call and kept."""
         sums = torch.zeros(8, dtype=torch.float64)
         with_flow = self.sampler.with_motion and self.cfg.arch in TEMPORAL_ARCHITECTURES
+        score_flow = with_flow and self._val_flow is None
         self.model.eval()
         with torch.no_grad():
             for batch in self.sampler.val_batches(self.cfg.batch, self.rank, self.world):
@@ -665,7 +669,7 @@ class Trainer:
                 else:
                     depth_err = outliers = torch.tensor(math.nan)
                 flow = torch.zeros(3, dtype=torch.float64)
-                if with_flow:
+                if score_flow:
                     weight = motion[:, 2:3]
                     errors = [motion_error_px(f, motion).clamp_max(MOTION_CLIP_PX) * weight
                               for f in (aux["flow"], torch.zeros_like(motion[:, :2]))]
@@ -681,9 +685,12 @@ class Trainer:
         val = {"val_l1": float(sums[0]) / n, "val_loss": float(sums[1]) / n}
         if self.sampler.with_depth:
             val.update(val_depth=float(sums[2]) / n, val_outliers=float(sums[3]) / n)
-        if with_flow:
+        if score_flow:
             pixels = max(float(sums[7]), 1.0)
-            val.update(val_flow_px=float(sums[5]) / pixels, val_flow_zero_px=float(sums[6]) / pixels)
+            self._val_flow = {"val_flow_px": float(sums[5]) / pixels,
+                              "val_flow_zero_px": float(sums[6]) / pixels}
+        if with_flow:
+            val.update(self._val_flow)
         return {**val, "val_samples": int(sums[4])}
 
     def fit(self, stop_after_steps: int | None = None, progress: bool = True) -> list[dict]:
