@@ -199,6 +199,23 @@ def test_output_is_the_temporal_glr_of_its_pieces_toward_warped_minus_bias():
     assert not torch.allclose(aux["out"], biased)
 
 
+def test_temporal_glr_is_the_release_glr_with_a_gated_fidelity_term():
+    """MODEL.md §8 (4) against §3: a closed gate (tau = 0) gives glr_release exactly; one
+    iteration with an open gate is the formula written out, its weight from x0."""
+    g = torch.Generator().manual_seed(3)
+    x0, ref, bias = (torch.randn(2, 2, 8, 12, generator=g) for _ in range(3))
+    mu, tau = torch.rand(2, 2, 8, 12, generator=g), torch.rand(2, 2, 8, 12, generator=g)
+    kernel = torch.randn(2, 2, 9, 8, 12, generator=g).softmax(2)
+    sigma = torch.tensor([0.4, 0.7])
+    assert torch.equal(models.glr_temporal(x0, kernel, mu, bias, ref, torch.zeros_like(tau),
+                                           sigma, 4, 0.2),
+                       models.glr_release(x0, kernel, mu, bias, 4, 0.2))
+    w = tau * torch.exp(-(x0 - ref) ** 2 / (2 * sigma.view(1, 2, 1, 1) ** 2))
+    want = models.apply_stencil((mu * x0 + 0.1 * x0 + w * ref) / (mu + 0.1 + w), kernel) + bias
+    torch.testing.assert_close(models.glr_temporal(x0, kernel, mu, bias, ref, tau, sigma, 1),
+                               want, rtol=1e-6, atol=1e-6)
+
+
 def test_temporal_tensors_learn_at_their_multiple_of_the_learning_rate(tmp_path):
     from giga_tof_train.trainer import TEMPORAL_LR_SCALE, TrainConfig, Trainer
     from test_trainer import tiny_sequences

@@ -171,11 +171,7 @@ def glr_release(x0, kernel, mu, bias, iterations=5, anchor=0.1):
 
     x0, mu, bias (B, 2, H, W); kernel (B, 2, 9, H, W).
     """
-    x = x0
-    for _ in range(iterations):
-        x = (mu * x + anchor * x0) / (mu + anchor)
-        x = apply_stencil(x, kernel)
-    return x + bias
+    return _glr_iterations(x0, kernel, mu, bias, iterations, anchor)
 
 
 def glr_temporal(x0, kernel, mu, bias, ref, tau, sigma, iterations=5, anchor=0.1):
@@ -187,10 +183,21 @@ def glr_temporal(x0, kernel, mu, bias, ref, tau, sigma, iterations=5, anchor=0.1
     x0, mu, bias, ref, tau (B, 2, H, W); kernel (B, 2, 9, H, W); sigma (2,) per component.
     """
     two_var = (2 * sigma * sigma).view(1, -1, 1, 1)
+    return _glr_iterations(x0, kernel, mu, bias, iterations, anchor, ref,
+                           gate=lambda x: tau * torch.exp(-(x - ref) ** 2 / two_var))
+
+
+def _glr_iterations(x0, kernel, mu, bias, iterations, anchor, ref=None, gate=None):
+    """The one GLR loop: glr_release's, or with `ref` glr_temporal's, whose fidelity toward
+    ref has the weight w = gate(x) of the iterate x entering the iteration. Each form keeps
+    its own expression (w first) so that its gradients, too, stay bitwise what they were."""
     x = x0
     for _ in range(iterations):
-        w = tau * torch.exp(-(x - ref) ** 2 / two_var)
-        x = (mu * x + anchor * x0 + w * ref) / (mu + anchor + w)
+        if ref is None:
+            x = (mu * x + anchor * x0) / (mu + anchor)
+        else:
+            w = gate(x)
+            x = (mu * x + anchor * x0 + w * ref) / (mu + anchor + w)
         x = apply_stencil(x, kernel)
     return x + bias
 
