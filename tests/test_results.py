@@ -70,6 +70,26 @@ def test_cache_files_of_old_code_are_removed(checkout, data):
     assert not stale.exists()
 
 
+def test_report_prunes_the_evaluations_it_did_not_use_when_asked(checkout, data):
+    """A cache file of the current code that no row asks for (e.g. an earlier model's) stays
+    through a plain report and goes with --prune-unused; the report's own stay."""
+    assert report(checkout, data).exit_code == 0
+    cache = checkout / "training-logs" / "eval"
+    used = sorted(cache.glob("*.json"))
+    entry = json.loads(used[0].read_text())
+    entry["key"]["weights_sha256"] = "an earlier model"
+    unused = cache / "noisy-ffffffffffffffff.json"
+    unused.write_text(json.dumps(entry))
+    assert report(checkout, data).exit_code == 0
+    assert unused.is_file()
+    res = report(checkout, data, "--prune-unused")
+    assert res.exit_code == 0, res.output
+    assert not unused.exists()
+    assert sorted(cache.glob("*.json")) == used
+    assert "eval " not in res.stderr                    # the used ones were read, not redone
+    assert "noisy-ffffffffffffffff.json (not used by this report)" in res.stderr
+
+
 def test_weights_hash_reads_a_model_file_once_until_it_is_replaced(tmp_path, models,
                                                                    monkeypatch):
     from giga_tof_cl.modelfile import load_model, save_model

@@ -19,7 +19,9 @@ work on the project checkout: the current folder, or the one `--root` names.
 Evaluations are cached in training-logs/eval/ (tracked, so that RESULTS.md can be
 regenerated without re-running them), one file per method, backend, engine options, reference
 frame, model weights, data set (its manifests) and the code that computes depth and metrics; a cache file
-whose code is no longer current can never be used again and `report` removes it.
+whose code is no longer current can never be used again and `report` removes it; `report
+--prune-unused` also removes those none of its rows used (models, data sets or options it
+no longer has).
 
 Ablated models exist on the reference side only (the engine has no ablation switches), so
 their rows are evaluated with the torch backend; the runtime column says which backend
@@ -32,7 +34,7 @@ import hashlib
 import json
 import os
 import shutil
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import click
@@ -84,8 +86,10 @@ TABLE_COVERAGES = (1.0, 0.99, 0.98, 0.97, 0.96, 0.95, 0.9, 0.85, 0.8)
 
 @dataclass(frozen=True)
 class Project:
-    """The checkout the results belong to."""
+    """The checkout the results belong to, and the cache files this process's evaluations
+    read or wrote (evaluate_row), for prune_cache's unused=True."""
     root: Path
+    used: set = field(default_factory=set, compare=False, repr=False)
 
     @property
     def logs(self) -> Path:
@@ -334,6 +338,7 @@ def evaluate_row(project: Project, row: Row, data, code: str, refresh=False,
 
     key = cache_key(project, row, data, code, engine_options, max_frames)
     cache = cache_path(project, key)
+    project.used.add(cache)
     if cache.is_file() and not refresh:
         return json.loads(cache.read_text())["result"], False
     click.echo(f"eval {row.label} on {key['data']} ({row.backend or 'numpy'}) ...", err=True)
@@ -349,17 +354,21 @@ def evaluate_row(project: Project, row: Row, data, code: str, refresh=False,
     return result, True
 
 
-def prune_cache(project: Project, code: str) -> list[Path]:
-    """Remove the cached evaluations of code that is no longer current -> their paths."""
+def prune_cache(project: Project, code: str, unused=False) -> list[tuple[Path, str]]:
+    """Remove the cached evaluations of code that is no longer current and, with `unused`,
+    those this process's evaluations did not ask for (project.used: a report's rows) ->
+    (path, why) of each."""
     removed = []
     for f in sorted(project.eval_cache.glob("*.json")):
         try:
             current = json.loads(f.read_text())["key"].get("code_sha256") == code
         except (ValueError, KeyError, TypeError):
             current = False
-        if not current:
+        why = ("evaluated by code that is no longer current" if not current
+               else "not used by this report" if unused and f not in project.used else None)
+        if why:
             f.unlink()
-            removed.append(f)
+            removed.append((f, why))
     return removed
 
 
@@ -836,9 +845,12 @@ def table2_cmd(project, test, refresh):
 @click.option("--out", "out", default=None, help="[ROOT/docs/RESULTS.md]")
 @click.option("--figures", default=None, help="Write the figures (PNG) into this folder.")
 @click.option("--refresh", is_flag=True, help="Evaluate every row again (ignore the cache).")
+@click.option("--prune-unused", is_flag=True,
+              help="Also remove the cached evaluations this report did not use (models, "
+                   "data sets or options no longer in it).")
 @click.argument("extra_models", nargs=-1)
 @click.pass_obj
-def report_cmd(project, test, edge, backend, out, figures, refresh, extra_models):
+def report_cmd(project, test, edge, backend, out, figures, refresh, prune_unused, extra_models):
     """Evaluate every row and write docs/RESULTS.md. EXTRA_MODELS: more model files as rows."""
     rows = [Row(name, name) for name in BASELINE_ROWS]
     for name in SHIPPED:
@@ -865,9 +877,8 @@ def report_cmd(project, test, edge, backend, out, figures, refresh, extra_models
         temporal = (t_rows, {r.label: evaluate_row(project, r, test, code, refresh,
                                                    max_frames=TEMPORAL_FRAMES)[0]
                              for r in t_rows})
-    for f in prune_cache(project, code):
-        click.echo(f"removed {project.relative(f)} (evaluated by code that is no longer current)",
-                   err=True)
+    for f, why in prune_cache(project, code, unused=prune_unused):
+        click.echo(f"removed {project.relative(f)} ({why})", err=True)
     if figures and (fresh or refresh or not (Path(figures) / "sparsification.png").is_file()):
         write_figures(figures, rows, test, res_n, res_e)
     out = Path(out) if out else project.root / "docs" / "RESULTS.md"
