@@ -4,8 +4,8 @@ own with the same thread count, and they are sampled round robin (one frame of e
 turn, a short sleep before each), on the same network-space 320x240 frames, one
 per-frequency network call a sample.
 
-    .venv/bin/python bench/peers.py [--models glrun-dvtof,giga-tof-dvtof,giga-tof-paper-dvtof]
-        [--size 320x240] [--reps 15] [--threads 2] [--peers engine,torch,onnxruntime,openvino,
+    .venv/bin/python bench/peers.py [--models glrun-dvtof,giga-tof-dvtof,giga-tof-paper-dvtof,
+        giga-tof-st-dvtof] [--size 320x240] [--reps 15] [--threads 2] [--peers engine,torch,onnxruntime,openvino,
         openvino-f32] [--giga stream|pair] [--device D] [--out F]
 
 Peers: `engine` (OpenCL, fp32), `torch` (fp32), `onnxruntime` (CPU provider, fp32), `openvino` (CPU, its
@@ -16,7 +16,9 @@ stream`, the default: each peer keeps the reference frame's contribution, k and 
 between calls, `stream_step`, and giga-tof-st its previous output and input frame), or the
 peers take (frame, previous frame) and rerun the encoder on both, as the torch module's
 forward does (`--giga pair`; not for giga-tof-st, whose pair form would need the previous
-output too).
+output too: the default models are then the others). OpenVINO refuses giga-tof-st's export
+below 64 padded rows or columns (the region motion pools 32x32 cells of the H/2 frame, and
+OpenVINO takes no pooling window larger than its input); 64x48 fails, 128x64 runs.
 
 Prints per model the median ms per frame of each peer, its ratio to the engine's median
 and its output error against torch (max|y - y_torch| / max|y_torch|, on the last timed
@@ -39,7 +41,7 @@ from pathlib import Path
 import numpy as np
 
 RESULTS = Path(__file__).parent / "results"
-DEFAULT_MODELS = "glrun-dvtof,giga-tof-dvtof,giga-tof-paper-dvtof"
+DEFAULT_MODELS = ("glrun-dvtof", "giga-tof-dvtof", "giga-tof-paper-dvtof", "giga-tof-st-dvtof")
 DEFAULT_PEERS = "engine,torch,onnxruntime,openvino,openvino-f32"
 KNOWN_PEERS = ("engine", "torch", "onnxruntime", "openvino", "openvino-f32")
 ONNX_PEERS = ("onnxruntime", "openvino", "openvino-f32")
@@ -178,6 +180,14 @@ def _runner(peer: str, model: str, onnx_path: str | None, threads: int, device, 
             state[2:] = [y, x[None], np.ones(1, np.float32)]
         return y[0]
     return run, precision
+
+
+def default_models(giga: str) -> list[str]:
+    """DEFAULT_MODELS, less the temporal ones with giga "pair" (they have no pair form)."""
+    from giga_tof_cl.layers import TEMPORAL_ARCHITECTURES
+
+    return [m for m in DEFAULT_MODELS
+            if giga == "stream" or architecture_of(m) not in TEMPORAL_ARCHITECTURES]
 
 
 def architecture_of(model: str) -> str:
@@ -353,7 +363,8 @@ def cpu_flags() -> dict:
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--models", default=DEFAULT_MODELS)
+    ap.add_argument("--models", default=None,
+                    help=f"[{','.join(DEFAULT_MODELS)}; with --giga pair the non-temporal ones]")
     ap.add_argument("--size", default="320x240")
     ap.add_argument("--reps", type=int, default=15)
     ap.add_argument("--threads", type=int, default=2)
@@ -375,7 +386,8 @@ def main():
         sys.exit(f"error: --size {args.size!r} is not WxH")
     if args.reps < 1 or args.threads < 1:
         sys.exit("error: --reps and --threads must be at least 1")
-    models = [m.strip() for m in args.models.split(",")]
+    models = ([m.strip() for m in args.models.split(",")] if args.models
+              else default_models(args.giga))
     if args.giga == "pair":
         from giga_tof_cl.layers import TEMPORAL_ARCHITECTURES
 

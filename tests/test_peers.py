@@ -32,3 +32,14 @@ def test_the_torch_peer_streams_as_the_pair_forward(models, architecture):
         with torch.inference_mode():
             restart = module(torch.from_numpy(frames[-1])[None], torch.from_numpy(frames[-2])[None])
         assert float((restart - previous).abs().max()) > 1e-4
+
+
+def test_the_default_models_are_the_shipped_ones_the_giga_form_can_run():
+    """Streaming runs every shipped model, the default giga-tof-st-dvtof too; the pair form
+    leaves out giga-tof-st, which has none."""
+    from giga_tof_cl.modelfile import DEFAULT_MODEL
+
+    assert DEFAULT_MODEL in peers.default_models("stream")
+    assert peers.default_models("stream") == list(peers.DEFAULT_MODELS)
+    assert peers.default_models("pair") == [m for m in peers.DEFAULT_MODELS
+                                            if m != DEFAULT_MODEL]
