@@ -298,18 +298,24 @@ def test_the_motion_is_the_region_motion_of_the_padded_frames():
     assert torch.equal(aux["warped"], warp_reference(aux["ref_out"], want))
 
 
-def test_validation_scores_the_motion_against_the_ground_truth(tmp_path):
+def moving_trainer(path):
+    """A giga-tof-st trainer on tiny sequences with a uniform 2 px motion to the right as their
+    ground-truth motion (frame 0 unweighted)."""
     from giga_tof_train.trainer import TrainConfig, Trainer
     from test_trainer import tiny_sequences
 
     seqs = tiny_sequences(frames=5)
-    for s in seqs:                   # a uniform 2 px motion to the right, frame 0 unweighted
+    for s in seqs:
         s.motion = np.zeros((5, 3) + s.mask.shape[1:], np.float32)
         s.motion[:, 0] = 2.0
         s.motion[1:, 2] = s.mask[1:]
     cfg = TrainConfig(arch="giga-tof-st", loss="release", epochs=1, steps_per_epoch=1, crop=16,
                       batch=2, val_frames=1, val_crop=16, val_samples=2, log_every=1)
-    val = Trainer(cfg, seqs, tmp_path / "run").validate()
+    return Trainer(cfg, seqs, path)
+
+
+def test_validation_scores_the_motion_against_the_ground_truth(tmp_path):
+    val = moving_trainer(tmp_path / "run").validate()
     assert val["val_flow_zero_px"] == pytest.approx(2.0, abs=1e-5)
     assert 0 <= val["val_flow_px"] <= 24
 
@@ -318,20 +324,11 @@ def test_validation_scores_the_motion_once_per_run(tmp_path, monkeypatch):
     """The region motion has no parameters: a later validation (after a training step moved
     the weights) reports the first one's motion figures without scoring the motion again."""
     from giga_tof_train import trainer
-    from test_trainer import tiny_sequences
 
-    seqs = tiny_sequences(frames=5)
-    for s in seqs:
-        s.motion = np.zeros((5, 3) + s.mask.shape[1:], np.float32)
-        s.motion[:, 0] = 2.0
-        s.motion[1:, 2] = s.mask[1:]
-    cfg = trainer.TrainConfig(arch="giga-tof-st", loss="release", epochs=1, steps_per_epoch=1,
-                              crop=16, batch=2, val_frames=1, val_crop=16, val_samples=2,
-                              log_every=1)
     calls = []
     score = trainer.motion_error_px
     monkeypatch.setattr(trainer, "motion_error_px", lambda *a: calls.append(1) or score(*a))
-    run = trainer.Trainer(cfg, seqs, tmp_path / "run")
+    run = moving_trainer(tmp_path / "run")
     first = run.validate()
     scored = len(calls)
     assert scored > 0
