@@ -309,14 +309,40 @@ WINOGRAD_G = {
 }
 
 
+def winograd_pack(cout: int, nb: int) -> int:
+    """PACK of winograd.cl: the input channels one vector of the last output block takes
+    (2, 4 or 8 where that block holds at most 8, 4 or 2 used channels and all the layer's
+    blocks are one work-item's, NB = blocks; else 1). heads.0 (22 = 16 + 6): 2; the paper
+    form's (20 = 16 + 4): 4; ref_graph's (18): 8."""
+    if blocks(cout) != nb:
+        return 1
+    used = cout - 16 * (nb - 1)
+    lanes = max(2, 1 << (used - 1).bit_length())
+    return 16 // lanes if lanes <= 8 else 1
+
+
 def winograd_weights(weight: np.ndarray, bias: np.ndarray, nb: int, side: int = 2):
     """[Cout, Cin, 3, 3], [Cout] -> U = G g G^T (in float64, rounded once) in the layout of
-    winograd.cl, [Cout/(16 NB)][(side + 2)^2 positions][Cin][16 NB], and the padded bias."""
+    winograd.cl, [Cout/(16 NB)][(side + 2)^2 positions][Cin][16 NB], and the padded bias.
+    With a winograd_pack PACK > 1 the last block's column is packed: its row r, lane
+    j PACK + i holds U of output channel j and input channel r PACK + i (zeros past Cin
+    and in the rows past Cin / PACK)."""
     w, b = _padded_cout(weight, bias, nb)
     g = WINOGRAD_G[side]
     u = np.einsum("ij,ocjk,lk->ocil", g, w.astype(np.float64), g)
-    cin = weight.shape[1]
-    u = u.astype(np.float32).reshape(-1, 16 * nb, cin, (side + 2) ** 2).transpose(0, 3, 2, 1)
+    cout, cin = weight.shape[:2]
+    npos = (side + 2) ** 2
+    u = u.astype(np.float32).reshape(-1, 16 * nb, cin, npos).transpose(0, 3, 2, 1)
+    pack = winograd_pack(cout, nb)
+    if pack > 1:
+        u = np.ascontiguousarray(u).reshape(1, npos, cin, nb, 16)
+        lanes = 16 // pack
+        rows = -(-cin // pack)
+        last = np.zeros((npos, rows * pack, lanes), np.float32)
+        last[:, :cin] = u[0, :, :, nb - 1, :lanes]
+        u[0, :, :, nb - 1] = 0.0
+        u[0, :, :rows, nb - 1] = last.reshape(npos, rows, pack, lanes).transpose(
+            0, 1, 3, 2).reshape(npos, rows, 16)
     return np.ascontiguousarray(u).reshape(-1), b
 
 
@@ -434,6 +460,11 @@ def conv3x3(rt, a, b, weights: ConvWeights, out, cin_a: int, cin_b: int, h: int,
         defines["A_LANES"] = a_lanes
     if side:
         defines["WM"] = side
+        pack = winograd_pack(weights.cout, nb)
+        if pack > 1 and cin_b and cin_a % pack:
+            raise ValueError(f"a packed last block ({pack}) needs the first input's channels "
+                             f"in multiples of it, got {cin_a}")
+        defines["PACK"] = pack
     flops = 2 * 9 * (cin_a + cin_b) * weights.cout * h * w + (weights.cout * h * w if pool else 0)
     written = (weights.cout * h * w if defines["STORE_FULL"] else 0) + (
         weights.cout * h * w // 4 if pool else 0)

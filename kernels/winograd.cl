@@ -27,12 +27,56 @@
  * once.
  *
  * Compile-time constants (-D, all given by ops.conv3x3): WM, CIN_A, CIN_B, NB, TX, LRELU,
- * POOL, STORE_FULL (as conv.cl).
+ * POOL, STORE_FULL (as conv.cl), PACK (below).
  */
 
 #define CIN (CIN_A + CIN_B)
 #define P (WM + 2)                  /* input window side */
 #define NPOS (P * P)
+
+/* The packed last output block (PACK = 2, 4 or 8; 1: none). Where the last of the NB
+ * blocks holds at most L = 16 / PACK used channels (heads.0's 22 = 16 + 6, ref_graph's 18
+ * = 16 + 2), its vector takes PACK input channels at once instead of one: lane j PACK + i
+ * sums input channel ci + i's products into output channel j, with the PACK input values
+ * repeated L times (one broadcast load) against the weights of ops.winograd_weights's
+ * packed layout (row (c0 + ci) / PACK of the block's column). UNPACK adds each group of
+ * PACK lanes into output channel j before the output transform (a linear map, so the
+ * order is free); the unused lanes stay 0. 1 / PACK of the block's multiply-adds.
+ * Needs the layer's blocks in one group and CIN_A a multiple of PACK where there is a b
+ * (a packed row never spans the two inputs; ops.conv3x3 checks it). */
+#ifndef PACK
+#define PACK 1
+#endif
+/* the PACK floats at p (a multiple of PACK floats into `v`, so aligned), by dereference:
+ * vloadn is an out-of-line call on the pip PoCL */
+#if PACK == 2
+#define PACKED_INPUT(p) ((float16)(*(const float2 *)(p), *(const float2 *)(p),            \
+                                   *(const float2 *)(p), *(const float2 *)(p),            \
+                                   *(const float2 *)(p), *(const float2 *)(p),            \
+                                   *(const float2 *)(p), *(const float2 *)(p)))
+inline float16 UNPACK(const float16 x) { return (float16)(x.even + x.odd, (float8)(0.0f)); }
+#elif PACK == 4
+#define PACKED_INPUT(p) ((float16)(*(const float4 *)(p), *(const float4 *)(p),            \
+                                   *(const float4 *)(p), *(const float4 *)(p)))
+inline float16 UNPACK(const float16 x)
+{
+    const float8 s = x.even + x.odd;
+    return (float16)(s.even + s.odd, (float4)(0.0f), (float8)(0.0f));
+}
+#elif PACK == 8
+#define PACKED_INPUT(p) ((float16)(*(const float8 *)(p), *(const float8 *)(p)))
+inline float16 UNPACK(const float16 x)
+{
+    const float8 s = x.even + x.odd;
+    const float4 q = s.even + s.odd;
+    return (float16)(q.even + q.odd, (float2)(0.0f), (float4)(0.0f), (float8)(0.0f));
+}
+#elif PACK == 1
+#define PACKED_INPUT(p) ((float16)(*(p)))
+#define UNPACK(x) (x)
+#else
+#error "PACK must be 1, 2, 4 or 8"
+#endif
 
 /* a*b + c through a by-value float16 function: clang then marks the kernel as using
  * 512-bit vectors (min-legal-vector-width), and the float16 accumulators live in 512-bit
@@ -124,11 +168,18 @@ inline float16 madd16(const float16 a, const float16 b, const float16 c) { retur
             _Pragma("unroll")                                                          \
             for (int ci = 0; ci < (n); ++ci) {                                         \
                 _Pragma("unroll")                                                      \
-                for (int nb = 0; nb < NB; ++nb) {                                      \
+                for (int nb = 0; nb < NB - (PACK > 1); ++nb) {                         \
                     const float16 u = wk[ci * NB + nb];                                \
                     _Pragma("unroll")                                                  \
                     for (int t = 0; t < TX; ++t)                                       \
                         acc[t][nb] = madd16(vs[(k * TX + t) * 16 + ci], u, acc[t][nb]); \
+                }                                                                      \
+                if (PACK > 1 && ci % PACK == 0) {  /* the packed last block */         \
+                    const float16 u = wg[(k * CIN + ((c0) + ci) / PACK) * NB + NB - 1]; \
+                    _Pragma("unroll")                                                  \
+                    for (int t = 0; t < TX; ++t)                                       \
+                        acc[t][NB - 1] = madd16(PACKED_INPUT(vs + (k * TX + t) * 16 + ci), \
+                                                u, acc[t][NB - 1]);                    \
                 }                                                                      \
             }                                                                          \
             _Pragma("unroll")                                                          \
@@ -197,7 +248,8 @@ __kernel void conv3x3_winograd(__global const float *restrict a,   /* BLK, CIN_A
             float16 mt[NPOS], f[WM * P], o[WM * WM];
             _Pragma("unroll")
             for (int k = 0; k < NPOS; ++k)
-                mt[k] = m[(k * TX + t) * NB + nb];
+                mt[k] = PACK > 1 && nb == NB - 1 ? UNPACK(m[(k * TX + t) * NB + nb])
+                                                 : m[(k * TX + t) * NB + nb];
             _Pragma("unroll")
             for (int c = 0; c < P; ++c)          /* A^T M, column by column */
                 OUTPUT_TRANSFORM((mt + c), P, (f + c), P)

@@ -81,6 +81,14 @@ F2, F4 = ops.WINOGRAD, ops.WINOGRAD4
     (F4, 16, 16, 32, 1, 1, True),
     (F4, 64, 64, 64, 3, 5, True),
     (F2, 22, 0, 22, 13, 21, False),
+    # the packed last block (ops.winograd_pack): 2, 4 and 8 input channels a vector
+    (F4, 64, 32, 24, 8, 12, True),       # giga-tof-st's heads.0: 16 + 8
+    (F4, 64, 32, 20, 8, 12, True),       # the paper form's heads.0: 16 + 4
+    (F4, 20, 0, 20, 8, 12, False),       # its heads.1: a partial input block of 4
+    (F4, 40, 8, 22, 8, 12, True),        # a partial block in a (8 of 16), then b
+    (F4, 13, 0, 3, 8, 12, True),         # one block of 3 channels (4 lanes), odd inputs
+    (F4, 16, 0, 2, 4, 8, False),         # one block of 2 channels
+    (F2, 22, 0, 22, 6, 10, True),
 ])
 def test_winograd_matches_torch(rt, variant, cin_a, cin_b, cout, h, w, lrelu):
     _case(rt, cin_a, cin_b, cout, h, w, lrelu, variant=variant)
@@ -126,6 +134,28 @@ TRANSFORMS = {
         np.array([[1, 1, 1, 1, 1, 0], [0, 1, -1, 2, -2, 0], [0, 1, 1, 4, 4, 0],
                   [0, 1, -1, 8, -8, 1]])),
 }
+
+
+def test_winograd_pack():
+    """The last block is packed where it holds at most 8 used channels and the layer is
+    one group of blocks; other layers run unpacked."""
+    assert [ops.winograd_pack(c, 2) for c in (17, 18, 19, 20, 21, 22, 24, 25, 32)] == \
+        [8, 8, 4, 4, 2, 2, 2, 1, 1]
+    assert [ops.winograd_pack(c, 1) for c in (1, 2, 3, 8, 9, 16)] == [8, 8, 4, 2, 1, 1]
+    assert ops.winograd_pack(22, 1) == 1        # two groups of one block
+    assert ops.winograd_pack(64, 2) == 1
+
+
+def test_packed_block_needs_aligned_inputs(rt):
+    """A packed row may not span the two inputs of a cat."""
+    cw = ops.ConvWeights(rt, np.zeros((22, 24, 3, 3), np.float32), np.zeros(22, np.float32),
+                         8, height=8, variant=F4)
+    try:
+        with pytest.raises(ValueError, match="packed last block"):
+            ops.conv3x3(rt, None, None, cw, None, 13, 11, 8, 8, True)
+    finally:
+        rt.free(cw.weight)
+        rt.free(cw.bias)
 
 
 @pytest.mark.parametrize("side", [2, 4])
