@@ -22,6 +22,15 @@ Three steps, each a kernel on the device:
    is `refine`d: the mean of the 5x5 neighbours' voted depths weighted by
    g(q - p) a(q) k((d(p) - d(q))^2 / 2 h_r^2), an edge-preserving filter in depth (a step
    of more than 2.8 h_r is not blended) that averages out the noise the network leaves.
+4. `temporal_confidence` (a calibration with `temporal`, streams of a model with region
+   motion: giga-tof-st): the confidence's logit z, smoothed over 3x3 pixels and
+   recursively over time along the stream's motion,
+       s_t = (1 - beta) G3(z_t) + beta W(s_{t-1}),   s_0 = G3(z_0),
+   G3 the normalised 3x3 Gaussian of TEMPORAL_SIGMA px (replicated border), W the bilinear
+   warp by the motion (metrics' clamped sampling); the confidence becomes sigmoid(s_t),
+   except that a pixel whose own confidence is below the calibration's floor keeps at
+   most its own: smoothing never vouches for a pixel that is itself clearly bad. Validity
+   then changes where the scene does, not from frame to frame (docs/DEPTH.md §4).
 
 Unusable pixels (non-finite input or zero amplitude at some frequency) get amplitude 0,
 take no part in the vote, and come out with depth 0, confidence 0, invalid.
@@ -53,6 +62,10 @@ AMPLITUDE_FLOOR = 1e-3   # in log(a + floor)
 RATIO_FLOOR = 1e-9
 DEPTH_FLOOR = 0.1        # m, in the relative depth spread
 RESIDUAL_FLOOR = 1e-9
+LOGIT_RANGE = float(np.log((1 - 1e-7) / 1e-7))   # |z| is clamped to it (+-16.1)
+TEMPORAL_SIGMA = 1.0     # px, G3
+TEMPORAL_BETA = 0.5      # the weight of the previous frame's smoothed logit
+TEMPORAL_FLOOR_SHARE = 0.005   # the floor: the confidence below which 0.5 % of training pixels lie
 
 
 @dataclass(frozen=True)
@@ -62,10 +75,14 @@ class Calibration:
     weights: tuple
     bias: float
     min_confidence: float
+    temporal: tuple | None = None     # (beta, floor) of `temporal_confidence`, or None
 
     def to_metadata(self) -> dict:
-        return {"features": list(FEATURES), "weights": [float(w) for w in self.weights],
+        meta = {"features": list(FEATURES), "weights": [float(w) for w in self.weights],
                 "bias": float(self.bias), "min_confidence": float(self.min_confidence)}
+        if self.temporal is not None:
+            meta["temporal"] = {"beta": float(self.temporal[0]), "floor": float(self.temporal[1])}
+        return meta
 
     @classmethod
     def from_metadata(cls, meta) -> Calibration:
@@ -83,7 +100,16 @@ class Calibration:
                                  "feature), bias and min_confidence")
         if not 0.0 <= threshold <= 1.0:
             raise ModelFileError(f"model confidence min_confidence {threshold} is not in [0, 1]")
-        return cls(tuple(float(w) for w in weights), float(bias), float(threshold))
+        temporal = meta.get("temporal")
+        if temporal is not None:
+            values = [temporal.get(k) for k in ("beta", "floor")] if isinstance(temporal, dict) else []
+            if (len(values) != 2 or set(temporal) != {"beta", "floor"}
+                    or not all(isinstance(v, (int, float)) and not isinstance(v, bool)
+                               and 0.0 <= v < 1.0 for v in values)):
+                raise ModelFileError("model confidence 'temporal' needs beta and floor, each in "
+                                     "[0, 1)")
+            temporal = tuple(float(v) for v in values)
+        return cls(tuple(float(w) for w in weights), float(bias), float(threshold), temporal)
 
 
 # Fitted on the giga-tof-dvtof model's output on the dvtof training split (the shipped
@@ -236,9 +262,80 @@ def confidence_features(depth, margin, residual, amplitude) -> np.ndarray:
                      np.log(np.asarray(residual, np.float64) + RESIDUAL_FLOOR)])
 
 
+def confidence_logit(features, calibration: Calibration) -> np.ndarray:
+    """z = bias + weights . features: the confidence is sigmoid(z)."""
+    return calibration.bias + np.tensordot(np.asarray(calibration.weights), features, axes=1)
+
+
 def confidence(features, calibration: Calibration) -> np.ndarray:
-    z = calibration.bias + np.tensordot(np.asarray(calibration.weights), features, axes=1)
-    return 1.0 / (1.0 + np.exp(-z))
+    return 1.0 / (1.0 + np.exp(-confidence_logit(features, calibration)))
+
+
+def temporal_weights() -> np.ndarray:
+    """G3 over the 3x3 window, row-major from (-1, -1), summing to 1."""
+    g = np.exp(-np.array([dy * dy + dx * dx for dy, dx in _window(1)]) / (2.0 * TEMPORAL_SIGMA ** 2))
+    return g / g.sum()
+
+
+def warp(image, motion) -> np.ndarray:
+    """image (H, W) bilinearly sampled at (x + motion[0], y + motion[1]), the point clamped
+    into the image (border replicate)."""
+    a = np.asarray(image, np.float64)
+    h, w = a.shape
+    y, x = np.mgrid[0:h, 0:w].astype(np.float64)
+    x = np.clip(x + motion[0], 0, w - 1)
+    y = np.clip(y + motion[1], 0, h - 1)
+    x0, y0 = np.floor(x).astype(np.int64), np.floor(y).astype(np.int64)
+    lx, ly = x - x0, y - y0
+    x1, y1 = np.minimum(x0 + 1, w - 1), np.minimum(y0 + 1, h - 1)
+    top = (1 - lx) * a[y0, x0] + lx * a[y0, x1]
+    return (1 - ly) * top + ly * ((1 - lx) * a[y1, x0] + lx * a[y1, x1])
+
+
+def region_flow(motion, h: int, w: int, cell: float) -> np.ndarray:
+    """Region motion (2, rh, rw) -> (2, h, w): bilinear between region centres `cell` px
+    apart, each coordinate clamped to the centres (docs/MODEL.md §8 (2))."""
+    m = np.asarray(motion, np.float64)
+    rh, rw = m.shape[1:]
+
+    def axis(n, cells):
+        u = np.clip((np.arange(n) + 0.5) / cell - 0.5, 0, cells - 1)
+        i0 = np.floor(u).astype(np.int64)
+        return i0, np.minimum(i0 + 1, cells - 1), u - i0
+    y0, y1, ly = axis(h, rh)
+    x0, x1, lx = axis(w, rw)
+    rows = m[:, y0, :] * (1 - ly)[:, None] + m[:, y1, :] * ly[:, None]
+    return rows[:, :, x0] * (1 - lx) + rows[:, :, x1] * lx
+
+
+@dataclass
+class TemporalState:
+    """One stream's `temporal_confidence` state: the previous frame's smoothed logit s_{t-1}
+    (None after a reset) and the motion from this frame to the previous one ((2, H, W)
+    pixels, x first; set by the caller before each frame after the first)."""
+    previous: np.ndarray | None = None
+    motion: np.ndarray | None = None
+
+    def reset(self) -> None:
+        self.previous = self.motion = None
+
+
+def temporal_confidence(logit, usable, state: TemporalState, calibration: Calibration):
+    """Step 4 (module docstring): the logit z (H, W) of this frame -> its confidence (H, W),
+    0 for unusable pixels; updates state.previous. z is clamped to +-LOGIT_RANGE (unusable
+    pixels: -LOGIT_RANGE) so that a certain pixel cannot outweigh its neighbours without bound."""
+    beta, floor = calibration.temporal
+    z = np.where(usable, np.clip(np.asarray(logit, np.float64), -LOGIT_RANGE, LOGIT_RANGE),
+                 -LOGIT_RANGE)
+    h, w = z.shape
+    padded = np.pad(z, 1, mode="edge")
+    s = sum(g * padded[1 + dy:1 + dy + h, 1 + dx:1 + dx + w]
+            for g, (dy, dx) in zip(temporal_weights(), _window(1)))
+    if state.previous is not None:
+        s = (1.0 - beta) * s + beta * warp(state.previous, state.motion)
+    state.previous = s
+    smoothed, own = 1.0 / (1.0 + np.exp(-s)), 1.0 / (1.0 + np.exp(-z))
+    return np.where(usable, np.where(own < floor, np.minimum(own, smoothed), smoothed), 0.0)
 
 
 def voted_depth(iq, freqs, max_range: float = tof.DEFAULT_MAX_RANGE):
@@ -249,10 +346,12 @@ def voted_depth(iq, freqs, max_range: float = tof.DEFAULT_MAX_RANGE):
 
 
 def trusted_depth(iq, freqs, settings: DepthSettings = DepthSettings(),
-                  calibration: Calibration = DEFAULT_CALIBRATION):
+                  calibration: Calibration = DEFAULT_CALIBRATION,
+                  temporal: TemporalState | None = None):
     """Sensor I/Q (F, 2, H, W) -> (depth, confidence, valid, amplitude), each (H, W):
     depth float32 (0 where invalid), confidence float32 (0 for unusable pixels), valid
-    bool, mean amplitude float32 (0 for unusable pixels)."""
+    bool, mean amplitude float32 (0 for unusable pixels). With a stream's `temporal` state
+    and a calibration with `temporal`, the confidence is `temporal_confidence`'s."""
     threshold = settings.threshold(calibration)
     if settings.unwrap == "pixel":
         iq64 = np.asarray(iq, np.float64)
@@ -264,9 +363,12 @@ def trusted_depth(iq, freqs, settings: DepthSettings = DepthSettings(),
         amplitude = np.where(np.all(amplitudes > 0, axis=0), amplitudes.mean(axis=0), 0.0)
         return depth, conf, valid, amplitude.astype(np.float32)
     depth, margin, residual, amplitude = voted_depth(iq, freqs, settings.max_range)
-    conf = confidence(confidence_features(depth, margin, residual, amplitude), calibration)
+    z = confidence_logit(confidence_features(depth, margin, residual, amplitude), calibration)
     usable = amplitude > 0
-    conf = np.where(usable, conf, 0.0)
+    if temporal is not None and calibration.temporal is not None:
+        conf = temporal_confidence(z, usable, temporal, calibration)
+    else:
+        conf = np.where(usable, 1.0 / (1.0 + np.exp(-z)), 0.0)
     valid = usable & (conf >= threshold)
     return (np.where(valid, refine(depth, amplitude), 0.0).astype(np.float32),
             conf.astype(np.float32), valid, amplitude.astype(np.float32))

@@ -26,6 +26,7 @@ import numpy as np
 
 from giga_tof_cl import depth, ops, tof, tof_ops
 from giga_tof_cl.errors import InputError
+from giga_tof_cl.giga_ops import REGION_CELL
 from giga_tof_cl.io import Frame
 from giga_tof_cl.modelfile import DEFAULT_MODEL, MAX_NETWORK_IQ, load_model, resolve_model
 from giga_tof_cl.network import GIGA_ARCHITECTURES, Network
@@ -124,19 +125,21 @@ DEFAULT_DEPTH_SETTINGS = depth.DepthSettings()
 
 def denoise_frame(denoise_iq, frame, input_space: dict,
                   settings: depth.DepthSettings = DEFAULT_DEPTH_SETTINGS,
-                  calibration: depth.Calibration = depth.DEFAULT_CALIBRATION) -> dict:
+                  calibration: depth.Calibration = depth.DEFAULT_CALIBRATION,
+                  temporal: depth.TemporalState | None = None) -> dict:
     """Sensor-space Frame -> dict(depth, amplitude, valid, confidence, iq) through a
     network-space `denoise_iq` ((F, 2, H, W) -> same), on the host (numpy; the torch
     backend's path; Engine.denoise runs the same steps on the device): radial depth (m)
     of the denoised I/Q by `depth.trusted_depth` (unwrapping, confidence, validity), the
     mean amplitude over frequencies, and the denoised sensor-space I/Q (F, 2, H, W).
     Unusable input pixels (`unusable_pixels`) are zeroed before the network and come out
-    invalid with depth 0 and confidence 0 (their denoised I/Q is 0 too)."""
+    invalid with depth 0 and confidence 0 (their denoised I/Q is 0 too). `temporal`: the
+    stream's temporal-confidence state (its motion set by `denoise_iq`), or None."""
     iq, freqs, bad = sensor_input(frame)
     scale, companding = input_space["scale"], input_space["companding"]
     den = tof.from_network(denoise_iq(tof.to_network(iq, scale, companding)), scale, companding)
     den[:, :, bad] = 0.0
-    d, conf, valid, amplitude = depth.trusted_depth(den, freqs, settings, calibration)
+    d, conf, valid, amplitude = depth.trusted_depth(den, freqs, settings, calibration, temporal)
     return frame_result(den, d, conf, valid, amplitude, bad)
 
 
@@ -153,7 +156,9 @@ class SensorChain:
     network, built once."""
 
     def __init__(self, rt, freqs, h, w, input_space: dict, settings: depth.DepthSettings,
-                 calibration: depth.Calibration):
+                 calibration: depth.Calibration, motion=None):
+        """motion: (buffer, regions) of the network's region motion [2][rh][rw], read by the
+        temporal confidence (a calibration with `temporal`, KDE unwrapping); None: none."""
         f = len(freqs)
         self.key, self.rt = (freqs, h, w, settings), rt
         self.bound = ops.BoundChains(rt)
@@ -175,6 +180,7 @@ class SensorChain:
                  tof_ops.launch_unwrap_hypotheses(rt, self.iq, usable, hyp_depth, hyp_residual,
                                                   self.amplitude, plan, g)]
         threshold = settings.threshold(calibration)
+        first = None       # the launches of a stream's first frame, where they differ
         if settings.unwrap == "pixel":
             after.append(tof_ops.launch_phase_unwrap_iq(rt, self.iq, usable, self.depth,
                                                         self.confidence, self.valid, plan, g,
@@ -184,13 +190,28 @@ class SensorChain:
                                            for _ in range(3))
             calib = rt.upload(tof_ops.calibration_array(calibration))
             self._buffers.append(calib)
+            temporal = motion is not None and calibration.temporal is not None
+            # temporal: the logit plane takes the confidence's place until temporal_confidence
+            logit = self._alloc(g.output_floats) if temporal else self.confidence
             after += [tof_ops.launch_unwrap_kde(rt, hyp_depth, hyp_residual, self.amplitude,
                                                 kde_depth, margin, residual, g),
                       tof_ops.launch_depth_confidence(rt, kde_depth, margin, residual,
-                                                      self.amplitude, calib, self.depth,
-                                                      self.confidence, self.valid, threshold,
-                                                      g)]
-        self.after = after
+                                                      self.amplitude, calib, self.depth, logit,
+                                                      self.valid, threshold, g, temporal)]
+            if temporal:
+                # the state is written beside the previous one (the warp reads anywhere),
+                # then copied over it
+                state, previous = (self._alloc(g.output_floats) for _ in range(2))
+
+                def step(has_previous):
+                    return tof_ops.launch_temporal_confidence(
+                        rt, logit, previous, motion[0], state, self.depth, self.confidence,
+                        self.valid, motion[1], REGION_CELL, calibration.temporal, threshold,
+                        has_previous, g)
+                keep = ops.Copy(rt, state, previous, g.output_floats * 4)
+                first = after + [step(False), keep]
+                after = after + [step(True), keep]
+        self.after, self.after_first = after, first or after
 
     def _alloc(self, floats: int, zero: bool = False):
         buf = self.rt.alloc(floats * 4, zero=zero)
@@ -238,6 +259,7 @@ class Engine:
         self._net: Network | None = None
         self._sensor: SensorChain | None = None
         self._stream_shape = None        # (F, H, W) of the running stream
+        self._depth_primed = False       # the sensor chain's temporal state holds a frame
 
     @property
     def streaming(self) -> bool:
@@ -276,6 +298,7 @@ class Engine:
         del events
         if self.streaming:
             self._stream_shape = (f, h, w)
+        self._depth_primed = False     # denoise's temporal confidence did not see this frame
         return out[0] if single else out
 
     def denoise_pair(self, iq, iq_ref=None, ref_out=None) -> np.ndarray:
@@ -303,6 +326,7 @@ class Engine:
         if self._net is not None:
             self._net.reset()
         self._stream_shape = None
+        self._depth_primed = False
 
     # -- sensor space ------------------------------------------------------------------
     def denoise(self, frame) -> dict:
@@ -328,7 +352,10 @@ class Engine:
             # per frequency and 12 more
             self.rt.check_memory(f"a {w}x{h} frame", host_bytes=4 * h * w * (10 * f + 12))
             self._sensor = SensorChain(self.rt, freqs, h, w, self.input_space,
-                                       self.depth_settings, self.calibration)
+                                       self.depth_settings, self.calibration,
+                                       (net.region_motion, net.regions) if net.temporal
+                                       else None)
+            self._depth_primed = False
         chain, rt, q = self._sensor, self.rt, self.rt.queue
         # held until the download: a dropped pyopencl copy event would wait for its copy
         upload = rt.cl.enqueue_copy(q, chain.iq, iq, is_blocking=False)
@@ -336,9 +363,11 @@ class Engine:
         for k in range(f):
             offset = k * 2 * h * w * 4
             net.enqueue_device(chain.iq, offset, chain.iq, offset, stream=k)
-        chain.bound.enqueue(chain.after)
+        # the temporal confidence continues the stream's previous frame, if it had one here
+        chain.bound.enqueue(chain.after if self._depth_primed else chain.after_first)
         den, d, conf, valid, amplitude = chain.download(f)
         del upload
+        self._depth_primed = True
         if self.streaming:
             self._stream_shape = (f, h, w)
         return frame_result(den, d, conf, valid, amplitude, bad)

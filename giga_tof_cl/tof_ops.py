@@ -175,15 +175,39 @@ def launch_unwrap_kde(rt, hyp_depth_buf, hyp_residual_buf, amplitude_buf, depth_
                     residual_buf, i32(g.w), i32(g.h)), g.grid)
 
 
+def temporal_defines(geometry: DepthGeometry) -> dict:
+    """kde_defines plus depth_confidence's temporal form and temporal_confidence's G3."""
+    return {**kde_defines(geometry), "LOGIT_RANGE": f"{depth_model.LOGIT_RANGE!r}f",
+            "TEMPORAL_G": _float_list(depth_model.temporal_weights())}
+
+
 def launch_depth_confidence(rt, kde_depth_buf, margin_buf, residual_buf, amplitude_buf,
                             calibration_buf, depth_buf, confidence_buf, valid_buf,
-                            min_confidence, g: DepthGeometry) -> Launch:
+                            min_confidence, g: DepthGeometry, temporal: bool = False) -> Launch:
     """Flying-pixel features + logistic confidence + the refined depth (padded inputs) ->
-    depth (0 where invalid), confidence, valid (1/0) outputs."""
-    return _launch(rt, "depth_confidence", kde_defines(g),
+    depth (0 where invalid), confidence, valid (1/0) outputs; `temporal`: depth of every
+    usable pixel, the clamped logit in confidence_buf, usable in valid_buf (the inputs of
+    launch_temporal_confidence)."""
+    return _launch(rt, "depth_confidence", temporal_defines(g) if temporal else kde_defines(g),
                    (kde_depth_buf, margin_buf, residual_buf, amplitude_buf, calibration_buf,
                     depth_buf, confidence_buf, valid_buf, f32(min_confidence), i32(g.w),
                     i32(g.h)), g.grid)
+
+
+def launch_temporal_confidence(rt, logit_buf, previous_buf, motion_buf, state_buf, depth_buf,
+                               confidence_buf, valid_buf, regions, cell: float,
+                               temporal: tuple, min_confidence, has_previous: bool,
+                               g: DepthGeometry) -> Launch:
+    """depth.temporal_confidence on the device: logit and usable planes (depth_confidence's
+    temporal form), the previous state and the region motion [2][rh][rw] -> this frame's
+    state, confidence, validity and depth (0 where invalid), in place. One pixel a
+    work-item."""
+    beta, floor = temporal
+    return _launch(rt, "temporal_confidence", temporal_defines(g),
+                   (logit_buf, previous_buf, motion_buf, state_buf, depth_buf, confidence_buf,
+                    valid_buf, i32(regions[0]), i32(regions[1]), f32(cell), f32(beta),
+                    f32(floor), f32(min_confidence), i32(int(has_previous)), i32(g.w),
+                    i32(g.h)), size_free_grid((g.w, g.h), DEPTH_LOCAL))
 
 
 # --- numpy forms (tests, validate) ----------------------------------------------------------
@@ -291,3 +315,30 @@ def depth_confidence(rt, kde_depth, margin, residual, amplitude, calibration, mi
          g.padded(_as_f32(residual, "residual", 2)), g.padded(amplitude),
          calibration_array(calibration)], [(g.h, g.ow)] * 3)
     return g.crop_output(d), g.crop_output(c), g.crop_output(v) > 0.5
+
+
+def temporal_confidence(rt, kde_depth, margin, residual, amplitude, calibration, min_confidence,
+                        previous=None, motion=None, cell: float = 64.0):
+    """numpy form of depth_confidence's temporal form followed by temporal_confidence:
+    previous (H, W) state or None (a first frame), motion the region motion (2, rh, rw) ->
+    (depth, confidence, valid, state)."""
+    amplitude = _as_f32(amplitude, "amplitude", 2)
+    g = DepthGeometry(*amplitude.shape)
+    first = previous is None
+    prev = np.zeros((g.h, g.ow), np.float32)
+    if not first:
+        prev[:, :g.w] = _as_f32(previous, "previous state", 2)
+    regions = np.zeros((2, 1, 1), np.float32) if motion is None else _as_f32(motion, "motion", 3)
+
+    def build(kd, m, r, a, cal, pv, mo, d, logit, v, c, st):
+        return [launch_depth_confidence(rt, kd, m, r, a, cal, d, logit, v, min_confidence, g,
+                                        temporal=True),
+                launch_temporal_confidence(rt, logit, pv, mo, st, d, c, v, regions.shape[1:],
+                                           cell, calibration.temporal, min_confidence,
+                                           not first, g)]
+    d, _, v, c, st = run_numpy(
+        rt, build,
+        [g.padded(_as_f32(kde_depth, "depth", 2)), g.padded(_as_f32(margin, "margin", 2)),
+         g.padded(_as_f32(residual, "residual", 2)), g.padded(amplitude),
+         calibration_array(calibration), prev, regions], [(g.h, g.ow)] * 5)
+    return g.crop_output(d), g.crop_output(c), g.crop_output(v) > 0.5, g.crop_output(st)

@@ -350,11 +350,104 @@ __kernel void depth_confidence(__global const float *kde_depth, __global const f
                      + w[4] * load_v(margin + o)
                      + w[5] * log(load_v(residual + o) + RESIDUAL_FLOOR);
     const intv usable = a > 0.0f;
+    const int out = y * OW + x;
+#ifdef LOGIT_RANGE
+    /* temporal_confidence decides validity: the refined depth of every usable pixel, the
+     * clamped logit in `confidence` and usable (1/0) in `valid` */
+    store_v(depth + out, usable ? num / den : 0.0f);
+    store_v(confidence + out, usable ? min_f(max_f(z, -LOGIT_RANGE), LOGIT_RANGE) : -LOGIT_RANGE);
+    store_v(valid + out, usable ? (floatv)1.0f : (floatv)0.0f);
+#else
     const floatv c = usable ? 1.0f / (1.0f + exp(-z)) : 0.0f;
     const intv ok = usable & (c >= min_confidence);
-    const int out = y * OW + x;
     store_v(depth + out, ok ? num / den : 0.0f);   /* den >= the pixel's own a > 0 */
     store_v(confidence + out, c);
     store_v(valid + out, ok ? (floatv)1.0f : (floatv)0.0f);
+#endif
+}
+#endif
+
+#ifdef LOGIT_RANGE
+__constant float temporal_g[9] = {TEMPORAL_G};
+
+/* p + f clamped into [0, n - 1], as a whole sample index i0 and a weight l of i0 + 1 */
+INLINE void split_offset(const int p, const float f, const int n, int *i0, float *l)
+{
+    float whole = (float)(int)f;
+    whole = whole > f ? whole - 1.0f : whole;          /* floor */
+    *i0 = p + (int)whole;
+    *l = f - whole;
+    if (*i0 < 0) {
+        *i0 = 0;
+        *l = 0.0f;
+    } else if (*i0 >= n - 1) {
+        *i0 = n - 1;
+        *l = 0.0f;
+    }
+}
+
+/* giga-tof-st's temporal confidence (depth.temporal_confidence, docs/DEPTH.md §4), after
+ * depth_confidence's LOGIT_RANGE form (logit z in `logit`, usable in `valid`):
+ *     s = (1 - beta) G3(z) + beta previous(p + F(p))     (has_previous; else s = G3(z)),
+ * G3 over the 3x3 neighbours with clamped indices, F the region motion [2][rh][rw]
+ * bilinear between region centres `cell` px apart (as glr.cl temporal_inputs), the
+ * previous state sampled bilinearly at the point clamped into the image. Writes s to
+ * `state`, the confidence sigmoid(s) (at most the pixel's own sigmoid(z) where that is
+ * below `floor_c`), validity, and depth 0 where invalid. Planes (H, OW); one pixel a
+ * work-item: the warp gathers anyway, and the smoothing reads no transcendental. */
+__kernel void temporal_confidence(__global const float *restrict logit,
+                                  __global const float *restrict previous,
+                                  __global const float *restrict motion,
+                                  __global float *restrict state, __global float *restrict depth,
+                                  __global float *restrict confidence,
+                                  __global float *restrict valid, const int rh, const int rw,
+                                  const float cell, const float beta, const float floor_c,
+                                  const float min_confidence, const int has_previous,
+                                  const int W, const int H)
+{
+    const int x = get_global_id(0), y = get_global_id(1);
+    const int OW = OUTPUT_WIDTH(W);
+    if (x >= W || y >= H)
+        return;
+    const int o = y * OW + x;
+    float s = 0.0f;
+    for (int dy = -1; dy <= 1; ++dy) {
+        const int qy = clamp(y + dy, 0, H - 1);
+        for (int dx = -1; dx <= 1; ++dx)
+            s += temporal_g[(dy + 1) * 3 + dx + 1] * logit[qy * OW + clamp(x + dx, 0, W - 1)];
+    }
+    if (has_previous) {
+        float u = ((float)y + 0.5f) / cell - 0.5f, v = ((float)x + 0.5f) / cell - 0.5f;
+        u = clamp(u, 0.0f, (float)(rh - 1));
+        v = clamp(v, 0.0f, (float)(rw - 1));
+        const int j0 = (int)u, j1 = min(j0 + 1, rh - 1), i0 = (int)v, i1 = min(i0 + 1, rw - 1);
+        const float my = u - (float)j0, mx = v - (float)i0;
+        float f[2];
+        for (int c = 0; c < 2; ++c) {
+            __global const float *m = motion + c * rh * rw;
+            const float left = m[j0 * rw + i0] * (1.0f - my) + m[j1 * rw + i0] * my;
+            const float right = m[j0 * rw + i1] * (1.0f - my) + m[j1 * rw + i1] * my;
+            f[c] = left * (1.0f - mx) + right * mx;
+        }
+        /* the sample point's whole and fractional parts from the motion alone: x + F in
+         * float would keep only ~3e-5 px of the fraction at x ~ 300 */
+        int x0, y0;
+        float lx, ly;
+        split_offset(x, f[0], W, &x0, &lx);
+        split_offset(y, f[1], H, &y0, &ly);
+        const int x1 = min(x0 + 1, W - 1), y1 = min(y0 + 1, H - 1);
+        const float top = (1.0f - lx) * previous[y0 * OW + x0] + lx * previous[y0 * OW + x1];
+        const float bottom = (1.0f - lx) * previous[y1 * OW + x0] + lx * previous[y1 * OW + x1];
+        s = (1.0f - beta) * s + beta * ((1.0f - ly) * top + ly * bottom);
+    }
+    state[o] = s;
+    const int usable = valid[o] > 0.5f;
+    const float own = 1.0f / (1.0f + exp(-logit[o])), smoothed = 1.0f / (1.0f + exp(-s));
+    const float c = usable ? (own < floor_c ? fmin(own, smoothed) : smoothed) : 0.0f;
+    const int ok = usable && c >= min_confidence;
+    confidence[o] = c;
+    valid[o] = ok ? 1.0f : 0.0f;
+    if (!ok)
+        depth[o] = 0.0f;
 }
 #endif

@@ -159,3 +159,82 @@ def test_kernel_depth_stage_matches_numpy(rt, freqs, max_range):
     refined = depth.refine(d, amplitude)
     np.testing.assert_allclose(k_depth[k_valid], refined[k_valid], atol=2e-6 * max_range)
     assert np.all(k_depth[~k_valid] == 0)
+
+
+# --- temporal confidence (giga-tof-st) ---------------------------------------------------------
+
+TEMPORAL_CAL = depth.Calibration(depth.DEFAULT_CALIBRATION.weights, depth.DEFAULT_CALIBRATION.bias,
+                                 0.99, (0.5, 0.97))
+
+
+def test_temporal_calibration_round_trips_and_rejects_bad_values():
+    meta = TEMPORAL_CAL.to_metadata()
+    assert meta["temporal"] == {"beta": 0.5, "floor": 0.97}
+    assert depth.Calibration.from_metadata(meta) == TEMPORAL_CAL
+    assert "temporal" not in depth.DEFAULT_CALIBRATION.to_metadata()
+    for bad in ({"beta": 1.0, "floor": 0.9}, {"beta": 0.5}, {"beta": 0.5, "floor": -0.1},
+                {"beta": True, "floor": 0.9}, {"beta": 0.5, "floor": 0.9, "x": 1}, [0.5, 0.9]):
+        with pytest.raises(ModelFileError, match="temporal"):
+            depth.Calibration.from_metadata({**meta, "temporal": bad})
+
+
+def test_temporal_confidence_smooths_in_space_then_follows_the_motion():
+    h, w = 12, 20
+    z = np.full((h, w), 8.0)
+    z[5, 7] = -3.0                      # one doubtful pixel among sure ones
+    usable = np.ones((h, w), bool)
+    usable[0, 0] = False
+    state = depth.TemporalState()
+    first = depth.temporal_confidence(z, usable, state, TEMPORAL_CAL)
+    g = depth.temporal_weights()
+    assert g.sum() == pytest.approx(1.0) and g[4] == g.max()
+    # its own confidence is below the floor: it keeps at most that
+    assert first[5, 7] == pytest.approx(1 / (1 + np.exp(3.0)))
+    # a neighbour is pulled down by it (G3), a far pixel is not
+    assert first[5, 8] < first[2, 15] == pytest.approx(1 / (1 + np.exp(-8.0)))
+    assert first[0, 0] == 0.0
+    # the next frame: everything sure now; the previous state, moved 3 px right, still
+    # holds the doubt where the motion puts it
+    state.motion = np.stack([np.full((h, w), -3.0), np.zeros((h, w))])
+    second = depth.temporal_confidence(np.full((h, w), 8.0), np.ones((h, w), bool), state,
+                                       TEMPORAL_CAL)
+    assert second[5, 10] < second[5, 7]
+    assert np.argmin(second[3:8, 3:]) == np.ravel_multi_index((2, 7), (5, w - 3))
+    np.testing.assert_allclose(state.previous[2, 15], 8.0)
+
+
+def test_region_flow_is_constant_for_one_region_and_bilinear_between_centres():
+    one = depth.region_flow(np.array([[[2.0]], [[-1.0]]]), 5, 7, 64.0)
+    assert np.all(one[0] == 2.0) and np.all(one[1] == -1.0)
+    two = depth.region_flow(np.array([[[0.0, 64.0]], [[0.0, 0.0]]]), 1, 128, 64.0)
+    # centres at x = 31.5 and 95.5: clamped outside them, linear between
+    assert two[0, 0, 0] == 0.0 and two[0, 0, 127] == 64.0
+    np.testing.assert_allclose(two[0, 0, 63:65], [31.5, 32.5])
+
+
+@pytest.mark.parametrize("first", [True, False])
+def test_kernel_temporal_confidence_matches_numpy(rt, first):
+    iq, _ = noisy_scene(DVTOF, 10.0, h=37, w=70, seed=3)
+    iq[:, :, 4, 6] = 0.0                # an unusable pixel
+    d, margin, residual, amplitude = depth.voted_depth(iq, DVTOF)
+    z = depth.confidence_logit(depth.confidence_features(d, margin, residual, amplitude),
+                               TEMPORAL_CAL)
+    rng = np.random.default_rng(1)
+    state = depth.TemporalState()
+    previous = motion = None
+    if not first:
+        previous = state.previous = rng.uniform(-5, 12, z.shape)
+        motion = rng.uniform(-15, 15, (2, 1, 2))
+        state.motion = depth.region_flow(motion, *z.shape, 64.0)
+    want = depth.temporal_confidence(z, amplitude > 0, state, TEMPORAL_CAL)
+    k_depth, k_conf, k_valid, k_state = tof_ops.temporal_confidence(
+        rt, d, margin, residual, amplitude, TEMPORAL_CAL, TEMPORAL_CAL.min_confidence,
+        previous, motion)
+    np.testing.assert_allclose(k_state, state.previous, atol=2e-5 * np.abs(state.previous).max())
+    np.testing.assert_allclose(k_conf, want, atol=2e-6)
+    sure = np.abs(want - TEMPORAL_CAL.min_confidence) > 1e-5
+    valid = (want >= TEMPORAL_CAL.min_confidence) & (amplitude > 0)
+    np.testing.assert_array_equal(k_valid[sure], valid[sure])
+    assert not k_valid[4, 6] and k_conf[4, 6] == 0.0
+    np.testing.assert_allclose(k_depth[k_valid], depth.refine(d, amplitude)[k_valid], atol=2e-5)
+    assert np.all(k_depth[~k_valid] == 0)

@@ -86,10 +86,41 @@ def fit(features, errors, reject: float = DEFAULT_REJECT, ridge: float = 1e-3,
     return depth.Calibration(provisional.weights, provisional.bias, threshold)
 
 
+def fit_temporal(engine, sequences, load_sequence, fitted: depth.Calibration, features,
+                 every: int = 4, reject: float = DEFAULT_REJECT):
+    """The temporal confidence (depth.temporal_confidence) of a model with region motion on
+    top of `fitted` (its weights; `features` the ones it was fitted on): the floor is the
+    per-frame confidence below which TEMPORAL_FLOOR_SHARE of those pixels lie, and the
+    threshold the temporal confidence below which `reject` of the pixels lie when every
+    sequence is streamed through `engine` (a fresh Engine of the model, built with
+    min_confidence=0 so that every usable pixel keeps its depth).
+    -> (Calibration, confidence, |error|) over the gt-valid usable pixels of every
+    `every`-th frame."""
+    raw = depth.confidence(np.asarray(features, np.float64), fitted)
+    temporal = (depth.TEMPORAL_BETA, float(np.quantile(raw, depth.TEMPORAL_FLOOR_SHARE)))
+    # read when the engine's first frame builds its depth stage
+    engine.calibration = depth.Calibration(fitted.weights, fitted.bias, 0.0, temporal)
+    conf, errs = [], []
+    for t, frame, out in streamed(engine, sequences, load_sequence):
+        if t % every == every - 1:
+            gt = np.asarray(frame.channels["gt.depth"], np.float64)
+            keep = gt_valid(gt) & (out["amplitude"] > 0)
+            conf.append(out["confidence"][keep])
+            errs.append(np.abs(out["depth"] - gt)[keep])
+    conf, errs = np.concatenate(conf).astype(np.float64), np.concatenate(errs)
+    threshold = float(np.quantile(conf, reject))
+    return depth.Calibration(fitted.weights, fitted.bias, threshold, temporal), conf, errs
+
+
 def coverage_report(features, errors, calibration: depth.Calibration) -> dict:
     """Coverage, outlier fraction, MAE and RMSE at the calibration's threshold."""
     conf = depth.confidence(np.asarray(features, np.float64), calibration)
-    keep = conf >= calibration.min_confidence
+    return confidence_report(conf, errors, calibration.min_confidence)
+
+
+def confidence_report(conf, errors, threshold: float) -> dict:
+    """coverage_report of given confidences."""
+    keep = np.asarray(conf) >= threshold
     e = np.asarray(errors, np.float64)
     kept = e[keep]
     return {"pixels": int(e.size), "coverage": float(keep.mean()),

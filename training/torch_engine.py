@@ -12,6 +12,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 from giga_tof_train import load_model
+from giga_tof_train.models import pad_input, region_motion, upsample_regions
 
 from giga_tof_cl import depth
 from giga_tof_cl.engine import (
@@ -46,12 +47,22 @@ class TorchEngine:
         self._prev: dict[int, np.ndarray] = {}
         self._prev_out: dict[int, np.ndarray] = {}     # giga-tof-st: per frequency
         self._stream_shape = None
+        # giga-tof-st with a temporal calibration: denoise's confidence state, whose motion
+        # is the last frequency's region motion, as the engine's
+        self._temporal = (depth.TemporalState() if self.architecture in TEMPORAL_ARCHITECTURES
+                          and self.calibration.temporal is not None else None)
+        self._depth_primed = False
 
     @property
     def streaming(self) -> bool:
         return self.architecture != "glrun"
 
     def denoise_iq(self, iq) -> np.ndarray:
+        out = self._denoise_iq(iq)
+        self._depth_primed = False     # denoise's temporal confidence did not see this frame
+        return out
+
+    def _denoise_iq(self, iq) -> np.ndarray:
         single = np.ndim(iq) == 3
         x = check_network_iq(iq)
         if self.streaming:
@@ -68,6 +79,9 @@ class TorchEngine:
                         ref_out = None if prev_out is None else torch.from_numpy(prev_out)[None]
                         out[k] = self.module(t, ref, ref_out)[0].numpy()
                         self._prev_out[k] = out[k].copy()
+                        if self._temporal is not None and ref is not None:
+                            motion = region_motion(pad_input(t)[0], pad_input(ref)[0])
+                            self._temporal.motion = upsample_regions(motion, t.shape[-2:])[0].numpy()
                     else:
                         out[k] = self.module(t, ref)[0].numpy()
                     self._prev[k] = x[k].copy()
@@ -78,13 +92,19 @@ class TorchEngine:
         return out[0] if single else out
 
     def denoise(self, frame) -> dict:
-        return denoise_frame(self.denoise_iq, frame, self.input_space, self.depth_settings,
-                             self.calibration)
+        temporal = self._temporal
+        if temporal is not None and not self._depth_primed:
+            temporal.reset()
+        out = denoise_frame(self._denoise_iq, frame, self.input_space, self.depth_settings,
+                            self.calibration, temporal)
+        self._depth_primed = True
+        return out
 
     def reset(self) -> None:
         self._prev.clear()
         self._prev_out.clear()
         self._stream_shape = None
+        self._depth_primed = False
 
     def close(self) -> None:
         self.reset()

@@ -934,6 +934,40 @@ def _numpy_confidence(kde_depth, margin, residual, amplitude):
     return np.where(valid, depth_stage.refine(kde_depth, amplitude), 0.0), conf, valid
 
 
+TEMPORAL_CALIBRATION = depth_stage.Calibration(
+    depth_stage.DEFAULT_CALIBRATION.weights, depth_stage.DEFAULT_CALIBRATION.bias,
+    depth_stage.DEFAULT_CALIBRATION.min_confidence, (depth_stage.TEMPORAL_BETA, 0.95))
+
+
+def _temporal_inputs(rng, s):
+    """The vote's outputs, a previous state (logits) and a region motion of +-16 px."""
+    d, m, r, a = _vote_inputs(rng, s)
+    regions = (-(-s.h // 64), -(-s.w // 64))
+    return (d, m, r, a, rng.uniform(-4.0, 16.0, (s.h, s.w)),
+            rng.uniform(-16.0, 16.0, (2, *regions)))
+
+
+def _temporal_parts(d, m, r, a, prev, motion, confidence, valid, state):
+    """confidence, smoothed state, valid away from the threshold."""
+    sure = np.abs(np.asarray(confidence, np.float64) - TEMPORAL_CALIBRATION.min_confidence) > 1e-5
+    return confidence, state, np.where(sure, valid, False)
+
+
+def _engine_temporal(rt, d, m, r, a, prev, motion):
+    _, conf, valid, state = tof_ops.temporal_confidence(
+        rt, d, m, r, a, TEMPORAL_CALIBRATION, TEMPORAL_CALIBRATION.min_confidence, prev, motion)
+    return _temporal_parts(d, m, r, a, prev, motion, conf, valid, state)
+
+
+def _numpy_temporal(d, m, r, a, prev, motion):
+    z = depth_stage.confidence_logit(depth_stage.confidence_features(d, m, r, a),
+                                     TEMPORAL_CALIBRATION)
+    state = depth_stage.TemporalState(prev, depth_stage.region_flow(motion, *a.shape, 64.0))
+    conf = depth_stage.temporal_confidence(z, a > 0, state, TEMPORAL_CALIBRATION)
+    valid = (a > 0) & (conf >= TEMPORAL_CALIBRATION.min_confidence)
+    return _temporal_parts(d, m, r, a, prev, motion, conf, valid, state.previous)
+
+
 # ToF kernels of Engine.denoise (kernels/tof.cl) against giga_tof_cl.tof and
 # giga_tof_cl.depth (numpy), at the input size
 TOF_CHECKS = [
@@ -974,6 +1008,8 @@ TOF_CHECKS = [
                     depth_stage.DEFAULT_CALIBRATION.min_confidence)),
                 lambda d, m, r, a: _confidence_parts(d, m, r, a, *_numpy_confidence(d, m, r, a)),
                 parts=("depth (refined)", "confidence", "valid")),
+    KernelCheck("temporal_confidence", _temporal_inputs, _engine_temporal, _numpy_temporal,
+                parts=("confidence", "state", "valid")),
 ]
 
 KERNEL_CHECKS = [*RESAMPLE_CHECKS, *CONV_CHECKS, *GLR_CHECKS, *GIGA_CHECKS, *TOF_CHECKS]

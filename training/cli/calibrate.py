@@ -36,6 +36,7 @@ def calibrate(model, data, out, every, reject, device, json_path):
     from giga_tof_cl import Engine
     from giga_tof_cl.errors import InputError
     from giga_tof_cl.io import atomic_write
+    from giga_tof_cl.layers import TEMPORAL_ARCHITECTURES
     from giga_tof_cl.modelfile import load_model, resolve_model, save_model
 
     if every < 1:
@@ -45,8 +46,15 @@ def calibrate(model, data, out, every, reject, device, json_path):
     sequences = [seq for folder in data for seq in find_sequences(folder)]
     with Engine(path, device) as engine:
         features, errors = calibration.collect(engine, sequences, load_sequence, every)
+        temporal = engine.architecture in TEMPORAL_ARCHITECTURES
     fitted = calibration.fit(features, errors, reject)
-    report = calibration.coverage_report(features, errors, fitted)
+    if temporal:      # the temporal confidence on top (docs/DEPTH.md §4): a second pass
+        with Engine(path, device, min_confidence=0.0) as engine:
+            fitted, conf, errors = calibration.fit_temporal(engine, sequences, load_sequence,
+                                                            fitted, features, every, reject)
+        report = calibration.confidence_report(conf, errors, fitted.min_confidence)
+    else:
+        report = calibration.coverage_report(features, errors, fitted)
     metadata = {**metadata, "confidence": fitted.to_metadata()}
     provenance = dict(metadata.get("provenance") or {})
     provenance["confidence_calibration"] = {"data": [str(d) for d in data],
