@@ -6,25 +6,30 @@ objects of their own with arguments set once. h, w are the H/8 feature size. Lay
 BLK = `[ceil(C/16)][h+2][w+2][16]` with a zero border, PL = `[C][h][w]`
 (kernels/common.h).
 
-    project(rt, e3_blk, weight_t, bias, out, h, w)                       -> Launch
+    project(rt, e3_blk, weight_t, bias, out, h, w, padded=False)         -> Launch
         e3_blk    BLK, 64 channels (e3 of frame t)
         weight_t  [64 in][64 out] = project_weight(W) of W stored [out, in], bias [64]
-        out       PL [64][h][w]         y = W x + b per pixel (q = Lq e3(t), k = Lk e3(t))
+        out       PL [64][h][w]         y = W x + b per pixel (q = Lq e3(t), k = Lk e3(t));
+                  padded: attention's zero-bordered copy of k instead (k_padded below)
 
     attention(rt, q, k, k_padded, conf_weight, conf_bias, attn, conf, h, w, self_loop)
         q, k        PL [64][h][w]                                        -> [pad, attention]
-        k_padded    scratch of attention_scratch_nbytes(h, w), zeroed at allocation
+        k_padded    scratch of attention_scratch_nbytes(h, w), zeroed at allocation; with
+                    k None it already holds k (project padded=True)      -> [attention]
         conf_weight [1, 49] (La), conf_bias [1] (ba)
         attn        PL [49][h][w]   a(m, j), + 1 at j = 24 when self_loop (giga-tof)
         conf        PL [1][h][w]    sigmoid(La l(m, :) + ba)
 
-    reference_graph_softmax(rt, r_blk, wc, h, w)                         -> Launch
+    reference_graph_softmax(rt, r_blk, wc, h, w, qe_form=None)          -> Launch
         r_blk   BLK, 18 channels (R = conv(lrelu(conv(e3))))
-        wc      PL [18][h][w]   W_c = softmax over taps of R[9c : 9c+9]
+        wc      PL [18][h][w]   W_c = softmax over taps of R[9c : 9c+9]; with qe_form
+                mapped_graph's Qe table of W_c instead
 
     mapped_graph(rt, attn, wc, pe, qe, mapped, h, w, form)               -> [tables, sums]
         attn    PL [49][h][w]: a' (with self-loop) for 'giga-tof', a for 'giga-tof-paper'
         wc      PL [18][h][w] (reference_graph_softmax's output)
+                (both None: pe and qe already hold the tables, written by attention
+                pe_table=True and reference_graph_softmax qe_form=form   -> [sums])
         pe, qe  scratch of mapped_graph_scratch_nbytes(h, w), zeroed at allocation
         mapped  PL [18][h][w]: mapped_c(m, d) at channel 9c + d
         form    'giga-tof' (P Q_c P^T) or 'giga-tof-paper' (A (W_c + I) A^T, eq. (5))
@@ -124,75 +129,104 @@ def _hw(h: int, w: int):
     return np.int32(h), np.int32(w)
 
 
-def project(rt, e3_blk, weight_t, bias, out, h: int, w: int, vw: int | None = None) -> Launch:
-    """y = W x + b per pixel, 64 -> 64, W given transposed (project_weight)."""
+def project(rt, e3_blk, weight_t, bias, out, h: int, w: int, vw: int | None = None,
+            padded: bool = False) -> Launch:
+    """y = W x + b per pixel, 64 -> 64, W given transposed (project_weight). padded: out is
+    attention's zero-bordered copy of k (attention_scratch_nbytes, zeroed at allocation),
+    written in place of PL, so attention needs no pad_x (attention with k None)."""
     _check_size(h, w)
     _check_buffer(e3_blk, blk_nbytes(FEATURES, h, w), "e3")
     _check_buffer(weight_t, FEATURES * FEATURES * F32, "projection weight")
     _check_buffer(bias, FEATURES * F32, "projection bias")
-    _check_buffer(out, FEATURES * h * w * F32, "projection output")
-    return _launch(rt, KERNEL_FILE, "project", (e3_blk, weight_t, bias, out, *_hw(h, w)),
+    _check_buffer(out, attention_scratch_nbytes(h, w, vw) if padded else FEATURES * h * w * F32,
+                  "projection output")
+    out_w, border = (padded_width(w, K_BORDER, vw), K_BORDER) if padded else (w, 0)
+    return _launch(rt, KERNEL_FILE, "project", (e3_blk, weight_t, bias, out, *_hw(h, w),
+                                                np.int32(out_w), np.int32(border)),
                    *_vector_geometry(h, w, _vw(w, vw), FEATURES // 16), {"VW": _vw(w, vw)},
                    (2 * FEATURES * FEATURES * h * w,
                     F32 * (2 * FEATURES * h * w + FEATURES**2)))
 
 
 def attention(rt, q, k, k_padded, conf_weight, conf_bias, attn, conf, h: int, w: int,
-              self_loop: bool, vw: int | None = None) -> list[Launch]:
+              self_loop: bool, vw: int | None = None, pe_table: bool = False) -> list[Launch]:
     """7x7 windowed attention and its confidence: a zero-bordered copy of k (pad_x), then
-    the attention kernel."""
+    the attention kernel; k None: k_padded already holds k so (project padded=True), and
+    only the attention kernel runs. pe_table: attn is mapped_graph's Pe table (the first
+    of mapped_graph_scratch_nbytes, zeroed at allocation), written as graph_tables writes
+    it from a (mapped_graph with attn None then skips graph_tables)."""
     _check_size(h, w)
     for buf, name in ((q, "q"), (k, "k")):
-        _check_buffer(buf, FEATURES * h * w * F32, name)
+        if buf is not None:
+            _check_buffer(buf, FEATURES * h * w * F32, name)
     _check_buffer(k_padded, attention_scratch_nbytes(h, w, vw), "padded k")
     _check_buffer(conf_weight, WINDOW * F32, "confidence weight")
     _check_buffer(conf_bias, F32, "confidence bias")
-    _check_buffer(attn, WINDOW * h * w * F32, "attention output")
+    _check_buffer(attn, mapped_graph_scratch_nbytes(h, w, vw)[0] if pe_table
+                  else WINDOW * h * w * F32, "attention output")
     _check_buffer(conf, h * w * F32, "confidence output")
     vw = _vw(w, vw)
     kw = padded_width(w, K_BORDER, vw)
-    return [
+    pad = [] if k is None else [
         _launch(rt, KERNEL_FILE, "pad_x",
                 (k, k_padded, *_hw(h, w), np.int32(kw), np.int32(K_BORDER)),
                 *_vector_geometry(h, w, vw, FEATURES), {"VW": vw},
-                (0, F32 * 2 * FEATURES * h * w)),
+                (0, F32 * 2 * FEATURES * h * w))]
+    return [
+        *pad,
         _launch(rt, KERNEL_FILE, "attention",
                 (q, k_padded, conf_weight, conf_bias, attn, conf, *_hw(h, w)),
                 *_vector_geometry(h, w, vw),
-                {"VW": vw, "SELF_LOOP": int(bool(self_loop))},
+                {"VW": vw, "SELF_LOOP": int(bool(self_loop)), "PE_OUT": int(pe_table)},
                 (2 * WINDOW * (FEATURES + 3) * h * w,
                  F32 * (2 * FEATURES + WINDOW + 1) * h * w)),
     ]
 
 
-def reference_graph_softmax(rt, r_blk, wc, h: int, w: int) -> Launch:
-    """W_c = softmax over taps of R[:, 9c:9c+9]; one work-item per pixel."""
+def reference_graph_softmax(rt, r_blk, wc, h: int, w: int, qe_form: str | None = None,
+                            vw: int | None = None) -> Launch:
+    """W_c = softmax over taps of R[:, 9c:9c+9]; one work-item per pixel. qe_form (a FORMS
+    name): wc is mapped_graph's Qe table of that form instead (the second of
+    mapped_graph_scratch_nbytes, zeroed at allocation), written as graph_tables writes it
+    from W_c (mapped_graph with wc None then skips graph_tables)."""
     _check_size(h, w)
+    if qe_form is not None and qe_form not in FORMS:
+        raise InputError(f"mapped-graph form must be one of {', '.join(FORMS)}, got {qe_form!r}")
     _check_buffer(r_blk, blk_nbytes(GRAPH_CHANNELS, h, w), "R")
-    _check_buffer(wc, GRAPH_CHANNELS * h * w * F32, "reference graph output")
+    _check_buffer(wc, mapped_graph_scratch_nbytes(h, w, vw)[1] if qe_form
+                  else GRAPH_CHANNELS * h * w * F32, "reference graph output")
+    defines = None if qe_form is None else {
+        "VW": _vw(w, vw), "QE_OUT": 1, "W_PLUS_I": int(qe_form == "giga-tof-paper")}
     return _launch(rt, KERNEL_FILE, "reference_graph_softmax", (r_blk, wc, *_hw(h, w)),
-                   *size_free_grid((w, h), SOFTMAX_GROUP), None,
+                   *size_free_grid((w, h), SOFTMAX_GROUP), defines,
                    (4 * GRAPH_CHANNELS * h * w, F32 * 2 * GRAPH_CHANNELS * h * w))
 
 
 def mapped_graph(rt, attn, wc, pe, qe, mapped, h: int, w: int, form: str,
                  vw: int | None = None) -> list[Launch]:
-    """Sparse P Q_c P^T (docs/MODEL.md §4.3 / §5): the Pe / Qe tables, then the two sums."""
+    """Sparse P Q_c P^T (docs/MODEL.md §4.3 / §5): the Pe / Qe tables, then the two sums.
+    attn and wc None: pe and qe already hold the tables (attention pe_table=True,
+    reference_graph_softmax qe_form=form), and only the sums run."""
     if form not in FORMS:
         raise InputError(f"mapped-graph form must be one of {', '.join(FORMS)}, got {form!r}")
     _check_size(h, w)
-    _check_buffer(attn, WINDOW * h * w * F32, "attention")
-    _check_buffer(wc, GRAPH_CHANNELS * h * w * F32, "reference graph")
+    if (attn is None) != (wc is None):
+        raise InputError("mapped graph: give both attn and wc, or neither (tables made)")
+    if attn is not None:
+        _check_buffer(attn, WINDOW * h * w * F32, "attention")
+        _check_buffer(wc, GRAPH_CHANNELS * h * w * F32, "reference graph")
     pe_bytes, qe_bytes = mapped_graph_scratch_nbytes(h, w, vw)
     _check_buffer(pe, pe_bytes, "Pe table")
     _check_buffer(qe, qe_bytes, "Qe table")
     _check_buffer(mapped, GRAPH_CHANNELS * h * w * F32, "mapped graph output")
     vw = _vw(w, vw)
     geometry = _vector_geometry(h, w, vw)
-    return [
+    tables = [] if attn is None else [
         _launch(rt, KERNEL_FILE, "graph_tables", (attn, wc, pe, qe, *_hw(h, w)),
                 *geometry, {"VW": vw, "W_PLUS_I": int(form == "giga-tof-paper")},
-                (0, F32 * 2 * (WINDOW + GRAPH_CHANNELS) * h * w)),
+                (0, F32 * 2 * (WINDOW + GRAPH_CHANNELS) * h * w))]
+    return [
+        *tables,
         # per pixel and component: 49 x 9 products for (P Q_c)[m, .], 9 x 49 for M_c
         _launch(rt, KERNEL_FILE, "mapped_graph", (pe, qe, mapped, *_hw(h, w)),
                 *geometry, {"VW": vw},

@@ -287,24 +287,29 @@ class Network:
     def _build_giga(self, t, e3, h3, w3):
         rt, up = self.rt, self._upload
         self.h8, self.w8 = h3, w3
-        q, self.k_cur = self._pl(64, h3, w3), self._pl(64, h3, w3)
+        # k straight into attention's zero-bordered layout (no pad_x a frame): this frame's
+        # own, and each stream's slot (_stream)
+        q = self._pl(64, h3, w3)
+        self.k_cur = self._scratch(giga_ops.attention_scratch_nbytes(h3, w3))
         ra, r = self._blk(18, h3, w3), self._blk(18, h3, w3)
-        self.wc_cur = self._pl(18, h3, w3)
+        # W_c straight into mapped_graph's Qe table, a straight into its Pe table (no
+        # graph_tables a frame): W_c is kept as its table, this frame's and each stream's
+        # slot (_stream)
+        # giga-tof-st's graph is giga-tof's (docs/MODEL.md §8)
+        self.form = "giga-tof-paper" if self.architecture == "giga-tof-paper" else "giga-tof"
+        pe_bytes, self.qe_bytes = giga_ops.mapped_graph_scratch_nbytes(h3, w3)
+        self.pe, self.wc_cur = self._scratch(pe_bytes), self._scratch(self.qe_bytes)
         lq_w, lq_b = up(giga_ops.project_weight(t["attn.q.weight"])), up(t["attn.q.bias"])
         lk_w, lk_b = up(giga_ops.project_weight(t["attn.k.weight"])), up(t["attn.k.bias"])
         self.conf_w, self.conf_b = up(t["attn.conf.weight"]), up(t["attn.conf.bias"])
-        self.k_padded = self._scratch(giga_ops.attention_scratch_nbytes(h3, w3))
-        self.pe, self.qe = (self._scratch(n) for n in
-                            giga_ops.mapped_graph_scratch_nbytes(h3, w3))
         self.reference = [
-            giga_ops.project(rt, e3, lk_w, lk_b, self.k_cur, h3, w3),
+            giga_ops.project(rt, e3, lk_w, lk_b, self.k_cur, h3, w3, padded=True),
             self._conv("ref_graph.0", e3, None, ra),
             self._conv("ref_graph.1", ra, None, r),
-            giga_ops.reference_graph_softmax(rt, r, self.wc_cur, h3, w3),
+            giga_ops.reference_graph_softmax(rt, r, self.wc_cur, h3, w3, qe_form=self.form),
         ]
         self.project_q = giga_ops.project(rt, e3, lq_w, lq_b, q, h3, w3)
         self.q = q
-        self.attn = self._pl(giga_ops.WINDOW, h3, w3)
         self.conf = self._pl(1, h3, w3)
         self.mapped = self._pl(18, h3, w3)
         # up8 of conf and mapped: the x step here, the y step inside the fusion (and
@@ -321,14 +326,13 @@ class Network:
 
     def _fusion(self, k_ref, wc_ref) -> list:
         """Attention and mapped graph against a given reference (k, W_c), then up8."""
-        rt, h3, w3 = self.rt, self.h8, self.w8
-        # giga-tof-st's graph is giga-tof's (docs/MODEL.md §8)
-        form = "giga-tof-paper" if self.architecture == "giga-tof-paper" else "giga-tof"
+        rt, h3, w3, form = self.rt, self.h8, self.w8, self.form
         return [
             self.project_q,
-            *giga_ops.attention(rt, self.q, k_ref, self.k_padded, self.conf_w, self.conf_b,
-                                self.attn, self.conf, h3, w3, self_loop=form == "giga-tof"),
-            *giga_ops.mapped_graph(rt, self.attn, wc_ref, self.pe, self.qe, self.mapped,
+            *giga_ops.attention(rt, self.q, None, k_ref, self.conf_w, self.conf_b,
+                                self.pe, self.conf, h3, w3, self_loop=form == "giga-tof",
+                                pe_table=True),
+            *giga_ops.mapped_graph(rt, None, None, self.pe, wc_ref, self.mapped,
                                    h3, w3, form),
             *self.upsample_graph,
         ]
@@ -339,9 +343,10 @@ class Network:
         s = self._streams.get(key)
         if s is None:
             h3, w3 = self.h8, self.w8
-            k_ref, wc_ref = self._pl(64, h3, w3), self._pl(18, h3, w3)
-            save = [ops.Copy(self.rt, self.k_cur, k_ref, 64 * h3 * w3 * F32),
-                    ops.Copy(self.rt, self.wc_cur, wc_ref, 18 * h3 * w3 * F32)]
+            k_bytes = giga_ops.attention_scratch_nbytes(h3, w3)
+            k_ref, wc_ref = self._scratch(k_bytes), self._scratch(self.qe_bytes)
+            save = [ops.Copy(self.rt, self.k_cur, k_ref, k_bytes),
+                    ops.Copy(self.rt, self.wc_cur, wc_ref, self.qe_bytes)]
             s = self._streams[key] = {
                 "primed": False, "k": k_ref, "wc": wc_ref, "v": None, "chains": {},
                 # run_pair: the reference frame's contribution only

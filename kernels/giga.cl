@@ -18,8 +18,11 @@
  * Defines:
  *   VW        vector width in pixels (8 or 16; default 8).
  *   SELF_LOOP (attention)  1: a'(m, 24) += 1 (release `giga-tof`); 0: paper form.
- *   W_PLUS_I  (graph_tables) 1: Q_c from W_c with +1 on its centre tap d = 4, the
- *             paper's A (W + I) A^T, eq. (5); 0: release form (P Q_c P^T from a').
+ *   W_PLUS_I  (graph_tables, reference_graph_softmax with QE_OUT) 1: Q_c from W_c with
+ *             +1 on its centre tap d = 4, the paper's A (W + I) A^T, eq. (5); 0: release
+ *             form (P Q_c P^T from a').
+ *   PE_OUT    (attention) 1: write mapped_graph's Pe table instead of a (no graph_tables).
+ *   QE_OUT    (reference_graph_softmax) 1: write mapped_graph's Qe table instead of W_c.
  */
 
 #define FEATURES 64          /* e3 channels = q, k channels */
@@ -35,6 +38,12 @@
 
 #ifndef VW
 #define VW 8
+#endif
+#ifndef PE_OUT
+#define PE_OUT 0
+#endif
+#ifndef QE_OUT
+#define QE_OUT 0
 #endif
 #define CAT_(a, b) a##b
 #define CAT(a, b) CAT_(a, b)
@@ -101,7 +110,9 @@ inline int last_index(int c, int v, int n, int r)
 
 /* ---------------------------------------------------------------------------------
  * y = W x + b per pixel, 64 -> 64, W stored [out, in] (docs/MODEL.md §4.2: q = Lq e3(t),
- * k = Lk e3(t-1)). Input in the blocked layout, output planar [64][h][w].
+ * k = Lk e3(t-1)). Input in the blocked layout, output planar [64][h][w] (out_w = w,
+ * border 0) or, for k, straight into attention's zero-bordered copy (out_w =
+ * PADDED_W(w, 3), border 3: the borders stay the zeros of allocation), so no pad_x runs.
  * Vectorised over output channels: the wrapper uploads W^T ([in][out]) once
  * (giga_ops.project_weight), so each input value, broadcast, multiplies a float16 column
  * of 16 outputs; work-item (x / VW, y, b) does outputs 16 b .. 16 b + 15 at VW pixels
@@ -113,8 +124,8 @@ inline int last_index(int c, int v, int n, int r)
 __kernel void project(__global const float *restrict e3,         /* BLK [4][h+2][w+2][16] */
                       __global const float16 *restrict weight_t, /* [64 in][4 x 16 out] */
                       __global const float16 *restrict bias,     /* [64] = 4 x 16 */
-                      __global float *restrict out,              /* PL [64][h][w] */
-                      const int h, const int w)
+                      __global float *restrict out,              /* [64][h][out_w] */
+                      const int h, const int w, const int out_w, const int border)
 {
     const int x0 = get_global_id(0) * PROJECT_XT, y = get_global_id(1), b = get_global_id(2);
     float16 acc[PROJECT_XT];
@@ -145,7 +156,7 @@ _Pragma("unroll")
     }
     const int n = w - x0;
     for (int o = 0; o < 16; o++)
-        store_row(out + PL(16 * b + o, y, x0, h, w), *(floatv_u *)s[o], n);
+        store_row(out + ((16 * b + o) * h + y) * out_w + border + x0, *(floatv_u *)s[o], n);
 }
 
 /* ---------------------------------------------------------------------------------
@@ -161,12 +172,25 @@ __kernel void pad_x(__global const float *restrict src,
     store_row(dst + (c * h + y) * dst_w + border + x0, load_row(src + PL(c, y, x0, h, w), n), n);
 }
 
+#define PE_BORDER 1  /* Pe is read at n = m + (-1..1) */
+#define QE_BORDER 3  /* Qe is read at u = m + (-3..3) */
+
+/* Pe, Qe: VW pixels per work-item. Along x the assignment rule only differs from the
+ * plain offset on the lanes whose neighbour is the last column (last_index: the largest
+ * offset wins there); those lanes take the last offset's value, out-of-image ones 0. */
+inline floatv assign_x(floatv plain, floatv last, intv vx, int w)
+{
+    const floatv v = vx == w - 1 ? last : plain;
+    return ((vx < 0) | (vx >= w)) ? (floatv)0.0f : v;
+}
+
 /* ---------------------------------------------------------------------------------
  * Windowed attention (docs/MODEL.md §4.2). l(m, j) = <q(m), k(m + off_j)> / 8 with k = 0
  * outside the image (logit 0 there, no bias); conf(m) = sigmoid(La . l(m, :) + ba)
  * over the 49 pre-softmax logits in order j; a(m, :) = softmax over all 49 logits,
  * outside positions included; SELF_LOOP adds 1 at the centre j = 24.
- * k comes zero-bordered along x (pad_x, border 3); rows outside are skipped. */
+ * k comes zero-bordered along x (border 3: project writes it so, pad_x copies a given
+ * k so); rows outside are skipped. */
 __kernel void attention(__global const float *restrict q,       /* PL [64][h][w] */
                         __global const float *restrict kpad,    /* [64][h][PADDED_W(w, 3)] */
                         __global const float *restrict la_w,    /* [49] */
@@ -221,8 +245,29 @@ _Pragma("unroll")
         if (j == WIN_CENTRE)
             a += 1.0f;
 #endif
+#if PE_OUT
+        logit[j] = a;
+#else
         store_row(attn + PL(j, y, x0, h, w), a, n);
+#endif
     }
+#if PE_OUT
+    /* mapped_graph's Pe table straight from the registers, as graph_tables makes it from
+     * the stored a (attn is the table [49][h+2][PADDED_W(w, 1)]) */
+    const intv xs = x0 + LANES;
+    const int pw = PADDED_W(w, PE_BORDER);
+    __global float *p = attn + (y + PE_BORDER) * pw + x0 + PE_BORDER;
+    for (int oy = 0; oy < WIN_SIDE; oy++) {
+        const int vy = y + oy - WIN_R;
+        const bool in_y = vy >= 0 && vy < h;
+        const int iy = last_index(y, vy, h, WIN_R);
+        const floatv last = in_y ? logit[WIN_SIDE * iy + WIN_SIDE - 1] : 0.0f;
+        for (int ox = 0; ox < WIN_SIDE; ox++, p += (h + 2 * PE_BORDER) * pw) {
+            const floatv plain = in_y ? logit[WIN_SIDE * iy + ox] : 0.0f;
+            store_row(p, assign_x(plain, last, xs + ox - WIN_R, w), n);
+        }
+    }
+#endif
 }
 
 /* ---------------------------------------------------------------------------------
@@ -270,9 +315,40 @@ _Pragma("unroll")
     const float inv0 = 1.0f / total0, inv1 = 1.0f / total1;
 _Pragma("unroll")
     for (int d = 0; d < TAPS; d++) {
+#if QE_OUT
+        e[d] *= inv0;
+        e[TAPS + d] *= inv1;
+#else
         wc[PL(d, y, x, h, w)] = e[d] * inv0;
         wc[PL(TAPS + d, y, x, h, w)] = e[TAPS + d] * inv1;
+#endif
     }
+#if QE_OUT
+    /* mapped_graph's Qe table of this pixel, as graph_tables makes it from the stored W_c
+     * (wc is the table [18][h+6][PADDED_W(w, 3)]; W_PLUS_I as there) */
+    const int qw = PADDED_W(w, QE_BORDER);
+    __global float *qp = wc + (y + QE_BORDER) * qw + x + QE_BORDER;
+    for (int c = 0; c < 2; c++) {
+        for (int ty = 0; ty < TAP_SIDE; ty++) {
+            const int vy = y + ty - TAP_R;
+            const bool in_y = vy >= 0 && vy < h;
+            const int iy = last_index(y, vy, h, TAP_R);
+            const float last = in_y ? e[TAPS * c + TAP_SIDE * iy + TAP_SIDE - 1] : 0.0f;
+            for (int tx = 0; tx < TAP_SIDE; tx++, qp += (h + 2 * QE_BORDER) * qw) {
+                const int d = TAP_SIDE * iy + tx, vx = x + tx - TAP_R;
+                float plain = 0.0f;
+                if (in_y) {
+                    plain = e[TAPS * c + d];
+#if W_PLUS_I
+                    if (d == TAP_CENTRE)
+                        plain += 1.0f;
+#endif
+                }
+                *qp = vx < 0 || vx >= w ? 0.0f : (vx == w - 1 ? last : plain);
+            }
+        }
+    }
+#endif
 }
 
 /* ---------------------------------------------------------------------------------
@@ -291,17 +367,6 @@ _Pragma("unroll")
  * is in bounds and needs no check); mapped_graph does the two sums on VW pixels at
  * once, for all 9 unclamped offsets n - m, and picks the clamped one per lane. */
 
-#define PE_BORDER 1  /* Pe is read at n = m + (-1..1) */
-#define QE_BORDER 3  /* Qe is read at u = m + (-3..3) */
-
-/* Pe, Qe: VW pixels per work-item. Along x the assignment rule only differs from the
- * plain offset on the lanes whose neighbour is the last column (last_index: the largest
- * offset wins there); those lanes take the last offset's value, out-of-image ones 0. */
-inline floatv assign_x(floatv plain, floatv last, intv vx, int w)
-{
-    const floatv v = vx == w - 1 ? last : plain;
-    return ((vx < 0) | (vx >= w)) ? (floatv)0.0f : v;
-}
 
 __kernel void graph_tables(__global const float *restrict attn,  /* PL [49][h][w]: a' or a */
                            __global const float *restrict wc,    /* PL [18][h][w] */

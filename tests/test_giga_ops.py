@@ -140,6 +140,97 @@ def test_project_reads_only_the_blocked_interior(rt):
     assert_close(got, np.einsum("oi,ihw->ohw", weight.astype(np.float64), e3))
 
 
+@pytest.mark.parametrize("h, w", [(1, 1), (3, 5), (30, 40), (4, 53)])
+def test_project_into_the_padded_k_is_pad_x_of_its_plain_output(rt, h, w):
+    """project(padded=True) writes what pad_x makes of its plain output, borders zero, and
+    attention reads it as it reads pad_x's (the engine's k)."""
+    rng = np.random.default_rng(h + w)
+    e3 = ops.to_blk(rng.standard_normal((64, h, w)).astype(np.float32))
+    weight = giga_ops.project_weight(rng.standard_normal((64, 64)).astype(np.float32) / 8)
+    bias = rng.standard_normal(64).astype(np.float32)
+    q = rng.standard_normal((64, h, w)).astype(np.float32)
+    la_w, la_b = rng.standard_normal(49).astype(np.float32), np.array([0.3], np.float32)
+    nbytes = giga_ops.attention_scratch_nbytes(h, w)
+    bufs = [rt.upload(a) for a in (e3, weight, bias, q, la_w, la_b)]
+    e3_b, w_b, b_b, q_b, lw_b, lb_b = bufs
+    plain, padded, copied = rt.alloc(64 * h * w * 4), *(rt.alloc(nbytes, zero=True) for _ in "ab")
+    attn, conf = [rt.alloc(49 * h * w * 4) for _ in "ab"], [rt.alloc(h * w * 4) for _ in "ab"]
+    bufs += [plain, padded, copied, *attn, *conf]
+    try:
+        for launch in (giga_ops.project(rt, e3_b, w_b, b_b, plain, h, w),
+                       giga_ops.project(rt, e3_b, w_b, b_b, padded, h, w, padded=True),
+                       *giga_ops.attention(rt, q_b, plain, copied, lw_b, lb_b, attn[0], conf[0],
+                                           h, w, self_loop=True),
+                       *giga_ops.attention(rt, q_b, None, padded, lw_b, lb_b, attn[1], conf[1],
+                                           h, w, self_loop=True)):
+            launch.enqueue(rt.queue)
+        n = nbytes // 4
+        np.testing.assert_array_equal(rt.download(padded, (n,)), rt.download(copied, (n,)))
+        np.testing.assert_array_equal(rt.download(attn[1], (49, h, w)),
+                                      rt.download(attn[0], (49, h, w)))
+        np.testing.assert_array_equal(rt.download(conf[1], (h, w)), rt.download(conf[0], (h, w)))
+        assert len(giga_ops.attention(rt, q_b, None, padded, lw_b, lb_b, attn[1], conf[1], h, w,
+                                      self_loop=True)) == 1        # no pad_x
+    finally:
+        for buf in bufs:
+            rt.free(buf)
+
+
+@pytest.mark.parametrize("form", giga_ops.FORMS)
+@pytest.mark.parametrize("h, w", [(1, 1), (3, 5), (30, 40), (4, 53)])
+def test_tables_written_by_attention_and_softmax_are_graph_tables(rt, form, h, w):
+    """attention (pe_table) and reference_graph_softmax (qe_form) write the Pe and Qe tables
+    graph_tables makes from their plain outputs, bitwise, and mapped_graph's sums on them
+    are the same (the engine's path, without graph_tables)."""
+    rng = np.random.default_rng(h * w)
+    q, k = (rng.standard_normal((64, h, w)).astype(np.float32) for _ in "qk")
+    r = ops.to_blk((3 * rng.standard_normal((18, h, w))).astype(np.float32))
+    la_w, la_b = rng.standard_normal(49).astype(np.float32), np.array([0.1], np.float32)
+    pe_bytes, qe_bytes = giga_ops.mapped_graph_scratch_nbytes(h, w)
+    bufs = dict(zip(["q", "k", "r", "la_w", "la_b"], (rt.upload(a) for a in (q, k, r, la_w, la_b))))
+    bufs.update(kpad=rt.alloc(giga_ops.attention_scratch_nbytes(h, w), zero=True),
+                a=rt.alloc(49 * h * w * 4), wc=rt.alloc(18 * h * w * 4),
+                conf=rt.alloc(h * w * 4), conf2=rt.alloc(h * w * 4),
+                mapped=rt.alloc(18 * h * w * 4), mapped2=rt.alloc(18 * h * w * 4),
+                **{f"{t}{i}": rt.alloc(n, zero=True) for t, n in (("pe", pe_bytes), ("qe", qe_bytes))
+                   for i in (1, 2)})
+    b = bufs
+    loop = form == "giga-tof"
+    try:
+        for launch in (
+                *giga_ops.attention(rt, b["q"], b["k"], b["kpad"], b["la_w"], b["la_b"], b["a"],
+                                    b["conf"], h, w, self_loop=loop),
+                giga_ops.reference_graph_softmax(rt, b["r"], b["wc"], h, w),
+                *giga_ops.mapped_graph(rt, b["a"], b["wc"], b["pe1"], b["qe1"], b["mapped"], h, w,
+                                       form),
+                *giga_ops.attention(rt, b["q"], None, b["kpad"], b["la_w"], b["la_b"], b["pe2"],
+                                    b["conf2"], h, w, self_loop=loop, pe_table=True),
+                giga_ops.reference_graph_softmax(rt, b["r"], b["qe2"], h, w, qe_form=form),
+                *giga_ops.mapped_graph(rt, None, None, b["pe2"], b["qe2"], b["mapped2"], h, w,
+                                       form)):
+            launch.enqueue(rt.queue)
+        for one, two, n in (("pe1", "pe2", pe_bytes), ("qe1", "qe2", qe_bytes),
+                            ("mapped", "mapped2", 18 * h * w * 4), ("conf", "conf2", h * w * 4)):
+            np.testing.assert_array_equal(rt.download(b[two], (n // 4,)),
+                                          rt.download(b[one], (n // 4,)), err_msg=one)
+        assert len(giga_ops.mapped_graph(rt, None, None, b["pe2"], b["qe2"], b["mapped2"], h, w,
+                                         form)) == 1        # no graph_tables
+    finally:
+        for buf in bufs.values():
+            rt.free(buf)
+
+
+def test_mapped_graph_takes_both_plain_inputs_or_neither(rt):
+    pe, qe = (rt.alloc(n) for n in giga_ops.mapped_graph_scratch_nbytes(3, 3))
+    a, out = rt.alloc(49 * 9 * 4), rt.alloc(18 * 9 * 4)
+    try:
+        with pytest.raises(InputError, match="both attn and wc, or neither"):
+            giga_ops.mapped_graph(rt, a, None, pe, qe, out, 3, 3, "giga-tof")
+    finally:
+        for buf in (pe, qe, a, out):
+            rt.free(buf)
+
+
 # -- attention ----------------------------------------------------------------------------
 
 @pytest.mark.parametrize("self_loop", [True, False])
