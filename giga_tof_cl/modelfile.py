@@ -70,6 +70,12 @@ MAX_NETWORK_IQ = 1e12
 # depth stage's amplitudes NaN (1e-12 still finite, measured on the shipped models).
 MIN_INPUT_SCALE = 1e-9
 MAX_INPUT_SCALE = MAX_NETWORK_IQ / 2**24
+# The values a tensor may take beyond being finite. giga-tof-st's gate width sigma =
+# exp(log_sigma) enters its GLR as 2 sigma^2 in float32: from |log_sigma| ~ 44 that
+# overflows (the gate's exponent is then 0 / inf, NaN) or flushes to 0 (x / 0, NaN: a
+# tampered file at -80 gave NaN from its second frame). 20 is ~16 e-folds beyond the
+# shipped model's (-3.8) either way.
+TENSOR_RANGES = {"temporal.log_sigma": (-20.0, 20.0)}
 # The GLRUN and GIGA-ToF releases consume FLAT/Kinect counts this way (DATA.md).
 RELEASE_INPUT = {"scale": 1.0 / 500.0, "companding": "sqrt"}
 DEFAULT_MODEL = "giga-tof-st-dvtof"
@@ -190,13 +196,19 @@ def check_metadata(meta: dict) -> None:
 
 
 def check_tensor_values(tensors: dict) -> None:
-    """Raise ModelFileError naming the first tensor that is not float32 or not finite."""
+    """Raise ModelFileError naming the first tensor that is not float32, not finite or
+    outside its TENSOR_RANGES."""
     for name, arr in tensors.items():
         if arr.dtype != np.float32:
             raise ModelFileError(f"tensor {name!r} has dtype {arr.dtype}, expected float32")
         if not np.all(np.isfinite(arr)):
             bad = int(np.count_nonzero(~np.isfinite(arr)))
             raise ModelFileError(f"tensor {name!r} has {bad} non-finite values (NaN/Inf)")
+        low, high = TENSOR_RANGES.get(name, (-np.inf, np.inf))
+        if arr.size and not (low <= arr.min() and arr.max() <= high):
+            worst = float(arr.flat[np.argmax(np.abs(arr))])
+            raise ModelFileError(f"tensor {name!r} has values outside [{low:g}, {high:g}] "
+                                 f"(e.g. {worst:g})")
 
 
 def expected_shapes(architecture: str, metadata: dict | None = None) -> dict[str, tuple]:
@@ -249,9 +261,7 @@ def save_model(path, tensors: dict, metadata: dict) -> Path:
             raise ModelFileError(f"tensor {name!r} has dtype {arr.dtype}, expected float")
         arrays[name] = np.ascontiguousarray(arr, dtype=np.float32)
     check_tensors(metadata["architecture"], arrays, metadata)
-    for name, arr in arrays.items():
-        if not np.all(np.isfinite(arr)):
-            raise ModelFileError(f"tensor {name!r} has non-finite values")
+    check_tensor_values(arrays)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     with atomic_write(path) as tmp:

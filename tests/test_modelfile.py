@@ -147,6 +147,22 @@ def test_load_rejects_non_finite_weights(tmp_path, value):
         load_model(path)
 
 
+@pytest.mark.parametrize("log_sigma", [-80.0, -20.5, 20.5, 80.0])
+def test_a_gate_width_out_of_float32s_reach_is_refused_at_load_and_save(tmp_path, log_sigma):
+    """exp(log_sigma) enters the temporal GLR as 2 sigma^2 in float32: at -80 it flushed to
+    0 and the second frame came out NaN, at 80 it overflowed (TENSOR_RANGES)."""
+    tensors = random_tensors("giga-tof-st")
+    tensors["temporal.log_sigma"] = np.array([-3.8, log_sigma], np.float32)
+    path = _tampered(tmp_path, "giga-tof-st", tensors)
+    with pytest.raises(ModelFileError, match=r"'temporal.log_sigma' has values outside"):
+        load_model(path)
+    with pytest.raises(ModelFileError, match=r"'temporal.log_sigma' has values outside"):
+        save_model(tmp_path / "out" / "m.safetensors", tensors, default_metadata("giga-tof-st"))
+    assert not (tmp_path / "out").exists()
+    tensors["temporal.log_sigma"] = np.array([-20.0, 20.0], np.float32)    # the bounds load
+    load_model(_tampered(tmp_path, "giga-tof-st", tensors))
+
+
 def _set(section, key, value):
     def edit(meta):
         (meta[section] if section else meta)[key] = value
