@@ -1090,6 +1090,26 @@ def end_to_end(rt, model_path, label: str, sizes, seed: int = 0):
                 yield compare(f"end to end {label}" + (f" frame {t}" if frames > 1 else ""),
                               (2, h, w), engine.denoise_iq(x), reference.denoise_iq(x),
                               END_TO_END_TOLERANCE)
+        if scene and engine.calibration.temporal is not None:
+            yield from _temporal_confidence_rows(engine, reference, rng, label, sizes, frames)
+
+
+def _temporal_confidence_rows(engine, reference, rng, label: str, sizes, frames: int):
+    """The temporal confidence (docs/DEPTH.md §4) of Engine.denoise against the torch
+    backend's over a stream of the moving scene at every dvtof frequency."""
+    from giga_tof_cl.io import Frame
+
+    freqs = tof.PRESETS["dvtof"].frequencies_hz
+    space = engine.input_space
+    for h, w in sizes:
+        engine.reset()
+        reference.reset()
+        for t in range(frames):
+            x = np.stack([moving_scene(rng, h, w, t) for _ in freqs])
+            frame = Frame(tof.from_network(x, space["scale"], space["companding"]), freqs)
+            yield compare(f"end to end {label} confidence frame {t}", (h, w),
+                          engine.denoise(frame)["confidence"],
+                          reference.denoise(frame)["confidence"], END_TO_END_TOLERANCE)
 
 
 def validate(rt, models=(), sizes=DEFAULT_SIZES, workdir=None, seed: int = 0, kernels=True):
