@@ -64,7 +64,7 @@ def test_group_options_and_usage_errors():
 
 
 @click.command("boom")
-@click.option("--kind", type=click.Choice(["input", "multi", "bug", "interrupt"]))
+@click.option("--kind", type=click.Choice(["input", "multi", "bug", "interrupt", "os"]))
 def boom(kind):
     """Fails on purpose (registered by the tests only).
 
@@ -76,6 +76,8 @@ def boom(kind):
         raise InputError("first line\nsecond line\nthird line")
     if kind == "interrupt":
         raise KeyboardInterrupt
+    if kind == "os":
+        raise OSError(30, "Read-only file system", "out/x.exr")
     raise ZeroDivisionError("a bug")
 
 
@@ -95,6 +97,18 @@ def test_errors_are_one_line_exit_1(with_boom):
     assert err.startswith("error: ZeroDivisionError: a bug") and "--verbose" in err
     code, _, err = run("boom", "--kind", "interrupt")
     assert (code, err.strip()) == (130, "error: interrupted")   # click ends the ^C line first
+
+
+def test_what_the_file_system_refuses_is_one_line_naming_the_path(with_boom, tmp_path):
+    """Commands that write folders (sample, synth, demo) printed Python's type and errno
+    for a read-only file system or a file in the way."""
+    code, _, err = run("boom", "--kind", "os")
+    assert (code, err) == (1, "error: out/x.exr: read-only file system\n")
+    (tmp_path / "afile").write_text("")
+    code, _, err = run("sample", str(tmp_path / "afile" / "sub"))
+    assert (code, err) == (1, f"error: {tmp_path / 'afile' / 'sub'}: not a directory\n")
+    with pytest.raises(OSError):
+        main(["-v", "boom", "--kind", "os"])
 
 
 def test_verbose_gives_the_traceback(with_boom):

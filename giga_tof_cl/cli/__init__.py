@@ -91,6 +91,13 @@ def main(argv=None):
     except Terminated as e:      # SIGTERM / SIGHUP, where a command turned them into this
         click.echo(f"error: interrupted ({e.name})", err=True)
         sys.exit(128 + e.signum)
+    except OSError as e:     # what the file system refused (read-only, a file in the way)
+        if verbose:
+            raise
+        reason = (e.strerror or str(e)).strip().lower()
+        where = " -> ".join(str(f) for f in (e.filename, e.filename2) if f is not None)
+        click.echo(f"error: {where}: {reason}" if where else f"error: {reason}", err=True)
+        sys.exit(1)
     except Exception as e:  # an unexpected failure still gets one line unless --verbose
         if verbose:
             raise
