@@ -624,6 +624,15 @@ def vector_width(w: int) -> int:
     return 8 if w % 8 == 0 else 1
 
 
+def glr_vector_width(rt, w: int) -> int:
+    """VW of the glr.cl kernels: 16 pixels (one 512-bit vector) on CPU devices where the
+    row is a multiple of 16 (320x240), else vector_width. Measured at 320x240 (giga-tof
+    profile, alternating runs of the two trees): docs/ENGINE.md."""
+    if w % 16 == 0 and rt.device.type & rt.cl.device_type.CPU:
+        return 16
+    return vector_width(w)
+
+
 # One local size for the per-pixel glr.cl kernels at every image size (size_free_grid): 8
 # vectors of a row (64 pixels), so only x rounds up, not at all for widths that are multiples
 # of 64. Measured on fuse_release at 320x240 (interleaved): as fast as the group fitted to the
@@ -632,7 +641,7 @@ GLR_GROUP = (8, 1, 1)
 
 
 def _glr(rt, name, args, w, h, planes, work, defines=None):
-    vw = vector_width(w)
+    vw = glr_vector_width(rt, w)
     extent = (w // vw, h) if planes is None else (w // vw, h, planes)
     return _launch(rt, "glr.cl", name, args, *size_free_grid(extent, GLR_GROUP[:len(extent)]),
                    {"VW": vw, **(defines or {})}, work)
@@ -715,7 +724,8 @@ def glr_fused(rt, x0, mu, kernel, bias, out, scratch, h, w, anchor: float, itera
     return _launch(rt, "glr.cl", "glr_fused",
                    (x0, mu, kernel, bias, out, scratch, f32(anchor), i32(bias_group),
                     i32(bias_offset), *t_args, i32(iterations), i32(h), i32(w)),
-                   (bands, 2), (1, 1), {"VW": vector_width(w), "BAND": band, **t_defines}, work)
+                   (bands, 2), (1, 1), {"VW": glr_vector_width(rt, w), "BAND": band, **t_defines},
+                   work)
 
 
 def _up_rows_args(rows, flag="UP_ROWS", taps_define="YT"):
@@ -831,7 +841,7 @@ def paper_glr_fused(rt, x, weights, degree, lam, out, scratch, component: int, h
     return _launch(rt, "glr.cl", "paper_glr_fused",
                    (x, weights, degree, lam, out, scratch, i32(component),
                     i32(inner_iterations), i32(h), i32(w)),
-                   (-(-h // band),), (1,), {"VW": vector_width(w), "BAND": band}, work)
+                   (-(-h // band),), (1,), {"VW": glr_vector_width(rt, w), "BAND": band}, work)
 
 
 def paper_glr(rt, y, weights, degree, lambda0, lam, out, h, w, inner_iterations: int,

@@ -20,7 +20,20 @@
  * temporal_inputs makes.
  */
 
-#if VW == 8
+#if VW == 16
+typedef float16 floatv;
+typedef int16 intv;
+#define convert_intv convert_int16
+#define convert_floatv convert_float16
+#define LANE_X ((floatv)(0.0f, 1.0f, 2.0f, 3.0f, 4.0f, 5.0f, 6.0f, 7.0f, 8.0f, 9.0f, 10.0f,   \
+                         11.0f, 12.0f, 13.0f, 14.0f, 15.0f))
+#define GATHER(p, i) ((floatv)((p)[(i).s0], (p)[(i).s1], (p)[(i).s2], (p)[(i).s3],           \
+                               (p)[(i).s4], (p)[(i).s5], (p)[(i).s6], (p)[(i).s7],           \
+                               (p)[(i).s8], (p)[(i).s9], (p)[(i).sa], (p)[(i).sb],           \
+                               (p)[(i).sc], (p)[(i).sd], (p)[(i).se], (p)[(i).sf]))
+#define FROM_LEFT(l, v) ((floatv)((l), (v).s0123, (v).s4567, (v).s89ab, (v).scde))
+#define FROM_RIGHT(v, r) ((floatv)((v).s1234, (v).s5678, (v).s9abc, (v).sdef, (r)))
+#elif VW == 8
 typedef float8 floatv;
 typedef int8 intv;
 #define convert_intv convert_int8
@@ -42,12 +55,20 @@ typedef int intv;
 #define FROM_LEFT(l, v) (l)
 #define FROM_RIGHT(v, r) (r)
 #else
-#error "VW must be 8 or 1"
+#error "VW must be 16, 8 or 1"
 #endif
 /* A work-item of a rounded-up grid whose VW pixels at (x, y) lie outside the image. */
 #define OUTSIDE(x, y) ((x) >= W || (y) >= H)
-/* VW consecutive floats at p (aligned: every row offset is a multiple of VW) */
+/* VW consecutive floats at p (aligned: every row offset is a multiple of VW). With VW 16
+ * through a by-value float16 function: clang then marks each kernel as using 512-bit
+ * vectors (min-legal-vector-width, as winograd.cl's madd16); without it PoCL's compiler
+ * splits every float16 operation into two 256-bit halves. */
+#if VW == 16
+inline floatv wide(const floatv v) { return v; }
+#define V(p) wide(*(__global const floatv *)(p))
+#else
 #define V(p) (*(__global const floatv *)(p))
+#endif
 #define V_OUT(p) (*(__global floatv *)(p))
 
 inline floatv sigmoid_v(floatv x) { return 1.0f / (1.0f + EXP(-x)); }

@@ -3,6 +3,8 @@ row of validate's kernel table for them (giga_tof_train.validate: the same input
 forms, references and comparison) at small sizes, then the same engine forms and
 references at shapes the table does not reach (odd widths, partial tiles, other bands and
 vector widths). Tolerance: float32, 1e-5 of max|ref| per op."""
+from unittest import mock
+
 import numpy as np
 import pytest
 import torch
@@ -181,6 +183,35 @@ def test_glr_fused(rt, h, w, band, n):
         lambda rt, *a: validation.glr_release(rt, *a, fused=True, iterations=n, band=band),
         lambda *a: validation.torch_glr_release(*a, fused=True, iterations=n))
     assert_passes(glr.run(rt, glr_inputs(h, w, 44)))
+
+
+@pytest.mark.parametrize("h,w", [(8, 32), (21, 48)])
+def test_glr_kernels_16_pixels_a_vector_equal_8(rt, h, w):
+    """VW 16 (ops.glr_vector_width, rows in multiples of 16 on CPU devices) gives the values
+    of VW 8 bitwise: the GLR with and without the temporal term, fused and per iteration,
+    the softmax, the fusion and the paper's GLR."""
+    rng = np.random.default_rng(71)
+    inputs = validation._temporal_glr_inputs_at(rng, validation.Size(h, w))
+    paper = paper_inputs(h, w, 72)
+    fusion = (normal(rng, 20, h, w, scale=2.0), np.abs(normal(rng, 1, h, w)),
+              np.abs(normal(rng, 18, h, w, scale=0.5)))
+    logits = normal(rng, 20, h, w, scale=2.0)
+
+    def outputs():
+        x0, mu, kernel, bias, r, tau, log_sigma = inputs
+        return [validation.glr_release(rt, x0, mu, kernel, bias, fused, band=4,
+                                       temporal=temporal)
+                for fused in (True, False) for temporal in ((), (r, tau, log_sigma))] + [
+            validation.paper_glr(rt, *paper, fused=True, band=4),
+            validation.fuse_release(rt, *fusion), validation.stencil_softmax(rt, logits, 10)]
+
+    wide = outputs()
+    assert ops.glr_vector_width(rt, w) == (16 if rt.device.type & rt.cl.device_type.CPU else 8)
+    with mock.patch.object(ops, "glr_vector_width", return_value=8):
+        narrow = outputs()
+    for a, b in zip(wide, narrow):
+        for x, y in zip(a if isinstance(a, tuple) else (a,), b if isinstance(b, tuple) else (b,)):
+            np.testing.assert_array_equal(x, y)
 
 
 def paper_inputs(h, w, seed):
