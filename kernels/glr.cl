@@ -7,9 +7,10 @@
  * size) and return at once in the work-items outside the image (OUTSIDE); the banded ones
  * (glr_fused, paper_glr_fused) have one work-item per band.
  *
- * Vectorised along x: each work-item handles VW (-D, 8 or 1) consecutive pixels of one
- * row as a floatv. The network's full-resolution W is a multiple of 8 (the padding rule),
- * so the engine always runs VW = 8; VW = 1 serves other widths. Why: PoCL did not
+ * Vectorised along x: each work-item handles VW (-D, 16, 8 or 1) consecutive pixels of
+ * one row as a floatv. The network's full-resolution W is a multiple of 8 (the padding
+ * rule), so the engine runs VW = 16 on CPU devices where W is a multiple of 16
+ * (ops.glr_vector_width), else 8; VW = 1 serves other widths. Why: PoCL did not
  * vectorise these kernels across work-items, and its vector exp() is ~20x faster per
  * pixel than the scalar one (measured on the softmax: 30 ms -> 1.4 ms at 320x240).
  * Work-item (x / VW, y, c), x is dimension 0.
