@@ -15,9 +15,11 @@ plyfile writes PLY.
 """
 from __future__ import annotations
 
+import contextlib
 import functools
 import json
 from importlib import resources
+from pathlib import Path
 
 import numpy as np
 
@@ -204,29 +206,39 @@ def _planar(sensor) -> bool:
 def write_outputs(paths: dict, result: dict, frame, sensor, provenance: dict,
                   exr_attrs: dict, depth_range=None) -> None:
     """A sensor-space frame's outputs, {format: path}, in WRITE_ORDER. sensor: a
-    sensors.SensorProfile or None (no intrinsics: radial png16, no ply)."""
+    sensors.SensorProfile or None (no intrinsics: radial png16, no ply). Where one fails
+    (a full disk), the ones this call wrote are removed: no frame is left with part of
+    its outputs."""
     depth, valid = result["depth"], result["valid"]
     intrinsics = sensor.intrinsics if sensor is not None else None
     h, w = depth.shape
-    for fmt in WRITE_ORDER:
-        if fmt not in paths:
-            continue
-        path = paths[fmt]
-        if fmt == "png16":
-            planar = _planar(sensor)
-            if planar:
-                check_intrinsics(intrinsics, h, w, "--write png16 (planar depth)")
-            z = planar_depth(depth, intrinsics) if planar else depth
-            write_png16(path, z, valid, "planar" if planar else "radial", provenance)
-        elif fmt == "ply":
-            k = check_intrinsics(intrinsics, h, w, "--write ply")
-            write_ply(path, points(depth, k), valid, result["confidence"], result["amplitude"],
-                      provenance)
-        elif fmt == "preview":
-            write_preview(path, depth, valid, depth_range or preview_range(depth, valid),
-                          provenance)
-        else:
-            io.write_result_exr(path, result, frame.frequencies_hz, attrs=exr_attrs)
+    written = []
+    try:
+        for fmt in WRITE_ORDER:
+            if fmt not in paths:
+                continue
+            path = paths[fmt]
+            if fmt == "png16":
+                planar = _planar(sensor)
+                if planar:
+                    check_intrinsics(intrinsics, h, w, "--write png16 (planar depth)")
+                z = planar_depth(depth, intrinsics) if planar else depth
+                write_png16(path, z, valid, "planar" if planar else "radial", provenance)
+            elif fmt == "ply":
+                k = check_intrinsics(intrinsics, h, w, "--write ply")
+                write_ply(path, points(depth, k), valid, result["confidence"],
+                          result["amplitude"], provenance)
+            elif fmt == "preview":
+                write_preview(path, depth, valid, depth_range or preview_range(depth, valid),
+                              provenance)
+            else:
+                io.write_result_exr(path, result, frame.frequencies_hz, attrs=exr_attrs)
+            written.append(path)
+    except BaseException:
+        for path in written:
+            with contextlib.suppress(OSError):
+                Path(path).unlink()
+        raise
 
 
 def check_writable(formats, sensor, h: int, w: int) -> None:

@@ -621,6 +621,32 @@ def test_full_disk_names_the_file_and_leaves_nothing(tmp_path, models, mounted, 
     assert sorted(p.name for p in out.iterdir()) == ["filler"]
 
 
+def test_a_frame_whose_outputs_fail_part_way_leaves_none_of_them(tmp_path, models, monkeypatch):
+    """A full disk at the EXR (written last) left the frame's png16 and preview behind."""
+    from giga_tof_cl import writers
+    from giga_tof_cl.errors import OutputError
+
+    (tmp_path / "in").mkdir()
+    for i in range(2):
+        io.write_frame(tmp_path / "in" / f"f{i}.exr", sensor_frame(seed=i))
+    exr = io.write_result_exr
+    frames = []
+
+    def disk_full_at_the_second(path, *a, **kw):
+        frames.append(path)
+        if len(frames) == 2:
+            raise OutputError(f"cannot write {path}: no space left on device")
+        return exr(path, *a, **kw)
+
+    monkeypatch.setattr(writers.io, "write_result_exr", disk_full_at_the_second)
+    out = tmp_path / "out"
+    code, _, err = cli("denoise", tmp_path / "in", "-o", out, "--model", models["glrun"].path,
+                       "--write", "exr,png16,preview")
+    assert_plain_line(code, err, f"cannot write {out / 'f1.exr'}", "no space left on device")
+    assert sorted(p.name for p in out.iterdir()) == [
+        RECORD_NAME, "f0.depth.png", "f0.exr", "f0.preview.png"]
+
+
 @pytest.mark.parametrize("suffix", [".exr", ".npy"])
 def test_write_failure_without_errno_names_the_file(tmp_path, models, monkeypatch, suffix):
     """numpy's short write ('N requested and M written') and OpenEXR's RuntimeError carry
