@@ -308,6 +308,21 @@ def test_denoise_cli_with_unusable_pixels(tmp_path, models):
     assert not list((tmp_path / "out2").glob("*.npy"))
 
 
+@pytest.mark.parametrize("fill", [np.nan, np.inf, 0.0, 1e30])
+def test_a_frame_without_one_usable_pixel_is_an_error_naming_it(tmp_path, models, fill):
+    """It gave an all-invalid output and exit 0; the frames before it keep their results."""
+    (tmp_path / "in").mkdir()
+    for i in range(3):
+        frame = sensor_frame(seed=i)
+        if i == 1:
+            frame = io.Frame(np.full_like(frame.iq, fill), DVTOF)
+        io.write_frame(tmp_path / "in" / f"f{i}.exr", frame)
+    out = tmp_path / "out"
+    code, _, err = cli("denoise", tmp_path / "in", "-o", out, "--model", models["glrun"].path)
+    assert_plain_line(code, err, f"{tmp_path / 'in' / 'f1.exr'}: no usable pixel")
+    assert sorted(p.name for p in out.iterdir()) == [RECORD_NAME, "f0.exr"]
+
+
 # ---------------------------------------------------------------- sizes
 
 @pytest.mark.parametrize("arch", ["glrun", "giga-tof"])

@@ -121,9 +121,16 @@ def describe_shape(shape: tuple) -> str:
 def run_engine(engine, data, max_range=None):
     """A network-space array -> its denoised array; a sensor-space Frame -> Engine.denoise's
     result dict, decoded within `max_range` metres (the sensor's; None: the frame's
-    frequencies' default, sensors.default_max_range: c / (2 f) for one frequency)."""
+    frequencies' default, sensors.default_max_range: c / (2 f) for one frequency). A frame
+    without one usable pixel is an error: the engine would give an all-invalid frame, and a
+    file of that kind is a wrong or broken one (a sensor's noise alone leaves pixels)."""
     if isinstance(data, np.ndarray):
         return engine.denoise_iq(data)
+    from giga_tof_cl.engine import MAX_SENSOR_IQ, unusable_pixels
+
+    if unusable_pixels(data.iq).all():
+        raise InputError(f"no usable pixel: every pixel's I/Q is NaN/Inf, beyond "
+                         f"{MAX_SENSOR_IQ:.0f} counts or 0 at every frequency")
     return sensors.denoise_within_range(engine, data, max_range)
 
 
