@@ -166,15 +166,14 @@ class Network:
                         ops.resample_y(rt, g_rows, bias, up2_y, 2, h1, W, first=9, step=10)]
 
         if self.temporal:
-            # giga-tof-st's motion (docs/MODEL.md §8 (2)): every frame's H/2 mean, kept by
-            # its stream (_stream) for the next frame's region matching
-            self.pooled = self._scratch(giga_ops.motion_pooled_nbytes(H, W))
+            # giga-tof-st's motion (docs/MODEL.md §8 (2)): every frame's H/2 mean (its
+            # motion_pool, into a reference set: _reference_set), kept by its stream for the
+            # next frame's region matching
             self.region_costs = self._scratch(giga_ops.region_costs_nbytes(H, W))
             self.regions = giga_ops.region_grid(H, W)
             self.region_motion = pl(2, *self.regions)
-            encoder.append(giga_ops.motion_pool(rt, x0, self.pooled, H, W))
+            self.x0 = x0
         self.encoder = encoder
-        self.reference = []          # this frame's own k and W_c (next frame's reference)
         self.fusion_inputs = []      # attention + mapped graph at H/8, up8 to full size
         if self.giga:
             self._build_giga(t, e3, h3, w3)
@@ -287,27 +286,20 @@ class Network:
     def _build_giga(self, t, e3, h3, w3):
         rt, up = self.rt, self._upload
         self.h8, self.w8 = h3, w3
-        # k straight into attention's zero-bordered layout (no pad_x a frame): this frame's
-        # own, and each stream's slot (_stream)
         q = self._pl(64, h3, w3)
-        self.k_cur = self._scratch(giga_ops.attention_scratch_nbytes(h3, w3))
-        ra, r = self._blk(18, h3, w3), self._blk(18, h3, w3)
-        # W_c straight into mapped_graph's Qe table, a straight into its Pe table (no
-        # graph_tables a frame): W_c is kept as its table, this frame's and each stream's
-        # slot (_stream)
+        ra, self.r = self._blk(18, h3, w3), self._blk(18, h3, w3)
+        # a straight into mapped_graph's Pe table (no graph_tables a frame); k and W_c are
+        # written into reference sets (_reference_set)
         # giga-tof-st's graph is giga-tof's (docs/MODEL.md §8)
         self.form = "giga-tof-paper" if self.architecture == "giga-tof-paper" else "giga-tof"
-        pe_bytes, self.qe_bytes = giga_ops.mapped_graph_scratch_nbytes(h3, w3)
-        self.pe, self.wc_cur = self._scratch(pe_bytes), self._scratch(self.qe_bytes)
+        self.pe = self._scratch(giga_ops.mapped_graph_scratch_nbytes(h3, w3)[0])
         lq_w, lq_b = up(giga_ops.project_weight(t["attn.q.weight"])), up(t["attn.q.bias"])
-        lk_w, lk_b = up(giga_ops.project_weight(t["attn.k.weight"])), up(t["attn.k.bias"])
+        self.lk = (e3, up(giga_ops.project_weight(t["attn.k.weight"])), up(t["attn.k.bias"]))
         self.conf_w, self.conf_b = up(t["attn.conf.weight"]), up(t["attn.conf.bias"])
-        self.reference = [
-            giga_ops.project(rt, e3, lk_w, lk_b, self.k_cur, h3, w3, padded=True),
-            self._conv("ref_graph.0", e3, None, ra),
-            self._conv("ref_graph.1", ra, None, r),
-            giga_ops.reference_graph_softmax(rt, r, self.wc_cur, h3, w3, qe_form=self.form),
-        ]
+        self.ref_convs = [self._conv("ref_graph.0", e3, None, ra),
+                          self._conv("ref_graph.1", ra, None, self.r)]
+        # the set the next frame of any stream writes its own into (_stream_chain)
+        self.spare = self._reference_set()
         self.project_q = giga_ops.project(rt, e3, lq_w, lq_b, q, h3, w3)
         self.q = q
         self.conf = self._pl(1, h3, w3)
@@ -337,45 +329,56 @@ class Network:
             *self.upsample_graph,
         ]
 
+    def _reference_set(self) -> dict:
+        """Buffers for what a frame hands to the next (k in attention's zero-bordered layout,
+        W_c as mapped_graph's Qe table; giga-tof-st: the H/2 mean of the input) and the
+        launches that write a frame's own into them: `encoder` (the network's, with
+        giga-tof-st's motion_pool) and `reference` (k and W_c of its e3). A frame writes
+        into the network's spare set and reads its stream's; then the two swap (no copy):
+        sets = streams + 1, as many buffers as a frame's own plus a slot per stream."""
+        rt, h3, w3 = self.rt, self.h8, self.w8
+        e3, lk_w, lk_b = self.lk
+        k = self._scratch(giga_ops.attention_scratch_nbytes(h3, w3))
+        wc = self._scratch(giga_ops.mapped_graph_scratch_nbytes(h3, w3)[1])
+        ref = {"k": k, "wc": wc, "pooled": None, "encoder": self.encoder, "reference": [
+            giga_ops.project(rt, e3, lk_w, lk_b, k, h3, w3, padded=True), *self.ref_convs,
+            giga_ops.reference_graph_softmax(rt, self.r, wc, h3, w3, qe_form=self.form)]}
+        if self.temporal:
+            ref["pooled"] = self._scratch(giga_ops.motion_pooled_nbytes(self.H, self.W))
+            ref["encoder"] = self.encoder + [giga_ops.motion_pool(rt, self.x0, ref["pooled"],
+                                                                  self.H, self.W)]
+        return ref
+
     def _stream(self, key):
-        """Per-stream reference slots (k, W_c; giga-tof-st: the previous output) and the
-        launches that save this frame's own into them at the end of a frame."""
+        """Per-stream state: its reference set (the previous frame's k, W_c; giga-tof-st: its
+        input's H/2 mean), giga-tof-st's previous output and the launch that saves this
+        frame's output there at the end of a frame."""
         s = self._streams.get(key)
         if s is None:
-            h3, w3 = self.h8, self.w8
-            k_bytes = giga_ops.attention_scratch_nbytes(h3, w3)
-            k_ref, wc_ref = self._scratch(k_bytes), self._scratch(self.qe_bytes)
-            save = [ops.Copy(self.rt, self.k_cur, k_ref, k_bytes),
-                    ops.Copy(self.rt, self.wc_cur, wc_ref, self.qe_bytes)]
-            s = self._streams[key] = {
-                "primed": False, "k": k_ref, "wc": wc_ref, "v": None, "chains": {},
-                # run_pair: the reference frame's contribution only
-                "ref": self.encoder + self.reference + save,
-            }
+            s = self._streams[key] = {"primed": False, "slot": self._reference_set(),
+                                      "v": None, "chains": {}, "save": []}
             if self.temporal:
-                # the delivered (cropped) output, padded like the input, and the input's H/2
-                # mean (docs/MODEL.md §8)
+                # the delivered (cropped) output, padded like the input (docs/MODEL.md §8)
                 s["v"] = self._pl(2, self.H, self.W)
-                nbytes = giga_ops.motion_pooled_nbytes(self.H, self.W)
-                s["pooled"] = self._scratch(nbytes)
-                save = save + [ops.pad_edge_pl(self.rt, self.output, s["v"], 2, self.h,
-                                               self.w, self.H, self.W),
-                               ops.Copy(self.rt, self.pooled, s["pooled"], nbytes)]
-            s["save"] = save
+                s["save"] = [ops.pad_edge_pl(self.rt, self.output, s["v"], 2, self.h,
+                                             self.w, self.H, self.W)]
         return s
 
     def _stream_chain(self, s, own_reference: bool, temporal: bool) -> list:
-        """A frame's launches against the stream's slots: k and W_c its own (own_reference)
-        or the slots', with or without the temporal term (which reads the output slot);
-        each ends by saving this frame's own into the slots. Built once per combination."""
-        key = (own_reference, temporal)
+        """A frame's launches: its own k and W_c (and H/2 mean) into the spare set, the
+        graph against its own (own_reference) or the stream's set, with or without the
+        temporal term (which reads the output slot), giga-tof-st's output saved; then the
+        spare set becomes the stream's and the stream's the spare. Built once per
+        combination (and pair of sets)."""
+        write, slot = self.spare, s["slot"]
+        read = write if own_reference else slot
+        key = (own_reference, temporal, id(write), id(read))
         if key not in s["chains"]:
-            k, wc = (self.k_cur, self.wc_cur) if own_reference else (s["k"], s["wc"])
             glr = self.glr
             if temporal:
                 term = self.temporal_term
                 g_rows, g_up, tg_first, bias = self.temporal_rows
-                warp = [*giga_ops.region_motion(self.rt, self.pooled, s["pooled"],
+                warp = [*giga_ops.region_motion(self.rt, write["pooled"], read["pooled"],
                                                 self.region_costs, self.region_motion,
                                                 self.H, self.W),
                         ops.temporal_inputs(self.rt, s["v"], self.conf_rows, self.region_motion,
@@ -385,8 +388,10 @@ class Network:
                 # the graph fusion first, then the motion, the target and tau, then the
                 # temporal GLR
                 glr = [self.glr_temporal[0], *warp, *self.glr_temporal[1:]]
-            s["chains"][key] = (self.encoder + self.reference + self._fusion(k, wc)
+            s["chains"][key] = (write["encoder"] + write["reference"]
+                                + self._fusion(read["k"], read["wc"])
                                 + self.decoder + glr + s["save"])
+        s["slot"], self.spare = write, slot
         return s["chains"][key]
 
     # -- frames --------------------------------------------------------------------------
@@ -459,8 +464,10 @@ class Network:
                 s["load_v"] = ops.pad_edge_pl(self.rt, self.input, s["v"], 2, self.h, self.w,
                                               self.H, self.W)
             uploads.append(self._enqueue([s["load_v"]], ref_out))
-        if iq_ref is not None:
-            uploads.append(self._enqueue(s["ref"], iq_ref))
+        if iq_ref is not None:       # the reference frame's own, into the stream's set
+            write = self.spare
+            uploads.append(self._enqueue(write["encoder"] + write["reference"], iq_ref))
+            s["slot"], self.spare = write, s["slot"]
         uploads.append(self._enqueue(self._stream_chain(s, iq_ref is None, ref_out is not None),
                                      iq))
         out = self._download()

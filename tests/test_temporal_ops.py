@@ -236,6 +236,18 @@ def test_streaming_equals_the_explicit_pair_form_bitwise(rt, st_model):
         assert np.array_equal(engine.denoise_iq(xs[0]), streamed[0])
 
 
+def test_a_pair_takes_its_reference_frame_motion_whatever_ran_before(rt, st_model):
+    """The pair form's reference frame hands over its own H/2 mean too, not what the
+    previous call left: pairs out of order, on a fresh engine, equal the stream bitwise."""
+    xs = moving_frames(4, 17, 30, seed=8)
+    with Engine(st_model[1], device=rt) as engine:
+        streamed = [engine.denoise_iq(x) for x in xs]
+    with Engine(st_model[1], device=rt) as engine:
+        for i in (3, 1, 2):
+            assert np.array_equal(engine.denoise_pair(xs[i], xs[i - 1], streamed[i - 1]),
+                                  streamed[i]), i
+
+
 def test_frequencies_keep_their_own_previous_output(rt, st_model):
     frames = [np.stack(pair) for pair in zip(moving_frames(3, 16, 24, seed=6),
                                               moving_frames(3, 16, 24, seed=7))]
