@@ -55,9 +55,10 @@ def test_eval_prints_one_line_per_method_with_no_value_as_a_dash(data):
     lines = res.output.strip().splitlines()
     assert lines[0].split() == ["method", "frames", "MAE", "RMSE", "AbsRel", "delta1", "TEPE",
                                 "TEPE_nocc", "TEPE_valid", "coverage", "outliers", "MAE@95",
-                                "MAE_valid", "RMSE_valid", "ms/frame", "model"]
+                                "TEPE@97", "TEPE@96", "MAE_valid", "RMSE_valid", "ms/frame",
+                                "model"]
     assert [ln.split()[0] for ln in lines[1:]] == ["noisy", "bilateral"]
-    assert all(len(ln.split()) == 16 for ln in lines[1:])
+    assert all(len(ln.split()) == 18 for ln in lines[1:])
     assert lines[2].split()[-1] == "-"                    # a baseline runs no model
 
 
@@ -130,6 +131,12 @@ def test_evaluate_on_a_tiny_sequence_matches_the_metrics_of_its_outputs(data):
     for k in metrics.COVERAGE_METRICS:
         assert row[k] == pytest.approx(pooled[k], rel=1e-9)
     assert row["MAE_valid"] == pytest.approx(0.05, abs=1e-4) and row["outliers"] == 0
+    # no confidence: every covered pixel ties, so at a coverage it reaches all of them stay
+    # and TEPE at that coverage is the release TEPE
+    for c, key in zip(metrics.TEPE_COVERAGES, metrics.TEPE_COVERAGE_METRICS):
+        assert (row[key] is None) == (row["coverage"] < c)
+        if row[key] is not None:
+            assert row[key] == pytest.approx(expected["TEPE"], rel=1e-9)
     gt_valid = np.stack([metrics.gt_valid(g) for g in gts])
     assert row["coverage"] == pytest.approx(1 - gt_valid[:, 0, :].sum() / gt_valid.sum())
     assert result.first.name == "scene01_path00" and result.first.gt.shape == (3, 36, 44)

@@ -215,3 +215,61 @@ def test_tepe_valid_leaves_out_pixels_next_to_an_invalid_one_in_the_previous_fra
     row = metrics.frame_row(gt, gt, pred_prev, gt, flow)
     assert row["TEPE"] > 0
     assert row["TEPE_valid"] == 0.0
+
+
+def _stream(rng, frames=3, h=10, w=10):
+    """(gt, flow) of a static scene: flow 0, gt in (1, 3) m, one frame after another."""
+    gt = rng.uniform(1, 3, (h, w))
+    return [(gt, np.zeros((2, h, w))) for _ in range(frames)]
+
+
+def test_tepe_at_coverage_drops_the_least_confident_pixels_up_to_the_share():
+    """100 gt-valid pixels a frame; the 3 least confident flicker by 1 m: at 97 % they
+    are dropped (TEPE 0), at 96 % one more goes too (still 0), at 98 % one stays; plain
+    TEPE pays for all three."""
+    rng = np.random.default_rng(0)
+    pool = metrics.TepeCoveragePool()
+    confidence = np.linspace(0.5, 0.99, 100).reshape(10, 10)
+    flicker = np.argsort(confidence, axis=None)[:3]
+    plain, previous = [], None
+    for t, (gt, flow) in enumerate(_stream(rng)):
+        depth = gt.copy()
+        depth.flat[flicker] += t % 2                # 1 m up, down, up
+        pool.add(depth, np.ones_like(gt, bool), gt, confidence, flow if t else None)
+        if previous is not None:
+            plain.append(metrics.tepe(previous, depth, gt, gt, flow))
+        previous = depth
+    assert np.mean(plain) == pytest.approx(0.03)
+    assert pool.result() == {"TEPE_at_97": 0.0, "TEPE_at_96": 0.0}
+    assert pool.tepe_at(0.98) == pytest.approx(1 / 98)     # one flickering pixel kept
+
+
+def test_tepe_at_coverage_is_none_below_the_coverage_and_ties_are_all_kept():
+    rng = np.random.default_rng(1)
+    partial, tied = metrics.TepeCoveragePool(), metrics.TepeCoveragePool()
+    for t, (gt, flow) in enumerate(_stream(rng)):
+        valid = np.ones(gt.shape, bool)
+        valid.flat[:4] = False                       # 96 % covered
+        depth = gt + 0.01 * t * np.arange(100).reshape(10, 10)   # drifts, most at the end
+        partial.add(depth, valid, gt, np.full(gt.shape, 0.9), flow if t else None)
+        tied.add(depth, valid, gt, None, flow if t else None)
+    want = metrics.tepe(np.where(valid, gt + 0.01 * np.arange(100).reshape(10, 10), 0),
+                        np.where(valid, gt + 0.02 * np.arange(100).reshape(10, 10), 0),
+                        gt, gt, np.zeros((2, 10, 10)))
+    for pool in (partial, tied):      # equal confidences, or none: every covered pixel stays
+        assert pool.tepe_at(0.97) is None
+        assert pool.tepe_at(0.96) == pytest.approx(want)
+
+
+def test_tepe_at_coverage_scores_no_first_frame_and_pools_the_threshold_over_sequences():
+    """Two sequences: the first frame of each has no TEPE; the threshold is one for both."""
+    rng = np.random.default_rng(2)
+    pool = metrics.TepeCoveragePool(coverages=(0.5,))
+    for s in range(2):
+        for t, (gt, flow) in enumerate(_stream(rng, frames=2)):
+            depth = gt + (0.1 * t if s == 0 else 0.3 * t)
+            confidence = np.full(gt.shape, 0.9 if s == 0 else 0.2)
+            pool.add(depth, np.ones(gt.shape, bool), gt, confidence, flow if t else None)
+    # the top half of the pooled pixels is the first sequence's: its TEPE alone (0.1 m)
+    assert pool.result() == {"TEPE_at_50": pytest.approx(0.1)}
+    assert pool.tepe_at(1.0) == pytest.approx(0.2)     # both: (0.1 + 0.3) / 2

@@ -48,6 +48,7 @@ def test_report_evaluates_once_then_reads_the_cache(checkout, data):
     assert f"    {command}\n" in text                 # the one-line command at the top
     assert "generator version 3" in text and "| noisy |" in text and "| bilateral |" in text
     assert "MAE@95" in text and "coverage" in text and "some-run" in text
+    assert "| TEPE@97 (m) | TEPE@96 (m) |" in text
     assert "issue" not in text.lower()
     cached = sorted((checkout / "training-logs" / "eval").glob("*.json"))
     assert len(cached) == 4                           # 2 methods x 2 test sets
@@ -135,12 +136,18 @@ def test_report_gives_every_giga_model_streamed_and_restarted(checkout, data, mo
                                                               "self"]
     tepe = {e["key"]["reference"]: e["result"]["TEPE"] for e in entries
             if e["key"]["data"].endswith("test")}
+    normal = {e["key"]["reference"]: e["result"] for e in entries
+              if e["key"]["data"].endswith("test")}
     text = (checkout / "docs" / "RESULTS.md").read_text()
     section = text[text.index("## What the reference frame contributes"):
                    text.index("## Training runs")]
     table = [ln for ln in section.splitlines() if ln.startswith("| giga-tof-dvtof |")]
     assert len(table) == 2 + 2 * 2              # 2 test sets; then previous and self by motion
     assert f"**{tepe['previous'] / tepe['self']:.3f}**" in table[0]
+    # TEPE at the highest coverage both rows reach (random weights may reach none: '-')
+    equal = results.tepe_at_equal_coverage(normal["previous"], normal["self"])
+    cell = "-" if equal is None else f"{equal[1] / equal[2]:.3f} ({100 * equal[0]:.0f} %)"
+    assert table[0].split(" | ")[6] == cell
     assert "### TEPE by motion" in section and "| giga-tof-dvtof | self | normal |" in section
     assert "has no row of the current weights" in section
     bench = {"model": "giga-tof-dvtof", "data": "d/test/scene01_path00", "lag": 10,
@@ -244,3 +251,11 @@ def test_training_curves_figure_draws_a_real_run_log(tmp_path):
 
     with Image.open(out) as image:
         assert image.size[0] > 500 and image.size[1] > 200
+
+
+def test_tepe_at_equal_coverage_takes_the_highest_coverage_both_reach():
+    a = {"TEPE_at_97": None, "TEPE_at_96": 0.2}
+    b = {"TEPE_at_97": 0.1, "TEPE_at_96": 0.4}
+    assert results.tepe_at_equal_coverage(a, b) == (0.96, 0.2, 0.4)
+    assert results.tepe_at_equal_coverage(b, b) == (0.97, 0.1, 0.1)
+    assert results.tepe_at_equal_coverage(a, {"TEPE_at_97": 0.1, "TEPE_at_96": None}) is None

@@ -15,6 +15,9 @@ the baselines (giga_tof_train.baselines).
 - the equal-coverage columns (metrics.CoveragePool: pixels pooled over every evaluated
   frame): coverage, outliers, MAE_at_95, MAE_valid, RMSE_valid and the sparsification
   curve;
+- TEPE at equal coverage (metrics.TepeCoveragePool): TEPE_at_97 and TEPE_at_96, the
+  release TEPE with the method's validity threshold raised until it keeps 97 % / 96 % of
+  the gt-valid pixels of every evaluated frame (None for a method that covers less);
 - TEPE_by_flow (metrics.FlowPool): TEPE pooled over the pixels of every evaluated frame,
   in thirds of the scored pixels by ground-truth motion |flow| (slow, medium, fast);
 - ms_per_frame: the median time per frame of the method alone (no file reading).
@@ -49,7 +52,8 @@ DEFAULT_REFERENCE = "previous"
 RELEASE_METRICS = ("MAE", "RMSE", "AbsRel", "delta1", "TEPE")
 # The keys of every row, in order (`eval --json`, the demo's metrics.json, the report's cache).
 JSON_KEYS = ("method", "model", "reference", "sensor", "frames", *RELEASE_METRICS, "TEPE_nocc", "TEPE_valid",
-             *metrics.COVERAGE_METRICS, "sparsification", "TEPE_by_flow", "ms_per_frame")
+             *metrics.COVERAGE_METRICS, "sparsification", *metrics.TEPE_COVERAGE_METRICS,
+             "TEPE_by_flow", "ms_per_frame")
 
 
 def _nothing() -> None:
@@ -311,6 +315,7 @@ class _Scores:
     def __init__(self):
         self.frame_rows = []
         self.pool = metrics.CoveragePool()
+        self.tepe_pool = metrics.TepeCoveragePool()
         self.flow_pool = metrics.FlowPool()
         self.seconds = []
         self.previous = None    # the delivered depth of the previous frame
@@ -366,6 +371,8 @@ def evaluate(data, methods, *, max_frames: int | None = None, keep_first: bool =
                     s.frame_rows.append(metrics.frame_row(depth, gt, s.previous, gt_previous,
                                                           flow, occluded))
                     s.pool.add(out["depth"], out["valid"], gt, out.get("confidence"))
+                    s.tepe_pool.add(out["depth"], out["valid"], gt, out.get("confidence"),
+                                    flow if s.previous is not None else None)
                     if s.previous is not None and flow is not None:
                         s.flow_pool.add(s.previous, depth, gt_previous, gt, flow)
                     s.previous = depth
@@ -392,7 +399,8 @@ def evaluate(data, methods, *, max_frames: int | None = None, keep_first: bool =
         rows.append({"method": m.name, "model": m.model, "reference": m.reference,
                      "sensor": sensor, "frames": len(s.frame_rows),
                      **{k: average[k] for k in (*RELEASE_METRICS, "TEPE_nocc", "TEPE_valid")},
-                     **s.pool.result(), "TEPE_by_flow": s.flow_pool.result(),
+                     **s.pool.result(), **s.tepe_pool.result(),
+                     "TEPE_by_flow": s.flow_pool.result(),
                      "ms_per_frame": float(np.median(s.seconds) * 1000) if s.seconds else None})
     return Evaluation(rows, first)
 
@@ -422,6 +430,8 @@ _COLUMNS = (
     ("coverage", 9, lambda r: _percent(r["coverage"])),
     ("outliers", 9, lambda r: _percent(r["outliers"], 3)),
     ("MAE@95", 8, lambda r: _number(r["MAE_at_95"])),
+    *((f"TEPE@{round(100 * c)}", 8, lambda r, k=key: _number(r.get(k)))
+      for c, key in zip(metrics.TEPE_COVERAGES, metrics.TEPE_COVERAGE_METRICS)),
     ("MAE_valid", 10, lambda r: _number(r["MAE_valid"])),
     ("RMSE_valid", 11, lambda r: _number(r["RMSE_valid"])),
     ("ms/frame", 9, lambda r: _number(r["ms_per_frame"], 1)),

@@ -32,6 +32,15 @@ Ties (equal confidence; confidences are binned in 65536 steps uniform in log-odd
 [1e-7, 1 - 1e-7], so that confidences close to 1 keep their order) share the boundary: the pixels
 tied at the cut count with their mean error times the share of them the cut takes, the
 expected value over every order of the tied pixels.
+
+TEPE at equal coverage (ours; `TepeCoveragePool`), which a method cannot improve by
+dropping pixels either: TEPE_at_97 / TEPE_at_96 is the release TEPE of the depth a method
+delivers with its validity threshold raised to the confidence at which it keeps 97 % / 96 %
+of the gt-valid pixels pooled over the evaluated frames (covered pixels ranked by
+confidence, as for MAE_at_95; the pixels tied at the threshold are all kept, so a method
+without a confidence keeps every pixel it covers), averaged over the frames with a
+predecessor; None for a method that covers less. Raising the threshold only removes
+pixels, so it works from a method's normal outputs.
 """
 from __future__ import annotations
 
@@ -44,6 +53,15 @@ TEMPORAL_METRICS = ("TEPE", "TEPE_nocc", "TEPE_valid")
 METRICS = FRAME_METRICS + TEMPORAL_METRICS
 OUTLIER_M = 0.3
 COVERAGE_METRICS = ("coverage", "outliers", "MAE_at_95", "MAE_valid", "RMSE_valid")
+TEPE_COVERAGES = (0.97, 0.96)
+
+
+def tepe_coverage_key(coverage: float) -> str:
+    """The result key of TEPE at `coverage` (0.97 -> TEPE_at_97)."""
+    return f"TEPE_at_{round(100 * coverage)}"
+
+
+TEPE_COVERAGE_METRICS = tuple(tepe_coverage_key(c) for c in TEPE_COVERAGES)
 # coverage levels of the sparsification curve, 100 % down to 80 % in steps of 1 %
 SPARSIFICATION_COVERAGES = tuple(round(1.0 - 0.01 * i, 2) for i in range(21))
 CONFIDENCE_BINS = 65536
@@ -247,6 +265,59 @@ class CoveragePool:
         out["sparsification"] = {"coverage": list(SPARSIFICATION_COVERAGES),
                                  "MAE": [self.mae_at(c) for c in SPARSIFICATION_COVERAGES]}
         return out
+
+
+class TepeCoveragePool:
+    """TEPE at equal coverage (module docstring) over the frames `add`ed in stream order.
+
+    Keeps every frame's delivered depth and confidence (float32 copies) and its ground
+    truth and flow as given (not copied: an evaluation hands every method the same
+    arrays), since the threshold is known only once every frame is in."""
+
+    def __init__(self, coverages=TEPE_COVERAGES):
+        self.coverages = tuple(coverages)
+        self.frames = []        # (depth, rank: confidence, -inf where not covered, gt, flow)
+        self.gt_pixels = 0
+
+    def add(self, depth, valid, gt, confidence=None, flow=None) -> None:
+        """Frame t of a stream (the arguments of CoveragePool.add); flow (2, H, W): the
+        ground-truth motion from frame t-1, None for the first frame of a sequence."""
+        g = np.asarray(gt)
+        d = np.asarray(depth, np.float32)
+        with np.errstate(invalid="ignore"):
+            covered = np.asarray(valid, bool) & np.isfinite(d)
+        if confidence is None:
+            c = np.ones(g.shape, np.float32)
+        else:
+            c = np.asarray(confidence, np.float32)
+            c = np.clip(np.where(np.isfinite(c), c, 0.0), 0.0, 1.0)
+        self.frames.append((np.where(covered, d, np.float32(0)),
+                            np.where(covered, c, -np.inf).astype(np.float32), g, flow))
+        self.gt_pixels += int(np.count_nonzero(gt_valid(g)))
+
+    def tepe_at(self, coverage: float) -> float | None:
+        """TEPE of the depth kept at the confidence that `coverage` of the gt-valid pixels
+        reach; None when fewer are covered (or no frame has a predecessor)."""
+        ranks = np.concatenate([r[gt_valid(g)] for _, r, g, _ in self.frames]) \
+            if self.frames else np.zeros(0, np.float32)
+        keep = round(coverage * self.gt_pixels)
+        if keep < 1 or keep > ranks.size:
+            return None
+        threshold = np.partition(ranks, ranks.size - keep)[ranks.size - keep]
+        if not np.isfinite(threshold):          # fewer covered pixels than `keep`
+            return None
+        tepes, previous = [], None
+        for depth, rank, g, flow in self.frames:
+            delivered = np.where(rank >= threshold, depth, np.float32(0))
+            if flow is not None and previous is not None:
+                value = tepe(previous[0], delivered, previous[1], g, flow)
+                if np.isfinite(value):
+                    tepes.append(value)
+            previous = (delivered, g)
+        return float(np.mean(tepes)) if tepes else None
+
+    def result(self) -> dict:
+        return {tepe_coverage_key(c): self.tepe_at(c) for c in self.coverages}
 
 
 FLOW_PARTS = 3

@@ -38,6 +38,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import click
+from giga_tof_train.metrics import TEPE_COVERAGE_METRICS, TEPE_COVERAGES
 
 from giga_tof_cl.errors import InputError
 from giga_tof_cl.modelfile import load_model, save_model
@@ -474,17 +475,35 @@ def _runtime(result, backend) -> str:
 
 
 def _accuracy_table(rows, results) -> list[str]:
+    tepe_heads = "".join(f"| TEPE@{round(100 * c)} (m) " for c in TEPE_COVERAGES)
     lines = [("| method | runtime / frame | MAE (m) | RMSE (m) | AbsRel | δ1 | TEPE (m) "
-              "| coverage | outliers | MAE@95 (m) | MAE valid (m) | RMSE valid (m) |"),
-             "|---|---|" + "---:|" * 10]
+              f"| coverage | outliers | MAE@95 (m) {tepe_heads}| MAE valid (m) "
+              "| RMSE valid (m) |"),
+             "|---|---|" + "---:|" * (10 + len(TEPE_COVERAGES))]
     for row in rows:
         r = results[row.label]
         lines.append(f"| {row.label} | {_runtime(r, row.backend)} | "
                      + " | ".join([_fmt(r[k]) for k in ("MAE", "RMSE", "AbsRel", "delta1", "TEPE")]
-                                  + [_pct(r["coverage"]), _pct(r["outliers"], 3)]
-                                  + [_fmt(r[k]) for k in ("MAE_at_95", "MAE_valid", "RMSE_valid")])
+                                  + [_pct(r["coverage"]), _pct(r["outliers"], 3),
+                                     _fmt(r["MAE_at_95"])]
+                                  + [_fmt(r.get(k)) for k in TEPE_COVERAGE_METRICS]
+                                  + [_fmt(r[k]) for k in ("MAE_valid", "RMSE_valid")])
                      + " |")
     return lines
+
+
+def tepe_at_equal_coverage(a, b) -> tuple[float, float, float] | None:
+    """(coverage, a's TEPE, b's TEPE) at the highest of TEPE_COVERAGES both results reach,
+    or None."""
+    for c, key in zip(TEPE_COVERAGES, TEPE_COVERAGE_METRICS):
+        if a.get(key) is not None and b.get(key) is not None:
+            return c, a[key], b[key]
+    return None
+
+
+def _tepe_ratio_at_equal_coverage(a, b) -> str:
+    found = tepe_at_equal_coverage(a, b)
+    return "-" if found is None else f"{_ratio(found[1], found[2], 3)} ({100 * found[0]:.0f} %)"
 
 
 def mae_at(result, coverage) -> float | None:
@@ -607,19 +626,22 @@ def reference_section(project: Project, pairs, glrun, res_n, res_e) -> list[str]
           "difference between the two; glrun and the baselines have no reference. A ratio "
           "streaming / restarted below 1 means the previous frame helps; the target for the "
           "default model is a TEPE ratio of at most 0.90. TEPE valid: TEPE over the pixels a "
-          "method delivers in both frames (training/metrics.py)."), ""]
+          "method delivers in both frames; TEPE at equal coverage: the two rows' TEPE at "
+          "the highest coverage both reach of those of Table 1 (training/metrics.py)."), ""]
     if not pairs:
         return L + ["No GIGA model is in the checkout, so this section has no rows."]
     L += [("| model | test set | TEPE previous (m) | TEPE self (m) | TEPE previous / self "
-           "| TEPE valid previous / self | MAE previous (m) | MAE self (m) | coverage previous "
+           "| TEPE valid previous / self | TEPE at equal coverage previous / self "
+           "| MAE previous (m) | MAE self (m) | coverage previous "
            "| coverage self | MAE@95 previous (m) | MAE@95 self (m) | MAE@95 previous / self |"),
-          "|---|---|" + "---:|" * 11]
+          "|---|---|" + "---:|" * 12]
     for stream, restart in pairs:
         for name, results in (("normal", res_n), ("edge noise", res_e)):
             a, b = results[stream.label], results[restart.label]
             L.append(f"| {stream.label} | {name} | {_fmt(a['TEPE'])} | {_fmt(b['TEPE'])} | "
                      f"**{_ratio(a['TEPE'], b['TEPE'], 3)}** | "
-                     f"{_ratio(a.get('TEPE_valid'), b.get('TEPE_valid'), 3)} | {_fmt(a['MAE'])} | {_fmt(b['MAE'])} | "
+                     f"{_ratio(a.get('TEPE_valid'), b.get('TEPE_valid'), 3)} | "
+                     f"{_tepe_ratio_at_equal_coverage(a, b)} | {_fmt(a['MAE'])} | {_fmt(b['MAE'])} | "
                      f"{_pct(a['coverage'])} | {_pct(b['coverage'])} | {_fmt(a['MAE_at_95'])} | "
                      f"{_fmt(b['MAE_at_95'])} | {_ratio(a['MAE_at_95'], b['MAE_at_95'], 3)} |")
     L += ["", "At equal coverage, streaming against restarted:", ""]
@@ -711,6 +733,9 @@ def write_report(path, project, rows, table2, loss_rows, res_n, res_e, test, edg
           "method keeps), **outliers** (the share it keeps with |error| > 0.3 m), **MAE@95** "
           "(the MAE of the 95 % of pixels the method trusts most: ranked by its confidence, or "
           "all equal for a method without one; none for a method that keeps fewer than 95 %), "
+          "**TEPE@97** and **TEPE@96** (TEPE with the method's validity threshold raised "
+          "until it keeps 97 % / 96 % of those pixels, ranked by its confidence as for "
+          "MAE@95; none for a method that keeps fewer), "
           "and the MAE and RMSE over the pixels it keeps (**valid**)."),
          ("- The sparsification table and curve give the MAE at coverage 100 % down to 80 %: "
           "every comparison below is made at one coverage for both methods."), "",
