@@ -180,7 +180,7 @@ class SensorChain:
                  tof_ops.launch_unwrap_hypotheses(rt, self.iq, usable, hyp_depth, hyp_residual,
                                                   self.amplitude, plan, g)]
         threshold = settings.threshold(calibration)
-        first = None       # the launches of a stream's first frame, where they differ
+        first = nexts = None   # where they differ: a stream's first frame, then odd / even
         if settings.unwrap == "pixel":
             after.append(tof_ops.launch_phase_unwrap_iq(rt, self.iq, usable, self.depth,
                                                         self.confidence, self.valid, plan, g,
@@ -199,19 +199,23 @@ class SensorChain:
                                                       self.amplitude, calib, self.depth, logit,
                                                       self.valid, threshold, g, temporal)]
             if temporal:
-                # the state is written beside the previous one (the warp reads anywhere),
-                # then copied over it
-                state, previous = (self._alloc(g.output_floats) for _ in range(2))
+                # two state planes, read and written in turn (the warp reads anywhere, so a
+                # frame's state cannot overwrite the previous one in place)
+                states = [self._alloc(g.output_floats) for _ in range(2)]
 
-                def step(has_previous):
+                def step(read, write, has_previous):
                     return tof_ops.launch_temporal_confidence(
-                        rt, logit, previous, motion[0], state, self.depth, self.confidence,
-                        self.valid, motion[1], REGION_CELL, calibration.temporal, threshold,
-                        has_previous, g)
-                keep = ops.Copy(rt, state, previous, g.output_floats * 4)
-                first = after + [step(False), keep]
-                after = after + [step(True), keep]
-        self.after, self.after_first = after, first or after
+                        rt, logit, states[read], motion[0], states[write], self.depth,
+                        self.confidence, self.valid, motion[1], REGION_CELL,
+                        calibration.temporal, threshold, has_previous, g)
+                first = after + [step(1, 0, False)]
+                nexts = (after + [step(0, 1, True)], after + [step(1, 0, True)])
+        self.first = first or after
+        self.nexts = nexts or (after, after)
+
+    def after(self, frames: int) -> list:
+        """The launches after the network for a stream's frame number `frames` (0: its first)."""
+        return self.first if frames == 0 else self.nexts[(frames - 1) % 2]
 
     def _alloc(self, floats: int, zero: bool = False):
         buf = self.rt.alloc(floats * 4, zero=zero)
@@ -259,7 +263,7 @@ class Engine:
         self._net: Network | None = None
         self._sensor: SensorChain | None = None
         self._stream_shape = None        # (F, H, W) of the running stream
-        self._depth_primed = False       # the sensor chain's temporal state holds a frame
+        self._depth_frames = 0           # frames the sensor chain's temporal state has seen
 
     @property
     def streaming(self) -> bool:
@@ -298,7 +302,7 @@ class Engine:
         del events
         if self.streaming:
             self._stream_shape = (f, h, w)
-        self._depth_primed = False     # denoise's temporal confidence did not see this frame
+        self._depth_frames = 0         # denoise's temporal confidence did not see this frame
         return out[0] if single else out
 
     def denoise_pair(self, iq, iq_ref=None, ref_out=None) -> np.ndarray:
@@ -326,7 +330,7 @@ class Engine:
         if self._net is not None:
             self._net.reset()
         self._stream_shape = None
-        self._depth_primed = False
+        self._depth_frames = 0
 
     # -- sensor space ------------------------------------------------------------------
     def denoise(self, frame) -> dict:
@@ -355,7 +359,7 @@ class Engine:
                                        self.depth_settings, self.calibration,
                                        (net.region_motion, net.regions) if net.temporal
                                        else None)
-            self._depth_primed = False
+            self._depth_frames = 0
         chain, rt, q = self._sensor, self.rt, self.rt.queue
         # held until the download: a dropped pyopencl copy event would wait for its copy
         upload = rt.cl.enqueue_copy(q, chain.iq, iq, is_blocking=False)
@@ -364,10 +368,10 @@ class Engine:
             offset = k * 2 * h * w * 4
             net.enqueue_device(chain.iq, offset, chain.iq, offset, stream=k)
         # the temporal confidence continues the stream's previous frame, if it had one here
-        chain.bound.enqueue(chain.after if self._depth_primed else chain.after_first)
+        chain.bound.enqueue(chain.after(self._depth_frames))
         den, d, conf, valid, amplitude = chain.download(f)
         del upload
-        self._depth_primed = True
+        self._depth_frames += 1
         if self.streaming:
             self._stream_shape = (f, h, w)
         return frame_result(den, d, conf, valid, amplitude, bad)

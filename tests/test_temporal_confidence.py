@@ -42,11 +42,12 @@ def logit(c):
 
 
 def test_engine_equals_the_torch_twin_over_a_stream(temporal_model):
-    """Also across a denoise_iq call, after which both start the confidence over."""
-    frames = moving_scene(4)
+    """Frames 0-2 use both state planes of the engine in turn; then a denoise_iq call, after
+    which both start the confidence over."""
+    frames = moving_scene(5)
     with Engine(temporal_model) as engine, TorchEngine(temporal_model) as twin:
         for t, frame in enumerate(frames):
-            if t == 2:
+            if t == 3:
                 iq = tof.to_network(frame.iq, engine.input_space["scale"],
                                     engine.input_space["companding"])
                 np.testing.assert_allclose(engine.denoise_iq(iq), twin.denoise_iq(iq), atol=1e-4)
