@@ -1,6 +1,7 @@
 """ToF kernels (kernels/tof.cl) at sensor sizes: device time per launch (profiling events,
-median after warm-up) of the depth stage (hypotheses, KDE vote, confidence) against the
-per-pixel unwrapping, and the numpy reference's time in the same run.
+median after warm-up) of the depth stage (hypotheses, KDE vote, confidence; giga-tof-st's
+temporal confidence beside it) against the per-pixel unwrapping, and the numpy reference's
+time in the same run.
 
     .venv/bin/python bench/tof_ops.py [--repeats 20]
 
@@ -57,6 +58,10 @@ def bench_case(rt, rng, preset, w, h, max_range, repeats):
     dep, conf, valid = (rt.alloc(g.output_floats * 4) for _ in range(3))
     usable = rt.upload(np.ones(h * w + g.vw, np.float32))
     calib = rt.upload(tof_ops.calibration_array(depth.DEFAULT_CALIBRATION))
+    # the temporal confidence's planes: two states, a region motion of up to 8 px
+    states = [rt.upload(rng.uniform(-4, 16, g.output_floats).astype(np.float32)) for _ in range(2)]
+    regions = (-(-h // 64), -(-w // 64))
+    motion = rt.upload(rng.uniform(-8, 8, (2, *regions)).astype(np.float32))
     row = {"preset": preset, "width": w, "height": h, "max_range_m": max_range,
            "candidates": plan.num_candidates, "device": rt.device.name.strip()}
     launches = {
@@ -67,6 +72,9 @@ def bench_case(rt, rng, preset, w, h, max_range, repeats):
                                                 margin, residual, g),
         "depth_confidence": tof_ops.launch_depth_confidence(
             rt, kde_depth, margin, residual, amp, calib, dep, conf, valid, 0.99, g),
+        "temporal_confidence": tof_ops.launch_temporal_confidence(
+            rt, conf, states[0], motion, states[1], dep, conf, valid, regions, 64.0,
+            (depth.TEMPORAL_BETA, 0.98), 0.99, True, g),
         # in place; the last use of iq_buf
         "to_network": tof_ops.launch_to_network(rt, iq_buf, iq_buf, 0.002, "sqrt", nf, h, w),
     }
@@ -79,7 +87,7 @@ def bench_case(rt, rng, preset, w, h, max_range, repeats):
     row["numpy_kde_stage_ms"] = host_ms(lambda: depth.trusted_depth(iq, freqs, depth.DepthSettings(
         max_range=max_range)), 2)
     for b in [iq_buf, usable, hyp_depth, hyp_residual, amp, kde_depth, margin, residual, dep, conf,
-              valid, calib]:
+              valid, calib, *states, motion]:
         rt.free(b)
     return row
 
@@ -100,6 +108,7 @@ def main():
               f"{row['depth_confidence_ms']:.3f}; min {row['unwrap_hypotheses_min_ms']:.3f} + "
               f"{row['unwrap_kde_min_ms']:.3f} + {row['depth_confidence_min_ms']:.3f})"
               f"  pixel {row['phase_unwrap_iq_ms']:.3f} (x{row['kde_over_pixel']:.1f})"
+              f"  temporal confidence {row['temporal_confidence_ms']:.3f}"
               f"  to_network {row['to_network_ms']:.3f}"
               f"  numpy kde stage {row['numpy_kde_stage_ms']:.0f}")
     out_dir = Path(__file__).parent / "results"

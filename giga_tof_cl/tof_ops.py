@@ -200,14 +200,13 @@ def launch_temporal_confidence(rt, logit_buf, previous_buf, motion_buf, state_bu
                                g: DepthGeometry) -> Launch:
     """depth.temporal_confidence on the device: logit and usable planes (depth_confidence's
     temporal form), the previous state and the region motion [2][rh][rw] -> this frame's
-    state, confidence, validity and depth (0 where invalid), in place. One pixel a
-    work-item."""
+    state, confidence, validity and depth (0 where invalid), in place."""
     beta, floor = temporal
     return _launch(rt, "temporal_confidence", temporal_defines(g),
                    (logit_buf, previous_buf, motion_buf, state_buf, depth_buf, confidence_buf,
                     valid_buf, i32(regions[0]), i32(regions[1]), f32(cell), f32(beta),
                     f32(floor), f32(min_confidence), i32(int(has_previous)), i32(g.w),
-                    i32(g.h)), size_free_grid((g.w, g.h), DEPTH_LOCAL))
+                    i32(g.h)), g.grid)
 
 
 # --- numpy forms (tests, validate) ----------------------------------------------------------

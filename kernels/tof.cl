@@ -370,20 +370,38 @@ __kernel void depth_confidence(__global const float *kde_depth, __global const f
 #ifdef LOGIT_RANGE
 __constant float temporal_g[9] = {TEMPORAL_G};
 
-/* p + f clamped into [0, n - 1], as a whole sample index i0 and a weight l of i0 + 1 */
-INLINE void split_offset(const int p, const float f, const int n, int *i0, float *l)
+#if VW == 8
+#define GATHER(p, i) ((floatv)((p)[(i).s0], (p)[(i).s1], (p)[(i).s2], (p)[(i).s3], \
+                               (p)[(i).s4], (p)[(i).s5], (p)[(i).s6], (p)[(i).s7]))
+#define FROM_LEFT(l, v) ((floatv)((l), (v).s0123, (v).s456))
+#define FROM_RIGHT(v, r) ((floatv)((v).s1234, (v).s567, (r)))
+#else
+#define GATHER(p, i) ((p)[i])
+#define FROM_LEFT(l, v) (l)
+#define FROM_RIGHT(v, r) (r)
+#endif
+
+/* G3's row of a plane row: the lanes' left, own and right values, columns clamped into
+ * [0, W - 1] (the last vector, which may reach past W - 1, gathers) */
+INLINE floatv g3_row(__global const float *row, const int x, const int W, const float gl,
+                     const float gm, const float gr)
 {
-    float whole = (float)(int)f;
-    whole = whole > f ? whole - 1.0f : whole;          /* floor */
-    *i0 = p + (int)whole;
-    *l = f - whole;
-    if (*i0 < 0) {
-        *i0 = 0;
-        *l = 0.0f;
-    } else if (*i0 >= n - 1) {
-        *i0 = n - 1;
-        *l = 0.0f;
-    }
+    const floatv mid = load_v(row + x);
+    const floatv left = FROM_LEFT(row[x > 0 ? x - 1 : 0], mid);
+    const floatv right = x + VW < W ? FROM_RIGHT(mid, row[x + VW])
+                                    : GATHER(row, min(x + LANES + 1, W - 1));
+    return gl * left + gm * mid + gr * right;
+}
+
+/* p + f clamped into [0, n - 1], as a whole sample index (in float) and a weight of the
+ * next: the fraction from f alone (p + f in float keeps only ~3e-5 px of it at p ~ 300) */
+INLINE floatv split_offset(const floatv p, const floatv f, const int n, floatv *weight)
+{
+    const floatv whole = floor_f(f);
+    const floatv i0 = p + whole;
+    const intv outside = (i0 < 0.0f) | (i0 >= (float)(n - 1));
+    *weight = outside ? 0.0f : f - whole;
+    return i0 < 0.0f ? 0.0f : (i0 > (float)(n - 1) ? (float)(n - 1) : i0);
 }
 
 /* giga-tof-st's temporal confidence (depth.temporal_confidence, docs/DEPTH.md §4), after
@@ -393,8 +411,8 @@ INLINE void split_offset(const int p, const float f, const int n, int *i0, float
  * bilinear between region centres `cell` px apart (as glr.cl temporal_inputs), the
  * previous state sampled bilinearly at the point clamped into the image. Writes s to
  * `state`, the confidence sigmoid(s) (at most the pixel's own sigmoid(z) where that is
- * below `floor_c`), validity, and depth 0 where invalid. Planes (H, OW); one pixel a
- * work-item: the warp gathers anyway, and the smoothing reads no transcendental. */
+ * below `floor_c`), validity, and depth 0 where invalid. Planes (H, OW); work-item
+ * (x / VW, y); the warp's corners are gathered lane by lane. */
 __kernel void temporal_confidence(__global const float *restrict logit,
                                   __global const float *restrict previous,
                                   __global const float *restrict motion,
@@ -405,49 +423,53 @@ __kernel void temporal_confidence(__global const float *restrict logit,
                                   const float min_confidence, const int has_previous,
                                   const int W, const int H)
 {
-    const int x = get_global_id(0), y = get_global_id(1);
+    const int x = get_global_id(0) * VW, y = get_global_id(1);
     const int OW = OUTPUT_WIDTH(W);
-    if (x >= W || y >= H)
+    if (x >= OW || y >= H)
         return;
     const int o = y * OW + x;
-    float s = 0.0f;
+    floatv s = 0.0f;
     for (int dy = -1; dy <= 1; ++dy) {
-        const int qy = clamp(y + dy, 0, H - 1);
-        for (int dx = -1; dx <= 1; ++dx)
-            s += temporal_g[(dy + 1) * 3 + dx + 1] * logit[qy * OW + clamp(x + dx, 0, W - 1)];
+        const int qy = y + dy < 0 ? 0 : (y + dy > H - 1 ? H - 1 : y + dy);
+        __constant const float *g = temporal_g + (dy + 1) * 3;
+        s += g3_row(logit + qy * OW, x, W, g[0], g[1], g[2]);
     }
     if (has_previous) {
-        float u = ((float)y + 0.5f) / cell - 0.5f, v = ((float)x + 0.5f) / cell - 0.5f;
-        u = clamp(u, 0.0f, (float)(rh - 1));
-        v = clamp(v, 0.0f, (float)(rw - 1));
-        const int j0 = (int)u, j1 = min(j0 + 1, rh - 1), i0 = (int)v, i1 = min(i0 + 1, rw - 1);
-        const float my = u - (float)j0, mx = v - (float)i0;
-        float f[2];
+        const floatv px = convert_floatv(x + LANES);
+        float u = ((float)y + 0.5f) / cell - 0.5f;
+        u = u < 0.0f ? 0.0f : (u > (float)(rh - 1) ? (float)(rh - 1) : u);
+        const int j0 = (int)u, j1 = j0 < rh - 1 ? j0 + 1 : j0;
+        const float my = u - (float)j0;
+        floatv ux = (px + 0.5f) / cell - 0.5f;
+        ux = ux < 0.0f ? 0.0f : (ux > (float)(rw - 1) ? (float)(rw - 1) : ux);
+        const floatv fi0 = convert_floatv(convert_intv(ux));
+        const floatv mx = ux - fi0;
+        const intv i0 = convert_intv(fi0), i1 = convert_intv(fi0 < (float)(rw - 1) ? fi0 + 1.0f : fi0);
+        floatv f[2];
         for (int c = 0; c < 2; ++c) {
-            __global const float *m = motion + c * rh * rw;
-            const float left = m[j0 * rw + i0] * (1.0f - my) + m[j1 * rw + i0] * my;
-            const float right = m[j0 * rw + i1] * (1.0f - my) + m[j1 * rw + i1] * my;
+            __global const float *row0 = motion + (c * rh + j0) * rw, *row1 = motion + (c * rh + j1) * rw;
+            const floatv left = GATHER(row0, i0) * (1.0f - my) + GATHER(row1, i0) * my;
+            const floatv right = GATHER(row0, i1) * (1.0f - my) + GATHER(row1, i1) * my;
             f[c] = left * (1.0f - mx) + right * mx;
         }
-        /* the sample point's whole and fractional parts from the motion alone: x + F in
-         * float would keep only ~3e-5 px of the fraction at x ~ 300 */
-        int x0, y0;
-        float lx, ly;
-        split_offset(x, f[0], W, &x0, &lx);
-        split_offset(y, f[1], H, &y0, &ly);
-        const int x1 = min(x0 + 1, W - 1), y1 = min(y0 + 1, H - 1);
-        const float top = (1.0f - lx) * previous[y0 * OW + x0] + lx * previous[y0 * OW + x1];
-        const float bottom = (1.0f - lx) * previous[y1 * OW + x0] + lx * previous[y1 * OW + x1];
+        floatv lx, ly;
+        const floatv fx0 = split_offset(px, f[0], W, &lx);
+        const floatv fy0 = split_offset((floatv)(float)y, f[1], H, &ly);
+        const floatv fx1 = fx0 < (float)(W - 1) ? fx0 + 1.0f : fx0;
+        const floatv fy1 = fy0 < (float)(H - 1) ? fy0 + 1.0f : fy0;
+        const intv r0 = convert_intv(fy0) * OW, r1 = convert_intv(fy1) * OW;
+        const intv c0 = convert_intv(fx0), c1 = convert_intv(fx1);
+        const floatv top = (1.0f - lx) * GATHER(previous, r0 + c0) + lx * GATHER(previous, r0 + c1);
+        const floatv bottom = (1.0f - lx) * GATHER(previous, r1 + c0) + lx * GATHER(previous, r1 + c1);
         s = (1.0f - beta) * s + beta * ((1.0f - ly) * top + ly * bottom);
     }
-    state[o] = s;
-    const int usable = valid[o] > 0.5f;
-    const float own = 1.0f / (1.0f + exp(-logit[o])), smoothed = 1.0f / (1.0f + exp(-s));
-    const float c = usable ? (own < floor_c ? fmin(own, smoothed) : smoothed) : 0.0f;
-    const int ok = usable && c >= min_confidence;
-    confidence[o] = c;
-    valid[o] = ok ? 1.0f : 0.0f;
-    if (!ok)
-        depth[o] = 0.0f;
+    store_v(state + o, s);
+    const intv usable = load_v(valid + o) > 0.5f;
+    const floatv own = 1.0f / (1.0f + exp(-load_v(logit + o))), smoothed = 1.0f / (1.0f + exp(-s));
+    const floatv c = usable ? (own < floor_c ? min_f(own, smoothed) : smoothed) : 0.0f;
+    const intv ok = usable & (c >= min_confidence);
+    store_v(confidence + o, c);
+    store_v(valid + o, ok ? (floatv)1.0f : (floatv)0.0f);
+    store_v(depth + o, ok ? load_v(depth + o) : 0.0f);
 }
 #endif
