@@ -33,6 +33,8 @@ from giga_tof_cl.modelfile import DEFAULT_CONSTANTS, check_tensors
 from giga_tof_cl.padding import padded_size
 
 F32 = 4
+# the GLR's bias planes follow mu's two in the one buffer of their y step (_build)
+BIAS_FIRST = 2
 
 
 def conv_label(conv) -> str:
@@ -159,11 +161,12 @@ class Network:
             ops.resample_x(rt, hb, g_rows, up2_x, heads, h1, w1, src_blk=True),
         ]
         mu = bias = None
-        if heads > 20:                              # mu = sigmoid(up2(mh)), mh at G[20:22]
-            mu, bias = pl(2, H, W), pl(2, H, W)
-            decoder += [ops.resample_y(rt, g_rows, mu, up2_y, 2, h1, W, first=20, sigmoid=True),
-                        # the GLR's bias: guide channels 9 and 19
-                        ops.resample_y(rt, g_rows, bias, up2_y, 2, h1, W, first=9, step=10)]
+        if heads > 20:
+            # mu = sigmoid(up2(mh)), mh at G[20:22], then the GLR's bias (guide channels 9
+            # and 19) in one launch: planes 0-1 mu, 2-3 the bias (BIAS_FIRST)
+            mu = bias = pl(4, H, W)
+            decoder.append(ops.resample_y(rt, g_rows, mu, up2_y, 2, h1, W, first=20,
+                                          sigmoid=True, then=(2, 9, 10)))
 
         if self.temporal:
             # giga-tof-st's motion (docs/MODEL.md §8 (2)): every frame's H/2 mean (its
@@ -214,7 +217,8 @@ class Network:
                 """The GLR's launches (the temporal term of §8 with `temporal`)."""
                 if scratch is not None:
                     return [ops.glr_fused(rt, x0, mu, stencil, bias, glr_out, scratch, H, W,
-                                          c["mu_anchor"], n, bias_group=1, bias_offset=0,
+                                          c["mu_anchor"], n, bias_group=1,
+                                          bias_offset=BIAS_FIRST,
                                           temporal=temporal)]
                 seq, src = [], x0
                 for i in range(n):
@@ -222,7 +226,7 @@ class Network:
                     dst = glr_out if last else ping[i % 2]
                     seq.append(ops.glr_iteration(rt, src, x0, mu, stencil, bias, dst, H, W,
                                                  c["mu_anchor"], last, bias_group=1,
-                                                 bias_offset=0, temporal=temporal))
+                                                 bias_offset=BIAS_FIRST, temporal=temporal))
                     src = dst
                 return seq
             if self.temporal:
@@ -384,7 +388,7 @@ class Network:
                         ops.temporal_inputs(self.rt, s["v"], self.conf_rows, self.region_motion,
                                             g_rows, bias, term.target, term.tau, self.H, self.W,
                                             tg_first, self.regions, giga_ops.REGION_CELL,
-                                            rows=self.up8_rows, g_rows=g_up)]
+                                            rows=self.up8_rows, g_rows=g_up, bias_first=BIAS_FIRST)]
                 # the graph fusion first, then the motion, the target and tau, then the
                 # temporal GLR
                 glr = [self.glr_temporal[0], *warp, *self.glr_temporal[1:]]

@@ -578,17 +578,23 @@ def resample_x(rt, src, rows, table: ResampleTable, channels: int, h: int, w: in
 
 
 def resample_y(rt, rows, dst, table: ResampleTable, channels: int, h: int, w: int,
-               first: int = 0, step: int = 1, sigmoid: bool = False) -> Launch:
+               first: int = 0, step: int = 1, sigmoid: bool = False,
+               then: tuple | None = None) -> Launch:
     """y step: PL rows (., h, w) -> PL (C, table.n_out, w), VW pixels per work-item; output
-    channel c from rows channel first + step c; with sigmoid, its logistic."""
+    channel c from rows channel first + step c; with sigmoid, its logistic. then =
+    (channels2, first2, step2): channels2 more output channels after those, from rows
+    channels first2 + step2 c, never with the logistic (mu and the GLR's bias in one
+    launch)."""
     oh, vw = table.n_out, vector_width(w)
+    extra, first2, step2 = then or (0, 0, 1)
+    total = channels + extra
     return _launch(rt, "resample.cl", "resample_y",
-                   (rows, dst, table.index, table.weight, i32(first), i32(step), i32(h),
-                    i32(oh), i32(w)),
-                   *size_free_grid((w // vw, oh, channels), TABLE_GROUP),
+                   (rows, dst, table.index, table.weight, i32(first), i32(step), i32(channels),
+                    i32(first2), i32(step2), i32(h), i32(oh), i32(w)),
+                   *size_free_grid((w // vw, oh, total), TABLE_GROUP),
                    {"INTERP_TAPS": table.interp_taps, "VW": vw, "SIGMOID": int(sigmoid)},
-                   work=((2 * table.interp_taps + 4 * sigmoid) * channels * oh * w,
-                         F32 * 2 * channels * oh * w))
+                   work=((2 * table.interp_taps * total + 4 * sigmoid * channels) * oh * w,
+                         F32 * 2 * total * oh * w))
 
 
 def pad_edge_pl_to_blk(rt, src, dst, channels, h, w, oh, ow, lanes: int = 16) -> Launch:
@@ -755,9 +761,11 @@ def fuse_release(rt, G, conf, mapped, kernel, h, w, rows=None, g_rows=None) -> L
 
 
 def temporal_inputs(rt, v, conf, motion, G, bias, target, tau, h, w, tg_first: int,
-                    regions: tuple, cell: int, rows=None, g_rows=None) -> Launch:
+                    regions: tuple, cell: int, rows=None, g_rows=None,
+                    bias_first: int = 0) -> Launch:
     """giga-tof-st (docs/MODEL.md §8): the GLR's temporal target [2] = the previous output v
-    [2][h][w] sampled at p + F(p), minus bias [2][h][w], and its weight tau [2] =
+    [2][h][w] sampled at p + F(p), minus bias (planes bias_first, bias_first + 1 of a
+    [.][h][w] tensor), and its weight tau [2] =
     up8(conf) sigmoid(up2(tg)), from conf (1 plane, or its x-resampled rows, `rows`), the
     region motion [2][rh][rw] (regions = (rh, rw), centres `cell` pixels apart; F its
     bilinear interpolation) and the guide-head tensor G whose channels tg_first,
@@ -766,7 +774,8 @@ def temporal_inputs(rt, v, conf, motion, G, bias, target, tau, h, w, tg_first: i
     g_args, g_defines = _g_rows_args(g_rows)
     rh, rw = regions
     return _glr(rt, "temporal_inputs",
-                (v, conf, motion, G, bias, target, tau, i32(tg_first), i32(rh), i32(rw),
+                (v, conf, motion, G, bias, target, tau, i32(tg_first), i32(bias_first),
+                 i32(rh), i32(rw),
                  f32(cell), *table_args, *g_args, i32(h), i32(w)),
                 w, h, None, (2 * (6 + 4 + 18) * h * w, F32 * 2 * 10 * h * w),
                 {**defines, **g_defines})

@@ -359,7 +359,8 @@ __kernel void fuse_release(__global const float *restrict G,        /* [20][H][W
 
 /* giga-tof-st's temporal inputs at full resolution (docs/MODEL.md §8), both components:
  *     tau_c = up8(conf) sigmoid(up2(tg)[c]),  tg = channels tg_first, tg_first + 1 of G,
- *     t_c = r_c - bias_c, the GLR's temporal target (v carries its frame's bias, the GLR
+ *     t_c = r_c - bias_c (planes bias_first, bias_first + 1 of `bias`), the GLR's
+ *     temporal target (v carries its frame's bias, the GLR
  *     state gets it only at the end), with
  *     r_c(p) = v_c bilinear at p + F(p), F the region motion M [2][rh][rw]
  *     (kernels/motion.cl) bilinear between region centres `cell` pixels apart, each
@@ -378,7 +379,7 @@ __kernel void temporal_inputs(__global const float *restrict v,        /* [2][H]
                               __global const float *restrict bias,     /* [2][H][W] */
                               __global float *restrict t,              /* [2][H][W] */
                               __global float *restrict tau,            /* [2][H][W] */
-                              const int tg_first, const int rh, const int rw,
+                              const int tg_first, const int bias_first, const int rh, const int rw,
                               const float cell, UP_TABLE_ARGS, G_TABLE_ARGS,
                               const int H, const int W)
 {
@@ -425,7 +426,8 @@ __kernel void temporal_inputs(__global const float *restrict v,        /* [2][H]
         __global const float *vc = v + c * hw;
         const floatv top = (1.0f - lx) * GATHER(vc, i00) + lx * GATHER(vc, i01);
         const floatv bottom = (1.0f - lx) * GATHER(vc, i10) + lx * GATHER(vc, i11);
-        V_OUT(t + c * hw + p) = ((1.0f - ly) * top + ly * bottom) - V(bias + c * hw + p);
+        V_OUT(t + c * hw + p) = ((1.0f - ly) * top + ly * bottom)
+                                - V(bias + (bias_first + c) * hw + p);
     }
 }
 

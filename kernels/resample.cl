@@ -187,9 +187,10 @@ typedef float8 floatv;
 typedef float floatv;
 #endif
 #ifdef VW
-/* Output channel c reads rows channel first + step c (e.g. the guide's two bias
- * channels 9 and 19: first 9, step 10). SIGMOID (-D) 1: the logistic of the result
- * (mu = sigmoid(up2(mh)), docs/MODEL.md §2), as glr.cl's sigmoid_v. */
+/* Output channel c < split reads rows channel first + step c, the others first2 +
+ * step2 (c - split) (mu and the GLR's bias in one launch: G[20], G[21], then the guide's
+ * bias channels 9 and 19: first2 9, step2 10). SIGMOID (-D) 1: the logistic of the
+ * channels c < split (mu = sigmoid(up2(mh)), docs/MODEL.md §2), as glr.cl's sigmoid_v. */
 #ifndef SIGMOID
 #define SIGMOID 0
 #endif
@@ -197,13 +198,15 @@ __kernel void resample_y(__global const float *restrict rows,       /* PL (., h,
                          __global float *restrict out,              /* PL (C, H, W) */
                          __global const int *restrict index,        /* [H][INTERP_TAPS] */
                          __global const float *restrict weight,     /* [H][INTERP_TAPS] */
-                         const int first, const int step,
+                         const int first, const int step, const int split,
+                         const int first2, const int step2,
                          const int h, const int H, const int W)
 {
     const int X = get_global_id(0) * VW, Y = get_global_id(1), c = get_global_id(2);
     if (X >= W || Y >= H)        /* W is a multiple of VW */
         return;
-    __global const float *src = rows + (first + step * c) * h * W + X;
+    const int source = c < split ? first + step * c : first2 + step2 * (c - split);
+    __global const float *src = rows + source * h * W + X;
     __global const int *in_rows = index + Y * INTERP_TAPS;
     __global const float *in_weights = weight + Y * INTERP_TAPS;
     floatv s = in_weights[0] * *(__global const floatv *)(src + in_rows[0] * W);
@@ -211,7 +214,8 @@ __kernel void resample_y(__global const float *restrict rows,       /* PL (., h,
     for (int t = 1; t < INTERP_TAPS; ++t)
         s += in_weights[t] * *(__global const floatv *)(src + in_rows[t] * W);
 #if SIGMOID
-    s = 1.0f / (1.0f + EXP(-s));
+    if (c < split)
+        s = 1.0f / (1.0f + EXP(-s));
 #endif
     *(__global floatv *)(out + PL(c, Y, X, H, W)) = s;
 }

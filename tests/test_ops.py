@@ -144,6 +144,26 @@ def test_pad_edge_is_exact(rt, h, w):
     assert np.array_equal(validation.crop_pl(rt, want, h, w), a)
 
 
+@pytest.mark.parametrize("h,w", [(3, 8), (12, 40)])
+def test_resample_y_mu_then_bias_is_the_two_steps(rt, h, w):
+    """mu (sigmoid of channels 20, 21) and the GLR's bias (channels 9, 19) in one launch
+    (resample_y then=...) equal the two launches bitwise."""
+    rows = normal(np.random.default_rng(15), 22, h, w, scale=3.0)
+    mu = validation.resample_y(rt, rows, 2, channels=2, first=20, sigmoid=True)
+    bias = validation.resample_y(rt, rows, 2, channels=2, first=9, step=10)
+    table = ops.ResampleTable(rt, ops.up_matrix(h, 2))
+    try:
+        (both,) = ops.run_numpy(
+            rt, lambda s, d: ops.resample_y(rt, s, d, table, 2, h, w, first=20, sigmoid=True,
+                                            then=(2, 9, 10)),
+            [rows], [(4, 2 * h, w)])
+    finally:
+        rt.free(table.index)
+        rt.free(table.weight)
+    np.testing.assert_array_equal(both[:2], mu)
+    np.testing.assert_array_equal(both[2:], bias)
+
+
 # ----------------------------------------------------------------------------- glr
 def test_stencil_softmax_reference_graph(rt):
     """9 logits per component with no bias channel between them (group 9)."""
