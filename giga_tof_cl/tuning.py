@@ -33,6 +33,9 @@ log = logging.getLogger(__name__)
 FORMAT = 2             # 1: [nb, xt, group] entries of the direct kernel only
 MARGIN = 0.05          # a variant must be this much faster than the default to be kept
 GROUPS = (4, 16, 64)   # work-group widths in tiles besides the device default
+# The widest work-group tune chooses (the GPU default). A wider one in a file is damage: the
+# conv grid is rounded up to it, so 10**9 tiles made a frame run for ever.
+MAX_GROUP_TILES = 128
 _LOADED: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()   # rt -> (path, tiles)
 
 
@@ -60,7 +63,7 @@ def tile_name(tile) -> str:
 
 def _valid(tile, cout: int, height, width: int, even: bool) -> bool:
     variant, nb, xt, group = tile
-    if nb < 1 or ops.blocks(cout) % nb or group < 1 or xt < 1:
+    if nb < 1 or ops.blocks(cout) % nb or not 1 <= group <= MAX_GROUP_TILES or xt < 1:
         return False
     if variant in ops.WINOGRAD_TILE_SIDE:
         return (ops.variant_fits(variant, height, width)
@@ -83,7 +86,8 @@ def load_tiles(rt) -> dict:
                  if len(t) == 4}
     except FileNotFoundError:
         pass
-    except (OSError, ValueError, KeyError, TypeError, AttributeError, IndexError) as e:
+    except (OSError, ValueError, KeyError, TypeError, AttributeError, IndexError,
+            OverflowError) as e:     # OverflowError: int() of an Infinity
         log.debug("tile file %s ignored (%s)", path, e)
     _LOADED[rt] = (path, tiles)
     return tiles

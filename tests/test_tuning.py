@@ -80,6 +80,14 @@ def test_damaged_or_foreign_tile_file_is_ignored(rt, tile_cache, content):
     assert _weights(rt, 16, 32, 20) == default
 
 
+def test_an_infinite_tile_value_is_ignored_as_damage(rt, tile_cache):
+    """json reads Infinity; int() of it raised OverflowError (an error naming Python's type)."""
+    default = _weights(rt, 16, 32, 20)
+    path = _write(rt, {tuning.layer_key(16, 32, 20, False): ["direct", float("inf"), 8, 4]})
+    assert "Infinity" in path.read_text()
+    assert _weights(rt, 16, 32, 20) == default
+
+
 def test_a_file_of_the_format_without_variants_is_ignored(rt, tile_cache):
     default = _weights(rt, 16, 32, 20)
     _write(rt, {tuning.layer_key(16, 32, 20, False): [1, 8, 4]}, format=1)
@@ -88,10 +96,12 @@ def test_a_file_of_the_format_without_variants_is_ignored(rt, tile_cache):
 
 @pytest.mark.parametrize("tile", [["direct", 3, 8, 16], ["direct", 1, 7, 16],
                                   ["direct", 1, 0, 16], ["other", 1, 8, 16],
-                                  ["winograd", 1, 11, 16]])
+                                  ["winograd", 1, 11, 16], ["direct", 1, 8, 10**9],
+                                  ["direct", 1, 8, 0]])
 def test_tiles_the_conv_cannot_take_are_ignored(rt, tile_cache, tile):
     """3 blocks do not divide 2 output blocks; an odd XT cannot feed the fused pool; no such
-    kernel; more 2x2 tiles than the row has."""
+    kernel; more 2x2 tiles than the row has; a work-group wider than tune chooses (10**9
+    tiles made denoise run for ever) or empty."""
     default = _weights(rt, 16, 32, 20, even=True, height=12)
     _write(rt, {tuning.layer_key(16, 32, 20, True): tile})
     assert _weights(rt, 16, 32, 20, even=True, height=12) == default
