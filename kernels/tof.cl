@@ -381,15 +381,16 @@ __constant float temporal_g[9] = {TEMPORAL_G};
 #define FROM_RIGHT(v, r) (r)
 #endif
 
-/* G3's row of a plane row: the lanes' left, own and right values, columns clamped into
- * [0, W - 1] (the last vector, which may reach past W - 1, gathers) */
-INLINE floatv g3_row(__global const float *row, const int x, const int W, const float gl,
-                     const float gm, const float gr)
+/* G3's row of a plane row at the lanes px: their left, own and right values, columns
+ * clamped into [0, W - 1] (the last real column is its own right neighbour; lanes past it
+ * are not output) */
+INLINE floatv g3_row(__global const float *row, const int x, const floatv px, const int W,
+                     const int OW, const float gl, const float gm, const float gr)
 {
     const floatv mid = load_v(row + x);
     const floatv left = FROM_LEFT(row[x > 0 ? x - 1 : 0], mid);
-    const floatv right = x + VW < W ? FROM_RIGHT(mid, row[x + VW])
-                                    : GATHER(row, min(x + LANES + 1, W - 1));
+    floatv right = FROM_RIGHT(mid, row[x + VW < OW ? x + VW : OW - 1]);
+    right = px >= (float)(W - 1) ? mid : right;
     return gl * left + gm * mid + gr * right;
 }
 
@@ -399,8 +400,7 @@ INLINE floatv split_offset(const floatv p, const floatv f, const int n, floatv *
 {
     const floatv whole = floor_f(f);
     const floatv i0 = p + whole;
-    const intv outside = (i0 < 0.0f) | (i0 >= (float)(n - 1));
-    *weight = outside ? 0.0f : f - whole;
+    *weight = i0 < 0.0f ? 0.0f : (i0 >= (float)(n - 1) ? 0.0f : f - whole);
     return i0 < 0.0f ? 0.0f : (i0 > (float)(n - 1) ? (float)(n - 1) : i0);
 }
 
@@ -428,14 +428,14 @@ __kernel void temporal_confidence(__global const float *restrict logit,
     if (x >= OW || y >= H)
         return;
     const int o = y * OW + x;
+    const floatv px = (float)x + convert_floatv(LANES);
     floatv s = 0.0f;
     for (int dy = -1; dy <= 1; ++dy) {
         const int qy = y + dy < 0 ? 0 : (y + dy > H - 1 ? H - 1 : y + dy);
         __constant const float *g = temporal_g + (dy + 1) * 3;
-        s += g3_row(logit + qy * OW, x, W, g[0], g[1], g[2]);
+        s += g3_row(logit + qy * OW, x, px, W, OW, g[0], g[1], g[2]);
     }
     if (has_previous) {
-        const floatv px = convert_floatv(x + LANES);
         float u = ((float)y + 0.5f) / cell - 0.5f;
         u = u < 0.0f ? 0.0f : (u > (float)(rh - 1) ? (float)(rh - 1) : u);
         const int j0 = (int)u, j1 = j0 < rh - 1 ? j0 + 1 : j0;
