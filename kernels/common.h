@@ -59,3 +59,31 @@ inline float lrelu(float x) { return x > 0.0f ? x : LRELU_SLOPE * x; }
 #define PL(c, y, x, H, W) ((((c) * (H)) + (y)) * (W) + (x))
 /* 3x3 graph stencil taps, row-major: tap d = 3(dy+1) + (dx+1), dy, dx in -1..1. */
 #define TAPS 9
+
+/* REGION_FLOW(motion, rh, rw, cell, y, px, flow): the region motion [2][rh][rw] at row y
+ * and the lanes' columns px (a floatv), bilinear between region centres `cell` pixels
+ * apart, each coordinate clamped to the centres (docs/MODEL.md §8 (2)):
+ * u = clamp((y + 0.5) / cell - 0.5, 0, rh - 1), j0 = floor(u), j1 = min(j0 + 1, rh - 1),
+ * likewise along x per lane, the y step first; writes flow[0] (x) and flow[1] (y).
+ * A macro: it expands in the kernel file's floatv / intv / GATHER (glr.cl temporal_inputs,
+ * tof.cl temporal_confidence). One row of region centres (scalar), a column pair per lane. */
+#define REGION_FLOW(motion, rh, rw, cell, y, px, flow)                                       \
+    do {                                                                                      \
+        float u_ = ((float)(y) + 0.5f) / (cell) - 0.5f;                                       \
+        u_ = u_ < 0.0f ? 0.0f : (u_ > (float)((rh) - 1) ? (float)((rh) - 1) : u_);             \
+        const int j0_ = (int)u_, j1_ = j0_ < (rh) - 1 ? j0_ + 1 : j0_;                          \
+        const float my_ = u_ - (float)j0_;                                                    \
+        floatv ux_ = ((px) + 0.5f) / (cell) - 0.5f;                                           \
+        ux_ = ux_ < 0.0f ? 0.0f : (ux_ > (float)((rw) - 1) ? (float)((rw) - 1) : ux_);         \
+        const floatv fi0_ = convert_floatv(convert_intv(ux_));                                \
+        const floatv mx_ = ux_ - fi0_;                                                        \
+        const intv i0_ = convert_intv(fi0_);                                                  \
+        const intv i1_ = convert_intv(fi0_ < (float)((rw) - 1) ? fi0_ + 1.0f : fi0_);          \
+        for (int c_ = 0; c_ < 2; ++c_) {                                                      \
+            __global const float *row0_ = (motion) + (c_ * (rh) + j0_) * (rw);                \
+            __global const float *row1_ = (motion) + (c_ * (rh) + j1_) * (rw);                \
+            const floatv left_ = GATHER(row0_, i0_) * (1.0f - my_) + GATHER(row1_, i0_) * my_; \
+            const floatv right_ = GATHER(row0_, i1_) * (1.0f - my_) + GATHER(row1_, i1_) * my_; \
+            (flow)[c_] = left_ * (1.0f - mx_) + right_ * mx_;                                  \
+        }                                                                                     \
+    } while (0)

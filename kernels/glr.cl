@@ -391,23 +391,8 @@ __kernel void temporal_inputs(__global const float *restrict v,        /* [2][H]
     V_OUT(tau + p) = cf * sigmoid_v(G_IN(G, tg_first));
     V_OUT(tau + hw + p) = cf * sigmoid_v(G_IN(G, tg_first + 1));
 
-    /* F at the VW pixels: one row of region centres (scalar), a column pair per lane */
-    float u = ((float)y + 0.5f) / cell - 0.5f;
-    u = u < 0.0f ? 0.0f : (u > (float)(rh - 1) ? (float)(rh - 1) : u);
-    const int j0 = (int)u, j1 = j0 < rh - 1 ? j0 + 1 : j0;
-    const float my = u - (float)j0;
-    floatv ux = (((float)x + LANE_X) + 0.5f) / cell - 0.5f;
-    ux = ux < 0.0f ? 0.0f : (ux > (float)(rw - 1) ? (float)(rw - 1) : ux);
-    const floatv fi0 = convert_floatv(convert_intv(ux));
-    const floatv mx = ux - fi0;
-    const intv i0 = convert_intv(fi0), i1 = convert_intv(fi0 < (float)(rw - 1) ? fi0 + 1.0f : fi0);
     floatv flow[2];
-    for (int c = 0; c < 2; ++c) {
-        __global const float *row0 = motion + (c * rh + j0) * rw, *row1 = motion + (c * rh + j1) * rw;
-        const floatv left = GATHER(row0, i0) * (1.0f - my) + GATHER(row1, i0) * my;
-        const floatv right = GATHER(row0, i1) * (1.0f - my) + GATHER(row1, i1) * my;
-        flow[c] = left * (1.0f - mx) + right * mx;
-    }
+    REGION_FLOW(motion, rh, rw, cell, y, (float)x + LANE_X, flow);
 
     floatv sx = ((float)x + LANE_X) + flow[0], sy = (float)y + flow[1];
     sx = sx < 0.0f ? 0.0f : (sx > (float)(W - 1) ? (float)(W - 1) : sx);

@@ -436,22 +436,8 @@ __kernel void temporal_confidence(__global const float *restrict logit,
         s += g3_row(logit + qy * OW, x, px, W, OW, g[0], g[1], g[2]);
     }
     if (has_previous) {
-        float u = ((float)y + 0.5f) / cell - 0.5f;
-        u = u < 0.0f ? 0.0f : (u > (float)(rh - 1) ? (float)(rh - 1) : u);
-        const int j0 = (int)u, j1 = j0 < rh - 1 ? j0 + 1 : j0;
-        const float my = u - (float)j0;
-        floatv ux = (px + 0.5f) / cell - 0.5f;
-        ux = ux < 0.0f ? 0.0f : (ux > (float)(rw - 1) ? (float)(rw - 1) : ux);
-        const floatv fi0 = convert_floatv(convert_intv(ux));
-        const floatv mx = ux - fi0;
-        const intv i0 = convert_intv(fi0), i1 = convert_intv(fi0 < (float)(rw - 1) ? fi0 + 1.0f : fi0);
         floatv f[2];
-        for (int c = 0; c < 2; ++c) {
-            __global const float *row0 = motion + (c * rh + j0) * rw, *row1 = motion + (c * rh + j1) * rw;
-            const floatv left = GATHER(row0, i0) * (1.0f - my) + GATHER(row1, i0) * my;
-            const floatv right = GATHER(row0, i1) * (1.0f - my) + GATHER(row1, i1) * my;
-            f[c] = left * (1.0f - mx) + right * mx;
-        }
+        REGION_FLOW(motion, rh, rw, cell, y, px, f);
         floatv lx, ly;
         const floatv fx0 = split_offset(px, f[0], W, &lx);
         const floatv fy0 = split_offset((floatv)(float)y, f[1], H, &ly);
