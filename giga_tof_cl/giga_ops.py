@@ -6,11 +6,12 @@ objects of their own with arguments set once. h, w are the H/8 feature size. Lay
 BLK = `[ceil(C/16)][h+2][w+2][16]` with a zero border, PL = `[C][h][w]`
 (kernels/common.h).
 
-    project(rt, e3_blk, weight_t, bias, out, h, w, padded=False)         -> Launch
+    project(rt, e3_blk, weight_t, bias, out, h, w, padded=False, second=None) -> Launch
         e3_blk    BLK, 64 channels (e3 of frame t)
         weight_t  [64 in][64 out] = project_weight(W) of W stored [out, in], bias [64]
         out       PL [64][h][w]         y = W x + b per pixel (q = Lq e3(t), k = Lk e3(t));
-                  padded: attention's zero-bordered copy of k instead (k_padded below)
+                  padded: attention's zero-bordered copy of k instead (k_padded below);
+                  second = (weight_t, bias, out, padded): another one of e3, same launch
 
     attention(rt, q, k, k_padded, conf_weight, conf_bias, attn, conf, h, w, self_loop)
         q, k        PL [64][h][w]                                        -> [pad, attention]
@@ -130,22 +131,29 @@ def _hw(h: int, w: int):
 
 
 def project(rt, e3_blk, weight_t, bias, out, h: int, w: int, vw: int | None = None,
-            padded: bool = False) -> Launch:
+            padded: bool = False, second: tuple | None = None) -> Launch:
     """y = W x + b per pixel, 64 -> 64, W given transposed (project_weight). padded: out is
     attention's zero-bordered copy of k (attention_scratch_nbytes, zeroed at allocation),
-    written in place of PL, so attention needs no pad_x (attention with k None)."""
+    written in place of PL, so attention needs no pad_x (attention with k None). second =
+    (weight_t, bias, out, padded): a second projection of the same e3 in the same launch
+    (q and k)."""
     _check_size(h, w)
     _check_buffer(e3_blk, blk_nbytes(FEATURES, h, w), "e3")
-    _check_buffer(weight_t, FEATURES * FEATURES * F32, "projection weight")
-    _check_buffer(bias, FEATURES * F32, "projection bias")
-    _check_buffer(out, attention_scratch_nbytes(h, w, vw) if padded else FEATURES * h * w * F32,
-                  "projection output")
-    out_w, border = (padded_width(w, K_BORDER, vw), K_BORDER) if padded else (w, 0)
-    return _launch(rt, KERNEL_FILE, "project", (e3_blk, weight_t, bias, out, *_hw(h, w),
-                                                np.int32(out_w), np.int32(border)),
-                   *_vector_geometry(h, w, _vw(w, vw), FEATURES // 16), {"VW": _vw(w, vw)},
-                   (2 * FEATURES * FEATURES * h * w,
-                    F32 * (2 * FEATURES * h * w + FEATURES**2)))
+    outputs = []
+    for wt, b, o, pad in [(weight_t, bias, out, padded)] + ([second] if second else []):
+        _check_buffer(wt, FEATURES * FEATURES * F32, "projection weight")
+        _check_buffer(b, FEATURES * F32, "projection bias")
+        _check_buffer(o, attention_scratch_nbytes(h, w, vw) if pad else FEATURES * h * w * F32,
+                      "projection output")
+        out_w, border = (padded_width(w, K_BORDER, vw), K_BORDER) if pad else (w, 0)
+        outputs.append((wt, b, o, np.int32(out_w), np.int32(border)))
+    n = len(outputs)
+    first = outputs[0]
+    return _launch(rt, KERNEL_FILE, "project",
+                   (e3_blk, *first[:3], *_hw(h, w), *first[3:], *outputs[-1]),
+                   *_vector_geometry(h, w, _vw(w, vw), n * FEATURES // 16), {"VW": _vw(w, vw)},
+                   (n * 2 * FEATURES * FEATURES * h * w,
+                    F32 * ((1 + n) * FEATURES * h * w + n * FEATURES**2)))
 
 
 def attention(rt, q, k, k_padded, conf_weight, conf_bias, attn, conf, h: int, w: int,

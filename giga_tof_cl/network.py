@@ -297,14 +297,13 @@ class Network:
         # giga-tof-st's graph is giga-tof's (docs/MODEL.md §8)
         self.form = "giga-tof-paper" if self.architecture == "giga-tof-paper" else "giga-tof"
         self.pe = self._scratch(giga_ops.mapped_graph_scratch_nbytes(h3, w3)[0])
-        lq_w, lq_b = up(giga_ops.project_weight(t["attn.q.weight"])), up(t["attn.q.bias"])
+        self.lq = (up(giga_ops.project_weight(t["attn.q.weight"])), up(t["attn.q.bias"]), q)
         self.lk = (e3, up(giga_ops.project_weight(t["attn.k.weight"])), up(t["attn.k.bias"]))
         self.conf_w, self.conf_b = up(t["attn.conf.weight"]), up(t["attn.conf.bias"])
         self.ref_convs = [self._conv("ref_graph.0", e3, None, ra),
                           self._conv("ref_graph.1", ra, None, self.r)]
         # the set the next frame of any stream writes its own into (_stream_chain)
         self.spare = self._reference_set()
-        self.project_q = giga_ops.project(rt, e3, lq_w, lq_b, q, h3, w3)
         self.q = q
         self.conf = self._pl(1, h3, w3)
         self.mapped = self._pl(18, h3, w3)
@@ -324,7 +323,6 @@ class Network:
         """Attention and mapped graph against a given reference (k, W_c), then up8."""
         rt, h3, w3, form = self.rt, self.h8, self.w8, self.form
         return [
-            self.project_q,
             *giga_ops.attention(rt, self.q, None, k_ref, self.conf_w, self.conf_b,
                                 self.pe, self.conf, h3, w3, self_loop=form == "giga-tof",
                                 pe_table=True),
@@ -337,15 +335,18 @@ class Network:
         """Buffers for what a frame hands to the next (k in attention's zero-bordered layout,
         W_c as mapped_graph's Qe table; giga-tof-st: the H/2 mean of the input) and the
         launches that write a frame's own into them: `encoder` (the network's, with
-        giga-tof-st's motion_pool) and `reference` (k and W_c of its e3). A frame writes
+        giga-tof-st's motion_pool) and `reference` (k and W_c of its e3, and the frame's q
+        with k). A frame writes
         into the network's spare set and reads its stream's; then the two swap (no copy):
         sets = streams + 1, as many buffers as a frame's own plus a slot per stream."""
         rt, h3, w3 = self.rt, self.h8, self.w8
         e3, lk_w, lk_b = self.lk
         k = self._scratch(giga_ops.attention_scratch_nbytes(h3, w3))
         wc = self._scratch(giga_ops.mapped_graph_scratch_nbytes(h3, w3)[1])
+        # k = Lk e3 and (for the frame's own attention) q = Lq e3 in one launch
         ref = {"k": k, "wc": wc, "pooled": None, "encoder": self.encoder, "reference": [
-            giga_ops.project(rt, e3, lk_w, lk_b, k, h3, w3, padded=True), *self.ref_convs,
+            giga_ops.project(rt, e3, lk_w, lk_b, k, h3, w3, padded=True,
+                             second=(*self.lq, False)), *self.ref_convs,
             giga_ops.reference_graph_softmax(rt, self.r, wc, h3, w3, qe_form=self.form)]}
         if self.temporal:
             ref["pooled"] = self._scratch(giga_ops.motion_pooled_nbytes(self.H, self.W))

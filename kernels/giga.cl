@@ -113,6 +113,7 @@ inline int last_index(int c, int v, int n, int r)
  * k = Lk e3(t-1)). Input in the blocked layout, output planar [64][h][w] (out_w = w,
  * border 0) or, for k, straight into attention's zero-bordered copy (out_w =
  * PADDED_W(w, 3), border 3: the borders stay the zeros of allocation), so no pad_x runs.
+ * A grid of 8 blocks runs a second projection of the same e3 (q and k in one launch). 
  * Vectorised over output channels: the wrapper uploads W^T ([in][out]) once
  * (giga_ops.project_weight), so each input value, broadcast, multiplies a float16 column
  * of 16 outputs; work-item (x / VW, y, b) does outputs 16 b .. 16 b + 15 at VW pixels
@@ -125,9 +126,22 @@ __kernel void project(__global const float *restrict e3,         /* BLK [4][h+2]
                       __global const float16 *restrict weight_t, /* [64 in][4 x 16 out] */
                       __global const float16 *restrict bias,     /* [64] = 4 x 16 */
                       __global float *restrict out,              /* [64][h][out_w] */
-                      const int h, const int w, const int out_w, const int border)
+                      const int h, const int w, const int out_w, const int border,
+                      /* a second projection of the same e3 (blocks b 4-7), as the first */
+                      __global const float16 *restrict weight2_t,
+                      __global const float16 *restrict bias2,
+                      __global float *restrict out2, const int out2_w, const int border2)
 {
-    const int x0 = get_global_id(0) * PROJECT_XT, y = get_global_id(1), b = get_global_id(2);
+    const int x0 = get_global_id(0) * PROJECT_XT, y = get_global_id(1);
+    int b = get_global_id(2), ow = out_w, ob = border;
+    if (b >= 4) {
+        b -= 4;
+        weight_t = weight2_t;
+        bias = bias2;
+        out = out2;
+        ow = out2_w;
+        ob = border2;
+    }
     float16 acc[PROJECT_XT];
 _Pragma("unroll")
     for (int p = 0; p < PROJECT_XT; p++)
@@ -156,7 +170,7 @@ _Pragma("unroll")
     }
     const int n = w - x0;
     for (int o = 0; o < 16; o++)
-        store_row(out + ((16 * b + o) * h + y) * out_w + border + x0, *(floatv_u *)s[o], n);
+        store_row(out + ((16 * b + o) * h + y) * ow + ob + x0, *(floatv_u *)s[o], n);
 }
 
 /* ---------------------------------------------------------------------------------

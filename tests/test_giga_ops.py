@@ -171,6 +171,14 @@ def test_project_into_the_padded_k_is_pad_x_of_its_plain_output(rt, h, w):
         np.testing.assert_array_equal(rt.download(conf[1], (h, w)), rt.download(conf[0], (h, w)))
         assert len(giga_ops.attention(rt, q_b, None, padded, lw_b, lb_b, attn[1], conf[1], h, w,
                                       self_loop=True)) == 1        # no pad_x
+        # a second projection in the same launch (the engine's q with k) writes the same
+        plain2, padded2 = rt.alloc(64 * h * w * 4), rt.alloc(nbytes, zero=True)
+        bufs += [plain2, padded2]
+        giga_ops.project(rt, e3_b, w_b, b_b, padded2, h, w, padded=True,
+                         second=(w_b, b_b, plain2, False)).enqueue(rt.queue)
+        np.testing.assert_array_equal(rt.download(padded2, (n,)), rt.download(padded, (n,)))
+        np.testing.assert_array_equal(rt.download(plain2, (64, h, w)),
+                                      rt.download(plain, (64, h, w)))
     finally:
         for buf in bufs:
             rt.free(buf)
