@@ -3,10 +3,11 @@ share of the ground-truth-valid pixels, so that no method's TEPE gains from a ma
 keeps more or fewer pixels (docs/DEPTH.md §4). Evaluation only: nothing here is shipped.
 
 Each model streams every sequence of DATA through the OpenCL engine with min_confidence 0
-(every usable pixel keeps its depth and confidence); per coverage c, the threshold is the
-confidence that c of the pooled ground-truth-valid pixels reach (ties broken by order), and
-TEPE is the release metric (training/metrics.py) of the depth delivered at that threshold,
-averaged over the frames with a predecessor.
+(every usable pixel keeps its depth and confidence, so any coverage up to the usable pixels'
+can be asked for, above the model's own too); `metrics.TepeCoveragePool` then keeps, per
+coverage c, the pixels at or above the confidence that c of the pooled ground-truth-valid
+pixels reach, and averages TEPE (the release metric) of that delivered depth over the
+frames with a predecessor.
 
     python bench/tepe_coverage.py data/dvtof-test/test -m glrun-dvtof -m giga-tof-st-dvtof
 """
@@ -14,40 +15,23 @@ from __future__ import annotations
 
 import argparse
 
-import numpy as np
 from giga_tof_train import evaluation, metrics
 
 from giga_tof_cl import Engine
 
 
-def stream(model, sequences):
-    """Per frame (depth, confidence, gt, flow or None, first-of-sequence)."""
-    frames = []
+def pool(model, sequences, coverages) -> metrics.TepeCoveragePool:
+    """Every frame of `sequences` streamed through the model's engine, pooled."""
+    frames = metrics.TepeCoveragePool(coverages)
     with Engine(model, min_confidence=0.0) as engine:
         for seq in sequences:
             engine.reset()
             for t, frame in enumerate(seq.frames):
                 gt, flow, _ = evaluation.ground_truth(frame, seq.name)
                 out = engine.denoise(frame)
-                frames.append((out["depth"], out["confidence"], gt, flow, t == 0))
+                frames.add(out["depth"], out["valid"], gt, out["confidence"],
+                           flow if t else None)
     return frames
-
-
-def tepe_at(frames, coverage: float) -> tuple[float, float]:
-    """(threshold, TEPE) at the given coverage of the pooled gt-valid pixels."""
-    pooled = np.concatenate([c[metrics.gt_valid(g) & (d > 0)] for d, c, g, _, _ in frames])
-    gt_pixels = sum(int(metrics.gt_valid(g).sum()) for _, _, g, _, _ in frames)
-    keep = round(coverage * gt_pixels)
-    threshold = float(np.sort(pooled)[::-1][min(keep, pooled.size) - 1])
-    tepes, previous = [], None
-    for d, c, g, flow, first in frames:
-        delivered = np.where(c >= threshold, d, 0.0)
-        if not first and flow is not None:
-            value = metrics.tepe(previous[0], delivered, previous[1], g, flow)
-            if np.isfinite(value):
-                tepes.append(value)
-        previous = (delivered, g)
-    return threshold, float(np.mean(tepes))
 
 
 def main():
@@ -63,8 +47,8 @@ def main():
     print(f"TEPE (m) at equal coverage, {args.data}, {len(sequences)} sequences")
     print(f"{'model':24s}" + "".join(f"{100 * c:>10.1f} %" for c in coverages))
     for model in args.model:
-        frames = stream(model, sequences)
-        print(f"{model:24s}" + "".join(f"{tepe_at(frames, c)[1]:>12.5f}" for c in coverages),
+        frames = pool(model, sequences, coverages)
+        print(f"{model:24s}" + "".join(f"{frames.tepe_at(c):>12.5f}" for c in coverages),
               flush=True)
 
 
