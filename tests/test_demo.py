@@ -163,3 +163,26 @@ def test_demo_checks_each_models_architecture(tmp_path, model_dir):
     r = demo(tmp_path / "d", swapped)
     assert r.returncode == 1 and r.stderr.count("\n") == 1
     assert "is a giga-tof model, the demo expects glrun" in r.stderr
+
+
+@pytest.mark.parametrize("existing", ["none", "empty"])
+def test_a_failed_or_interrupted_demo_leaves_nothing_the_next_run_refuses(tmp_path, model_dir,
+                                                                           monkeypatch, existing):
+    """An interrupted demo left OUT/exr and OUT/previews without metrics.json, and the next
+    run refused the folder as not a demo's."""
+    from giga_tof_train import figures
+
+    out = tmp_path / "parent" / "demo"
+    if existing == "empty":
+        out.mkdir(parents=True)
+
+    def interrupted(*a, **kw):
+        raise KeyboardInterrupt
+    monkeypatch.setattr(figures, "xt_slice_figure", interrupted)    # after the frames' EXRs
+    with pytest.raises(KeyboardInterrupt):
+        demo_module.run_demo(out, N, W, H, model_dir=model_dir)
+    if existing == "none":
+        assert not (tmp_path / "parent").exists()     # the folders it created, outermost
+    else:
+        assert out.is_dir() and list(out.iterdir()) == []
+    demo_module.check_out(out, overwrite=False)       # the next run takes the folder

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import json
 import re
+import shutil
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -95,14 +96,36 @@ def run_demo(out: Path, frames: int, width: int, height: int, seed: int | None =
              engine_options=None, on_frame=None) -> dict:
     """Render, denoise, score and write everything (module docstring) -> the summary that
     metrics.json holds. `engine_options` go to both Engines; on_frame() is called after
-    every frame (progress)."""
+    every frame (progress). A run that fails or is interrupted removes what it made: the
+    folders it created, or what it wrote into an OUT that was empty (a half demo without
+    its marker would make the next run refuse the folder)."""
+    out = Path(out)
+    created = next((f for f in reversed([out, *out.parents][:-1])
+                    if not f.exists() and not f.is_symlink()), None)
+    was_empty = out.is_dir() and not any(out.iterdir())
+    try:
+        return _run_demo(out, frames, width, height, seed, device, model_dir, overwrite,
+                         engine_options, on_frame)
+    except BaseException:
+        if created is not None:
+            shutil.rmtree(created, ignore_errors=True)
+        elif was_empty:
+            for entry in out.iterdir():
+                if entry.is_dir() and not entry.is_symlink():
+                    shutil.rmtree(entry, ignore_errors=True)
+                else:
+                    entry.unlink(missing_ok=True)
+        raise
+
+
+def _run_demo(out: Path, frames, width, height, seed, device, model_dir, overwrite,
+              engine_options, on_frame) -> dict:
     from giga_tof_train import evaluation, figures
     from giga_tof_train.synth import dataset
 
     from giga_tof_cl import io
 
     start = time.perf_counter()
-    out = Path(out)
     models = demo_models(model_dir)
     check_out(out, overwrite)
     spec = demo_spec(frames, width, height, seed)
