@@ -194,6 +194,16 @@ def test_hostile_manifests_give_input_error(manifest):
             dataset.load_sequence(seq)
 
 
+@pytest.mark.parametrize("content", [b'{"broken', b"\xff\xfe not text", b"[" * 100000])
+def test_an_unreadable_manifest_is_a_plain_line_naming_it(tmp_path, content):
+    """It named Python's JSONDecodeError / UnicodeDecodeError."""
+    seq = tmp_path / "split" / "seq"
+    seq.mkdir(parents=True)
+    (seq / "manifest.json").write_bytes(content)
+    code, _, err = cli("eval", tmp_path / "split", "-m", "noisy")
+    assert_plain_line(code, err, f"{seq / 'manifest.json'}: unreadable manifest")
+
+
 def test_manifest_cannot_read_outside_its_folder(tmp_path):
     io.write_frame(tmp_path / "secret.exr", sensor_frame(4, 4))
     seq = tmp_path / "seq"

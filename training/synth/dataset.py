@@ -518,7 +518,8 @@ def read_manifest(directory) -> dict:
     try:
         manifest = json.loads(path.read_text())
     except (OSError, ValueError, RecursionError) as e:  # JSONDecodeError, UnicodeDecodeError
-        raise InputError(f"{path}: unreadable manifest ({type(e).__name__}: {e})") from None
+        reason = (e.strerror or str(e)).lower() if isinstance(e, OSError) else str(e)
+        raise InputError(f"{path}: unreadable manifest ({reason})") from None
     frames = manifest.get("frames") if isinstance(manifest, dict) else None
     if not isinstance(frames, list) or not frames:
         raise InputError(f"{path}: manifest has no 'frames' list")
