@@ -275,7 +275,9 @@ def check_frame_size(path, shape, itemsize: int, what: str = "array") -> None:
 def _check_readable(path) -> Path:
     path = Path(path)
     if not path.is_file():
-        raise InputError(f"{path}: no such file")
+        # a FIFO or device would block or never end: only regular files are frames
+        what = "not a regular file" if path.exists() else "no such file"
+        raise InputError(f"{path}: {what}")
     return path
 
 

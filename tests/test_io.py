@@ -236,6 +236,18 @@ def test_missing_file_and_unknown_format(tmp_path):
         io.write_frame(tmp_path / "frame.png", make_frame())
 
 
+def test_a_fifo_or_device_is_not_read_as_a_frame(tmp_path):
+    """Reading one would block or never end; it was reported as missing."""
+    import os
+
+    os.mkfifo(tmp_path / "pipe.npz")
+    (tmp_path / "zero.raw").symlink_to("/dev/zero")
+    (tmp_path / "folder.exr").mkdir()
+    for name in ("pipe.npz", "zero.raw", "folder.exr"):
+        with pytest.raises(InputError, match=f"{name}: not a regular file"):
+            io.read_frame(tmp_path / name, DVTOF)
+
+
 # --- FLAT raw --------------------------------------------------------------------------------
 
 @pytest.mark.parametrize("dtype", ["float32", "int32"])
