@@ -315,9 +315,8 @@ class Network:
         self.conf_rows, self.mapped_rows = self._pl(1, h3, W), self._pl(18, h3, W)
         up8_x = self._table(ops.up_matrix(w3, 8))
         self.up8_rows = (self._table(ops.up_matrix(h3, 8)), h3)
-        self.upsample_graph = [
-            ops.resample_x(rt, self.conf, self.conf_rows, up8_x, 1, h3, w3),
-            ops.resample_x(rt, self.mapped, self.mapped_rows, up8_x, 18, h3, w3)]
+        self.upsample_graph = [ops.resample_x(rt, self.conf, self.conf_rows, up8_x, 1, h3, w3,
+                                              then=(self.mapped, self.mapped_rows, 18))]
 
     def _fusion(self, k_ref, wc_ref) -> list:
         """Attention and mapped graph against a given reference (k, W_c), then up8."""

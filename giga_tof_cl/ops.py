@@ -558,10 +558,13 @@ class ResampleTable:
 
 
 def resample_x(rt, src, rows, table: ResampleTable, channels: int, h: int, w: int,
-               src_blk: bool = False) -> Launch:
+               src_blk: bool = False, then: tuple | None = None) -> Launch:
     """x step: PL (or BLK, src_blk) (C, h, w) -> PL rows (C, h, table.n_out), XR outputs
     per work-item (8 where the width allows: 0.5x the time of one an item for up8 of the
-    mapped graph at 320x240, equal values)."""
+    mapped graph at 320x240, equal values). then = (src2, rows2, channels2): a second PL
+    tensor of the same size in the same launch (up8 of conf and the mapped graph)."""
+    if then is not None and src_blk:
+        raise ValueError("a second tensor in one x step is for PL inputs only")
     ow = table.n_out
     xr = vector_width(ow)
     defines = {"INTERP_TAPS": table.interp_taps, "XR": xr}
@@ -569,7 +572,10 @@ def resample_x(rt, src, rows, table: ResampleTable, channels: int, h: int, w: in
         args = (src, rows, table.index, table.weight, i32(channels), i32(h), i32(w), i32(ow))
         grid = (ow // xr, h, blocks(channels))
     else:
-        args = (src, rows, table.index, table.weight, i32(h), i32(w), i32(ow))
+        src2, rows2, extra = then or (src, rows, 0)
+        args = (src, rows, src2, rows2, i32(channels), table.index, table.weight, i32(h),
+                i32(w), i32(ow))
+        channels += extra
         grid = (ow // xr, h, channels)
     return _launch(rt, "resample.cl", "resample_x_blk" if src_blk else "resample_x_pl",
                    args, *size_free_grid(grid, TABLE_GROUP), defines,

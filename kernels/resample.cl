@@ -122,15 +122,26 @@ __kernel void crop_pl(__global const float *restrict in, __global float *restric
             v += weight[(X) * INTERP_TAPS + t] * row[index[(X) * INTERP_TAPS + t]];   \
     }
 
-__kernel void resample_x_pl(__global const float *restrict in,      /* PL (C, h, w) */
-                            __global float *restrict out,           /* PL (C, h, W) */
+/* Channels c >= split come from in2 into out2 (channel c - split): two tensors of one
+ * size in one launch (up8 of giga-tof's conf and mapped graph). */
+__kernel void resample_x_pl(__global const float *restrict in,      /* PL (split, h, w) */
+                            __global float *restrict out,           /* PL (split, h, W) */
+                            __global const float *restrict in2,     /* PL (C - split, h, w) */
+                            __global float *restrict out2,          /* PL (C - split, h, W) */
+                            const int split,
                             __global const int *restrict index,     /* [W][INTERP_TAPS] */
                             __global const float *restrict weight,  /* [W][INTERP_TAPS] */
                             const int h, const int w, const int W)
 {
-    const int X0 = get_global_id(0) * XR, y = get_global_id(1), c = get_global_id(2);
+    const int X0 = get_global_id(0) * XR, y = get_global_id(1);
+    int c = get_global_id(2);
     if (X0 >= W || y >= h)       /* W is a multiple of XR */
         return;
+    if (c >= split) {
+        in = in2;
+        out = out2;
+        c -= split;
+    }
     __global const float *row = in + PL(c, y, 0, h, w);
     float v[XR];
     _Pragma("unroll")

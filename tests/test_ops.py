@@ -144,6 +144,25 @@ def test_pad_edge_is_exact(rt, h, w):
     assert np.array_equal(validation.crop_pl(rt, want, h, w), a)
 
 
+@pytest.mark.parametrize("h,w", [(3, 5), (30, 40)])
+def test_resample_x_of_two_tensors_is_the_two_steps(rt, h, w):
+    """up8's x step of conf and the mapped graph in one launch (resample_x then=...)
+    equals the two launches bitwise."""
+    rng = np.random.default_rng(16)
+    conf, mapped = normal(rng, 1, h, w), normal(rng, 18, h, w)
+    want = [validation.resample_x(rt, a, 8) for a in (conf, mapped)]
+    table = ops.ResampleTable(rt, ops.up_matrix(w, 8))
+    try:
+        got = ops.run_numpy(
+            rt, lambda c, m, cr, mr: ops.resample_x(rt, c, cr, table, 1, h, w, then=(m, mr, 18)),
+            [conf, mapped], [(1, h, 8 * w), (18, h, 8 * w)])
+    finally:
+        rt.free(table.index)
+        rt.free(table.weight)
+    for g, ref_rows in zip(got, want):
+        np.testing.assert_array_equal(g, ref_rows)
+
+
 @pytest.mark.parametrize("h,w", [(3, 8), (12, 40)])
 def test_resample_y_mu_then_bias_is_the_two_steps(rt, h, w):
     """mu (sigmoid of channels 20, 21) and the GLR's bias (channels 9, 19) in one launch
