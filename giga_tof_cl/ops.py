@@ -851,7 +851,8 @@ def paper_glr_fused_scratch_nbytes(h: int, w: int, inner_iterations: int,
 def paper_glr_fused(rt, x, weights, degree, lam, out, scratch, component: int, h, w,
                     inner_iterations: int, band: int = GLR_BAND) -> Launch:
     """All P inner iterations of eq. (14) for one component in one launch (glr.cl
-    paper_glr_fused, row bands with halos): out [h][w] = the component's new state."""
+    paper_glr_fused, row bands with halos): out [2][h][w] = the new state (x with the
+    component's plane replaced)."""
     work = (9 * 2 * 5 * h * w * inner_iterations, F32 * 23 * h * w)
     return _launch(rt, "glr.cl", "paper_glr_fused",
                    (x, weights, degree, lam, out, scratch, i32(component),
@@ -866,25 +867,39 @@ def paper_glr(rt, y, weights, degree, lambda0, lam, out, h, w, inner_iterations:
     iterations each. `out` [2][h][w] holds the GLR state x (x^0 = y, updated per component);
     scratch = three [2][h][w] buffers (two inner-iteration planes, the later stages' Lambda).
     With band_scratch (paper_glr_fused_scratch_nbytes(h, w, P, band) bytes) each
-    component's P inner iterations are one paper_glr_fused launch and a copy back into out
-    (CPU devices)."""
+    component's P inner iterations are one paper_glr_fused launch, which writes the whole
+    next state: the state alternates between scratch[0] and out (the first step reads y,
+    the last writes out), with no copy launch (CPU devices)."""
     z = scratch[:2]
     lam_buf = scratch[2]
     plane = h * w * F32
-    seq: list = [Copy(rt, y, out, 2 * plane)]
     lam = np.asarray(lam, np.float32).reshape(-1, 2)
-    for r in range(1, lam.shape[0] + 2):
+    stages = lam.shape[0] + 1
+    if band_scratch is not None:
+        seq: list = []
+        state = y
+        for step in range(2 * stages):
+            r, c = step // 2 + 1, step % 2
+            if r == 1:
+                lam_c = lambda0
+            else:
+                seq.append(paper_lambda(rt, state, lam_buf, c, float(lam[r - 2, c]),
+                                        lambda_max, h, w))
+                lam_c = lam_buf
+            # the steps left after this one decide its buffer, so that the last is out's
+            dst = out if (2 * stages - 1 - step) % 2 == 0 else z[0]
+            seq.append(paper_glr_fused(rt, state, weights, degree, lam_c, dst, band_scratch, c,
+                                       h, w, inner_iterations, band))
+            state = dst
+        return seq
+    seq = [Copy(rt, y, out, 2 * plane)]
+    for r in range(1, stages + 1):
         for c in (0, 1):
             if r == 1:
                 lam_c = lambda0
             else:
                 seq.append(paper_lambda(rt, out, lam_buf, c, float(lam[r - 2, c]), lambda_max, h, w))
                 lam_c = lam_buf
-            if band_scratch is not None:
-                seq += [paper_glr_fused(rt, out, weights, degree, lam_c, z[0], band_scratch, c,
-                                        h, w, inner_iterations, band),
-                        Copy(rt, z[0], out, plane, 0, c * plane)]
-                continue
             for i in range(inner_iterations):
                 src = out if i == 0 else z[(i - 1) % 2]
                 last = i == inner_iterations - 1

@@ -492,20 +492,26 @@ __kernel void paper_glr_iteration(__global const float *x,                 /* [2
 /* All n inner iterations of paper_glr_iteration for component c in one launch, over row
  * bands with halos as glr_fused (work-item: one band of BAND rows): z^0 = x_c, then
  * z^i = (x_c + L_c sum_d Wt_c[d] z^{i-1}(p + off_d)) / (1 + L_c Dt_c) on the band grown
- * by n - i rows each side, kept in two row buffers of `scratch`; z^n is written to `out`
- * ([H][W], not x: other bands still read x_c for their halos). */
+ * by n - i rows each side, kept in two row buffers of `scratch`; z^n is written to plane
+ * c of `out` ([2][H][W], not x: other bands still read x_c for their halos) and the band
+ * copies its rows of the other component's plane from x, so `out` is the whole next state
+ * (ops.paper_glr alternates two state buffers: no copy launch). */
 #ifdef BAND
 __kernel void paper_glr_fused(__global const float *restrict x,        /* [2][H][W] */
                               __global const float *restrict weights,  /* [2][9][H][W] */
                               __global const float *restrict degree,   /* [2][H][W] */
                               __global const float *restrict lambda,   /* [2][H][W] */
-                              __global float *restrict out,            /* [H][W] */
+                              __global float *restrict out,            /* [2][H][W] */
                               __global float *restrict scratch,        /* [bands][2][BAND + 2n][W] */
                               const int c, const int n, const int H, const int W)
 {
     const int band = get_global_id(0);
     const int hw = H * W, y0 = band * BAND, y1 = min(y0 + BAND, H);
     const int rows = BAND + 2 * n;
+    const int other = (1 - c) * hw;
+    for (int y = y0; y < y1; ++y)
+        for (int px = 0; px < W; px += VW)
+            V_OUT(out + other + y * W + px) = V(x + other + y * W + px);
     __global float *z[2];
     z[0] = scratch + band * 2 * rows * W;
     z[1] = z[0] + rows * W;
@@ -526,7 +532,7 @@ __kernel void paper_glr_fused(__global const float *restrict x,        /* [2][H]
                 if (it < n)
                     V_OUT(dst + (py - y0 + n) * W + px) = v;
                 else
-                    V_OUT(out + p) = v;
+                    V_OUT(out + i) = v;
             }
     }
 }
