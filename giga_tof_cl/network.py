@@ -351,6 +351,7 @@ class Network:
             ref["pooled"] = self._scratch(giga_ops.motion_pooled_nbytes(self.H, self.W))
             ref["encoder"] = self.encoder + [giga_ops.motion_pool(rt, self.x0, ref["pooled"],
                                                                   self.H, self.W)]
+        ref["own"] = ref["encoder"] + ref["reference"]      # run_pair's reference frame
         return ref
 
     def _stream(self, key):
@@ -392,8 +393,7 @@ class Network:
                 # the graph fusion first, then the motion, the target and tau, then the
                 # temporal GLR
                 glr = [self.glr_temporal[0], *warp, *self.glr_temporal[1:]]
-            s["chains"][key] = (write["encoder"] + write["reference"]
-                                + self._fusion(read["k"], read["wc"])
+            s["chains"][key] = (write["own"] + self._fusion(read["k"], read["wc"])
                                 + self.decoder + glr + s["save"])
         s["slot"], self.spare = write, slot
         return s["chains"][key]
@@ -407,10 +407,11 @@ class Network:
                                        np.ascontiguousarray(iq, np.float32), is_blocking=False)
 
     def _enqueue(self, launches, iq):
-        """Upload iq, then enqueue `launches` behind it; -> the upload's event."""
+        """Upload iq, then enqueue `launches` behind it, bound as a frame's are (a list
+        that lives as long as the network: BoundChains keeps one entry per list); -> the
+        upload's event."""
         upload = self.upload(iq)
-        for launch in launches:
-            launch.enqueue(self.rt.queue)
+        self._bound.enqueue(launches)
         return upload
 
     def _download(self) -> np.ndarray:
@@ -465,12 +466,12 @@ class Network:
         uploads = []
         if ref_out is not None:        # into the output slot, padded as a frame pads it
             if "load_v" not in s:
-                s["load_v"] = ops.pad_edge_pl(self.rt, self.input, s["v"], 2, self.h, self.w,
-                                              self.H, self.W)
-            uploads.append(self._enqueue([s["load_v"]], ref_out))
+                s["load_v"] = [ops.pad_edge_pl(self.rt, self.input, s["v"], 2, self.h, self.w,
+                                               self.H, self.W)]
+            uploads.append(self._enqueue(s["load_v"], ref_out))
         if iq_ref is not None:       # the reference frame's own, into the stream's set
             write = self.spare
-            uploads.append(self._enqueue(write["encoder"] + write["reference"], iq_ref))
+            uploads.append(self._enqueue(write["own"], iq_ref))
             s["slot"], self.spare = write, s["slot"]
         uploads.append(self._enqueue(self._stream_chain(s, iq_ref is None, ref_out is not None),
                                      iq))

@@ -80,6 +80,28 @@ def test_stream_cache_equals_recomputation_exactly(rt, models, arch):
     assert not np.array_equal(streamed[1], engine.denoise_pair(xs[1]))
 
 
+@pytest.mark.parametrize("arch", ["glrun", "giga-tof", "giga-tof-st"])
+def test_pairs_run_bound_like_frames_and_bind_once(rt, models, monkeypatch, arch):
+    """run / run_pair enqueue through the network's bound chains, as the frame path does:
+    no Launch.enqueue while nothing traces, the same results, and the bound lists are the
+    network's own (a second pair adds none)."""
+    from giga_tof_cl import ops
+
+    x0, x1 = frames(2, 17, 30, seed=4)
+    with Engine(models[arch][1], device=rt) as engine:
+        prev = engine.denoise_pair(x0)
+        temporal = {"ref_out": prev} if arch == "giga-tof-st" else {}
+        want = engine.denoise_pair(x1, x0, **temporal)
+        bound = len(engine._net._bound._calls)
+
+        def unbound(*a, **kw):
+            raise AssertionError("a launch enqueued unbound")
+        monkeypatch.setattr(ops.Launch, "enqueue", unbound)
+        for _ in range(2):
+            assert np.array_equal(engine.denoise_pair(x1, x0, **temporal), want)
+        assert len(engine._net._bound._calls) == bound
+
+
 def test_first_frame_is_its_own_reference(rt, models):
     model, path = models["giga-tof"]
     x, y = frames(2, 24, 40, seed=3)
