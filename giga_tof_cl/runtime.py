@@ -581,15 +581,24 @@ class Runtime:
         key = (filename, name, tuple(sorted((defines or {}).items())))
         k = self._kernels.get(key)
         if k is None:
-            with signals_deferred():    # pyopencl builds its own objects and caches here
-                k = Kernel(self, getattr(self.program(filename, defines), name), name)
-            self._kernels[key] = k
+            k = self._kernels[key] = self.new_kernel(filename, name, defines)
         return k
 
     def new_kernel(self, filename: str, name: str, defines: dict | None = None):
-        """A Kernel object of one's own (for callers that set arguments once and reuse)."""
-        with signals_deferred():
-            return Kernel(self, self.cl.Kernel(self.program(filename, defines), name), name)
+        """A Kernel object of one's own (for callers that set arguments once and reuse). A
+        program that built but holds no such kernel is one DeviceError: with PoCL, its own
+        kernel cache damaged (truncated entries gave INVALID_KERNEL_NAME)."""
+        with signals_deferred():    # pyopencl builds its own objects and caches here
+            program = self.program(filename, defines)
+            try:
+                return Kernel(self, self.cl.Kernel(program, name), name)
+            except self.cl.Error as e:
+                hint = ""
+                if "portable computing language" in self.device.platform.name.lower():
+                    hint = (f"; PoCL's kernel cache may be damaged: remove {pocl_cache_dir()} "
+                            f"and run again")
+                raise DeviceError(f"cannot create kernel {name} of {filename} on "
+                                  f"{self.device.name.strip()} ({str(e).strip()}){hint}") from None
 
     # -- buffers ---------------------------------------------------------------------
     def alloc(self, nbytes: int, zero: bool = False):

@@ -121,6 +121,20 @@ def test_build_failure_names_file_and_includes_log(probe_kernel):
     assert "error" in str(err.value).lower()
 
 
+def test_a_kernel_the_built_program_lacks_is_one_device_error_naming_it(probe_kernel):
+    """A damaged PoCL kernel cache builds programs without their kernels: creating one gave
+    'LogicError: clCreateKernel failed: INVALID_KERNEL_NAME' and nothing to act on."""
+    rt = Runtime()
+    for make in (rt.kernel, rt.new_kernel):
+        with pytest.raises(DeviceError, match=rf"cannot create kernel nothing of {PROBE} on ") \
+                as err:
+            make(PROBE, "nothing", {"FACTOR": 2.0})
+        assert "INVALID_KERNEL_NAME" in str(err.value)
+        if "portable computing language" in rt.device.platform.name.lower():
+            assert f"remove {runtime.pocl_cache_dir()}" in str(err.value)
+    rt.release()
+
+
 def test_buffers_are_released_deterministically_over_many_frames(own_rt):
     rt = own_rt  # released below: not the session's runtime
     before = (rt.live_buffers, rt.allocated_bytes)
