@@ -116,6 +116,10 @@ def test_refusals(tmp_path, model_path):
     with pytest.raises(InputError):
         run(tmp_path / "bad.npy", "-o", tmp_path / "out2", "--model", model_path)
     assert not list((tmp_path / "out2").glob("*.npy"))     # nothing half-written
+    # the input folder as -o: its results would join its frames (and make it unreadable)
+    with pytest.raises(InputError, match="is the input folder"):
+        run(sizes, "-o", sizes / ".." / "sizes", "--model", model_path)
+    assert sorted(p.name for p in sizes.iterdir()) == ["a1.npy", "a2.npy"]
 
 
 def test_corrupt_frame_mid_sequence_keeps_earlier_results(tmp_path, model_path, rt):

@@ -361,6 +361,10 @@ def denoise(input_path, outdir, model, device, backend, resume, overwrite, flat_
         raise InputError(f"{files[0].name}: a .npy input is network-space I/Q (written back "
                          f"as .npy): --sensor, --frequencies and --write apply to sensor-space "
                          f"frames (--format npy reads .npy as sensor-space I/Q)")
+    if input_path.is_dir() and outdir.resolve() == input_path.resolve():
+        # the results would join the frames: the next run reads them as frames
+        raise InputError(f"-o {outdir} is the input folder; write the results to another "
+                         f"folder (a subfolder of it is fine)")
     outputs = [output_path(outdir, f, fmt, formats) for f in files]
     seen = {}
     inputs = {f.resolve() for f in files}
