@@ -103,10 +103,13 @@ def test_make_gt_command_and_its_refusals(capture, tmp_path):
     shutil.copy(next((capture / "static").glob("*.exr")), one)
     for args, words in ((["make-gt", one, "-o", tmp_path / "a.exr"], "at least 2 frames"),
                         (["make-gt", capture / "moving", "-o", tmp_path / "b.exr"], "moved"),
-                        (["make-gt", one, "-o", tmp_path / "c.png"], ".exr or .npz")):
+                        (["make-gt", one, "-o", tmp_path / "c.png"], ".exr or .npz"),
+                        # a later make-gt averaged a ground truth written there as a frame
+                        (["make-gt", one, "-o", one / "gt.exr"], "inside the capture")):
         code, _, err = run_main("-q", *args)
         assert code == 1 and words in err and err.strip().count("\n") == 0, err
         assert not (tmp_path / "a.exr").exists() and not (tmp_path / "b.exr").exists()
+        assert not (one / "gt.exr").exists()
     # the authors' (9, H, W) layout stores no frequencies: the error names the options
     raw = tmp_path / "raw"
     raw.mkdir()

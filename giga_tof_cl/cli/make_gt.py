@@ -40,6 +40,10 @@ def make_gt(capture, out, sensor, frequencies, fmt, clip, overwrite):
         raise InputError(f"{out} exists; pass --overwrite to replace it")
     if not capture.is_dir():
         raise InputError(f"{capture}: not a folder of frames (a static capture)")
+    if out.parent.resolve() == capture.resolve():
+        # a later make-gt of the capture would average it in as one more frame
+        raise InputError(f"-o {out} is inside the capture {capture}; write the ground truth "
+                         f"elsewhere (e.g. a pairs folder's gt/)")
     profile = resolve_sensor(sensor, frequencies)
     files = frames_of_folder(capture, fmt)
     freqs = None if profile is None else profile.frequencies_hz
