@@ -275,8 +275,8 @@ def frame_frequencies(stored, count: int, given, where) -> tuple:
                              f"{len(stored)} frequencies_hz")
         if given is not None and not all(math.isclose(a, b, rel_tol=1e-9)
                                          for a, b in zip(stored, given)):
-            raise InputError(f"{where}: stores frequencies {_mhz(stored)} MHz, but "
-                             f"{_mhz(given)} MHz were given; drop the sensor or "
+            raise InputError(f"{where}: stores frequencies {format_mhz(stored)} MHz, but "
+                             f"{format_mhz(given)} MHz were given; drop the sensor or "
                              f"frequencies option, or choose the matching one")
         return stored
     if given is None:
@@ -286,5 +286,6 @@ def frame_frequencies(stored, count: int, given, where) -> tuple:
     return given
 
 
-def _mhz(freqs) -> str:
+def format_mhz(freqs) -> str:
+    """Frequencies in Hz as 'a, b, c' in MHz."""
     return ", ".join(f"{f / 1e6:.6g}" for f in freqs)

@@ -417,3 +417,22 @@ def test_write_png16_ply_preview_with_the_sensor_intrinsics(tmp_path, model_path
     assert png.text["depth_convention"] == "planar" and '"cam"' in png.text["provenance"]
     assert "confidence" in PlyData.read(str(out / "k.ply"))["vertex"].data.dtype.names
     assert Image.open(out / "k.preview.png").mode == "RGB"
+
+
+def test_a_stream_of_frames_of_other_modulation_frequencies_is_refused(tmp_path, model_path,
+                                                                       models):
+    """Each frequency continues its own stream: a frame of another sensor mode went on
+    silently against the previous mode's frames. glrun has no stream and takes it."""
+    folder = tmp_path / "in"
+    folder.mkdir()
+    rng = np.random.default_rng(5)
+    for i, freqs in enumerate((FREQS, (80e6, 16e6, 120e6), FREQS)):
+        iq = (300 * rng.standard_normal((3, 2, 12, 20)) + 500).astype(np.float32)
+        io.write_frame(folder / f"f{i}.npz", io.Frame(iq, freqs))
+    with pytest.raises(InputError, match=r"f1.npz: frames of different modulation frequencies "
+                                         r"in one sequence: 80, 16, 120 MHz here, 40, "
+                                         r"30.303, 58.8235 MHz in f0.npz before it"):
+        run(folder, "-o", tmp_path / "out", "--model", model_path)
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == [RECORD_NAME, "f0.exr"]
+    run(folder, "-o", tmp_path / "glrun", "--model", models["glrun"].path)
+    assert len(list((tmp_path / "glrun").glob("f*.exr"))) == 3

@@ -425,7 +425,7 @@ def _denoise_locked(files, outputs, outdir, model, device, backend, resume, over
     # thread measured no faster on 2 cores). Every result is written, in order, before an
     # error of a later frame is raised.
     io_thread = ThreadPoolExecutor(max_workers=1)
-    stream = {"shape": None, "file": None}
+    stream = {"shape": None, "freqs": None, "file": None}
 
     def run(i, data):
         shape = frame_shape(data)
@@ -435,9 +435,18 @@ def _denoise_locked(files, outputs, outdir, model, device, backend, resume, over
                              f"{describe_shape(shape)} here, {describe_shape(stream['shape'])} "
                              f"in {stream['file'].name} before it; a {engine.architecture} "
                              f"stream takes one size (split the folder)")
+        freqs = None if isinstance(data, np.ndarray) else tuple(data.frequencies_hz)
+        if engine.streaming and None not in (freqs, stream["freqs"]) and \
+                freqs != stream["freqs"]:
+            # each frequency continues its own stream: another mode's would continue it
+            raise InputError(f"frames of different modulation frequencies in one sequence: "
+                             f"{sensors.format_mhz(freqs)} MHz here, "
+                             f"{sensors.format_mhz(stream['freqs'])} MHz in "
+                             f"{stream['file'].name} before it; a {engine.architecture} "
+                             f"stream takes one sensor mode (split the folder)")
         if shape != stream["shape"] and not isinstance(data, np.ndarray):
             writers.check_writable(settings["write"], profile, *shape[1:])
-        stream.update(shape=shape, file=files[i])
+        stream.update(shape=shape, freqs=freqs, file=files[i])
         result = run_engine(engine, data, settings.get("max_range_m"))
         check_finite(result)
         return result
@@ -455,7 +464,7 @@ def _denoise_locked(files, outputs, outdir, model, device, backend, resume, over
             if engine.streaming and i > 0 and previous != i - 1:
                 # resuming mid-stream: the reference of frame i is frame i - 1's input
                 engine.reset()
-                stream["shape"] = None
+                stream.update(shape=None, freqs=None)
                 with naming(files[i - 1]):
                     run(i - 1, read_input(files[i - 1], settings))
             if bar is not None:
