@@ -429,21 +429,18 @@ def _denoise_locked(files, outputs, outdir, model, device, backend, resume, over
 
     def run(i, data):
         shape = frame_shape(data)
-        if engine.streaming and None not in (shape, stream["shape"]) and \
-                shape != stream["shape"]:
-            raise InputError(f"frames of different sizes in one sequence: "
-                             f"{describe_shape(shape)} here, {describe_shape(stream['shape'])} "
-                             f"in {stream['file'].name} before it; a {engine.architecture} "
-                             f"stream takes one size (split the folder)")
         freqs = None if isinstance(data, np.ndarray) else tuple(data.frequencies_hz)
-        if engine.streaming and None not in (freqs, stream["freqs"]) and \
-                freqs != stream["freqs"]:
-            # each frequency continues its own stream: another mode's would continue it
-            raise InputError(f"frames of different modulation frequencies in one sequence: "
-                             f"{sensors.format_mhz(freqs)} MHz here, "
-                             f"{sensors.format_mhz(stream['freqs'])} MHz in "
-                             f"{stream['file'].name} before it; a {engine.architecture} "
-                             f"stream takes one sensor mode (split the folder)")
+        # a GIGA stream takes one size, and one sensor mode: each frequency continues its
+        # own stream, which another mode's frame would continue
+        for key, value, what, one, show in (
+                ("shape", shape, "sizes", "size", describe_shape),
+                ("freqs", freqs, "modulation frequencies", "sensor mode",
+                 lambda f: f"{sensors.format_mhz(f)} MHz")):
+            if engine.streaming and None not in (value, stream[key]) and value != stream[key]:
+                raise InputError(f"frames of different {what} in one sequence: {show(value)} "
+                                 f"here, {show(stream[key])} in {stream['file'].name} before "
+                                 f"it; a {engine.architecture} stream takes one {one} (split "
+                                 f"the folder)")
         if shape != stream["shape"] and not isinstance(data, np.ndarray):
             writers.check_writable(settings["write"], profile, *shape[1:])
         stream.update(shape=shape, freqs=freqs, file=files[i])
