@@ -31,6 +31,7 @@ from giga_tof_cl.io import Frame
 from giga_tof_cl.modelfile import DEFAULT_MODEL, MAX_NETWORK_IQ, load_model, resolve_model
 from giga_tof_cl.network import GIGA_ARCHITECTURES, Network
 from giga_tof_cl.runtime import Runtime, get_runtime
+from giga_tof_cl.sensors import format_mhz
 
 
 def check_network_iq(iq) -> np.ndarray:
@@ -75,6 +76,16 @@ def check_stream_shape(stream_shape, x: np.ndarray) -> None:
         raise InputError(f"frame of shape {(f, 2, h, w)} in the middle of a stream of "
                          f"{stream_shape[0]} x (2, {stream_shape[1]}, {stream_shape[2]}) "
                          f"frames: call reset() to start a new stream")
+
+
+def check_stream_frequencies(stream_freqs, freqs) -> None:
+    """InputError when a frame of modulation frequencies `freqs` does not continue a sensor
+    stream of `stream_freqs` (None: none running): each frequency index is its own stream,
+    so another sensor mode's frame would go on against this one's references."""
+    if stream_freqs not in (None, tuple(freqs)):
+        raise InputError(f"frame of modulation frequencies {format_mhz(freqs)} MHz in the "
+                         f"middle of a stream of {format_mhz(stream_freqs)} MHz frames: call "
+                         f"reset() to start a new stream")
 
 
 # No ToF sensor's I/Q counts come near this (ADCs have 11-16 bits; a few phase steps are
@@ -263,6 +274,7 @@ class Engine:
         self._net: Network | None = None
         self._sensor: SensorChain | None = None
         self._stream_shape = None        # (F, H, W) of the running stream
+        self._stream_freqs = None        # its modulation frequencies, once denoise() ran
         self._depth_frames = 0           # frames the sensor chain's temporal state has seen
 
     @property
@@ -329,7 +341,7 @@ class Engine:
         """Start new streams: the next frame is its own reference; any size is accepted."""
         if self._net is not None:
             self._net.reset()
-        self._stream_shape = None
+        self._stream_shape = self._stream_freqs = None
         self._depth_frames = 0
 
     # -- sensor space ------------------------------------------------------------------
@@ -346,6 +358,7 @@ class Engine:
         f, _, h, w = iq.shape
         if self.streaming:
             check_stream_shape(self._stream_shape, iq)
+            check_stream_frequencies(self._stream_freqs, freqs)
         net = self._network(h, w)
         # the settings are part of the key: changing engine.depth_settings rebuilds
         if self._sensor is None or self._sensor.key != (freqs, h, w, self.depth_settings):
@@ -373,7 +386,7 @@ class Engine:
         del upload
         self._depth_frames += 1
         if self.streaming:
-            self._stream_shape = (f, h, w)
+            self._stream_shape, self._stream_freqs = (f, h, w), tuple(freqs)
         return frame_result(den, d, conf, valid, amplitude, bad)
 
     # -- lifetime ----------------------------------------------------------------------

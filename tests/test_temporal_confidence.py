@@ -90,3 +90,17 @@ def test_without_temporal_the_confidence_is_per_frame(temporal_model, tmp_path):
     want = depth.confidence(depth.confidence_features(d, margin, residual, amplitude), cal)
     np.testing.assert_allclose(streamed["confidence"], np.where(amplitude > 0, want, 0), atol=1e-5)
     assert restarted_first["confidence"].shape == streamed["confidence"].shape
+
+
+@pytest.mark.parametrize("backend", ["opencl", "torch"])
+def test_another_sensor_mode_mid_stream_needs_a_reset(temporal_model, backend):
+    from giga_tof_cl.errors import InputError
+
+    frame = moving_scene(1)[0]
+    other = Frame(frame.iq, tuple(2 * f for f in DVTOF))
+    with (Engine if backend == "opencl" else TorchEngine)(temporal_model) as engine:
+        engine.denoise(frame)
+        with pytest.raises(InputError, match="modulation frequencies .* call reset"):
+            engine.denoise(other)
+        engine.reset()
+        engine.denoise(other)

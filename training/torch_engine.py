@@ -17,6 +17,7 @@ from giga_tof_train.models import pad_input, region_motion, upsample_regions
 from giga_tof_cl import depth
 from giga_tof_cl.engine import (
     check_network_iq,
+    check_stream_frequencies,
     check_stream_shape,
     denoise_frame,
     model_calibration,
@@ -46,7 +47,7 @@ class TorchEngine:
         self.calibration = model_calibration(metadata)
         self._prev: dict[int, np.ndarray] = {}
         self._prev_out: dict[int, np.ndarray] = {}     # giga-tof-st: per frequency
-        self._stream_shape = None
+        self._stream_shape = self._stream_freqs = None
         # giga-tof-st with a temporal calibration: denoise's confidence state, whose motion
         # is the last frequency's region motion, as the engine's
         self._temporal = (depth.TemporalState() if self.architecture in TEMPORAL_ARCHITECTURES
@@ -92,18 +93,22 @@ class TorchEngine:
         return out[0] if single else out
 
     def denoise(self, frame) -> dict:
+        if self.streaming:
+            check_stream_frequencies(self._stream_freqs, frame.frequencies_hz)
         temporal = self._temporal
         if temporal is not None and not self._depth_primed:
             temporal.reset()
         out = denoise_frame(self._denoise_iq, frame, self.input_space, self.depth_settings,
                             self.calibration, temporal)
         self._depth_primed = True
+        if self.streaming:
+            self._stream_freqs = tuple(frame.frequencies_hz)
         return out
 
     def reset(self) -> None:
         self._prev.clear()
         self._prev_out.clear()
-        self._stream_shape = None
+        self._stream_shape = self._stream_freqs = None
         self._depth_primed = False
 
     def close(self) -> None:
