@@ -272,7 +272,9 @@ class TepeCoveragePool:
 
     Keeps every frame's delivered depth and confidence (float32 copies) and its ground
     truth and flow as given (not copied: an evaluation hands every method the same
-    arrays), since the threshold is known only once every frame is in."""
+    arrays), since the threshold is known only once every frame is in: unlike the other
+    pools its memory grows with the frames, 8 bytes a pixel per method (a 320x240 test
+    set of 80 frames: 49 MB) and 12 for the shared ground truth and flow."""
 
     def __init__(self, coverages=TEPE_COVERAGES):
         self.coverages = tuple(coverages)
