@@ -45,6 +45,9 @@
 #ifndef QE_OUT
 #define QE_OUT 0
 #endif
+#ifndef W_PLUS_I
+#define W_PLUS_I 0
+#endif
 #define CAT_(a, b) a##b
 #define CAT(a, b) CAT_(a, b)
 typedef CAT(float, VW) floatv;
@@ -197,6 +200,53 @@ inline floatv assign_x(floatv plain, floatv last, intv vx, int w)
     const floatv v = vx == w - 1 ? last : plain;
     return ((vx < 0) | (vx >= w)) ? (floatv)0.0f : v;
 }
+inline float assign_x1(float plain, float last, int vx, int w)
+{
+    return vx < 0 || vx >= w ? 0.0f : (vx == w - 1 ? last : plain);
+}
+/* Stores of a table entry at p: VW pixels at x0 (xs their columns, n valid), or one at x */
+#define STORE_V(p, plain, last, off) store_row(p, assign_x(plain, last, xs + (off), w), n)
+#define STORE_1(p, plain, last, off) (*(p) = assign_x1(plain, last, x + (off), w))
+
+/* The Pe table at pixel row y, from a(m, j) = A(j) (of type T), into p = the table at
+ * (y, x) (advancing one plane per entry): Pe[o](m) = a(m, jlast(m, m + o)), the row
+ * assignment here, the column one in STORE (graph_tables; attention with PE_OUT). */
+#define PE_TABLE(T, A, STORE)                                                            \
+    for (int oy = 0; oy < WIN_SIDE; oy++) {                                              \
+        const int vy = y + oy - WIN_R;                                                   \
+        const bool in_y = vy >= 0 && vy < h;                                             \
+        const int iy = last_index(y, vy, h, WIN_R);                                      \
+        const T last = in_y ? A(WIN_SIDE * iy + WIN_SIDE - 1) : 0.0f;                    \
+        for (int ox = 0; ox < WIN_SIDE; ox++, p += (h + 2 * PE_BORDER) * pw) {            \
+            const T plain = in_y ? A(WIN_SIDE * iy + ox) : 0.0f;                         \
+            STORE(p, plain, last, ox - WIN_R);                                           \
+        }                                                                                \
+    }
+
+/* The Qe table likewise from W_c(m, d) = WC(9 c + d) into qp: Qe_c[t](u) =
+ * W_c(u, dlast(u, u + t)), + 1 on the source tap d = 4 with W_PLUS_I (the last column's
+ * source tap 3 iy + 2 is never the centre) (graph_tables; reference_graph_softmax with
+ * QE_OUT). */
+#define QE_TABLE(T, WC, STORE)                                                           \
+    for (int c = 0; c < 2; c++) {                                                        \
+        for (int ty = 0; ty < TAP_SIDE; ty++) {                                          \
+            const int vy = y + ty - TAP_R;                                               \
+            const bool in_y = vy >= 0 && vy < h;                                         \
+            const int iy = last_index(y, vy, h, TAP_R);                                  \
+            const T last = in_y ? WC(TAPS * c + TAP_SIDE * iy + TAP_SIDE - 1) : 0.0f;     \
+            for (int tx = 0; tx < TAP_SIDE; tx++, qp += (h + 2 * QE_BORDER) * qw) {       \
+                const int d = TAP_SIDE * iy + tx;                                        \
+                T plain = 0.0f;                                                          \
+                if (in_y) {                                                              \
+                    plain = WC(TAPS * c + d);                                            \
+                    if (W_PLUS_I && d == TAP_CENTRE)                                     \
+                        plain += 1.0f;                                                   \
+                }                                                                        \
+                STORE(qp, plain, last, tx - TAP_R);                                      \
+            }                                                                            \
+        }                                                                                \
+    }
+
 
 /* ---------------------------------------------------------------------------------
  * Windowed attention (docs/MODEL.md §4.2). l(m, j) = <q(m), k(m + off_j)> / 8 with k = 0
@@ -271,16 +321,9 @@ _Pragma("unroll")
     const intv xs = x0 + LANES;
     const int pw = PADDED_W(w, PE_BORDER);
     __global float *p = attn + (y + PE_BORDER) * pw + x0 + PE_BORDER;
-    for (int oy = 0; oy < WIN_SIDE; oy++) {
-        const int vy = y + oy - WIN_R;
-        const bool in_y = vy >= 0 && vy < h;
-        const int iy = last_index(y, vy, h, WIN_R);
-        const floatv last = in_y ? logit[WIN_SIDE * iy + WIN_SIDE - 1] : 0.0f;
-        for (int ox = 0; ox < WIN_SIDE; ox++, p += (h + 2 * PE_BORDER) * pw) {
-            const floatv plain = in_y ? logit[WIN_SIDE * iy + ox] : 0.0f;
-            store_row(p, assign_x(plain, last, xs + ox - WIN_R, w), n);
-        }
-    }
+#define A_REG(j) logit[j]
+    PE_TABLE(floatv, A_REG, STORE_V)
+#undef A_REG
 #endif
 }
 
@@ -342,26 +385,9 @@ _Pragma("unroll")
      * (wc is the table [18][h+6][PADDED_W(w, 3)]; W_PLUS_I as there) */
     const int qw = PADDED_W(w, QE_BORDER);
     __global float *qp = wc + (y + QE_BORDER) * qw + x + QE_BORDER;
-    for (int c = 0; c < 2; c++) {
-        for (int ty = 0; ty < TAP_SIDE; ty++) {
-            const int vy = y + ty - TAP_R;
-            const bool in_y = vy >= 0 && vy < h;
-            const int iy = last_index(y, vy, h, TAP_R);
-            const float last = in_y ? e[TAPS * c + TAP_SIDE * iy + TAP_SIDE - 1] : 0.0f;
-            for (int tx = 0; tx < TAP_SIDE; tx++, qp += (h + 2 * QE_BORDER) * qw) {
-                const int d = TAP_SIDE * iy + tx, vx = x + tx - TAP_R;
-                float plain = 0.0f;
-                if (in_y) {
-                    plain = e[TAPS * c + d];
-#if W_PLUS_I
-                    if (d == TAP_CENTRE)
-                        plain += 1.0f;
-#endif
-                }
-                *qp = vx < 0 || vx >= w ? 0.0f : (vx == w - 1 ? last : plain);
-            }
-        }
-    }
+#define WC_REG(i) e[i]
+    QE_TABLE(float, WC_REG, STORE_1)
+#undef WC_REG
 #endif
 }
 
@@ -393,42 +419,13 @@ __kernel void graph_tables(__global const float *restrict attn,  /* PL [49][h][w
     const intv xs = x0 + LANES;
     const int pw = PADDED_W(w, PE_BORDER), qw = PADDED_W(w, QE_BORDER);
     __global float *p = pe + (y + PE_BORDER) * pw + x0 + PE_BORDER;
-    for (int oy = 0; oy < WIN_SIDE; oy++) {
-        const int vy = y + oy - WIN_R;
-        const bool in_y = vy >= 0 && vy < h;
-        const int iy = last_index(y, vy, h, WIN_R);
-        const floatv last = in_y ? load_row(attn + PL(WIN_SIDE * iy + WIN_SIDE - 1, y, x0, h, w), n)
-                                 : 0.0f;
-        for (int ox = 0; ox < WIN_SIDE; ox++, p += (h + 2 * PE_BORDER) * pw) {
-            const floatv plain = in_y ? load_row(attn + PL(WIN_SIDE * iy + ox, y, x0, h, w), n)
-                                      : 0.0f;
-            store_row(p, assign_x(plain, last, xs + ox - WIN_R, w), n);
-        }
-    }
+#define A_LOAD(j) load_row(attn + PL(j, y, x0, h, w), n)
+    PE_TABLE(floatv, A_LOAD, STORE_V)
+#undef A_LOAD
     __global float *qp = qe + (y + QE_BORDER) * qw + x0 + QE_BORDER;
-    for (int c = 0; c < 2; c++) {
-        for (int ty = 0; ty < TAP_SIDE; ty++) {
-            const int vy = y + ty - TAP_R;
-            const bool in_y = vy >= 0 && vy < h;
-            const int iy = last_index(y, vy, h, TAP_R);
-            /* the last column's source tap 3 iy + 2 is never the centre: no W_PLUS_I */
-            const floatv last = in_y ? load_row(wc + PL(TAPS * c + TAP_SIDE * iy + TAP_SIDE - 1,
-                                                        y, x0, h, w), n)
-                                     : 0.0f;
-            for (int tx = 0; tx < TAP_SIDE; tx++, qp += (h + 2 * QE_BORDER) * qw) {
-                const int d = TAP_SIDE * iy + tx;
-                floatv plain = 0.0f;
-                if (in_y) {
-                    plain = load_row(wc + PL(TAPS * c + d, y, x0, h, w), n);
-#if W_PLUS_I
-                    if (d == TAP_CENTRE)
-                        plain += 1.0f;
-#endif
-                }
-                store_row(qp, assign_x(plain, last, xs + tx - TAP_R, w), n);
-            }
-        }
-    }
+#define WC_LOAD(i) load_row(wc + PL(i, y, x0, h, w), n)
+    QE_TABLE(floatv, WC_LOAD, STORE_V)
+#undef WC_LOAD
 }
 
 __kernel void mapped_graph(__global const float *restrict pe,  /* graph_tables' */
