@@ -8,19 +8,19 @@ trip inside a frame, no per-frame allocation).
 GIGA forms keep per-stream reference state (docs/MODEL.md §6): what the reference frame
 contributes — k = Lk e3(t-1) and W_c = softmax(R(e3(t-1))) — depends on frame t-1 alone,
 and the step that ran frame t-1 computed exactly these from its own e3. So each frame
-computes k and W_c of its *own* e3, the attention and mapped graph read the stream's
-previous ones, and the frame ends by copying its own into the stream's slot. e3(t-1)
+computes k and W_c of its *own* e3 into the network's spare reference set, the attention
+and mapped graph read the stream's set, and then the two sets swap (no copy). e3(t-1)
 itself is not kept: k and W_c are all that is read from it. The first frame of a stream
 reads its own k and W_c (its own reference). The cached result is bitwise the
 recomputed one: the same kernels run on the same inputs (`run_pair` recomputes, tests
 compare).
 
 giga-tof-st (docs/MODEL.md §8) also keeps, per stream, the previous frame's delivered output,
-padded to the network size, and its input's H/2 mean (motion_pool): each frame ends by
-saving both into the slots, and a later frame matches its own input's mean against the
-saved one (region_motion) and warps the saved output by that motion (temporal_inputs) into
-its GLR. The first frame of a stream
-has no temporal term: it runs giga-tof's GLR.
+padded to the network size (saved at the end of each frame), and its input's H/2 mean
+(motion_pool, written into the frame's reference set), and a later frame matches its own
+input's mean against the saved one (region_motion) and warps the saved output by that
+motion (temporal_inputs) into its GLR. The first frame of a stream has no temporal term:
+it runs giga-tof's GLR.
 """
 from __future__ import annotations
 
