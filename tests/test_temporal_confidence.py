@@ -12,7 +12,7 @@ from giga_tof_cl.modelfile import load_model, resolve_model, save_model
 DVTOF = tof.PRESETS["dvtof"].frequencies_hz
 
 
-def moving_scene(n=3, h=32, w=48, step=3, seed=0):
+def moving_scene(n=3, h=32, w=48, step=3, seed=0, noise=15.0):
     """Frames of a noisy slanted plane with a near box, everything moving `step` px right a
     frame: a depth edge that moves, as validity should."""
     rng = np.random.default_rng(seed)
@@ -22,7 +22,7 @@ def moving_scene(n=3, h=32, w=48, step=3, seed=0):
         d = 2.0 + 0.01 * (x - step * t) + 0.005 * y
         d = np.where((abs(x - 16 - step * t) < 8) & (abs(y - 16) < 8), 1.2, d)
         iq = tof.depth_amplitude_to_frame_iq(d, 400.0, DVTOF)
-        frames.append(Frame((iq + rng.normal(0, 15.0, iq.shape)).astype(np.float32), DVTOF))
+        frames.append(Frame((iq + rng.normal(0, noise, iq.shape)).astype(np.float32), DVTOF))
     return frames
 
 
@@ -104,3 +104,21 @@ def test_another_sensor_mode_mid_stream_needs_a_reset(temporal_model, backend):
             engine.denoise(other)
         engine.reset()
         engine.denoise(other)
+
+
+def test_a_depth_settings_change_restarts_the_confidence_on_both_backends(temporal_model):
+    from dataclasses import replace
+
+    frames = moving_scene(3, noise=250.0)    # noisy enough for doubtful pixels
+    with Engine(temporal_model) as engine, TorchEngine(temporal_model) as twin:
+        for t, frame in enumerate(frames):
+            if t == 2:      # a new decode range rebuilds the engine's depth stage
+                for e in (engine, twin):
+                    e.depth_settings = replace(e.depth_settings, max_range=9.0)
+            a, b = engine.denoise(frame), twin.denoise(frame)
+            # in logits, where float32 resolves them (near 1 a confidence hides what the
+            # state holds)
+            mid = (b["confidence"] > 1e-3) & (b["confidence"] < 0.999)
+            assert mid.sum() > 20
+            np.testing.assert_allclose(logit(a["confidence"])[mid], logit(b["confidence"])[mid],
+                                       atol=1e-3, err_msg=str(t))

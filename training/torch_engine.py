@@ -53,6 +53,7 @@ class TorchEngine:
         self._temporal = (depth.TemporalState() if self.architecture in TEMPORAL_ARCHITECTURES
                           and self.calibration.temporal is not None else None)
         self._depth_primed = False
+        self._depth_key = None
 
     @property
     def streaming(self) -> bool:
@@ -96,11 +97,14 @@ class TorchEngine:
         if self.streaming:
             check_stream_frequencies(self._stream_freqs, frame.frequencies_hz)
         temporal = self._temporal
-        if temporal is not None and not self._depth_primed:
+        # the engine's depth stage is built per (frequencies, size, settings) and starts its
+        # temporal confidence over when rebuilt: so does this one
+        key = (tuple(frame.frequencies_hz), frame.iq.shape, self.depth_settings)
+        if temporal is not None and (not self._depth_primed or key != self._depth_key):
             temporal.reset()
         out = denoise_frame(self._denoise_iq, frame, self.input_space, self.depth_settings,
                             self.calibration, temporal)
-        self._depth_primed = True
+        self._depth_primed, self._depth_key = True, key
         if self.streaming:
             self._stream_freqs = tuple(frame.frequencies_hz)
         return out
