@@ -46,6 +46,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from giga_tof_cl.depth import warp
+
 MAX_DEPTH = 10.0
 MIN_GT_DEPTH = 0.01
 FRAME_METRICS = ("MAE", "RMSE", "AbsRel", "delta1")
@@ -100,20 +102,10 @@ def frame_metrics(pred, gt) -> dict:
 
 
 def warp_bilinear(image, flow):
-    """image sampled bilinearly at (u + flow[0], v + flow[1]); the four neighbour indices are
-    clamped to the image (so samples beyond the border take the border's values)."""
-    image = np.asarray(image, np.float64)
-    h, w = image.shape
-    v, u = np.mgrid[0:h, 0:w]
-    x = u + np.asarray(flow[0], np.float64)
-    y = v + np.asarray(flow[1], np.float64)
-    x0, y0 = np.floor(x), np.floor(y)
-    wx, wy = x - x0, y - y0
-    x0, y0 = x0.astype(np.int64), y0.astype(np.int64)
-    xa, xb = np.clip(x0, 0, w - 1), np.clip(x0 + 1, 0, w - 1)
-    ya, yb = np.clip(y0, 0, h - 1), np.clip(y0 + 1, 0, h - 1)
-    return ((1 - wx) * (1 - wy) * image[ya, xa] + wx * (1 - wy) * image[ya, xb]
-            + (1 - wx) * wy * image[yb, xa] + wx * wy * image[yb, xb])
+    """image sampled bilinearly at (u + flow[0], v + flow[1]), the sample point clamped to
+    the image (samples beyond the border take the border's values, as the release's clamped
+    neighbour indices give them): the engine's own numpy warp, `giga_tof_cl.depth.warp`."""
+    return warp(image, flow)
 
 
 def tepe_scored(gt):
