@@ -947,7 +947,7 @@ def _temporal_inputs(rng, s):
             rng.uniform(-16.0, 16.0, (2, *regions)))
 
 
-def _temporal_parts(d, m, r, a, prev, motion, confidence, valid, state):
+def _temporal_parts(confidence, valid, state):
     """confidence, smoothed state, valid away from the threshold."""
     sure = np.abs(np.asarray(confidence, np.float64) - TEMPORAL_CALIBRATION.min_confidence) > 1e-5
     return confidence, state, np.where(sure, valid, False)
@@ -956,7 +956,7 @@ def _temporal_parts(d, m, r, a, prev, motion, confidence, valid, state):
 def _engine_temporal(rt, d, m, r, a, prev, motion):
     _, conf, valid, state = tof_ops.temporal_confidence(
         rt, d, m, r, a, TEMPORAL_CALIBRATION, TEMPORAL_CALIBRATION.min_confidence, prev, motion)
-    return _temporal_parts(d, m, r, a, prev, motion, conf, valid, state)
+    return _temporal_parts(conf, valid, state)
 
 
 def _numpy_temporal(d, m, r, a, prev, motion):
@@ -965,7 +965,7 @@ def _numpy_temporal(d, m, r, a, prev, motion):
     state = depth_stage.TemporalState(prev, depth_stage.region_flow(motion, *a.shape, 64.0))
     conf = depth_stage.temporal_confidence(z, a > 0, state, TEMPORAL_CALIBRATION)
     valid = (a > 0) & (conf >= TEMPORAL_CALIBRATION.min_confidence)
-    return _temporal_parts(d, m, r, a, prev, motion, conf, valid, state.previous)
+    return _temporal_parts(conf, valid, state.previous)
 
 
 # ToF kernels of Engine.denoise (kernels/tof.cl) against giga_tof_cl.tof and
