@@ -942,7 +942,7 @@ TEMPORAL_CALIBRATION = depth_stage.Calibration(
 def _temporal_inputs(rng, s):
     """The vote's outputs, a previous state (logits) and a region motion of +-16 px."""
     d, m, r, a = _vote_inputs(rng, s)
-    regions = (-(-s.h // 64), -(-s.w // 64))
+    regions = (-(-s.h // giga_ops.REGION_CELL), -(-s.w // giga_ops.REGION_CELL))
     return (d, m, r, a, rng.uniform(-4.0, 16.0, (s.h, s.w)),
             rng.uniform(-16.0, 16.0, (2, *regions)))
 
@@ -955,14 +955,16 @@ def _temporal_parts(confidence, valid, state):
 
 def _engine_temporal(rt, d, m, r, a, prev, motion):
     _, conf, valid, state = tof_ops.temporal_confidence(
-        rt, d, m, r, a, TEMPORAL_CALIBRATION, TEMPORAL_CALIBRATION.min_confidence, prev, motion)
+        rt, d, m, r, a, TEMPORAL_CALIBRATION, TEMPORAL_CALIBRATION.min_confidence, prev, motion,
+        giga_ops.REGION_CELL)
     return _temporal_parts(conf, valid, state)
 
 
 def _numpy_temporal(d, m, r, a, prev, motion):
     z = depth_stage.confidence_logit(depth_stage.confidence_features(d, m, r, a),
                                      TEMPORAL_CALIBRATION)
-    state = depth_stage.TemporalState(prev, depth_stage.region_flow(motion, *a.shape, 64.0))
+    state = depth_stage.TemporalState(prev, depth_stage.region_flow(motion, *a.shape,
+                                                                   giga_ops.REGION_CELL))
     conf = depth_stage.temporal_confidence(z, a > 0, state, TEMPORAL_CALIBRATION)
     valid = (a > 0) & (conf >= TEMPORAL_CALIBRATION.min_confidence)
     return _temporal_parts(conf, valid, state.previous)
