@@ -17,6 +17,9 @@ $(STAMP): pyproject.toml
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q -e '.[train,dev]'
+	@# no device that compiles kernels (the pip PoCL on a CPU its LLVM does not know): add
+	@# Intel's CPU runtime
+	@$(VENV)/bin/giga-tof devices > /dev/null 2>&1 || $(PY) -m pip install -q -e '.[train,dev,intel-cpu]'
 	@rm -rf giga_tof_cl.egg-info
 	@touch $(STAMP)
 

@@ -7,6 +7,7 @@ import atexit
 import contextlib
 import functools
 import hashlib
+import importlib.metadata
 import logging
 import os
 import resource
@@ -40,6 +41,7 @@ def _cl():
     except ImportError as e:  # pragma: no cover - a broken install
         raise DeviceError(f"pyopencl is not importable ({e}); reinstall giga-tof-cl") from e
     _demote_pyopencl_log()
+    _register_pip_cpu_runtime(cl)
     return cl
 
 
@@ -148,6 +150,77 @@ def _no_device_message(what: str) -> str:
         return (f"no OpenCL device: PoCL cannot create its kernel cache in {chosen} "
                 f"(POCL_CACHE_DIR): set POCL_CACHE_DIR to a writable folder")
     return INSTALL_HINT.replace("no OpenCL platform", what)
+
+
+# -- Intel's CPU runtime from pip, beside the system's drivers ------------------------------------
+# The pip PoCL (3.0, LLVM 14) compiles for the CPUs LLVM 14 knows; on a newer one (AMD Zen 5,
+# CPU family 26, among them) LLVM names it "generic" and every build fails with "unknown
+# target CPU 'generic'". Intel's CPU runtime (pip: intel-opencl-rt, the `intel-cpu` extra)
+# runs on any x86-64 CPU with AVX2. pip puts its library in the environment's lib/ folder,
+# where no ICD loader looks: it is added to the loader's list here, after every driver the
+# system registers, before the loader first reads that list (at the first platform query).
+PIP_CPU_RUNTIME_PACKAGE = "intel-opencl-rt"
+SYSTEM_VENDORS = Path("/etc/OpenCL/vendors")
+_registered_cpu_runtime: str | None = None
+_registration_checked = False
+
+
+def pip_cpu_runtime() -> Path | None:
+    """The library of Intel's CPU runtime where pip installed it (any environment on the
+    path: its package's file list says where), else None."""
+    try:
+        dist = importlib.metadata.distribution(PIP_CPU_RUNTIME_PACKAGE)
+    except importlib.metadata.PackageNotFoundError:
+        return None
+    for f in dist.files or ():
+        if f.name == "libintelocl.so":
+            path = Path(dist.locate_file(f)).resolve()
+            if path.is_file():
+                return path
+    return None
+
+
+def _icd_libraries(folder: Path) -> list[str]:
+    """The libraries the .icd files of a vendors folder name (their first line)."""
+    libs = []
+    for icd in sorted(folder.glob("*.icd")) if folder.is_dir() else []:
+        with contextlib.suppress(OSError, UnicodeDecodeError):
+            lines = icd.read_text().split("\n")
+            if lines[0].strip():
+                libs.append(lines[0].strip())
+    return libs
+
+
+def _register_pip_cpu_runtime(cl) -> None:
+    """Add pip_cpu_runtime() to the ICD loader's libraries (OCL_ICD_FILENAMES, which replaces
+    the vendors folder: so that folder's libraries are listed first), once, where it is
+    installed and the user chose no list of their own (OCL_ICD_VENDORS, OCL_ICD_FILENAMES).
+    The loader reads the variable once, at its first query, which is made here; then the
+    variable goes again, so that no child process inherits a list that overrides its own."""
+    global _registered_cpu_runtime, _registration_checked
+    if (_registration_checked or os.environ.get("OCL_ICD_VENDORS")
+            or os.environ.get("OCL_ICD_FILENAMES")):
+        return
+    _registration_checked = True
+    library = pip_cpu_runtime()
+    if library is None:
+        return
+    vendors = Path(os.environ.get("OPENCL_VENDOR_PATH") or SYSTEM_VENDORS)
+    system = _icd_libraries(vendors)
+    if any(Path(lib).name.startswith("libintelocl") for lib in system):
+        return      # the system has Intel's CPU runtime itself
+    os.environ["OCL_ICD_FILENAMES"] = ":".join([*system, str(library)])
+    try:
+        with contextlib.suppress(cl.Error):
+            cl.get_platforms()
+    finally:
+        del os.environ["OCL_ICD_FILENAMES"]
+    _registered_cpu_runtime = "Intel(R) OpenCL"
+
+
+def registered_cpu_runtime(platform) -> bool:
+    """Whether `platform` is the pip CPU runtime _register_pip_cpu_runtime added."""
+    return _registered_cpu_runtime is not None and platform.name.strip() == _registered_cpu_runtime
 
 
 def platforms():
@@ -261,6 +334,42 @@ def device_kind(platform, device) -> str:
     return "accelerator" if bits & cl.device_type.ACCELERATOR else "other"
 
 
+# A device can be listed and still compile nothing (the pip PoCL on a CPU its LLVM does not
+# know): the default is the best one that builds this, tried once a process per device.
+PROBE_SOURCE = "__kernel void probe(__global float *a) { a[get_global_id(0)] = 1.0f; }"
+UNKNOWN_CPU_HINT = ("its compiler does not know this CPU: install Intel's CPU runtime "
+                    "(pip install 'giga-tof-cl[intel-cpu]') or a newer PoCL")
+_build_problems: dict = {}
+
+
+def _build_error_line(text: str) -> str:
+    """The first compiler error of a build log, else its last non-empty line."""
+    lines = [line.strip() for line in text.splitlines() if line.strip()]
+    errors = [line for line in lines if "error:" in line]
+    return (errors or lines or ["build failed"])[0]
+
+
+def _unknown_cpu(text: str) -> bool:
+    return "unknown target cpu" in text.lower()
+
+
+def build_problem(device) -> str | None:
+    """None where `device` compiles a trivial kernel, else why not, in one line."""
+    key = (device.platform.name, device.name, device.driver_version)
+    if key not in _build_problems:
+        cl = _cl()
+        try:
+            with _compiler_output("probe"):
+                cl.Program(cl.Context([device]), PROBE_SOURCE).build(
+                    options=list(BUILD_OPTIONS), cache_dir=False)
+            _build_problems[key] = None
+        except cl.Error as e:
+            _build_problems[key] = (f"{device.name.strip()} ({device.platform.name.strip()} "
+                                    f"{device.driver_version.strip()}) compiles no kernel: "
+                                    f"{_build_error_line(str(e))}")
+    return _build_problems[key]
+
+
 def choose_device(spec: str | None = None):
     """((platform index, device index, platform, device), why) for `spec`: "P:D" indices or
     a case-insensitive substring of platform or device name (the first match); None falls
@@ -272,8 +381,19 @@ def choose_device(spec: str | None = None):
     entries = _all_devices()
     if spec is None:
         kinds = [device_kind(p, d) for _, _, p, d in entries]
-        best = min(range(len(entries)), key=lambda i: (KIND_ORDER.index(kinds[i]), i))
-        return entries[best], _DEFAULT_REASONS[kinds[best]]
+        order = sorted(range(len(entries)), key=lambda i: (
+            KIND_ORDER.index(kinds[i]), registered_cpu_runtime(entries[i][2]), i))
+        skipped = []
+        for i in order:
+            problem = build_problem(entries[i][3])
+            if problem is None:
+                why = _DEFAULT_REASONS[kinds[i]]
+                if skipped:
+                    why += f" that compiles kernels (skipped: {'; '.join(skipped)})"
+                return entries[i], why
+            skipped.append(problem)
+        hint = f"; {UNKNOWN_CPU_HINT}" if any(_unknown_cpu(p) for p in skipped) else ""
+        raise DeviceError(f"no OpenCL device here compiles kernels: {'; '.join(skipped)}{hint}")
     spec = spec.strip()
     why = f"named by GIGA_TOF_DEVICE={spec}" if source else f"named by '{spec}'"
     if ":" in spec and all(part.isdigit() for part in spec.split(":", 1)):
@@ -564,6 +684,10 @@ class Runtime:
             with _compiler_output(filename):
                 prog = cl.Program(self.ctx, source).build(options=options, cache_dir=False)
         except cl.Error as e:  # pyopencl's message carries the compiler's build log
+            if _unknown_cpu(str(e)):
+                raise DeviceError(f"kernel build failed for {filename} on "
+                                  f"{self.device.name.strip()} ({_build_error_line(str(e))}): "
+                                  f"{UNKNOWN_CPU_HINT}") from None
             raise DeviceError(f"kernel build failed for {filename} on {self.device.name.strip()} "
                               f"(options {' '.join(options)}):\n{str(e).strip()}") from None
         self.cache_misses += 1

@@ -140,5 +140,6 @@ def test_profile_cli_with_counter_timestamps_prints_no_impossible_figure(tmp_pat
     assert "0.00 ms" not in out and "host-timed" in out
     r = json.loads((tmp_path / "p.json").read_text())
     assert r["timing"] == "host" and r["frames"] == 2 and 0 < r["device_ms"] <= r["frame_ms"]
-    bound = profiler.device_flops_bound(get_runtime(None).device) / 1e9
-    assert all(k["gflops"] is None or k["gflops"] <= bound for k in r["kernels"])
+    bound = profiler.device_flops_bound(get_runtime(None).device)
+    if bound is not None:           # a device that reports no clock (Intel's CPU runtime) has none
+        assert all(k["gflops"] is None or k["gflops"] <= bound / 1e9 for k in r["kernels"])

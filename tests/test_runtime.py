@@ -183,8 +183,9 @@ def test_truncated_cache_entry_is_rebuilt_and_overwritten(probe_kernel, keep):
     rt = Runtime()
     rt.program(PROBE, {"FACTOR": 2.0})
     assert (rt.cache_misses, rt.cache_hits) == (1, 0)
-    assert entry.read_bytes() == whole
-    assert runtime.unpack_cache_entry(entry.stem, whole) is not None
+    rebuilt = entry.read_bytes()    # whole again (bitwise the same on PoCL; Intel's
+    assert runtime.unpack_cache_entry(entry.stem, rebuilt) is not None   # binaries differ)
+    assert len(rebuilt) > int(keep * len(whole))
 
 
 def test_entry_of_another_program_copied_over_is_rebuilt(probe_kernel):
@@ -338,7 +339,9 @@ def test_read_only_home_still_runs_with_one_note(tmp_path):
 def test_unwritable_pocl_cache_dir_is_named_not_install_pocl(tmp_path):
     blocker = tmp_path / "a-file"
     blocker.write_text("")
-    p = _run_cli(["devices"], POCL_CACHE_DIR=str(blocker / "pocl"))
+    only_pocl = tmp_path / "vendors"       # no other CPU runtime to fall back on
+    only_pocl.mkdir()
+    p = _run_cli(["devices"], POCL_CACHE_DIR=str(blocker / "pocl"), OCL_ICD_VENDORS=str(only_pocl))
     assert p.returncode == 1
     lines = p.stderr.strip().splitlines()
     assert len(lines) == 1 and "POCL_CACHE_DIR" in lines[0] and str(blocker) in lines[0]

@@ -2,6 +2,7 @@ import json
 
 import click
 
+from giga_tof_cl.errors import DeviceError
 from giga_tof_cl.runtime import choose_device, list_devices
 
 
@@ -13,12 +14,17 @@ def devices(as_json):
     Example: giga-tof devices --json
     """
     infos = list_devices()
-    (pi, di, _, _), why = choose_device(None)
-    default_index = f"{pi}:{di}"
+    try:
+        (pi, di, _, _), why = choose_device(None)
+        default_index, problem = f"{pi}:{di}", None
+    except DeviceError as e:     # listed, but none compiles kernels: say so after the list
+        default_index, why, problem = None, "", e
     if as_json:
         click.echo(json.dumps([dict(i.as_dict(), default=i.index == default_index,
                                     **({"default_reason": why} if i.index == default_index else {}))
                                for i in infos], indent=2))
+        if problem is not None:
+            raise problem
         return
     for i in infos:
         mark = "*" if i.index == default_index else " "
@@ -32,3 +38,5 @@ def devices(as_json):
                    f"max work-group {i.max_work_group_size}, fp16 {'yes' if i.fp16 else 'no'}, "
                    f"fp64 {'yes' if i.fp64 else 'no'}, {i.opencl_c_version}, "
                    f"driver {i.driver_version}")
+    if problem is not None:
+        raise problem
