@@ -300,18 +300,18 @@ class Engine:
         if self.streaming:
             check_stream_shape(self._stream_shape, x)
         net = self._network(h, w)
-        # The first upload runs while the values are checked (a refused frame has written
-        # only the input buffer, which every frame overwrites); each result is copied
-        # straight into the returned array, and one wait covers every frequency.
-        events = [net.upload(x[0])]
-        check_network_values(x)
+        # The values are checked on the device, by the input's padding, where a refused
+        # call can be undone: its frame ran, but all it wrote for the next is a spare
+        # reference set, so the stream is put back as it was (Network.checks_values; else
+        # the host checks first).
+        if not net.checks_values(f):
+            check_network_values(x)
+        state = net.stream_state(f)
         out = np.empty_like(x)
-        for k in range(f):
-            if k:
-                events.append(net.upload(x[k]))
-            events.append(net.enqueue_frame(stream=k, out=out[k]))
-        events[-1].wait()          # the queue is in order: every frequency is done
-        del events
+        if net.denoise_frames(x, out):
+            net.restore_stream_state(state)
+            check_network_values(x)     # raises, naming what is wrong
+            raise InputError("network-space I/Q has values the engine cannot take")
         if self.streaming:
             self._stream_shape = (f, h, w)
         self._depth_frames = 0         # denoise's temporal confidence did not see this frame

@@ -3,7 +3,11 @@
 A `Network` is built once per (runtime, model, input size): it uploads the weights,
 allocates every buffer and creates every kernel object with its arguments set. A frame
 is then: upload the input, enqueue the chain, download the output once (no host round
-trip inside a frame, no per-frame allocation).
+trip inside a frame, no per-frame allocation). On CPU devices the input and output
+buffers are host memory (ops.HostArray): the upload and the download are the host's own
+copies, with no command (`denoise_frames`). The input's padding also checks its values
+(NaN, Inf, beyond MAX_NETWORK_IQ) into a flag, read after the frame: a refused frame has
+run, and is undone (`stream_state`, `restore_stream_state`).
 
 GIGA forms keep per-stream reference state (docs/MODEL.md §6): what the reference frame
 contributes — k = Lk e3(t-1) and W_c = softmax(R(e3(t-1))) — depends on frame t-1 alone,
@@ -15,12 +19,13 @@ reads its own k and W_c (its own reference). The cached result is bitwise the
 recomputed one: the same kernels run on the same inputs (`run_pair` recomputes, tests
 compare).
 
-giga-tof-st (docs/MODEL.md §8) also keeps, per stream, the previous frame's delivered output,
-padded to the network size (saved at the end of each frame), and its input's H/2 mean
-(motion_pool, written into the frame's reference set), and a later frame matches its own
-input's mean against the saved one (region_motion) and warps the saved output by that
-motion (temporal_inputs) into its GLR. The first frame of a stream has no temporal term:
-it runs giga-tof's GLR.
+giga-tof-st (docs/MODEL.md §8) also hands over, in the same reference sets, the frame's
+delivered output padded to the network size (at sizes without padding the GLR writes it
+there itself, and it is what is downloaded; else the cropped output is padded into it) and
+its input's H/2 mean (motion_pool), and a later frame matches its own input's mean against
+its stream's (region_motion) and warps its stream's output by that motion
+(temporal_inputs) into its GLR. The first frame of a stream has no temporal term: it runs
+giga-tof's GLR.
 """
 from __future__ import annotations
 
@@ -29,7 +34,7 @@ import numpy as np
 from giga_tof_cl import giga_ops, ops
 from giga_tof_cl.errors import InputError, ModelFileError
 from giga_tof_cl.layers import GIGA_ARCHITECTURES, TEMPORAL_ARCHITECTURES, engine_convs, head_parts
-from giga_tof_cl.modelfile import DEFAULT_CONSTANTS, check_tensors
+from giga_tof_cl.modelfile import DEFAULT_CONSTANTS, MAX_NETWORK_IQ, check_tensors
 from giga_tof_cl.padding import padded_size
 
 F32 = 4
@@ -111,12 +116,20 @@ class Network:
 
         # -- activations ---------------------------------------------------------------
         blk, pl = self._blk, self._pl
-        self.input = pl(2, h, w)                      # network-space (2, h, w) upload
-        self.output = pl(2, h, w)                     # cropped result, downloaded
+        unpadded = (H, W) == (h, w)
+        # network-space (2, h, w) upload and cropped result: host memory itself on CPU
+        # devices (ops.HostArray), and the value check's flag that the padding sets.
+        # giga-tof-st without padding has no output buffer: each frame's GLR writes its
+        # result straight into the output slot of its reference set (_tails).
+        self.input_host = self._host((2, h, w))
+        self.output_host = None if self.temporal and unpadded else self._host((2, h, w))
+        self.input = self.input_host.buffer
+        self.output = None if self.output_host is None else self.output_host.buffer
+        self._result = self.output_host      # where the last enqueued frame's result lands
+        self.bad = self._host((1,), np.int32)
         # At sizes that need no padding (multiples of 8) there is no pad or crop kernel:
         # the padded input (the GLR's anchor x0) is the input buffer, and the GLR writes
         # the output buffer.
-        unpadded = (H, W) == (h, w)
         x0 = self.input if unpadded else pl(2, H, W)
         (h1, w1), (h2, w2), (h3, w3) = sizes[1], sizes[2], sizes[3]
         # The padded input xb: its 2 channels in one 2-lane block (ops.INPUT_LANES) for
@@ -146,7 +159,8 @@ class Network:
         # pooling fused into e0.1 / e1.1 / e2.1 (layers.Conv.pool); e0 itself is read by
         # nothing else, so e0.1 writes only its pool p0
         encoder = [
-            ops.pad_edge_pl_to_blk(rt, self.input, xb, 2, h, w, H, W, lanes=lanes),
+            ops.pad_edge_pl_to_blk(rt, self.input, xb, 2, h, w, H, W, lanes=lanes,
+                                   check=(self.bad.buffer, MAX_NETWORK_IQ)),
             *([] if unpadded else [ops.pad_edge_pl(rt, self.input, x0, 2, h, w, H, W)]),
             conv("e0.0", xb, None, e0a, a_lanes=lanes), conv("e0.1", e0a, None, e0, pooled=p0),
             conv("e1.0", p0, None, e1a), conv("e1.1", e1a, None, e1, pooled=p1),
@@ -213,8 +227,8 @@ class Network:
             else:
                 ping = [pl(2, H, W), pl(2, H, W)]
 
-            def iterations(temporal=None):
-                """The GLR's launches (the temporal term of §8 with `temporal`)."""
+            def iterations(temporal=None, glr_out=glr_out):
+                """The GLR's launches (the temporal term of §8 with `temporal`) into glr_out."""
                 if scratch is not None:
                     return [ops.glr_fused(rt, x0, mu, stencil, bias, glr_out, scratch, H, W,
                                           c["mu_anchor"], n, bias_group=1,
@@ -237,9 +251,12 @@ class Network:
                 self.temporal_term = temporal
                 # tg: the last two heads
                 self.temporal_rows = (g_rows, g_up, heads - 2, bias)
-                self.glr_temporal = [*glr, *iterations(temporal), *crop]
-            glr += iterations()
-        glr += crop
+                # the fusion, then (_tails) the GLR into a reference set's output slot
+                self._glr_head, self._iterations = glr, iterations
+                if glr_out is not None:
+                    self.glr_temporal = [*glr, *iterations(temporal), *crop]
+            glr = glr + (iterations() if glr_out is not None else [])
+        glr = glr + crop
         self.glr = glr
         self._single = encoder + decoder + glr
 
@@ -258,6 +275,11 @@ class Network:
         buf = ops.alloc_pl(self.rt, channels, h, w)
         self._owned.append(buf)
         return buf
+
+    def _host(self, shape, dtype=np.float32) -> ops.HostArray:
+        host = ops.HostArray(self.rt, shape, dtype)
+        self._owned.append(host.buffer)
+        return host
 
     def _table(self, matrix):
         table = ops.ResampleTable(self.rt, matrix)
@@ -351,50 +373,68 @@ class Network:
             ref["pooled"] = self._scratch(giga_ops.motion_pooled_nbytes(self.H, self.W))
             ref["encoder"] = self.encoder + [giga_ops.motion_pool(rt, self.x0, ref["pooled"],
                                                                   self.H, self.W)]
+            # the frame's delivered (cropped) output, padded like the input (docs/MODEL.md
+            # §8): the next frame's temporal term warps it
+            ref["v"] = self._host((2, self.H, self.W))
         ref["own"] = ref["encoder"] + ref["reference"]      # run_pair's reference frame
         return ref
 
+    def _tails(self, ref) -> dict:
+        """giga-tof-st: the GLR launches that end a frame whose set is `ref`, by temporal
+        term (False: a stream's first frame): without padding the GLR writes the output
+        slot ref["v"] itself (no output buffer, no copy); else the crop's output is padded
+        into it (pad_edge_pl), as the frame delivered it."""
+        if "tails" not in ref:
+            term, v = self.temporal_term, ref["v"].buffer
+            if self.output is None:
+                head, iterations = self._glr_head, self._iterations
+                ref["tails"] = {False: [*head, *iterations(None, v)],
+                                True: [*head, *iterations(term, v)]}
+            else:
+                save = ops.pad_edge_pl(self.rt, self.output, v, 2, self.h, self.w, self.H,
+                                       self.W)
+                ref["tails"] = {False: [*self.glr, save], True: [*self.glr_temporal, save]}
+        return ref["tails"]
+
     def _stream(self, key):
         """Per-stream state: its reference set (the previous frame's k, W_c; giga-tof-st: its
-        input's H/2 mean), giga-tof-st's previous output and the launch that saves this
-        frame's output there at the end of a frame."""
+        input's H/2 mean and its delivered output) and its chains."""
         s = self._streams.get(key)
         if s is None:
             s = self._streams[key] = {"primed": False, "slot": self._reference_set(),
-                                      "v": None, "chains": {}, "save": []}
-            if self.temporal:
-                # the delivered (cropped) output, padded like the input (docs/MODEL.md §8)
-                s["v"] = self._pl(2, self.H, self.W)
-                s["save"] = [ops.pad_edge_pl(self.rt, self.output, s["v"], 2, self.h,
-                                             self.w, self.H, self.W)]
+                                      "chains": {}}
         return s
 
     def _stream_chain(self, s, own_reference: bool, temporal: bool) -> list:
-        """A frame's launches: its own k and W_c (and H/2 mean) into the spare set, the
-        graph against its own (own_reference) or the stream's set, with or without the
-        temporal term (which reads the output slot), giga-tof-st's output saved; then the
-        spare set becomes the stream's and the stream's the spare. Built once per
-        combination (and pair of sets)."""
+        """A frame's launches: its own k and W_c (and H/2 mean, and output) into the spare
+        set, the graph against its own (own_reference) or the stream's set, with or without
+        the temporal term (which reads the stream's set's output); then the spare set
+        becomes the stream's and the stream's the spare. Built once per combination (and
+        pair of sets)."""
         write, slot = self.spare, s["slot"]
         read = write if own_reference else slot
         key = (own_reference, temporal, id(write), id(read))
+        tails = self._tails(write) if self.temporal else None
+        if self.temporal and self.output is None:
+            self._result = write["v"]
         if key not in s["chains"]:
-            glr = self.glr
+            glr = self.glr if tails is None else tails[False]
             if temporal:
                 term = self.temporal_term
                 g_rows, g_up, tg_first, bias = self.temporal_rows
                 warp = [*giga_ops.region_motion(self.rt, write["pooled"], read["pooled"],
                                                 self.region_costs, self.region_motion,
                                                 self.H, self.W),
-                        ops.temporal_inputs(self.rt, s["v"], self.conf_rows, self.region_motion,
+                        ops.temporal_inputs(self.rt, read["v"].buffer, self.conf_rows,
+                                            self.region_motion,
                                             g_rows, bias, term.target, term.tau, self.H, self.W,
                                             tg_first, self.regions, giga_ops.REGION_CELL,
                                             rows=self.up8_rows, g_rows=g_up, bias_first=BIAS_FIRST)]
                 # the graph fusion first, then the motion, the target and tau, then the
                 # temporal GLR
-                glr = [self.glr_temporal[0], *warp, *self.glr_temporal[1:]]
+                glr = [tails[True][0], *warp, *tails[True][1:]]
             s["chains"][key] = (write["own"] + self._fusion(read["k"], read["wc"])
-                                + self.decoder + glr + s["save"])
+                                + self.decoder + glr)
         s["slot"], self.spare = write, slot
         return s["chains"][key]
 
@@ -415,14 +455,62 @@ class Network:
         return upload
 
     def _download(self) -> np.ndarray:
-        return self.rt.download(self.output, (2, self.h, self.w))
+        return self.rt.download(self._result.buffer, (2, self.h, self.w))
 
-    def enqueue_frame(self, stream=0, out=None):
-        """Enqueue the next frame of `stream` on the uploaded input and the copy of its result
-        into `out` ((2, h, w) float32, C-contiguous), nothing waited for; -> the copy's
-        event (wait for it, or for a later one: the queue is in order)."""
-        self._bound.enqueue(self._chain(stream))
-        return self.rt.cl.enqueue_copy(self.rt.queue, out, self.output, is_blocking=False)
+    # the streams' state, for a call refused after its frames ran (denoise_frames)
+    def checks_values(self, frames: int) -> bool:
+        """Whether a denoise_frames call of `frames` frames may check the input's values on
+        the device, i.e. can be undone once it ran: with one frame, all it writes for the
+        next lies in the spare reference set. With several, the second writes into the set
+        the first read, which the first's stream would need back: there the host checks
+        before anything is enqueued."""
+        return frames == 1
+
+    def stream_state(self, streams: int):
+        """What denoise_frames changes on the host for `streams` streams (None: glrun)."""
+        if not self.giga:
+            return None
+        for k in range(streams):
+            self._stream(k)
+        return self.spare, {k: (s["slot"], s["primed"]) for k, s in self._streams.items()}
+
+    def restore_stream_state(self, state) -> None:
+        """Undo the frames since stream_state: each stream reads what it read before."""
+        if state is None:
+            return
+        self.spare, streams = state
+        for k, (slot, primed) in streams.items():
+            self._streams[k]["slot"], self._streams[k]["primed"] = slot, primed
+
+    def denoise_frames(self, x: np.ndarray, out: np.ndarray) -> bool:
+        """Frames x (F, 2, h, w) float32, C-contiguous, one a stream (k), results into out
+        (the same shape), one wait at the end; -> whether an input value was out of range
+        (NaN, Inf, |v| > MAX_NETWORK_IQ: the padding's check). Zero-copy (ops.HostArray):
+        the first frame's input is written into the input buffer and the last result read
+        from the output buffer in place (the queue is idle before and after); the frames
+        between are queued copies, as everything is elsewhere. A returned result is `out`'s
+        own memory, which no later frame touches."""
+        f = x.shape[0]
+        cl, q = self.rt.cl, self.rt.queue
+        zero_copy = self.input_host.zero_copy
+        self.bad.array[0] = 0
+        events = [self.bad.to_device()]     # held: a dropped copy event waits for its copy
+        for k in range(f):
+            if k == 0 and zero_copy:
+                np.copyto(self.input_host.array, x[0])
+            else:
+                events.append(self.upload(x[k]))
+            last = self._bound.enqueue(self._chain(k))
+            result = self._result       # giga-tof-st without padding: its set's output slot
+            if k < f - 1 or not result.zero_copy:
+                last = cl.enqueue_copy(q, out[k], result.buffer, is_blocking=False)
+                events.append(last)
+        flag = self.bad.from_device()
+        (flag or last).wait()      # the queue is in order: every frame is done
+        if result.zero_copy:
+            np.copyto(out[f - 1], result.array[:, :self.h, :self.w])
+        del events
+        return bool(self.bad.array[0])
 
     def _chain(self, stream):
         """The launches of the next frame of `stream` (GIGA forms: marks it primed). The
@@ -448,7 +536,7 @@ class Network:
         q, cl, n = self.rt.queue, self.rt.cl, 2 * self.h * self.w * F32
         cl.enqueue_copy(q, self.input, src, byte_count=n, src_offset=src_offset)
         self._bound.enqueue(self._chain(stream))
-        cl.enqueue_copy(q, dst, self.output, byte_count=n, dst_offset=dst_offset)
+        cl.enqueue_copy(q, dst, self._result.buffer, byte_count=n, dst_offset=dst_offset)
 
     def run_pair(self, iq: np.ndarray, iq_ref: np.ndarray | None,
                  ref_out: np.ndarray | None = None) -> np.ndarray:
@@ -464,15 +552,16 @@ class Network:
             return self.run(iq)
         s = self._stream("pair")
         uploads = []
-        if ref_out is not None:        # into the output slot, padded as a frame pads it
-            if "load_v" not in s:
-                s["load_v"] = [ops.pad_edge_pl(self.rt, self.input, s["v"], 2, self.h, self.w,
-                                               self.H, self.W)]
-            uploads.append(self._enqueue(s["load_v"], ref_out))
         if iq_ref is not None:       # the reference frame's own, into the stream's set
             write = self.spare
             uploads.append(self._enqueue(write["own"], iq_ref))
             s["slot"], self.spare = write, s["slot"]
+        if ref_out is not None:    # into that set's output slot, padded as a frame pads it
+            slot = s["slot"]
+            if "load_v" not in slot:
+                slot["load_v"] = [ops.pad_edge_pl(self.rt, self.input, slot["v"].buffer, 2,
+                                                  self.h, self.w, self.H, self.W)]
+            uploads.append(self._enqueue(slot["load_v"], ref_out))
         uploads.append(self._enqueue(self._stream_chain(s, iq_ref is None, ref_out is not None),
                                      iq))
         out = self._download()

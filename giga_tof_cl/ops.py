@@ -57,18 +57,21 @@ class BoundChains:
         self.rt = rt
         self._calls: dict = {}      # id(list) -> (list, its bound calls)
 
-    def enqueue(self, launches: list) -> None:
+    def enqueue(self, launches: list):
+        """-> the last launch's event (None for an empty list)."""
         rt = self.rt
+        event = None
         if rt.trace is not None:
             for launch in launches:
-                launch.enqueue(rt.queue)
-            return
+                event = launch.enqueue(rt.queue)
+            return event
         entry = self._calls.get(id(launches))
         if entry is None or entry[0] is not launches:
             calls = [launch.bind(rt.cl, rt.queue) for launch in launches]
             entry = self._calls[id(launches)] = (launches, calls)
         for call in entry[1]:
-            call()
+            event = call()
+        return event
 
     def clear(self) -> None:
         self._calls.clear()
@@ -240,6 +243,60 @@ def alloc_blk(rt, channels: int, h: int, w: int, lanes: int = 16):
 
 def alloc_pl(rt, channels: int, h: int, w: int, zero: bool = False):
     return rt.alloc(channels * h * w * F32, zero=zero)
+
+
+# The host-pointer arrays' alignment: a page (Intel's CPU runtime uses a host pointer as the
+# buffer itself only when it is aligned; PoCL wants 128 bytes).
+HOST_ALIGN = 4096
+
+
+def host_memory_io(rt) -> bool:
+    """Whether a frame's input and output go through host memory the device reads and
+    writes itself (HostArray, zero-copy): on CPU devices, whose buffers are host memory.
+    Elsewhere (GPUs, integrated ones too; simulators such as Oclgrind, which keep their own
+    copy of a host pointer until it is mapped) through queued copies."""
+    from giga_tof_cl.runtime import device_kind
+    return device_kind(rt.device.platform, rt.device) == "CPU"
+
+
+class HostArray:
+    """A device buffer and a host array of `shape` for what crosses to and from the host
+    every frame. Where `zero_copy` (host_memory_io), they are one memory: the buffer is made
+    over the page-aligned array (CL_MEM_USE_HOST_PTR), so the host writes an input and reads
+    a result in place, at moments when no command of the queue uses the buffer (before a
+    frame is enqueued, after its wait), with no copy command and no worker woken for one.
+    Elsewhere the buffer is the device's own and `to_device` / `from_device` enqueue the
+    copies (non-blocking; -> the event, to be held until the wait). Tracked by the runtime
+    like its other buffers (`rt.free` releases it)."""
+
+    def __init__(self, rt, shape, dtype=np.float32, zero_copy: bool | None = None):
+        self.rt, self.shape, self.dtype = rt, tuple(shape), np.dtype(dtype)
+        self.zero_copy = host_memory_io(rt) if zero_copy is None else zero_copy
+        nbytes = max(int(np.prod(self.shape)) * self.dtype.itemsize, 4)
+        if not self.zero_copy:
+            self.buffer = rt.alloc(nbytes)
+            self.array = np.zeros(self.shape, self.dtype)
+            return
+        raw = np.zeros(nbytes + HOST_ALIGN, np.uint8)
+        start = -raw.ctypes.data % HOST_ALIGN
+        self.array = raw[start:start + int(np.prod(self.shape)) * self.dtype.itemsize] \
+            .view(self.dtype).reshape(self.shape)
+        cl = rt.cl
+        self.buffer = cl.Buffer(rt.ctx, cl.mem_flags.READ_WRITE | cl.mem_flags.USE_HOST_PTR,
+                                hostbuf=self.array)
+        rt.adopt(self.buffer)     # the device's memory as much as any buffer here
+
+    def to_device(self):
+        """The host array's contents to the buffer: an enqueued copy, or None (zero-copy)."""
+        if self.zero_copy:
+            return None
+        return self.rt.cl.enqueue_copy(self.rt.queue, self.buffer, self.array, is_blocking=False)
+
+    def from_device(self):
+        """The buffer's contents to the host array: an enqueued copy, or None (zero-copy)."""
+        if self.zero_copy:
+            return None
+        return self.rt.cl.enqueue_copy(self.rt.queue, self.array, self.buffer, is_blocking=False)
 
 
 def to_blk(a: np.ndarray, lanes: int = 16) -> np.ndarray:
@@ -603,13 +660,18 @@ def resample_y(rt, rows, dst, table: ResampleTable, channels: int, h: int, w: in
                          F32 * 2 * total * oh * w))
 
 
-def pad_edge_pl_to_blk(rt, src, dst, channels, h, w, oh, ow, lanes: int = 16) -> Launch:
+def pad_edge_pl_to_blk(rt, src, dst, channels, h, w, oh, ow, lanes: int = 16,
+                       check=None) -> Launch:
     """docs/MODEL.md §1 padding of the network input: PL (C, h, w) -> BLK (C, oh, ow) (oh, ow
     from giga_tof_cl.padding.padded_size) in blocks of `lanes` channels, bottom/right edge
-    replication."""
-    return _launch(rt, "resample.cl", "pad_edge_pl_to_blk",
-                   (src, dst, i32(channels), i32(h), i32(w), i32(oh), i32(ow)),
-                   *size_free_grid((-(-ow // PAD_XT), oh), PAD_GROUP), {"LANES": lanes},
+    replication. check: (int32 buffer, limit): the kernel also sets the buffer's first int
+    to 1 where an input value v has !(|v| <= limit) (the frame's value check)."""
+    args = (src, dst, i32(channels), i32(h), i32(w), i32(oh), i32(ow))
+    if check is not None:
+        args += (check[0], np.float32(check[1]))
+    return _launch(rt, "resample.cl", "pad_edge_pl_to_blk", args,
+                   *size_free_grid((-(-ow // PAD_XT), oh), PAD_GROUP),
+                   {"LANES": lanes, "CHECK": int(check is not None)},
                    work=(0, F32 * 2 * channels * oh * ow))
 
 

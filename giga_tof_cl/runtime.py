@@ -746,6 +746,12 @@ class Runtime:
         self.allocated_bytes += nbytes
         return buf
 
+    def adopt(self, buf) -> None:
+        """Track a buffer made outside alloc (a host-pointer buffer: ops.HostArray) as alloc
+        tracks its own: free and release release it, allocated_bytes counts it."""
+        self._buffers[id(buf)] = buf
+        self.allocated_bytes += buf.size
+
     def upload(self, array: np.ndarray):
         array = np.ascontiguousarray(array)
         buf = self.alloc(array.nbytes)

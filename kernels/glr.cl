@@ -395,8 +395,11 @@ __kernel void temporal_inputs(__global const float *restrict v,        /* [2][H]
     REGION_FLOW(motion, rh, rw, cell, y, (float)x + LANE_X, flow);
 
     floatv sx = ((float)x + LANE_X) + flow[0], sy = (float)y + flow[1];
-    sx = sx < 0.0f ? 0.0f : (sx > (float)(W - 1) ? (float)(W - 1) : sx);
-    sy = sy < 0.0f ? 0.0f : (sy > (float)(H - 1) ? (float)(H - 1) : sy);
+    /* written so that a NaN (the motion of a frame refused for its values, which runs
+     * before the refusal: Network.checks_values) clamps to 0 too: the gathers stay in the
+     * plane */
+    sx = sx >= 0.0f ? (sx > (float)(W - 1) ? (float)(W - 1) : sx) : 0.0f;
+    sy = sy >= 0.0f ? (sy > (float)(H - 1) ? (float)(H - 1) : sy) : 0.0f;
     /* non-negative after the clamp: truncation is floor */
     const floatv fx0 = convert_floatv(convert_intv(sx)), fy0 = convert_floatv(convert_intv(sy));
     const floatv lx = sx - fx0, ly = sy - fy0;

@@ -46,11 +46,24 @@ __kernel void upsample_blk(__global const float16 *restrict in, __global float16
 #ifndef LANES
 #define LANES 16
 #endif
+/* CHECK (-D, 0 or 1): the frame's value check rides along (Engine.denoise_iq): a work-item
+ * that reads a value v with !(|v| <= limit) (NaN, +-Inf, beyond the engine's range) sets
+ * *bad = 1, which the host cleared before the frame. Every input pixel is read by some
+ * work-item. Each row vector is compared once, as lanes (no builtin: see docs/ENGINE.md). */
+#ifndef CHECK
+#define CHECK 0
+#endif
+#if CHECK
+#define CHECK_ARGS , __global int *restrict bad, const float limit
+#else
+#define CHECK_ARGS
+#endif
 #define PAD_XT 8
 typedef float8 float8_u __attribute__((aligned(4)));
 typedef float16 float16_u __attribute__((aligned(4)));
 __kernel void pad_edge_pl_to_blk(__global const float *restrict in, __global float *restrict out,
-                                 const int C, const int h, const int w, const int H, const int W)
+                                 const int C, const int h, const int w, const int H,
+                                 const int W CHECK_ARGS)
 {
     const int x0 = get_global_id(0) * PAD_XT, y = get_global_id(1);
     if (x0 >= W || y >= H)
@@ -62,14 +75,29 @@ __kernel void pad_edge_pl_to_blk(__global const float *restrict in, __global flo
         v.even = *(__global const float8_u *)(in + PL(0, sy, x0, h, w));
         v.odd = *(__global const float8_u *)(in + PL(1, sy, x0, h, w));
         *(__global float16_u *)(out + BLK_LANES(0, y, x0, H, W, 2)) = v;
+#if CHECK
+        /* -1 where the lane is in range; a NaN compares false */
+        const int16 ok = (v <= limit) & (v >= -limit);
+        const int8 o8 = ok.lo & ok.hi;
+        const int4 o4 = o8.lo & o8.hi;
+        const int2 o2 = o4.lo & o4.hi;
+        if (!(o2.x & o2.y))
+            *bad = 1;
+#endif
         return;
     }
 #endif
     const int x1 = x0 + PAD_XT < W ? x0 + PAD_XT : W;
     for (int x = x0; x < x1; ++x) {
         const int sx = x < w ? x : w - 1;
-        for (int c = 0; c < C; ++c)
-            out[BLK_LANES(c, y, x, H, W, LANES)] = in[PL(c, sy, sx, h, w)];
+        for (int c = 0; c < C; ++c) {
+            const float v = in[PL(c, sy, sx, h, w)];
+            out[BLK_LANES(c, y, x, H, W, LANES)] = v;
+#if CHECK
+            if (!(v <= limit && v >= -limit))
+                *bad = 1;
+#endif
+        }
     }
 }
 

@@ -169,9 +169,9 @@ def test_non_finite_network_input_is_input_error(rt, models):
 
 @pytest.mark.parametrize("bad_value", [np.nan, np.inf, 1e30])
 def test_rejected_frame_leaves_the_stream_as_it_was(rt, models, bad_value):
-    """The first frequency's upload starts before the values are checked: a frame refused
-    for its values (in its last frequency here) changes no stream, and the next frame's
-    output is the one it gives without the refused call."""
+    """A frame refused for its values (in its last frequency here) changes no stream, and
+    the next frame's output is the one it gives without the refused call (one frequency a
+    call: tests/test_host_io.py)."""
     good = frames(3, 16, 24, f=2)
     bad = good[1].copy()
     bad[1, 0, 5, 7] = bad_value
