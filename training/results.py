@@ -51,9 +51,9 @@ SHIPPED = {"glrun-dvtof": "glrun-dvtof", "giga-tof-dvtof": "giga-tof-dvtof",
            "giga-tof-st-dvtof": "giga-tof-st-dvtof-3"}
 # runs beside the shipped ones in the training-curves figure: the first two runs of the
 # shipped giga-tof-st (each continues the one before) and giga-tof-st's equal-step
-# control, both runs
+# control, its three runs
 CURVE_RUNS = ("giga-tof-st-dvtof", "giga-tof-st-dvtof-2", "giga-tof-st-control",
-              "giga-tof-st-control-2")
+              "giga-tof-st-control-2", "giga-tof-st-control-3")
 # giga-tof-st's switches of its temporal term (MODEL.md §8), evaluated on the shipped model
 # with the torch reference (the engine has no ablation switches), on the first
 # TEMPORAL_FRAMES frames of every sequence of the normal test set (the torch reference
