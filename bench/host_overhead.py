@@ -1,7 +1,8 @@
 """The engine's host overhead per frame: wall time of `Engine.denoise_iq` minus the device
 time of its kernels (profiling events, as `giga-tof profile` counts it), split into the
 head (call to the first kernel's start: checks, upload, first launch), the gaps between
-kernels and the tail (last kernel's end to the return: download, wake-up). Medians and
+kernels and the tail (last kernel's end to the return: download, wake-up; head and tail
+"n/a" where the device's timestamps are on another clock than the host's). Medians and
 minima over frames, a 20 ms sleep before each (as the other benches); the models are
 sampled round robin, each its own engine.
 
@@ -73,13 +74,17 @@ def main():
     for m, parts in samples.items():
         row = {"model": m, "size": args.size, "frames": args.frames,
                "launches": parts[0]["launches"]}
-        row.update({f"{p}_ms": statistics.median(s[p] for s in parts) / 1e6 for p in PARTS})
+        # head and tail need the device's timestamps on the host's clock; where they are not
+        # (Intel's CPU runtime counts from another origin) one of the two comes out negative
+        shown = [p for p in PARTS if p not in ("head", "tail")
+                 or all(s["head"] >= 0 and s["tail"] >= 0 for s in parts)]
+        row.update({f"{p}_ms": statistics.median(s[p] for s in parts) / 1e6 for p in shown})
         # the least a frame took: load only ever adds (on a busy machine the closer figure)
-        row.update({f"{p}_min_ms": min(s[p] for s in parts) / 1e6 for p in PARTS})
+        row.update({f"{p}_min_ms": min(s[p] for s in parts) / 1e6 for p in shown})
         rows.append(row)
         print(f"{m:22s} {args.size} launches {row['launches']:2d}  " + "  ".join(
-            f"{p} {row[p + '_ms']:.2f}" for p in PARTS) + " ms (medians); host min "
-            f"{row['host_min_ms']:.2f}", flush=True)
+            f"{p} {row[p + '_ms']:.2f}" if p in shown else f"{p} n/a" for p in PARTS)
+            + " ms (medians); host min " f"{row['host_min_ms']:.2f}", flush=True)
         engines[m].close()
     print(f"load average {load[0]:.2f} -> {load[1]:.2f}")
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)

@@ -41,6 +41,9 @@ def check_network_iq(iq) -> np.ndarray:
 
 def check_network_shape(iq) -> np.ndarray:
     """check_network_iq's rank, shape and dtype part -> C-contiguous float32 (F, 2, H, W)."""
+    if (type(iq) is np.ndarray and iq.dtype == np.float32 and iq.ndim in (3, 4)
+            and iq.shape[-3] == 2 and iq.flags.c_contiguous and 0 not in iq.shape):
+        return iq if iq.ndim == 4 else iq[None]     # a frame as it comes: one test a frame
     a = np.asarray(iq)
     if a.dtype.kind != "f":
         raise InputError(f"network-space I/Q must be a float array, got dtype {a.dtype}")
