@@ -12,7 +12,8 @@ normalised over the pixels valid in both frames (camera motion changes depth smo
 `high` leaves that change to the current frame). Prints the MAE over the pixels the model
 keeps (and the ground truth holds), frames t >= 1, without and with the filter. First it
 prints the correlation of the input noise (frequency 0, I) between consecutive frames at
-the same scene point, which says whether the frames' noise could average out at all.
+the same scene point, which says whether the frames' noise could average out at all, and
+per model how the error splits between depth edges and the rest.
 
     python bench/st_depth_fusion_oracle.py [--data data/dvtof-train/train] [--models glrun-dvtof,giga-tof-st-dvtof]
 """
@@ -89,6 +90,26 @@ def noise_correlation(sequences):
     return float(np.corrcoef(np.concatenate(a), np.concatenate(b))[0, 1])
 
 
+def edge_split(streams, radius=2, jump=0.2):
+    """(share of the kept pixels, share of the absolute error, MAE) at depth edges (the gt
+    depth spans more than `jump` m within `radius` px, as the training loss's edge term)
+    and elsewhere, over all frames."""
+    from numpy.lib.stride_tricks import sliding_window_view
+    err_sum, count = np.zeros(2), np.zeros(2)
+    for seq in streams:
+        for d, valid, gt, gt_valid, _ in seq:
+            k = 2 * radius + 1
+            win = sliding_window_view(np.pad(np.where(gt_valid, gt, 0.0), radius, mode="edge"),
+                                      (k, k))
+            edge = win.max(axis=(-1, -2)) - win.min(axis=(-1, -2)) > jump
+            keep = valid & gt_valid
+            err = np.abs(d - gt)
+            for i, where in enumerate((keep & edge, keep & ~edge)):
+                err_sum[i] += err[where].sum()
+                count[i] += where.sum()
+    return count / count.sum(), err_sum / err_sum.sum(), err_sum / count
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--data", default="data/dvtof-train/train")
@@ -98,6 +119,9 @@ def main():
     print(f"input noise, frames t-1 (moved) and t: correlation {noise_correlation(sequences):+.4f}")
     for model in args.models.split(","):
         streams = delivered(model, sequences)
+        pixels, error, mae = edge_split(streams)
+        print(f"{model:20s} depth edges: {pixels[0]:.1%} of the kept pixels, {error[0]:.1%} "
+              f"of the error; MAE at edges {mae[0]:.5f} m, elsewhere {mae[1]:.5f} m", flush=True)
         for mode, a, sigma, gate in itertools.product(("high", "full"), (0.3, 0.5), (1.5, 3.0),
                                                       (0.01, 0.03)):
             if mode == "full" and sigma != 1.5:
