@@ -48,8 +48,9 @@ __kernel void upsample_blk(__global const float16 *restrict in, __global float16
 #endif
 /* CHECK (-D, 0 or 1): the frame's value check rides along (Engine.denoise_iq): a work-item
  * that reads a value v with !(|v| <= limit) (NaN, +-Inf, beyond the engine's range) sets
- * *bad = 1, which the host cleared before the frame. Every input pixel is read by some
- * work-item. Each row vector is compared once, as lanes (no builtin: see docs/ENGINE.md). */
+ * *bad = 1 (atomically: work-items race only on a refused frame), which the host cleared
+ * before the frame. Every input pixel is read by some work-item. Each row vector is
+ * compared once, as lanes. */
 #ifndef CHECK
 #define CHECK 0
 #endif
@@ -82,7 +83,7 @@ __kernel void pad_edge_pl_to_blk(__global const float *restrict in, __global flo
         const int4 o4 = o8.lo & o8.hi;
         const int2 o2 = o4.lo & o4.hi;
         if (!(o2.x & o2.y))
-            *bad = 1;
+            atomic_or(bad, 1);
 #endif
         return;
     }
@@ -95,7 +96,7 @@ __kernel void pad_edge_pl_to_blk(__global const float *restrict in, __global flo
             out[BLK_LANES(c, y, x, H, W, LANES)] = v;
 #if CHECK
             if (!(v <= limit && v >= -limit))
-                *bad = 1;
+                atomic_or(bad, 1);
 #endif
         }
     }
