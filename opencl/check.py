@@ -68,11 +68,15 @@ def run(cmd, env, timeout):
         return None, e.stdout or "", e.stderr or "", time.perf_counter() - start
 
 
-def devices(env) -> list[dict]:
+def devices(env) -> tuple[list[dict], str | None]:
+    """(the devices `giga-tof devices --json` lists, None) or, where none of them compiles
+    kernels (it lists them, then fails), (the list, its error line)."""
     code, out, err, _ = run([BIN / "giga-tof", "devices", "--json"], env, 300)
-    if code != 0:
-        raise RuntimeError((err.strip().splitlines() or ["giga-tof devices failed"])[-1])
-    return json.loads(out)
+    problem = (err.strip().splitlines() or ["giga-tof devices failed"])[-1] if code else None
+    try:
+        return json.loads(out), problem
+    except json.JSONDecodeError:
+        raise RuntimeError(problem or "giga-tof devices printed no list") from None
 
 
 def key(d: dict) -> tuple:
@@ -88,13 +92,17 @@ def check(name: str, baseline: set) -> Result:
     result = Result(name)
     env = implementation_env("none" if name == "pip-pocl" else name)
     try:
-        listed = devices(env)
+        listed, problem = devices(env)
     except RuntimeError as e:
         result.problems.append(f"no device list: {e}")
         return result
     mine = [d for d in listed if (key(d) in baseline) == (name == "pip-pocl")]
     if not mine:
         result.problems.append("the implementation offers no device")
+        return result
+    if problem is not None:     # e.g. the pip PoCL on a CPU its LLVM does not know
+        result.device = mine[0]["device"]
+        result.problems.append(problem)
         return result
     device = mine[0]
     result.device = device["device"]
@@ -157,7 +165,7 @@ def main(names: list[str]) -> int:
         print(f"not installed in .opencl/vendors: {', '.join(unknown)} "
               f"(installed: {', '.join(installed) or 'none'})")
         return 1
-    baseline = {key(d) for d in devices(implementation_env("none"))}
+    baseline = {key(d) for d in devices(implementation_env("none"))[0]}
     results = []
     for name in names:
         print(f"== {name}", flush=True)
