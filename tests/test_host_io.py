@@ -84,7 +84,8 @@ def test_a_returned_frame_is_not_overwritten_by_the_next(rt, models, monkeypatch
 
 @pytest.mark.parametrize("arch", ARCHS)
 @pytest.mark.parametrize("h,w", SIZES)
-@pytest.mark.parametrize("bad_value", [np.nan, np.inf, -np.inf, 1e30])
+# each fails another part of the test: NaN both comparisons, -Inf v >= -limit, 1e30 v <= limit
+@pytest.mark.parametrize("bad_value", [np.nan, -np.inf, 1e30])
 def test_a_frame_refused_on_the_device_leaves_the_stream(rt, models, arch, h, w, bad_value):
     """One frame a call: checked by the padding kernel, after the frame ran; the stream is
     put back (giga-tof-st: its previous output too), so the next frame gives what it gives
