@@ -18,8 +18,11 @@ inline float ac_scale(int n_in, int n_out)
 }
 
 /* ---------------------------------------------------------------------------------
- * bilinear, align_corners=True, BLK (C, h, w) -> BLK (C, H, W). Work-item (X, Y, block). */
-__kernel void upsample_blk(__global const float16 *restrict in, __global float16 *restrict out,
+ * bilinear, align_corners=True, BLK (C, h, w) -> BLK (C, H, W). Work-item (X, Y, block).
+ * vec_type_hint(float16): the work-item is a vector already. Intel's CPU runtime otherwise
+ * vectorises across work-items too, and the kernel runs 8-10x slower there (docs/ENGINE.md);
+ * PoCL ignores the hint. */
+__kernel __attribute__((vec_type_hint(float16))) void upsample_blk(__global const float16 *restrict in, __global float16 *restrict out,
                            const int h, const int w, const int H, const int W)
 {
     const int X = get_global_id(0), Y = get_global_id(1), cb = get_global_id(2);
