@@ -27,7 +27,8 @@ typedef float8 float8_u __attribute__((aligned(4)));   /* unaligned vector acces
  * equal). */
 #define POOL_XT 8
 typedef float16 float16_u __attribute__((aligned(4)));
-__kernel void motion_pool(__global const float *restrict x,        /* PL [2][H][W] */
+/* vec_type_hint: the work-item is the vector (Intel's CPU runtime: 7x; docs/ENGINE.md) */
+__kernel __attribute__((vec_type_hint(float16))) void motion_pool(__global const float *restrict x,        /* PL [2][H][W] */
                           __global float *restrict pooled,         /* [2][h2 + 2R][w2 + 2R] */
                           const int H, const int W)
 {

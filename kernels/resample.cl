@@ -237,7 +237,8 @@ typedef float floatv;
 #ifndef SIGMOID
 #define SIGMOID 0
 #endif
-__kernel void resample_y(__global const float *restrict rows,       /* PL (., h, W) */
+/* vec_type_hint: the work-item is the vector (Intel's CPU runtime; docs/ENGINE.md) */
+__kernel __attribute__((vec_type_hint(floatv))) void resample_y(__global const float *restrict rows,       /* PL (., h, W) */
                          __global float *restrict out,              /* PL (C, H, W) */
                          __global const int *restrict index,        /* [H][INTERP_TAPS] */
                          __global const float *restrict weight,     /* [H][INTERP_TAPS] */
