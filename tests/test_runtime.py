@@ -81,6 +81,21 @@ def test_defines_reach_the_kernel(probe_kernel):
     rt.release()
 
 
+def test_a_named_device_whose_compiler_does_not_know_the_cpu_fails_in_one_line(probe_kernel):
+    """Named explicitly, a device that compiles nothing (the pip PoCL on a CPU its LLVM
+    does not know, such as AMD Zen 5) is not passed over: its first build is one line with
+    the remedy. Where every device here compiles, there is nothing to name."""
+    broken = [d for _, _, _, d in runtime._all_devices()
+              if "unknown target CPU" in (runtime.build_problem(d) or "")]
+    if not broken:
+        pytest.skip("every compiler here knows this CPU")
+    with pytest.raises(DeviceError) as e:
+        Runtime(broken[0]).program(PROBE, {"FACTOR": 2.0})
+    message = str(e.value)
+    assert "\n" not in message and "unknown target CPU" in message
+    assert "giga-tof-cl[intel-cpu]" in message
+
+
 def test_second_start_loads_cached_binary_instead_of_compiling(probe_kernel):
     cold = Runtime()
     cold.program(PROBE, {"FACTOR": 2.0})
