@@ -587,6 +587,13 @@ def _cgroup_available() -> int | None:
         return None
 
 
+# Under an address-space limit, what the driver maps beside the buffers: its compiler and
+# worker threads. Intel's CPU runtime grew a process by about 150 MB beyond the buffers at
+# its first 320x240 frame, and its compiler aborts the process (std::bad_alloc) where the
+# limit leaves it less, between two buffer checks that both passed.
+ADDRESS_SPACE_RESERVE = 256 << 20
+
+
 def available_host_memory() -> tuple[int, str] | None:
     """(bytes this process can still allocate, where that figure comes from): the least of
     MemAvailable, the room under the address-space limit (RLIMIT_AS, `ulimit -v`) and the
@@ -597,7 +604,8 @@ def available_host_memory() -> tuple[int, str] | None:
         figures.append((available, "MemAvailable in /proc/meminfo"))
     soft, _ = resource.getrlimit(resource.RLIMIT_AS)
     if soft != resource.RLIM_INFINITY:
-        figures.append((max(soft - _vm_size(), 0), "the address-space limit (ulimit -v)"))
+        figures.append((max(soft - _vm_size() - ADDRESS_SPACE_RESERVE, 0),
+                        "the address-space limit (ulimit -v)"))
     cgroup = _cgroup_available()
     if cgroup is not None:
         figures.append((max(cgroup, 0), "the cgroup memory limit"))
