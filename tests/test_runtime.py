@@ -379,9 +379,12 @@ def test_host_memory_figures_are_plausible():
     assert 0 < room and source
 
 
-def test_buffers_beyond_available_host_memory_are_refused_before_use(rt, monkeypatch):
+def test_buffers_beyond_available_host_memory_are_refused_before_use(own_rt, monkeypatch):
     """On a device that shares host memory, buffers are backed only at first use; a set of
-    them larger than the memory available must be refused at allocation, not crash later."""
+    them larger than the memory available must be refused at allocation, not crash later.
+    A runtime of its own: buffers another test left untouched in the shared one would count
+    against these."""
+    rt = own_rt
     if not rt.shares_host_memory:
         pytest.skip("the device has its own memory")
     monkeypatch.setattr(runtime, "available_host_memory", lambda: (64 << 20, "a test figure"))
