@@ -259,3 +259,19 @@ def test_tepe_at_equal_coverage_takes_the_highest_coverage_both_reach():
     assert results.tepe_at_equal_coverage(a, b) == (0.96, 0.2, 0.4)
     assert results.tepe_at_equal_coverage(b, b) == (0.97, 0.1, 0.1)
     assert results.tepe_at_equal_coverage(a, {"TEPE_at_97": 0.1, "TEPE_at_96": None}) is None
+
+
+def test_runtime_column_names_the_platform_that_ran_it():
+    """The runtime column says which OpenCL implementation timed a row (recorded with the
+    evaluation), not one assumed for every machine."""
+    from giga_tof_train.results import _runtime
+
+    row = {"ms_per_frame": 43.2}
+    assert _runtime({**row, "device": "Intel(R) OpenCL | AMD EPYC"}, "opencl") == \
+        "43 ms (Intel CPU runtime)"
+    assert _runtime({**row, "device": "Portable Computing Language | pthread-AMD EPYC"},
+                    "opencl") == "43 ms (PoCL)"
+    assert _runtime({**row, "device": "NVIDIA CUDA | NVIDIA H100"}, "opencl") == \
+        "43 ms (NVIDIA H100)"
+    assert _runtime(row, "opencl") == "43 ms (OpenCL)"        # recorded before the field
+    assert _runtime(row, None) == "43 ms (numpy)" and _runtime(row, "torch") == "43 ms (torch CPU)"

@@ -353,8 +353,17 @@ def evaluate_row(project: Project, row: Row, data, code: str, refresh=False,
     finally:
         method.close()
     result["model"] = project.relative(row.model) if row.model else None
+    if row.backend == "opencl":
+        result["device"] = _default_device()     # the device open_method's Engine took
     _write_json(cache, {"key": key, "result": result})
     return result, True
+
+
+def _default_device() -> str:
+    from giga_tof_cl.runtime import choose_device
+
+    (_, _, platform, device), _ = choose_device(None)
+    return f"{platform.name.strip()} | {device.name.strip()}"
 
 
 def prune_cache(project: Project, code: str, unused=False) -> list[tuple[Path, str]]:
@@ -469,10 +478,19 @@ def _pct(value, digits=2) -> str:
     return "-" if value is None else f"{100 * value:.{digits}f} %"
 
 
+# The runtime column's short names of the OpenCL platforms that ran an evaluation.
+PLATFORM_LABELS = (("Portable Computing Language", "PoCL"), ("Intel(R) OpenCL", "Intel CPU runtime"))
+
+
 def _runtime(result, backend) -> str:
     if not result or result.get("ms_per_frame") is None:
         return "-"
-    where = {"opencl": "PoCL", "torch": "torch CPU", None: "numpy"}[backend]
+    if backend == "opencl":
+        device = result.get("device") or "OpenCL"
+        where = next((label for platform, label in PLATFORM_LABELS
+                      if device.startswith(platform)), device.split(" | ")[-1])
+    else:
+        where = {"torch": "torch CPU", None: "numpy"}[backend]
     return f"{result['ms_per_frame']:.0f} ms ({where})"
 
 
