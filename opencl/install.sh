@@ -18,7 +18,13 @@ set -u
 ROOT=$(cd "$(dirname "$0")/.." && pwd)
 DEST="$ROOT/.opencl"
 PY="${PY:-$ROOT/.venv/bin/python}"
-INTEL_VERSION=2026.2.0
+# Intel's runtime as the `intel-cpu` extra pins it (one version for both uses)
+INTEL_PACKAGES=$("$PY" -c "
+try:
+    import tomllib
+except ImportError:     # Python 3.10: the engine's own dependency
+    import tomli as tomllib
+print(' '.join(tomllib.load(open('$ROOT/pyproject.toml', 'rb'))['project']['optional-dependencies']['intel-cpu']))")
 mkdir -p "$DEST/vendors/none" "$DEST/debian/debs" "$DEST/debian/root"
 
 say() { echo "install-opencl: $*"; }
@@ -36,7 +42,7 @@ vendor() {   # vendor NAME LIBRARY [KEY=VALUE...]: the ICD folder of one impleme
 intel_lib="$DEST/intel/lib/libintelocl.so"
 if [ ! -e "$intel_lib" ]; then
     "$PY" -m pip install -q --disable-pip-version-check --no-warn-script-location \
-        --prefix "$DEST/intel" "intel-opencl-rt==$INTEL_VERSION" "intel-cmplr-lib-rt==$INTEL_VERSION" \
+        --prefix "$DEST/intel" $INTEL_PACKAGES \
         > "$DEST/intel-pip.log" 2>&1 || say "intel-cpu skipped: pip install failed (.opencl/intel-pip.log)"
 fi
 # its libraries find each other by RUNPATH $ORIGIN; its own .icd names /opt/anaconda1anaconda2anaconda3
