@@ -307,9 +307,10 @@ class Engine:
         # call can be undone: its frame ran, but all it wrote for the next is a spare
         # reference set, so the stream is put back as it was (Network.checks_values; else
         # the host checks first).
-        if not net.checks_values(f):
+        on_device = net.checks_values(f)
+        if not on_device:
             check_network_values(x)
-        state = net.stream_state(f)
+        state = net.stream_state(f) if on_device else None    # only a 1-frame call is undone
         out = np.empty_like(x)
         if net.denoise_frames(x, out):
             net.restore_stream_state(state)
