@@ -80,12 +80,8 @@ __kernel void pad_edge_pl_to_blk(__global const float *restrict in, __global flo
         v.odd = *(__global const float8_u *)(in + PL(1, sy, x0, h, w));
         *(__global float16_u *)(out + BLK_LANES(0, y, x0, H, W, 2)) = v;
 #if CHECK
-        /* -1 where the lane is in range; a NaN compares false */
-        const int16 ok = (v <= limit) & (v >= -limit);
-        const int8 o8 = ok.lo & ok.hi;
-        const int4 o4 = o8.lo & o8.hi;
-        const int2 o2 = o4.lo & o4.hi;
-        if (!(o2.x & o2.y))
+        /* a NaN compares false */
+        if (!all((v <= limit) & (v >= -limit)))
             atomic_or(bad, 1);
 #endif
         return;
