@@ -21,8 +21,10 @@ from __future__ import annotations
 
 import argparse
 import itertools
+import warnings
 
 import numpy as np
+from giga_tof_train.losses import EDGE_JUMP_M, EDGE_RADIUS
 from giga_tof_train.synth.dataset import find_sequences, load_sequence
 
 from giga_tof_cl import Engine
@@ -90,18 +92,20 @@ def noise_correlation(sequences):
     return float(np.corrcoef(np.concatenate(a), np.concatenate(b))[0, 1])
 
 
-def edge_split(streams, radius=2, jump=0.2):
-    """(share of the kept pixels, share of the absolute error, MAE) at depth edges (the gt
-    depth spans more than `jump` m within `radius` px, as the training loss's edge term)
-    and elsewhere, over all frames."""
+def edge_split(streams, radius=EDGE_RADIUS, jump=EDGE_JUMP_M):
+    """(share of the kept pixels, share of the absolute error, MAE) at depth edges (the
+    valid gt depth spans more than `jump` m within `radius` px: the training loss's edge
+    rule, losses.edge_pixel_weight) and elsewhere, over all frames."""
     from numpy.lib.stride_tricks import sliding_window_view
     err_sum, count = np.zeros(2), np.zeros(2)
     for seq in streams:
         for d, valid, gt, gt_valid, _ in seq:
             k = 2 * radius + 1
-            win = sliding_window_view(np.pad(np.where(gt_valid, gt, 0.0), radius, mode="edge"),
-                                      (k, k))
-            edge = win.max(axis=(-1, -2)) - win.min(axis=(-1, -2)) > jump
+            padded = np.pad(np.where(gt_valid, gt, np.nan), radius, constant_values=np.nan)
+            win = sliding_window_view(padded, (k, k))
+            with np.errstate(invalid="ignore"), warnings.catch_warnings():
+                warnings.simplefilter("ignore", RuntimeWarning)    # all-invalid windows
+                edge = np.nanmax(win, axis=(-1, -2)) - np.nanmin(win, axis=(-1, -2)) > jump
             keep = valid & gt_valid
             err = np.abs(d - gt)
             for i, where in enumerate((keep & edge, keep & ~edge)):
